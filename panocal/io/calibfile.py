@@ -1,0 +1,177 @@
+"""Versioned JSON calibration files.
+
+A file holds one camera model with its parameter names and units, plus what a calibration says
+about it. Version 1 looks like this (sections other than ``format``/``version``/``model`` come from
+the model's parameter declarations, see :func:`panocal.models.param`)::
+
+    {
+      "format": "panocal.calibration",
+      "version": 1,
+      "model": "hyperbolic",
+      "camera_name": "cam_a",                       # optional
+      "image_size": [1280, 1280],                   # optional, px (width, height)
+      "mirror": {"a": 0.03, "b": 0.025, "e": 0.0390512, "rim_radius": 0.04},
+      "camera": {"f": 1500.0, "cx": 639.5, "cy": 639.5, "hole_radius": 90.0, ...},
+      "units":  {"a": "m", "b": "m", "f": "px", ...},
+      "sigma":  {"f": 0.8, ...},                    # optional 1-sigma uncertainties, same units
+      "rms_px": 0.21,                               # optional
+      "views":  [{"file": "img01.png", "used": true, "rms_px": 0.2}, ...],   # optional
+      "metadata": {...}                             # optional, free-form
+    }
+
+Derived values (the mirror's ``e``) are written for convenience and checked on load. Files are
+written atomically (a temporary file renamed over the target), so a crash never leaves half a file.
+Reading never evaluates anything from the file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from panocal.errors import CalibrationFileError, PanocalError
+from panocal.models import MODELS, CameraModel
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "Calibration", "load_calibration", "save_calibration"]
+
+FORMAT = "panocal.calibration"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class Calibration:
+    """A camera model and what its calibration says about it.
+
+    Attributes
+    ----------
+    model : the camera model.
+    camera_name : name of the camera in its rig, or None.
+    image_size : (width, height) in px, or None.
+    sigma : 1-sigma uncertainty of fitted parameters, by name, in the parameters' units.
+    rms_px : RMS reprojection error of the fit, px.
+    views : per-view records (``file``, ``used``, ``rms_px`` or ``reason``).
+    metadata : free-form JSON-serialisable information (tool version, date, board, ...).
+    """
+
+    model: CameraModel
+    camera_name: str | None = None
+    image_size: tuple[int, int] | None = None
+    sigma: dict[str, float] = field(default_factory=dict)
+    rms_px: float | None = None
+    views: list[dict[str, Any]] = field(default_factory=list)
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def to_json_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"format": FORMAT, "version": FORMAT_VERSION}
+        d.update(self.model.to_dict())
+        if self.camera_name is not None:
+            d["camera_name"] = self.camera_name
+        if self.image_size is not None:
+            d["image_size"] = [int(self.image_size[0]), int(self.image_size[1])]
+        if self.sigma:
+            d["sigma"] = {k: (None if v is None or not math.isfinite(v) else float(v)) for k, v in self.sigma.items()}
+        if self.rms_px is not None:
+            d["rms_px"] = float(self.rms_px)
+        if self.views:
+            d["views"] = self.views
+        if self.metadata:
+            d["metadata"] = self.metadata
+        return d
+
+
+def save_calibration(path: str | os.PathLike, calib: Calibration | CameraModel) -> Path:
+    """Write ``calib`` (a :class:`Calibration` or a bare model) to ``path`` atomically."""
+    if isinstance(calib, CameraModel):
+        calib = Calibration(model=calib)
+    path = Path(path)
+    text = json.dumps(calib.to_json_dict(), indent=2, allow_nan=False) + "\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _fail(path, msg) -> CalibrationFileError:
+    return CalibrationFileError(f"{path}: {msg}")
+
+
+def load_calibration(path: str | os.PathLike) -> Calibration:
+    """Read a calibration file.
+
+    Raises
+    ------
+    CalibrationFileError
+        With the file name and the problem: unreadable, not JSON, not a panocal calibration,
+        an unknown format version, an unknown model, or a missing / mistyped / inconsistent key.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise _fail(path, f"cannot read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise _fail(path, "not a text file (expected a JSON calibration)") from None
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise _fail(path, f"not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    return calibration_from_dict(d, source=str(path))
+
+
+def calibration_from_dict(d: Any, source: str = "<dict>") -> Calibration:
+    """Validate and convert a parsed calibration document (see the module docstring)."""
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise _fail(source, f"not a panocal calibration file (expected \"format\": \"{FORMAT}\")")
+    version = d.get("version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise _fail(source, f"'version' must be an integer, got {version!r}")
+    if version != FORMAT_VERSION:
+        newer = "newer than" if version > FORMAT_VERSION else "not supported by"
+        raise _fail(source, f"calibration format version {version} is {newer} this panocal "
+                            f"(it reads version {FORMAT_VERSION})")
+    name = d.get("model")
+    if name not in MODELS:
+        raise _fail(source, f"unknown camera model {name!r} (known: {', '.join(sorted(MODELS))})")
+    try:
+        model = MODELS[name].from_dict(d)
+    except KeyError as exc:
+        raise _fail(source, exc.args[0]) from None
+    except (TypeError, ValueError, PanocalError) as exc:
+        raise _fail(source, str(exc)) from None
+
+    size = d.get("image_size")
+    if size is not None:
+        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+            raise _fail(source, f"'image_size' must be [width, height] in px, got {size!r}")
+        size = (size[0], size[1])
+    sigma = d.get("sigma", {})
+    if not isinstance(sigma, dict) or not all(v is None or isinstance(v, (int, float)) for v in sigma.values()):
+        raise _fail(source, "'sigma' must map parameter names to numbers")
+    rms = d.get("rms_px")
+    if rms is not None and not isinstance(rms, (int, float)):
+        raise _fail(source, f"'rms_px' must be a number, got {rms!r}")
+    views = d.get("views", [])
+    if not isinstance(views, list) or not all(isinstance(v, dict) for v in views):
+        raise _fail(source, "'views' must be a list of objects")
+    meta = d.get("metadata", {})
+    if not isinstance(meta, dict):
+        raise _fail(source, "'metadata' must be an object")
+    cam_name = d.get("camera_name")
+    if cam_name is not None and not isinstance(cam_name, str):
+        raise _fail(source, f"'camera_name' must be a string, got {cam_name!r}")
+    return Calibration(model=model, camera_name=cam_name, image_size=size,
+                       sigma={k: (float("nan") if v is None else float(v)) for k, v in sigma.items()},
+                       rms_px=None if rms is None else float(rms), views=views, metadata=meta)

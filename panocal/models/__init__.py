@@ -1,0 +1,62 @@
+"""Camera models of the paper, and the registry :data:`MODELS` that dispatches on a model's name.
+
+============== =================================== ==========================================
+name           class                                paper
+============== =================================== ==========================================
+line           :class:`LineCamera`                  eq. (1)
+line_motion    :class:`LineMotionCamera`            eq. (2)
+panorama       :class:`PanoramaCamera`              eqs. (3)-(4), equirectangular or cylindrical
+hyperbolic     :class:`HyperbolicCamera`            eqs. (5)-(14), SPEC §1-§2
+============== =================================== ==========================================
+
+Every model projects (..., 3) points of its own frame to pixels and back, vectorised over any
+leading batch axes; unknown names raise :class:`~panocal.errors.PanocalError`.
+"""
+
+from __future__ import annotations
+
+from panocal.errors import PanocalError
+from panocal.models.base import CameraModel, param
+from panocal.models.hyperbolic import (
+    HyperbolicCamera,
+    S_cv_mirror,
+    hyperbolic_from_unified,
+    hyperbolic_project,
+    hyperbolic_project_jacobians,
+    hyperbolic_unproject,
+    unified_from_hyperbolic,
+)
+from panocal.models.line import LineCamera, LineMotionCamera
+from panocal.models.panorama import PanoramaCamera, cylinder_point, equirect_from_cylinder
+
+__all__ = [
+    "MODELS",
+    "CameraModel",
+    "HyperbolicCamera",
+    "LineCamera",
+    "LineMotionCamera",
+    "PanoramaCamera",
+    "S_cv_mirror",
+    "cylinder_point",
+    "equirect_from_cylinder",
+    "get_model",
+    "hyperbolic_from_unified",
+    "hyperbolic_project",
+    "hyperbolic_project_jacobians",
+    "hyperbolic_unproject",
+    "param",
+    "unified_from_hyperbolic",
+]
+
+#: Every model by name. The only place models are listed.
+MODELS: dict[str, type[CameraModel]] = {
+    cls.name: cls for cls in (LineCamera, LineMotionCamera, PanoramaCamera, HyperbolicCamera)
+}
+
+
+def get_model(name: str) -> type[CameraModel]:
+    """The model class registered under ``name``."""
+    try:
+        return MODELS[name]
+    except KeyError:
+        raise PanocalError(f"unknown camera model {name!r}; known models: {', '.join(sorted(MODELS))}") from None

@@ -1,0 +1,564 @@
+"""Hyperbolic catadioptric camera: a pinhole looking into a hyperboloidal mirror (SPEC §1, §2).
+
+Frame (the *mirror frame* M): origin at the mirror focus F, +z along the mirror axis pointing away
+from the lens; the lens centre is C = (0, 0, -2e). The mirror is the upper sheet of
+
+    (x² + y²)/a² - (z + e)²/b² = -1,   e = sqrt(a² + b²),
+
+a the conjugate and b the transverse semi-axis. Image axes are parallel to the frame's x and y axes;
+pixel (0, 0) is the centre of the top-left pixel. Only the ratio b/a (equivalently xi) and f, cx,
+cy are observable from images; a, b, e carry whatever length unit the user gives them (metres when
+a datasheet value is known, see SPEC §2).
+
+The maths lives in pure functions of a flat parameter vector ``(a, b, f, cx, cy)`` so an optimiser
+can pass its state straight in; :class:`HyperbolicCamera` wraps them.
+
+Beyond the ideal central model, :class:`HyperbolicCamera` optionally carries
+
+* radial-tangential lens distortion ``(k1, k2, p1, p2)`` on the pinhole's normalised coordinates
+  (OpenCV's convention); the camera stays central;
+* a mirror-to-camera misalignment ``(rx, ry, tx, ty, tz)``: the lens is tilted by rx about x then
+  ry about y and displaced by (tx, ty, tz) from the second focus. The camera is then *non-central*:
+  :meth:`HyperbolicCamera.rays` traces pixels exactly and :meth:`HyperbolicCamera.project` solves
+  for the reflection point by Gauss-Newton.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from panocal.errors import ParameterError, check_shape
+from panocal.models.base import CameraModel, param
+
+__all__ = [
+    "HyperbolicCamera",
+    "S_cv_mirror",
+    "hyperbolic_project",
+    "hyperbolic_project_jacobians",
+    "hyperbolic_unproject",
+    "unified_from_hyperbolic",
+    "hyperbolic_from_unified",
+]
+
+#: The reflection that maps mirror-frame points to OpenCV-omnidir / COLMAP camera points,
+#: ``p_cv = S_cv_mirror @ p_mirror`` (and rays back with the same matrix). It is not a rotation:
+#: the mirror image has the opposite parity of a perspective image (SPEC §2).
+S_cv_mirror = np.diag([1.0, 1.0, -1.0])
+
+
+# ---------------------------------------------------------------------------------------------
+# pure functions on the flat parameter vector (a, b, f, cx, cy)
+# ---------------------------------------------------------------------------------------------
+def _split(params):
+    a, b, f, cx, cy = (np.asarray(params, dtype=float)[..., i] for i in range(5))
+    return a, b, f, cx, cy
+
+
+def hyperbolic_project(p_mirror: ArrayLike, params: ArrayLike) -> NDArray:
+    """Ideal projection, eq. (9) corrected, without visibility tests.
+
+    Parameters
+    ----------
+    p_mirror : (..., 3) points in the mirror frame (any length unit).
+    params : (5,) ``a, b, f, cx, cy`` (a, b in the points' unit; f, cx, cy in px).
+
+    Returns
+    -------
+    (..., 2) pixels. Meaningful only where :func:`hyperbolic_visible` holds.
+    """
+    p = np.asarray(p_mirror, dtype=float)
+    a, b, f, cx, cy = _split(params)
+    e = np.sqrt(a * a + b * b)
+    R = np.linalg.norm(p, axis=-1)
+    D = 2.0 * b * e * R - (e * e + b * b) * p[..., 2]
+    s = f * a * a / D
+    return np.stack([cx + s * p[..., 0], cy + s * p[..., 1]], axis=-1)
+
+
+def hyperbolic_project_jacobians(p_mirror: ArrayLike, params: ArrayLike):
+    """Projection with its analytic Jacobians.
+
+    Returns
+    -------
+    q : (..., 2) pixels.
+    J_p : (..., 2, 3) d q / d p_mirror, px per unit length.
+    J_params : (..., 2, 5) d q / d (a, b, f, cx, cy).
+    """
+    p = np.asarray(p_mirror, dtype=float)
+    a, b, f, cx, cy = _split(params)
+    X, Y, Z = p[..., 0], p[..., 1], p[..., 2]
+    e = np.sqrt(a * a + b * b)
+    R = np.linalg.norm(p, axis=-1)
+    c2 = e * e + b * b
+    D = 2.0 * b * e * R - c2 * Z
+    num = f * a * a
+    q = np.stack([cx + num * X / D, cy + num * Y / D], axis=-1)
+
+    # d D / d p
+    dD_dp = (2.0 * b * e / R)[..., None] * p
+    dD_dp[..., 2] -= c2
+    XY = p[..., :2]
+    J_p = np.zeros(p.shape[:-1] + (2, 3))
+    J_p[..., 0, 0] = num / D
+    J_p[..., 1, 1] = num / D
+    J_p -= (num / D**2)[..., None, None] * XY[..., :, None] * dD_dp[..., None, :]
+
+    # d D / d a, d b  (e depends on both)
+    de_da, de_db = a / e, b / e
+    dD_da = 2.0 * b * R * de_da - 2.0 * e * de_da * Z
+    dD_db = 2.0 * e * R + 2.0 * b * R * de_db - (2.0 * e * de_db + 2.0 * b) * Z
+    shape = np.broadcast(X, a).shape
+    J = np.zeros(shape + (2, 5))
+    for k, w in enumerate((X, Y)):
+        J[..., k, 0] = f * w * (2.0 * a * D - a * a * dD_da) / D**2
+        J[..., k, 1] = -num * w * dD_db / D**2
+        J[..., k, 2] = a * a * w / D
+    J[..., 0, 3] = 1.0
+    J[..., 1, 4] = 1.0
+    return q, J_p, J
+
+
+def hyperbolic_visible(p_mirror: ArrayLike, params: ArrayLike, rim_radius=None, hole_radius=None) -> NDArray:
+    """The four visibility conditions of SPEC §1, (...,) bool.
+
+    (i) the ray F->X meets the mirror (bR - eZ > 0); (ii) X is outside the mirror (lambda < 1);
+    (iii) the mirror point is within the rim radius; (iv) the pixel is outside the hole radius (px).
+    """
+    p = np.asarray(p_mirror, dtype=float)
+    a, b, f, cx, cy = _split(params)
+    e = np.sqrt(a * a + b * b)
+    R = np.linalg.norm(p, axis=-1)
+    den = b * R - e * p[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = (den > 0) & (R > 0)
+        lam = np.where(ok, a * a / np.where(ok, den, 1.0), np.inf)
+        ok &= lam < 1.0
+        if rim_radius is not None:
+            ok &= lam * np.linalg.norm(p[..., :2], axis=-1) <= rim_radius
+        if hole_radius is not None:
+            q = hyperbolic_project(p, params)
+            ok &= np.linalg.norm(q - np.stack([cx, cy], -1), axis=-1) >= hole_radius
+    return ok
+
+
+def hyperbolic_unproject(q: ArrayLike, params: ArrayLike, rim_radius=None, hole_radius=None) -> NDArray:
+    """Pixel -> unit ray from F in the mirror frame, eqs. (10) and (12); NaN where no mirror is seen.
+
+    Parameters
+    ----------
+    q : (..., 2) pixels.
+    params : (5,) ``a, b, f, cx, cy``.
+    rim_radius : mirror rim radius (unit of a, b) or None.
+    hole_radius : radius (px) of the central disc where the lens sees itself, or None.
+
+    Returns
+    -------
+    (..., 3) unit rays in the mirror frame.
+    """
+    q = np.asarray(q, dtype=float)
+    a, b, f, cx, cy = _split(params)
+    e = np.sqrt(a * a + b * b)
+    m = q - np.stack([cx, cy], axis=-1)
+    rho = np.linalg.norm(m, axis=-1)
+    N = np.sqrt(rho * rho + f * f)
+    den = e * f - b * N
+    ok = den > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = a * a / den
+        x = np.concatenate([lam[..., None] * m, (lam * f - 2.0 * e)[..., None]], axis=-1)
+        if rim_radius is not None:
+            ok &= lam * rho <= rim_radius
+        if hole_radius is not None:
+            ok &= rho >= hole_radius
+        d = x / np.linalg.norm(x, axis=-1, keepdims=True)
+    return np.where(ok[..., None], d, np.nan)
+
+
+def unified_from_hyperbolic(a, b, f):
+    """(xi, gamma) of Mei's unified model (cv2.omnidir) for mirror (a, b) and focal length f (px)."""
+    e = np.sqrt(a * a + b * b)
+    c2 = e * e + b * b
+    return 2.0 * b * e / c2, f * a * a / c2
+
+
+def hyperbolic_from_unified(xi, gamma, *, a=None, b=None, e=None):
+    """(a, b, f) from (xi, gamma) given one metric mirror dimension (a, b or e; default b = 1).
+
+    SPEC §2: eps = (1 + sqrt(1 - xi²))/xi, b/a = 1/sqrt(eps² - 1), f = gamma/sqrt(1 - xi²).
+    """
+    if not 0.0 < xi < 1.0:
+        raise ParameterError(f"hyperbolic: xi must be in (0, 1) for a hyperbolic mirror, got {xi}")
+    if sum(v is not None for v in (a, b, e)) > 1:
+        raise ParameterError("hyperbolic: give at most one of a, b, e to fix the mirror's size")
+    s = math.sqrt(1.0 - xi * xi)
+    eps = (1.0 + s) / xi
+    b_over_a = 1.0 / math.sqrt(eps * eps - 1.0)
+    if a is not None:
+        b = a * b_over_a
+    elif e is not None:
+        b = e / eps
+    elif b is None:
+        b = 1.0
+    return b / b_over_a, b, gamma / s
+
+
+# ---------------------------------------------------------------------------------------------
+# distortion and misalignment helpers
+# ---------------------------------------------------------------------------------------------
+def _distort(xn: NDArray, k: NDArray) -> NDArray:
+    """Radial-tangential distortion of normalised coordinates (..., 2) with k = (k1, k2, p1, p2)."""
+    k1, k2, p1, p2 = k
+    x, y = xn[..., 0], xn[..., 1]
+    r2 = x * x + y * y
+    radial = 1.0 + k1 * r2 + k2 * r2 * r2
+    return np.stack([x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                     y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], axis=-1)
+
+
+def _undistort(xd: NDArray, k: NDArray, iters: int = 20) -> NDArray:
+    """Invert :func:`_distort` by Newton's method (..., 2)."""
+    k1, k2, p1, p2 = k
+    xn = xd.copy()
+    for _ in range(iters):
+        x, y = xn[..., 0], xn[..., 1]
+        r2 = x * x + y * y
+        radial = 1.0 + k1 * r2 + k2 * r2 * r2
+        dr = 2 * k1 + 4 * k2 * r2  # d radial / d r2 ... times dr2/dx = 2x
+        J00 = radial + x * dr * x + 2 * p1 * y + 6 * p2 * x
+        J01 = x * dr * y + 2 * p1 * x + 2 * p2 * y
+        J10 = y * dr * x + 2 * p1 * x + 2 * p2 * y
+        J11 = radial + y * dr * y + 6 * p1 * y + 2 * p2 * x
+        r = _distort(xn, k) - xd
+        det = J00 * J11 - J01 * J10
+        xn = xn - np.stack([(J11 * r[..., 0] - J01 * r[..., 1]) / det,
+                            (-J10 * r[..., 0] + J00 * r[..., 1]) / det], axis=-1)
+    return xn
+
+
+def _rot_xy(rx: float, ry: float) -> NDArray:
+    cx_, sx = math.cos(rx), math.sin(rx)
+    cy_, sy = math.cos(ry), math.sin(ry)
+    Rx = np.array([[1, 0, 0], [0, cx_, -sx], [0, sx, cx_]])
+    Ry = np.array([[cy_, 0, sy], [0, 1, 0], [-sy, 0, cy_]])
+    return Rx @ Ry
+
+
+# ---------------------------------------------------------------------------------------------
+# the model class
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class HyperbolicCamera(CameraModel):
+    """A pinhole at the second focus of a hyperboloidal mirror.
+
+    Parameters
+    ----------
+    a, b : mirror semi-axes (conjugate, transverse), in metres or any length unit.
+    f : focal length of the pinhole, px.
+    cx, cy : principal point, px ((0, 0) is the centre of the top-left pixel).
+    rim_radius : radius of the mirror rim (unit of a, b); None for an unlimited mirror.
+    hole_radius : radius in px of the central disc where the lens sees itself; None for none.
+    distortion : (k1, k2, p1, p2) radial-tangential lens distortion, on the pinhole's normalised
+        coordinates; zeros for none.
+    misalignment : (rx, ry, tx, ty, tz): lens tilt (rad) about x then y, and offset of the lens
+        centre from the second focus (unit of a, b); zeros for a perfectly mounted lens.
+
+    Examples
+    --------
+    >>> cam = HyperbolicCamera(a=0.03, b=0.025, f=1500.0, cx=639.5, cy=639.5)
+    >>> q = cam.project([1.0, 0.5, -0.3])
+    >>> bool(np.allclose(cam.project(cam.unproject(q)), q))
+    True
+    """
+
+    name: ClassVar[str] = "hyperbolic"
+
+    a: float = param("m", "mirror", doc="conjugate semi-axis")
+    b: float = param("m", "mirror", doc="transverse semi-axis")
+    f: float = param("px", "camera", doc="focal length of the lens")
+    cx: float = param("px", "camera", doc="principal point x")
+    cy: float = param("px", "camera", doc="principal point y")
+    rim_radius: float | None = param("m", "mirror", fitted=False, default=None, doc="mirror rim radius")
+    hole_radius: float | None = param("px", "camera", fitted=False, default=None,
+                                      doc="image radius of the lens' own reflection")
+    distortion: tuple[float, float, float, float] = param("1", "camera", fitted=False, default=(0.0, 0.0, 0.0, 0.0),
+                                                          doc="k1, k2, p1, p2 on normalised pinhole coordinates")
+    misalignment: tuple[float, float, float, float, float] = param(
+        "rad,rad,m,m,m", "camera", fitted=False, default=(0.0, 0.0, 0.0, 0.0, 0.0),
+        doc="lens tilt rx, ry and offset tx, ty, tz from the second focus")
+
+    def check_params(self) -> None:
+        if not (self.a > 0 and self.b > 0):
+            raise ParameterError(f"hyperbolic: a and b must be > 0, got a={self.a}, b={self.b}")
+        if not self.f > 0:
+            raise ParameterError(f"hyperbolic: f must be > 0 px, got {self.f}")
+        if self.rim_radius is not None and not self.rim_radius > 0:
+            raise ParameterError(f"hyperbolic: rim_radius must be > 0, got {self.rim_radius}")
+        if self.hole_radius is not None and not self.hole_radius >= 0:
+            raise ParameterError(f"hyperbolic: hole_radius must be >= 0 px, got {self.hole_radius}")
+        if len(self.distortion) != 4:
+            raise ParameterError(f"hyperbolic: distortion must be (k1, k2, p1, p2), got {self.distortion}")
+        if len(self.misalignment) != 5:
+            raise ParameterError(f"hyperbolic: misalignment must be (rx, ry, tx, ty, tz), got {self.misalignment}")
+        object.__setattr__(self, "distortion", tuple(float(v) for v in self.distortion))
+        object.__setattr__(self, "misalignment", tuple(float(v) for v in self.misalignment))
+
+    # ---- derived quantities -----------------------------------------------------------------
+    @property
+    def e(self) -> float:
+        """Half the focal distance, sqrt(a² + b²)."""
+        return math.hypot(self.a, self.b)
+
+    @property
+    def is_ideal(self) -> bool:
+        """True when there is no lens distortion and no misalignment."""
+        return not any(self.distortion) and not any(self.misalignment)
+
+    @property
+    def central(self) -> bool:  # type: ignore[override]
+        return not any(self.misalignment)
+
+    def derived_values(self):
+        return {"mirror": {"e": self.e}}
+
+    @property
+    def asymptote_elevation(self) -> float:
+        """Highest elevation (rad) any mirror point can show: arctan(b/a) (condition (i))."""
+        return math.atan2(self.b, self.a)
+
+    @property
+    def rim_elevation(self) -> float:
+        """Elevation (rad), seen from F, of the rim: the top of what the mirror sees."""
+        if self.rim_radius is None:
+            return self.asymptote_elevation
+        r = self.rim_radius
+        return math.atan2(-self.e + self.b * math.sqrt(1.0 + r * r / (self.a * self.a)), r)
+
+    @property
+    def hole_elevation(self) -> float:
+        """Elevation (rad) at the hole radius: the bottom of what the mirror sees (-pi/2 if no hole)."""
+        if not self.hole_radius:
+            return -math.pi / 2
+        d = self.unproject_ideal([self.cx + self.hole_radius, self.cy])
+        return math.atan2(d[2], math.hypot(d[0], d[1]))
+
+    @property
+    def rim_image_radius(self) -> float:
+        """Radius (px) of the rim circle in the image (ideal model)."""
+        eta = self.rim_elevation
+        q = self.project_ideal([math.cos(eta), 0.0, math.sin(eta)], check=False)
+        return float(q[0] - self.cx)
+
+    def to_unified(self) -> tuple[float, float]:
+        """``(xi, gamma)`` of Mei's unified model, as used by ``cv2.omnidir``.
+
+        Use them with ``K = [[gamma, 0, cx], [0, gamma, cy], [0, 0, 1]]`` on points
+        ``S_cv_mirror @ p_mirror``; :meth:`opencv_params` gives all of it.
+        """
+        xi, gamma = unified_from_hyperbolic(self.a, self.b, self.f)
+        return float(xi), float(gamma)
+
+    @classmethod
+    def from_unified(cls, xi: float, gamma: float, cx: float, cy: float, *, a=None, b=None, e=None,
+                     **options) -> "HyperbolicCamera":
+        """Build from Mei's (xi, gamma); one of a, b, e fixes the mirror's size (default b = 1)."""
+        a_, b_, f = hyperbolic_from_unified(xi, gamma, a=a, b=b, e=e)
+        return cls(a=a_, b=b_, f=f, cx=cx, cy=cy, **options)
+
+    def opencv_params(self) -> dict:
+        """cv2.omnidir parameters: ``K`` (3,3), ``xi`` (1,1), ``D`` (1,4), and ``S_cv_mirror``.
+
+        Points go in as ``p_cv = S_cv_mirror @ p_mirror``. The distortion coefficients are rescaled
+        from the pinhole's normalised coordinates to omnidir's (k1 s², k2 s⁴, p1 s, p2 s with
+        s = sqrt(1 - xi²)), which makes the two models identical.
+        Misalignment has no omnidir equivalent and raises :class:`ParameterError`.
+        """
+        if any(self.misalignment):
+            raise ParameterError("hyperbolic: a misaligned (non-central) camera has no cv2.omnidir equivalent")
+        xi, gamma = self.to_unified()
+        s = math.sqrt(1.0 - xi * xi)
+        k1, k2, p1, p2 = self.distortion
+        K = np.array([[gamma, 0.0, self.cx], [0.0, gamma, self.cy], [0.0, 0.0, 1.0]])
+        D = np.array([[k1 * s**2, k2 * s**4, p1 * s, p2 * s]])
+        return {"K": K, "xi": np.array([[xi]]), "D": D, "S_cv_mirror": S_cv_mirror.copy()}
+
+    def to_pycolmap(self, width: int, height: int):
+        """A ``pycolmap.Camera`` of model EUCM that images ``S_cv_mirror @ p_mirror`` as this camera does.
+
+        EUCM with beta = 1 is the unified model: alpha = xi/(1+xi), fx = fy = gamma/(1+xi).
+        COLMAP puts pixel (0, 0) at the top-left *corner*, so its principal point is (cx + 0.5, cy + 0.5).
+        Distortion and misalignment have no EUCM equivalent and raise :class:`ParameterError`.
+        """
+        import pycolmap
+
+        if not self.is_ideal:
+            raise ParameterError("hyperbolic: only the ideal model (no distortion, no misalignment) maps to EUCM")
+        xi, gamma = self.to_unified()
+        fx = gamma / (1.0 + xi)
+        return pycolmap.Camera(model="EUCM", width=int(width), height=int(height),
+                               params=[fx, fx, self.cx + 0.5, self.cy + 0.5, xi / (1.0 + xi), 1.0])
+
+    @classmethod
+    def from_pycolmap(cls, camera, *, a=None, b=None, e=None, **options) -> "HyperbolicCamera":
+        """Inverse of :meth:`to_pycolmap` (requires beta = 1 and fx = fy)."""
+        fx, fy, cx, cy, alpha, beta = (float(v) for v in camera.params)
+        if not (np.isclose(beta, 1.0) and np.isclose(fx, fy)):
+            raise ParameterError(f"hyperbolic: EUCM camera must have beta = 1 and fx = fy, got {camera.params}")
+        xi = alpha / (1.0 - alpha)
+        return cls.from_unified(xi, fx * (1.0 + xi), cx - 0.5, cy - 0.5, a=a, b=b, e=e, **options)
+
+    # ---- ideal central model ----------------------------------------------------------------
+    def project_ideal(self, p_mirror: ArrayLike, check: bool = True) -> NDArray:
+        """Ideal projection (no distortion, no misalignment), (...,3) -> (...,2), NaN where invisible."""
+        p = check_shape(p_mirror, "...,3", "p_mirror")
+        q = hyperbolic_project(p, self.params)
+        if check:
+            ok = hyperbolic_visible(p, self.params, self.rim_radius, self.hole_radius)
+            q = np.where(ok[..., None], q, np.nan)
+        return q
+
+    def unproject_ideal(self, q: ArrayLike) -> NDArray:
+        """Ideal inverse (no distortion, no misalignment), (...,2) -> (...,3) unit rays from F."""
+        q = check_shape(q, "...,2", "q")
+        return hyperbolic_unproject(q, self.params, self.rim_radius, self.hole_radius)
+
+    # ---- full model -------------------------------------------------------------------------
+    def project(self, p_mirror: ArrayLike) -> NDArray:
+        """Pixels of points in the mirror frame.
+
+        Parameters
+        ----------
+        p_mirror : (..., 3) points in the mirror frame (unit of a, b).
+
+        Returns
+        -------
+        (..., 2) pixels, NaN where the point is not visible: the ray from F misses the mirror,
+        the point lies inside the mirror, the mirror point is beyond the rim, or the pixel falls in
+        the hole (SPEC §1).
+        """
+        p = check_shape(p_mirror, "...,3", "p_mirror")
+        if self.is_ideal:
+            return self.project_ideal(p)
+        if self.central:
+            ok = hyperbolic_visible(p, self.params, self.rim_radius, None)
+            q = self._distort_pixels(hyperbolic_project(p, self.params))
+            if self.hole_radius is not None:
+                ok &= np.linalg.norm(q - [self.cx, self.cy], axis=-1) >= self.hole_radius
+            return np.where(ok[..., None], q, np.nan)
+        return self._project_noncentral(p)
+
+    def unproject(self, q: ArrayLike) -> NDArray:
+        """Unit rays (..., 3) in the mirror frame of pixels ``q`` (..., 2); NaN where no mirror is seen.
+
+        For a misaligned (non-central) camera these are the directions of :meth:`rays`, whose
+        origins are not at F.
+        """
+        return self.rays(q)[1]
+
+    def rays(self, q: ArrayLike) -> tuple[NDArray, NDArray]:
+        """Origins (..., 3) and unit directions (..., 3) of the reflected rays seen by pixels (..., 2).
+
+        Traced exactly: pixel -> lens ray (undistorted, tilted, offset) -> intersection with the
+        mirror's upper sheet -> reflection about the surface normal. For the ideal model the
+        origins are 0 (F) and the directions equal :meth:`unproject_ideal`.
+        """
+        q = check_shape(q, "...,2", "q")
+        if self.is_ideal:
+            d = self.unproject_ideal(q)
+            return np.where(np.isnan(d), np.nan, 0.0), d
+        if self.central:
+            qu = self._undistort_pixels(q)
+            d = hyperbolic_unproject(qu, self.params, self.rim_radius, None)
+            if self.hole_radius is not None:
+                d = np.where((np.linalg.norm(q - [self.cx, self.cy], axis=-1) >= self.hole_radius)[..., None], d, np.nan)
+            return np.where(np.isnan(d), np.nan, 0.0), d
+        return self._trace(q)
+
+    def _distort_pixels(self, q_ideal: NDArray) -> NDArray:
+        c = np.array([self.cx, self.cy])
+        return c + self.f * _distort((q_ideal - c) / self.f, self.distortion)
+
+    def _undistort_pixels(self, q: NDArray) -> NDArray:
+        c = np.array([self.cx, self.cy])
+        return c + self.f * _undistort((q - c) / self.f, self.distortion)
+
+    def _trace(self, q: NDArray) -> tuple[NDArray, NDArray]:
+        a, b, e = self.a, self.b, self.e
+        rx, ry, tx, ty, tz = self.misalignment
+        xn = _undistort((q - [self.cx, self.cy]) / self.f, self.distortion)
+        d_cam = np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1)
+        d = d_cam @ _rot_xy(rx, ry).T
+        o = np.array([tx, ty, tz - 2.0 * e])
+        # (x²+y²)/a² - (z+e)²/b² + 1 = 0 along o + t d
+        ia2, ib2 = 1.0 / (a * a), 1.0 / (b * b)
+        oz = o[2] + e
+        A = (d[..., 0] ** 2 + d[..., 1] ** 2) * ia2 - d[..., 2] ** 2 * ib2
+        B = 2.0 * ((o[0] * d[..., 0] + o[1] * d[..., 1]) * ia2 - oz * d[..., 2] * ib2)
+        Cc = (o[0] ** 2 + o[1] ** 2) * ia2 - oz * oz * ib2 + 1.0
+        disc = B * B - 4.0 * A * Cc
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sq = np.sqrt(disc)
+            roots = np.stack([(-B - sq) / (2 * A), (-B + sq) / (2 * A)], axis=-1)
+            x_all = o + roots[..., None] * d[..., None, :]
+            upper = (x_all[..., 2] + e > 0) & (roots > 0)
+            # the upper sheet is met once along a lens ray; take that root
+            t = np.where(upper[..., 1], roots[..., 1], np.where(upper[..., 0], roots[..., 0], np.nan))
+            x = o + t[..., None] * d
+            n = np.stack([x[..., 0] * ia2, x[..., 1] * ia2, -(x[..., 2] + e) * ib2], axis=-1)
+            n /= np.linalg.norm(n, axis=-1, keepdims=True)
+            dn = d / np.linalg.norm(d, axis=-1, keepdims=True)
+            r = dn - 2.0 * np.sum(dn * n, axis=-1, keepdims=True) * n
+        ok = np.isfinite(t) & (disc >= 0)
+        if self.rim_radius is not None:
+            ok &= np.linalg.norm(x[..., :2], axis=-1) <= self.rim_radius
+        if self.hole_radius is not None:
+            ok &= np.linalg.norm(q - [self.cx, self.cy], axis=-1) >= self.hole_radius
+        return np.where(ok[..., None], x, np.nan), np.where(ok[..., None], r, np.nan)
+
+    def _project_noncentral(self, p: NDArray, iters: int = 12) -> NDArray:
+        """Gauss-Newton on the pixel: the traced ray must pass through p."""
+        q = self._distort_pixels(hyperbolic_project(p, self.params))
+        q = np.where(np.isfinite(q), q, [self.cx, self.cy])
+        h = 1e-3
+
+        def resid(qq):
+            o, d = self._trace(qq)
+            v = p - o
+            v = v / np.linalg.norm(v, axis=-1, keepdims=True)
+            # two angular residuals in a basis perpendicular to the target direction
+            return np.cross(d, v)
+
+        for _ in range(iters):
+            r0 = resid(q)
+            Ju = (resid(q + [h, 0.0]) - r0) / h
+            Jv = (resid(q + [0.0, h]) - r0) / h
+            J = np.stack([Ju, Jv], axis=-1)  # (..., 3, 2)
+            JtJ = np.einsum("...ki,...kj->...ij", J, J)
+            Jtr = np.einsum("...ki,...k->...i", J, r0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                step = np.linalg.solve(JtJ + 1e-18 * np.eye(2), Jtr[..., None])[..., 0]
+            q = q - np.where(np.isfinite(step), step, 0.0)
+        o, d = self._trace(q)
+        v = p - o
+        dist = np.linalg.norm(np.cross(d, v), axis=-1)
+        front = np.sum(d * v, axis=-1) > 0
+        ok = np.isfinite(dist) & (dist <= 1e-9 * np.linalg.norm(v, axis=-1)) & front
+        return np.where(ok[..., None], q, np.nan)
+
+    def project_with_jacobians(self, p_mirror: ArrayLike):
+        """Ideal projection with analytic Jacobians.
+
+        Returns
+        -------
+        q : (..., 2) pixels, NaN where invisible.
+        J_p : (..., 2, 3) d q / d p_mirror.
+        J_params : (..., 2, 5) d q / d (a, b, f, cx, cy).
+        """
+        p = check_shape(p_mirror, "...,3", "p_mirror")
+        q, J_p, J = hyperbolic_project_jacobians(p, self.params)
+        ok = hyperbolic_visible(p, self.params, self.rim_radius, self.hole_radius)
+        return np.where(ok[..., None], q, np.nan), J_p, J
