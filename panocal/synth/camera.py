@@ -15,7 +15,7 @@ def default_camera(width: int = DEFAULT_SIZE[0], height: int = DEFAULT_SIZE[1], 
 
     The mirror is the SPEC's test mirror (b/a = 0.833, xi = 0.908) at a 7 cm diameter
     (a = 15 mm, b = 12.5 mm, rim radius 35 mm): it sees from 19.2 degrees above the horizon down to
-    about 70 degrees below it, where the lens' own reflection (the hole) starts. The focal length
+    64 degrees below it, where the lens' own reflection (the hole) starts. The focal length
     scales with the image so that the rim circle fills 96 % of the shorter side.
     """
     s = min(width, height) / 1280.0
