@@ -111,7 +111,8 @@ class CameraModel(abc.ABC):
                 v = float(v)
             out.setdefault(f.metadata["section"], {})[f.name] = v
             units[f.name] = f.metadata["unit"]
-        out.update(self.derived_values())
+        for sec, values in self.derived_values().items():
+            out.setdefault(sec, {}).update(values)
         out["units"] = units
         return out
 
