@@ -15,12 +15,15 @@ def rng():
 
 def pytest_addoption(parser):
     parser.addoption("--hardware", action="store_true", help="run tests that need real devices")
+    parser.addoption("--run-slow", action="store_true", help="run slow tests even when CI is set")
 
 
 def pytest_collection_modifyitems(config, items):
-    if config.getoption("--hardware"):
-        return
-    skip = pytest.mark.skip(reason="needs real hardware (run with --hardware)")
+    skip_hw = pytest.mark.skip(reason="needs real hardware (run with --hardware)")
+    skip_slow = pytest.mark.skip(reason="slow; skipped in CI (a faster test covers the same code; --run-slow runs it)")
+    in_ci = bool(os.environ.get("CI")) and not config.getoption("--run-slow")
     for item in items:
-        if "hardware" in item.keywords:
-            item.add_marker(skip)
+        if "hardware" in item.keywords and not config.getoption("--hardware"):
+            item.add_marker(skip_hw)
+        if "slow" in item.keywords and in_ci:
+            item.add_marker(skip_slow)
