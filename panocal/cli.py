@@ -17,6 +17,7 @@ from panocal.errors import PanocalError
 COMMANDS = {
     "demo": "panocal.demo",
     "info": "panocal.info",
+    "unwarp": "panocal.unwarp",
 }
 
 
@@ -37,6 +38,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _quiet_opencv() -> None:
+    """OpenCV logs decoder warnings to stderr; panocal reports bad files itself, in one line."""
+    try:
+        import cv2
+
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    except (ImportError, AttributeError):
+        pass
+
+
 def _version() -> str:
     from panocal import __version__
 
@@ -45,6 +56,7 @@ def _version() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``panocal`` console script; returns the exit status."""
+    _quiet_opencv()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

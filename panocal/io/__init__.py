@@ -1,4 +1,4 @@
-"""File formats: calibration files (:mod:`panocal.io.calibfile`)."""
+"""File formats: calibration files (:mod:`panocal.io.calibfile`), atomic writes (:mod:`panocal.io.atomic`)."""
 
 from panocal.io.calibfile import FORMAT_VERSION, Calibration, load_calibration, save_calibration
 

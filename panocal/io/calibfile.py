@@ -29,12 +29,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from panocal.errors import CalibrationFileError, PanocalError
+from panocal.io.atomic import atomic_write_text
 from panocal.models import MODELS, CameraModel
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "Calibration", "load_calibration", "save_calibration"]
@@ -88,20 +88,8 @@ def save_calibration(path: str | os.PathLike, calib: Calibration | CameraModel) 
     """Write ``calib`` (a :class:`Calibration` or a bare model) to ``path`` atomically."""
     if isinstance(calib, CameraModel):
         calib = Calibration(model=calib)
-    path = Path(path)
     text = json.dumps(calib.to_json_dict(), indent=2, allow_nan=False) + "\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_text(path, text)
 
 
 def _fail(path, msg) -> CalibrationFileError:
