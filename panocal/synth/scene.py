@@ -34,6 +34,7 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
+import dataclasses
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -49,6 +50,8 @@ from panocal.synth.camera import default_camera
 from panocal.synth.render import ImageEffects, render_mirror_image
 
 __all__ = [
+    "ROOM_HI",
+    "ROOM_LO",
     "Observations",
     "Scene",
     "SyntheticRig",
@@ -252,6 +255,21 @@ class Scene:
     ambient: float = 0.55
     diffuse: float = 0.45
     light_dir: NDArray = field(default_factory=lambda: np.array([0.3, 0.2, 0.93]) / np.linalg.norm([0.3, 0.2, 0.93]))
+
+    def __post_init__(self):
+        B = check_shape(self.box_lo, "B,3", "box_lo").shape[0]
+        if check_shape(self.box_hi, "B,3", "box_hi").shape[0] != B or len(self.box_names) != B:
+            raise ParameterError(f"scene: box_lo, box_hi and box_names must have one entry per box, got "
+                                 f"{np.shape(self.box_lo)}, {np.shape(self.box_hi)} and {len(self.box_names)}")
+        if check_shape(self.tex_shape, "S,2", "tex_shape", dtype=np.int64).shape[0] != 6 * B:
+            raise ParameterError(f"scene: need a texture for each of the {6 * B} surfaces, got {len(self.tex_shape)}")
+        check_shape(self.atlas, "T,3", "atlas", dtype=np.uint8)
+        check_shape(self.feature_uv, "K,2", "feature_uv")
+        for name in ("box_lo", "box_hi", "atlas", "tex_offset", "tex_shape", "feature_surface", "feature_uv",
+                     "light_dir"):
+            a = np.array(getattr(self, name))  # a private, read-only copy
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
 
     @classmethod
     def default(cls, seed: int = 0, **kwargs) -> "Scene":
@@ -495,7 +513,11 @@ class Scene:
 
 def _place_objects(rng: np.random.Generator, room_lo: NDArray, room_hi: NDArray, n_pillars: int, n_boxes: int,
                    distance_range: tuple[float, float]) -> list[tuple[str, NDArray, NDArray]]:
-    """Random non-overlapping axis-aligned objects standing on the floor."""
+    """Random non-overlapping axis-aligned objects standing on the floor, as (name, lo (3,), hi (3,)) in m.
+
+    Object i goes into the i-th of n equal azimuth sectors; one that finds no free place in its
+    sector after 200 draws is left out.
+    """
     objects: list[tuple[str, NDArray, NDArray]] = []
     kinds = ["pillar"] * n_pillars + ["box"] * n_boxes
     order = rng.permutation(len(kinds))
@@ -588,16 +610,13 @@ def make_scene(rng: np.random.Generator, *, room_lo: ArrayLike = ROOM_LO, room_h
 
     scene = Scene(box_lo=box_lo, box_hi=box_hi, box_names=names, texel_size=float(texel_size), atlas=atlas,
                   tex_offset=tex_offset, tex_shape=tex_shape, feature_surface=f_surf, feature_uv=f_uv)
-    if len(f_surf):
-        # drop candidates inside or on another box (a room face under a pillar, a face against another)
-        p = scene.surface_point(f_surf, f_uv)
-        own = f_surf // 6
-        inside = np.zeros(len(p), bool)
-        for b in range(1, len(names)):
-            inside |= (own != b) & np.all((p >= box_lo[b] - 1e-6) & (p <= box_hi[b] + 1e-6), axis=-1)
-        object.__setattr__(scene, "feature_surface", f_surf[~inside])
-        object.__setattr__(scene, "feature_uv", f_uv[~inside])
-    return scene
+    # drop candidates inside or on another box (a room face under a pillar, a face against another)
+    p = scene.surface_point(f_surf, f_uv)
+    own = f_surf // 6
+    inside = np.zeros(len(p), bool)
+    for b in range(1, len(names)):
+        inside |= (own != b) & np.all((p >= box_lo[b] - 1e-6) & (p <= box_hi[b] + 1e-6), axis=-1)
+    return dataclasses.replace(scene, feature_surface=f_surf[~inside], feature_uv=f_uv[~inside])
 
 
 # ---------------------------------------------------------------------------------------------
