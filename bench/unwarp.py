@@ -31,15 +31,20 @@ from panocal.synth.camera import default_camera
 from panocal.synth.render import ImageEffects, render_mirror_image
 
 
-def median_time(fn, frames, warmup=3):
-    for i in range(warmup):
-        fn(frames[i % len(frames)])
-    times = []
-    for f in frames:
-        t0 = time.perf_counter()
-        fn(f)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def median_times(methods, frames, rounds=5, warmup=3):
+    """Median per-frame time of each method; the methods take turns, round after round, so a
+    change in machine load during the run affects them all alike."""
+    times = {name: [] for name, _ in methods}
+    for name, fn in methods:
+        for i in range(warmup):
+            fn(frames[i % len(frames)])
+    for _ in range(rounds):
+        for name, fn in methods:
+            for f in frames:
+                t0 = time.perf_counter()
+                fn(f)
+                times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def make_frames(n, channels, seed=0):
@@ -124,12 +129,12 @@ def main():
         np.copyto(out, src)
 
     get_unwarper(cam, spec, (1280, 1280), cache_dir=False)  # table built before timing
-    results = {}
-    for name, fn in [("np.copyto (physical floor)", copy), ("bare cv2.remap (same maps)", bare),
-                     ("panocal equirect (cached table)", panocal), ("panocal equirect fixed-point", panocal_fixed),
-                     ("panocal cylindrical (cached table)", panocal_cyl),
-                     ("cv2.omnidir.undistortImage CYLINDRICAL", omnidir)]:
-        results[name] = median_time(fn, frames)
+    omni_frames = frames[: max(10, len(frames) // 5)]  # omnidir is slow; fewer frames per round
+    results = median_times([("np.copyto (physical floor)", copy), ("bare cv2.remap (same maps)", bare),
+                            ("panocal equirect (cached table)", panocal),
+                            ("panocal equirect fixed-point", panocal_fixed),
+                            ("panocal cylindrical (cached table)", panocal_cyl)], frames)
+    results.update(median_times([("cv2.omnidir.undistortImage CYLINDRICAL", omnidir)], omni_frames))
     t_pan = results["panocal equirect (cached table)"]
     print(f"{'method':42s} {'median ms':>10s} {'x panocal':>10s}")
     for name, t in results.items():

@@ -96,8 +96,9 @@ def test_depth_and_channels_are_kept(dtype, channels, rng):
     u = get_unwarper(CAM, PanoramaSpec(width=512), SIZE, cache_dir=False)
     pano = u(img)
     assert pano.dtype == dtype and pano.shape == u.shape + (() if channels is None else (channels,))
-    if channels == 6:  # more channels than cv2.remap handles: each plane alone gives the same
-        assert np.array_equal(pano[..., 4], u(np.ascontiguousarray(img[..., 4])))
+    if channels is not None:  # every channel is unwarped as it would be alone
+        k = channels - 1
+        assert np.array_equal(pano[..., k], u(np.ascontiguousarray(img[..., k])))
 
 
 def test_wrong_image_size_is_refused():
@@ -203,3 +204,52 @@ def test_cli_bad_calibration_is_one_line(tmp_path):
                           str(tmp_path)], capture_output=True, text=True)
     assert res.returncode == 1
     assert res.stderr.strip().count("\n") == 0 and "bad.json: not valid JSON" in res.stderr
+
+
+@pytest.mark.parametrize("spec", SPECS, ids=lambda s: s.projection)
+def test_rendered_3d_points_land_at_their_analytic_panorama_position(spec, rng):
+    """Point lights at known 3-D positions, ray-traced through the mirror and unwarped, land where
+    the same lights ray-traced directly through the output view's own model land, within 0.05 px.
+
+    Both images are measured with the same centroid estimator, so its small bias from the view's
+    non-linearity cancels and what remains is what the unwarping moved."""
+    u = Unwarper(CAM, spec, SIZE)
+    H, W = u.shape
+    # points spread over what the view sees, far enough apart not to overlap
+    gx, gy = np.meshgrid(np.linspace(0.1, 0.9, 8), np.linspace(0.15, 0.85, 4))
+    q_target = np.stack([gx.ravel() * W, gy.ravel() * H], axis=1) + rng.uniform(-0.5, 0.5, (32, 2))
+    P = u.ray_from_pano(q_target) * rng.uniform(2.0, 8.0, (32, 1))  # metres from F, rig frame
+    scale = getattr(u.target, "f_s", getattr(u.target, "f", None))
+    sigma = 1.6 / scale  # angular size of each light: 1.6 output px
+
+    def shade(o, d):
+        v = P[None, :, :] - o[:, None, :]
+        v /= np.linalg.norm(v, axis=-1, keepdims=True)
+        cosang = np.clip(np.einsum("nk,nmk->nm", d, v), -1, 1)
+        return 0.05 + np.exp(-np.arccos(cosang) ** 2 / (2 * sigma**2)).sum(axis=1)
+
+    class OutputView:  # the output view as a camera, so the same ray tracer renders it directly
+        def rays(self, q):
+            d = u.ray_from_pano(q)
+            return np.zeros_like(d), d
+
+    img = render_mirror_image(CAM, *SIZE, shade, rng=rng, supersample=5, effects=ImageEffects.ideal(),
+                              edge_threshold=0.002)
+    unwarped = u(img).astype(float) - 0.05
+    direct = render_mirror_image(OutputView(), W, H, shade, rng=rng, supersample=1,
+                                 effects=ImageEffects.ideal()).astype(float) - 0.05
+    truth = u.pano_from_ray(P / np.linalg.norm(P, axis=1, keepdims=True))
+
+    def centroid(im, q0, r=6):
+        x0, y0 = np.rint(q0).astype(int)
+        ys, xs = np.mgrid[y0 - r:y0 + r + 1, x0 - r:x0 + r + 1]
+        w = np.clip(im[y0 - r:y0 + r + 1, x0 - r:x0 + r + 1], 0, None)
+        return np.array([(w * xs).sum() / w.sum(), (w * ys).sum() / w.sum()])
+
+    c_unwarped = np.array([centroid(unwarped, t) for t in truth])
+    c_direct = np.array([centroid(direct, t) for t in truth])
+    moved = np.linalg.norm(c_unwarped - c_direct, axis=1)
+    print(f"{spec.projection}: moved max {moved.max():.4f} px, median {np.median(moved):.4f} px")
+    assert moved.max() < 0.05, f"max {moved.max():.3f} px, median {np.median(moved):.3f} px"
+    # and the estimator itself finds the lights where the view's model puts them
+    assert np.linalg.norm(c_direct - truth, axis=1).max() < 0.5
