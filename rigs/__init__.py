@@ -1,1 +1,1 @@
-"""placeholder"""
+"""Rigs: layout files, rig calibration and the rig check (``panocal.rigs``)."""
