@@ -18,6 +18,7 @@ COMMANDS = {
     "demo": "panocal.demo",
     "info": "panocal.info",
     "unwarp": "panocal.unwarp",
+    "calibrate": "panocal.calibrate_cli",
 }
 
 

@@ -221,22 +221,26 @@ def _distort(xn: NDArray, k: NDArray) -> NDArray:
 
 
 def _undistort(xd: NDArray, k: NDArray, iters: int = 20) -> NDArray:
-    """Invert :func:`_distort` by Newton's method (..., 2)."""
+    """Invert :func:`_distort` by Newton's method (..., 2); stops once the steps are below 1e-15."""
     k1, k2, p1, p2 = k
+    if not (k1 or k2 or p1 or p2):
+        return np.array(xd, dtype=float, copy=True)
     xn = xd.copy()
     for _ in range(iters):
         x, y = xn[..., 0], xn[..., 1]
         r2 = x * x + y * y
         radial = 1.0 + k1 * r2 + k2 * r2 * r2
-        dr = 2 * k1 + 4 * k2 * r2  # d radial / d r2 ... times dr2/dx = 2x
+        dr = 2 * k1 + 4 * k2 * r2  # 2 d(radial)/d(r2), so that d(radial)/dx = dr x
         J00 = radial + x * dr * x + 2 * p1 * y + 6 * p2 * x
         J01 = x * dr * y + 2 * p1 * x + 2 * p2 * y
         J10 = y * dr * x + 2 * p1 * x + 2 * p2 * y
         J11 = radial + y * dr * y + 6 * p1 * y + 2 * p2 * x
         r = _distort(xn, k) - xd
         det = J00 * J11 - J01 * J10
-        xn = xn - np.stack([(J11 * r[..., 0] - J01 * r[..., 1]) / det,
-                            (-J10 * r[..., 0] + J00 * r[..., 1]) / det], axis=-1)
+        step = np.stack([(J11 * r[..., 0] - J01 * r[..., 1]) / det, (-J10 * r[..., 0] + J00 * r[..., 1]) / det], axis=-1)
+        xn = xn - step
+        if not np.abs(step).max(initial=0.0) > 1e-15:  # converged (NaN steps end it too)
+            break
     return xn
 
 
@@ -320,7 +324,8 @@ class HyperbolicCamera(CameraModel):
 
     @property
     def central(self) -> bool:  # type: ignore[override]
-        return not any(self.misalignment)
+        """True unless the lens centre is offset from the second focus (a tilt alone keeps it central)."""
+        return not any(self.misalignment[2:])
 
     def derived_values(self):
         return {"mirror": {"e": self.e}}
@@ -427,12 +432,17 @@ class HyperbolicCamera(CameraModel):
         return hyperbolic_unproject(q, self.params, self.rim_radius, self.hole_radius)
 
     # ---- full model -------------------------------------------------------------------------
-    def project(self, p_mirror: ArrayLike) -> NDArray:
+    def project(self, p_mirror: ArrayLike, check: bool = True, q_init: ArrayLike | None = None) -> NDArray:
         """Pixels of points in the mirror frame.
 
         Parameters
         ----------
         p_mirror : (..., 3) points in the mirror frame (unit of a, b).
+        check : apply the visibility tests. ``False`` gives the smooth projection formula
+            everywhere it is defined (for optimisers, which need residuals even for points that
+            wander out of view during a fit).
+        q_init : (..., 2) a starting guess for the non-central solver (e.g. the previous pixels
+            of the same points in an optimiser); ignored by central models.
 
         Returns
         -------
@@ -442,14 +452,17 @@ class HyperbolicCamera(CameraModel):
         """
         p = check_shape(p_mirror, "...,3", "p_mirror")
         if self.is_ideal:
-            return self.project_ideal(p)
+            return self.project_ideal(p, check=check)
+        if not check and self.central:
+            return self._lens_from_ideal(hyperbolic_project(p, self.params))
         if self.central:
             ok = hyperbolic_visible(p, self.params, self.rim_radius, None)
-            q = self._distort_pixels(hyperbolic_project(p, self.params))
+            q = self._lens_from_ideal(hyperbolic_project(p, self.params))
+            ok &= np.isfinite(q[..., 0])
             if self.hole_radius is not None:
                 ok &= np.linalg.norm(q - [self.cx, self.cy], axis=-1) >= self.hole_radius
             return np.where(ok[..., None], q, np.nan)
-        return self._project_noncentral(p)
+        return self._project_noncentral(p, check=check, q_init=q_init)
 
     def unproject(self, q: ArrayLike) -> NDArray:
         """Unit rays (..., 3) in the mirror frame of pixels ``q`` (..., 2); NaN where no mirror is seen.
@@ -471,20 +484,34 @@ class HyperbolicCamera(CameraModel):
             d = self.unproject_ideal(q)
             return np.where(np.isnan(d), np.nan, 0.0), d
         if self.central:
-            qu = self._undistort_pixels(q)
-            d = hyperbolic_unproject(qu, self.params, self.rim_radius, None)
+            d = hyperbolic_unproject(self._ideal_from_lens(q), self.params, self.rim_radius, None)
             if self.hole_radius is not None:
                 d = np.where((np.linalg.norm(q - [self.cx, self.cy], axis=-1) >= self.hole_radius)[..., None], d, np.nan)
             return np.where(np.isnan(d), np.nan, 0.0), d
         return self._trace(q)
 
-    def _distort_pixels(self, q_ideal: NDArray) -> NDArray:
+    def _lens_from_ideal(self, q_ideal: NDArray) -> NDArray:
+        """Pixels of the real lens (tilted, distorting) from those an ideal pinhole at the lens centre
+        with axes parallel to the mirror frame would see (both (..., 2)); NaN behind the lens."""
         c = np.array([self.cx, self.cy])
-        return c + self.f * _distort((q_ideal - c) / self.f, self.distortion)
+        xn = (q_ideal - c) / self.f
+        rx, ry = self.misalignment[:2]
+        if rx or ry:
+            v = np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1) @ _rot_xy(rx, ry)  # R^T v
+            with np.errstate(divide="ignore", invalid="ignore"):
+                xn = np.where((v[..., 2] > 0)[..., None], v[..., :2] / v[..., 2:], np.nan)
+        return c + self.f * _distort(xn, self.distortion)
 
-    def _undistort_pixels(self, q: NDArray) -> NDArray:
+    def _ideal_from_lens(self, q: NDArray) -> NDArray:
+        """Inverse of :meth:`_lens_from_ideal`."""
         c = np.array([self.cx, self.cy])
-        return c + self.f * _undistort((q - c) / self.f, self.distortion)
+        xn = _undistort((q - c) / self.f, self.distortion)
+        rx, ry = self.misalignment[:2]
+        if rx or ry:
+            v = np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1) @ _rot_xy(rx, ry).T  # R v
+            with np.errstate(divide="ignore", invalid="ignore"):
+                xn = np.where((v[..., 2] > 0)[..., None], v[..., :2] / v[..., 2:], np.nan)
+        return c + self.f * xn
 
     def _trace(self, q: NDArray) -> tuple[NDArray, NDArray]:
         a, b, e = self.a, self.b, self.e
@@ -519,9 +546,14 @@ class HyperbolicCamera(CameraModel):
             ok &= np.linalg.norm(q - [self.cx, self.cy], axis=-1) >= self.hole_radius
         return np.where(ok[..., None], x, np.nan), np.where(ok[..., None], r, np.nan)
 
-    def _project_noncentral(self, p: NDArray, iters: int = 12) -> NDArray:
-        """Gauss-Newton on the pixel: the traced ray must pass through p."""
-        q = self._distort_pixels(hyperbolic_project(p, self.params))
+    def _project_noncentral(self, p: NDArray, iters: int = 30, check: bool = True, q_init=None) -> NDArray:
+        """Solve for the pixel whose traced ray passes through p (Gauss-Newton on two angles).
+
+        The Jacobian (by finite differences of the tracer) is refreshed every few steps only: the
+        start (the central projection, or ``q_init``) is within pixels of the answer, where it
+        barely changes. Stops when every step is below 1e-10 px.
+        """
+        q = self._lens_from_ideal(hyperbolic_project(p, self.params)) if q_init is None else np.array(q_init, float)
         q = np.where(np.isfinite(q), q, [self.cx, self.cy])
         h = 1e-3
 
@@ -529,25 +561,30 @@ class HyperbolicCamera(CameraModel):
             o, d = self._trace(qq)
             v = p - o
             v = v / np.linalg.norm(v, axis=-1, keepdims=True)
-            # two angular residuals in a basis perpendicular to the target direction
+            # the ray's direction must be the target's: two angular residuals (of three components)
             return np.cross(d, v)
 
-        for _ in range(iters):
+        J = None
+        for it in range(iters):
             r0 = resid(q)
-            Ju = (resid(q + [h, 0.0]) - r0) / h
-            Jv = (resid(q + [0.0, h]) - r0) / h
-            J = np.stack([Ju, Jv], axis=-1)  # (..., 3, 2)
-            JtJ = np.einsum("...ki,...kj->...ij", J, J)
+            if J is None or it % 4 == 0:
+                Ju = (resid(q + [h, 0.0]) - r0) / h
+                Jv = (resid(q + [0.0, h]) - r0) / h
+                J = np.stack([Ju, Jv], axis=-1)  # (..., 3, 2)
+                JtJ = np.einsum("...ki,...kj->...ij", J, J) + 1e-18 * np.eye(2)
             Jtr = np.einsum("...ki,...k->...i", J, r0)
             with np.errstate(invalid="ignore", divide="ignore"):
-                step = np.linalg.solve(JtJ + 1e-18 * np.eye(2), Jtr[..., None])[..., 0]
-            q = q - np.where(np.isfinite(step), step, 0.0)
+                step = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+            step = np.where(np.isfinite(step), step, 0.0)
+            q = q - step
+            if np.abs(step).max(initial=0.0) < 1e-10:
+                break
         o, d = self._trace(q)
         v = p - o
         dist = np.linalg.norm(np.cross(d, v), axis=-1)
         front = np.sum(d * v, axis=-1) > 0
         ok = np.isfinite(dist) & (dist <= 1e-9 * np.linalg.norm(v, axis=-1)) & front
-        return np.where(ok[..., None], q, np.nan)
+        return np.where(ok[..., None], q, np.nan) if check else q
 
     def project_with_jacobians(self, p_mirror: ArrayLike):
         """Ideal projection with analytic Jacobians.

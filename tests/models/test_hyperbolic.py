@@ -252,3 +252,24 @@ def test_misalignment_tracer_matches_ideal_model(rng):
     o, d = cam.rays(q)
     assert np.abs(d - hyperbolic_unproject(q, CAM.params)).max() < 1e-12
     assert np.abs(np.cross(o, d)).max() < 1e-12  # the origins lie on the rays through F
+
+
+def test_tilted_lens_is_central_and_matches_the_exact_tracer(rng):
+    """A lens tilted about its own centre (no offset) keeps the camera central: the closed form
+    (ideal projection, then the tilt's homography and the distortion) equals the exact ray trace."""
+    p, _ = visible_points(CAM, rng, 1500)
+    kw = dict(a=CAM.a, b=CAM.b, f=CAM.f, cx=CAM.cx, cy=CAM.cy, rim_radius=CAM.rim_radius,
+              distortion=(0.02, -0.003, 0.0005, 0.0002))
+    tilted = HyperbolicCamera(**kw, misalignment=(0.008, -0.006, 0.0, 0.0, 0.0))
+    traced = HyperbolicCamera(**kw, misalignment=(0.008, -0.006, 0.0, 0.0, 1e-15))
+    assert tilted.central and not traced.central
+    q = tilted.project(p)
+    ok = np.isfinite(q[:, 0])
+    assert ok.mean() > 0.95
+    assert np.nanmax(np.abs(traced.project(p[ok]) - q[ok])) < 1e-6
+    d = tilted.unproject(q[ok])
+    pu = p[ok] / np.linalg.norm(p[ok], axis=1, keepdims=True)
+    assert np.abs(np.cross(d, pu)).max() < 1e-12
+    assert np.abs(traced.unproject(q[ok]) - d).max() < 1e-9
+    # the tilt really moves pixels: about f * tilt
+    assert 5.0 < np.nanmax(np.abs(q - HyperbolicCamera(**kw).project(p))) < 30.0

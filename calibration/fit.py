@@ -1,0 +1,951 @@
+"""Fit a hyperbolic catadioptric camera to board corners (SPEC §2).
+
+Images determine the mirror only through Mei's unified parameters: xi (equivalently the ratio
+b/a) and gamma = f sqrt(1 - xi²), plus the principal point. The optimiser therefore works in
+``(xi, gamma, cx, cy)`` and converts to the mirror (a, b, e) and focal length f at the end, with
+one datasheet value fixing the absolute size (:class:`MirrorPrior`), or none, in which case the
+mirror is reported relative to b = 1.
+
+Optional terms (:class:`FitOptions`): radial-tangential lens distortion (k1, k2, p1, p2), a lens
+tilt about its own centre (the camera stays central), and an offset of the lens from the second
+focus (non-central; projection then solves for the reflection point, and the offset needs the
+metric scale). Lens distortion and xi are degenerate together (SPEC §2): a fit with both free is
+refused; :func:`fit_calibration` holds xi at the datasheet's b/a when given, else at the value of
+the distortion-free fit, and says so.
+
+The procedure:
+
+1. initialisation without a user guess: the principal point from the mirror's rim circle (or the
+   image centre); gamma from the board's lines with Mei's line-image method at xi = 1; each board's
+   pose from a homography between the board plane and the lifted rays;
+2. ``scipy.optimize.least_squares`` on reprojection error with a sparse Jacobian
+   (``jac_sparsity``: the intrinsics touch every residual, a pose only its own view's) and a robust
+   loss; a multi-start over xi when the first start fails;
+3. rejection of outlier corners and of views whose error is far above the others, each with a
+   reason, then a final fit without the robust loss on what remains;
+4. 1-sigma uncertainties from the covariance ``s² (JᵀJ)⁻¹`` at the solution, propagated to the
+   derived values (f, b/a, a, b, e).
+
+A fit that does not converge comes back as ``CalibResult(ok=False, message)``; it never fails
+silently.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+from scipy.spatial.transform import Rotation
+
+from panocal.calibration.boards import Board, CharucoBoard, Checkerboard
+from panocal.calibration.result import CalibResult, Detection, ViewResult
+from panocal.errors import ParameterError
+from panocal.geometry import T_from_rt
+from panocal.models import HyperbolicCamera, hyperbolic_from_unified, unified_from_hyperbolic
+
+__all__ = ["FitOptions", "MirrorPrior", "fit_calibration", "init_gamma_from_lines", "pose_from_rays"]
+
+DIST_NAMES = ("k1", "k2", "p1", "p2")
+TILT_NAMES = ("tilt_x", "tilt_y")
+OFFSET_NAMES = ("offset_x", "offset_y", "offset_z")
+UNITS = {"xi": "1", "gamma": "px", "cx": "px", "cy": "px", "f": "px", "b_over_a": "1", "a": "m", "b": "m",
+         "e": "m", "k1": "1", "k2": "1", "p1": "1", "p2": "1", "tilt_x": "rad", "tilt_y": "rad",
+         "offset_x": "m", "offset_y": "m", "offset_z": "m"}
+
+
+@dataclass(frozen=True)
+class MirrorPrior:
+    """Datasheet values of the mirror, metres (all optional).
+
+    One of ``a``, ``b``, ``e`` or ``rim_radius`` fixes the absolute size. ``b_over_a`` (or two of a,
+    b, e) fixes the shape, i.e. xi, which is what lets lens distortion be fitted (SPEC §2).
+    """
+
+    a: float | None = None
+    b: float | None = None
+    e: float | None = None
+    rim_radius: float | None = None
+    b_over_a: float | None = None
+
+    def __post_init__(self):
+        for name in ("a", "b", "e", "rim_radius", "b_over_a"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ParameterError(f"mirror prior: {name} must be a positive number, got {v!r}")
+        lengths = [n for n in ("a", "b", "e") if getattr(self, n) is not None]
+        if self.rim_radius is not None and lengths:
+            raise ParameterError("mirror prior: give the rim radius or one of a, b, e, not both "
+                                 "(either fixes the size on its own)")
+        if len(lengths) == 3:
+            raise ParameterError("mirror prior: give at most two of a, b, e (e = sqrt(a² + b²))")
+        if len(lengths) == 2:
+            if "e" in lengths:
+                other = self.a if self.a is not None else self.b
+                if not self.e > other:
+                    raise ParameterError(f"mirror prior: e ({self.e}) must exceed a and b (e² = a² + b²)")
+            implied = self._ratio_from_lengths()
+            if self.b_over_a is not None and not math.isclose(implied, self.b_over_a, rel_tol=1e-6):
+                raise ParameterError(f"mirror prior: b/a = {self.b_over_a} contradicts a, b, e (which give {implied:.6g})")
+
+    def implied_ratio(self) -> float | None:
+        """b/a from the prior, if it fixes the shape."""
+        if self.b_over_a is not None:
+            return self.b_over_a
+        return self._ratio_from_lengths()
+
+    def _ratio_from_lengths(self) -> float | None:
+        a, b, e = self.a, self.b, self.e
+        if a is not None and b is not None:
+            return b / a
+        if a is not None and e is not None:
+            return math.sqrt(e * e - a * a) / a
+        if b is not None and e is not None:
+            return b / math.sqrt(e * e - b * b)
+        return None
+
+    @property
+    def has_scale(self) -> bool:
+        return any(getattr(self, n) is not None for n in ("a", "b", "e", "rim_radius"))
+
+    def describe(self) -> str:
+        given = [f"{n} = {getattr(self, n):g} m" for n in ("a", "b", "e", "rim_radius") if getattr(self, n) is not None]
+        if self.b_over_a is not None:
+            given.append(f"b/a = {self.b_over_a:g}")
+        return ", ".join(given)
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """What to fit beyond the always-fitted xi (or b/a), f, cx, cy and board poses.
+
+    Attributes
+    ----------
+    distortion : fit radial lens distortion k1, k2 (holds xi fixed, see the module docstring).
+    tangential : fit tangential distortion p1, p2 as well. It is nearly degenerate with the lens
+        tilt and the principal point (a decentred lens *is* a small tilt), so it cannot be combined
+        with ``tilt``.
+    tilt : fit the lens tilt about its centre (rad; the camera stays central).
+    offset : fit the lens offset from the second focus (m; non-central; needs the mirror's size).
+    loss, f_scale_px : robust loss of the first rounds (scipy names) and its scale, px.
+    outlier_px : corners with a residual above this are outliers; None chooses 5 robust sigmas
+        (at least 1 px).
+    view_rms_factor : views whose RMS is this many times the median (and above 1 px) are dropped.
+    max_rms_px : a fit whose RMS stays above this has not converged.
+    jacobian : ``"analytic"`` (the default, see ``_Fitter.jacobian``) or ``"finite-differences"``
+        (scipy's, grouped by ``jac_sparsity``; slower, for cross-checking).
+    min_views : fewer usable views is an error.
+    """
+
+    distortion: bool = False
+    tangential: bool = False
+    tilt: bool = False
+    offset: bool = False
+    loss: str = "soft_l1"
+    f_scale_px: float = 1.0
+    outlier_px: float | None = None
+    view_rms_factor: float = 3.0
+    max_rms_px: float = 3.0
+    min_views: int = 3
+    xi_starts: tuple[float, ...] = (0.98, 0.9, 0.75, 0.5)
+    jacobian: str = "analytic"
+
+
+@dataclass
+class _Problem:
+    """The observations of a fit: corners, their board points, and which view each belongs to."""
+
+    files: list[str]
+    q: NDArray  # (N, 2) observed pixels
+    P: NDArray  # (N, 3) board points, m
+    view: NDArray  # (N,) index into files
+    det_index: list[int]  # detection index of each view
+    methods: list[str]
+    ids: list[NDArray]
+    corners: list[NDArray]
+
+
+@dataclass
+class _Layout:
+    """The layout of the optimiser's intrinsic vector."""
+
+    names: list[str]
+    fixed: dict[str, float] = field(default_factory=dict)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+def _grid_position(board: Board, ids: NDArray) -> NDArray:
+    """(N, 2) (row, col) of corner ids on the board's grid."""
+    ncols = board.cols if isinstance(board, Checkerboard) else board.squares_x - 1
+    return np.stack([ids // ncols, ids % ncols], axis=1)
+
+
+def init_gamma_from_lines(corners: list[NDArray], ids: list[NDArray], board: Board, c: NDArray) -> float | None:
+    """Mei's line-image initialisation of gamma (px) at xi = 1.
+
+    With xi = 1 a pixel m (relative to the principal point c) lifts to the direction
+    ``(m_u, m_v, gamma/2 - |m|²/(2 gamma))``; the directions of a 3-D line's points are coplanar
+    with F, so ``n_x m_u + n_y m_v + A + B |m|² = 0`` with ``gamma² = -A/B``. Every row and column
+    of every board with at least 4 corners gives an estimate; the median is returned (None if no
+    line is usable).
+    """
+    estimates = []
+    for q, i in zip(corners, ids):
+        if len(i) < 4:
+            continue
+        rc = _grid_position(board, np.asarray(i))
+        m = q - c
+        for axis in (0, 1):
+            for value in np.unique(rc[:, axis]):
+                sel = rc[:, axis] == value
+                if sel.sum() < 4:
+                    continue
+                mm = m[sel]
+                A = np.column_stack([mm[:, 0], mm[:, 1], np.ones(len(mm)), (mm**2).sum(axis=1)])
+                scale = np.array([1.0, 1.0, 1.0, 1.0 / max(np.abs(mm).max(), 1.0)])  # conditioning
+                _, sv, vt = np.linalg.svd(A * scale)
+                w = vt[-1] * scale
+                if sv[-1] > 1e-3 * sv[0] * math.sqrt(len(mm)):  # not a line image at xi = 1
+                    continue
+                if w[3] == 0 or not -w[2] / w[3] > 0:
+                    continue
+                # radial lines (through the image centre) carry no information on gamma
+                if abs(w[2]) < 1e-6 * np.linalg.norm(w[:2]) * np.abs(mm).max():
+                    continue
+                estimates.append(math.sqrt(-w[2] / w[3]))
+    if not estimates:
+        return None
+    return float(np.median(estimates))
+
+
+def pose_from_rays(P_board: NDArray, d: NDArray) -> NDArray | None:
+    """(6,) ``rt_mirror_board`` from board points (N, 3) with z = 0 and their unit rays (N, 3).
+
+    A direct linear homography ``d ∝ [r1 r2 t] (x, y, 1)`` from the board plane to the rays (which
+    may point anywhere on the sphere), decomposed and made a rotation; None if degenerate.
+    """
+    ok = np.isfinite(d).all(axis=1)
+    if ok.sum() < 4:
+        return None
+    xy = P_board[ok, :2]
+    d = d[ok]
+    mu = xy.mean(axis=0)
+    s = math.sqrt(2.0) / max(np.linalg.norm(xy - mu, axis=1).mean(), 1e-12)
+    x = np.column_stack([(xy - mu) * s, np.ones(len(xy))])
+    u, v, w = d[:, 0:1], d[:, 1:2], d[:, 2:3]
+    z = np.zeros_like(x)
+    A = np.vstack([np.hstack([z, -w * x, v * x]), np.hstack([w * x, z, -u * x])])
+    _, _, vt = np.linalg.svd(A)
+    Hn = vt[-1].reshape(3, 3)
+    N = np.array([[s, 0, -s * mu[0]], [0, s, -s * mu[1]], [0, 0, 1.0]])
+    H = Hn @ N
+    lam = 2.0 / (np.linalg.norm(H[:, 0]) + np.linalg.norm(H[:, 1]))
+    X = (H @ np.column_stack([xy, np.ones(len(xy))]).T).T
+    if np.sum(np.sum(X * d, axis=1)) < 0:
+        lam = -lam
+    r1, r2, t = lam * H[:, 0], lam * H[:, 1], lam * H[:, 2]
+    U, _, Vt = np.linalg.svd(np.column_stack([r1, r2, np.cross(r1, r2)]))
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        R = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
+    if not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
+        return None
+    return np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])
+
+
+class _Fitter:
+    """Residuals, Jacobian sparsity and model building for one problem and one layout."""
+
+    def __init__(self, prob: _Problem, layout: _Layout, b_scale: float, jac_mode: str = "analytic"):
+        self.jac_mode = jac_mode
+        self.prob = prob
+        self.layout = layout
+        self.b = b_scale
+        self.n_i = len(layout.names)
+        self.n_v = len(prob.files)
+        # with the tilt free, the optimiser moves the image of the mirror axis (axis_x, axis_y)
+        # instead of the principal point: a tilt shifts the whole image by about f * tilt, so c and
+        # the tilt are nearly collinear, while the axis point and the tilt are not
+        self.canonical_names = [{"axis_x": "cx", "axis_y": "cy"}.get(n, n) for n in layout.names]
+        self._cache: tuple[bytes, dict] | None = None
+
+    def params(self, x_i: NDArray) -> dict[str, float]:
+        """The model's parameters (optimiser's distortion convention) from the optimiser's vector."""
+        key = np.asarray(x_i, dtype=float).tobytes()
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        v = dict(self.layout.fixed)
+        v.update({n: float(x) for n, x in zip(self.layout.names, x_i)})
+        if "axis_x" in v:
+            from panocal.models.hyperbolic import _distort, _rot_xy
+
+            s = math.sqrt(1.0 - v["xi"] ** 2)
+            f = v["gamma"] / s
+            w = _rot_xy(v.get("tilt_x", 0.0), v.get("tilt_y", 0.0)).T @ np.array([0.0, 0.0, 1.0])
+            k = np.array([v.get(n, 0.0) for n in DIST_NAMES]) * self.dist_scale_of(v["xi"])
+            shift = f * _distort(w[:2] / w[2], k)
+            v["cx"], v["cy"] = v.pop("axis_x") - shift[0], v.pop("axis_y") - shift[1]
+        self._cache = (key, v)
+        return v
+
+    def value(self, x_i: NDArray, name: str, default: float = 0.0) -> float:
+        return float(self.params(x_i).get(name, default))
+
+    def to_canonical_jacobian(self, x_i: NDArray) -> NDArray:
+        """(n_canonical, n_i) d(model parameters)/d(optimiser's), identity without the axis point."""
+        if "axis_x" not in self.layout.names:
+            return np.eye(self.n_i)
+        M = np.zeros((self.n_i, self.n_i))
+        for j in range(self.n_i):
+            h = 1e-6 * max(abs(x_i[j]), 1e-3)
+            xp, xm = x_i.copy(), x_i.copy()
+            xp[j] += h
+            xm[j] -= h
+            vp, vm = self.params(xp), self.params(xm)
+            M[:, j] = [(vp[n] - vm[n]) / (2 * h) for n in self.canonical_names]
+        self.params(x_i)
+        return M
+
+    def dist_scale(self, x_i: NDArray) -> NDArray:
+        """(4,) factors from the optimiser's distortion terms to the model's.
+
+        The optimiser sees distortion on the unified model's normalised plane (omnidir's
+        convention, well conditioned for any xi); the model keeps it on the pinhole's normalised
+        plane, which is s = sqrt(1 - xi²) times smaller: k1 = k1'/s², k2 = k2'/s⁴, p = p'/s.
+        """
+        return self.dist_scale_of(self.value(x_i, "xi"))
+
+    @staticmethod
+    def dist_scale_of(xi: float) -> NDArray:
+        s = math.sqrt(1.0 - xi**2)
+        return np.array([s**-2, s**-4, 1.0 / s, 1.0 / s])
+
+    def model(self, x_i: NDArray, **limits) -> HyperbolicCamera:
+        v = lambda n, d=0.0: self.value(x_i, n, d)  # noqa: E731
+        dist = np.array([v(n) for n in DIST_NAMES]) * self.dist_scale(x_i)
+        return HyperbolicCamera.from_unified(
+            v("xi"), v("gamma"), v("cx"), v("cy"), b=self.b, distortion=tuple(dist),
+            misalignment=tuple(v(n) for n in TILT_NAMES + OFFSET_NAMES), **limits)
+
+    def project(self, x: NDArray) -> NDArray:
+        x_i, poses = x[: self.n_i], x[self.n_i:].reshape(self.n_v, 6)
+        model = self.model(x_i)
+        R = Rotation.from_rotvec(poses[:, :3]).as_matrix()
+        view = self.prob.view
+        p = np.einsum("nij,nj->ni", R[view], self.prob.P) + poses[view, 3:]
+        if model.central:
+            return model.project(p, check=False)
+        # non-central: start the reflection-point solver from the observed pixels, which are
+        # within the residual of the answer
+        return model.project(p, check=False, q_init=self.prob.q)
+
+    def residuals(self, x: NDArray) -> NDArray:
+        r = (self.project(x) - self.prob.q).ravel()
+        return np.where(np.isfinite(r), r, 1e3)
+
+    @property
+    def central(self) -> bool:
+        """Whether the model is central (no lens offset), so :meth:`jacobian` applies."""
+        return not any(n in self.layout.names or self.layout.fixed.get(n) for n in OFFSET_NAMES)
+
+    def jacobian(self, x: NDArray):
+        """The sparse (2N, n) Jacobian of :meth:`residuals`, analytic, for a central model.
+
+        The chain: board point -> ``p = R(w) P + t`` -> unified ``m = p_xy / (xi |p| - p_z)`` ->
+        pinhole coordinates ``s m`` (``s = sqrt(1 - xi²)``) -> lens tilt (a homography) ->
+        distortion -> ``q = c + (gamma / s) x``. The distortion columns are those of the optimiser's
+        terms (see :meth:`dist_scale`); xi and distortion are never free together (SPEC §2).
+        """
+        from scipy.sparse import csr_matrix
+
+        n_i = self.n_i
+        x_i, poses = x[:n_i], x[n_i:].reshape(self.n_v, 6)
+        v = lambda n: self.value(x_i, n)  # noqa: E731
+        xi, gamma = v("xi"), v("gamma")
+        s = math.sqrt(1.0 - xi * xi)
+        f = gamma / s
+        view = self.prob.view
+        rot = Rotation.from_rotvec(poses[:, :3])
+        R = rot.as_matrix()
+        RP = np.einsum("nij,nj->ni", R[view], self.prob.P)
+        p = RP + poses[view, 3:]
+        N = len(p)
+        Rn = np.linalg.norm(p, axis=1)
+        D = xi * Rn - p[:, 2]
+        m = p[:, :2] / D[:, None]
+        dD_dp = xi * p / Rn[:, None]
+        dD_dp[:, 2] -= 1.0
+        dm_dp = np.zeros((N, 2, 3))
+        dm_dp[:, 0, 0] = dm_dp[:, 1, 1] = 1.0 / D
+        dm_dp -= (m / D[:, None])[:, :, None] * dD_dp[:, None, :]
+        dm_dxi = -m * (Rn / D)[:, None]
+        x0 = s * m
+        dx0_dxi = s * dm_dxi - (xi / s) * m
+        # tilt
+        rx, ry = v("tilt_x"), v("tilt_y")
+        tilted = bool(rx or ry) or "tilt_x" in self.layout.names
+        if tilted:
+            from panocal.models.hyperbolic import _rot_xy
+
+            Rt = _rot_xy(rx, ry).T
+            vv = np.column_stack([x0, np.ones(N)]) @ Rt.T
+            x1 = vv[:, :2] / vv[:, 2:]
+            # d x1 / d vv = [I, -x1] / vz ; d vv / d x0 = Rt[:, :2]
+            Jv = np.zeros((N, 2, 3))
+            Jv[:, 0, 0] = Jv[:, 1, 1] = 1.0 / vv[:, 2]
+            Jv[:, :, 2] = -x1 / vv[:, 2:]
+            J1 = Jv @ Rt[:, :2]
+            cx_, sx_ = math.cos(rx), math.sin(rx)
+            cy_, sy_ = math.cos(ry), math.sin(ry)
+            Rx = np.array([[1, 0, 0], [0, cx_, -sx_], [0, sx_, cx_]])
+            Ry = np.array([[cy_, 0, sy_], [0, 1, 0], [-sy_, 0, cy_]])
+            dRx = np.array([[0, 0, 0], [0, -sx_, -cx_], [0, cx_, -sx_]])
+            dRy = np.array([[-sy_, 0, cy_], [0, 0, 0], [-cy_, 0, -sy_]])
+            v0 = np.column_stack([x0, np.ones(N)])
+            dx1_drx = np.einsum("nij,nj->ni", Jv, v0 @ (Ry.T @ dRx.T).T)
+            dx1_dry = np.einsum("nij,nj->ni", Jv, v0 @ (dRy.T @ Rx.T).T)
+        else:
+            x1 = x0
+            J1 = np.broadcast_to(np.eye(2), (N, 2, 2))
+        # distortion (the model's coefficients; the optimiser's are scaled, see dist_scale)
+        kscale = self.dist_scale(x_i)
+        k1, k2, p1, p2 = np.array([v(n) for n in DIST_NAMES]) * kscale
+        X, Y = x1[:, 0], x1[:, 1]
+        r2 = X * X + Y * Y
+        rad = 1 + k1 * r2 + k2 * r2 * r2
+        xd = np.column_stack([X * rad + 2 * p1 * X * Y + p2 * (r2 + 2 * X * X),
+                              Y * rad + p1 * (r2 + 2 * Y * Y) + 2 * p2 * X * Y])
+        drad = k1 + 2 * k2 * r2  # d rad / d r2
+        Jd = np.empty((N, 2, 2))
+        Jd[:, 0, 0] = rad + 2 * X * X * drad + 2 * p1 * Y + 6 * p2 * X
+        Jd[:, 0, 1] = 2 * X * Y * drad + 2 * p1 * X + 2 * p2 * Y
+        Jd[:, 1, 0] = 2 * X * Y * drad + 2 * p1 * X + 2 * p2 * Y
+        Jd[:, 1, 1] = rad + 2 * Y * Y * drad + 6 * p1 * Y + 2 * p2 * X
+        dxd_dk = np.stack([np.column_stack([X * r2, Y * r2]), np.column_stack([X * r2 * r2, Y * r2 * r2]),
+                           np.column_stack([2 * X * Y, r2 + 2 * Y * Y]), np.column_stack([r2 + 2 * X * X, 2 * X * Y])],
+                          axis=2)  # (N, 2, 4)
+        JdJ1 = Jd @ J1  # (N, 2, 2): d xd / d x0
+        # intrinsic columns, for the model's parameters first (mapped to the optimiser's below)
+        Ji = np.zeros((N, 2, n_i))
+        names = self.canonical_names
+        if "xi" in names:
+            df_dxi = gamma * xi / s**3
+            Ji[:, :, names.index("xi")] = xd * df_dxi + f * np.einsum("nij,nj->ni", JdJ1, dx0_dxi)
+        Ji[:, :, names.index("gamma")] = xd / s
+        Ji[:, 0, names.index("cx")] = 1.0
+        Ji[:, 1, names.index("cy")] = 1.0
+        for j, n in enumerate(DIST_NAMES):
+            if n in names:
+                Ji[:, :, names.index(n)] = f * dxd_dk[:, :, j] * kscale[j]
+        if tilted:
+            for n, d1 in (("tilt_x", dx1_drx), ("tilt_y", dx1_dry)):
+                if n in names:
+                    Ji[:, :, names.index(n)] = f * np.einsum("nij,nj->ni", Jd, d1)
+        Ji = Ji @ self.to_canonical_jacobian(x_i)
+        dq_dp = f * s * np.einsum("nij,njk->nik", JdJ1, dm_dp)
+        return self._assemble(x, Ji, dq_dp, RP)
+
+    def jacobian_noncentral(self, x: NDArray):
+        """The Jacobian for a non-central model, by the implicit function theorem.
+
+        The pixel q of a point p solves ``g(q, theta, p) = d(q) x unit(p - o(q)) = 0`` for the traced
+        ray (o, d). Hence ``dq/dtheta = -(G_q^T G_q)^-1 G_q^T dg/dtheta`` and likewise for p, with
+        ``dg/dp = [d]x (I - v v^T) / |p - o|`` exact, and G_q and dg/dtheta from finite differences of
+        the tracer at fixed q: 2 + n_intrinsics traces per Jacobian, instead of a reflection-point
+        solve per finite-difference column.
+        """
+        n_i = self.n_i
+        x_i, poses = x[:n_i], x[n_i:].reshape(self.n_v, 6)
+        R = Rotation.from_rotvec(poses[:, :3]).as_matrix()
+        view = self.prob.view
+        RP = np.einsum("nij,nj->ni", R[view], self.prob.P)
+        p = RP + poses[view, 3:]
+        model = self.model(x_i)
+        q = self.project(x)
+
+        def g(m, qq):
+            o, d = m.rays(qq)
+            v = p - o
+            return np.cross(d, v / np.linalg.norm(v, axis=1, keepdims=True)), o, d
+
+        g0, o, d = g(model, q)
+        h = 1e-4
+        Gq = np.stack([(g(model, q + [h, 0.0])[0] - g0) / h, (g(model, q + [0.0, h])[0] - g0) / h], axis=2)
+        Gt = np.empty((len(q), 3, n_i))
+        for j in range(n_i):
+            hj = 1e-7 * max(abs(x_i[j]), 1e-3)
+            xp = x_i.copy()
+            xp[j] += hj
+            Gt[:, :, j] = (g(self.model(xp), q)[0] - g0) / hj
+        vr = p - o
+        dist = np.linalg.norm(vr, axis=1)
+        v = vr / dist[:, None]
+        D = np.zeros((len(q), 3, 3))
+        D[:, 0, 1], D[:, 0, 2], D[:, 1, 2] = -d[:, 2], d[:, 1], -d[:, 0]
+        D[:, 1, 0], D[:, 2, 0], D[:, 2, 1] = d[:, 2], -d[:, 1], d[:, 0]
+        Gp = D @ ((np.eye(3) - v[:, :, None] * v[:, None, :]) / dist[:, None, None])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            pinv = np.linalg.solve(np.swapaxes(Gq, 1, 2) @ Gq + 1e-30 * np.eye(2), np.swapaxes(Gq, 1, 2))  # (N,2,3)
+        return self._assemble(x, -pinv @ Gt, -pinv @ Gp, RP)
+
+    def _assemble(self, x: NDArray, Ji: NDArray, dq_dp: NDArray, RP: NDArray):
+        """The sparse Jacobian from d q/d intrinsics (N,2,n_i), d q/d p (N,2,3) and R P (N,3)."""
+        from scipy.sparse import csr_matrix
+
+        n_i = self.n_i
+        poses = x[n_i:].reshape(self.n_v, 6)
+        view = self.prob.view
+        N = len(view)
+        # pose columns: dq/dp dp/dw with dp/dw = -[R P]x J_l(w), and dq/dp for dp/dt = I
+        w = poses[:, :3]
+        th = np.linalg.norm(w, axis=1)
+        K = np.zeros((self.n_v, 3, 3))
+        K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+        K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c1 = np.where(th > 1e-8, (1 - np.cos(th)) / th**2, 0.5)
+            c2 = np.where(th > 1e-8, (th - np.sin(th)) / th**3, 1.0 / 6.0)
+        Jl = np.eye(3) + c1[:, None, None] * K + c2[:, None, None] * (K @ K)
+        S = np.zeros((N, 3, 3))
+        S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -RP[:, 2], RP[:, 1], -RP[:, 0]
+        S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = RP[:, 2], -RP[:, 1], RP[:, 0]
+        dp_dw = -S @ Jl[view]
+        Jp = np.concatenate([dq_dp @ dp_dw, dq_dp], axis=2)  # (N, 2, 6)
+        # a residual replaced by a constant (NaN projection) has no gradient
+        bad = ~np.isfinite(self.project(x)).all(axis=1) | ~np.isfinite(Ji).all(axis=(1, 2))
+        Ji = Ji.copy()
+        Ji[bad] = 0.0
+        Jp[bad] = 0.0
+        rows = np.arange(2 * N).reshape(N, 2)
+        r_i = np.repeat(rows[:, :, None], n_i, axis=2)
+        c_i = np.broadcast_to(np.arange(n_i), (N, 2, n_i))
+        r_p = np.repeat(rows[:, :, None], 6, axis=2)
+        c_p = n_i + 6 * view[:, None, None] + np.arange(6)[None, None, :]
+        c_p = np.broadcast_to(c_p, (N, 2, 6))
+        data = np.concatenate([Ji.ravel(), Jp.ravel()])
+        rr = np.concatenate([r_i.ravel(), r_p.ravel()])
+        cc = np.concatenate([c_i.ravel(), c_p.ravel()])
+        return csr_matrix((np.nan_to_num(data), (rr, cc)), shape=(2 * N, n_i + 6 * self.n_v))
+
+    def sparsity(self):
+        N = len(self.prob.view)
+        S = lil_matrix((2 * N, self.n_i + 6 * self.n_v), dtype=np.int8)
+        S[:, : self.n_i] = 1
+        for k, v in enumerate(self.prob.view):
+            c0 = self.n_i + 6 * v
+            S[2 * k: 2 * k + 2, c0: c0 + 6] = 1
+        return S.tocsr()
+
+    def bounds(self):
+        lo = np.full(self.n_i + 6 * self.n_v, -np.inf)
+        hi = np.full(self.n_i + 6 * self.n_v, np.inf)
+        if "xi" in self.layout.names:
+            lo[self.layout.index("xi")], hi[self.layout.index("xi")] = 1e-3, 1.0 - 1e-6
+        lo[self.layout.index("gamma")] = 1e-3
+        return lo, hi
+
+    def solve(self, x0: NDArray, loss: str, f_scale: float, max_nfev: int | None = None):
+        lo, hi = self.bounds()
+        x0 = np.clip(x0, lo + 1e-12, hi - 1e-12)
+        # the analytic sparse Jacobian for central models; for a non-central one (or on request)
+        # finite differences grouped by the sparsity pattern (jac_sparsity: the intrinsics touch
+        # every residual, a pose only its own view's). A tight LSMR tolerance makes each
+        # trust-region step exact enough to converge in a few steps.
+        if self.jac_mode != "analytic":
+            jac = {"jac_sparsity": self.sparsity()}
+        else:
+            jac = {"jac": self.jacobian if self.central else self.jacobian_noncentral}
+        return least_squares(self.residuals, x0, bounds=(lo, hi), loss=loss, f_scale=f_scale, x_scale="jac",
+                             method="trf", tr_solver="lsmr", tr_options={"atol": 1e-10, "btol": 1e-10},
+                             max_nfev=max_nfev, **jac)
+
+
+def _problem(detections: list[Detection], board: Board, keep: list[int], inliers: dict[int, NDArray]) -> _Problem:
+    P_all = board.object_points()
+    q, P, view = [], [], []
+    files, methods, ids, corners = [], [], [], []
+    for v, k in enumerate(keep):
+        det = detections[k]
+        sel = inliers.get(k, np.ones(det.n_corners, bool))
+        q.append(det.corners_px[sel])
+        P.append(P_all[det.ids[sel]])
+        view.append(np.full(int(sel.sum()), v))
+        files.append(det.file)
+        methods.append(det.method)
+        ids.append(det.ids)
+        corners.append(det.corners_px)
+    return _Problem(files, np.concatenate(q), np.concatenate(P), np.concatenate(view), list(keep), methods, ids,
+                    corners)
+
+
+def _initial_poses(fitter: _Fitter, x_i: NDArray, detections, board, keep) -> NDArray | None:
+    model = fitter.model(x_i)
+    P_all = board.object_points()
+    poses = []
+    for k in keep:
+        det = detections[k]
+        d = model.unproject(det.corners_px)
+        rt = pose_from_rays(P_all[det.ids], d)
+        if rt is None:
+            return None
+        poses.append(rt)
+    return np.concatenate(poses)
+
+
+def _rms(r: NDArray) -> float:
+    return float(np.sqrt(np.mean(np.sum(r.reshape(-1, 2) ** 2, axis=1)))) if r.size else float("nan")
+
+
+def fit_calibration(detections: list[Detection], board: Board, image_size: tuple[int, int], *,
+                    prior: MirrorPrior = MirrorPrior(), options: FitOptions = FitOptions(),
+                    circle=None, init_model: HyperbolicCamera | None = None) -> CalibResult:
+    """Calibrate one camera from board detections.
+
+    Parameters
+    ----------
+    detections : one per image, from :func:`panocal.calibration.detect.detect_all` (or made by hand).
+    board : the board.
+    image_size : (width, height) of the images, px.
+    prior : datasheet values of the mirror, if any.
+    options : optional terms and robustness settings.
+    circle : the mirror's rim/hole circle in the image (attributes cx, cy, rim_radius_px,
+        hole_radius_px), used for the initial principal point and the model's image limits.
+    init_model : a previous estimate to start from (skips the line initialisation and multi-start).
+
+    Returns
+    -------
+    CalibResult (falsy with a message when the fit fails).
+    """
+    t_start = time.perf_counter()
+    if options.tangential and options.tilt:
+        raise ParameterError("tangential distortion and the lens tilt cannot both be free: they are nearly "
+                             "degenerate together (and with the principal point); fit the tilt, or tangential "
+                             "distortion, not both")
+    if options.tangential and not options.distortion:
+        raise ParameterError("tangential distortion is fitted with the radial terms: set distortion as well")
+    if options.offset and not prior.has_scale:
+        raise ParameterError("fitting the lens offset needs the mirror's size: give one of --mirror-a, "
+                             "--mirror-b, --mirror-e or --rim-radius (metres)")
+    ratio = prior.implied_ratio()
+    xi_prior = None
+    if ratio is not None:
+        xi_prior, _ = unified_from_hyperbolic(1.0, ratio, 1.0)
+
+    views = [ViewResult(file=d.file, used=False, reason=d.reason or "board not found", method=d.method)
+             if not d.found else ViewResult(file=d.file, used=True, method=d.method) for d in detections]
+    keep = [k for k, d in enumerate(detections) if d.found and d.n_corners >= 6]
+    for k, d in enumerate(detections):
+        if d.found and d.n_corners < 6:
+            views[k] = ViewResult(file=d.file, used=False, reason=f"only {d.n_corners} corners", method=d.method)
+    if len(keep) < options.min_views:
+        return CalibResult(ok=False, message=f"only {len(keep)} view(s) with a detected board; at least "
+                                             f"{options.min_views} are needed", views=views, board=board,
+                           image_size=image_size)
+
+    fixed: dict[str, str] = {}
+    w, h = image_size
+    c0 = np.array([circle.cx, circle.cy]) if circle is not None and getattr(circle, "ok", True) else \
+        np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    corners = [detections[k].corners_px for k in keep]
+    ids = [detections[k].ids for k in keep]
+
+    # stage 1 fits xi (unless the datasheet fixes it), gamma, c and the tilt; distortion joins it
+    # when xi is fixed by the datasheet, else comes in a second stage with xi held (SPEC §2)
+    dist_names = list(DIST_NAMES if options.tangential else DIST_NAMES[:2]) if options.distortion else []
+    tilt_names = list(TILT_NAMES) if options.tilt else []
+    centre_names = ["axis_x", "axis_y"] if options.tilt else ["cx", "cy"]
+    if xi_prior is not None:
+        base = _Layout(names=["gamma"] + centre_names + tilt_names + dist_names, fixed={"xi": xi_prior})
+        fixed["xi"] = f"from the datasheet b/a = {ratio:.6g} (xi = {xi_prior:.6g})"
+        later = []
+    else:
+        base = _Layout(names=["xi", "gamma"] + centre_names + tilt_names)
+        later = dist_names
+
+    inliers: dict[int, NDArray] = {}
+    if init_model is not None:
+        xi0, g0 = init_model.to_unified()
+        starts = [(xi0, g0, init_model.cx, init_model.cy)]
+    else:
+        gamma0 = init_gamma_from_lines(corners, ids, board, c0)
+        if gamma0 is None:  # fall back on the rim: the rim circle near the horizon
+            r = getattr(circle, "rim_radius_px", None) or 0.45 * min(w, h)
+            gamma0 = float(r)
+        xis = (xi_prior,) if xi_prior is not None else options.xi_starts
+        starts = [(xi, gamma0, c0[0], c0[1]) for xi in xis]
+
+    # ---- stage 1, multi-start -----------------------------------------------------------------
+    best = None
+    attempts = []
+    prob = _problem(detections, board, keep, inliers)
+    for xi0, g0, cx0, cy0 in starts:
+        fitter = _Fitter(prob, base, 1.0, options.jacobian)
+        start = {"xi": xi0, "gamma": g0, "cx": cx0, "cy": cy0, "axis_x": cx0, "axis_y": cy0}
+        x_i0 = np.array([start.get(n, 0.0) for n in base.names])
+        poses0 = _initial_poses(fitter, x_i0, detections, board, keep)
+        if poses0 is None:
+            attempts.append(f"xi0 = {xi0:.2f}: no initial pose")
+            continue
+        res = fitter.solve(np.concatenate([x_i0, poses0]), options.loss, options.f_scale_px)
+        rms = _rms(fitter.residuals(res.x))
+        attempts.append(f"xi0 = {xi0:.2f}: rms {rms:.3g} px")
+        if best is None or res.cost < best[1].cost:
+            best = (fitter, res)
+        if res.success and rms <= options.max_rms_px:
+            break
+    if best is None:
+        return CalibResult(ok=False, message="could not initialise any board pose; " + "; ".join(attempts),
+                           views=views, board=board, image_size=image_size)
+    fitter, res = best
+    x = res.x
+
+    def extend(x_prev: NDArray, old: _Layout, new: _Layout) -> NDArray:
+        vals = {n: x_prev[old.index(n)] for n in old.names}
+        vals.update(old.fixed)
+        return np.concatenate([[vals.get(n, 0.0) for n in new.names], x_prev[len(old.names):]])
+
+    # ---- stage 2: distortion with xi held; stage 3: the lens offset at the metric scale -------
+    if later:
+        xi_held = float(x[base.index("xi")])
+        new = _Layout(names=[n for n in base.names if n != "xi"] + later, fixed={"xi": xi_held})
+        fixed["xi"] = (f"held at {xi_held:.6g}, the value of the distortion-free fit: lens distortion and xi are "
+                       "degenerate together (SPEC §2); give the datasheet's b/a (--mirror-ratio, or two of "
+                       "--mirror-a/-b/-e) to fix xi from the mirror instead")
+        x = extend(x, fitter.layout, new)
+        fitter = _Fitter(prob, new, 1.0, options.jacobian)
+        x = fitter.solve(x, options.loss, options.f_scale_px).x
+    if options.offset:
+        b_scale = _scale_b(fitter.model(x[:fitter.n_i]), prior, circle)
+        if b_scale is None:
+            return CalibResult(ok=False, message="the rim radius prior needs the mirror's rim circle in the images, "
+                                                 "which was not found", views=views, board=board, image_size=image_size)
+        new = _Layout(names=fitter.layout.names + list(OFFSET_NAMES), fixed=fitter.layout.fixed)
+        x = extend(x, fitter.layout, new)
+        fitter = _Fitter(prob, new, b_scale, options.jacobian)
+        x = fitter.solve(x, options.loss, options.f_scale_px).x
+
+    rejected_views: dict[int, str] = {}
+    corner_notes: dict[int, str] = {}
+    for _round in range(3):
+        q_hat_all = {}
+        changed = False
+        # residuals of every detected corner of every kept view at the current estimate
+        full = _problem(detections, board, [k for k in keep if k not in rejected_views], {})
+        ffit = _Fitter(full, fitter.layout, fitter.b, options.jacobian)
+        x_full = np.concatenate([x[: fitter.n_i], _poses_for(fitter, x, full)])
+        r_full = (ffit.project(x_full) - full.q)
+        e = np.linalg.norm(r_full, axis=1)
+        sigma = 1.4826 * np.median(np.abs(r_full[np.isfinite(r_full)])) if np.isfinite(r_full).any() else 1.0
+        thresh = options.outlier_px or max(1.0, 5.0 * sigma)
+        for v, k in enumerate(full.det_index):
+            sel = full.view == v
+            ok_k = np.isfinite(e[sel]) & (e[sel] <= thresh)
+            q_hat_all[k] = r_full[sel]
+            if not np.array_equal(ok_k, inliers.get(k, np.ones(len(ok_k), bool))):
+                changed = True
+            inliers[k] = ok_k
+            n_bad = int((~ok_k).sum())
+            if n_bad:
+                corner_notes[k] = f"{n_bad} corner(s) rejected (residual > {thresh:.2f} px)"
+            else:
+                corner_notes.pop(k, None)
+        view_rms = {k: _rms(q_hat_all[k][inliers[k]]) for k in q_hat_all if inliers[k].any()}
+        med = float(np.median(list(view_rms.values()))) if view_rms else 0.0
+        for k in list(q_hat_all):
+            frac = inliers[k].mean()
+            if frac < 0.6:
+                rejected_views[k] = f"{int((~inliers[k]).sum())} of {len(inliers[k])} corners are outliers"
+                changed = True
+            elif view_rms.get(k, 0.0) > max(1.0, options.view_rms_factor * med):
+                rejected_views[k] = (f"view rms {view_rms[k]:.2f} px is {view_rms[k] / med:.1f} times the "
+                                     f"median ({med:.2f} px)")
+                changed = True
+        active = [k for k in keep if k not in rejected_views]
+        if len(active) < options.min_views:
+            for k, why in rejected_views.items():
+                views[k] = ViewResult(file=detections[k].file, used=False, reason=why, method=detections[k].method)
+            return CalibResult(ok=False, message=f"only {len(active)} view(s) left after rejecting outliers; at least "
+                                                 f"{options.min_views} are needed", views=views, board=board,
+                               image_size=image_size)
+        new_prob = _problem(detections, board, active, inliers)
+        new_fit = _Fitter(new_prob, fitter.layout, fitter.b, options.jacobian)
+        x = np.concatenate([x[: fitter.n_i], _poses_for(fitter, x, new_prob)])
+        prob, fitter = new_prob, new_fit
+        last = _round == 2 or not changed
+        res = fitter.solve(x, "linear" if last else options.loss, options.f_scale_px)
+        x = res.x
+        if last:
+            break
+
+    # ---- the result -----------------------------------------------------------------------
+    r = fitter.residuals(x).reshape(-1, 2)
+    rms = _rms(r)
+    m, n = r.size, x.size
+    J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
+    s2 = float(np.sum(r**2) / max(m - n, 1))
+    try:
+        cov_full = s2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        cov_full = np.full((n, n), np.nan)
+    n_i = fitter.n_i
+    x_i = x[:n_i]
+    M = fitter.to_canonical_jacobian(x_i)  # covariance of the model's parameters, not the optimiser's
+    cov = M @ cov_full[:n_i, :n_i] @ M.T
+    rel_model = fitter.model(x_i)
+    b_final, scale_note = _final_scale(rel_model, prior, circle, fitter.b, options.offset)
+    rim_px = getattr(circle, "rim_radius_px", None) if circle is not None and getattr(circle, "ok", True) else None
+    hole_px = getattr(circle, "hole_radius_px", None) if circle is not None and getattr(circle, "ok", True) else None
+    model = _with_scale(rel_model, b_final, fitter.b, rim_px, hole_px)
+    sigma = _sigmas(fitter, x_i, cov, b_final)
+
+    poses = x[n_i:].reshape(-1, 6)
+    for v, k in enumerate(prob.det_index):
+        det = detections[k]
+        sel = prob.view == v
+        resid = np.full((det.n_corners, 2), np.nan)
+        resid[inliers.get(k, np.ones(det.n_corners, bool))] = -r[sel]
+        T = T_from_rt(poses[v])
+        views[k] = ViewResult(file=det.file, used=True, rms_px=_rms(r[sel]), reason=corner_notes.get(k),
+                              T_mirror_board=T, corners_px=det.corners_px, ids=det.ids, residuals_px=resid,
+                              inliers=inliers.get(k, np.ones(det.n_corners, bool)), method=det.method)
+    for k, why in rejected_views.items():
+        det = detections[k]
+        views[k] = ViewResult(file=det.file, used=False, reason=why, corners_px=det.corners_px, ids=det.ids,
+                              method=det.method)
+
+    ok = bool(rms <= options.max_rms_px and np.all(np.isfinite(x_i)))
+    problems = []
+    if rms > options.max_rms_px:
+        problems.append(f"rms {rms:.2f} px is above {options.max_rms_px:g} px: the fit did not converge "
+                        f"(starts: {'; '.join(attempts)})")
+    if "xi" in fitter.layout.names:
+        xi = x_i[fitter.layout.index("xi")]
+        if xi > 1.0 - 1e-4 or xi < 2e-3:
+            ok = False
+            problems.append(f"xi = {xi:.6f} ran to its bound: the views do not constrain the mirror's shape")
+    if not np.all(np.isfinite(np.diag(cov))):
+        problems.append("the covariance is singular: some parameter is not determined by these views")
+        ok = False
+    xi, gamma = model.to_unified()
+    held = "; ".join(f"{k} {v}" for k, v in fixed.items())
+    message = (f"{'calibrated' if ok else 'FAILED'}: {len(prob.det_index)} of {len(detections)} views used, "
+               f"rms {rms:.3f} px; f = {model.f:.2f} ± {sigma.get('f', float('nan')):.2f} px, "
+               f"b/a = {model.b / model.a:.5f} ± {sigma.get('b_over_a', float('nan')):.5f} (xi = {xi:.5f}), "
+               f"c = ({model.cx:.2f}, {model.cy:.2f}) px; scale: {scale_note}"
+               + (f"; held fixed: {held}" if held else "") + (f"; {'; '.join(problems)}" if problems else "")
+               + f"; {time.perf_counter() - t_start:.2f} s")
+    return CalibResult(ok=ok, message=message, model=model, sigma=sigma, rms_px=rms, views=views, board=board,
+                       image_size=image_size, fixed=fixed, scale=scale_note,
+                       param_names=tuple(fitter.canonical_names), covariance=cov)
+
+
+def _poses_for(fitter: _Fitter, x: NDArray, prob: _Problem) -> NDArray:
+    """The poses of ``prob``'s views taken from ``x`` (whose views are ``fitter.prob``'s)."""
+    old = {k: v for v, k in enumerate(fitter.prob.det_index)}
+    poses = x[fitter.n_i:].reshape(-1, 6)
+    return np.concatenate([poses[old[k]] for k in prob.det_index])
+
+
+def _scale_b(model: HyperbolicCamera, prior: MirrorPrior, circle) -> float | None:
+    """b in metres for a model fitted with b relative, from the prior."""
+    if prior.b is not None:
+        return prior.b
+    if prior.a is not None:
+        return prior.a * model.b / model.a
+    if prior.e is not None:
+        return prior.e * model.b / model.e
+    if prior.rim_radius is not None:
+        r_px = getattr(circle, "rim_radius_px", None) if circle is not None else None
+        if not r_px:
+            return None
+        d = model.unproject_ideal([model.cx + r_px, model.cy])
+        lam = model.a**2 / (model.b - model.e * d[2])
+        r_rel = lam * math.hypot(d[0], d[1])
+        if not (np.isfinite(r_rel) and r_rel > 0):
+            return None
+        return prior.rim_radius / r_rel * model.b
+    return 1.0
+
+
+def _final_scale(model: HyperbolicCamera, prior: MirrorPrior, circle, b_fit: float, offset: bool):
+    if offset:
+        return b_fit, f"mirror b = {b_fit:.6g} m, from the datasheet ({prior.describe()})"
+    if not prior.has_scale:
+        return 1.0, "relative: a, b, e are given relative to b = 1 (no datasheet value was given)"
+    b = _scale_b(model, prior, circle)
+    if b is None:
+        return 1.0, "relative: the rim radius prior needs the rim circle, which was not found"
+    return b, f"absolute, from the datasheet ({prior.describe()})"
+
+
+def _with_scale(model: HyperbolicCamera, b: float, b_fit: float, rim_px, hole_px) -> HyperbolicCamera:
+    k = b / model.b
+    mis = list(model.misalignment)
+    mis[2:] = [v * k for v in mis[2:]] if not b_fit == b else mis[2:]
+    scaled = HyperbolicCamera(a=model.a * k, b=model.b * k, f=model.f, cx=model.cx, cy=model.cy,
+                              distortion=model.distortion, misalignment=tuple(mis))
+    rim = None
+    if rim_px:
+        d = scaled.unproject_ideal([scaled.cx + rim_px, scaled.cy])
+        if np.all(np.isfinite(d)):
+            lam = scaled.a**2 / (scaled.b - scaled.e * d[2])
+            rim = float(lam * math.hypot(d[0], d[1]))
+    return HyperbolicCamera(a=scaled.a, b=scaled.b, f=scaled.f, cx=scaled.cx, cy=scaled.cy,
+                            rim_radius=rim, hole_radius=float(hole_px) if hole_px else None,
+                            distortion=scaled.distortion, misalignment=scaled.misalignment)
+
+
+def _sigmas(fitter: _Fitter, x_opt: NDArray, cov: NDArray, b: float) -> dict[str, float]:
+    """1-sigma of every fitted intrinsic and of the derived f, b/a, a, b, e.
+
+    ``x_opt`` is the optimiser's intrinsic vector; ``cov`` the covariance of the model's parameters
+    (``fitter.canonical_names``)."""
+    names = fitter.canonical_names
+    params = fitter.params(x_opt)
+    xc = np.array([params[n] for n in names])
+    out = {n: float(sd) for n, sd in zip(names, np.sqrt(np.clip(np.diag(cov), 0, None)))}
+    out.pop("gamma", None)
+    kscale = fitter.dist_scale_of(params["xi"])  # xi is fixed whenever distortion is fitted
+    for j, n in enumerate(DIST_NAMES):
+        if n in out:
+            out[n] *= float(kscale[j])
+
+    def derived(xv):
+        v = lambda n: xv[names.index(n)] if n in names else params.get(n, 0.0)  # noqa: E731
+        a, bb, f = hyperbolic_from_unified(float(v("xi")), float(v("gamma")), b=b)
+        return np.array([f, bb / a, a, math.hypot(a, bb)])
+
+    base = derived(xc)
+    J = np.zeros((4, len(names)))
+    for j in range(len(names)):
+        h = 1e-7 * max(abs(xc[j]), 1e-3)
+        xp, xm = xc.copy(), xc.copy()
+        xp[j] += h
+        xm[j] -= h
+        try:
+            J[:, j] = (derived(xp) - derived(xm)) / (2 * h)
+        except ParameterError:  # xi within h of 1: a one-sided difference
+            J[:, j] = (base - derived(xm)) / h
+    sdd = np.sqrt(np.clip(np.diag(J @ cov @ J.T), 0, None))
+    out.update({"f": float(sdd[0]), "b_over_a": float(sdd[1]), "a": float(sdd[2]), "b": 0.0, "e": float(sdd[3])})
+    return out
+
+
+def check_free_set(free: set[str], prior: MirrorPrior = MirrorPrior()) -> None:
+    """Refuse a set of free parameters that images cannot determine (SPEC §2).
+
+    Raises
+    ------
+    ParameterError
+        When xi (or b/a) and lens distortion are both free and no prior pins one of them.
+    """
+    if "xi" in free and (free & set(DIST_NAMES)) and prior.implied_ratio() is None:
+        raise ParameterError("xi and lens distortion cannot both be free: they are degenerate together "
+                             "(SPEC §2: corr(xi, k1) = 1.000 for 20 boards). Fix xi from the datasheet's b/a, "
+                             "or fix the distortion at zero")

@@ -1,0 +1,908 @@
+"""The calibration report: an HTML page with plots of a :class:`~panocal.calibration.result.CalibResult`.
+
+:func:`write_report` writes ``index.html`` and its PNG plots into one folder; the page refers to
+them by relative path and fetches nothing, so the folder can be moved or zipped as it is.
+
+* ``residuals.png``: every used corner's residual (detected minus projected) drawn as an arrow at
+  the corner, magnified by a stated factor; outliers in red; the mirror's rim and hole circles.
+  Next to it, the cloud of all residual vectors.
+* ``view_rms.png``: RMS reprojection error per view; views not used show why.
+* ``coverage.png``: where the used corners lie in polar coordinates around the principal point
+  (azimuth, radius in px), on a grid of sectors of the usable annulus between the hole and the rim.
+  Empty cells are hatched, and the page says where to put the board next.
+* ``view_NNN.png`` (with ``images=``): thumbnails of the views with their detected corners.
+
+:func:`coverage` computes that grid and its hints on its own, so the calibration pipeline can use it
+to refuse a set of views that leaves part of the mirror unconstrained.
+
+Azimuth here is ``atan2(y - cy, x - cx)`` of a pixel, in degrees in [0, 360). The image's y axis
+points down, so azimuth 90 deg is straight below the principal point in the image. For the ideal
+model this is also the scene azimuth ``phi = atan2(y, x)`` in the mirror frame (docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import html
+import io
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from panocal.calibration.result import CalibResult, ViewResult
+from panocal.errors import ParameterError, check_shape
+from panocal.io.atomic import atomic_write_bytes, atomic_write_text
+from panocal.report import html_page, img_tag, table_html
+
+__all__ = ["Coverage", "coverage", "coverage_from_points", "write_report"]
+
+#: Colours shared by the plots.
+_C_INLIER = "#1f5fa8"
+_C_OUTLIER = "#d62728"
+_C_UNUSED = "#9a9a9a"
+_C_RIM = "#444444"
+
+
+# =============================================================================================
+# coverage
+# =============================================================================================
+@dataclass(frozen=True)
+class Coverage:
+    """How the corners of a calibration fill the usable annulus of the mirror image.
+
+    The annulus between ``radius_edges_px[0]`` (the hole) and ``radius_edges_px[-1]`` (the rim) is
+    cut into ``n_radius`` rings of equal width and ``n_azimuth`` equal sectors.
+
+    Attributes
+    ----------
+    counts : (n_radius, n_azimuth) int, corners in each cell; row 0 is the innermost ring, column j
+        the azimuths ``azimuth_edges_deg[j]`` to ``azimuth_edges_deg[j + 1]``.
+    azimuth_edges_deg : (n_azimuth + 1,) sector edges, deg, from 0 to 360 (azimuth
+        ``atan2(y - cy, x - cx)``: 0 is +x in the image, 90 is +y, i.e. down).
+    radius_edges_px : (n_radius + 1,) ring edges, px from the centre.
+    centre_px : (2,) the centre (the principal point), px.
+    reachable : (n_radius, n_azimuth) bool, the cell lies mostly inside the image (cells that do
+        not are neither counted in :attr:`fraction` nor hinted at).
+    elevation_edges_deg : (n_radius + 1,) elevation seen at each ring edge, deg, or None without a model.
+    hints : what to capture next, emptiest first; empty when every reachable cell has corners.
+    min_corners : a cell with fewer corners than this counts as empty.
+    n_points : corners counted.
+    """
+
+    counts: NDArray
+    azimuth_edges_deg: NDArray
+    radius_edges_px: NDArray
+    centre_px: NDArray
+    reachable: NDArray
+    elevation_edges_deg: NDArray | None
+    hints: tuple[str, ...]
+    min_corners: int = 1
+    n_points: int = 0
+
+    @property
+    def covered(self) -> NDArray:
+        """(n_radius, n_azimuth) bool: the cell holds at least ``min_corners`` corners."""
+        return self.counts >= self.min_corners
+
+    @property
+    def fraction(self) -> float:
+        """Fraction of the reachable cells that are covered, in [0, 1]."""
+        n = int(self.reachable.sum())
+        return float((self.covered & self.reachable).sum()) / n if n else 0.0
+
+    @property
+    def empty_cells(self) -> list[tuple[int, int]]:
+        """(ring, sector) indices of the reachable cells without enough corners."""
+        return [(int(i), int(j)) for i, j in zip(*np.nonzero(self.reachable & ~self.covered))]
+
+
+def _ring_name(i: int, n: int) -> str:
+    names = {1: ["whole annulus"], 2: ["inner ring", "outer ring"], 3: ["inner ring", "middle ring", "outer ring"]}
+    return names[n][i] if n in names else f"ring {i + 1} of {n}, 1 = innermost"
+
+
+_DIRECTIONS = ["right", "lower right", "bottom", "lower left", "left", "upper left", "top", "upper right"]
+
+
+def _image_direction(az_deg: float) -> str:
+    """Where azimuth ``az_deg`` points in the image (y down)."""
+    return _DIRECTIONS[int(math.floor(((az_deg % 360.0) + 22.5) / 45.0)) % 8]
+
+
+def _image_span(a0: float, a1: float) -> str:
+    """Where the azimuths a0..a1 (deg, a1 > a0) lie in the image: "bottom to lower left"."""
+    names: list[str] = []
+    probes = (a0 + 1.0, 0.5 * (a0 + a1), a1 - 1.0) if a1 - a0 > 135.0 else (a0 + 1.0, a1 - 1.0)
+    for a in probes:
+        n = _image_direction(a)
+        if not names or names[-1] != n:
+            names.append(n)
+    if len(names) == 3 and names[0] == names[2]:
+        names = names[:2]
+    if len(names) == 1:
+        return names[0]
+    if len(names) == 2:
+        return f"{names[0]} to {names[1]}"
+    return f"{names[0]} via {names[1]} to {names[2]}"
+
+
+def _fmt_deg(v: float) -> str:
+    return f"{v:+.0f}" if round(v) != 0 else "0"
+
+
+def _empty_runs(empty: NDArray) -> list[tuple[int, int]]:
+    """Circular runs of True in a 1-D bool array: (start, length), start in [0, n)."""
+    n = len(empty)
+    if empty.all():
+        return [(0, n)]
+    runs = []
+    start = int(np.argmin(empty))  # a covered cell: runs cannot wrap past it
+    j = 0
+    while j < n:
+        k = (start + j) % n
+        if empty[k]:
+            length = 0
+            while j < n and empty[(start + j) % n]:
+                length += 1
+                j += 1
+            runs.append((k, length))
+        else:
+            j += 1
+    return runs
+
+
+def _ring_span_name(i0: int, i1: int, n: int) -> str:
+    """Name of rings i0..i1 (i0 <= i1, 0 = innermost)."""
+    if i0 == i1:
+        return _ring_name(i0, n)
+    if i0 == 0 and i1 == n - 1:
+        return "all rings"
+    return f"{_ring_name(i0, n).replace(' ring', '')} to {_ring_name(i1, n)}" if n <= 3 else \
+        f"rings {i0 + 1}-{i1 + 1} of {n}, 1 = innermost"
+
+
+def _hints(counts, reachable, az_edges, r_edges, el_edges, min_corners) -> tuple[str, ...]:
+    n_r, n_a = counts.shape
+    empty = reachable & (counts < min_corners)
+    if not reachable.any():
+        return ()
+    if empty[reachable].all():
+        return ("no corners anywhere in the mirror image: capture the board all around the camera",)
+    runs = [set(_empty_runs(empty[i])) if empty[i].any() else set() for i in range(n_r)]
+    found = []
+    for i in range(n_r - 1, -1, -1):  # outer rings first: they constrain xi and f the most
+        for start, length in sorted(runs[i]):
+            lo_ring = i  # merge the same azimuth run in the rings further in
+            while lo_ring > 0 and (start, length) in runs[lo_ring - 1]:
+                lo_ring -= 1
+                runs[lo_ring].discard((start, length))
+            r0, r1 = r_edges[lo_ring], r_edges[i + 1]
+            where = f"radius {r0:.0f}-{r1:.0f} px ({_ring_span_name(lo_ring, i, n_r)}"
+            if el_edges is not None:
+                lo, hi = sorted((el_edges[lo_ring], el_edges[i + 1]))
+                where += f", elevation {_fmt_deg(lo)} to {_fmt_deg(hi)} deg"
+            if length == n_a:
+                text = (f"no corners at any azimuth at {where}): "
+                        "place the board all around the camera at that height")
+            else:
+                a0 = float(az_edges[start])
+                a1 = a0 + length * 360.0 / n_a
+                if a1 > 360.0 + 1e-9:
+                    az_txt = f"{a0:.0f}-360 and 0-{a1 - 360.0:.0f} deg"
+                else:
+                    az_txt = f"{a0:.0f}-{a1:.0f} deg"
+                if a1 - a0 <= 180.0 + 1e-9:
+                    img_txt = f"{_image_span(a0, a1)} of the image"
+                else:
+                    img_txt = f"everywhere except {_image_span(a1, a0 + 360.0)} of the image"
+                text = f"no corners between azimuth {az_txt} at {where}, {img_txt}): place the board there"
+            found.append((-length * (i - lo_ring + 1), n_r - 1 - i, start, text))
+    found.sort()
+    return tuple(t for *_, t in found)
+
+
+def coverage_from_points(q: ArrayLike, centre_px: ArrayLike, r_inner: float, r_outer: float, *,
+                         n_azimuth: int = 8, n_radius: int = 3, min_corners: int = 1,
+                         image_size: tuple[int, int] | None = None, model=None) -> Coverage:
+    """Grid the pixels ``q`` in polar coordinates around ``centre_px`` (see :class:`Coverage`).
+
+    Parameters
+    ----------
+    q : (N, 2) pixels (corners), px. Non-finite rows are ignored; radii outside
+        [r_inner, r_outer] are counted in the first / last ring.
+    centre_px : (2,) the principal point, px.
+    r_inner, r_outer : the usable annulus (hole radius and rim image radius), px.
+    n_azimuth, n_radius : number of sectors and rings.
+    min_corners : fewer corners than this make a cell empty.
+    image_size : (width, height) px; cells mostly outside the image are marked unreachable.
+    model : optional camera model, used to state each ring's elevation in the hints.
+
+    Examples
+    --------
+    >>> ang = np.radians(np.arange(0, 360, 5))
+    >>> q = np.concatenate([100 + r * np.stack([np.cos(ang), np.sin(ang)], -1) for r in (20, 50, 80)])
+    >>> cov = coverage_from_points(q, (100, 100), 10, 90, n_azimuth=4, n_radius=2)
+    >>> cov.fraction, cov.hints
+    (1.0, ())
+    >>> cov = coverage_from_points(q[q[:, 0] > 100], (100, 100), 10, 90, n_azimuth=4, n_radius=2)
+    >>> cov.fraction, cov.hints[0][:40]
+    (0.5, 'no corners between azimuth 90-270 deg at')
+    """
+    for name, v in (("n_azimuth", n_azimuth), ("n_radius", n_radius), ("min_corners", min_corners)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ParameterError(f"coverage: {name} must be an integer >= 1, got {v!r}")
+    q = check_shape(q, "N,2", "q")
+    c = check_shape(centre_px, "2", "centre_px")
+    r_inner, r_outer = float(r_inner), float(r_outer)
+    if not (math.isfinite(r_inner) and math.isfinite(r_outer) and 0 <= r_inner < r_outer):
+        raise ParameterError(f"coverage: need 0 <= r_inner < r_outer (px), got {r_inner}, {r_outer}")
+    q = q[np.all(np.isfinite(q), axis=1)]
+    d = q - c
+    rad = np.hypot(d[:, 0], d[:, 1])
+    az = np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 360.0
+    az_edges = np.linspace(0.0, 360.0, n_azimuth + 1)
+    r_edges = np.linspace(r_inner, r_outer, n_radius + 1)
+    ia = np.clip((az / 360.0 * n_azimuth).astype(int), 0, n_azimuth - 1)
+    ir = np.clip(((rad - r_inner) / (r_outer - r_inner) * n_radius).astype(int), 0, n_radius - 1)
+    counts = np.zeros((n_radius, n_azimuth), dtype=int)
+    np.add.at(counts, (ir, ia), 1)
+
+    reachable = np.ones_like(counts, dtype=bool)
+    if image_size is not None:
+        w, h = image_size
+        s = (np.arange(9) + 0.5) / 9
+        for i in range(n_radius):
+            rr = r_edges[i] + s * (r_edges[i + 1] - r_edges[i])
+            for j in range(n_azimuth):
+                aa = np.radians(az_edges[j] + s * (az_edges[j + 1] - az_edges[j]))
+                x = c[0] + rr[:, None] * np.cos(aa)[None, :]
+                y = c[1] + rr[:, None] * np.sin(aa)[None, :]
+                inside = (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
+                reachable[i, j] = inside.mean() >= 0.5
+
+    el_edges = None
+    if model is not None:
+        el_edges = _ring_elevations(model, c, r_edges)
+    hints = _hints(counts, reachable, az_edges, r_edges, el_edges, int(min_corners))
+    return Coverage(counts=counts, azimuth_edges_deg=az_edges, radius_edges_px=r_edges, centre_px=c,
+                    reachable=reachable, elevation_edges_deg=el_edges, hints=hints,
+                    min_corners=int(min_corners), n_points=int(len(q)))
+
+
+def _ring_elevations(model, centre: NDArray, r_edges: NDArray) -> NDArray | None:
+    """Elevation (deg) seen at radius r along +x from the centre, without the rim / hole limits."""
+    try:
+        free = dataclasses.replace(model, rim_radius=None, hole_radius=None)
+        q = np.stack([centre[0] + r_edges, np.full_like(r_edges, centre[1])], axis=-1)
+        d = free.unproject(q)
+        el = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
+    except Exception:  # a model without these fields or rays: the hints simply omit elevations
+        return None
+    return el if np.all(np.isfinite(el)) else None
+
+
+def _view_arrays(v: ViewResult) -> tuple[NDArray, NDArray, NDArray]:
+    """corners (N, 2), residuals (N, 2) (NaN where absent), inliers (N,) of a view."""
+    q = np.asarray(v.corners_px, dtype=float).reshape(-1, 2)
+    r = np.asarray(v.residuals_px, dtype=float).reshape(-1, 2)
+    if len(r) != len(q):
+        r = np.full_like(q, np.nan)
+    inl = np.asarray(v.inliers, dtype=bool).reshape(-1)
+    if len(inl) != len(q):
+        inl = np.ones(len(q), dtype=bool)
+    return q, r, inl
+
+
+def _annulus(result: CalibResult) -> tuple[NDArray, float, float]:
+    m = result.model
+    if m is not None:
+        r_in = float(m.hole_radius or 0.0)
+        try:
+            r_out = float(m.rim_image_radius)
+        except Exception:
+            r_out = float("nan")
+        if result.image_size is not None and not (math.isfinite(r_out) and r_out > r_in):
+            r_out = _inscribed(result.image_size, (m.cx, m.cy))
+        return np.array([m.cx, m.cy], dtype=float), r_in, r_out
+    if result.image_size is None:
+        raise ParameterError("coverage: the result has neither a model nor an image size to centre the grid on")
+    w, h = result.image_size
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    return c, 0.0, _inscribed(result.image_size, c)
+
+
+def _inscribed(image_size, c) -> float:
+    w, h = image_size
+    return float(min(c[0] + 0.5, w - 0.5 - c[0], c[1] + 0.5, h - 0.5 - c[1]))
+
+
+def _used_corners(result: CalibResult, used_only: bool) -> NDArray:
+    pts = []
+    for v in result.views:
+        if used_only and not v.used:
+            continue
+        q, _, inl = _view_arrays(v)
+        pts.append(q[inl] if v.used else q)
+    return np.concatenate(pts) if pts else np.zeros((0, 2))
+
+
+def coverage(result: CalibResult, n_azimuth: int = 8, n_radius: int = 3, *, min_corners: int = 1,
+             used_only: bool = True) -> Coverage:
+    """Where the corners of ``result`` lie in the usable annulus, and what to capture next.
+
+    Parameters
+    ----------
+    result : a calibration result. The grid is centred on the model's principal point and spans
+        its hole radius to its rim image radius; without a model, the image centre and the circle
+        inscribed in the image.
+    n_azimuth, n_radius : number of sectors and rings.
+    min_corners : fewer corners than this make a cell empty.
+    used_only : count only the inlier corners of the used views (default); False also counts
+        every corner of the views that were not used (e.g. for a result that failed before fitting).
+
+    Returns
+    -------
+    :class:`Coverage`: ``counts``, ``fraction`` covered and ``hints`` such as
+    ``"no corners between azimuth 90-135 deg at radius 440-615 px (outer ring, elevation +3 to +19 deg,
+    bottom to lower left of the image): place the board there"``. Runs of empty sectors are merged,
+    and so are rings empty over the same azimuths.
+
+    Raises
+    ------
+    ParameterError
+        When the result has neither a model nor an image size, or for bad grid sizes.
+    """
+    centre, r_in, r_out = _annulus(result)
+    return coverage_from_points(_used_corners(result, used_only), centre, r_in, r_out, n_azimuth=n_azimuth,
+                                n_radius=n_radius, min_corners=min_corners, image_size=result.image_size,
+                                model=result.model)
+
+
+# =============================================================================================
+# plots
+# =============================================================================================
+def _figure(w_in: float, h_in: float):
+    """A matplotlib Figure on the Agg canvas (no pyplot, no display, no global backend switch)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w_in, h_in), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path: Path) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, facecolor="white")
+    return atomic_write_bytes(path, buf.getvalue(), fsync=False)
+
+
+def _nice_below(x: float) -> float:
+    """Largest 1, 2, 5 x 10^k not above x (x > 0)."""
+    k = math.floor(math.log10(x))
+    for m in (5, 2, 1):
+        if m * 10.0**k <= x:
+            return m * 10.0**k
+    return 10.0**k  # pragma: no cover
+
+
+def _nice_near(x: float) -> float:
+    """1, 2, 5 x 10^k nearest to x in log scale."""
+    k = math.floor(math.log10(x))
+    cands = [m * 10.0**e for e in (k - 1, k, k + 1) for m in (1, 2, 5)]
+    return min(cands, key=lambda c: abs(math.log(c / x)))
+
+
+def _draw_circles(ax, result: CalibResult) -> None:
+    m = result.model
+    if m is None:
+        return
+    from matplotlib.patches import Circle
+
+    try:
+        r_rim = float(m.rim_image_radius) if m.rim_radius is not None else None
+    except Exception:
+        r_rim = None
+    if r_rim:
+        ax.add_patch(Circle((m.cx, m.cy), r_rim, fill=False, ls="--", lw=1.2, color=_C_RIM, label="mirror rim"))
+    if m.hole_radius:
+        ax.add_patch(Circle((m.cx, m.cy), m.hole_radius, fill=True, fc="#eeeeee", ec=_C_RIM, ls=":", lw=1.2,
+                            label="hole (the lens' reflection)"))
+    ax.plot([m.cx], [m.cy], "+", color=_C_RIM, ms=10, mew=1.5, label="principal point")
+
+
+def _plot_residuals(result: CalibResult, path: Path) -> tuple[Path, str] | None:
+    used_q, used_r, out_q, out_r, labels, other_q = [], [], [], [], [], []
+    for i, v in enumerate(result.views):
+        q, r, inl = _view_arrays(v)
+        if not len(q):
+            continue
+        if not v.used:
+            other_q.append(q)
+            continue
+        ok = np.all(np.isfinite(r), axis=1)
+        used_q.append(q[inl & ok])
+        used_r.append(r[inl & ok])
+        out_q.append(q[~inl & ok])
+        out_r.append(r[~inl & ok])
+        labels.append((i, np.median(q, axis=0)))
+    if not used_q and not other_q:
+        return None
+    cat = lambda a: np.concatenate(a) if a else np.zeros((0, 2))  # noqa: E731
+    used_q, used_r, out_q, out_r, other_q = map(cat, (used_q, used_r, out_q, out_r, other_q))
+
+    if result.image_size is not None:
+        w, h = result.image_size
+    else:
+        allq = np.concatenate([used_q, out_q, other_q])
+        w, h = float(np.nanmax(allq[:, 0])) + 1, float(np.nanmax(allq[:, 1])) + 1
+    size = max(w, h)
+    mag = np.hypot(used_r[:, 0], used_r[:, 1])
+    p95 = float(np.percentile(mag, 95)) if len(mag) else 0.0
+    scale = _nice_below(0.035 * size / p95) if p95 > 0 else 1.0
+    key_px = _nice_near(p95) if p95 > 0 else 1.0
+
+    fig = _figure(12.0, 6.8)
+    gs = fig.add_gridspec(1, 2, width_ratios=[1.65, 1.0])
+    ax = fig.add_subplot(gs[0])
+    _draw_circles(ax, result)
+    if len(other_q):
+        ax.plot(other_q[:, 0], other_q[:, 1], ".", color=_C_UNUSED, ms=2, label="corners of unused views")
+    if len(used_q):
+        ax.plot(used_q[:, 0], used_q[:, 1], ".", color=_C_INLIER, ms=1.5, alpha=0.5)
+        Q = ax.quiver(used_q[:, 0], used_q[:, 1], used_r[:, 0] * scale, used_r[:, 1] * scale, angles="xy",
+                      scale_units="xy", scale=1.0, color=_C_INLIER, width=0.0022, headwidth=3.5, headlength=4,
+                      label="inlier residual")
+        ax.quiverkey(Q, 0.80, 1.025, key_px * scale, f"{key_px:g} px", labelpos="E", coordinates="axes",
+                     fontproperties={"size": 9})
+    n_capped = 0
+    if len(out_q):
+        om = np.hypot(out_r[:, 0], out_r[:, 1])
+        cap = 0.08 * size / scale
+        k = np.where(om > cap, cap / np.maximum(om, 1e-300), 1.0)
+        n_capped = int((om > cap).sum())
+        ax.quiver(out_q[:, 0], out_q[:, 1], out_r[:, 0] * k * scale, out_r[:, 1] * k * scale, angles="xy",
+                  scale_units="xy", scale=1.0, color=_C_OUTLIER, width=0.0026, headwidth=3.5, headlength=4,
+                  label="outlier residual")
+        ax.plot(out_q[:, 0], out_q[:, 1], "x", color=_C_OUTLIER, ms=4, mew=1.0)
+    for i, (x, y) in labels:
+        ax.annotate(str(i), (x, y), fontsize=7, color="#333333", ha="center", va="center",
+                    bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.7))
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (px)")
+    ax.set_ylabel("y (px)")
+    ax.set_title(f"Residuals (detected \N{MINUS SIGN} projected), magnified \N{MULTIPLICATION SIGN}{scale:g}",
+                 loc="left", fontsize=11)
+    ax.legend(loc="lower left", fontsize=8, framealpha=0.85)
+
+    ax2 = fig.add_subplot(gs[1])
+    if len(used_r):
+        rms = float(np.sqrt(np.mean(np.sum(used_r**2, axis=1))))
+        lim = max(4.0 * rms, float(np.percentile(np.abs(used_r), 99.5)) * 1.15, 1e-3)
+        ax2.plot(used_r[:, 0], used_r[:, 1], ".", color=_C_INLIER, ms=2.5, alpha=0.35, label="inliers")
+        if len(out_r):
+            clipped = np.clip(out_r, -0.97 * lim, 0.97 * lim)
+            ax2.plot(clipped[:, 0], clipped[:, 1], "x", color=_C_OUTLIER, ms=5, label="outliers (clipped to frame)")
+        t = np.linspace(0, 2 * math.pi, 200)
+        ax2.plot(rms * np.cos(t), rms * np.sin(t), "-", color="#222222", lw=1.0, label=f"rms {rms:.3g} px")
+        mean = used_r.mean(axis=0)
+        ax2.plot([mean[0]], [mean[1]], "+", color="#222222", ms=10, mew=1.5,
+                 label=f"mean ({mean[0]:+.2g}, {mean[1]:+.2g}) px")
+        ax2.axhline(0, color="#cccccc", lw=0.8, zorder=0)
+        ax2.axvline(0, color="#cccccc", lw=0.8, zorder=0)
+        ax2.set_xlim(-lim, lim)
+        ax2.set_ylim(lim, -lim)
+        ax2.set_aspect("equal")
+        ax2.legend(loc="lower left", fontsize=8, framealpha=0.85)
+    else:
+        ax2.text(0.5, 0.5, "no fitted residuals", ha="center", va="center", transform=ax2.transAxes, color="#777")
+        ax2.set_xticks([])
+        ax2.set_yticks([])
+    ax2.set_xlabel("residual x (px)")
+    ax2.set_ylabel("residual y (px)")
+    ax2.set_title(f"All residuals ({len(used_r)} inliers, {len(out_r)} outliers)", loc="left", fontsize=11)
+
+    _save(fig, path)
+    caption = (f"Each arrow is a corner's residual (detected minus projected), magnified {scale:g} times; "
+               f"the key shows {key_px:g} px. Blue: inliers; red: corners rejected as outliers")
+    caption += f" ({n_capped} long outlier arrows shortened)." if n_capped else "."
+    caption += " Numbers are view indices."
+    if result.model is not None:
+        caption += " Dashed: the mirror rim; grey disc: the hole; +: the principal point."
+    return path, caption
+
+
+def _short(text: str, n: int) -> str:
+    return text if len(text) <= n else text[: n // 2 - 1] + "\N{HORIZONTAL ELLIPSIS}" + text[-(n - n // 2):]
+
+
+def _plot_view_rms(result: CalibResult, path: Path) -> Path | None:
+    views = result.views
+    if not views:
+        return None
+    n = len(views)
+    fig = _figure(10.0, min(0.26 * n + 1.4, 40.0))
+    ax = fig.add_subplot(1, 1, 1)
+    rms_vals = [v.rms_px for v in views if v.used and v.rms_px is not None and math.isfinite(v.rms_px)]
+    xmax = max(rms_vals) if rms_vals else 1.0
+    med = float(np.median(rms_vals)) if rms_vals else 0.0
+    y = np.arange(n)
+    for i, v in enumerate(views):
+        if v.used and v.rms_px is not None and math.isfinite(v.rms_px):
+            high = med > 0 and v.rms_px > 2.0 * med
+            ax.barh(i, v.rms_px, color=_C_OUTLIER if high else _C_INLIER, height=0.7)
+            _, _, inl = _view_arrays(v)
+            n_out = int((~inl).sum())
+            note = f"{v.rms_px:.3g}" + (f"  ({n_out} outlier{'s' * (n_out != 1)})" if n_out else "")
+            ax.text(v.rms_px + 0.01 * xmax, i, note, va="center", fontsize=8, color="#333333")
+        else:
+            reason = v.reason or ("used, no rms" if v.used else "not used")
+            ax.barh(i, xmax, color="#f1f1f1", height=0.7, hatch="///", edgecolor="#d0d0d0", lw=0)
+            ax.text(0.01 * xmax, i, _short(("not used: " if not v.used else "") + reason, 90), va="center",
+                    fontsize=8, color="#666666", style="italic")
+    if result.rms_px is not None and math.isfinite(result.rms_px):
+        ax.axvline(result.rms_px, color="#222222", lw=1.0, ls="--", label=f"overall rms {result.rms_px:.3g} px")
+        ax.legend(loc="lower right", fontsize=8, framealpha=0.9)
+    ax.set_yticks(y, [f"{i}  {_short(v.file, 34)}" for i, v in enumerate(views)], fontsize=8)
+    ax.set_ylim(n - 0.5, -0.5)
+    ax.set_xlim(0, xmax * 1.25)
+    ax.set_xlabel("RMS reprojection error of the view's inlier corners (px)")
+    ax.set_title("Per-view RMS (red: more than twice the median)", loc="left", fontsize=11)
+    ax.grid(axis="x", color="#e5e5e5", lw=0.8)
+    ax.set_axisbelow(True)
+    return _save(fig, path)
+
+
+def _plot_coverage(result: CalibResult, cov: Coverage, path: Path, used_only: bool) -> Path:
+    from matplotlib import colormaps
+
+    fig = _figure(7.6, 7.6)
+    ax = fig.add_subplot(1, 1, 1, projection="polar")
+    ax.set_theta_zero_location("E")
+    ax.set_theta_direction(-1)  # azimuth grows clockwise on screen, as in the image (y down)
+    r_edges, a_edges = cov.radius_edges_px, np.radians(cov.azimuth_edges_deg)
+    n_r, n_a = cov.counts.shape
+    vmax = max(int(cov.counts.max()), 1)
+    cmap = colormaps["Blues"]
+    width = a_edges[1] - a_edges[0]
+    for i in range(n_r):
+        for j in range(n_a):
+            cnt = int(cov.counts[i, j])
+            kw = dict(width=width, bottom=r_edges[i], align="edge", lw=0.8)
+            if not cov.reachable[i, j]:
+                ax.bar(a_edges[j], r_edges[i + 1] - r_edges[i], color="#f4f4f4", edgecolor="#bbbbbb",
+                       hatch="..", **kw)
+            elif cnt < cov.min_corners:
+                ax.bar(a_edges[j], r_edges[i + 1] - r_edges[i], color="#fdecec", edgecolor=_C_OUTLIER,
+                       hatch="//", **kw)
+            else:
+                ax.bar(a_edges[j], r_edges[i + 1] - r_edges[i], color=cmap(0.12 + 0.55 * cnt / vmax),
+                       edgecolor="white", **kw)
+            ax.text(a_edges[j] + width / 2, 0.5 * (r_edges[i] + r_edges[i + 1]), str(cnt), ha="center",
+                    va="center", fontsize=8, color=_C_OUTLIER if cnt < cov.min_corners else "#1a1a1a",
+                    fontweight="bold" if cnt < cov.min_corners else "normal", zorder=5)
+    if r_edges[0] > 0:
+        ax.bar(0, r_edges[0], width=2 * math.pi, bottom=0, color="#dddddd", edgecolor="none", align="edge")
+        ax.text(0, 0, "hole", ha="center", va="center", fontsize=8, color="#666666")
+    pts = _used_corners(result, used_only)
+    if len(pts):
+        d = pts - cov.centre_px
+        ax.scatter(np.arctan2(d[:, 1], d[:, 0]), np.hypot(d[:, 0], d[:, 1]), s=2, color="#0b2a55", alpha=0.45,
+                   zorder=4, linewidths=0)
+    ax.set_ylim(0, r_edges[-1] * 1.02)
+    ax.set_rticks(r_edges)
+    ax.set_yticklabels([f"{r:.0f}" + (" px" if k == len(r_edges) - 1 else "") for k, r in enumerate(r_edges)],
+                       fontsize=7, color="#555555")
+    ax.set_rlabel_position(float(cov.azimuth_edges_deg[1]) if n_a > 1 else 0.0)
+    ax.set_thetagrids(cov.azimuth_edges_deg[:-1], [f"{a:.0f}\N{DEGREE SIGN}" for a in cov.azimuth_edges_deg[:-1]],
+                      fontsize=9)
+    ax.grid(color="#888888", lw=0.6, alpha=0.6)
+    n_cov = int((cov.covered & cov.reachable).sum())
+    n_reach = int(cov.reachable.sum())
+    ax.set_title(f"Corner coverage around the principal point: {n_cov} of {n_reach} cells "
+                 f"({100 * cov.fraction:.0f} %)\nradius in px, azimuth as in the image (y down); "
+                 f"red hatched = no corners", fontsize=10)
+    return _save(fig, path)
+
+
+def _to_uint8_bgr(img: NDArray) -> NDArray:
+    import cv2
+
+    a = np.asarray(img)
+    if a.dtype == np.uint8:
+        out = a
+    elif a.dtype == np.uint16:
+        out = (a >> 8).astype(np.uint8)
+    else:
+        a = a.astype(np.float64)
+        hi = 1.0 if np.nanmax(a) <= 1.0 else 255.0
+        out = np.clip(np.nan_to_num(a) / hi * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if out.ndim == 2:
+        return cv2.cvtColor(out, cv2.COLOR_GRAY2BGR)
+    if out.shape[2] == 4:
+        out = out[..., :3]
+    return np.ascontiguousarray(out[..., ::-1])  # panocal images are RGB; cv2 writes BGR
+
+
+def _thumbnail(img: NDArray, v: ViewResult, path: Path, side: int = 300) -> Path:
+    """The whole view (left, with the crop outlined) and a crop around the board with its corners (right)."""
+    import cv2
+
+    bgr = _to_uint8_bgr(img)
+    h, w = bgr.shape[:2]
+    s_full = side / max(h, w)
+    full = cv2.resize(bgr, (max(1, round(w * s_full)), max(1, round(h * s_full))), interpolation=cv2.INTER_AREA)
+    q, _, inl = _view_arrays(v)
+    good_q = np.all(np.isfinite(q), axis=1)
+    shift = 4
+    one = 2**shift
+
+    def pt(x, y, x0, y0, sc):  # pixel centre convention: (0, 0) is the centre of the top-left pixel
+        return int(round(((x - x0 + 0.5) * sc - 0.5) * one)), int(round(((y - y0 + 0.5) * sc - 0.5) * one))
+
+    if not good_q.any():
+        canvas = full
+    else:
+        lo, hi = q[good_q].min(axis=0), q[good_q].max(axis=0)
+        half = 0.5 * max(hi - lo) * 1.35 + 20.0
+        half = min(half, 0.5 * max(w, h))
+        mid = 0.5 * (lo + hi)
+        x0 = int(np.clip(round(mid[0] - half), 0, max(0, w - 2 * half)))
+        y0 = int(np.clip(round(mid[1] - half), 0, max(0, h - 2 * half)))
+        x1, y1 = min(w, int(x0 + 2 * half)), min(h, int(y0 + 2 * half))
+        crop = bgr[y0:y1, x0:x1]
+        sc = side / max(crop.shape[:2])
+        crop = cv2.resize(crop, (max(1, round(crop.shape[1] * sc)), max(1, round(crop.shape[0] * sc))),
+                          interpolation=cv2.INTER_AREA if sc < 1 else cv2.INTER_LINEAR)
+        for (x, y), good, fin in zip(q, inl, good_q):
+            if not fin:
+                continue
+            colour = (40, 170, 40) if (good and v.used) else ((40, 40, 215) if v.used else (0, 140, 255))
+            cv2.circle(crop, pt(x, y, x0, y0, sc), 4 * one, colour, 1, cv2.LINE_AA, shift)
+        cv2.rectangle(full, pt(x0 - 0.5, y0 - 0.5, 0, 0, s_full), pt(x1 - 0.5, y1 - 0.5, 0, 0, s_full),
+                      (0, 200, 255), 1, cv2.LINE_AA, shift)
+        gap = 8
+        canvas = np.full((max(full.shape[0], crop.shape[0]), full.shape[1] + gap + crop.shape[1], 3), 255, np.uint8)
+        canvas[:full.shape[0], :full.shape[1]] = full
+        canvas[:crop.shape[0], full.shape[1] + gap:] = crop
+    ok, buf = cv2.imencode(".png", canvas)
+    return atomic_write_bytes(path, buf.tobytes(), fsync=False)
+
+
+# =============================================================================================
+# tables
+# =============================================================================================
+_PARAM_DOC = {
+    "xi": ("1", "unified-model mirror parameter (cv2.omnidir xi)"),
+    "b_over_a": ("1", "mirror shape b/a (transverse over conjugate semi-axis)"),
+    "f": ("px", "focal length of the lens"),
+    "cx": ("px", "principal point x"),
+    "cy": ("px", "principal point y"),
+    "gamma": ("px", "unified-model focal length f sqrt(1 - xi^2)"),
+    "a": ("m", "mirror conjugate semi-axis"),
+    "b": ("m", "mirror transverse semi-axis"),
+    "e": ("m", "mirror half focal distance sqrt(a^2 + b^2)"),
+    "rim_radius": ("m", "mirror rim radius"),
+    "rim_image_radius": ("px", "image radius of the rim"),
+    "hole_radius": ("px", "image radius of the lens' own reflection"),
+    "k1": ("1", "radial distortion"), "k2": ("1", "radial distortion"),
+    "p1": ("1", "tangential distortion"), "p2": ("1", "tangential distortion"),
+    "tilt_x": ("rad", "lens tilt about x"), "tilt_y": ("rad", "lens tilt about y"),
+    "offset_x": ("m", "lens offset from the second focus, x"), "offset_y": ("m", "lens offset, y"),
+    "offset_z": ("m", "lens offset, z"),
+}
+
+
+def _relative_scale(result: CalibResult) -> bool:
+    return "relative" in (result.scale or "").lower()
+
+
+def _param_values(result: CalibResult) -> dict[str, float | None]:
+    m = result.model
+    if m is None:
+        return {}
+    xi, gamma = m.to_unified()
+    vals: dict[str, float | None] = {"xi": xi, "b_over_a": m.b / m.a, "f": m.f, "cx": m.cx, "cy": m.cy,
+                                     "gamma": gamma, "a": m.a, "b": m.b, "e": m.e, "rim_radius": m.rim_radius}
+    try:
+        vals["rim_image_radius"] = float(m.rim_image_radius) if m.rim_radius is not None else None
+    except Exception:
+        vals["rim_image_radius"] = None
+    vals["hole_radius"] = m.hole_radius
+    for k, v in zip(("k1", "k2", "p1", "p2"), m.distortion):
+        vals[k] = v
+    for k, v in zip(("tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z"), m.misalignment):
+        vals[k] = v
+    return vals
+
+
+def _parameter_rows(result: CalibResult) -> list[list[object]]:
+    vals = _param_values(result)
+    rel = _relative_scale(result)
+    optional = {"k1", "k2", "p1", "p2", "tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z",
+                "rim_radius", "rim_image_radius", "hole_radius"}
+    names = [n for n in _PARAM_DOC if n in vals]
+    names += [n for n in list(result.sigma) + list(result.fixed) if n not in names]
+    rows = []
+    for n in names:
+        v = vals.get(n)
+        mentioned = n in result.sigma or n in result.fixed
+        if n in optional and not mentioned and not v:
+            continue  # an option that is off (no distortion, no hole, ...)
+        unit, doc = _PARAM_DOC.get(n, ("", ""))
+        if rel and unit == "m" and n not in ("rim_radius",):
+            unit = "relative (b = 1)"
+        elif rel and n == "rim_radius":
+            unit = "m (given)"
+        sd = result.sigma.get(n)
+        if n in result.fixed:
+            status = f"held fixed: {result.fixed[n]}"
+        elif sd is not None:
+            status = "fitted"
+        elif n in ("gamma", "e", "rim_image_radius", "a", "b"):
+            status = "derived"
+        elif n in ("rim_radius", "hole_radius"):
+            status = "given"
+        else:
+            status = "fitted" if n in ("xi", "b_over_a", "f", "cx", "cy") else ""
+        sd_cell: object = "\N{EM DASH}" if sd is None else (float(sd) if math.isfinite(sd) else "n/a")
+        rows.append([n, "\N{EM DASH}" if v is None else float(v), sd_cell, unit, status, doc])
+    return rows
+
+
+def _correlations(result: CalibResult) -> str:
+    C, names = result.covariance, tuple(result.param_names)
+    if C is None or not names:
+        return ""
+    C = np.asarray(C, dtype=float)
+    if C.shape != (len(names), len(names)):
+        return f'<p class="bad">covariance is {C.shape}, but param_names has {len(names)} names</p>'
+    sd = np.sqrt(np.clip(np.diag(C), 0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        R = C / np.outer(sd, sd)
+    rows = [[n] + [round(float(x), 3) if math.isfinite(x) else "n/a" for x in R[i]] for i, n in enumerate(names)]
+    strong = [f"{names[i]} / {names[j]} ({R[i, j]:+.3f})" for i in range(len(names)) for j in range(i + 1, len(names))
+              if math.isfinite(R[i, j]) and abs(R[i, j]) > 0.95]
+    out = "<p>Correlations of the fitted parameters (from the covariance):</p>" + table_html([""] + list(names), rows)
+    if strong:
+        out += ('<p class="bad">Strongly correlated (|r| &gt; 0.95): ' + html.escape(", ".join(strong)) +
+                ": the views barely tell these apart. Views spread over the whole annulus help; with lens "
+                "distortion free, hold xi or the distortion fixed (SPEC §2).</p>")
+    return out
+
+
+def _views_table(result: CalibResult) -> str:
+    rows = []
+    for i, v in enumerate(result.views):
+        q, _, inl = _view_arrays(v)
+        corners = f"{int(inl.sum())} / {len(q)}" if v.used else (str(len(q)) if len(q) else "0")
+        rms: object = float(v.rms_px) if (v.used and v.rms_px is not None) else "\N{EM DASH}"
+        rows.append([i, v.file, "yes" if v.used else "no", v.method or "\N{EM DASH}", corners, rms, v.reason or ""])
+    return table_html(["#", "file", "used", "detected by", "corners (inliers / detected)", "rms (px)",
+                       "reason / note"], rows)
+
+
+def _summary(result: CalibResult) -> str:
+    status = ('<p class="ok"><b>Calibration succeeded.</b></p>' if result.ok else
+              '<p class="bad"><b>Calibration failed.</b></p>')
+    msg = "".join(f"<p>{html.escape(p)}</p>" for p in (result.message or "").split("\n\n") if p.strip())
+    used = result.used_views
+    n_inl = sum(int(_view_arrays(v)[2].sum()) for v in used)
+    n_det = sum(len(_view_arrays(v)[0]) for v in used)
+    facts: list[list[object]] = [["model", result.model.name if result.model is not None else "(none)"]]
+    if result.rms_px is not None:
+        facts.append(["rms reprojection error (px)", float(result.rms_px)])
+    facts.append(["views used", f"{len(used)} of {len(result.views)}"])
+    if used:
+        facts.append(["corners used", f"{n_inl} (of {n_det} detected in the used views; "
+                                      f"{n_det - n_inl} rejected as outliers)"])
+    if result.image_size is not None:
+        facts.append(["image size (px)", f"{result.image_size[0]} x {result.image_size[1]}"])
+    if result.board is not None:
+        facts.append(["board", repr(result.board)])
+    if result.scale:
+        facts.append(["scale", result.scale])
+    body = "".join(f"<tr><th>{html.escape(str(k))}</th>" +
+                   (f'<td class="num">{v:.4g}</td>' if isinstance(v, float) else f"<td>{html.escape(str(v))}</td>")
+                   + "</tr>" for k, v in facts)
+    return status + msg + f"<table><tbody>{body}</tbody></table>"
+
+
+def _parameters(result: CalibResult) -> str:
+    if result.model is None:
+        return "<p>No model was fitted.</p>"
+    out = table_html(["parameter", "value", "1-sigma", "unit", "status", "meaning"], _parameter_rows(result))
+    if result.fixed:
+        items = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in result.fixed.items())
+        out += f"<p>Held fixed:</p><ul>{items}</ul>"
+    note = result.scale or "not stated"
+    out += (f"<p><b>Scale:</b> {html.escape(note)}. Images determine only the mirror's shape b/a (equivalently xi), "
+            "f, cx and cy; the absolute size of a, b and e comes from a datasheet value (SPEC §2).</p>")
+    return out + _correlations(result)
+
+
+# =============================================================================================
+# the page
+# =============================================================================================
+def write_report(result: CalibResult, out_dir: str | os.PathLike, *, images: Mapping[str, ArrayLike] | None = None,
+                 title: str | None = None, max_thumbnails: int = 24,
+                 coverage_grid: tuple[int, int] = (8, 3)) -> Path:
+    """Write ``index.html`` and its PNG plots for a calibration result into ``out_dir``.
+
+    Parameters
+    ----------
+    result : the calibration result; a failed one (``ok=False``) shows its message and whatever
+        views, corners and model it has.
+    out_dir : output folder, created if needed. Files are written atomically: ``index.html``,
+        ``residuals.png``, ``view_rms.png``, ``coverage.png``, ``view_NNN.png`` (NNN = view index).
+    images : optional ``file -> image`` ((H, W) or (H, W, 3) RGB, uint8 / uint16 / float in [0, 1])
+        for thumbnails of the views with their detected corners; keys match ``ViewResult.file``.
+    title : page title (default ``"Calibration report"``).
+    max_thumbnails : at most this many thumbnails.
+    coverage_grid : (n_azimuth, n_radius) of the coverage grid.
+
+    Returns
+    -------
+    Path of ``index.html``.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    title = title or "Calibration report"
+    sections: list[tuple[str, str]] = [("Summary", _summary(result)), ("Parameters", _parameters(result))]
+
+    res = _plot_residuals(result, out / "residuals.png")
+    if res is not None:
+        sections.append(("Residuals", f"<figure>{img_tag(res[0].name, 'residual vectors', '100%')}"
+                                      f"<figcaption>{html.escape(res[1])}</figcaption></figure>"))
+
+    rms_png = _plot_view_rms(result, out / "view_rms.png")
+    if rms_png is not None:
+        sections.append(("Per-view RMS", f"<figure>{img_tag(rms_png.name, 'per-view RMS', '900px')}</figure>"))
+
+    used_only = bool(result.used_views)
+    try:
+        cov = coverage(result, *coverage_grid, used_only=used_only)
+    except ParameterError:
+        cov = None
+    if cov is not None and (cov.n_points or result.model is not None):
+        png = _plot_coverage(result, cov, out / "coverage.png", used_only)
+        which = "inlier corners of the used views" if used_only else "corners of all views (none was used)"
+        body = (f"<figure>{img_tag(png.name, 'corner coverage', '640px')}</figure>"
+                f"<p>{cov.n_points} {which} fall into {int((cov.covered & cov.reachable).sum())} of "
+                f"{int(cov.reachable.sum())} cells ({100 * cov.fraction:.0f} %) of the usable annulus, "
+                f"radius {cov.radius_edges_px[0]:.0f}-{cov.radius_edges_px[-1]:.0f} px around "
+                f"({cov.centre_px[0]:.1f}, {cov.centre_px[1]:.1f}).</p>")
+        if cov.hints:
+            body += ("<p><b>What to capture next:</b></p><ul>" +
+                     "".join(f"<li>{html.escape(h)}</li>" for h in cov.hints) + "</ul>")
+        else:
+            body += '<p class="ok">Every cell of the annulus has corners.</p>'
+        sections.append(("Coverage", body))
+
+    sections.append(("Views", _views_table(result) if result.views else "<p>No views.</p>"))
+
+    if images:
+        figs = []
+        for i, v in enumerate(result.views):
+            if v.file not in images or len(figs) >= max_thumbnails:
+                continue
+            p = _thumbnail(np.asarray(images[v.file]), v, out / f"view_{i:03d}.png")
+            state = "used" if v.used else "not used"
+            figs.append(f"<figure>{img_tag(p.name, v.file)}<figcaption>{i}: {html.escape(v.file)} ({state})"
+                        "</figcaption></figure>")
+        if figs:
+            sections.append(("Detected corners", "<p>Each view whole (the yellow box marks the crop) and cropped "
+                             "around its corners. Green: inlier corners; red: outliers; orange: corners of views "
+                             "that were not used.</p>" + "".join(figs)))
+
+    from panocal import __version__
+
+    page = html_page(title, sections, footer=f"panocal {__version__}")
+    return atomic_write_text(out / "index.html", page)

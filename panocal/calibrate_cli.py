@@ -1,0 +1,104 @@
+"""Calibrate a hyperbolic catadioptric camera from images of a board seen through its mirror.
+
+    panocal calibrate --board checkerboard:COLSxROWS:SQUARE_M IMAGES... -o calib.json [--report DIR]
+    panocal calibrate --board charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT IMAGES... -o calib.json
+
+COLS x ROWS count inner corners for checkerboards and squares for ChArUco; sizes in metres.
+Images determine the mirror's shape (b/a) and the camera (f, cx, cy), not its size: give one
+datasheet value (--mirror-a, --mirror-b, --mirror-e or --rim-radius, metres) for absolute a, b, e;
+without one they are reported relative to b = 1. --mirror-ratio gives the datasheet's b/a, which is
+needed to fit lens distortion meaningfully (distortion and xi are degenerate together).
+
+Unreadable images are skipped with a warning; the exit status is 0 when the calibration succeeded.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from panocal.calibration.boards import parse_board
+from panocal.calibration.fit import FitOptions, MirrorPrior
+from panocal.errors import PanocalError
+from panocal.io import save_calibration
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("images", nargs="+", metavar="IMAGE", help="board images (files or folders)")
+    parser.add_argument("--board", required=True, help="checkerboard:COLSxROWS:SQUARE_M or "
+                                                       "charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]")
+    parser.add_argument("-o", "--out", required=True, help="calibration file to write (JSON)")
+    parser.add_argument("--report", metavar="DIR", help="write an HTML report with plots to DIR")
+    parser.add_argument("--camera-name", help="name of the camera in its rig")
+    g = parser.add_argument_group("mirror datasheet (metres; one fixes the size)")
+    g.add_argument("--mirror-a", type=float, help="conjugate semi-axis a")
+    g.add_argument("--mirror-b", type=float, help="transverse semi-axis b")
+    g.add_argument("--mirror-e", type=float, help="half the focal distance, e = sqrt(a² + b²)")
+    g.add_argument("--rim-radius", type=float, help="radius of the mirror's rim")
+    g.add_argument("--mirror-ratio", type=float, help="the mirror's b/a (fixes its shape, i.e. xi)")
+    m = parser.add_argument_group("optional model terms")
+    m.add_argument("--distortion", action="store_true", help="fit radial lens distortion k1, k2")
+    m.add_argument("--tangential", action="store_true", help="also fit tangential distortion p1, p2")
+    m.add_argument("--tilt", action="store_true", help="fit the lens tilt against the mirror axis")
+    m.add_argument("--offset", action="store_true",
+                   help="fit the lens offset from the mirror's focus (non-central; needs a datasheet size)")
+    e = parser.add_argument_group("exports")
+    e.add_argument("--export-opencv", metavar="YAML", help="also write cv2.omnidir's K, xi, D (FileStorage YAML)")
+    e.add_argument("--export-colmap", metavar="DIR", help="also write a COLMAP EUCM camera (cameras.txt)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from panocal.calibration.calibrate import calibrate_images, read_images
+    from panocal.unwarp import collect_inputs
+
+    console = Console(stderr=True)
+    board = parse_board(args.board)
+    prior = MirrorPrior(a=args.mirror_a, b=args.mirror_b, e=args.mirror_e, rim_radius=args.rim_radius,
+                        b_over_a=args.mirror_ratio)
+    options = FitOptions(distortion=args.distortion or args.tangential, tangential=args.tangential, tilt=args.tilt,
+                         offset=args.offset)
+    files = collect_inputs(args.images)
+    if not files:
+        raise PanocalError("no input images found in " + ", ".join(args.images))
+
+    def warn(msg: str) -> None:
+        console.print(f"[yellow]warning[/yellow] {escape(msg)}", soft_wrap=True, highlight=False)
+
+    images = read_images(files, warn=warn)
+    columns = (TextColumn("{task.description:<10}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=console, transient=True) as bar:
+        tasks = {}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        result = calibrate_images(images, board, prior=prior, options=options, progress=progress, warn=warn)
+
+    if args.report:
+        from panocal.calibration.report import write_report
+
+        index = write_report(result, args.report, images=images)
+        console.print(f"report: {index}", soft_wrap=True, highlight=False)
+    for v in result.views:
+        if not v.used:
+            console.print(f"  not used: {escape(v.file)}: {escape(v.reason or '')}", soft_wrap=True, highlight=False)
+    if not result.ok:
+        raise PanocalError(result.message)
+    path = save_calibration(args.out, result.to_calibration(camera_name=args.camera_name))
+    if args.export_opencv:
+        from panocal.calibration.export import export_opencv
+
+        export_opencv(result.model, args.export_opencv, result.image_size)
+    if args.export_colmap:
+        from panocal.calibration.export import export_colmap
+
+        export_colmap(result.model, args.export_colmap, result.image_size)
+    Console().print(escape(result.message), soft_wrap=True, highlight=False)
+    Console().print(f"wrote {Path(path)}", soft_wrap=True, highlight=False)
+    return 0
