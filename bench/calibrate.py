@@ -1,7 +1,7 @@
 """Benchmark: panocal's calibrator side by side with cv2.omnidir.calibrate on the same corners.
 
-Synthetic sets (default camera, 1280x1280, 20 wholly visible views of a 9x6 checkerboard with
-4 cm squares, 0.2 px Gaussian corner noise), several seeds each:
+Synthetic sets (default camera, 1280x1280, 24 wholly visible views of a 9x6 checkerboard with
+6 cm squares at 0.3-0.8 m, 0.2 px Gaussian corner noise), several seeds each:
 
   ideal      no lens distortion, lens at the focus
   tilt       lens tilted by up to 0.5 degree against the mirror axis
@@ -76,8 +76,8 @@ def mirror_grid(cam, step=16):
     return q[ok], d[ok]
 
 
-def synthetic_set(cam, n_views, rng, noise=0.2, board=Checkerboard(9, 6, 0.04)):
-    T = random_board_poses(cam, board, n_views, rng=rng, image_size=(1280, 1280))
+def synthetic_set(cam, n_views, rng, noise=0.2, board=Checkerboard(9, 6, 0.06)):
+    T = random_board_poses(cam, board, n_views, rng=rng, image_size=(1280, 1280), distance=(0.3, 0.8))
     P = board.object_points()
     dets = []
     for i, Ti in enumerate(T):
@@ -129,7 +129,7 @@ def evaluate(name, cam, size, board, dets, rows, options, prior=MirrorPrior()):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--views", type=int, default=20)
+    ap.add_argument("--views", type=int, default=24)
     args = ap.parse_args()
     rows = []
     notes = []

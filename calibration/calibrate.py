@@ -92,7 +92,9 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
     report = progress or (lambda stage, i, n: None)
 
     circle = estimate_mirror_circle(list(images.values()))
-    model = rough_model(circle, size)
+    # without the mirror's circle there is no rough model: detect on the raw images only, then
+    # with the fitted model
+    model = rough_model(circle, size) if circle.ok else None
     detections: list[Detection] = []
     for i, name in enumerate(names):
         report("detect", i, len(names))

@@ -826,13 +826,21 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
                         f"(starts: {'; '.join(attempts)})")
     if "xi" in fitter.layout.names:
         xi = x_i[fitter.layout.index("xi")]
-        if xi > 1.0 - 1e-4 or xi < 2e-3:
+        if xi > 1.0 - 1e-4:
+            ok = False
+            problems.append(f"xi = {xi:.6f} ran to its limit 1: these images are not those of a hyperbolic mirror "
+                            "seen by an undistorting pinhole at its focus (they look parabolic or distorted); try "
+                            "--distortion (and --tangential), or give the datasheet's b/a")
+        elif xi < 2e-3:
             ok = False
             problems.append(f"xi = {xi:.6f} ran to its bound: the views do not constrain the mirror's shape")
     if not np.all(np.isfinite(np.diag(cov))):
         problems.append("the covariance is singular: some parameter is not determined by these views")
         ok = False
     xi, gamma = model.to_unified()
+    if "xi" in fixed and xi > 1.0 - 1e-4:
+        problems.append("note: xi reached its limit 1 (a parabolic mirror), so f and b/a are not meaningful "
+                        "physical values here, though the rays are")
     held = "; ".join(f"{k} {v}" for k, v in fixed.items())
     message = (f"{'calibrated' if ok else 'FAILED'}: {len(prob.det_index)} of {len(detections)} views used, "
                f"rms {rms:.3f} px; f = {model.f:.2f} ± {sigma.get('f', float('nan')):.2f} px, "

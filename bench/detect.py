@@ -1,0 +1,193 @@
+"""Benchmark: board detection in mirror images, panocal against OpenCV on the raw image.
+
+For synthetic sets (the default camera, default image effects, wholly visible boards at random
+poses; a 9x6 checkerboard of 4 cm squares and a 6x5 ChArUco board of 8 cm squares, 6 cm DICT_4X4_50
+markers; 640, 960 and 1280 px; several seeds) it prints the fraction of views found by
+
+  * OpenCV on the raw mirror image: checkerboard ``findChessboardCorners`` (adaptive threshold,
+    normalise, fast check) and ``findChessboardCornersSB`` (exhaustive); ChArUco
+    ``CharucoDetector`` on the raw and on the flipped image (>= 6 corners);
+  * panocal ``detect_board`` with a rough model from the mirror circle (what a first calibration
+    round has) and with the true model,
+
+with panocal's corner error against ground truth and its time per image; then the counts on the
+shared real images (``../shared/data/opencv_omnidir_catadioptric``) and the agreement with OpenCV's
+corners there.
+
+    python bench/detect.py [--views 20] [--seeds 0 1] [--sizes 640 960 1280] [--jobs 2]
+
+The last line is the headline: panocal's detection rate over OpenCV's (the better of its raw-image
+detectors per view), pooled over all synthetic views.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from panocal.calibration.boards import CharucoBoard, Checkerboard
+from panocal.calibration.detect import _u8, _grey, _view_unwarper, detect_all, detect_board
+from panocal.calibration.detect import estimate_mirror_circle, find_candidate_views, rough_model
+from panocal.synth.boards import render_board_set
+from panocal.synth.camera import default_camera
+
+BOARDS = {"checkerboard 9x6 4cm": Checkerboard(9, 6, 0.04),
+          "charuco 6x5 8cm": CharucoBoard(6, 5, 0.08, 0.06)}
+REAL = Path(os.environ.get("PANOCAL_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data" \
+    / "opencv_omnidir_catadioptric"
+
+
+def opencv_raw(image, board) -> dict[str, bool]:
+    """Which of OpenCV's detectors find the board in the raw mirror image."""
+    if isinstance(board, Checkerboard):
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+        return {"classic": bool(cv2.findChessboardCorners(image, board.pattern_size, flags)[0]),
+                "SB": bool(cv2.findChessboardCornersSB(image, board.pattern_size, cv2.CALIB_CB_EXHAUSTIVE)[0])}
+    det = cv2.aruco.CharucoDetector(board.cv_board())
+    out = {}
+    for name, img in (("raw", image), ("flipped", np.ascontiguousarray(image[:, ::-1]))):
+        ids = det.detectBoard(img)[1]
+        out[name] = ids is not None and len(ids) >= 6
+    return out
+
+
+def errors(det, gt, board) -> np.ndarray:
+    """Corner errors (px); a checkerboard's order is compared up to its 180-degree turn."""
+    e = np.linalg.norm(det.corners_px - gt[det.ids], axis=1)
+    if isinstance(board, Checkerboard):
+        e2 = np.linalg.norm(det.corners_px - gt[len(gt) - 1 - det.ids], axis=1)
+        if np.median(e2) < np.median(e):
+            e = e2
+    return e
+
+
+def run_set(args):
+    """Render one set and evaluate every detector on it (runs in a worker process)."""
+    board_name, size, seed, n_views = args
+    board = BOARDS[board_name]
+    cam = default_camera(size, size)
+    t0 = time.perf_counter()
+    views = [v for v in render_board_set(cam, board, n_views, rng=np.random.default_rng(seed), width=size,
+                                         height=size) if v.wholly_visible]
+    t_render = time.perf_counter() - t0
+    circle = estimate_mirror_circle([v.image for v in views])
+    rough = rough_model(circle, (size, size))
+    res = {"board": board_name, "size": size, "seed": seed, "n": len(views), "render_s": t_render,
+           "circle_err_px": float(np.hypot(circle.cx - cam.cx, circle.cy - cam.cy)),
+           "opencv": [], "rough": [], "true": [], "err": [], "t": [], "t_view": []}
+    for v in views:
+        res["opencv"].append(opencv_raw(v.image, board))
+        for which, model in (("rough", rough), ("true", cam)):
+            t = time.perf_counter()
+            d = detect_board(v.image, board, model=model)
+            dt = time.perf_counter() - t
+            res[which].append(d.found)
+            if which == "rough":
+                res["t"].append(dt)
+                if d.found:
+                    res["err"].append(errors(d, v.corners_px, board))
+        # the cost of one perspective-view pass: build the view, unwarp, detect in it
+        cands = find_candidate_views(v.image, rough, board)
+        if cands:
+            t = time.perf_counter()
+            view = _view_unwarper(rough, cands[0], (size, size))(_u8(_grey(v.image)))
+            if isinstance(board, Checkerboard):
+                cv2.findChessboardCornersSB(view, board.pattern_size, cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
+            else:
+                cv2.aruco.CharucoDetector(board.cv_board()).detectBoard(view)
+            res["t_view"].append(time.perf_counter() - t)
+    return res
+
+
+def real_images():
+    files = sorted(REAL.glob("*.jpg"), key=lambda p: int(p.stem))
+    ref = np.load(REAL / "opencv_corners_ours.npz")
+    cols, rows = (int(v) for v in ref["pattern"])
+    board = Checkerboard(cols, rows, 0.02)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    t = time.perf_counter()
+    cv_classic = [bool(cv2.findChessboardCorners(cv2.imread(str(f), 0), (cols, rows), flags)[0]) for f in files]
+    t_cv = (time.perf_counter() - t) / len(files)
+    cv_sb = [bool(cv2.findChessboardCornersSB(cv2.imread(str(f), 0), (cols, rows), cv2.CALIB_CB_EXHAUSTIVE)[0])
+             for f in files]
+    t = time.perf_counter()
+    dets = detect_all([str(f) for f in files], board, files=[f.name for f in files])
+    t_pc = (time.perf_counter() - t) / len(files)
+    dist = []
+    for name, pts in zip(ref["names"], ref["image_points"]):
+        d = next(d for d in dets if d.file == name)
+        if d.found:
+            dist.append(cKDTree(pts.reshape(-1, 2)).query(d.corners_px)[0])
+    dist = np.concatenate(dist) if dist else np.zeros(1)
+    return {"n": len(files), "cv_classic": sum(cv_classic), "cv_sb": sum(cv_sb), "panocal": sum(d.found for d in dets),
+            "methods": sorted({d.method for d in dets if d.found}), "t_cv": t_cv, "t_pc": t_pc,
+            "median": float(np.median(dist)), "within": float(np.mean(dist < 0.5)), "ref_n": len(ref["names"])}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--views", type=int, default=20, help="poses per set (only wholly visible ones count)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[640, 960, 1280])
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    args = ap.parse_args()
+    print(f"cv2 {cv2.__version__}, cores {os.cpu_count()}, {args.jobs} worker(s)")
+
+    jobs = [(b, s, seed, args.views) for b in BOARDS for s in args.sizes for seed in args.seeds]
+    with ProcessPoolExecutor(args.jobs) as ex:
+        sets = list(ex.map(run_set, jobs))
+
+    print(f"\n{'set':34s} {'views':>5s} | {'OpenCV raw':^34s} | {'panocal':^13s} | {'corner error px':^15s} | "
+          f"{'s/image':>7s} {'view s':>6s}")
+    print(f"{'':34s} {'':5s} | {'':34s} | {'rough':>6s} {'true':>6s} | {'median':>7s} {'p95':>7s} | {'':7s} {'':6s}")
+    pooled = {"n": 0, "cv": 0, "rough": 0, "true": 0}
+    by_board: dict[str, dict[str, int]] = {}
+    for r in sets:
+        n = r["n"]
+        names = list(r["opencv"][0]) if r["opencv"] else []
+        per = "  ".join(f"{k} {np.mean([o[k] for o in r['opencv']]):.2f}" for k in names)
+        cv_any = sum(any(o.values()) for o in r["opencv"])
+        e = np.concatenate(r["err"]) if r["err"] else np.full(1, np.nan)
+        label = f"{r['board']} @ {r['size']} seed {r['seed']}"
+        print(f"{label:34s} {n:5d} | {per + f'  any {cv_any / n:.2f}':34s} | {np.mean(r['rough']):6.2f} "
+              f"{np.mean(r['true']):6.2f} | {np.median(e):7.3f} {np.percentile(e, 95):7.3f} | "
+              f"{statistics.median(r['t']):7.3f} {statistics.median(r['t_view']) if r['t_view'] else float('nan'):6.3f}")
+        for acc in (pooled, by_board.setdefault(r["board"], {"n": 0, "cv": 0, "rough": 0, "true": 0})):
+            acc["n"] += n
+            acc["cv"] += cv_any
+            acc["rough"] += sum(r["rough"])
+            acc["true"] += sum(r["true"])
+    print("\n(s/image: panocal detect_board with the rough model, median; view s: one perspective-view pass --"
+          " build the view, unwarp, detect in it -- median)")
+    for b, acc in by_board.items():
+        print(f"{b:24s}: {acc['n']} views; OpenCV raw (any detector) {acc['cv'] / acc['n']:.3f}, "
+              f"panocal rough model {acc['rough'] / acc['n']:.3f}, true model {acc['true'] / acc['n']:.3f}")
+    circle_err = max(r["circle_err_px"] for r in sets)
+    print(f"mirror circle: largest centre error over the sets {circle_err:.3f} px")
+
+    if REAL.is_dir():
+        rr = real_images()
+        print(f"\nreal images ({rr['n']}, 1280x960, 6x9 checkerboard): OpenCV findChessboardCorners "
+              f"{rr['cv_classic']} ({rr['t_cv']:.2f} s/image), findChessboardCornersSB {rr['cv_sb']}, "
+              f"opencv_corners_ours.npz {rr['ref_n']}; panocal detect_all {rr['panocal']} ({rr['t_pc']:.2f} s/image, "
+              f"circle included; methods {', '.join(rr['methods'])})")
+        print(f"real images: panocal vs OpenCV's corners: median {rr['median']:.3f} px, "
+              f"{100 * rr['within']:.1f} % within 0.5 px")
+    else:
+        print(f"\nreal images: not found at {REAL}")
+    ratio = pooled["rough"] / max(pooled["cv"], 1)
+    print(f"headline: panocal finds {ratio:.2f}x as many boards as OpenCV on the raw image "
+          f"({100 * pooled['rough'] / pooled['n']:.1f} % vs {100 * pooled['cv'] / pooled['n']:.1f} % of "
+          f"{pooled['n']} wholly visible synthetic views; rough model)")
+
+
+if __name__ == "__main__":
+    main()
