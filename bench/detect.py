@@ -34,8 +34,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from panocal.calibration.boards import CharucoBoard, Checkerboard
-from panocal.calibration.detect import _u8, _grey, _view_unwarper, detect_all, detect_board
-from panocal.calibration.detect import estimate_mirror_circle, find_candidate_views, rough_model
+from panocal.calibration.detect import (_grey, _u8, _view_unwarper, detect_all, detect_board, estimate_mirror_circle,
+                                       find_candidate_views, rough_model)
 from panocal.synth.boards import render_board_set
 from panocal.synth.camera import default_camera
 
@@ -157,9 +157,10 @@ def main():
         cv_any = sum(any(o.values()) for o in r["opencv"])
         e = np.concatenate(r["err"]) if r["err"] else np.full(1, np.nan)
         label = f"{r['board']} @ {r['size']} seed {r['seed']}"
+        t_view = statistics.median(r["t_view"]) if r["t_view"] else float("nan")
         print(f"{label:34s} {n:5d} | {per + f'  any {cv_any / n:.2f}':34s} | {np.mean(r['rough']):6.2f} "
               f"{np.mean(r['true']):6.2f} | {np.median(e):7.3f} {np.percentile(e, 95):7.3f} | "
-              f"{statistics.median(r['t']):7.3f} {statistics.median(r['t_view']) if r['t_view'] else float('nan'):6.3f}")
+              f"{statistics.median(r['t']):7.3f} {t_view:6.3f}")
         for acc in (pooled, by_board.setdefault(r["board"], {"n": 0, "cv": 0, "rough": 0, "true": 0})):
             acc["n"] += n
             acc["cv"] += cv_any

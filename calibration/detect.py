@@ -156,7 +156,8 @@ class MirrorCircle:
 
 
 def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triples: int = 200_000,
-                    tol: float = 2.0, n_best: int = 4, max_hypotheses: int = 1500) -> list[tuple[float, float, float, float]]:
+                    tol: float = 2.0, n_best: int = 4,
+                    max_hypotheses: int = 1500) -> list[tuple[float, float, float, float]]:
     """Large circles supported by the image's edges: (cx, cy, r, support), best first.
 
     Random triples of Canny edge points propose circles (radius >= ``r_min``, centred in the middle
@@ -812,7 +813,7 @@ def _project_directions(model, d: NDArray) -> NDArray:
 
 def _pixel_from_view(U: Unwarper, q_view: NDArray) -> NDArray:
     """(N, 2) view pixels of the perspective :class:`Unwarper` ``U`` -> (N, 2) mirror-image pixels."""
-    return _project_directions(U.model, U.ray_from_pano(q_view) @ U.R)
+    return U.pixel_from_pano(q_view)
 
 
 def _view_frame(azimuth: float, elevation: float) -> NDArray:
@@ -862,12 +863,17 @@ def _view_for_directions(model, d: NDArray, n_points: int, *, square_px: float =
 def find_candidate_views(image, model, board: Board | None = None, *, max_views: int = 6) -> list[ViewCandidate]:
     """Perspective views worth searching for a board: one per cluster of saddle points.
 
+    Saddle points (X-junctions) inside the mirror are chained into clusters at their own grid
+    spacing; clusters are ranked by how many of their points sit on a grid (two opposite
+    neighbours), and each gets a view centred on it that covers it with a margin of about two
+    squares, scaled to make its squares ~28 px (1..4 times the mirror image's resolution there).
+
     Parameters
     ----------
     image : (H, W[, C]) mirror image.
     model : camera model of the image (mirror frame), e.g. from :func:`rough_model`.
     board : the board (sets the smallest cluster worth a view); None for any.
-    max_views : most views returned, the largest clusters first.
+    max_views : most views returned, the most grid-like clusters first.
 
     Returns
     -------
@@ -894,15 +900,13 @@ def _candidates(grey: NDArray, model, board, max_views: int) -> list[ViewCandida
     grid = _grid_points(pts)
     # the most grid-like clusters first: a board's saddle points sit on a grid, clutter's do not
     scored = sorted(((int(grid[idx].sum()), idx) for idx in clusters), key=lambda t: -t[0])
-    out = []
+    out: list[ViewCandidate] = []
     for n_grid, idx in scored:
-        if n_grid < min(min_pts, 4):
+        if n_grid < min(min_pts, 4) or len(out) >= max_views:
             break
         v = _view_for_directions(model, d[idx], len(idx))
         if v is not None:
             out.append(v)
-        if len(out) >= max_views:
-            break
     return out
 
 
@@ -958,36 +962,9 @@ def _tiling(model, n_az: int = 8) -> list[ViewCandidate]:
 
 
 def _view_unwarper(model, cand: ViewCandidate, image_size, step: int = 6) -> Unwarper:
-    """The :class:`Unwarper` of a view, its table evaluated on a grid of nodes every ``step`` px
-    and interpolated bilinearly in floating point by ``cv2.resize``: within 0.003 px of the exact
-    table, which costs about 0.35 s per megapixel to evaluate (``cv2.remap`` would quantise the node
-    positions to 1/32 node, 0.2 px here, and ``cv2.resize``'s bicubic does not reproduce a linear
-    ramp). Output pixels next to a node that sees no mirror are invalid, so the view loses a band of
-    up to ``step`` px along the rim and the hole."""
-    spec = cand.spec()
-    W = H = int(cand.width)
-    target = PerspectiveView.looking(spec.azimuth, spec.elevation, spec.fov, W, H)
-    nx, ny = -(-W // step) + 2, -(-H // step) + 2
-    # node k sits at output pixel (k - 0.5) step - 0.5, which is where cv2.resize by ``step``
-    # samples source pixel k once the first ``step`` output pixels are cropped
-    gx = (np.arange(nx) - 0.5) * step - 0.5
-    gy = (np.arange(ny) - 0.5) * step - 0.5
-    qv = np.stack(np.broadcast_arrays(gx[None, :], gy[:, None]), axis=-1)
-    d = target.unproject(qv)
-    q = _project_directions(model, d)
-    good = np.isfinite(q).all(axis=-1)
-    w, h = image_size
-    good &= (q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)
-    cq = np.where(good[..., None], q, 0.0).astype(np.float32)
-    size = (nx * step, ny * step)
-    crop = (slice(step, step + H), slice(step, step + W))
-    map_x = cv2.resize(np.ascontiguousarray(cq[..., 0]), size, interpolation=cv2.INTER_LINEAR)[crop]
-    map_y = cv2.resize(np.ascontiguousarray(cq[..., 1]), size, interpolation=cv2.INTER_LINEAR)[crop]
-    # valid where all four nodes around the pixel are
-    valid = cv2.resize(good.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[crop] > 0.999
-    map_x = np.where(valid, map_x, -1.0).astype(np.float32)
-    map_y = np.where(valid, map_y, -1.0).astype(np.float32)
-    return Unwarper(model, spec, image_size, _maps=(map_x, map_y))
+    """The :class:`Unwarper` of a view, its table evaluated every ``step`` px and interpolated
+    (``grid_step``): within 0.003 px of the exact table, which costs about 0.35 s per megapixel."""
+    return Unwarper(model, cand.spec(), image_size, grid_step=step)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1124,7 +1101,7 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     corner_refine : the final refinement in the mirror image: ``"saddle"`` (default; the saddle point
         of the image smoothed at about 1 px), ``"subpix"`` (``cv2.cornerSubPix``, small window) or
         ``"none"``. On the synthetic sets of ``bench/detect.py`` the detectors' corners mapped back
-        have a median error of 0.05 px (checkerboard) and 0.14 px (ChArUco); ``"subpix"`` makes that
+        have a median error of 0.05 px (checkerboard) and 0.13 px (ChArUco); ``"subpix"`` makes that
         0.10 and 0.17 px, ``"saddle"`` 0.045 and 0.05 px (p95 0.10 and 0.14 px).
 
     Returns
@@ -1268,6 +1245,14 @@ def detect_all(images, board: Board, *, model=None, files: Sequence[str] | None 
     Returns
     -------
     list of :class:`~panocal.calibration.result.Detection`, in input order.
+
+    Raises
+    ------
+    ParameterError
+        For images of different sizes (from :func:`estimate_mirror_circle`) or a ``files`` list of
+        the wrong length.
+    PanocalError
+        For a file that cannot be read.
     """
     imgs = _single_or_many(images)
     n = len(imgs)

@@ -170,6 +170,11 @@ class Unwarper:
     spec : the output view.
     image_size : (width, height) of the mirror images, px.
     fixed_point : use OpenCV's fixed-point maps (faster; positions quantised to 1/32 px).
+    grid_step : evaluate the model every ``grid_step`` output px only and interpolate the table
+        bilinearly between (in floating point, with ``cv2.resize``): for views built on the fly,
+        such as the detector's. Within a few thousandths of a pixel of the exact table for smooth
+        views; output pixels next to a node that sees no mirror become invalid, so up to
+        ``grid_step`` px are lost along the rim and the hole. 1 (the default) is exact.
 
     Attributes
     ----------
@@ -179,15 +184,18 @@ class Unwarper:
     """
 
     def __init__(self, model: CameraModel, spec: PanoramaSpec = PanoramaSpec(), image_size=None, *,
-                 fixed_point: bool = False, _maps=None):
+                 fixed_point: bool = False, grid_step: int = 1, _maps=None):
         self.model = model
         self.spec = spec
         self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
         self.target = _target(model, spec)
         self.R = spec.R
         self.fixed_point = fixed_point
+        self.grid_step = int(grid_step)
+        if self.grid_step < 1:
+            raise ParameterError(f"unwarp: grid_step must be >= 1 px, got {grid_step}")
         if _maps is None:
-            _maps = self._build()
+            _maps = self._build() if self.grid_step == 1 else self._build_on_grid(self.grid_step)
         self.map_x, self.map_y = _maps
         self.mask = self.map_x >= 0
         self._fixed = cv2.convertMaps(self.map_x, self.map_y, cv2.CV_16SC2) if fixed_point else None
@@ -213,6 +221,27 @@ class Unwarper:
         maps[bad] = -1.0
         return np.ascontiguousarray(maps[..., 0]), np.ascontiguousarray(maps[..., 1])
 
+    def _build_on_grid(self, step: int) -> tuple[NDArray, NDArray]:
+        H, W = int(self.target.height), int(self.target.width)
+        nx, ny = -(-W // step) + 2, -(-H // step) + 2
+        # node k sits at output pixel (k - 0.5) step - 0.5, which is where cv2.resize by ``step``
+        # samples source pixel k once the first ``step`` output pixels are cropped
+        gx = (np.arange(nx) - 0.5) * step - 0.5
+        gy = (np.arange(ny) - 0.5) * step - 0.5
+        q = self.pixel_from_pano(np.stack(np.broadcast_arrays(gx[None, :], gy[:, None]), axis=-1))
+        good = np.isfinite(q).all(axis=-1)
+        if self.image_size is not None:
+            w, h = self.image_size
+            good &= (q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)
+        q = np.where(good[..., None], q, 0.0).astype(np.float32)
+        size = (nx * step, ny * step)
+        crop = (slice(step, step + H), slice(step, step + W))
+        maps = [cv2.resize(np.ascontiguousarray(q[..., k]), size, interpolation=cv2.INTER_LINEAR)[crop]
+                for k in range(2)]
+        # valid where all four nodes around the pixel are
+        valid = cv2.resize(good.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[crop] > 0.999
+        return tuple(np.ascontiguousarray(np.where(valid, m, -1.0).astype(np.float32)) for m in maps)
+
     # ---- point mapping ----------------------------------------------------------------------
     def ray_from_pano(self, q_pano: ArrayLike) -> NDArray:
         """(..., 2) output pixels -> (..., 3) unit rays in the rig frame."""
@@ -225,10 +254,10 @@ class Unwarper:
     def pixel_from_pano(self, q_pano: ArrayLike) -> NDArray:
         """(..., 2) output pixels -> (..., 2) mirror-image pixels; NaN where the mirror does not see."""
         d_cam = self.ray_from_pano(q_pano) @ self.R  # R^T d for row vectors
-        if not self.model.central:
-            # a non-central camera images points, not directions: use a point far away
-            d_cam = d_cam * 1e4 * getattr(self.model, "e", 1.0)
-        return self.model.project(d_cam)
+        # a direction is a point at infinity: put it far outside the mirror (for a central model
+        # only its distance's visibility test (outside the mirror) depends on it; a non-central
+        # one images points, not directions)
+        return self.model.project(d_cam * 1e6 * max(getattr(self.model, "e", 1.0), 1e-9))
 
     def pano_from_pixel(self, q: ArrayLike) -> NDArray:
         """(..., 2) mirror-image pixels -> (..., 2) output pixels; NaN where the pixel sees no mirror."""

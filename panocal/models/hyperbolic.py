@@ -348,7 +348,8 @@ class HyperbolicCamera(CameraModel):
         """Elevation (rad) at the hole radius: the bottom of what the mirror sees (-pi/2 if no hole)."""
         if not self.hole_radius:
             return -math.pi / 2
-        d = self.unproject_ideal([self.cx + self.hole_radius, self.cy])
+        # just outside the hole: cx + r - cx can round to below r
+        d = self.unproject_ideal([self.cx + self.hole_radius * (1 + 1e-12) + 1e-9, self.cy])
         return math.atan2(d[2], math.hypot(d[0], d[1]))
 
     @property

@@ -165,7 +165,8 @@ def test_detection_rate_beats_opencv_raw(results, name):
     rate_rough = np.mean([d.found for d in r["rough"]])
     rate_true = np.mean([d.found for d in r["true"]])
     rate_cv = np.mean(r["opencv"])
-    print(f"{name}: {n} views, OpenCV raw {rate_cv:.2f}, panocal rough model {rate_rough:.2f}, true model {rate_true:.2f}")
+    print(f"{name}: {n} views, OpenCV raw {rate_cv:.2f}, panocal rough model {rate_rough:.2f}, "
+          f"true model {rate_true:.2f}")
     assert rate_rough >= 0.95, [d.reason for d in r["rough"] if not d.found]
     assert rate_true >= 0.95, [d.reason for d in r["true"] if not d.found]
     assert rate_rough > rate_cv  # OpenCV alone misses a good share of these views
@@ -225,6 +226,22 @@ def test_refinement_options(checker_set):
     assert np.abs(base.corners_px - none.corners_px).max() < 1.5  # refinement moves corners a little
     with pytest.raises(ParameterError, match="corner_refine"):
         detect_board(v.image, CHECKER, model=cam, corner_refine="magic")
+
+
+def test_raw_image_detection_has_the_same_order_and_accuracy(results):
+    """Without candidate views the raw image is searched; its corners come out in the same
+    (proper) order as the views' and as accurate, after the refinement in the mirror image."""
+    r = results["checker"]
+    k = next(i for i, cv in enumerate(r["opencv"]) if cv)
+    v = r["views"][k]
+    d = detect_board(v.image, CHECKER, model=default_camera(640, 640), max_views=0, tiling=False)
+    assert d.found and d.method == "raw", d.reason
+    e = _errors(d, v, CHECKER)
+    assert np.median(e) < 0.1 and e.max() < 0.5
+    persp = r["true"][k]
+    same = np.array_equal(d.ids, persp.ids) and np.abs(d.corners_px - persp.corners_px).max() < 0.5
+    turned = np.abs(d.corners_px[::-1] - persp.corners_px).max() < 0.5
+    assert same or turned
 
 
 def test_candidate_views_cover_the_board(checker_set):
