@@ -1,6 +1,6 @@
 """Benchmark: panocal's calibrator side by side with cv2.omnidir.calibrate on the same corners.
 
-Synthetic sets (default camera, 1280x1280, 24 wholly visible views of a 9x6 checkerboard with
+Synthetic sets (default camera, 1280x1280, 30 wholly visible views of a 9x6 checkerboard with
 6 cm squares at 0.3-0.8 m, 0.2 px Gaussian corner noise), several seeds each:
 
   ideal      no lens distortion, lens at the focus
@@ -38,7 +38,7 @@ from panocal.synth.boards import board_points_px, random_board_poses
 from panocal.synth.camera import default_camera
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-CRIT = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 300, 1e-10)
+CRIT = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-8)  # as in OpenCV's omnidir sample
 
 
 def omnidir_rays(K, xi, D, q):
@@ -129,7 +129,7 @@ def evaluate(name, cam, size, board, dets, rows, options, prior=MirrorPrior()):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--views", type=int, default=24)
+    ap.add_argument("--views", type=int, default=30)
     args = ap.parse_args()
     rows = []
     notes = []

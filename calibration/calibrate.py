@@ -51,7 +51,7 @@ def read_images(paths: Iterable[str | Path], warn: Callable[[str], None] = lambd
 
 
 def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorPrior = MirrorPrior(),
-                     options: FitOptions = FitOptions(), max_rounds: int = 3, min_coverage: float = 0.25,
+                     options: FitOptions = FitOptions(), max_rounds: int = 3, min_coverage: float = 0.5,
                      progress: Callable[[str, int, int], None] | None = None,
                      warn: Callable[[str], None] = lambda m: None) -> CalibResult:
     """Calibrate one camera from its board images.

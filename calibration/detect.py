@@ -40,6 +40,7 @@ Pixels are ``(x, y)`` with (0, 0) at the centre of the top-left pixel (docs/conv
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -690,12 +691,114 @@ def _charuco_detector(board: CharucoBoard):
 
 
 def _find_charuco(img8: NDArray, board: CharucoBoard):
-    """(corners (N, 2), ids (N,)) found by OpenCV's ChArUco detector on a normal-parity image."""
+    """(corners (N, 2), ids (N,), markers) found by OpenCV's ChArUco detector on a normal-parity
+    image; ``markers`` is (centres (M, 2), ids (M,)) of the ArUco markers it decoded."""
     cc, ci, mc, mi = _charuco_detector(board).detectBoard(img8)
-    n_markers = 0 if mi is None else len(mi)
+    if mi is None or len(mi) == 0:
+        markers = (np.zeros((0, 2)), np.zeros(0, int))
+    else:
+        markers = (np.array([np.asarray(m, np.float64).reshape(-1, 2).mean(axis=0) for m in mc]).reshape(-1, 2),
+                   np.asarray(mi).reshape(-1).astype(int))
     if ci is None or len(ci) == 0:
-        return np.zeros((0, 2)), np.zeros(0, int), n_markers
-    return cc.reshape(-1, 2).astype(np.float64), ci.reshape(-1).astype(int), n_markers
+        return np.zeros((0, 2)), np.zeros(0, int), markers
+    return cc.reshape(-1, 2).astype(np.float64), ci.reshape(-1).astype(int), markers
+
+
+#: ``findChessboardCornersSB`` flags tried, in order, for a ChArUco board's chessboard (fallback).
+_CHARUCO_SB_FLAGS = (cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY,
+                     cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE,
+                     cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_MARKER)
+
+
+def _charuco_grid(board: CharucoBoard) -> Checkerboard:
+    """The chessboard of a ChArUco board as a :class:`Checkerboard` of (squares_x-1) x (squares_y-1)
+    inner corners: its object points (row by row, x fastest) are exactly ``board.object_points()``,
+    whose ids are 0..N-1 in that order."""
+    return Checkerboard(board.squares_x - 1, board.squares_y - 1, board.square)
+
+
+def _find_charuco_chessboard(img8: NDArray, board: CharucoBoard, *, classic: bool = True,
+                             refine: bool = True) -> NDArray | None:
+    """All (squares_x-1)(squares_y-1) chessboard corners of a ChArUco board, in OpenCV's
+    checkerboard order (rows of ``squares_x - 1``), found without its markers, or None."""
+    grid = _charuco_grid(board)
+    n = grid.cols * grid.rows
+    for flags in _CHARUCO_SB_FLAGS:
+        # CALIB_CB_LARGER: a grid larger than the board's (a phantom row of X-like junctions
+        # between the edge markers and the margin) means the corners cannot be trusted
+        ok, c, meta = cv2.findChessboardCornersSBWithMeta(img8, grid.pattern_size, flags | cv2.CALIB_CB_LARGER)
+        if ok and c is not None and len(c) == n and (meta is None or meta.size == n):
+            return c.reshape(-1, 2).astype(np.float64)
+    if classic:
+        c, _ = _find_checkerboard(img8, grid, sb=False, refine=refine)
+        return c
+    return None
+
+
+@functools.lru_cache(maxsize=16)
+def _marker_square_corners(board: CharucoBoard) -> dict[int, NDArray]:
+    """Marker id -> ids of the chessboard corners of the square holding it (1, 2 or 4 of them)."""
+    cb = board.cv_board()
+    sx, sy = board.squares_x, board.squares_y
+    out = {}
+    for m, pts in zip(np.asarray(cb.getIds()).ravel(), cb.getObjPoints()):
+        centre = np.asarray(pts, np.float64).reshape(-1, 3)[:, :2].mean(axis=0)
+        i, j = (int(v) for v in np.floor(centre / board.square))  # square column, row
+        ids = [(b - 1) * (sx - 1) + (a - 1) for a in (i, i + 1) for b in (j, j + 1)
+               if 1 <= a <= sx - 1 and 1 <= b <= sy - 1]
+        out[int(m)] = np.array(ids, int)
+    return out
+
+
+def _orient_charuco_chessboard(q: NDArray, board: CharucoBoard, markers: tuple[NDArray, NDArray]):
+    """Ids for a ChArUco board's chessboard corners ``q`` (N, 2, mirror-image px) given in the
+    checkerboard order of :func:`_orient_checkerboard` (proper handedness, true order up to a turn
+    of the board by 180 degrees, or by 90 for a square grid).
+
+    The turns are told apart by the decoded ArUco ``markers`` (centres (M, 2) in mirror-image px,
+    ids (M,)): each votes for the turns that put the centre of its square (the mean of the square's
+    chessboard corners) within 0.8 of a square of it. Returns (q, ids, fixed): ``fixed`` is whether
+    markers decided the turn (a clear majority); otherwise ids are the checkerboard order as given.
+    """
+    grid = _charuco_grid(board)
+    rows, cols = grid.rows, grid.cols
+    base = np.arange(rows * cols).reshape(rows, cols)
+    turns = [base, base[::-1, ::-1]]
+    if rows == cols:
+        turns += [np.rot90(base, 1), np.rot90(base, 3)]
+    centres, mids = markers
+    squares = _marker_square_corners(board)
+    keep = np.array([int(m) in squares for m in mids], bool) if len(mids) else np.zeros(0, bool)
+    centres, mids = centres[keep], mids[keep]
+    if not len(mids):
+        return q, base.ravel().copy(), False
+    spacing = float(np.median(_neighbour_spacing(q, base.ravel(), grid)))
+    votes = []
+    for t in turns:
+        pos = np.empty_like(q)
+        pos[t.ravel()] = q  # the corner at grid place k gets id t[k]
+        expected = np.array([pos[squares[int(m)]].mean(axis=0) for m in mids])
+        votes.append(int(np.sum(np.linalg.norm(expected - centres, axis=1) < 0.8 * spacing)))
+    k = int(np.argmax(votes))
+    others = max(v for i, v in enumerate(votes) if i != k)
+    if votes[k] == 0 or votes[k] <= others or 2 * votes[k] < len(mids):
+        return q, base.ravel().copy(), False
+    ids = turns[k].ravel().copy()
+    order = np.argsort(ids)
+    return q[order], ids[order], True
+
+
+def _charuco_fallback_detection(q: NDArray, board: CharucoBoard, markers, *, file: str, method: str) -> Detection:
+    """A :class:`Detection` of a ChArUco board from its chessboard corners alone (see
+    :func:`detect_board`)."""
+    q, ids, fixed = _orient_charuco_chessboard(q, board, markers)
+    if fixed:
+        reason = "ChArUco corners found as a chessboard; its orientation fixed by the decoded markers"
+    else:
+        turn = "90 or 180" if board.squares_x == board.squares_y else "180"
+        reason = (f"ChArUco corners found as a chessboard without decodable markers: the ids may be those of "
+                  f"the board turned by {turn} degrees (harmless for a single camera)")
+    return Detection(file=file, found=True, corners_px=q, ids=ids, method=method, reason=reason)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1020,9 +1123,14 @@ def _charuco_min_corners(board: CharucoBoard) -> int:
 
 
 def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], *, corner_refine: str,
-                  widen: bool, best: Detection | None, file: str, shown: list[NDArray]):
+                  widen: bool, best: Detection | None, file: str, shown: list[NDArray],
+                  raw_markers: tuple[NDArray, NDArray] | None = None):
     """Look for the board in the perspective views ``cands``. Returns (best detection, views tried);
-    the first views are appended to ``shown`` (for the diagnostics)."""
+    the first views are appended to ``shown`` (for the diagnostics).
+
+    ChArUco: where the detector misses corners, the view's chessboard is looked for as a plain
+    checkerboard (:func:`_find_charuco_chessboard`) and, found whole, oriented by the markers
+    decoded in the view and ``raw_markers`` (mirror-image px, from the flipped raw image)."""
     is_cb = isinstance(board, Checkerboard)
     n_all = board.object_points().shape[0]
     min_corners = n_all if is_cb else _charuco_min_corners(board)
@@ -1046,7 +1154,22 @@ def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], 
                 continue
             c, ids = _orient_checkerboard(c, board, parity=+1)
         else:
-            c, ids, _ = _find_charuco(view, board)
+            c, ids, vmarks = _find_charuco(view, board)
+            if len(ids) < n_all:
+                cc = _find_charuco_chessboard(view, board, refine=corner_refine != "none")
+                if cc is not None:
+                    cc, _ = _orient_checkerboard(cc, _charuco_grid(board), parity=+1)
+                    q = _pixel_from_view(U, cc)
+                    if np.isfinite(q).all():
+                        marks = (_pixel_from_view(U, vmarks[0]) if len(vmarks[1]) else vmarks[0], vmarks[1])
+                        if raw_markers is not None and len(raw_markers[1]):
+                            marks = (np.concatenate([raw_markers[0], marks[0]]),
+                                     np.concatenate([raw_markers[1], marks[1]]))
+                        ok = np.isfinite(marks[0]).all(axis=1)
+                        best = _charuco_fallback_detection(q, board, (marks[0][ok], marks[1][ok]), file=file,
+                                                           method="perspective-chessboard")
+                        best.corners_px = _refine_corners(g8, best.corners_px, best.ids, board, corner_refine)
+                        break
             if len(ids) < n_all and can_widen:
                 queue[0:0] = [(cand.widened(1.7, 1400), False)] + ([] if len(ids) else
                                                                    [(sc, False) for sc in cand.split(model)])
@@ -1159,8 +1282,11 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     shown: list[NDArray] = []
     n_views = 0
     # 1. ChArUco on the flipped raw image
+    raw_markers = None
     if not is_cb:
-        c, ids, _ = _find_charuco(np.ascontiguousarray(g8[:, ::-1]), board)
+        c, ids, raw_markers = _find_charuco(np.ascontiguousarray(g8[:, ::-1]), board)
+        if len(raw_markers[1]):
+            raw_markers[0][:, 0] = (w - 1) - raw_markers[0][:, 0]
         if len(ids):
             c[:, 0] = (w - 1) - c[:, 0]
             best = finish(Detection(file=file, found=len(ids) >= min_corners, corners_px=c, ids=ids,
@@ -1172,7 +1298,7 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     if model is not None:
         cands = _candidates(grey, model, board, max_views)
         best, n = _search_views(g8, board, model, cands, corner_refine=corner_refine, widen=True, best=best,
-                                file=file, shown=shown)
+                                file=file, shown=shown, raw_markers=raw_markers)
         n_views += n
         if best is not None and best.found and (is_cb or best.n_corners == n_all):
             return best
@@ -1182,10 +1308,16 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         if c is not None:
             c, ids = _orient_checkerboard(c, board, parity=-1)
             return finish(Detection(file=file, found=True, corners_px=c, ids=ids, method="raw"))
+    elif not (best is not None and best.n_corners == n_all):
+        # ChArUco: the raw image's chessboard, whole, when no view gave every corner
+        c = _find_charuco_chessboard(g8, board, classic=False)
+        if c is not None:
+            c, _ = _orient_checkerboard(c, _charuco_grid(board), parity=-1)
+            return finish(_charuco_fallback_detection(c, board, raw_markers, file=file, method="raw-chessboard"))
     # 4. the fixed tiling, when no region looked like a board
     if model is not None and tiling and not cands and not (best is not None and best.found):
         best, n = _search_views(g8, board, model, _tiling(model), corner_refine=corner_refine,
-                                widen=False, best=best, file=file, shown=shown)
+                                widen=False, best=best, file=file, shown=shown, raw_markers=raw_markers)
         n_views += n
     if best is not None and best.found:
         return best

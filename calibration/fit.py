@@ -51,6 +51,7 @@ from panocal.models import HyperbolicCamera, hyperbolic_from_unified, unified_fr
 __all__ = ["FitOptions", "MirrorPrior", "fit_calibration", "init_gamma_from_lines", "pose_from_rays"]
 
 DIST_NAMES = ("k1", "k2", "p1", "p2")
+MAX_TILT = math.radians(3.0)  # rad: the largest lens tilt the fit will consider
 TILT_NAMES = ("tilt_x", "tilt_y")
 OFFSET_NAMES = ("offset_x", "offset_y", "offset_z")
 UNITS = {"xi": "1", "gamma": "px", "cx": "px", "cy": "px", "f": "px", "b_over_a": "1", "a": "m", "b": "m",
@@ -548,6 +549,11 @@ class _Fitter:
         if "xi" in self.layout.names:
             lo[self.layout.index("xi")], hi[self.layout.index("xi")] = 1e-3, 1.0 - 1e-6
         lo[self.layout.index("gamma")] = 1e-3
+        # a misalignment is small: a tilt of a few degrees at most (beyond, the tilt would be
+        # imitating some other defect of the model, as on a mirror that is not hyperbolic)
+        for n in TILT_NAMES:
+            if n in self.layout.names:
+                lo[self.layout.index(n)], hi[self.layout.index(n)] = -MAX_TILT, MAX_TILT
         return lo, hi
 
     def solve(self, x0: NDArray, loss: str, f_scale: float, max_nfev: int | None = None):
@@ -838,6 +844,12 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
         problems.append("the covariance is singular: some parameter is not determined by these views")
         ok = False
     xi, gamma = model.to_unified()
+    for n in TILT_NAMES:
+        if n in fitter.layout.names and abs(fitter.value(x_i, n)) > 0.999 * MAX_TILT:
+            ok = False
+            problems.append(f"the lens tilt reached its bound ({math.degrees(MAX_TILT):.0f} degrees): that is no "
+                            "small misalignment, the model is missing something else (distortion, or the mirror "
+                            "is not hyperbolic); drop --tilt or add --distortion")
     if "xi" in fixed and xi > 1.0 - 1e-4:
         problems.append("note: xi reached its limit 1 (a parabolic mirror), so f and b/a are not meaningful "
                         "physical values here, though the rays are")

@@ -122,3 +122,29 @@ def test_real_images_rms_no_worse_than_omnidir_on_the_same_corners():
     assert res.rms_px <= rms_cv, (res.rms_px, rms_cv)
     # the mirror is nearly parabolic: xi is held at the distortion-free fit's value and says so
     assert "xi" in res.fixed
+
+
+def test_poor_coverage_says_what_to_capture_next():
+    from panocal.calibration.calibrate import _check_coverage
+    from panocal.synth.boards import board_points_px, random_board_poses
+
+    cam = default_camera()
+    rng = np.random.default_rng(4)
+    T = random_board_poses(cam, BOARD, 80, rng=rng, image_size=(1280, 1280), distance=(0.3, 0.8))
+    P = BOARD.object_points()
+    dets = []
+    for i, Ti in enumerate(T):
+        q = board_points_px(cam, P, Ti, 1280, 1280)
+        az = math.degrees(math.atan2(q[:, 1].mean() - cam.cy, q[:, 0].mean() - cam.cx))
+        if 0 <= az < 50:  # every board in one sector of the mirror
+            dets.append(Detection(file=f"v{i}", found=True, corners_px=q + rng.normal(scale=0.2, size=q.shape),
+                                  ids=np.arange(len(P))))
+    assert len(dets) >= 4
+
+    class Circle:
+        cx, cy, rim_radius_px, hole_radius_px, ok = cam.cx, cam.cy, cam.rim_image_radius, cam.hole_radius, True
+
+    res = fit_calibration(dets, BOARD, (1280, 1280), circle=Circle())
+    checked = _check_coverage(res, 0.5)
+    assert not checked.ok
+    assert "poor coverage" in checked.message and "capture next: no corners between azimuth" in checked.message

@@ -344,3 +344,55 @@ def test_real_images_as_many_as_opencv_and_the_same_corners():
           f"{np.mean(dist < 0.5):.1%} within 0.5 px")
     # OpenCV's own 5x5 cornerSubPix slides off a few strongly stretched corners by several px
     assert np.mean(dist < 0.5) > 0.9
+
+
+# ---------------------------------------------------------------------------------------------
+# ChArUco at 640 px: markers too small to decode, the chessboard found as a plain checkerboard
+# ---------------------------------------------------------------------------------------------
+def test_charuco_chessboard_corners_are_its_object_points():
+    """The fallback relies on this: the ChArUco corners are the (sx-1) x (sy-1) chessboard's inner
+    corners, row by row with x fastest, ids 0..N-1."""
+    from panocal.calibration.detect import _charuco_grid
+
+    grid = _charuco_grid(CHARUCO)
+    assert np.allclose(CHARUCO.object_points(), grid.object_points(), atol=1e-7)
+    assert np.array_equal(CHARUCO.corner_ids, np.arange(grid.cols * grid.rows))
+
+
+@pytest.fixture(scope="module")
+def charuco_640():
+    out = []
+    for seed in (0, 1):
+        cam, views = _render(640, CHARUCO, seed)
+        rough = rough_model(estimate_mirror_circle([v.image for v in views]), (640, 640))
+        out += [(v, detect_board(v.image, CHARUCO, model=rough)) for v in views]
+    return out
+
+
+def test_charuco_at_640_px_found_through_its_chessboard(charuco_640):
+    n = len(charuco_640)
+    found = [d for _, d in charuco_640 if d.found]
+    methods = [d.method for d in found]
+    print(f"charuco @ 640: {len(found)} of {n}; methods {sorted(set(methods))}, "
+          f"{sum(m.endswith('chessboard') for m in methods)} by the chessboard fallback")
+    assert len(found) >= 0.95 * n, [d.reason for _, d in charuco_640 if not d.found]
+    assert any(m.endswith("chessboard") for m in methods)
+    errs = []
+    n_all = len(CHARUCO.object_points())
+    for v, d in charuco_640:
+        if not d.found:
+            continue
+        gt = v.corners_px
+        e = np.linalg.norm(d.corners_px - gt[d.ids], axis=1)
+        if d.method.endswith("chessboard"):
+            assert d.n_corners == n_all and d.reason
+            e_turned = np.linalg.norm(d.corners_px - gt[n_all - 1 - d.ids], axis=1)
+            if "markers" in d.reason and "without" not in d.reason:  # markers fixed the orientation
+                assert np.median(e) < 0.3, d.reason
+            elif np.median(e_turned) < np.median(e):
+                e = e_turned  # the 180-degree turn, told in the reason
+        errs.append(e)
+        assert np.median(e) < 0.3
+    e = np.concatenate(errs)
+    print(f"charuco @ 640: median {np.median(e):.3f} px, p95 {np.percentile(e, 95):.3f} px")
+    assert np.median(e) < 0.1
