@@ -788,10 +788,27 @@ def _orient_charuco_chessboard(q: NDArray, board: CharucoBoard, markers: tuple[N
     return q[order], ids[order], True
 
 
-def _charuco_fallback_detection(q: NDArray, board: CharucoBoard, markers, *, file: str, method: str) -> Detection:
+def _other_dictionary_markers(img8: NDArray, board: CharucoBoard) -> bool:
+    """Whether at least two markers of another dictionary are decoded in ``img8`` (normal parity):
+    then the chessboard seen is another ChArUco board, not ``board``."""
+    for name in _OTHER_DICTIONARIES:
+        if name == board.dictionary:
+            continue
+        det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)))
+        _, mi, _ = det.detectMarkers(img8)
+        if mi is not None and len(mi) >= 2:
+            return True
+    return False
+
+
+def _charuco_fallback_detection(q: NDArray, board: CharucoBoard, markers, *, file: str, method: str,
+                                image8: NDArray | None = None) -> Detection | None:
     """A :class:`Detection` of a ChArUco board from its chessboard corners alone (see
-    :func:`detect_board`)."""
+    :func:`detect_board`); None when no marker of the board decides the orientation and
+    ``image8`` (normal parity) shows markers of another dictionary."""
     q, ids, fixed = _orient_charuco_chessboard(q, board, markers)
+    if not fixed and image8 is not None and _other_dictionary_markers(image8, board):
+        return None
     if fixed:
         reason = "ChArUco corners found as a chessboard; its orientation fixed by the decoded markers"
     else:
@@ -1166,10 +1183,12 @@ def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], 
                             marks = (np.concatenate([raw_markers[0], marks[0]]),
                                      np.concatenate([raw_markers[1], marks[1]]))
                         ok = np.isfinite(marks[0]).all(axis=1)
-                        best = _charuco_fallback_detection(q, board, (marks[0][ok], marks[1][ok]), file=file,
-                                                           method="perspective-chessboard")
-                        best.corners_px = _refine_corners(g8, best.corners_px, best.ids, board, corner_refine)
-                        break
+                        fb = _charuco_fallback_detection(q, board, (marks[0][ok], marks[1][ok]), file=file,
+                                                         method="perspective-chessboard", image8=view)
+                        if fb is not None:
+                            fb.corners_px = _refine_corners(g8, fb.corners_px, fb.ids, board, corner_refine)
+                            best = fb
+                            break
             if len(ids) < n_all and can_widen:
                 queue[0:0] = [(cand.widened(1.7, 1400), False)] + ([] if len(ids) else
                                                                    [(sc, False) for sc in cand.split(model)])
@@ -1313,7 +1332,10 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         c = _find_charuco_chessboard(g8, board, classic=False)
         if c is not None:
             c, _ = _orient_checkerboard(c, _charuco_grid(board), parity=-1)
-            return finish(_charuco_fallback_detection(c, board, raw_markers, file=file, method="raw-chessboard"))
+            fb = _charuco_fallback_detection(c, board, raw_markers, file=file, method="raw-chessboard",
+                                             image8=np.ascontiguousarray(g8[:, ::-1]))
+            if fb is not None:
+                return finish(fb)
     # 4. the fixed tiling, when no region looked like a board
     if model is not None and tiling and not cands and not (best is not None and best.found):
         best, n = _search_views(g8, board, model, _tiling(model), corner_refine=corner_refine,
