@@ -37,6 +37,17 @@ def corners(cam, n, rng, noise=0.2, board=BOARD):
     return dets, T
 
 
+def assert_matches_central_differences(fit, x, J, rtol):
+    """Every column of J (2N, n) against central differences of fit.residuals at x."""
+    for j in range(len(x)):
+        h = 1e-6 * max(abs(x[j]), 1e-2)
+        xp, xm = x.copy(), x.copy()
+        xp[j] += h
+        xm[j] -= h
+        fd = (fit.residuals(xp) - fit.residuals(xm)) / (2 * h)
+        assert np.abs(J[:, j] - fd).max() <= rtol * max(np.abs(fd).max(), 1e-3), f"column {j}"
+
+
 def err_pct(model, cam):
     return 100 * (model.f / cam.f - 1), 100 * ((model.b / model.a) / (cam.b / cam.a) - 1)
 
@@ -234,14 +245,7 @@ def test_analytic_jacobian_matches_finite_differences(names):
     values = {"xi": 0.9, "gamma": 376.0, "cx": 640.0, "cy": 639.0, "axis_x": 640.0, "axis_y": 639.0,
               "tilt_x": 0.01, "tilt_y": -0.007, "k1": 0.03, "k2": -0.01, "p1": 0.001, "p2": -0.002}
     x = np.concatenate([[values[n] for n in names], np.concatenate([rt_from_T(Ti) for Ti in T])])
-    J = fit.jacobian(x).toarray()
-    for j in range(len(x)):
-        h = 1e-6 * max(abs(x[j]), 1e-2)
-        xp, xm = x.copy(), x.copy()
-        xp[j] += h
-        xm[j] -= h
-        fd = (fit.residuals(xp) - fit.residuals(xm)) / (2 * h)
-        assert np.abs(J[:, j] - fd).max() <= 1e-5 * max(np.abs(fd).max(), 1e-3), f"column {j}"
+    assert_matches_central_differences(fit, x, fit.jacobian(x).toarray(), rtol=1e-5)
 
 
 def test_finite_difference_jacobian_reaches_the_same_solution():
@@ -265,11 +269,4 @@ def test_implicit_jacobian_of_the_non_central_model_matches_finite_differences()
     xi, gamma = cam.to_unified()
     x = np.concatenate([[xi, gamma, cam.cx, cam.cy, *mis], np.concatenate([rt_from_T(Ti) for Ti in T])])
     assert not fit.central
-    J = fit.jacobian_noncentral(x).toarray()
-    for j in range(len(x)):
-        h = 1e-6 * max(abs(x[j]), 1e-2)
-        xp, xm = x.copy(), x.copy()
-        xp[j] += h
-        xm[j] -= h
-        fd = (fit.residuals(xp) - fit.residuals(xm)) / (2 * h)
-        assert np.abs(J[:, j] - fd).max() <= 1e-3 * max(np.abs(fd).max(), 1e-3), f"column {j}"
+    assert_matches_central_differences(fit, x, fit.jacobian_noncentral(x).toarray(), rtol=1e-3)
