@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-SHARED = Path(os.environ.get("PANOCAL_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
+from panocal.testing import SHARED  # noqa: F401  (the shared third-party data)
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
 

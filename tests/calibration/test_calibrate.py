@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import SHARED
+from panocal.testing import SHARED
 from panocal.calibration.boards import Checkerboard
 from panocal.calibration.calibrate import CalibrationError, calibrate_images, read_images
 from panocal.calibration.fit import FitOptions, fit_calibration

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from conftest import SHARED
+from panocal.testing import SHARED
 from panocal.calibration.boards import CharucoBoard, Checkerboard
 from panocal.calibration.detect import (
     MirrorCircle,
