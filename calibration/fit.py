@@ -523,16 +523,14 @@ class _Fitter:
         Ji = Ji.copy()
         Ji[bad] = 0.0
         Jp[bad] = 0.0
-        rows = np.arange(2 * N).reshape(N, 2)
-        r_i = np.repeat(rows[:, :, None], n_i, axis=2)
-        c_i = np.broadcast_to(np.arange(n_i), (N, 2, n_i))
-        r_p = np.repeat(rows[:, :, None], 6, axis=2)
-        c_p = n_i + 6 * view[:, None, None] + np.arange(6)[None, None, :]
-        c_p = np.broadcast_to(c_p, (N, 2, 6))
-        data = np.concatenate([Ji.ravel(), Jp.ravel()])
-        rr = np.concatenate([r_i.ravel(), r_p.ravel()])
-        cc = np.concatenate([c_i.ravel(), c_p.ravel()])
-        return csr_matrix((np.nan_to_num(data), (rr, cc)), shape=(2 * N, n_i + 6 * self.n_v))
+        # CSR directly: every row holds the n_i intrinsic columns, then its view's 6 pose columns,
+        # already in increasing column order
+        cols = np.concatenate([np.broadcast_to(np.arange(n_i), (N, n_i)),
+                               n_i + 6 * view[:, None] + np.arange(6)[None, :]], axis=1)  # (N, n_i + 6)
+        indices = np.repeat(cols, 2, axis=0).ravel()
+        data = np.nan_to_num(np.concatenate([Ji, Jp], axis=2).ravel())
+        indptr = np.arange(2 * N + 1) * (n_i + 6)
+        return csr_matrix((data, indices, indptr), shape=(2 * N, n_i + 6 * self.n_v))
 
     def sparsity(self):
         N = len(self.prob.view)
@@ -564,12 +562,34 @@ class _Fitter:
         # every residual, a pose only its own view's). A tight LSMR tolerance makes each
         # trust-region step exact enough to converge in a few steps.
         if self.jac_mode != "analytic":
-            jac = {"jac_sparsity": self.sparsity()}
-        else:
-            jac = {"jac": self.jacobian if self.central else self.jacobian_noncentral}
-        return least_squares(self.residuals, x0, bounds=(lo, hi), loss=loss, f_scale=f_scale, x_scale="jac",
-                             method="trf", tr_solver="lsmr", tr_options={"atol": 1e-10, "btol": 1e-10},
-                             max_nfev=max_nfev, **jac)
+            return least_squares(self.residuals, x0, bounds=(lo, hi), loss=loss, f_scale=f_scale, x_scale="jac",
+                                 method="trf", tr_solver="lsmr", tr_options={"atol": 1e-10, "btol": 1e-10},
+                                 max_nfev=max_nfev, jac_sparsity=self.sparsity())
+        jac = self.jacobian if self.central else self.jacobian_noncentral
+        # whiten each board pose: x = x0 + W y, with W's 6x6 blocks the inverse Cholesky factors of
+        # the poses' blocks of J^T J at x0. Rotation and translation of a board are strongly
+        # correlated; decorrelated, LSMR needs far fewer inner iterations per step. (Poses have no
+        # bounds, so the box bounds of the intrinsics are untouched.)
+        from scipy.sparse import block_diag, identity
+
+        J0 = jac(x0).tocsc()
+        blocks = []
+        for v in range(self.n_v):
+            c0 = self.n_i + 6 * v
+            Jv = J0[:, c0:c0 + 6].toarray()
+            B = Jv.T @ Jv
+            B += 1e-9 * np.trace(B) / 6 * np.eye(6) + 1e-12 * np.eye(6)
+            blocks.append(np.linalg.inv(np.linalg.cholesky(B)).T)
+        W = block_diag([identity(self.n_i, format="csr")] + blocks, format="csr")
+        y_lo = np.concatenate([lo[: self.n_i] - x0[: self.n_i], np.full(6 * self.n_v, -np.inf)])
+        y_hi = np.concatenate([hi[: self.n_i] - x0[: self.n_i], np.full(6 * self.n_v, np.inf)])
+        to_x = lambda y: x0 + W @ y  # noqa: E731
+        res = least_squares(lambda y: self.residuals(to_x(y)), np.zeros_like(x0), jac=lambda y: jac(to_x(y)) @ W,
+                            bounds=(y_lo, y_hi), loss=loss, f_scale=f_scale, x_scale="jac", method="trf",
+                            tr_solver="lsmr", tr_options={"atol": 1e-10, "btol": 1e-10}, max_nfev=max_nfev)
+        res.x = to_x(res.x)
+        res.jac = jac(res.x)  # in the optimiser's own coordinates, for the covariance
+        return res
 
 
 def _problem(detections: list[Detection], board: Board, keep: list[int], inliers: dict[int, NDArray]) -> _Problem:
