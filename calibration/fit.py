@@ -804,7 +804,8 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
         x = np.concatenate([x[: fitter.n_i], _poses_for(fitter, x, new_prob)])
         prob, fitter = new_prob, new_fit
         last = _round == 2 or not changed
-        res = fitter.solve(x, "linear" if last else options.loss, options.f_scale_px)
+        # the outliers are out: plain least squares from here on (the robust loss found them)
+        res = fitter.solve(x, "linear", options.f_scale_px)
         x = res.x
         if last:
             break
