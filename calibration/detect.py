@@ -55,7 +55,7 @@ from panocal.calibration.boards import Board, CharucoBoard, Checkerboard
 from panocal.calibration.result import Detection
 from panocal.errors import PanocalError, ParameterError
 from panocal.models import HyperbolicCamera
-from panocal.panorama import PanoramaSpec, PerspectiveView, Unwarper
+from panocal.panorama import PanoramaSpec, PerspectiveView, Unwarper, pixel_from_direction
 
 __all__ = [
     "MirrorCircle",
@@ -921,16 +921,6 @@ def _clusters(p: NDArray, min_points: int, same_scale: bool = False) -> list[NDA
     return [np.flatnonzero(labels == lab) for lab in order if counts[lab] >= min_points]
 
 
-def _project_directions(model, d: NDArray) -> NDArray:
-    """Mirror-image pixels (..., 2) of directions ``d`` (..., 3) from F (mirror frame).
-
-    The directions are scaled to points far outside the mirror first: a model in relative units
-    (b = 1, as from :func:`rough_model` or a calibration without a datasheet value) would otherwise
-    see unit vectors as points inside the mirror (SPEC §1, condition (ii)) and return NaN.
-    """
-    return model.project(d * (1e4 * float(getattr(model, "e", 1.0))))
-
-
 def _pixel_from_view(U: Unwarper, q_view: NDArray) -> NDArray:
     """(N, 2) view pixels of the perspective :class:`Unwarper` ``U`` -> (N, 2) mirror-image pixels."""
     return U.pixel_from_pano(q_view)
@@ -946,7 +936,7 @@ def _local_resolution(model, axis: NDArray) -> float:
     R = _view_frame(az, el)
     dlt = 1e-3
     d = np.stack([R[:, 2], R[:, 2] + dlt * R[:, 0], R[:, 2] + dlt * R[:, 1]])
-    q = _project_directions(model, d)
+    q = pixel_from_direction(model, d)
     if not np.isfinite(q).all():
         return float("nan")
     J = np.stack([(q[1] - q[0]) / dlt, (q[2] - q[0]) / dlt], axis=1)

@@ -39,7 +39,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
 from panocal.calibration.boards import Board, CharucoBoard, Checkerboard
@@ -54,9 +53,6 @@ DIST_NAMES = ("k1", "k2", "p1", "p2")
 MAX_TILT = math.radians(3.0)  # rad: the largest lens tilt the fit will consider
 TILT_NAMES = ("tilt_x", "tilt_y")
 OFFSET_NAMES = ("offset_x", "offset_y", "offset_z")
-UNITS = {"xi": "1", "gamma": "px", "cx": "px", "cy": "px", "f": "px", "b_over_a": "1", "a": "m", "b": "m",
-         "e": "m", "k1": "1", "k2": "1", "p1": "1", "p2": "1", "tilt_x": "rad", "tilt_y": "rad",
-         "offset_x": "m", "offset_y": "m", "offset_z": "m"}
 
 
 @dataclass(frozen=True)
@@ -165,9 +161,6 @@ class _Problem:
     P: NDArray  # (N, 3) board points, m
     view: NDArray  # (N,) index into files
     det_index: list[int]  # detection index of each view
-    methods: list[str]
-    ids: list[NDArray]
-    corners: list[NDArray]
 
 
 @dataclass
@@ -363,8 +356,6 @@ class _Fitter:
         distortion -> ``q = c + (gamma / s) x``. The distortion columns are those of the optimiser's
         terms (see :meth:`dist_scale`); xi and distortion are never free together (SPEC §2).
         """
-        from scipy.sparse import csr_matrix
-
         n_i = self.n_i
         x_i, poses = x[:n_i], x[n_i:].reshape(self.n_v, 6)
         v = lambda n: self.value(x_i, n)  # noqa: E731
@@ -497,8 +488,6 @@ class _Fitter:
 
     def _assemble(self, x: NDArray, Ji: NDArray, dq_dp: NDArray, RP: NDArray):
         """The sparse Jacobian from d q/d intrinsics (N,2,n_i), d q/d p (N,2,3) and R P (N,3)."""
-        from scipy.sparse import csr_matrix
-
         n_i = self.n_i
         poses = x[n_i:].reshape(self.n_v, 6)
         view = self.prob.view
@@ -523,23 +512,23 @@ class _Fitter:
         Ji = Ji.copy()
         Ji[bad] = 0.0
         Jp[bad] = 0.0
-        # CSR directly: every row holds the n_i intrinsic columns, then its view's 6 pose columns,
-        # already in increasing column order
+        return self._csr(np.nan_to_num(np.concatenate([Ji, Jp], axis=2).ravel()))
+
+    def _csr(self, data: NDArray):
+        """A (2N, n) CSR matrix with the Jacobian's pattern: every row holds the n_i intrinsic
+        columns, then its view's 6 pose columns (already in increasing column order)."""
+        from scipy.sparse import csr_matrix
+
+        n_i, view = self.n_i, self.prob.view
+        N = len(view)
         cols = np.concatenate([np.broadcast_to(np.arange(n_i), (N, n_i)),
                                n_i + 6 * view[:, None] + np.arange(6)[None, :]], axis=1)  # (N, n_i + 6)
-        indices = np.repeat(cols, 2, axis=0).ravel()
-        data = np.nan_to_num(np.concatenate([Ji, Jp], axis=2).ravel())
         indptr = np.arange(2 * N + 1) * (n_i + 6)
-        return csr_matrix((data, indices, indptr), shape=(2 * N, n_i + 6 * self.n_v))
+        return csr_matrix((data, np.repeat(cols, 2, axis=0).ravel(), indptr), shape=(2 * N, n_i + 6 * self.n_v))
 
     def sparsity(self):
-        N = len(self.prob.view)
-        S = lil_matrix((2 * N, self.n_i + 6 * self.n_v), dtype=np.int8)
-        S[:, : self.n_i] = 1
-        for k, v in enumerate(self.prob.view):
-            c0 = self.n_i + 6 * v
-            S[2 * k: 2 * k + 2, c0: c0 + 6] = 1
-        return S.tocsr()
+        """The Jacobian's pattern, for scipy's finite differences (``jac_sparsity``)."""
+        return self._csr(np.ones(2 * len(self.prob.view) * (self.n_i + 6), dtype=np.int8))
 
     def bounds(self):
         lo = np.full(self.n_i + 6 * self.n_v, -np.inf)
@@ -594,8 +583,7 @@ class _Fitter:
 
 def _problem(detections: list[Detection], board: Board, keep: list[int], inliers: dict[int, NDArray]) -> _Problem:
     P_all = board.object_points()
-    q, P, view = [], [], []
-    files, methods, ids, corners = [], [], [], []
+    q, P, view, files = [], [], [], []
     for v, k in enumerate(keep):
         det = detections[k]
         sel = inliers.get(k, np.ones(det.n_corners, bool))
@@ -603,11 +591,7 @@ def _problem(detections: list[Detection], board: Board, keep: list[int], inliers
         P.append(P_all[det.ids[sel]])
         view.append(np.full(int(sel.sum()), v))
         files.append(det.file)
-        methods.append(det.method)
-        ids.append(det.ids)
-        corners.append(det.corners_px)
-    return _Problem(files, np.concatenate(q), np.concatenate(P), np.concatenate(view), list(keep), methods, ids,
-                    corners)
+    return _Problem(files, np.concatenate(q), np.concatenate(P), np.concatenate(view), list(keep))
 
 
 def _initial_poses(fitter: _Fitter, x_i: NDArray, detections, board, keep) -> NDArray | None:

@@ -37,7 +37,8 @@ from panocal.errors import ParameterError, PanocalError, check_shape
 from panocal.io.atomic import atomic_write
 from panocal.models import CameraModel, PanoramaCamera
 
-__all__ = ["PanoramaSpec", "PerspectiveView", "Unwarper", "get_unwarper", "default_width", "clear_memory_cache"]
+__all__ = ["PanoramaSpec", "PerspectiveView", "Unwarper", "get_unwarper", "default_width", "clear_memory_cache",
+           "pixel_from_direction"]
 
 PROJECTION_NAMES = ("equirect", "cylindrical", "perspective")
 TABLE_VERSION = 1  # bump when the way tables are computed changes, so stale disk caches are ignored
@@ -136,6 +137,17 @@ class PerspectiveView:
         d = np.concatenate([(q - [self.cx, self.cy]) / self.f, np.ones(q.shape[:-1] + (1,))], axis=-1)
         d = d @ self.R_rig_view.T
         return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def pixel_from_direction(model: CameraModel, d: ArrayLike) -> NDArray:
+    """Pixels (..., 2) of directions ``d`` (..., 3) in the model's frame: points at infinity.
+
+    A direction is put far outside the mirror first. For a central model only the visibility
+    test "outside the mirror" (SPEC §1 (ii)) depends on the distance, and a model in relative units
+    (b = 1) would see unit vectors as points inside its mirror; a non-central model images points,
+    not directions.
+    """
+    return model.project(np.asarray(d, dtype=float) * 1e6 * max(getattr(model, "e", 1.0), 1e-9))
 
 
 def default_width(model: CameraModel) -> int:
@@ -253,11 +265,7 @@ class Unwarper:
 
     def pixel_from_pano(self, q_pano: ArrayLike) -> NDArray:
         """(..., 2) output pixels -> (..., 2) mirror-image pixels; NaN where the mirror does not see."""
-        d_cam = self.ray_from_pano(q_pano) @ self.R  # R^T d for row vectors
-        # a direction is a point at infinity: put it far outside the mirror (for a central model
-        # only its distance's visibility test (outside the mirror) depends on it; a non-central
-        # one images points, not directions)
-        return self.model.project(d_cam * 1e6 * max(getattr(self.model, "e", 1.0), 1e-9))
+        return pixel_from_direction(self.model, self.ray_from_pano(q_pano) @ self.R)  # R^T d for row vectors
 
     def pano_from_pixel(self, q: ArrayLike) -> NDArray:
         """(..., 2) mirror-image pixels -> (..., 2) output pixels; NaN where the pixel sees no mirror."""
