@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
+from scipy.sparse import csr_matrix, diags
 from scipy.spatial.transform import Rotation
 
 from panocal.calibration.boards import Board, CharucoBoard, Checkerboard
@@ -517,7 +518,6 @@ class _Fitter:
     def _csr(self, data: NDArray):
         """A (2N, n) CSR matrix with the Jacobian's pattern: every row holds the n_i intrinsic
         columns, then its view's 6 pose columns (already in increasing column order)."""
-        from scipy.sparse import csr_matrix
 
         n_i, view = self.n_i, self.prob.view
         N = len(view)
@@ -555,31 +555,72 @@ class _Fitter:
                                  method="trf", tr_solver="lsmr", tr_options={"atol": 1e-10, "btol": 1e-10},
                                  max_nfev=max_nfev, jac_sparsity=self.sparsity())
         jac = self.jacobian if self.central else self.jacobian_noncentral
-        # whiten each board pose: x = x0 + W y, with W's 6x6 blocks the inverse Cholesky factors of
-        # the poses' blocks of J^T J at x0. Rotation and translation of a board are strongly
-        # correlated; decorrelated, LSMR needs far fewer inner iterations per step. (Poses have no
-        # bounds, so the box bounds of the intrinsics are untouched.)
-        from scipy.sparse import block_diag, identity
-
-        J0 = jac(x0).tocsc()
-        blocks = []
-        for v in range(self.n_v):
-            c0 = self.n_i + 6 * v
-            Jv = J0[:, c0:c0 + 6].toarray()
-            B = Jv.T @ Jv
-            B += 1e-9 * np.trace(B) / 6 * np.eye(6) + 1e-12 * np.eye(6)
-            blocks.append(np.linalg.inv(np.linalg.cholesky(B)).T)
-        W = block_diag([identity(self.n_i, format="csr")] + blocks, format="csr")
-        y_lo = np.concatenate([lo[: self.n_i] - x0[: self.n_i], np.full(6 * self.n_v, -np.inf)])
-        y_hi = np.concatenate([hi[: self.n_i] - x0[: self.n_i], np.full(6 * self.n_v, np.inf)])
+        J0 = jac(x0)
+        W = self._preconditioner(J0, lo, hi)
+        # unit columns: the bounded coordinates are only rescaled, so their bounds stay box bounds
+        s = 1.0 / np.maximum(np.sqrt(np.asarray((J0 @ W).power(2).sum(axis=0))).ravel(), 1e-300)
+        W = W @ diags(s)
+        y_lo, y_hi = (lo - x0) / s, (hi - x0) / s
+        # J W is nearly orthonormal, so one scale suits every coordinate: the residual's norm lets
+        # the first trust-region step be the whole Gauss-Newton step (scipy's default radius of 1
+        # would allow 1 px of change, doubled step by step)
+        r0 = np.linalg.norm(self.residuals(x0))
         to_x = lambda y: x0 + W @ y  # noqa: E731
         res = least_squares(lambda y: self.residuals(to_x(y)), np.zeros_like(x0), jac=lambda y: jac(to_x(y)) @ W,
-                            bounds=(y_lo, y_hi), loss=loss, f_scale=f_scale, x_scale="jac", method="trf",
+                            bounds=(y_lo, y_hi), loss=loss, f_scale=f_scale, x_scale=max(r0, 1.0), method="trf",
                             tr_solver="lsmr", tr_options={"atol": 1e-10, "btol": 1e-10}, max_nfev=max_nfev)
         res.x = to_x(res.x)
         res.jac = jac(res.x)  # in the optimiser's own coordinates, for the covariance
         return res
 
+    def _preconditioner(self, J0, lo: NDArray, hi: NDArray):
+        """The change of variables x = x0 + M y that makes the Jacobian nearly orthonormal.
+
+        Gram-Schmidt by blocks on the columns of J0 (the Schur complement of bundle adjustment,
+        as a change of variables): each board pose is whitened by the inverse Cholesky factor of
+        its 6x6 block of J^T J (rotation and translation of a board are strongly correlated);
+        the intrinsics move every pose by its least-squares response -(J_p^T J_p)^-1 J_p^T J_i, so
+        their columns become orthogonal to the poses'; the unbounded intrinsics are whitened by
+        the Schur complement; the bounded ones (xi, gamma, the tilt) keep their own coordinate
+        (a unit row of M) so that their box bounds stay box bounds, and are made orthogonal to the
+        rest. LSMR then needs a handful of inner iterations per trust-region step instead of
+        dozens. J M keeps J's sparsity: a pose column still touches its own view only.
+        """
+        J0 = J0.tocsc()
+        n_i, n = self.n_i, self.n_i + 6 * self.n_v
+        Ji = J0[:, :n_i].toarray()
+        C = np.zeros((6 * self.n_v, n_i))
+        Wp = np.zeros((self.n_v, 6, 6))
+        S = Ji.T @ Ji
+        for v in range(self.n_v):
+            Jv_s = J0[:, n_i + 6 * v: n_i + 6 * v + 6]
+            r_v = np.unique(Jv_s.indices)
+            Jv = Jv_s.toarray()[r_v]
+            B = Jv.T @ Jv
+            B += 1e-9 * np.trace(B) / 6 * np.eye(6) + 1e-12 * np.eye(6)
+            A = Jv.T @ Ji[r_v]
+            C[6 * v: 6 * v + 6] = -np.linalg.solve(B, A)
+            Wp[v] = np.linalg.inv(np.linalg.cholesky(B)).T
+            S += A.T @ C[6 * v: 6 * v + 6]
+        bnd = np.isfinite(lo[:n_i]) | np.isfinite(hi[:n_i])
+        u, bd = np.flatnonzero(~bnd), np.flatnonzero(bnd)
+        Mi = np.eye(n_i)
+        if u.size:
+            Suu = S[np.ix_(u, u)] + 1e-12 * np.trace(S[np.ix_(u, u)]) * np.eye(u.size)
+            try:
+                Mi[np.ix_(u, u)] = np.linalg.inv(np.linalg.cholesky(Suu)).T
+                Mi[np.ix_(u, bd)] = -np.linalg.solve(Suu, S[np.ix_(u, bd)])
+            except np.linalg.LinAlgError:  # singular (an undetermined parameter): no whitening
+                pass
+        Ci = C @ Mi
+        rr = [np.repeat(np.arange(n_i), n_i), np.repeat(np.arange(n_i, n), n_i)]
+        cc = [np.tile(np.arange(n_i), n_i), np.tile(np.arange(n_i), 6 * self.n_v)]
+        vv = [Mi.ravel(), Ci.ravel()]
+        base = n_i + 6 * np.arange(self.n_v)[:, None, None]
+        rr.append((base + np.arange(6)[None, :, None] + 0 * np.arange(6)[None, None, :]).ravel())
+        cc.append((base + 0 * np.arange(6)[None, :, None] + np.arange(6)[None, None, :]).ravel())
+        vv.append(Wp.ravel())
+        return csr_matrix((np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))), shape=(n, n))
 
 def _problem(detections: list[Detection], board: Board, keep: list[int], inliers: dict[int, NDArray]) -> _Problem:
     P_all = board.object_points()
