@@ -586,13 +586,14 @@ def _bilinear(a: NDArray, q: NDArray) -> NDArray:
             + (a[y0 + 1, x0] * (1 - fx) + a[y0 + 1, x0 + 1] * fx) * fy)
 
 
-def _saddle_refine(img: NDArray, q: NDArray, sigma: float, max_move: float = 1.5, iters: int = 8) -> NDArray:
+def _saddle_refine(img: NDArray, q: NDArray, sigma: float, max_move: float = 1.5, iters: int = 8,
+                   return_ok: bool = False):
     """Move each corner (N, 2) to the saddle point of the image smoothed at ``sigma`` px (Newton's
     method on the gradient). An X-junction with straight edges has its saddle exactly at the corner
     for any sigma, and a small sigma keeps a ChArUco corner clear of its markers, where
     ``cornerSubPix``'s window is not. Corners that end up farther than ``max_move`` px from where
-    they started, or not on a saddle, keep their position. The derivatives are computed only in the
-    corners' bounding box.
+    they started, or not on a saddle, keep their position (``return_ok``: also return which moved,
+    (N,) bool). The derivatives are computed only in the corners' bounding box.
     """
     q = np.asarray(q, np.float64)
     out = q.copy()
@@ -601,7 +602,7 @@ def _saddle_refine(img: NDArray, q: NDArray, sigma: float, max_move: float = 1.5
     x0, y0 = (max(0, int(np.floor(q[:, k].min())) - pad) for k in (0, 1))
     x1, y1 = min(w, int(np.ceil(q[:, 0].max())) + pad + 1), min(h, int(np.ceil(q[:, 1].max())) + pad + 1)
     if x1 - x0 < 8 or y1 - y0 < 8:
-        return out
+        return (out, np.zeros(len(q), bool)) if return_ok else out
     g = cv2.GaussianBlur(np.asarray(img[y0:y1, x0:x1], np.float32), (0, 0), float(sigma))
     der = [cv2.Sobel(g, cv2.CV_32F, dx, dy, ksize=3) * k
            for dx, dy, k in ((1, 0, 0.125), (0, 1, 0.125), (2, 0, 0.25), (0, 2, 0.25), (1, 1, 0.25))]
@@ -619,7 +620,7 @@ def _saddle_refine(img: NDArray, q: NDArray, sigma: float, max_move: float = 1.5
     ok = ((gxx * gyy - gxy * gxy) < 0) & (np.linalg.norm(p - start, axis=1) <= max_move)
     ok &= (p[:, 0] >= 1) & (p[:, 0] <= g.shape[1] - 2) & (p[:, 1] >= 1) & (p[:, 1] <= g.shape[0] - 2)
     out[ok] = p[ok] + [x0, y0]
-    return out
+    return (out, ok) if return_ok else out
 
 
 #: How :func:`detect_board` refines corners in the mirror image (``corner_refine``).
@@ -637,7 +638,16 @@ def _refine_corners(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, meth
         return q
     sp = _neighbour_spacing(q, ids, board)
     if method == "saddle":
-        return _saddle_refine(grey8, q, float(np.clip(0.06 * np.median(sp), 0.9, 2.5)))
+        sigma = float(np.clip(0.06 * np.median(sp), 0.9, 2.5))
+        out, ok = _saddle_refine(grey8, q, sigma, return_ok=True)
+        if not ok.all():  # started outside the small sigma's basin: coarse to fine
+            bad = np.flatnonzero(~ok)
+            coarse, ok_c = _saddle_refine(grey8, q[bad], 2.5 * sigma, max_move=0.25 * float(np.median(sp)),
+                                          return_ok=True)
+            fine, ok_f = _saddle_refine(grey8, coarse, sigma, return_ok=True)
+            good = ok_c & ok_f & (np.linalg.norm(fine - q[bad], axis=1) <= 0.25 * float(np.median(sp)))
+            out[bad[good]] = fine[good]
+        return out
     half = np.clip(np.floor(sp / 3.0), 2, 5).astype(int)
     h, w = grey8.shape
     inside = (q[:, 0] > half + 1) & (q[:, 0] < w - half - 2) & (q[:, 1] > half + 1) & (q[:, 1] < h - half - 2)
@@ -649,6 +659,56 @@ def _refine_corners(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, meth
     return out
 
 
+#: Largest :func:`_grid_irregularity` of a ChArUco chessboard-fallback detection: on the synthetic
+#: 640 and 960 px sets true boards reach 0.14 through the rough model, a grid of marker corners 0.63.
+MAX_IRREGULARITY = 0.3
+
+
+def _grid_irregularity(model, q: NDArray, ids: NDArray, board: Board) -> float:
+    """How far corners ``q`` (N, 2, mirror-image px) with ``ids`` are from a plane's perspective
+    image: they are turned into rays by ``model``, projected into a pinhole view looking at their
+    mean, and fitted by a homography from the board; returns the RMS residual over the median grid
+    step (a few hundredths for a true board seen through a rough model, tenths for a grid of
+    marker corners mistaken for the board). NaN when it cannot be told."""
+    if model is None or len(ids) < 6:
+        return float("nan")
+    d = model.unproject(q)
+    ok = np.isfinite(d).all(axis=1)
+    if ok.sum() < 6:
+        return float("nan")
+    d, ids = d[ok], ids[ok]
+    axis = d.sum(axis=0)
+    axis /= np.linalg.norm(axis)
+    R = _view_frame(math.atan2(axis[1], axis[0]), math.asin(float(np.clip(axis[2], -1, 1))))
+    v = d @ R
+    if np.any(v[:, 2] <= 0.05):
+        return float("nan")
+    t = v[:, :2] / v[:, 2:3]
+    G = board.object_points()[ids, :2]
+    H, _ = cv2.findHomography(G, t, 0)
+    if H is None:
+        return float("nan")
+    r = cv2.perspectiveTransform(G[None].astype(np.float64), H)[0] - t
+    step = float(np.median(_neighbour_spacing(t, ids, board)))
+    return float(np.sqrt(np.mean(np.sum(r**2, axis=1))) / max(step, 1e-12))
+
+
+def _drop_unconfirmed(grey8: NDArray, det: Detection, board: CharucoBoard, min_corners: int) -> Detection:
+    """Drop the corners of a refined ChArUco chessboard-fallback detection that a second saddle
+    refinement (0.3 px at most) does not confirm. Without the markers' homography to seed them,
+    the chessboard detector's corners next to marker bits can be 1 px off, and there the saddle
+    test fails: on the synthetic 640 and 960 px sets this drops 46 of 56 corners that are more than
+    0.5 px off, and 29 of 944 that are not. Kept whole when too few would remain."""
+    sp = _neighbour_spacing(det.corners_px, det.ids, board)
+    _, ok = _saddle_refine(grey8, det.corners_px, float(np.clip(0.06 * np.median(sp), 0.9, 2.5)), max_move=0.3,
+                           return_ok=True)
+    if ok.all() or ok.sum() < min_corners:
+        return det
+    det.corners_px, det.ids = det.corners_px[ok], det.ids[ok]
+    det.reason = f"{det.reason}; {int((~ok).sum())} corner(s) dropped: not confirmed as a saddle point"
+    return det
+
+
 # ---------------------------------------------------------------------------------------------
 # detectors on one (raw or perspective) image
 # ---------------------------------------------------------------------------------------------
@@ -658,6 +718,7 @@ def _find_checkerboard(img8: NDArray, board: Checkerboard, *, sb: bool = True, c
     robust to blur), then the classic one with an adaptive threshold and a fast pre-check."""
     size = board.pattern_size
     if sb:
+        cv2.setRNGSeed(0)  # the SB detector samples with OpenCV's global RNG: same image, same result
         ok, c = cv2.findChessboardCornersSB(img8, size, cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
         if ok and c is not None and len(c) == board.cols * board.rows:
             return c.reshape(-1, 2).astype(np.float64), "sb"
@@ -726,6 +787,7 @@ def _find_charuco_chessboard(img8: NDArray, board: CharucoBoard, *, classic: boo
     for flags in _CHARUCO_SB_FLAGS:
         # CALIB_CB_LARGER: a grid larger than the board's (a phantom row of X-like junctions
         # between the edge markers and the margin) means the corners cannot be trusted
+        cv2.setRNGSeed(0)  # the SB detector samples with OpenCV's global RNG: same image, same result
         ok, c, meta = cv2.findChessboardCornersSBWithMeta(img8, grid.pattern_size, flags | cv2.CALIB_CB_LARGER)
         if ok and c is not None and len(c) == n and (meta is None or meta.size == n):
             return c.reshape(-1, 2).astype(np.float64)
@@ -1084,6 +1146,7 @@ def _seen_checkerboard_size(images: Sequence[NDArray]) -> tuple[int, int] | None
     """(cols, rows) of the largest checkerboard visible in any of ``images`` (uint8), or None."""
     best = None
     for img in images:
+        cv2.setRNGSeed(0)
         ok, corners, meta = cv2.findChessboardCornersSBWithMeta(img, (3, 3), cv2.CALIB_CB_LARGER
                                                                 | cv2.CALIB_CB_EXHAUSTIVE)
         if ok and meta is not None:
@@ -1175,8 +1238,13 @@ def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], 
                         ok = np.isfinite(marks[0]).all(axis=1)
                         fb = _charuco_fallback_detection(q, board, (marks[0][ok], marks[1][ok]), file=file,
                                                          method="perspective-chessboard", image8=view)
+                        if fb is not None and _grid_irregularity(model, fb.corners_px, fb.ids, board) > \
+                                MAX_IRREGULARITY:
+                            fb = None  # a grid of marker corners, not the board's chessboard
                         if fb is not None:
                             fb.corners_px = _refine_corners(g8, fb.corners_px, fb.ids, board, corner_refine)
+                            if corner_refine == "saddle":
+                                fb = _drop_unconfirmed(g8, fb, board, min_corners)
                             best = fb
                             break
             if len(ids) < n_all and can_widen:
@@ -1324,8 +1392,12 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
             c, _ = _orient_checkerboard(c, _charuco_grid(board), parity=-1)
             fb = _charuco_fallback_detection(c, board, raw_markers, file=file, method="raw-chessboard",
                                              image8=np.ascontiguousarray(g8[:, ::-1]))
+            if fb is not None and _grid_irregularity(model, fb.corners_px, fb.ids, board) > MAX_IRREGULARITY:
+                fb = None  # a grid of marker corners, not the board's chessboard
             if fb is not None:
-                return finish(fb)
+                fb = finish(fb)
+                return _drop_unconfirmed(g8, fb, board, _charuco_min_corners(board)) if corner_refine == "saddle" \
+                    else fb
     # 4. the fixed tiling, when no region looked like a board
     if model is not None and tiling and not cands and not (best is not None and best.found):
         best, n = _search_views(g8, board, model, _tiling(model), corner_refine=corner_refine,

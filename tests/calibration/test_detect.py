@@ -385,14 +385,42 @@ def test_charuco_at_640_px_found_through_its_chessboard(charuco_640):
         gt = v.corners_px
         e = np.linalg.norm(d.corners_px - gt[d.ids], axis=1)
         if d.method.endswith("chessboard"):
-            assert d.n_corners == n_all and d.reason
+            # corners a second saddle refinement does not confirm are dropped, and said so
+            assert d.reason and (d.n_corners == n_all or "dropped" in d.reason)
             e_turned = np.linalg.norm(d.corners_px - gt[n_all - 1 - d.ids], axis=1)
             if "markers" in d.reason and "without" not in d.reason:  # markers fixed the orientation
                 assert np.median(e) < 0.3, d.reason
             elif np.median(e_turned) < np.median(e):
                 e = e_turned  # the 180-degree turn, told in the reason
         errs.append(e)
-        assert np.median(e) < 0.3
+        assert np.median(e) < 0.3, (d.method, d.reason, d.ids, np.round(e, 1))
     e = np.concatenate(errs)
     print(f"charuco @ 640: median {np.median(e):.3f} px, p95 {np.percentile(e, 95):.3f} px")
     assert np.median(e) < 0.1
+    assert np.percentile(e, 95) < 0.35  # 0.23 px measured; unconfirmed corners dropped
+
+
+def test_detection_is_the_same_on_every_call(charuco_640):
+    """OpenCV's SB detector samples with OpenCV's global RNG; seeded per call, the same image gives
+    the same detection whatever ran before (unseeded, one 640 px view alternated between the
+    perspective and a wrong raw-image detection)."""
+    v, d0 = next((v, d) for v, d in charuco_640 if d.method.endswith("chessboard"))
+    rough = rough_model(estimate_mirror_circle([v.image]), (640, 640))
+    runs = [detect_board(v.image, CHARUCO, model=rough) for _ in range(3)]
+    for d in runs[1:]:
+        assert d.method == runs[0].method and np.array_equal(d.ids, runs[0].ids)
+        assert np.array_equal(d.corners_px, runs[0].corners_px)
+
+
+def test_grid_irregularity_tells_a_board_from_a_scrambled_grid(charuco_set):
+    from panocal.calibration.detect import MAX_IRREGULARITY, _grid_irregularity
+
+    cam, views = charuco_set
+    ids = CHARUCO.corner_ids
+    for v in views[:4]:
+        q = v.corners_px[ids]
+        assert _grid_irregularity(cam, q, ids, CHARUCO) < 0.05 * MAX_IRREGULARITY  # a plane: a homography
+        swapped = ids.copy()
+        swapped[[0, 7]] = swapped[[7, 0]]  # two corners exchanged
+        assert _grid_irregularity(cam, q, swapped, CHARUCO) > MAX_IRREGULARITY
+    assert np.isnan(_grid_irregularity(None, q, ids, CHARUCO))
