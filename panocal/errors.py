@@ -16,6 +16,8 @@ __all__ = [
     "ShapeError",
     "ParameterError",
     "CalibrationFileError",
+    "RigLayoutError",
+    "RigCheckError",
     "check_shape",
 ]
 
@@ -37,6 +39,18 @@ class CalibrationFileError(PanocalError):
 
     The message always starts with the file name.
     """
+
+
+class RigLayoutError(PanocalError):
+    """A rig layout file is missing, malformed or inconsistent.
+
+    The message starts with the file name and names the key and the problem.
+    """
+
+
+class RigCheckError(PanocalError):
+    """The rig check failed: a camera is tilted or displaced beyond the layout's tolerances (or a
+    calibration is missing), and reconstruction refuses the rig unless forced."""
 
 
 def check_shape(x: ArrayLike, spec: str, name: str, dtype=np.float64) -> NDArray:

@@ -1,0 +1,410 @@
+"""Rig calibration: where every camera sits in the rig, from boards seen by several cameras at once.
+
+Input: the calibrated camera models (one per camera, each in its mirror frame) and synchronised
+captures, each a mapping camera name -> board :class:`~panocal.calibration.result.Detection`.
+
+1. Every detection gives the board's pose in that camera (:func:`~panocal.calibration.fit.pose_from_rays`).
+2. Cameras are chained through the sets they share: the graph's edges are the cameras seeing the
+   same board at once, relative poses are averaged over the shared sets, and a maximum spanning
+   tree (most shared sets first) from the reference camera places every connected camera. Cameras
+   that share no set with the rest are reported by name.
+3. Every camera pose (``T_rig_cam``, the reference camera's fixed), every board pose and,
+   optionally, every camera's f, cx, cy and b/a are refined jointly by ``least_squares`` on the
+   reprojection error (a robust loss, then the outlier corners out, then plain least squares),
+   with the Jacobian's sparsity given: a camera's parameters touch only its own corners, a
+   board's only its own set's.
+4. The 1-sigma uncertainty of every camera's rotation (deg, about the rig axes) and centre (mm),
+   from the covariance, relative to the reference camera (the gauge).
+
+With a layout, the result is expressed in the layout's frame (:func:`panocal.rigs.check.align_to_layout`),
+so that the poses can be compared with it and the unwarp can derotate by them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+from scipy.spatial.transform import Rotation
+
+from panocal.calibration.boards import Board
+from panocal.calibration.fit import pose_from_rays
+from panocal.calibration.result import Detection
+from panocal.errors import ParameterError
+from panocal.geometry.poses import T_from_R_t, T_from_rt, invert_T, transform
+
+__all__ = ["RigCalibResult", "calibrate_rig", "INTRINSICS"]
+
+#: The intrinsics refined with ``refine_intrinsics``: f, cx, cy and the shape b/a (a held).
+INTRINSICS = ("f", "cx", "cy", "b")
+
+
+@dataclass
+class RigCalibResult:
+    """A rig calibration.
+
+    Attributes
+    ----------
+    ok : whether every camera was placed and the fit converged.
+    message : one-paragraph summary for the user.
+    names : camera names, in the order given.
+    T_rig_cam : (N, 4, 4) camera poses (mirror frame -> rig frame), m; NaN for unplaced cameras.
+    sigma_rot_deg : (N, 3) 1-sigma of each camera's rotation about the rig's x, y, z axes, degrees.
+    sigma_pos_mm : (N, 3) 1-sigma of each camera's centre along x, y, z, mm.
+    models : the camera models (refined if ``refine_intrinsics``).
+    sigma_intrinsics : per camera, 1-sigma of the refined intrinsics (by name), or empty.
+    rms_px : RMS reprojection error over all used corners, px.
+    camera_rms_px : per camera RMS, px.
+    n_sets : per camera, the number of sets it saw the board in (and that were used).
+    unconnected : cameras that share no set with the reference camera's group.
+    reference : the camera whose pose fixes the gauge.
+    T_rig_board : (S, 4, 4) board poses, rig frame, NaN for unused sets.
+    rejected : notes on outlier corners and sets.
+    """
+
+    ok: bool
+    message: str
+    names: tuple[str, ...]
+    T_rig_cam: NDArray
+    sigma_rot_deg: NDArray
+    sigma_pos_mm: NDArray
+    models: dict
+    sigma_intrinsics: dict = field(default_factory=dict)
+    rms_px: float = float("nan")
+    camera_rms_px: dict = field(default_factory=dict)
+    n_sets: dict = field(default_factory=dict)
+    unconnected: list = field(default_factory=list)
+    reference: str = ""
+    T_rig_board: NDArray | None = None
+    rejected: list = field(default_factory=list)
+    seconds: float = 0.0
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+    def pose(self, name: str) -> NDArray:
+        """(4, 4) ``T_rig_cam`` of camera ``name``."""
+        return self.T_rig_cam[self.names.index(name)]
+
+
+# ---------------------------------------------------------------------------------------------
+# initialisation
+# ---------------------------------------------------------------------------------------------
+def _mean_rotation(Rs: NDArray) -> NDArray:
+    """Chordal L2 mean of rotations (K, 3, 3)."""
+    U, _, Vt = np.linalg.svd(Rs.sum(axis=0))
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        R = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
+    return R
+
+
+def _single_poses(models, captures, board) -> dict[tuple[int, str], NDArray]:
+    """T_cam_board for every (set, camera) detection with a pose."""
+    P = board.object_points()
+    out = {}
+    for s, cap in enumerate(captures):
+        for name, det in cap.items():
+            if name not in models or not det.found or det.n_corners < 6:
+                continue
+            d = models[name].unproject(det.corners_px)
+            rt = pose_from_rays(P[det.ids], d)
+            if rt is not None:
+                out[(s, name)] = T_from_rt(rt)
+    return out
+
+
+def _chain(names, single, reference) -> tuple[dict[str, NDArray], list[str]]:
+    """T_ref_cam of every camera connected to ``reference`` (a maximum spanning tree over the
+    number of shared sets), and the unconnected cameras."""
+    by_set: dict[int, dict[str, NDArray]] = {}
+    for (s, name), T in single.items():
+        by_set.setdefault(s, {})[name] = T
+    edges: dict[tuple[str, str], list[NDArray]] = {}
+    for cams in by_set.values():
+        for i in cams:
+            for j in cams:
+                if i < j:
+                    edges.setdefault((i, j), []).append(cams[i] @ invert_T(cams[j]))  # T_i_j
+    rel = {}
+    for (i, j), Ts in edges.items():
+        Ts = np.array(Ts)
+        T = T_from_R_t(_mean_rotation(Ts[:, :3, :3]), np.median(Ts[:, :3, 3], axis=0))
+        rel[(i, j)], rel[(j, i)] = (len(Ts), T), (len(Ts), invert_T(T))
+    placed = {reference: np.eye(4)}
+    while True:  # Prim's algorithm on the shared-set counts
+        best = None
+        for (i, j), (w, T) in rel.items():
+            if i in placed and j not in placed and (best is None or w > best[0]):
+                best = (w, i, j, T)
+        if best is None:
+            break
+        _, i, j, T = best
+        placed[j] = placed[i] @ T
+    return placed, [n for n in names if n not in placed]
+
+
+# ---------------------------------------------------------------------------------------------
+# the problem
+# ---------------------------------------------------------------------------------------------
+class _Problem:
+    """Parameters: per non-reference camera (rotvec delta on its initial rotation, centre delta),
+    per set the same for the board, then per camera the intrinsics' deltas (optional)."""
+
+    def __init__(self, names, models, captures, board, T0_cam: dict, T0_board: dict, reference, intrinsics: bool,
+                 inliers: dict | None = None):
+        self.names = [n for n in names if n in T0_cam]
+        self.models = models
+        self.reference = reference
+        self.free_cams = [n for n in self.names if n != reference]
+        self.sets = sorted(T0_board)
+        self.T0_cam, self.T0_board = T0_cam, T0_board
+        self.intrinsics = intrinsics
+        P = board.object_points()
+        rows_q, rows_P, rows_c, rows_s, keys = [], [], [], [], []
+        for s in self.sets:
+            for name, det in captures[s].items():
+                if name not in T0_cam or not det.found or det.n_corners < 6:
+                    continue
+                sel = inliers.get((s, name), np.ones(det.n_corners, bool)) if inliers else np.ones(det.n_corners, bool)
+                if sel.sum() < 4:
+                    continue
+                rows_q.append(det.corners_px[sel])
+                rows_P.append(P[det.ids[sel]])
+                rows_c.append(np.full(int(sel.sum()), self.names.index(name)))
+                rows_s.append(np.full(int(sel.sum()), self.sets.index(s)))
+                keys.append((s, name))
+        self.q = np.concatenate(rows_q)
+        self.P = np.concatenate(rows_P)
+        self.cam = np.concatenate(rows_c)
+        self.set = np.concatenate(rows_s)
+        self.keys = keys
+        self.n_cam_par = 6 * len(self.free_cams)
+        self.n_set_par = 6 * len(self.sets)
+        self.n_int = len(INTRINSICS) if intrinsics else 0
+        self.n = self.n_cam_par + self.n_set_par + self.n_int * len(self.names)
+        self.scale_int = np.array([[m_scale for m_scale in self._int_scale(models[n])] for n in self.names]) \
+            if intrinsics else None
+
+    @staticmethod
+    def _int_scale(model):
+        return (model.f * 1e-3, 1.0, 1.0, model.b * 1e-3)  # parameters in units of ~their sensitivity
+
+    def _poses(self, x):
+        T_cam = []
+        for n in self.names:
+            T = np.array(self.T0_cam[n])
+            if n != self.reference:
+                k = 6 * self.free_cams.index(n)
+                T[:3, :3] = Rotation.from_rotvec(x[k:k + 3]).as_matrix() @ T[:3, :3]
+                T[:3, 3] = T[:3, 3] + x[k + 3:k + 6]
+            T_cam.append(T)
+        xs = x[self.n_cam_par:self.n_cam_par + self.n_set_par].reshape(-1, 6)
+        R0 = np.array([self.T0_board[s][:3, :3] for s in self.sets])
+        t0 = np.array([self.T0_board[s][:3, 3] for s in self.sets])
+        Rb = Rotation.from_rotvec(xs[:, :3]).as_matrix() @ R0
+        return np.array(T_cam), T_from_R_t(Rb, t0 + xs[:, 3:])
+
+    def model_of(self, x, i: int):
+        m = self.models[self.names[i]]
+        if not self.intrinsics:
+            return m
+        k = self.n_cam_par + self.n_set_par + self.n_int * i
+        d = x[k:k + self.n_int] * self.scale_int[i]
+        return dataclasses.replace(m, f=m.f + d[0], cx=m.cx + d[1], cy=m.cy + d[2], b=m.b + d[3])
+
+    def pose_dicts(self, x) -> tuple[dict, dict]:
+        """The current poses as the (T_rig_cam, T_rig_board) dicts a new problem starts from."""
+        T_cam, T_board = self._poses(x)
+        return dict(zip(self.names, T_cam)), dict(zip(self.sets, T_board))
+
+    def project(self, x) -> NDArray:
+        T_cam, T_board = self._poses(x)
+        T_cam_rig = invert_T(T_cam)
+        out = np.full((len(self.q), 2), np.nan)
+        p_rig = transform(T_board[self.set], self.P)
+        for i in range(len(self.names)):
+            sel = self.cam == i
+            p_cam = transform(T_cam_rig[i], p_rig[sel])
+            out[sel] = self.model_of(x, i).project(p_cam, check=False)
+        return out
+
+    def residuals(self, x) -> NDArray:
+        r = self.project(x) - self.q
+        return np.where(np.isfinite(r), r, 1e3).ravel()
+
+    def sparsity(self):
+        A = lil_matrix((2 * len(self.q), self.n), dtype=np.int8)
+        rows = np.arange(len(self.q))
+        for i, n in enumerate(self.names):
+            sel = rows[self.cam == i]
+            cols = []
+            if n != self.reference:
+                k = 6 * self.free_cams.index(n)
+                cols += list(range(k, k + 6))
+            if self.intrinsics:
+                k = self.n_cam_par + self.n_set_par + self.n_int * i
+                cols += list(range(k, k + self.n_int))
+            for c in cols:
+                A[2 * sel, c] = 1
+                A[2 * sel + 1, c] = 1
+        for j in range(len(self.sets)):
+            sel = rows[self.set == j]
+            for c in range(self.n_cam_par + 6 * j, self.n_cam_par + 6 * j + 6):
+                A[2 * sel, c] = 1
+                A[2 * sel + 1, c] = 1
+        return A.tocsr()
+
+    def solve(self, x0, loss: str):
+        return least_squares(self.residuals, x0, jac_sparsity=self.sparsity(), loss=loss, f_scale=1.0,
+                             method="trf", x_scale="jac", tr_solver="lsmr", tr_options={"atol": 1e-10, "btol": 1e-10})
+
+
+def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, Detection]], board: Board, *,
+                  reference: str | None = None, refine_intrinsics: bool = False, layout=None,
+                  outlier_px: float | None = None, names: Sequence[str] | None = None) -> RigCalibResult:
+    """Calibrate a rig: every camera's pose ``T_rig_cam`` from synchronised board captures.
+
+    Parameters
+    ----------
+    models : camera name -> calibrated model (mirror frame, metres).
+    captures : one mapping per synchronised set: camera name -> board detection in that camera's
+        image (cameras that did not see the board may be left out).
+    board : the board.
+    reference : the camera that fixes the gauge (default: the one seeing the board most often);
+        without a layout its frame is the rig frame.
+    refine_intrinsics : also refine every camera's f, cx, cy and b/a.
+    layout : a :class:`~panocal.rigs.layout.RigLayout`: express the result in its frame.
+    outlier_px : corners farther than this from their projection after the robust round are
+        dropped (default max(1 px, 5 sigma)).
+    names : the cameras, in order (default the keys of ``models``).
+
+    Returns
+    -------
+    :class:`RigCalibResult` (falsy when a camera could not be placed or the fit failed).
+    """
+    t0 = time.perf_counter()
+    names = tuple(names or models)
+    for n in names:
+        if n not in models:
+            raise ParameterError(f"rig calibration: no camera model for {n!r}")
+    unknown = sorted({n for cap in captures for n in cap} - set(names))
+    if unknown:
+        raise ParameterError(f"rig calibration: captures name camera(s) {', '.join(unknown)} that have no "
+                             f"model (cameras: {', '.join(names)})")
+    single = _single_poses(models, captures, board)
+    counts = {n: sum(1 for (s, m) in single if m == n) for n in names}
+    if reference is None:
+        reference = max(names, key=lambda n: counts[n])
+    elif reference not in names:
+        raise ParameterError(f"rig calibration: reference camera {reference!r} is not one of {', '.join(names)}")
+    nan_T = np.full((len(names), 4, 4), np.nan)
+    nan3 = np.full((len(names), 3), np.nan)
+
+    def failed(msg, unconnected=()):
+        return RigCalibResult(False, msg, names, nan_T, nan3, nan3, dict(models), unconnected=list(unconnected),
+                              reference=reference, n_sets=counts, seconds=time.perf_counter() - t0)
+
+    if counts[reference] == 0:
+        return failed(f"the reference camera {reference} sees no board")
+    T_ref_cam, unconnected = _chain(names, single, reference)
+    if len(T_ref_cam) < 2:
+        return failed("no two cameras saw the board at the same time: a rig calibration needs sets in which "
+                      "two or more cameras see the board", unconnected)
+    # board poses: from the camera that sees most corners of it in the set
+    T0_board = {}
+    for s, cap in enumerate(captures):
+        best = None
+        for name, det in cap.items():
+            if (s, name) in single and name in T_ref_cam and (best is None or det.n_corners > best[0]):
+                best = (det.n_corners, name)
+        if best is not None:
+            T0_board[s] = T_ref_cam[best[1]] @ single[(s, best[1])]
+    prob = _Problem(names, models, captures, board, T_ref_cam, T0_board, reference, refine_intrinsics)
+    x = np.zeros(prob.n)
+    res = prob.solve(x, "soft_l1")
+    x = res.x
+    # outliers out, then plain least squares
+    r = (prob.project(x) - prob.q)
+    e = np.linalg.norm(r, axis=1)
+    sigma = 1.4826 * np.median(np.abs(r[np.isfinite(r)])) if np.isfinite(r).any() else 1.0
+    thresh = outlier_px or max(1.0, 5.0 * sigma)
+    inliers, rejected = {}, []
+    start = 0
+    for (s, name) in prob.keys:
+        n_k = int(((prob.set == prob.sets.index(s)) & (prob.cam == prob.names.index(name))).sum())
+        ok = np.isfinite(e[start:start + n_k]) & (e[start:start + n_k] <= thresh)
+        start += n_k
+        if not ok.all():
+            rejected.append(f"set {s} camera {name}: {int((~ok).sum())} corner(s) above {thresh:.2f} px")
+        inliers[(s, name)] = ok
+    if rejected:  # the problem again without them, from the robust round's poses
+        T_c, T_b = prob.pose_dicts(x)
+        x_int = x[prob.n_cam_par + prob.n_set_par:]
+        prob = _Problem(names, models, captures, board, T_c, T_b, reference, refine_intrinsics, inliers)
+        x = np.concatenate([np.zeros(prob.n_cam_par + prob.n_set_par), x_int])
+    res = prob.solve(x, "linear")
+    x = res.x
+    r = prob.residuals(x)
+    m, n = r.size, x.size
+    J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
+    s2 = float(np.sum(r**2) / max(m - n, 1))
+    try:
+        cov = s2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        cov = np.full((n, n), np.nan)
+    T_cam, T_board = prob._poses(x)
+    T_rig_cam = nan_T.copy()
+    sig_rot, sig_pos = nan3.copy(), nan3.copy()
+    out_models = dict(models)
+    sig_int = {}
+    cam_rms = {}
+    rr = r.reshape(-1, 2)
+    for i, nme in enumerate(prob.names):
+        k = names.index(nme)
+        T_rig_cam[k] = T_cam[i]
+        if nme == reference:
+            sig_rot[k] = 0.0
+            sig_pos[k] = 0.0
+        else:
+            c = 6 * prob.free_cams.index(nme)
+            d = np.sqrt(np.clip(np.diag(cov)[c:c + 6], 0, None))
+            sig_rot[k] = np.degrees(d[:3])
+            sig_pos[k] = 1e3 * d[3:]
+        if refine_intrinsics:
+            out_models[nme] = prob.model_of(x, i)
+            c = prob.n_cam_par + prob.n_set_par + prob.n_int * i
+            d = np.sqrt(np.clip(np.diag(cov)[c:c + prob.n_int], 0, None)) * prob.scale_int[i]
+            sig_int[nme] = dict(zip(INTRINSICS, d.tolist()))
+        sel = prob.cam == i
+        cam_rms[nme] = float(np.sqrt(np.mean(np.sum(rr[sel] ** 2, axis=1))))
+    T_rig_board = np.full((len(captures), 4, 4), np.nan)
+    for j, s in enumerate(prob.sets):
+        T_rig_board[s] = T_board[j]
+    rms = float(np.sqrt(np.mean(np.sum(rr**2, axis=1))))
+    if layout is not None:
+        from panocal.rigs.check import align_to_layout
+
+        placed = [nme for nme in names if nme in T_ref_cam]
+        T_layout_ref = align_to_layout(layout, {nme: T_rig_cam[names.index(nme)] for nme in placed})
+        T_rig_cam = np.where(np.isfinite(T_rig_cam), T_layout_ref @ T_rig_cam, np.nan)
+        T_rig_board = T_layout_ref @ T_rig_board
+        # the sigmas rotate with the frame (axis-wise values; a small rotation keeps them)
+    ok = bool(res.success and not unconnected and np.isfinite(rms))
+    frame = f"the layout {layout.name}'s frame" if layout is not None else f"camera {reference}'s frame"
+    msg = (f"{'rig calibrated' if ok else 'rig calibration INCOMPLETE'}: {len(prob.names)} of {len(names)} cameras "
+           f"placed from {len(prob.sets)} sets, rms {rms:.3f} px; poses in {frame}, uncertainties relative to "
+           f"camera {reference}")
+    if unconnected:
+        msg += f"; camera(s) sharing no set with the others: {', '.join(unconnected)}"
+    if rejected:
+        msg += f"; {len(rejected)} detection(s) with outlier corners"
+    return RigCalibResult(ok, msg, names, T_rig_cam, sig_rot, sig_pos, out_models, sig_int, rms, cam_rms,
+                          {nme: counts[nme] for nme in names}, list(unconnected), reference, T_rig_board, rejected,
+                          time.perf_counter() - t0)
