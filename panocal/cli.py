@@ -19,6 +19,7 @@ COMMANDS = {
     "info": "panocal.info",
     "unwarp": "panocal.unwarp",
     "calibrate": "panocal.calibrate_cli",
+    "rig": "panocal.rig_cli",
 }
 
 

@@ -23,6 +23,7 @@ so that the poses can be compared with it and the unwarp can derotate by them.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -33,7 +34,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
-from panocal.calibration.boards import Board
+from panocal.calibration.boards import Board, Checkerboard
 from panocal.calibration.fit import pose_from_rays
 from panocal.calibration.result import Detection
 from panocal.errors import ParameterError
@@ -120,34 +121,92 @@ def _single_poses(models, captures, board) -> dict[tuple[int, str], NDArray]:
     return out
 
 
-def _chain(names, single, reference) -> tuple[dict[str, NDArray], list[str]]:
+def _board_turn(board: Board) -> NDArray | None:
+    """(4, 4) S, the board's half turn about its normal through its centre (board frame), when it
+    maps corner k onto corner N-1-k (every rectangular grid); else None."""
+    c = board.centre()
+    S = np.eye(4)
+    S[:3, :3] = np.diag([-1.0, -1.0, 1.0])
+    S[:3, 3] = c - S[:3, :3] @ c
+    P = board.object_points()
+    return S if np.allclose(transform(S, P), P[::-1], atol=1e-9) else None
+
+
+def _ambiguous(det: Detection, board: Board) -> bool:
+    """Whether the detection's ids may be those of the board turned by 180 degrees: a
+    checkerboard's always, a ChArUco board's when found as a plain chessboard without markers."""
+    return isinstance(board, Checkerboard) or ("without decodable markers" in (det.reason or ""))
+
+
+def _pose_distance(A: NDArray, B: NDArray, scale_m: float) -> float:
+    """A rotation angle (rad) plus a translation over ``scale_m``: a distance between poses."""
+    dR = A[:3, :3].T @ B[:3, :3]
+    ang = math.acos(float(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    return ang + float(np.linalg.norm(A[:3, 3] - B[:3, 3])) / scale_m
+
+
+def _chain(names, single, reference, captures, board) -> tuple[dict[str, NDArray], list[str], dict]:
     """T_ref_cam of every camera connected to ``reference`` (a maximum spanning tree over the
-    number of shared sets), and the unconnected cameras."""
+    number of shared sets that agree), the unconnected cameras, and the (set, camera) detections
+    whose ids must be turned by 180 degrees to agree with the rest of their set.
+
+    A symmetric board's ids are known only up to a half turn (:func:`_board_turn`), so every
+    relative pose from a shared set comes in two versions; the one most sets agree on wins."""
+    S = _board_turn(board)
+    scale = max(float(np.ptp(board.object_points()[:, :2], axis=0).max()), 1e-3)
     by_set: dict[int, dict[str, NDArray]] = {}
     for (s, name), T in single.items():
         by_set.setdefault(s, {})[name] = T
-    edges: dict[tuple[str, str], list[NDArray]] = {}
-    for cams in by_set.values():
+    cand: dict[tuple[str, str], list[tuple[int, NDArray]]] = {}
+    for s, cams in by_set.items():
         for i in cams:
             for j in cams:
                 if i < j:
-                    edges.setdefault((i, j), []).append(cams[i] @ invert_T(cams[j]))  # T_i_j
+                    lst = cand.setdefault((i, j), [])
+                    lst.append((s, cams[i] @ invert_T(cams[j])))  # T_i_j
+                    if S is not None and (_ambiguous(captures[s][i], board) or _ambiguous(captures[s][j], board)):
+                        lst.append((s, cams[i] @ S @ invert_T(cams[j])))
     rel = {}
-    for (i, j), Ts in edges.items():
-        Ts = np.array(Ts)
+    for (i, j), lst in cand.items():
+        best = None
+        for _, Tc in lst:  # the candidate most sets agree with (10 degrees, or a tenth of the board)
+            agree = {}
+            for s, T in lst:
+                dist = _pose_distance(Tc, T, scale * 10)
+                if dist < math.radians(10) and (s not in agree or dist < agree[s][0]):
+                    agree[s] = (dist, T)
+            if best is None or len(agree) > len(best):
+                best = agree
+        Ts = np.array([T for _, T in best.values()])
         T = T_from_R_t(_mean_rotation(Ts[:, :3, :3]), np.median(Ts[:, :3, 3], axis=0))
         rel[(i, j)], rel[(j, i)] = (len(Ts), T), (len(Ts), invert_T(T))
     placed = {reference: np.eye(4)}
-    while True:  # Prim's algorithm on the shared-set counts
-        best = None
+    while True:  # Prim's algorithm on the agreeing shared-set counts
+        best_e = None
         for (i, j), (w, T) in rel.items():
-            if i in placed and j not in placed and (best is None or w > best[0]):
-                best = (w, i, j, T)
-        if best is None:
+            if i in placed and j not in placed and (best_e is None or w > best_e[0]):
+                best_e = (w, i, j, T)
+        if best_e is None:
             break
-        _, i, j, T = best
+        _, i, j, T = best_e
         placed[j] = placed[i] @ T
-    return placed, [n for n in names if n not in placed]
+    # the turns: within a set, every board pose must agree with its anchor's (a detection that is
+    # not ambiguous if there is one, else the one with most corners)
+    turned = {}
+    if S is not None:
+        for s, cams in by_set.items():
+            cams = {n: T for n, T in cams.items() if n in placed}
+            if len(cams) < 2:
+                continue
+            anchor = max(cams, key=lambda n: (not _ambiguous(captures[s][n], board), captures[s][n].n_corners))
+            B0 = placed[anchor] @ cams[anchor]
+            for n, T in cams.items():
+                if n == anchor or not _ambiguous(captures[s][n], board):
+                    continue
+                B, Bt = placed[n] @ T, placed[n] @ T @ S
+                if _pose_distance(B0, Bt, scale * 10) < _pose_distance(B0, B, scale * 10):
+                    turned[(s, n)] = True
+    return placed, [n for n in names if n not in placed], turned
 
 
 # ---------------------------------------------------------------------------------------------
@@ -313,7 +372,15 @@ def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, 
 
     if counts[reference] == 0:
         return failed(f"the reference camera {reference} sees no board")
-    T_ref_cam, unconnected = _chain(names, single, reference)
+    T_ref_cam, unconnected, turned = _chain(names, single, reference, captures, board)
+    if turned:  # ids of a symmetric board turned to agree with the other cameras of their set
+        S = _board_turn(board)
+        n_all = len(board.object_points())
+        captures = [dict(cap) for cap in captures]
+        for (s, n) in turned:
+            det = captures[s][n]
+            captures[s][n] = dataclasses.replace(det, ids=n_all - 1 - det.ids)
+            single[(s, n)] = single[(s, n)] @ S
     if len(T_ref_cam) < 2:
         return failed("no two cameras saw the board at the same time: a rig calibration needs sets in which "
                       "two or more cameras see the board", unconnected)

@@ -16,6 +16,10 @@ the model's parameter declarations, see :func:`panocal.models.param`)::
       "sigma":  {"f": 0.8, ...},                    # optional 1-sigma uncertainties, same units
       "rms_px": 0.21,                               # optional
       "views":  [{"file": "img01.png", "used": true, "rms_px": 0.2}, ...],   # optional
+      "T_rig_cam": [[1, 0, 0, 0.3], ..., [0, 0, 0, 1]],  # optional: pose in the rig (4x4, m),
+                                                    # mirror frame -> rig frame (panocal rig calibrate)
+      "rig": {"layout": "vertical-square", "reference": "a",   # optional, with T_rig_cam
+              "sigma_rotation_deg": [0.004, 0.003, 0.002], "sigma_position_mm": [0.08, 0.06, 0.08]},
       "metadata": {...}                             # optional, free-form
     }
 
@@ -32,6 +36,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from panocal.errors import CalibrationFileError, PanocalError
 from panocal.io.atomic import atomic_write_text
@@ -56,6 +62,8 @@ class Calibration:
     rms_px : RMS reprojection error of the fit, px.
     views : per-view records (``file``, ``used``, ``rms_px`` or ``reason``).
     metadata : free-form JSON-serialisable information (tool version, date, board, ...).
+    T_rig_cam : (4, 4) the camera's pose in its rig (mirror frame -> rig frame, m), or None.
+    rig : what the rig calibration says about that pose (layout, reference camera, 1-sigma).
     """
 
     model: CameraModel
@@ -65,6 +73,8 @@ class Calibration:
     rms_px: float | None = None
     views: list[dict[str, Any]] = field(default_factory=list)
     metadata: dict[str, Any] = field(default_factory=dict)
+    T_rig_cam: Any = None
+    rig: dict[str, Any] = field(default_factory=dict)
 
     def to_json_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"format": FORMAT, "version": FORMAT_VERSION}
@@ -79,6 +89,10 @@ class Calibration:
             d["rms_px"] = float(self.rms_px)
         if self.views:
             d["views"] = self.views
+        if self.T_rig_cam is not None:
+            d["T_rig_cam"] = [[float(v) for v in row] for row in self.T_rig_cam]
+        if self.rig:
+            d["rig"] = self.rig
         if self.metadata:
             d["metadata"] = self.metadata
         return d
@@ -160,6 +174,21 @@ def calibration_from_dict(d: Any, source: str = "<dict>") -> Calibration:
     cam_name = d.get("camera_name")
     if cam_name is not None and not isinstance(cam_name, str):
         raise _fail(source, f"'camera_name' must be a string, got {cam_name!r}")
+    T = d.get("T_rig_cam")
+    if T is not None:
+        ok = (isinstance(T, list) and len(T) == 4 and all(isinstance(r, list) and len(r) == 4 for r in T)
+              and all(isinstance(v, (int, float)) and not isinstance(v, bool) for r in T for v in r))
+        if not ok:
+            raise _fail(source, "'T_rig_cam' must be a 4x4 array of numbers (the camera's pose in the rig, m)")
+        T = np.array(T, dtype=float)
+        R = T[:3, :3]
+        if not (np.all(np.isfinite(T)) and np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0
+                and np.allclose(T[3], [0, 0, 0, 1])):
+            raise _fail(source, "'T_rig_cam' is not a rigid motion (its 3x3 block must be a rotation, its last row "
+                                "0 0 0 1)")
+    rig = d.get("rig", {})
+    if not isinstance(rig, dict):
+        raise _fail(source, "'rig' must be an object")
     return Calibration(model=model, camera_name=cam_name, image_size=size,
                        sigma={k: (float("nan") if v is None else float(v)) for k, v in sigma.items()},
-                       rms_px=None if rms is None else float(rms), views=views, metadata=meta)
+                       rms_px=None if rms is None else float(rms), views=views, metadata=meta, T_rig_cam=T, rig=rig)
