@@ -7,6 +7,10 @@ INPUT is image files or folders of them. Each output keeps the input's bit depth
 written as OUTDIR/<name>_<projection>.png (16-bit PNG for 16-bit input, TIFF for float input).
 Files that cannot be read are reported by name and skipped; the exit status is 0 when every file
 was unwarped, 1 when any failed.
+
+A rig calibration file (``panocal rig calibrate``) holds the camera's pose in the rig, T_rig_cam:
+its rotation derotates the panorama into the rig frame, so that the panoramas of a slightly tilted
+camera are parallel-axis again (``--no-derotate`` to leave it). A tilt beyond 2 degrees is refused.
 """
 
 from __future__ import annotations
@@ -41,6 +45,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--elevation-deg", type=float, default=-30.0, help="perspective only: viewing elevation")
     parser.add_argument("--fov-deg", type=float, default=70.0, help="perspective only: horizontal field of view")
     parser.add_argument("--fixed-point", action="store_true", help="fixed-point maps (faster, 1/32 px positions)")
+    parser.add_argument("--no-derotate", action="store_true",
+                        help="ignore the rig pose in the calibration file (no derotation into the rig frame)")
+
+
+def derotation(calib, source: str = "calibration") -> np.ndarray | None:
+    """(3, 3) ``R_rig_cam`` to unwarp with: the rotation of the calibration's rig pose, or None.
+
+    Raises PanocalError when the camera's axis is tilted beyond the derotation bound."""
+    from panocal.rigs.layout import Tolerances
+
+    if calib.T_rig_cam is None:
+        return None
+    R = np.asarray(calib.T_rig_cam, float)[:3, :3]
+    tilt = math.degrees(math.atan2(float(np.hypot(R[0, 2], R[1, 2])), float(R[2, 2])))
+    bound = Tolerances().max_derotation_deg
+    if tilt > bound:
+        raise PanocalError(f"{source}: the camera's axis is tilted {tilt:.2f} degrees in its rig, beyond the "
+                           f"{bound:g} degrees the unwarp derotates; re-level it and re-run panocal rig calibrate, "
+                           "or pass --no-derotate")
+    return R
 
 
 def collect_inputs(inputs: list[str]) -> list[Path]:
@@ -78,9 +102,12 @@ def write_image(path: Path, img: np.ndarray) -> Path:
 def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     calib = load_calibration(args.calib)
+    R = None if args.no_derotate else derotation(calib, args.calib)
     spec = PanoramaSpec(projection=args.projection, width=args.width, height=args.height,
                         azimuth=math.radians(args.azimuth_deg), elevation=math.radians(args.elevation_deg),
-                        fov=math.radians(args.fov_deg))
+                        fov=math.radians(args.fov_deg), R_rig_cam=R)
+    if R is not None:
+        console.print("derotating into the rig frame by the calibration's T_rig_cam", highlight=False)
     files = collect_inputs(args.inputs)
     if not files:
         raise PanocalError("no input images found in " + ", ".join(args.inputs))

@@ -456,10 +456,10 @@ def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, 
         T_rig_board[s] = T_board[j]
     rms = float(np.sqrt(np.mean(np.sum(rr**2, axis=1))))
     if layout is not None:
-        from panocal.rigs.check import align_to_layout
+        from panocal.rigs.check import fit_layout_frame
 
         placed = [nme for nme in names if nme in T_ref_cam]
-        T_layout_ref = align_to_layout(layout, {nme: T_rig_cam[names.index(nme)] for nme in placed})
+        T_layout_ref, _ = fit_layout_frame(layout, {nme: T_rig_cam[names.index(nme)] for nme in placed})
         T_rig_cam = np.where(np.isfinite(T_rig_cam), T_layout_ref @ T_rig_cam, np.nan)
         T_rig_board = T_layout_ref @ T_rig_board
         # the sigmas rotate with the frame (axis-wise values; a small rotation keeps them)

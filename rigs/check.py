@@ -33,7 +33,8 @@ from panocal.errors import RigCheckError, RigLayoutError
 from panocal.geometry.poses import T_from_R_t
 from panocal.rigs.layout import RigLayout
 
-__all__ = ["CameraCheck", "RigCheck", "align_to_layout", "check_rig", "check_rig_files", "STATUSES"]
+__all__ = ["CameraCheck", "RigCheck", "align_to_layout", "fit_layout_frame", "check_rig", "check_rig_files", "checked_rig",
+           "STATUSES"]
 
 STATUSES = ("ok", "tilted", "refused", "displaced", "missing")
 #: Weight of the camera axes against the centres in :func:`align_to_layout` (per tolerance).
@@ -264,7 +265,7 @@ def _misfit(layout, T_rig_cam, T_align) -> dict[str, float]:
     return out
 
 
-def _robust_alignment(layout, T_rig_cam) -> tuple[NDArray, list[str]]:
+def fit_layout_frame(layout, T_rig_cam) -> tuple[NDArray, list[str]]:
     """:func:`align_to_layout` that leaves out, one by one, the cameras that do not fit the rest
     (least squares would spread one bumped camera's error over all of them, and could hide it):
     a camera is left out when, aligned on the others, it is out of tolerance and they are all
@@ -314,7 +315,7 @@ def check_rig(layout: RigLayout, T_rig_cam: Mapping[str, NDArray], *, sigmas: Ma
     sigmas = dict(sigmas or {})
     notes = []
     if align:
-        T_align, excluded = _robust_alignment(layout, T_rig_cam)
+        T_align, excluded = fit_layout_frame(layout, T_rig_cam)
         if excluded:
             notes.append(f"aligned to the layout without {', '.join(excluded)}: out of tolerance where the others fit")
     else:
@@ -345,3 +346,24 @@ def check_rig_files(layout: RigLayout, calib_paths: Sequence, *, accept_derotati
         sigmas[cal.camera_name] = (float(np.hypot(*s_rot[:2])) if s_rot else float("nan"),
                                    float(np.linalg.norm(s_pos)) if s_pos else float("nan"))
     return check_rig(layout, poses, sigmas=sigmas, accept_derotation=accept_derotation)
+
+
+def checked_rig(layout, calib_paths: Sequence, *, force: bool = False, accept_derotation: bool = False,
+                warn=lambda msg: None) -> RigCheck:
+    """The gate every reconstruction entry point goes through: check the rig calibration files
+    against the layout (a :class:`RigLayout`, a file or a built-in name) and stop on failure.
+
+    Raises
+    ------
+    RigCheckError
+        When the check fails and ``force`` is not set; with ``force``, ``warn`` gets the summary
+        and the check is returned.
+    """
+    from panocal.rigs.layout import load_layout
+
+    if not isinstance(layout, RigLayout):
+        layout = load_layout(layout)
+    check = check_rig_files(layout, calib_paths, accept_derotation=accept_derotation)
+    if not check.ok and force:
+        warn(check.summary() + " -- going on (--force)")
+    return check.require(force=force)

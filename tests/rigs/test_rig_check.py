@@ -163,3 +163,46 @@ def test_cli_calibrates_a_rendered_rig_and_checks_it(tmp_path):
                          capture_output=True, text=True)
     assert bad.returncode == 1 and "d tilted" in bad.stdout and "tilted" in bad.stdout
     assert json.loads((tmp_path / "c.json").read_text())["ok"] is False
+
+
+def test_reconstruction_gate_stops_a_bad_rig_unless_forced(tmp_path):
+    from panocal.rigs.check import checked_rig
+
+    rig = SyntheticRig.vertical_square().with_tilt("d", np.radians(1.0))
+    paths = [save_calibration(tmp_path / f"{n}.json", Calibration(m, camera_name=n, T_rig_cam=T))
+             for n, T, m in zip(rig.names, rig.T_rig_cam, rig.models)]
+    with pytest.raises(RigCheckError, match="d tilted.*--force"):
+        checked_rig("vertical-square", paths)
+    warned = []
+    check = checked_rig("vertical-square", paths, force=True, warn=warned.append)
+    assert not check.ok and len(warned) == 1 and "going on (--force)" in warned[0]
+    assert checked_rig("vertical-square", paths, accept_derotation=True).ok
+    good = SyntheticRig.vertical_square()
+    paths = [save_calibration(tmp_path / f"{n}.json", Calibration(m, camera_name=n, T_rig_cam=T))
+             for n, T, m in zip(good.names, good.T_rig_cam, good.models)]
+    assert checked_rig(LAYOUT, paths).ok
+
+
+def test_unwarp_cli_derotates_by_the_rig_pose(tmp_path):
+    cam = default_camera(320, 320)
+    rig = SyntheticRig.vertical_square(model=cam).with_tilt("b", np.radians(0.3), AXIS)
+    i = rig.index("b")
+    img = (np.random.default_rng(0).random((320, 320)) * 255).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "b.png"), img)
+    save_calibration(tmp_path / "b.json", Calibration(cam, camera_name="b", image_size=(320, 320),
+                                                      T_rig_cam=rig.T_rig_cam[i]))
+    for flag, R in (([], rig.T_rig_cam[i][:3, :3]), (["--no-derotate"], None)):
+        out = tmp_path / f"out{len(flag)}"
+        res = subprocess.run([sys.executable, "-m", "panocal.cli", "unwarp", "--calib", str(tmp_path / "b.json"),
+                              str(tmp_path / "b.png"), "-o", str(out), *flag], capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        assert ("derotating" in res.stderr) == (R is not None)
+        got = cv2.imread(str(out / "b_equirect.png"), cv2.IMREAD_UNCHANGED)
+        want = Unwarper(cam, PanoramaSpec(R_rig_cam=R), (320, 320))(img)
+        assert np.array_equal(got, want)
+    steep = SyntheticRig.vertical_square(model=cam).with_tilt("b", np.radians(3.0))
+    save_calibration(tmp_path / "steep.json", Calibration(cam, camera_name="b", image_size=(320, 320),
+                                                          T_rig_cam=steep.T_rig_cam[i]))
+    res = subprocess.run([sys.executable, "-m", "panocal.cli", "unwarp", "--calib", str(tmp_path / "steep.json"),
+                          str(tmp_path / "b.png"), "-o", str(tmp_path / "o3")], capture_output=True, text=True)
+    assert res.returncode == 1 and "tilted 3.00 degrees" in res.stderr and "steep.json" in res.stderr
