@@ -9,7 +9,7 @@ LAYOUT is a layout file (TOML) or a built-in layout's name (``panocal rig layout
 ``calibrate`` reads IMAGES_DIR/<camera>/<set>.<ext>: one folder per camera of the layout, the
 images of one synchronised set sharing a file name; it writes OUT_DIR/<camera>.json (the camera's
 calibration with its pose in the rig, T_rig_cam, and its 1-sigma), then runs the check
-(OUT_DIR/check/rig-check.json).
+(OUT_DIR/check/: rig-check.json, rig.png and index.html).
 ``check`` exits with status 1 when a camera is tilted or displaced beyond the layout's tolerances.
 """
 
@@ -51,6 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     k.add_argument("--accept-derotation", action="store_true",
                    help="let tilts above the tolerance but within max_derotation_deg pass (derotated)")
     k.add_argument("--json", metavar="FILE", help="also write the check as JSON")
+    k.add_argument("--report", metavar="DIR", help="write a plot of the rig and an HTML page to DIR")
 
     f = sub.add_parser("feasibility", help="map the conditioning and expected 3-D error around a rig")
     f.add_argument("--rig", required=True, metavar="LAYOUT", help="layout file or built-in layout name")
@@ -102,6 +103,10 @@ def _run_check(args) -> int:
     _print_check(check, Console())
     if args.json:
         atomic_write_text(args.json, json.dumps(check.to_json_dict(), indent=2) + "\n")
+    if args.report:
+        from panocal.rigs.report import write_check_report
+
+        Console().print(f"report: {escape(str(write_check_report(check, args.report)))}", highlight=False)
     return 0 if check.ok else 1
 
 
@@ -199,8 +204,11 @@ def _run_calibrate(args) -> int:
     _print_check(check, Console())
     from panocal.io.atomic import atomic_write_text
 
-    (out / "check").mkdir(exist_ok=True)  # beside, not among, the calibration files (out/*.json)
-    atomic_write_text(out / "check" / "rig-check.json", json.dumps(check.to_json_dict(), indent=2) + "\n")
+    from panocal.rigs.report import write_check_report
+
+    # beside, not among, the calibration files (out/*.json)
+    page = write_check_report(check, out / "check")
+    Console().print(f"report: {escape(str(page))}", highlight=False)
     return 0 if (result.ok and check.ok) else 1
 
 

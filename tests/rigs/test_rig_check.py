@@ -206,3 +206,17 @@ def test_unwarp_cli_derotates_by_the_rig_pose(tmp_path):
     res = subprocess.run([sys.executable, "-m", "panocal.cli", "unwarp", "--calib", str(tmp_path / "steep.json"),
                           str(tmp_path / "b.png"), "-o", str(tmp_path / "o3")], capture_output=True, text=True)
     assert res.returncode == 1 and "tilted 3.00 degrees" in res.stderr and "steep.json" in res.stderr
+
+
+def test_check_report_has_the_plot_the_table_and_the_numbers(tmp_path):
+    from panocal.rigs.report import write_check_report
+
+    rig = SyntheticRig.vertical_square().with_tilt("d", np.radians(1.0))
+    check = check_rig(LAYOUT, poses(rig))
+    page = write_check_report(check, tmp_path / "rep")
+    html = page.read_text()
+    assert "rig.png" in html and "tilted" in html and "d tilted" in html
+    img = cv2.imread(str(tmp_path / "rep" / "rig.png"))
+    assert img is not None and img.shape[0] > 300 and img.std() > 5
+    d = json.loads((tmp_path / "rep" / "rig-check.json").read_text())
+    assert d["ok"] is False and [c["status"] for c in d["cameras"]] == ["ok", "ok", "ok", "tilted"]
