@@ -217,12 +217,19 @@ def _run_feasibility(args) -> int:
     from panocal.rigs.layout import load_layout
 
     layout = load_layout(args.rig)
-    res = feasibility_maps(layout, extent_m=args.extent, pano_width=args.pano_width, sigma_px=args.noise_px,
-                           target_m=args.target)
-    paths = write_feasibility(res, args.out)
-    Console().print(escape(res.summary_line()) if hasattr(res, "summary_line") else "", soft_wrap=True,
+    with Console(stderr=True).status(f"mapping {layout.name} ..."):
+        res = feasibility_maps(layout, extent_m=args.extent, pano_width=args.pano_width, sigma_px=args.noise_px,
+                               target_m=args.target)
+        paths = write_feasibility(res, args.out)
+    crit = "none" if res.critical is None else "yes (drawn on the maps)"
+    Console().print(f"{layout.name}: {1e3 * args.target:g} mm or better out to {res.guaranteed_range_m:.2f} m in every "
+                    f"direction (median {res.median_range_m:.2f} m) at {args.noise_px:g} px noise on "
+                    f"{args.pano_width} px panoramas; smallest epipolar-plane conditioning {res.min_conditioning:.3g}; "
+                    f"critical plane: {crit}; {len(res.circles)} orthogonality circle(s)", soft_wrap=True,
                     highlight=False)
-    Console().print(f"wrote {len(paths)} file(s) to {escape(str(args.out))}", highlight=False)
+    index = next((p for p in paths if p.name == "index.html"), None)
+    Console().print(f"wrote {len(paths)} file(s) to {escape(str(args.out))}" + (f"; open {escape(str(index))}" if index
+                                                                                   else ""), highlight=False)
     return 0
 
 
