@@ -60,9 +60,11 @@ def opencv_raw(image, board) -> dict[str, bool]:
 
 
 def errors(det, gt, board) -> np.ndarray:
-    """Corner errors (px); a checkerboard's order is compared up to its 180-degree turn."""
+    """Corner errors (px), up to the board's 180-degree turn where the detection cannot tell it."""
     e = np.linalg.norm(det.corners_px - gt[det.ids], axis=1)
-    if isinstance(board, Checkerboard):
+    # a checkerboard, and a ChArUco board found as a plain chessboard without decodable markers
+    # (said in the reason), are known only up to a half turn
+    if isinstance(board, Checkerboard) or "without decodable markers" in (det.reason or ""):
         e2 = np.linalg.norm(det.corners_px - gt[len(gt) - 1 - det.ids], axis=1)
         if np.median(e2) < np.median(e):
             e = e2

@@ -649,6 +649,18 @@ def _initial_poses(fitter: _Fitter, x_i: NDArray, detections, board, keep) -> ND
     return np.concatenate(poses)
 
 
+def lsq_covariance(jac, r: NDArray) -> NDArray:
+    """(n, n) covariance of a least-squares estimate: s² (JᵀJ)⁻¹ with s² = |r|² / (m - n), from the
+    Jacobian (m, n) (dense or sparse) and the residuals (m,) at the optimum; NaN where singular."""
+    J = jac.toarray() if hasattr(jac, "toarray") else np.asarray(jac)
+    m, n = J.shape
+    s2 = float(np.sum(np.square(r)) / max(m - n, 1))
+    try:
+        return s2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return np.full((n, n), np.nan)
+
+
 def _rms(r: NDArray) -> float:
     return float(np.sqrt(np.mean(np.sum(r.reshape(-1, 2) ** 2, axis=1)))) if r.size else float("nan")
 
@@ -838,13 +850,7 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
     # ---- the result -----------------------------------------------------------------------
     r = fitter.residuals(x).reshape(-1, 2)
     rms = _rms(r)
-    m, n = r.size, x.size
-    J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
-    s2 = float(np.sum(r**2) / max(m - n, 1))
-    try:
-        cov_full = s2 * np.linalg.inv(J.T @ J)
-    except np.linalg.LinAlgError:
-        cov_full = np.full((n, n), np.nan)
+    cov_full = lsq_covariance(res.jac, r)
     n_i = fitter.n_i
     x_i = x[:n_i]
     M = fitter.to_canonical_jacobian(x_i)  # covariance of the model's parameters, not the optimiser's

@@ -37,7 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from panocal.calibration.result import CalibResult, ViewResult
 from panocal.errors import ParameterError, check_shape
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
-from panocal.report import html_page, img_tag, table_html
+from panocal.report import agg_figure, html_page, img_tag, table_html
 
 __all__ = ["Coverage", "coverage", "coverage_from_points", "write_report"]
 
@@ -366,16 +366,6 @@ def coverage(result: CalibResult, n_azimuth: int = 8, n_radius: int = 3, *, min_
 # =============================================================================================
 # plots
 # =============================================================================================
-def _figure(w_in: float, h_in: float):
-    """A matplotlib Figure on the Agg canvas (no pyplot, no display, no global backend switch)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(w_in, h_in), dpi=100, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
 def _save(fig, path: Path) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100, facecolor="white")
@@ -447,7 +437,7 @@ def _plot_residuals(result: CalibResult, path: Path) -> tuple[Path, str] | None:
     scale = _nice_below(0.035 * size / p95) if p95 > 0 else 1.0
     key_px = _nice_near(p95) if p95 > 0 else 1.0
 
-    fig = _figure(12.0, 6.8)
+    fig = agg_figure(12.0, 6.8)
     gs = fig.add_gridspec(1, 2, width_ratios=[1.65, 1.0])
     ax = fig.add_subplot(gs[0])
     _draw_circles(ax, result)
@@ -528,7 +518,7 @@ def _plot_view_rms(result: CalibResult, path: Path) -> Path | None:
     if not views:
         return None
     n = len(views)
-    fig = _figure(10.0, min(0.26 * n + 1.4, 40.0))
+    fig = agg_figure(10.0, min(0.26 * n + 1.4, 40.0))
     ax = fig.add_subplot(1, 1, 1)
     rms_vals = [v.rms_px for v in views if v.used and v.rms_px is not None and math.isfinite(v.rms_px)]
     xmax = max(rms_vals) if rms_vals else 1.0
@@ -563,7 +553,7 @@ def _plot_view_rms(result: CalibResult, path: Path) -> Path | None:
 def _plot_coverage(result: CalibResult, cov: Coverage, path: Path, used_only: bool) -> Path:
     from matplotlib import colormaps
 
-    fig = _figure(7.6, 7.6)
+    fig = agg_figure(7.6, 7.6)
     ax = fig.add_subplot(1, 1, 1, projection="polar")
     ax.set_theta_zero_location("E")
     ax.set_theta_direction(-1)  # azimuth grows clockwise on screen, as in the image (y down)

@@ -58,3 +58,11 @@ def html_page(title: str, sections: list[tuple[str, str]], footer: str = "") -> 
     return "".join(parts)
 
 
+def agg_figure(w_in: float, h_in: float, *, constrained: bool = True):
+    """A matplotlib Figure on the Agg canvas (no pyplot, no display, no global backend switch)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w_in, h_in), dpi=100, layout="constrained" if constrained else None)
+    FigureCanvasAgg(fig)
+    return fig

@@ -35,7 +35,7 @@ from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
 from panocal.calibration.boards import Board, Checkerboard
-from panocal.calibration.fit import pose_from_rays
+from panocal.calibration.fit import lsq_covariance, pose_from_rays
 from panocal.calibration.result import Detection
 from panocal.errors import ParameterError
 from panocal.geometry.poses import T_from_R_t, T_from_rt, invert_T, transform
@@ -419,13 +419,7 @@ def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, 
     res = prob.solve(x, "linear")
     x = res.x
     r = prob.residuals(x)
-    m, n = r.size, x.size
-    J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
-    s2 = float(np.sum(r**2) / max(m - n, 1))
-    try:
-        cov = s2 * np.linalg.inv(J.T @ J)
-    except np.linalg.LinAlgError:
-        cov = np.full((n, n), np.nan)
+    cov = lsq_covariance(res.jac, r)
     T_cam, T_board = prob._poses(x)
     T_rig_cam = nan_T.copy()
     sig_rot, sig_pos = nan3.copy(), nan3.copy()

@@ -559,12 +559,10 @@ def circle_trace(circle: OrthogonalityCircle, sl: SliceMap, *, n: int = 181,
 # ---------------------------------------------------------------------------------------------
 def _figure(w_in: float, h_in: float):
     """A matplotlib Figure on the Agg canvas (no pyplot, no global backend switch; fixed layout: fast)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from panocal.report import agg_figure
 
-    fig = Figure(figsize=(w_in, h_in), dpi=100)
+    fig = agg_figure(w_in, h_in, constrained=False)
     fig.subplots_adjust(left=0.055, right=0.95, bottom=0.1, top=0.92, wspace=0.28)
-    FigureCanvasAgg(fig)
     return fig
 
 

@@ -16,21 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
-from panocal.report import html_page, img_tag, table_html
+from panocal.report import agg_figure, html_page, img_tag, table_html
 from panocal.rigs.check import RigCheck
 
 __all__ = ["write_check_report"]
 
 _COLOURS = {"ok": "#2a9d3f", "tilted": "#e0a000", "refused": "#d62828", "displaced": "#d62828", "missing": "#888888"}
-
-
-def _figure(w_in: float, h_in: float):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(w_in, h_in), dpi=100, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
 
 
 def _plot(check: RigCheck) -> bytes:
@@ -41,7 +32,7 @@ def _plot(check: RigCheck) -> bytes:
     # shows as a tenth of the rig
     tol = max(c.offset_mm for c in lay.cameras)
     mag = 0.1 * span / (1e-3 * tol)
-    fig = _figure(10, 4.8)
+    fig = agg_figure(10, 4.8)
     axes = fig.subplots(1, 2)
     for ax, (i, j, title) in zip(axes, ((0, 1, "top view (x, y)"), (0, 2, "side view (x, z)"))):
         ax.set_title(f"{title}; offsets x{mag:.0f}")
