@@ -1,0 +1,289 @@
+"""Ray triangulation for rotation-free rigs, vectorised over points (SPEC §7's default).
+
+Every camera i of the rig has its centre ``C_i`` (rig frame, m) and observes a unit ray ``d_i``
+toward the point, or nothing (a visibility mask). Three estimators:
+
+* :func:`triangulate_midpoint`: the point nearest to all rays in the least-squares sense,
+  ``sum_i |(I - d_i d_iᵀ)(X - C_i)|² -> min`` (a 3x3 solve per point);
+* :func:`triangulate_dlt`: the homogeneous DLT on ``d_i × (X - C_i) = 0`` (an SVD per point);
+* :func:`refine_gauss_newton`: maximum likelihood for equirectangular panorama pixels
+  (u = s·azimuth, v = s·elevation, s px/rad, isotropic noise), Gauss-Newton from either.
+
+Ray triangulation needs two or more cameras, has no critical plane (SPEC §6), and matches the ML
+estimate (SPEC §7). Batch axes come first: ``d`` is (..., N, 3) for N cameras.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from panocal.errors import ParameterError, check_shape
+
+__all__ = ["TriangulationResult", "triangulate_midpoint", "triangulate_dlt", "refine_gauss_newton", "triangulate",
+           "pano_residuals", "azimuth_elevation"]
+
+
+def _inputs(C, d, visible):
+    C = check_shape(C, "N,3", "C")
+    d = check_shape(d, "...,3", "d")
+    if d.ndim < 2 or d.shape[-2] != C.shape[0]:
+        raise ParameterError(f"triangulate: d must be (..., {C.shape[0]}, 3) for {C.shape[0]} cameras, got {d.shape}")
+    if visible is None:
+        visible = np.all(np.isfinite(d), axis=-1)
+    else:
+        visible = np.asarray(visible, bool) & np.all(np.isfinite(d), axis=-1)
+        if visible.shape != d.shape[:-1]:
+            raise ParameterError(f"triangulate: visible must be {d.shape[:-1]}, got {visible.shape}")
+    d = np.where(visible[..., None], d, 0.0)
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    d = np.divide(d, n, out=np.zeros_like(d), where=n > 0)
+    return C, d, visible
+
+
+def triangulate_midpoint(C: ArrayLike, d: ArrayLike, visible: ArrayLike | None = None) -> NDArray:
+    """Linear least-squares (midpoint) triangulation.
+
+    Parameters
+    ----------
+    C : (N, 3) camera centres, rig frame, m.
+    d : (..., N, 3) rays from each centre toward the point (normalised here), rig frame.
+    visible : (..., N) which cameras see the point (default: the finite rays).
+
+    Returns
+    -------
+    (..., 3) points, rig frame, m; NaN where fewer than two cameras see a point or the rays are parallel.
+
+    Examples
+    --------
+    >>> C = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    >>> X = np.array([0.3, 2.0, 0.5])
+    >>> triangulate_midpoint(C, X - C).round(12).tolist()
+    [0.3, 2.0, 0.5]
+    """
+    C, d, vis = _inputs(C, d, visible)
+    X = _midpoint(C, d, vis)
+    return X
+
+
+def _midpoint(C: NDArray, d: NDArray, vis: NDArray) -> NDArray:
+    """The midpoint solve, component-wise (structure of arrays): the normal equations
+    A X = b with A = sum_i (I - d_i d_iᵀ), b = sum_i (I - d_i d_iᵀ) C_i accumulated camera by
+    camera, then the symmetric 3x3 inverse by its adjugate. ``d`` is unit and zero where unseen."""
+    batch = d.shape[:-2]
+    dd = np.moveaxis(d.reshape(-1, d.shape[-2], 3), 0, -1)        # (N, 3, M), contiguous per component
+    w = np.ascontiguousarray(vis.reshape(-1, vis.shape[-1]).T, dtype=float)   # (N, M)
+    M = dd.shape[-1]
+    a00, a11, a22, a01, a02, a12, b0, b1, b2 = (np.zeros(M) for _ in range(9))
+    for i in range(C.shape[0]):
+        dx, dy, dz = dd[i]
+        wi = w[i]
+        cx, cy, cz = C[i]
+        a00 += wi - dx * dx
+        a11 += wi - dy * dy
+        a22 += wi - dz * dz
+        a01 -= dx * dy
+        a02 -= dx * dz
+        a12 -= dy * dz
+        dc = dx * cx + dy * cy + dz * cz
+        b0 += wi * cx - dx * dc
+        b1 += wi * cy - dy * dc
+        b2 += wi * cz - dz * dc
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    ok = (w.sum(axis=0) >= 2) & (np.abs(det) > 1e-12)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(ok, 1.0 / det, np.nan)
+    X = np.stack([(c00 * b0 + c01 * b1 + c02 * b2) * inv, (c01 * b0 + c11 * b1 + c12 * b2) * inv,
+                  (c02 * b0 + c12 * b1 + c22 * b2) * inv], axis=-1)
+    return X.reshape(*batch, 3)
+
+
+def triangulate_dlt(C: ArrayLike, d: ArrayLike, visible: ArrayLike | None = None) -> NDArray:
+    """Homogeneous DLT triangulation: the null vector of the stacked ``[d]× [I | -C]`` rows.
+
+    Shapes as for :func:`triangulate_midpoint`. Rows of invisible cameras are zero.
+    """
+    C, d, vis = _inputs(C, d, visible)
+    z = np.zeros(d.shape[:-1])
+    # [d]_x (X - C) = 0  ->  [d]_x X - [d]_x C = 0, three rows per camera (rank 2)
+    K = np.stack([np.stack([z, -d[..., 2], d[..., 1]], -1),
+                  np.stack([d[..., 2], z, -d[..., 0]], -1),
+                  np.stack([-d[..., 1], d[..., 0], z], -1)], axis=-2)    # (..., N, 3, 3)
+    KC = np.einsum("...nij,nj->...ni", K, C)
+    rows = np.concatenate([K, -KC[..., None]], axis=-1) * vis[..., None, None]   # (..., N, 3, 4)
+    A = rows.reshape(*rows.shape[:-3], -1, 4)
+    # normalise the scale (the centres are metres) for a well-conditioned SVD
+    _, _, vt = np.linalg.svd(A)
+    h = vt[..., -1, :]
+    ok = (vis.sum(axis=-1) >= 2) & (np.abs(h[..., 3]) > 1e-12)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = h[..., :3] / h[..., 3:4]
+    return np.where(ok[..., None], X, np.nan)
+
+
+def azimuth_elevation(v: ArrayLike) -> NDArray:
+    """(..., 2) azimuth atan2(y, x) and elevation atan2(z, hypot(x, y)) of vectors (..., 3), rad."""
+    v = np.asarray(v, float)
+    return np.stack([np.arctan2(v[..., 1], v[..., 0]), np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))], -1)
+
+
+def pano_residuals(X: ArrayLike, C: ArrayLike, ae_obs: ArrayLike, pano_scale: float) -> NDArray:
+    """(..., N, 2) panorama-pixel residuals (predicted - observed) of points X (..., 3) seen from
+    centres C (N, 3) as (azimuth, elevation) ``ae_obs`` (..., N, 2) rad; azimuth wrapped to (-pi, pi]."""
+    ae = azimuth_elevation(np.asarray(X, float)[..., None, :] - np.asarray(C, float))
+    r = ae - np.asarray(ae_obs, float)
+    r[..., 0] = (r[..., 0] + np.pi) % (2 * np.pi) - np.pi
+    return pano_scale * r
+
+
+def refine_gauss_newton(X0: ArrayLike, C: ArrayLike, d: ArrayLike, pano_scale: float,
+                        visible: ArrayLike | None = None, iters: int = 3) -> NDArray:
+    """Gauss-Newton on equirectangular panorama pixels, all points at once.
+
+    The residuals of camera i are ``s sin(az_pred - az_obs)`` and ``s sin(el_pred - el_obs)``
+    (s = ``pano_scale``): the panorama-pixel residuals to third order (at 1 px on a 4000 px
+    panorama the two differ by 1e-7 px), and free of atan2 and of the azimuth's wrap-around.
+    Everything is component-wise arrays (structure of arrays): 3x3 normal equations accumulated
+    camera by camera, solved by the adjugate.
+
+    Parameters
+    ----------
+    X0 : (..., 3) starting points, rig frame, m.
+    C : (N, 3) camera centres, rig frame, m.
+    d : (..., N, 3) observed rays, rig frame (unit or not; NaN where unseen).
+    pano_scale : px per rad (panorama width / 2 pi).
+    visible : (..., N) which observations exist (default: the finite ones).
+    iters : Gauss-Newton steps.
+
+    Returns
+    -------
+    (..., 3) refined points; a point whose cost does not go down keeps ``X0``.
+    """
+    C, d, vis = _inputs(C, d, visible)
+    X0 = np.asarray(X0, float)
+    batch = X0.shape[:-1]
+    dd = np.moveaxis(d.reshape(-1, d.shape[-2], 3), 0, -1)        # (N, 3, M)
+    w = np.ascontiguousarray(vis.reshape(-1, vis.shape[-1]).T, dtype=float)
+    h = np.hypot(dd[:, 0], dd[:, 1])                               # cos of the observed elevation
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hx, hy = np.where(h > 0, dd[:, 0] / h, 0.0), np.where(h > 0, dd[:, 1] / h, 0.0)
+    sz = dd[:, 2]                                                  # sin of the observed elevation
+    x, y, z = (np.array(X0.reshape(-1, 3)[:, k]) for k in range(3))
+    start = (x.copy(), y.copy(), z.copy())
+
+    def normal_equations(x, y, z, jac=True):
+        c = np.zeros_like(x)
+        H = [np.zeros_like(x) for _ in range(6)] if jac else None
+        g = [np.zeros_like(x) for _ in range(3)] if jac else None
+        for i in range(C.shape[0]):
+            vx, vy, vz = x - C[i, 0], y - C[i, 1], z - C[i, 2]
+            rho2 = vx * vx + vy * vy
+            rho = np.sqrt(rho2)
+            n2 = rho2 + vz * vz
+            n = np.sqrt(n2)
+            wi = w[i]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                fa = hx[i] * vy - hy[i] * vx
+                ra = np.where(wi > 0, pano_scale * fa / rho, 0.0)
+                fe = vz * h[i] - rho * sz[i]
+                re = np.where(wi > 0, pano_scale * fe / n, 0.0)
+                c += ra * ra + re * re
+                if not jac:
+                    continue
+                # d ra / dX = s [(-hy, hx, 0) / rho - fa (vx, vy, 0) / rho^3]
+                k = pano_scale / rho
+                k3 = pano_scale * fa / (rho2 * rho)
+                ax, ay = wi * (-hy[i] * k - k3 * vx), wi * (hx[i] * k - k3 * vy)
+                # d re / dX = s [(-sz vx / rho, -sz vy / rho, h) / n - fe v / n^3]
+                m = pano_scale / n
+                m3 = pano_scale * fe / (n2 * n)
+                ex = wi * (-sz[i] * vx / rho * m - m3 * vx)
+                ey = wi * (-sz[i] * vy / rho * m - m3 * vy)
+                ez = wi * (h[i] * m - m3 * vz)
+            for J in ((ax, ay, 0.0, ra), (ex, ey, ez, re)):
+                jx, jy, jz, r = (np.where(np.isfinite(v), v, 0.0) if isinstance(v, np.ndarray) else v for v in J)
+                H[0] += jx * jx
+                H[1] += jy * jy
+                H[2] += jz * jz
+                H[3] += jx * jy
+                H[4] += jx * jz
+                H[5] += jy * jz
+                g[0] += jx * r
+                g[1] += jy * r
+                g[2] += jz * r
+        return c, H, g
+
+    c0 = normal_equations(x, y, z, jac=False)[0]
+    for _ in range(iters):
+        _, (a00, a11, a22, a01, a02, a12), (g0, g1, g2) = normal_equations(x, y, z)
+        c00 = a11 * a22 - a12 * a12
+        c01 = a02 * a12 - a01 * a22
+        c02 = a01 * a12 - a02 * a11
+        c11 = a00 * a22 - a02 * a02
+        c12 = a01 * a02 - a00 * a12
+        c22 = a00 * a11 - a01 * a01
+        det = a00 * c00 + a01 * c01 + a02 * c02
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = np.where(np.abs(det) > 0, 1.0 / det, 0.0)
+        x = x - (c00 * g0 + c01 * g1 + c02 * g2) * inv
+        y = y - (c01 * g0 + c11 * g1 + c12 * g2) * inv
+        z = z - (c02 * g0 + c12 * g1 + c22 * g2) * inv
+    c1 = normal_equations(x, y, z, jac=False)[0]
+    keep = ~(np.isfinite(c1) & (c1 <= c0))
+    x, y, z = (np.where(keep, s0, s1) for s0, s1 in zip(start, (x, y, z)))
+    return np.stack([x, y, z], axis=-1).reshape(*batch, 3)
+
+
+class TriangulationResult(NamedTuple):
+    """Points and what to trust them for.
+
+    Attributes
+    ----------
+    X : (..., 3) points, rig frame, m (NaN where not triangulated).
+    residuals_px : (..., N, 2) panorama-pixel residuals per camera (NaN where not seen).
+    rms_px : (...,) RMS residual over the cameras that see the point, px.
+    n_views : (...,) number of cameras that see the point.
+    method : the method used.
+    """
+
+    X: NDArray
+    residuals_px: NDArray
+    rms_px: NDArray
+    n_views: NDArray
+    method: str
+
+
+def triangulate(C: ArrayLike, d: ArrayLike, *, pano_scale: float, visible: ArrayLike | None = None,
+                method: str = "gauss-newton", iters: int = 3) -> TriangulationResult:
+    """Triangulate points seen by a rotation-free rig.
+
+    Parameters
+    ----------
+    C : (N, 3) camera centres, rig frame, m.
+    d : (..., N, 3) rays toward the points, rig frame (NaN or ``visible`` False where unseen).
+    pano_scale : panorama px per rad, for the residuals and the Gauss-Newton refinement.
+    method : ``"midpoint"``, ``"dlt"`` or ``"gauss-newton"`` (midpoint, then refined; the default).
+    """
+    if method not in ("midpoint", "dlt", "gauss-newton"):
+        raise ParameterError(f"triangulate: method must be midpoint, dlt or gauss-newton, got {method!r}")
+    C, dd, vis = _inputs(C, d, visible)
+    X = triangulate_dlt(C, dd, vis) if method == "dlt" else triangulate_midpoint(C, dd, vis)
+    ae = np.where(vis[..., None], azimuth_elevation(dd), np.nan)
+    if method == "gauss-newton":
+        ok = np.isfinite(X).all(axis=-1)
+        X = np.where(ok[..., None], refine_gauss_newton(np.where(ok[..., None], X, 0.0), C, dd, pano_scale, vis,
+                                                        iters), np.nan)
+    r = pano_residuals(X, C, np.where(vis[..., None], ae, 0.0), pano_scale)
+    r = np.where(vis[..., None], r, np.nan)
+    n = vis.sum(axis=-1)
+    with np.errstate(invalid="ignore"):
+        rms = np.sqrt(np.nanmean(np.sum(r**2, axis=-1), axis=-1)) if r.size else np.zeros(n.shape)
+    return TriangulationResult(X, r, rms, n, method)
