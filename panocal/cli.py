@@ -20,6 +20,7 @@ COMMANDS = {
     "unwarp": "panocal.unwarp",
     "calibrate": "panocal.calibrate_cli",
     "rig": "panocal.rig_cli",
+    "reconstruct": "panocal.reconstruct_cli",
 }
 
 

@@ -1,0 +1,103 @@
+"""Reconstruction of the synthetic rig scene: correct correspondences, a point cloud, the CLI."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from panocal.errors import PanocalError
+from panocal.geometry.poses import T_from_R_t, rot_x
+from panocal.io import Calibration, save_calibration
+from panocal.reconstruct.export import read_ply, write_ply
+from panocal.reconstruct.pipeline import reconstruct_set
+from panocal.synth.scene import make_world
+
+
+@pytest.fixture(scope="module")
+def world():
+    return make_world(0, size=(640, 640), n_points=100)
+
+
+def _correct(world, pc):
+    """Per point: every observation's ray hits the scene where the point was triangulated."""
+    C = pc.centres
+    ok = np.zeros(len(pc), bool)
+    for k in range(len(pc)):
+        hits = []
+        for c in range(len(pc.names)):
+            j = pc.tracks.kp[k, c]
+            if j >= 0:
+                d = pc.features[c].rays[j]
+                t, _, _ = world.scene.intersect(C[c][None], d[None])
+                hits.append(C[c] + t[0] * d)
+        dist = np.linalg.norm(np.array(hits) - pc.X[k], axis=1)
+        ok[k] = np.all(dist < max(0.03, 0.02 * np.linalg.norm(pc.X[k] - C.mean(axis=0))))
+    return ok
+
+
+def test_correspondences_are_correct_and_cover_the_scene(world):
+    rig = world.rig
+    pc = reconstruct_set(world.images, dict(zip(rig.names, rig.models)), dict(zip(rig.names, rig.T_rig_cam)))
+    ok = _correct(world, pc)
+    az = np.degrees(np.arctan2(pc.X[:, 1], pc.X[:, 0]))
+    sectors = np.histogram(az, bins=12, range=(-180, 180))[0]
+    print(f"{len(pc)} points, {ok.mean():.1%} correct, by views {pc.tracks.stats['by_views']}, "
+          f"per 30-degree sector {sectors.tolist()}, timings {pc.timings_s}")
+    assert len(pc) >= 500 and ok.mean() >= 0.90
+    assert (sectors > 0).sum() >= 10  # all around the rig
+    assert np.all(pc.n_views >= 3) and np.all(pc.sigma_m > 0) and np.median(pc.rms_px) < 0.5
+    # the expected error is honest: correct points are within a few sigma of the surface
+    C = pc.centres
+    good = np.flatnonzero(ok)
+    err = []
+    for k in good[:200]:
+        c = int(np.flatnonzero(pc.tracks.kp[k] >= 0)[0])
+        d = pc.X[k] - C[c]
+        t, _, _ = world.scene.intersect(C[c][None], (d / np.linalg.norm(d))[None])
+        err.append(abs(t[0] - np.linalg.norm(d)))
+    assert np.median(np.array(err) / pc.sigma_m[good[:200]]) < 3
+
+
+def test_ply_round_trip_and_bad_files(tmp_path):
+    X = np.random.default_rng(0).normal(size=(7, 3))
+    p = write_ply(tmp_path / "p.ply", X, np.full((7, 3), 100), np.linspace(0.001, 0.007, 7), [3] * 7)
+    r = read_ply(p)
+    assert np.array_equal(np.stack([r["x"], r["y"], r["z"]], 1), X) and r["views"].tolist() == [3] * 7
+    assert np.allclose(r["sigma"], np.linspace(0.001, 0.007, 7))
+    (tmp_path / "cut.ply").write_bytes(p.read_bytes()[:-5])
+    with pytest.raises(PanocalError, match="cut.ply: truncated"):
+        read_ply(tmp_path / "cut.ply")
+    (tmp_path / "no.ply").write_bytes(b"hello")
+    with pytest.raises(PanocalError, match="no.ply: not a PLY file"):
+        read_ply(tmp_path / "no.ply")
+
+
+def test_cli_runs_the_rig_check_first_and_writes_the_cloud(world, tmp_path):
+    rig = world.rig
+    for n, img in world.images.items():
+        cv2.imwrite(str(tmp_path / f"{n}.png"), img[..., ::-1] if img.ndim == 3 else img)
+    calibs = []
+    for n, T, m in zip(rig.names, rig.T_rig_cam, rig.models):
+        calibs.append(str(save_calibration(tmp_path / f"cal_{n}.json", Calibration(m, camera_name=n, T_rig_cam=T,
+                                                                                  image_size=(640, 640)))))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "panocal.cli", "reconstruct", "--rig", "vertical-square", "--calib", *calibs]
+    res = subprocess.run(cmd + [*(str(tmp_path / f"{n}.png") for n in rig.names), "-o", str(out)],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    cloud = read_ply(out / "points.ply")
+    assert summary["rig_check_ok"] and len(cloud) == summary["points"] >= 500
+    assert set(summary["timings_s"]) >= {"unwarp", "features", "match+triangulate", "total"}
+    # a camera bumped by a degree: refused, unless forced
+    bumped = json.loads(open(calibs[3]).read())
+    bumped["T_rig_cam"] = (np.array(bumped["T_rig_cam"]) @ T_from_R_t(rot_x(np.radians(1.0)), [0, 0, 0])).tolist()
+    (tmp_path / "cal_d.json").write_text(json.dumps(bumped))
+    res = subprocess.run(cmd + [str(tmp_path), "-o", str(tmp_path / "out2")], capture_output=True, text=True)
+    assert res.returncode == 1 and "d tilted" in res.stderr and "--force" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "out2").exists()
+    res = subprocess.run(cmd + [str(tmp_path), "-o", str(tmp_path / "out3"), "--force"], capture_output=True, text=True)
+    assert res.returncode == 0 and "going on (--force)" in res.stderr
