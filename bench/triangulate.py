@@ -1,0 +1,95 @@
+"""Benchmark: vectorised triangulation of four-camera observations against pycolmap, per point.
+
+On SPEC §7's setup (vertical square of 1 m sides, points 1.5-10 m out, Z in [-1.5, 1.5] m, 0.5 px
+noise on 4000 px equirectangular panoramas) it times, in the same run:
+
+  * ``pycolmap.triangulate_multi_view_point`` called once per point (as its users call it);
+  * panocal's midpoint (component-wise, all points at once) and the DLT;
+  * panocal's Gauss-Newton refinement on panorama pixels (from the midpoint);
+  * a memory copy of the observations (the floor),
+
+and prints the accuracy of each (median / p95 3-D error, mm). The last line is the headline: the
+throughput ratios against pycolmap.
+
+    python bench/triangulate.py [--points 200000] [--pycolmap-points 20000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+import pycolmap
+
+from panocal.geometry.triangulate import azimuth_elevation, refine_gauss_newton, triangulate_dlt, triangulate_midpoint
+
+T = 0.5 / math.sqrt(2)
+C = np.array([[T, T, .5], [T, T, -.5], [-T, -T, .5], [-T, -T, -.5]])
+S = 4000 / (2 * math.pi)
+
+
+def data(n, rng):
+    r, ph, z = rng.uniform(1.5, 10, n), rng.uniform(-math.pi, math.pi, n), rng.uniform(-1.5, 1.5, n)
+    X = np.stack([r * np.cos(ph), r * np.sin(ph), z], -1)
+    ae = azimuth_elevation(X[:, None] - C) + rng.normal(scale=0.5 / S, size=(n, 4, 2))
+    d = np.stack([np.cos(ae[..., 1]) * np.cos(ae[..., 0]), np.cos(ae[..., 1]) * np.sin(ae[..., 0]),
+                  np.sin(ae[..., 1])], -1)
+    return X, d
+
+
+def best_of(fn, repeats=5):
+    times = []
+    out = None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return min(times), out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--points", type=int, default=200_000)
+    ap.add_argument("--pycolmap-points", type=int, default=20_000)
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    X, d = data(args.points, rng)
+    n = len(X)
+
+    # pycolmap: cams_from_world are [I | -C] (rotation-free rig), rays in each camera's frame
+    poses = [np.hstack([np.eye(3), -c[:, None]]) for c in C]
+    m = min(args.pycolmap_points, n)
+    t = time.perf_counter()
+    Xc = np.array([np.ravel(pycolmap.triangulate_multi_view_point(poses, d[k])) for k in range(m)])
+    t_colmap = time.perf_counter() - t
+    rate = {"pycolmap.triangulate_multi_view_point (per point)": m / t_colmap}
+    err = {"pycolmap.triangulate_multi_view_point (per point)": 1e3 * np.linalg.norm(Xc - X[:m], axis=1)}
+
+    t_copy, _ = best_of(lambda: d.copy())
+    t_mid, Xm = best_of(lambda: triangulate_midpoint(C, d))
+    t_dlt, Xd = best_of(lambda: triangulate_dlt(C, d), repeats=2)
+    t_gn, Xg = best_of(lambda: refine_gauss_newton(Xm, C, d, S, iters=2))
+    t_both, _ = best_of(lambda: refine_gauss_newton(triangulate_midpoint(C, d), C, d, S, iters=2))
+    rate |= {"memory copy of the rays (floor)": n / t_copy, "panocal midpoint": n / t_mid, "panocal DLT": n / t_dlt,
+             "panocal Gauss-Newton (2 steps, from the midpoint)": n / t_gn,
+             "panocal midpoint + Gauss-Newton": n / t_both}
+    err |= {"panocal midpoint": 1e3 * np.linalg.norm(Xm - X, axis=1), "panocal DLT": 1e3 * np.linalg.norm(Xd - X, axis=1),
+            "panocal Gauss-Newton (2 steps, from the midpoint)": 1e3 * np.linalg.norm(Xg - X, axis=1),
+            "panocal midpoint + Gauss-Newton": 1e3 * np.linalg.norm(Xg - X, axis=1)}
+    agree = np.abs(Xc - Xm[:m]).max()
+    print(f"{n} points (pycolmap: the first {m}), four cameras, 0.5 px on 4000 px panoramas")
+    print(f"{'method':52s} {'points/s':>12s} {'x pycolmap':>10s} {'median mm':>10s} {'p95 mm':>8s}")
+    base = rate["pycolmap.triangulate_multi_view_point (per point)"]
+    for k, v in rate.items():
+        e = err.get(k)
+        print(f"{k:52s} {v:12.0f} {v / base:10.1f} " + (f"{np.median(e):10.2f} {np.percentile(e, 95):8.1f}"
+                                                         if e is not None else ""))
+    print(f"pycolmap and panocal's midpoint agree to {agree:.2e} m")
+    print(f"headline: midpoint {rate['panocal midpoint'] / base:.1f}x pycolmap per-point, Gauss-Newton "
+          f"{rate['panocal midpoint + Gauss-Newton'] / base:.1f}x (pycolmap {base:.0f} points/s)")
+
+
+if __name__ == "__main__":
+    main()
