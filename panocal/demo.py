@@ -4,13 +4,15 @@
 
 Renders the paper's rig (four hyperbolic cameras on a vertical square) in a textured synthetic room,
 writes each camera's mirror image, calibration file and ground truth, unwarps every image to an
-equirectangular panorama, and writes ``index.html`` showing all of it. Finishes in well under a
-minute on 2 cores.
+equirectangular panorama, checks the rig against its layout, reconstructs the scene from the four
+images (points.ply) and measures it against the ground truth, and writes ``index.html`` showing all
+of it. Finishes in well under a minute on 2 cores.
 """
 
 from __future__ import annotations
 
 import argparse
+import html
 import json
 import time
 from pathlib import Path
@@ -21,9 +23,12 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from panocal.io import Calibration, save_calibration
+from panocal.reconstruct.export import write_ply
+from panocal.reconstruct.pipeline import reconstruct_set
+from panocal.rigs.check import checked_rig
 from panocal.panorama import PanoramaSpec, get_unwarper
 from panocal.io.atomic import atomic_write_text
-from panocal.report import html_page, img_tag
+from panocal.report import agg_figure, html_page, img_tag
 from panocal.synth.camera import default_camera
 from panocal.synth.scene import SyntheticRig, make_world
 
@@ -64,8 +69,8 @@ def run(args: argparse.Namespace) -> int:
             cv2.imwrite(str(out / "images" / f"{name}.png"), _to_bgr(world.images[name]))
             save_calibration(out / "calib" / f"{name}.json",
                              Calibration(model=model_i, camera_name=name, image_size=(args.size, args.size),
-                                         metadata={"source": "panocal demo (synthetic, exact)",
-                                                   "T_rig_cam": T.tolist()}))
+                                         metadata={"source": "panocal demo (synthetic, exact)"}, T_rig_cam=T,
+                                         rig={"layout": "vertical-square"}))
             progress.advance(task)
         obs = world.observations
         truth = {"points_rig_m": world.points.tolist(),
@@ -82,6 +87,16 @@ def run(args: argparse.Namespace) -> int:
             cv2.imwrite(str(out / "panoramas" / f"{name}_equirect.png"), _to_bgr(panos[name]))
             progress.advance(task)
         timings["unwarp"] = time.perf_counter() - t0
+
+        task = progress.add_task("rig check and reconstruction", total=1)
+        t0 = time.perf_counter()
+        check = checked_rig("vertical-square", sorted((out / "calib").glob("*.json")))
+        cloud = reconstruct_set(world.images, dict(zip(rig.names, rig.models)), dict(zip(rig.names, rig.T_rig_cam)))
+        write_ply(out / "points.ply", cloud.X, cloud.colour, cloud.sigma_m, cloud.n_views)
+        err = _surface_error(world, cloud)
+        timings["reconstruct"] = time.perf_counter() - t0
+        progress.advance(task)
+    _plot_cloud(cloud, err, out / "reconstruction.png")
 
     seen = obs.visible
     sections = [
@@ -100,12 +115,24 @@ def run(args: argparse.Namespace) -> int:
          "in the same column.</p>"
          + "".join(f"<figure>{img_tag(f'panoramas/{n}_equirect.png', width='100%')}"
                    f"<figcaption>camera {n}</figcaption></figure>" for n in rig.names)),
+        ("Rig check", f"<p>{html.escape(check.summary())}</p>"),
+        ("Reconstruction",
+         f"<p>{len(cloud)} points from the four images (SIFT on the panoramas, matched along the rig's "
+         f"epipolar planes, tracks of three or four cameras, rays triangulated and refined on panorama "
+         f"pixels; <code>points.ply</code>). Against the true surfaces: median error "
+         f"{1e3 * np.median(err):.1f} mm, 90th percentile {1e3 * np.percentile(err, 90):.1f} mm, "
+         f"{np.mean(err < 3 * cloud.sigma_m):.1%} within three times their expected error (1-sigma at "
+         f"0.5 px noise, median {1e3 * np.median(cloud.sigma_m):.1f} mm).</p>"
+         + img_tag("reconstruction.png", "top view of the reconstructed points, coloured by their error")),
     ]
     total = time.perf_counter() - t_start
     timing_text = ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())
     page = html_page("panocal demo", sections, footer=f"seed {args.seed}; {timing_text}; total {total:.1f} s")
     index = atomic_write_text(out / "index.html", page)
-    console.print(f"wrote {len(rig)} mirror images, calibrations, panoramas and ground truth to {out}/")
+    console.print(f"{check.summary()}")
+    console.print(f"reconstructed {len(cloud)} points: median error {1e3 * np.median(err):.1f} mm against the true "
+                  f"surfaces, {np.mean(err < 3 * cloud.sigma_m):.1%} within three times their expected error")
+    console.print(f"wrote {len(rig)} mirror images, calibrations, panoramas, ground truth and points.ply to {out}/")
     console.print(f"open {index.resolve()}")
     return 0
 
@@ -116,3 +143,35 @@ def _overlay(src: str, q: np.ndarray, size: int, name: str) -> str:
     return (f'<figure class="overlay"><div class="stack">{img_tag(src)}'
             f'<svg viewBox="0 0 {size} {size}" class="dots">{dots}</svg></div>'
             f"<figcaption>camera {name}</figcaption></figure>")
+
+
+def _surface_error(world, cloud) -> np.ndarray:
+    """(P,) distance of each point to the scene along its first camera's ray, m."""
+    C = cloud.centres
+    err = np.full(len(cloud), np.nan)
+    for c in range(len(cloud.names)):
+        sel = np.flatnonzero((cloud.tracks.kp[:, c] >= 0) & np.isnan(err))
+        if not len(sel):
+            continue
+        d = cloud.X[sel] - C[c]
+        r = np.linalg.norm(d, axis=1)
+        t, _, _ = world.scene.intersect(np.broadcast_to(C[c], d.shape), d / r[:, None])
+        err[sel] = np.abs(t - r)
+    return err
+
+
+def _plot_cloud(cloud, err, path: Path) -> None:
+    from matplotlib.colors import LogNorm
+
+    fig = agg_figure(7, 6)
+    ax = fig.subplots()
+    sc = ax.scatter(cloud.X[:, 0], cloud.X[:, 1], c=np.clip(err, 1e-4, None) * 1e3, s=4, cmap="viridis",
+                    norm=LogNorm(vmin=1, vmax=100))
+    ax.plot(cloud.centres[:, 0], cloud.centres[:, 1], "r^", ms=8, label="cameras")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{len(cloud)} reconstructed points, top view")
+    ax.legend(loc="upper right")
+    fig.colorbar(sc, ax=ax, label="error against the true surface (mm)")
+    fig.savefig(path, dpi=100, facecolor="white")

@@ -21,6 +21,11 @@ def test_demo_writes_images_calibrations_panoramas_and_a_page(tmp_path):
     res = run_cli("demo", "--out", str(out), "--size", "320", "--points", "100")
     assert res.returncode == 0, res.stderr
     assert str(out) in res.stdout and "index.html" in res.stdout
+    assert "rig check passed" in res.stdout and "reconstructed" in res.stdout
+    from panocal.reconstruct.export import read_ply
+
+    cloud = read_ply(out / "points.ply")
+    assert len(cloud) > 50 and np.all(cloud["views"] >= 3) and "Reconstruction" in (out / "index.html").read_text()
     page = (out / "index.html").read_text()
     for name in "abcd":
         img = cv2.imread(str(out / "images" / f"{name}.png"))
