@@ -6,8 +6,9 @@ CALIB are the rig calibration files (``panocal rig calibrate``: each with its ca
 pose in the rig). IMAGES are one image per camera, matched by camera name: files named
 ``<camera>.<ext>`` or a folder holding them. The rig check runs first and stops a rig that fails it
 (``--force`` goes on anyway, ``--accept-derotation`` lets derotatable tilts pass). Writes
-OUTDIR/points.ply (colour, per-point 1-sigma error, views) and OUTDIR/summary.json (counts and the
-time of each stage).
+OUTDIR/points.ply (colour, per-point 1-sigma error, views), OUTDIR/colmap/ (a COLMAP sparse model:
+equirectangular cameras posed in the rig, images, points and tracks) and OUTDIR/summary.json (counts
+and the time of each stage).
 """
 
 from __future__ import annotations
@@ -99,6 +100,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_ply(out / "points.ply", pc.X, pc.colour, pc.sigma_m, pc.n_views)
+    from panocal.reconstruct.colmap import to_pycolmap
+
+    (out / "colmap").mkdir(exist_ok=True)
+    to_pycolmap(pc).write(str(out / "colmap"))
     summary = {"format": "panocal.reconstruction-summary", "version": 1, "layout": check.layout.name,
                "rig_check_ok": check.ok, "cameras": list(pc.names), "points": len(pc),
                "by_views": pc.tracks.stats.get("by_views", {}), "median_sigma_m": float(np.median(pc.sigma_m))

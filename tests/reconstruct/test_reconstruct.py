@@ -6,6 +6,7 @@ import sys
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 
 from panocal.errors import PanocalError
@@ -92,6 +93,8 @@ def test_cli_runs_the_rig_check_first_and_writes_the_cloud(world, tmp_path):
     cloud = read_ply(out / "points.ply")
     assert summary["rig_check_ok"] and len(cloud) == summary["points"] >= 500
     assert set(summary["timings_s"]) >= {"unwarp", "features", "match+triangulate", "total"}
+    model = pycolmap.Reconstruction(str(out / "colmap"))
+    assert model.num_points3D() == len(cloud) and model.num_images() == 4
     # a camera bumped by a degree: refused, unless forced
     bumped = json.loads(open(calibs[3]).read())
     bumped["T_rig_cam"] = (np.array(bumped["T_rig_cam"]) @ T_from_R_t(rot_x(np.radians(1.0)), [0, 0, 0])).tolist()
@@ -101,3 +104,23 @@ def test_cli_runs_the_rig_check_first_and_writes_the_cloud(world, tmp_path):
     assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "out2").exists()
     res = subprocess.run(cmd + [str(tmp_path), "-o", str(tmp_path / "out3"), "--force"], capture_output=True, text=True)
     assert res.returncode == 0 and "going on (--force)" in res.stderr
+
+
+def test_pycolmap_export_reprojects_like_panocal(world, tmp_path):
+    from panocal.reconstruct.colmap import to_pycolmap
+
+    rig = world.rig
+    pc = reconstruct_set(world.images, dict(zip(rig.names, rig.models)), dict(zip(rig.names, rig.T_rig_cam)))
+    rec = to_pycolmap(pc)
+    rec.update_point_3d_errors()
+    err = rec.compute_mean_reprojection_error()
+    print(f"COLMAP mean reprojection error {err:.3f} px; panocal rms {np.mean(pc.rms_px):.3f} px")
+    # COLMAP's own camera model agrees with panocal's panorama residuals (a wrong frame: tens of px)
+    assert 0 < err < 1.2 * np.mean(pc.rms_px) and err < 1.0
+    assert rec.num_points3D() == len(pc) and rec.compute_num_observations() == int((pc.tracks.kp >= 0).sum())
+    for k, name in enumerate(pc.names):
+        img = rec.image(k + 1)
+        assert img.name == f"{name}.png"
+        assert np.allclose(img.projection_center(), pc.centres[k])
+    rec.write(str(tmp_path))
+    assert pycolmap.Reconstruction(str(tmp_path)).num_points3D() == len(pc)
