@@ -63,34 +63,72 @@ def triangulate_midpoint(C: ArrayLike, d: ArrayLike, visible: ArrayLike | None =
     >>> triangulate_midpoint(C, X - C).round(12).tolist()
     [0.3, 2.0, 0.5]
     """
-    C, d, vis = _inputs(C, d, visible)
-    X = _midpoint(C, d, vis)
-    return X
+    C = check_shape(C, "N,3", "C")
+    d = check_shape(d, "...,3", "d")
+    if d.ndim < 2 or d.shape[-2] != C.shape[0]:
+        raise ParameterError(f"triangulate: d must be (..., {C.shape[0]}, 3) for {C.shape[0]} cameras, got {d.shape}")
+    d2 = d.reshape(-1, d.shape[-2], 3)
+    vis = None if visible is None else np.asarray(visible, bool).reshape(-1, d.shape[-2])
+    return _midpoint_blocks(C, d2, vis).reshape(*d.shape[:-2], 3)
 
 
-def _midpoint(C: NDArray, d: NDArray, vis: NDArray) -> NDArray:
-    """The midpoint solve, component-wise (structure of arrays): the normal equations
-    A X = b with A = sum_i (I - d_i d_iᵀ), b = sum_i (I - d_i d_iᵀ) C_i accumulated camera by
-    camera, then the symmetric 3x3 inverse by its adjugate. ``d`` is unit and zero where unseen."""
-    batch = d.shape[:-2]
-    dd = np.moveaxis(d.reshape(-1, d.shape[-2], 3), 0, -1)        # (N, 3, M), contiguous per component
-    w = np.ascontiguousarray(vis.reshape(-1, vis.shape[-1]).T, dtype=float)   # (N, M)
-    M = dd.shape[-1]
-    a00, a11, a22, a01, a02, a12, b0, b1, b2 = (np.zeros(M) for _ in range(9))
-    for i in range(C.shape[0]):
-        dx, dy, dz = dd[i]
-        wi = w[i]
+#: Points per block in the component-wise solvers: their temporaries stay in the CPU's cache.
+BLOCK = 8192
+
+
+def _blocks(d: NDArray, visible):
+    """(m0, m1, D) per block of points: D (3, N, m1 - m0) contiguous component arrays of the rays
+    d (M, N, 3), zero where unseen (NaN, or ``visible`` (M, N) False). The transpose is made per
+    block, in the CPU's cache."""
+    M = d.shape[0]
+    for m0 in range(0, M, BLOCK):
+        m1 = min(M, m0 + BLOCK)
+        D = np.ascontiguousarray(d[m0:m1].transpose(2, 1, 0), dtype=np.float64)
+        if visible is not None:
+            D *= visible[m0:m1].T[None]
+        np.nan_to_num(D, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        yield m0, m1, D
+
+
+def _midpoint_blocks(C: NDArray, d: NDArray, visible) -> NDArray:
+    """:func:`_midpoint_soa` block by block over rays d (M, N, 3); returns (M, 3)."""
+    out = np.empty((d.shape[0], 3))
+    for m0, m1, D in _blocks(d, visible):
+        out[m0:m1] = _midpoint_soa(C, D)
+    return out
+
+
+def _midpoint_soa(C: NDArray, D: NDArray) -> NDArray:
+    """The midpoint solve on component arrays D (3, N, M) (rays of any length, zero where unseen):
+    the rays are made unit, then the normal equations A X = b, A = sum_i w_i (I - d_i d_iᵀ),
+    b = sum_i w_i (I - d_i d_iᵀ) C_i are accumulated camera by camera in place, and solved by the
+    symmetric 3x3 adjugate. Returns (M, 3), NaN where fewer than two rays or parallel rays."""
+    N, k = D.shape[1], D.shape[2]
+    n2 = np.einsum("cnm,cnm->nm", D, D)
+    w = n2 > 0
+    np.sqrt(n2, out=n2)
+    n2[~w] = 1.0
+    D /= n2[None]
+    cnt = w.sum(axis=0).astype(np.float64)
+    b0, b1, b2 = C.T @ w                                              # sum_i w_i C_i
+    a00, a11, a22 = cnt.copy(), cnt.copy(), cnt.copy()
+    a01, a02, a12 = np.zeros((3, k))
+    dc, tmp = np.empty((2, k))
+    for i in range(N):
+        dx, dy, dz = D[0, i], D[1, i], D[2, i]
         cx, cy, cz = C[i]
-        a00 += wi - dx * dx
-        a11 += wi - dy * dy
-        a22 += wi - dz * dz
-        a01 -= dx * dy
-        a02 -= dx * dz
-        a12 -= dy * dz
-        dc = dx * cx + dy * cy + dz * cz
-        b0 += wi * cx - dx * dc
-        b1 += wi * cy - dy * dc
-        b2 += wi * cz - dz * dc
+        a00 -= np.multiply(dx, dx, out=tmp)
+        a01 -= np.multiply(dx, dy, out=tmp)
+        a02 -= np.multiply(dx, dz, out=tmp)
+        a11 -= np.multiply(dy, dy, out=tmp)
+        a12 -= np.multiply(dy, dz, out=tmp)
+        a22 -= np.multiply(dz, dz, out=tmp)
+        np.multiply(dx, cx, out=dc)
+        dc += np.multiply(dy, cy, out=tmp)
+        dc += np.multiply(dz, cz, out=tmp)
+        b0 -= np.multiply(dx, dc, out=tmp)
+        b1 -= np.multiply(dy, dc, out=tmp)
+        b2 -= np.multiply(dz, dc, out=tmp)
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
@@ -98,12 +136,13 @@ def _midpoint(C: NDArray, d: NDArray, vis: NDArray) -> NDArray:
     c12 = a01 * a02 - a00 * a12
     c22 = a00 * a11 - a01 * a01
     det = a00 * c00 + a01 * c01 + a02 * c02
-    ok = (w.sum(axis=0) >= 2) & (np.abs(det) > 1e-12)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(ok, 1.0 / det, np.nan)
-    X = np.stack([(c00 * b0 + c01 * b1 + c02 * b2) * inv, (c01 * b0 + c11 * b1 + c12 * b2) * inv,
-                  (c02 * b0 + c12 * b1 + c22 * b2) * inv], axis=-1)
-    return X.reshape(*batch, 3)
+    ok = (cnt >= 2) & (np.abs(det) > 1e-12)
+    inv = np.divide(1.0, det, out=np.full(k, np.nan), where=ok)
+    out = np.empty((k, 3))
+    out[:, 0] = (c00 * b0 + c01 * b1 + c02 * b2) * inv
+    out[:, 1] = (c01 * b0 + c11 * b1 + c12 * b2) * inv
+    out[:, 2] = (c02 * b0 + c12 * b1 + c22 * b2) * inv
+    return out
 
 
 def triangulate_dlt(C: ArrayLike, d: ArrayLike, visible: ArrayLike | None = None) -> NDArray:
