@@ -206,8 +206,19 @@ def refine_gauss_newton(X0: ArrayLike, C: ArrayLike, d: ArrayLike, pano_scale: f
     -------
     (..., 3) refined points; a point whose cost does not go down keeps ``X0``.
     """
-    C, d, vis = _inputs(C, d, visible)
     X0 = np.asarray(X0, float)
+    d = np.asarray(d, float)
+    flat = X0.reshape(-1, 3)
+    if flat.shape[0] > BLOCK:  # block by block: the temporaries stay in the CPU's cache
+        dd = d.reshape(flat.shape[0], -1, 3)
+        vv = None if visible is None else np.asarray(visible, bool).reshape(flat.shape[0], -1)
+        out = np.empty_like(flat)
+        for m0 in range(0, flat.shape[0], BLOCK):
+            m1 = min(flat.shape[0], m0 + BLOCK)
+            out[m0:m1] = refine_gauss_newton(flat[m0:m1], C, dd[m0:m1], pano_scale,
+                                             None if vv is None else vv[m0:m1], iters)
+        return out.reshape(X0.shape)
+    C, d, vis = _inputs(C, d, visible)
     batch = X0.shape[:-1]
     dd = np.moveaxis(d.reshape(-1, d.shape[-2], 3), 0, -1)        # (N, 3, M)
     w = np.ascontiguousarray(vis.reshape(-1, vis.shape[-1]).T, dtype=float)
