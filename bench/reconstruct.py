@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from panocal.panorama import clear_memory_cache
+from panocal.reconstruct.evaluate import correct_tracks, surface_error
 from panocal.reconstruct.pipeline import reconstruct_set
 from panocal.synth.scene import make_world
 
@@ -41,20 +42,8 @@ def main():
     cold = reconstruct_set(world.images, models, poses)
     warm = reconstruct_set(world.images, models, poses)
     # correctness against the scene
-    C = warm.centres
-    ok, err = [], []
-    for k in range(len(warm)):
-        hits = []
-        for c in range(len(warm.names)):
-            j = warm.tracks.kp[k, c]
-            if j >= 0:
-                d = warm.features[c].rays[j]
-                tt, _, _ = world.scene.intersect(C[c][None], d[None])
-                hits.append(C[c] + tt[0] * d)
-        dist = np.linalg.norm(np.array(hits) - warm.X[k], axis=1)
-        ok.append(np.all(dist < max(0.03, 0.02 * np.linalg.norm(warm.X[k] - C.mean(axis=0)))))
-        err.append(dist.mean())
-    ok, err = np.array(ok), 1e3 * np.array(err)
+    ok = correct_tracks(world.scene, warm)
+    err = 1e3 * surface_error(world.scene, warm)
     sift = cv2.SIFT_create(nfeatures=4000)
     t = time.perf_counter()
     for img in world.images.values():
@@ -65,7 +54,7 @@ def main():
         img.copy()
     t_copy = time.perf_counter() - t
     print(f"{len(warm)} points from 4 cameras, by views {warm.tracks.stats['by_views']}; {ok.mean():.1%} correct; "
-          f"median distance of the correct ones to the surface {np.median(err[ok]):.1f} mm; median 1-sigma "
+          f"median distance of the correct ones to the surface along their first ray {np.median(err[ok]):.1f} mm; median 1-sigma "
           f"{1e3 * np.median(warm.sigma_m):.1f} mm; panoramas {warm.pano_width} px wide")
     print(f"{'stage':22s} {'cold s':>8s} {'warm s':>8s}")
     for k in warm.timings_s:

@@ -23,6 +23,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from panocal.io import Calibration, save_calibration
+from panocal.reconstruct.evaluate import surface_error
 from panocal.reconstruct.export import write_ply
 from panocal.reconstruct.pipeline import reconstruct_set
 from panocal.rigs.check import checked_rig
@@ -93,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         check = checked_rig("vertical-square", sorted((out / "calib").glob("*.json")))
         cloud = reconstruct_set(world.images, dict(zip(rig.names, rig.models)), dict(zip(rig.names, rig.T_rig_cam)))
         write_ply(out / "points.ply", cloud.X, cloud.colour, cloud.sigma_m, cloud.n_views)
-        err = _surface_error(world, cloud)
+        err = surface_error(world.scene, cloud)
         timings["reconstruct"] = time.perf_counter() - t0
         progress.advance(task)
     _plot_cloud(cloud, err, out / "reconstruction.png")
@@ -143,21 +144,6 @@ def _overlay(src: str, q: np.ndarray, size: int, name: str) -> str:
     return (f'<figure class="overlay"><div class="stack">{img_tag(src)}'
             f'<svg viewBox="0 0 {size} {size}" class="dots">{dots}</svg></div>'
             f"<figcaption>camera {name}</figcaption></figure>")
-
-
-def _surface_error(world, cloud) -> np.ndarray:
-    """(P,) distance of each point to the scene along its first camera's ray, m."""
-    C = cloud.centres
-    err = np.full(len(cloud), np.nan)
-    for c in range(len(cloud.names)):
-        sel = np.flatnonzero((cloud.tracks.kp[:, c] >= 0) & np.isnan(err))
-        if not len(sel):
-            continue
-        d = cloud.X[sel] - C[c]
-        r = np.linalg.norm(d, axis=1)
-        t, _, _ = world.scene.intersect(np.broadcast_to(C[c], d.shape), d / r[:, None])
-        err[sel] = np.abs(t - r)
-    return err
 
 
 def _plot_cloud(cloud, err, path: Path) -> None:

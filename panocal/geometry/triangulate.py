@@ -129,6 +129,14 @@ def _midpoint_soa(C: NDArray, D: NDArray) -> NDArray:
         b0 -= np.multiply(dx, dc, out=tmp)
         b1 -= np.multiply(dy, dc, out=tmp)
         b2 -= np.multiply(dz, dc, out=tmp)
+    return _solve_sym3((a00, a11, a22, a01, a02, a12), (b0, b1, b2), (cnt >= 2), np.nan)
+
+
+def _solve_sym3(A, b, ok, fill: float) -> NDArray:
+    """(k, 3) solutions of k symmetric 3x3 systems given by components A = (a00, a11, a22, a01,
+    a02, a12) and b = (b0, b1, b2), each (k,), by the adjugate; ``fill`` where not ``ok`` or singular."""
+    a00, a11, a22, a01, a02, a12 = A
+    b0, b1, b2 = b
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
@@ -136,12 +144,14 @@ def _midpoint_soa(C: NDArray, D: NDArray) -> NDArray:
     c12 = a01 * a02 - a00 * a12
     c22 = a00 * a11 - a01 * a01
     det = a00 * c00 + a01 * c01 + a02 * c02
-    ok = (cnt >= 2) & (np.abs(det) > 1e-12)
-    inv = np.divide(1.0, det, out=np.full(k, np.nan), where=ok)
-    out = np.empty((k, 3))
-    out[:, 0] = (c00 * b0 + c01 * b1 + c02 * b2) * inv
-    out[:, 1] = (c01 * b0 + c11 * b1 + c12 * b2) * inv
-    out[:, 2] = (c02 * b0 + c12 * b1 + c22 * b2) * inv
+    ok = ok & (np.abs(det) > 1e-12 * np.abs(a00 * a11 * a22 + 1e-300))
+    inv = np.divide(1.0, det, out=np.full(det.shape, np.nan), where=ok)
+    out = np.empty(det.shape + (3,))
+    out[..., 0] = (c00 * b0 + c01 * b1 + c02 * b2) * inv
+    out[..., 1] = (c01 * b0 + c11 * b1 + c12 * b2) * inv
+    out[..., 2] = (c02 * b0 + c12 * b1 + c22 * b2) * inv
+    if not np.isnan(fill):
+        out[~ok] = fill
     return out
 
 
@@ -273,19 +283,9 @@ def refine_gauss_newton(X0: ArrayLike, C: ArrayLike, d: ArrayLike, pano_scale: f
 
     c0 = normal_equations(x, y, z, jac=False)[0]
     for _ in range(iters):
-        _, (a00, a11, a22, a01, a02, a12), (g0, g1, g2) = normal_equations(x, y, z)
-        c00 = a11 * a22 - a12 * a12
-        c01 = a02 * a12 - a01 * a22
-        c02 = a01 * a12 - a02 * a11
-        c11 = a00 * a22 - a02 * a02
-        c12 = a01 * a02 - a00 * a12
-        c22 = a00 * a11 - a01 * a01
-        det = a00 * c00 + a01 * c01 + a02 * c02
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = np.where(np.abs(det) > 0, 1.0 / det, 0.0)
-        x = x - (c00 * g0 + c01 * g1 + c02 * g2) * inv
-        y = y - (c01 * g0 + c11 * g1 + c12 * g2) * inv
-        z = z - (c02 * g0 + c12 * g1 + c22 * g2) * inv
+        _, H, g = normal_equations(x, y, z)
+        step = _solve_sym3(H, g, np.ones(x.shape, bool), 0.0)
+        x, y, z = x - step[:, 0], y - step[:, 1], z - step[:, 2]
     c1 = normal_equations(x, y, z, jac=False)[0]
     keep = ~(np.isfinite(c1) & (c1 <= c0))
     x, y, z = (np.where(keep, s0, s1) for s0, s1 in zip(start, (x, y, z)))
@@ -335,5 +335,5 @@ def triangulate(C: ArrayLike, d: ArrayLike, *, pano_scale: float, visible: Array
     r = np.where(vis[..., None], r, np.nan)
     n = vis.sum(axis=-1)
     with np.errstate(invalid="ignore"):
-        rms = np.sqrt(np.nanmean(np.sum(r**2, axis=-1), axis=-1)) if r.size else np.zeros(n.shape)
+        rms = np.sqrt(np.nansum(np.sum(r**2, axis=-1), axis=-1) / np.where(n > 0, n, np.nan))
     return TriangulationResult(X, r, rms, n, method)

@@ -12,6 +12,7 @@ import pytest
 from panocal.errors import PanocalError
 from panocal.geometry.poses import T_from_R_t, rot_x
 from panocal.io import Calibration, save_calibration
+from panocal.reconstruct.evaluate import correct_tracks, surface_error
 from panocal.reconstruct.export import read_ply, write_ply
 from panocal.reconstruct.pipeline import reconstruct_set
 from panocal.synth.scene import make_world
@@ -22,27 +23,10 @@ def world():
     return make_world(0, size=(640, 640), n_points=100)
 
 
-def _correct(world, pc):
-    """Per point: every observation's ray hits the scene where the point was triangulated."""
-    C = pc.centres
-    ok = np.zeros(len(pc), bool)
-    for k in range(len(pc)):
-        hits = []
-        for c in range(len(pc.names)):
-            j = pc.tracks.kp[k, c]
-            if j >= 0:
-                d = pc.features[c].rays[j]
-                t, _, _ = world.scene.intersect(C[c][None], d[None])
-                hits.append(C[c] + t[0] * d)
-        dist = np.linalg.norm(np.array(hits) - pc.X[k], axis=1)
-        ok[k] = np.all(dist < max(0.03, 0.02 * np.linalg.norm(pc.X[k] - C.mean(axis=0))))
-    return ok
-
-
 def test_correspondences_are_correct_and_cover_the_scene(world):
     rig = world.rig
     pc = reconstruct_set(world.images, dict(zip(rig.names, rig.models)), dict(zip(rig.names, rig.T_rig_cam)))
-    ok = _correct(world, pc)
+    ok = correct_tracks(world.scene, pc)
     az = np.degrees(np.arctan2(pc.X[:, 1], pc.X[:, 0]))
     sectors = np.histogram(az, bins=12, range=(-180, 180))[0]
     print(f"{len(pc)} points, {ok.mean():.1%} correct, by views {pc.tracks.stats['by_views']}, "
@@ -51,15 +35,8 @@ def test_correspondences_are_correct_and_cover_the_scene(world):
     assert (sectors > 0).sum() >= 10  # all around the rig
     assert np.all(pc.n_views >= 3) and np.all(pc.sigma_m > 0) and np.median(pc.rms_px) < 0.5
     # the expected error is honest: correct points are within a few sigma of the surface
-    C = pc.centres
-    good = np.flatnonzero(ok)
-    err = []
-    for k in good[:200]:
-        c = int(np.flatnonzero(pc.tracks.kp[k] >= 0)[0])
-        d = pc.X[k] - C[c]
-        t, _, _ = world.scene.intersect(C[c][None], (d / np.linalg.norm(d))[None])
-        err.append(abs(t[0] - np.linalg.norm(d)))
-    assert np.median(np.array(err) / pc.sigma_m[good[:200]]) < 3
+    err = surface_error(world.scene, pc)[ok]
+    assert np.median(err / pc.sigma_m[ok]) < 3
 
 
 def test_ply_round_trip_and_bad_files(tmp_path):
