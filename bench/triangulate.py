@@ -11,7 +11,7 @@ noise on 4000 px equirectangular panoramas) it times, in the same run:
 and prints the accuracy of each (median / p95 3-D error, mm). The last line is the headline: the
 throughput ratios against pycolmap.
 
-    python bench/triangulate.py [--points 200000] [--pycolmap-points 20000]
+    python bench/triangulate.py [--points 200000] [--pycolmap-points 10000] [--rounds 7]
 """
 
 from __future__ import annotations
@@ -52,43 +52,51 @@ def best_of(fn, repeats=5):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=200_000)
-    ap.add_argument("--pycolmap-points", type=int, default=20_000)
+    ap.add_argument("--pycolmap-points", type=int, default=10_000)
+    ap.add_argument("--rounds", type=int, default=7)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     X, d = data(args.points, rng)
     n = len(X)
 
-    # pycolmap: cams_from_world are [I | -C] (rotation-free rig), rays in each camera's frame
+    # pycolmap: cams_from_world are [I | -C] (rotation-free rig), rays in each camera's frame.
+    # The methods take turns, round after round, and the ratios are per round: the machine's speed
+    # drifts (turbo, neighbours) by tens of percent between runs, and so would separate timings.
     poses = [np.hstack([np.eye(3), -c[:, None]]) for c in C]
     m = min(args.pycolmap_points, n)
-    t = time.perf_counter()
-    Xc = np.array([np.ravel(pycolmap.triangulate_multi_view_point(poses, d[k])) for k in range(m)])
-    t_colmap = time.perf_counter() - t
-    rate = {"pycolmap.triangulate_multi_view_point (per point)": m / t_colmap}
-    err = {"pycolmap.triangulate_multi_view_point (per point)": 1e3 * np.linalg.norm(Xc - X[:m], axis=1)}
-
-    t_copy, _ = best_of(lambda: d.copy())
-    t_mid, Xm = best_of(lambda: triangulate_midpoint(C, d))
-    t_dlt, Xd = best_of(lambda: triangulate_dlt(C, d), repeats=2)
-    t_gn, Xg = best_of(lambda: refine_gauss_newton(Xm, C, d, S, iters=2))
-    t_both, _ = best_of(lambda: refine_gauss_newton(triangulate_midpoint(C, d), C, d, S, iters=2))
-    rate |= {"memory copy of the rays (floor)": n / t_copy, "panocal midpoint": n / t_mid, "panocal DLT": n / t_dlt,
-             "panocal Gauss-Newton (2 steps, from the midpoint)": n / t_gn,
-             "panocal midpoint + Gauss-Newton": n / t_both}
-    err |= {"panocal midpoint": 1e3 * np.linalg.norm(Xm - X, axis=1), "panocal DLT": 1e3 * np.linalg.norm(Xd - X, axis=1),
-            "panocal Gauss-Newton (2 steps, from the midpoint)": 1e3 * np.linalg.norm(Xg - X, axis=1),
-            "panocal midpoint + Gauss-Newton": 1e3 * np.linalg.norm(Xg - X, axis=1)}
+    names = ["pycolmap.triangulate_multi_view_point (per point)", "memory copy of the rays (floor)",
+             "panocal midpoint", "panocal DLT", "panocal Gauss-Newton (2 steps, from the midpoint)",
+             "panocal midpoint + Gauss-Newton"]
+    per_round = {k: [] for k in names}
+    for _ in range(args.rounds):
+        t = time.perf_counter()
+        Xc = np.array([np.ravel(pycolmap.triangulate_multi_view_point(poses, d[k])) for k in range(m)])
+        per_round[names[0]].append(m / (time.perf_counter() - t))
+        per_round[names[1]].append(n / best_of(lambda: d.copy(), 2)[0])
+        t_mid, Xm = best_of(lambda: triangulate_midpoint(C, d), 2)
+        per_round[names[2]].append(n / t_mid)
+        t_dlt, Xd = best_of(lambda: triangulate_dlt(C, d[: n // 10]), 1)
+        per_round[names[3]].append(n // 10 / t_dlt)
+        t_gn, Xg = best_of(lambda: refine_gauss_newton(Xm, C, d, S, iters=2), 2)
+        per_round[names[4]].append(n / t_gn)
+        t_both, _ = best_of(lambda: refine_gauss_newton(triangulate_midpoint(C, d), C, d, S, iters=2), 2)
+        per_round[names[5]].append(n / t_both)
+    rate = {k: float(np.median(v)) for k, v in per_round.items()}
+    ratio = {k: float(np.median(np.array(v) / np.array(per_round[names[0]]))) for k, v in per_round.items()}
+    err = {names[0]: 1e3 * np.linalg.norm(Xc - X[:m], axis=1), names[2]: 1e3 * np.linalg.norm(Xm - X, axis=1),
+           names[3]: 1e3 * np.linalg.norm(Xd - X[: n // 10], axis=1), names[4]: 1e3 * np.linalg.norm(Xg - X, axis=1),
+           names[5]: 1e3 * np.linalg.norm(Xg - X, axis=1)}
     agree = np.abs(Xc - Xm[:m]).max()
     print(f"{n} points (pycolmap: the first {m}), four cameras, 0.5 px on 4000 px panoramas")
     print(f"{'method':52s} {'points/s':>12s} {'x pycolmap':>10s} {'median mm':>10s} {'p95 mm':>8s}")
-    base = rate["pycolmap.triangulate_multi_view_point (per point)"]
+    base = rate[names[0]]
     for k, v in rate.items():
         e = err.get(k)
-        print(f"{k:52s} {v:12.0f} {v / base:10.1f} " + (f"{np.median(e):10.2f} {np.percentile(e, 95):8.1f}"
-                                                         if e is not None else ""))
-    print(f"pycolmap and panocal's midpoint agree to {agree:.2e} m")
-    print(f"headline: midpoint {rate['panocal midpoint'] / base:.1f}x pycolmap per-point, Gauss-Newton "
-          f"{rate['panocal midpoint + Gauss-Newton'] / base:.1f}x (pycolmap {base:.0f} points/s)")
+        print(f"{k:52s} {v:12.0f} {ratio[k]:10.1f} " + (f"{np.median(e):10.2f} {np.percentile(e, 95):8.1f}"
+                                                        if e is not None else ""))
+    print(f"pycolmap and panocal's midpoint agree to {agree:.2e} m; ratios are medians over {args.rounds} rounds")
+    print(f"headline: midpoint {ratio[names[2]]:.1f}x pycolmap per-point, Gauss-Newton refinement "
+          f"{ratio[names[4]]:.1f}x (midpoint + Gauss-Newton {ratio[names[5]]:.1f}x; pycolmap {base:.0f} points/s)")
 
 
 if __name__ == "__main__":

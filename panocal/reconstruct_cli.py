@@ -106,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
     to_pycolmap(pc).write(str(out / "colmap"))
     summary = {"format": "panocal.reconstruction-summary", "version": 1, "layout": check.layout.name,
                "rig_check_ok": check.ok, "cameras": list(pc.names), "points": len(pc),
-               "by_views": pc.tracks.stats.get("by_views", {}), "median_sigma_m": float(np.median(pc.sigma_m))
+               "by_views": pc.tracks.stats.get("by_views", {}),
+               "near_critical": pc.tracks.stats.get("near_critical", 0), "median_sigma_m": float(np.median(pc.sigma_m))
                if len(pc) else None, "median_rms_px": float(np.median(pc.rms_px)) if len(pc) else None,
                "pano_width_px": pc.pano_width, "timings_s": pc.timings_s, "stats": pc.tracks.stats}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")

@@ -72,6 +72,9 @@ def triangulate_midpoint(C: ArrayLike, d: ArrayLike, visible: ArrayLike | None =
     return _midpoint_blocks(C, d2, vis).reshape(*d.shape[:-2], 3)
 
 
+#: A point whose epipolar planes' conditioning (σ3/σ1) is below this is flagged near-critical.
+NEAR_CRITICAL = 0.02
+
 #: Points per block in the component-wise solvers: their temporaries stay in the CPU's cache.
 BLOCK = 8192
 
@@ -81,12 +84,14 @@ def _blocks(d: NDArray, visible):
     d (M, N, 3), zero where unseen (NaN, or ``visible`` (M, N) False). The transpose is made per
     block, in the CPU's cache."""
     M = d.shape[0]
+    finite = bool(np.isfinite(d).all())  # one pass over all, rather than a clean-up per block
     for m0 in range(0, M, BLOCK):
         m1 = min(M, m0 + BLOCK)
         D = np.ascontiguousarray(d[m0:m1].transpose(2, 1, 0), dtype=np.float64)
+        if not finite:
+            np.nan_to_num(D, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
         if visible is not None:
             D *= visible[m0:m1].T[None]
-        np.nan_to_num(D, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
         yield m0, m1, D
 
 
@@ -111,18 +116,13 @@ def _midpoint_soa(C: NDArray, D: NDArray) -> NDArray:
     D /= n2[None]
     cnt = w.sum(axis=0).astype(np.float64)
     b0, b1, b2 = C.T @ w                                              # sum_i w_i C_i
-    a00, a11, a22 = cnt.copy(), cnt.copy(), cnt.copy()
-    a01, a02, a12 = np.zeros((3, k))
+    S = np.einsum("cnm,dnm->cdm", D, D)                              # sum_i d_i d_iᵀ
+    a00, a11, a22 = cnt - S[0, 0], cnt - S[1, 1], cnt - S[2, 2]
+    a01, a02, a12 = -S[0, 1], -S[0, 2], -S[1, 2]
     dc, tmp = np.empty((2, k))
     for i in range(N):
         dx, dy, dz = D[0, i], D[1, i], D[2, i]
         cx, cy, cz = C[i]
-        a00 -= np.multiply(dx, dx, out=tmp)
-        a01 -= np.multiply(dx, dy, out=tmp)
-        a02 -= np.multiply(dx, dz, out=tmp)
-        a11 -= np.multiply(dy, dy, out=tmp)
-        a12 -= np.multiply(dy, dz, out=tmp)
-        a22 -= np.multiply(dz, dz, out=tmp)
         np.multiply(dx, cx, out=dc)
         dc += np.multiply(dy, cy, out=tmp)
         dc += np.multiply(dz, cz, out=tmp)
@@ -194,14 +194,14 @@ def pano_residuals(X: ArrayLike, C: ArrayLike, ae_obs: ArrayLike, pano_scale: fl
 
 
 def refine_gauss_newton(X0: ArrayLike, C: ArrayLike, d: ArrayLike, pano_scale: float,
-                        visible: ArrayLike | None = None, iters: int = 3) -> NDArray:
+                        visible: ArrayLike | None = None, iters: int = 2) -> NDArray:
     """Gauss-Newton on equirectangular panorama pixels, all points at once.
 
     The residuals of camera i are ``s sin(az_pred - az_obs)`` and ``s sin(el_pred - el_obs)``
     (s = ``pano_scale``): the panorama-pixel residuals to third order (at 1 px on a 4000 px
     panorama the two differ by 1e-7 px), and free of atan2 and of the azimuth's wrap-around.
-    Everything is component-wise arrays (structure of arrays): 3x3 normal equations accumulated
-    camera by camera, solved by the adjugate.
+    Everything is component arrays (structure of arrays), block by block in the CPU's cache: the
+    3x3 normal equations are accumulated camera by camera and solved by the adjugate.
 
     Parameters
     ----------
@@ -210,86 +210,106 @@ def refine_gauss_newton(X0: ArrayLike, C: ArrayLike, d: ArrayLike, pano_scale: f
     d : (..., N, 3) observed rays, rig frame (unit or not; NaN where unseen).
     pano_scale : px per rad (panorama width / 2 pi).
     visible : (..., N) which observations exist (default: the finite ones).
-    iters : Gauss-Newton steps.
+    iters : Gauss-Newton steps (from the midpoint, two reach the optimum to 1e-6 of the error).
 
     Returns
     -------
     (..., 3) refined points; a point whose cost does not go down keeps ``X0``.
     """
+    C = check_shape(C, "N,3", "C")
     X0 = np.asarray(X0, float)
     d = np.asarray(d, float)
+    if d.ndim < 2 or d.shape[-2] != C.shape[0]:
+        raise ParameterError(f"triangulate: d must be (..., {C.shape[0]}, 3) for {C.shape[0]} cameras, got {d.shape}")
     flat = X0.reshape(-1, 3)
-    if flat.shape[0] > BLOCK:  # block by block: the temporaries stay in the CPU's cache
-        dd = d.reshape(flat.shape[0], -1, 3)
-        vv = None if visible is None else np.asarray(visible, bool).reshape(flat.shape[0], -1)
-        out = np.empty_like(flat)
-        for m0 in range(0, flat.shape[0], BLOCK):
-            m1 = min(flat.shape[0], m0 + BLOCK)
-            out[m0:m1] = refine_gauss_newton(flat[m0:m1], C, dd[m0:m1], pano_scale,
-                                             None if vv is None else vv[m0:m1], iters)
-        return out.reshape(X0.shape)
-    C, d, vis = _inputs(C, d, visible)
-    batch = X0.shape[:-1]
-    dd = np.moveaxis(d.reshape(-1, d.shape[-2], 3), 0, -1)        # (N, 3, M)
-    w = np.ascontiguousarray(vis.reshape(-1, vis.shape[-1]).T, dtype=float)
-    h = np.hypot(dd[:, 0], dd[:, 1])                               # cos of the observed elevation
+    dd = d.reshape(flat.shape[0], -1, 3)
+    vv = None if visible is None else np.asarray(visible, bool).reshape(flat.shape[0], -1)
+    out = np.empty_like(flat)
+    for m0, m1, D in _blocks(dd, vv):
+        out[m0:m1] = _gauss_newton_soa(flat[m0:m1], C, D, float(pano_scale), iters)
+    return out.reshape(X0.shape)
+
+
+def _gauss_newton_soa(X0: NDArray, C: NDArray, D: NDArray, s: float, iters: int) -> NDArray:
+    """Gauss-Newton for one block: X0 (k, 3), rays D (3, N, k), zero where unseen (which zeroes
+    that camera's residuals and Jacobian rows: no masks needed)."""
+    N, k = D.shape[1], D.shape[2]
+    h = np.sqrt(D[0] * D[0] + D[1] * D[1])                          # (N, k): |horizontal part|
+    n = np.sqrt(h * h + D[2] * D[2])
+    n[n == 0] = 1.0
+    h /= n                                                            # cos of the observed elevation
+    sz = D[2] / n                                                     # sin of the observed elevation
+    hh = np.where(h > 0, h * n, 1.0)
+    hx, hy = D[0] / hh, D[1] / hh                                     # unit horizontal direction
+    x, y, z = (np.array(X0[:, j]) for j in range(3))
+    vx, vy, vz, rho, inr, inn, t1, t2 = np.empty((8, k))
+
+    def residuals(i):
+        """The camera's two residuals (px) at (x, y, z), leaving v, 1/rho, 1/n in the buffers."""
+        np.subtract(x, C[i, 0], out=vx)
+        np.subtract(y, C[i, 1], out=vy)
+        np.subtract(z, C[i, 2], out=vz)
+        np.multiply(vx, vx, out=rho)
+        np.add(rho, np.multiply(vy, vy, out=t1), out=rho)
+        np.add(rho, np.multiply(vz, vz, out=t1), out=inn)
+        np.sqrt(rho, out=rho)
+        np.sqrt(inn, out=inn)
+        np.divide(1.0, rho, out=inr)
+        np.divide(1.0, inn, out=inn)
+        ra = (hx[i] * vy - hy[i] * vx) * inr
+        ra *= s
+        re = (vz * h[i] - rho * sz[i]) * inn
+        re *= s
+        return ra, re
+
+    def cost():
+        c = np.zeros(k)
+        for i in range(N):
+            ra, re = residuals(i)
+            c += ra * ra
+            c += re * re
+        return c
+
     with np.errstate(divide="ignore", invalid="ignore"):
-        hx, hy = np.where(h > 0, dd[:, 0] / h, 0.0), np.where(h > 0, dd[:, 1] / h, 0.0)
-    sz = dd[:, 2]                                                  # sin of the observed elevation
-    x, y, z = (np.array(X0.reshape(-1, 3)[:, k]) for k in range(3))
-    start = (x.copy(), y.copy(), z.copy())
-
-    def normal_equations(x, y, z, jac=True):
-        c = np.zeros_like(x)
-        H = [np.zeros_like(x) for _ in range(6)] if jac else None
-        g = [np.zeros_like(x) for _ in range(3)] if jac else None
-        for i in range(C.shape[0]):
-            vx, vy, vz = x - C[i, 0], y - C[i, 1], z - C[i, 2]
-            rho2 = vx * vx + vy * vy
-            rho = np.sqrt(rho2)
-            n2 = rho2 + vz * vz
-            n = np.sqrt(n2)
-            wi = w[i]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                fa = hx[i] * vy - hy[i] * vx
-                ra = np.where(wi > 0, pano_scale * fa / rho, 0.0)
-                fe = vz * h[i] - rho * sz[i]
-                re = np.where(wi > 0, pano_scale * fe / n, 0.0)
-                c += ra * ra + re * re
-                if not jac:
-                    continue
-                # d ra / dX = s [(-hy, hx, 0) / rho - fa (vx, vy, 0) / rho^3]
-                k = pano_scale / rho
-                k3 = pano_scale * fa / (rho2 * rho)
-                ax, ay = wi * (-hy[i] * k - k3 * vx), wi * (hx[i] * k - k3 * vy)
-                # d re / dX = s [(-sz vx / rho, -sz vy / rho, h) / n - fe v / n^3]
-                m = pano_scale / n
-                m3 = pano_scale * fe / (n2 * n)
-                ex = wi * (-sz[i] * vx / rho * m - m3 * vx)
-                ey = wi * (-sz[i] * vy / rho * m - m3 * vy)
-                ez = wi * (h[i] * m - m3 * vz)
-            for J in ((ax, ay, 0.0, ra), (ex, ey, ez, re)):
-                jx, jy, jz, r = (np.where(np.isfinite(v), v, 0.0) if isinstance(v, np.ndarray) else v for v in J)
-                H[0] += jx * jx
-                H[1] += jy * jy
-                H[2] += jz * jz
-                H[3] += jx * jy
-                H[4] += jx * jz
-                H[5] += jy * jz
-                g[0] += jx * r
-                g[1] += jy * r
-                g[2] += jz * r
-        return c, H, g
-
-    c0 = normal_equations(x, y, z, jac=False)[0]
-    for _ in range(iters):
-        _, H, g = normal_equations(x, y, z)
-        step = _solve_sym3(H, g, np.ones(x.shape, bool), 0.0)
-        x, y, z = x - step[:, 0], y - step[:, 1], z - step[:, 2]
-    c1 = normal_equations(x, y, z, jac=False)[0]
+        c0 = np.zeros(k)
+        for it in range(iters):
+            H = np.zeros((6, k))
+            g = np.zeros((3, k))
+            for i in range(N):
+                ra, re = residuals(i)
+                if it == 0:  # the starting cost, from the first pass's residuals
+                    c0 += ra * ra
+                    c0 += re * re
+                # d ra / dX = s (-hy, hx, 0) / rho - ra (vx, vy, 0) / rho^2
+                kk = s * inr
+                q = ra * inr * inr
+                ax = -hy[i] * kk - q * vx
+                ay = hx[i] * kk - q * vy
+                # d re / dX = s (-sz vx / rho, -sz vy / rho, h) / n - re v / n^2
+                m = s * inn
+                m3 = re * inn * inn
+                f = sz[i] * inr * m + m3
+                ex = -vx * f
+                ey = -vy * f
+                ez = h[i] * m - m3 * vz
+                H[0] += ax * ax + ex * ex
+                H[1] += ay * ay + ey * ey
+                H[2] += ez * ez
+                H[3] += ax * ay + ex * ey
+                H[4] += ex * ez
+                H[5] += ey * ez
+                g[0] += ax * ra + ex * re
+                g[1] += ay * ra + ey * re
+                g[2] += ez * re
+            np.nan_to_num(H, copy=False)
+            np.nan_to_num(g, copy=False)
+            step = _solve_sym3(H, g, np.ones(k, bool), 0.0)
+            x, y, z = x - step[:, 0], y - step[:, 1], z - step[:, 2]
+        c1 = cost() if iters else c0
     keep = ~(np.isfinite(c1) & (c1 <= c0))
-    x, y, z = (np.where(keep, s0, s1) for s0, s1 in zip(start, (x, y, z)))
-    return np.stack([x, y, z], axis=-1).reshape(*batch, 3)
+    out = np.stack([x, y, z], axis=-1)
+    out[keep] = X0[keep]
+    return out
 
 
 class TriangulationResult(NamedTuple):
@@ -302,6 +322,10 @@ class TriangulationResult(NamedTuple):
     rms_px : (...,) RMS residual over the cameras that see the point, px.
     n_views : (...,) number of cameras that see the point.
     method : the method used.
+    conditioning : (...,) σ3/σ1 of the unit normals of the point's epipolar planes (SPEC §4, §6):
+        what the epipolar-plane methods would have to work with (0 on the critical set).
+    near_critical : (...,) bool, ``conditioning`` below :data:`NEAR_CRITICAL`: the point is on or
+        near the plane of all the centres, where the plane methods fail (rays do not).
     """
 
     X: NDArray
@@ -309,10 +333,12 @@ class TriangulationResult(NamedTuple):
     rms_px: NDArray
     n_views: NDArray
     method: str
+    conditioning: NDArray | None = None
+    near_critical: NDArray | None = None
 
 
 def triangulate(C: ArrayLike, d: ArrayLike, *, pano_scale: float, visible: ArrayLike | None = None,
-                method: str = "gauss-newton", iters: int = 3) -> TriangulationResult:
+                method: str = "gauss-newton", iters: int = 2) -> TriangulationResult:
     """Triangulate points seen by a rotation-free rig.
 
     Parameters
@@ -336,4 +362,8 @@ def triangulate(C: ArrayLike, d: ArrayLike, *, pano_scale: float, visible: Array
     n = vis.sum(axis=-1)
     with np.errstate(invalid="ignore"):
         rms = np.sqrt(np.nansum(np.sum(r**2, axis=-1), axis=-1) / np.where(n > 0, n, np.nan))
-    return TriangulationResult(X, r, rms, n, method)
+    from panocal.geometry.epipolar import exact_plane_conditioning
+
+    cond = exact_plane_conditioning(np.where(np.isfinite(X), X, 0.0), C, visible=vis)
+    cond = np.where(np.isfinite(X).all(axis=-1), cond, np.nan)
+    return TriangulationResult(X, r, rms, n, method, cond, ~(cond >= NEAR_CRITICAL))

@@ -87,6 +87,8 @@ class Tracks:
     residuals_px : (T, N, 2).
     colour : (T, 3) uint8 RGB (mean over the observations).
     stats : counts at each stage, for the report.
+    conditioning : (T,) σ3/σ1 of each point's epipolar planes; near_critical : (T,) bool (see
+        :class:`panocal.geometry.triangulate.TriangulationResult`).
     """
 
     kp: NDArray
@@ -96,6 +98,8 @@ class Tracks:
     residuals_px: NDArray
     colour: NDArray
     stats: dict = field(default_factory=dict)
+    conditioning: NDArray | None = None
+    near_critical: NDArray | None = None
 
     def __len__(self) -> int:
         return int(self.kp.shape[0])
@@ -261,4 +265,6 @@ def build_tracks(features: list[Features], C: NDArray, pano_scale: float,
     colour = (col / np.maximum(cnt, 1)[:, None]).round().astype(np.uint8)
     stats["tracks"] = int(len(kp))
     stats["by_views"] = {int(k): int(v) for k, v in zip(*np.unique(res.n_views[ok], return_counts=True))}
-    return Tracks(kp, res.X[ok], res.rms_px[ok], res.n_views[ok], res.residuals_px[ok], colour, stats)
+    stats["near_critical"] = int(res.near_critical[ok].sum())
+    return Tracks(kp, res.X[ok], res.rms_px[ok], res.n_views[ok], res.residuals_px[ok], colour, stats,
+                  res.conditioning[ok], res.near_critical[ok])

@@ -53,6 +53,11 @@ def test_ray_triangulation_has_no_critical_plane():
     Xp, ratio = planes_least_squares(C, d)
     assert ratio.max() < 1e-6 and np.isnan(Xp).all()
     assert np.abs(triangulate_midpoint(C, d) - X).max() < 1e-9
+    res = triangulate(C, d, pano_scale=S)
+    assert np.abs(res.X - X).max() < 1e-9 and res.near_critical.all() and res.conditioning.max() < 1e-6
+    off = X + np.array([0.0, 0.0, 0.0]) + np.array([1.0, -1.0, 0.0]) * 1.5  # 2.1 m off Π0
+    res = triangulate(C, off[:, None] - C, pano_scale=S)
+    assert not res.near_critical.any() and res.conditioning.min() > 0.02
 
 
 def test_missing_cameras_and_too_few_views():

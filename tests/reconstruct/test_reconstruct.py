@@ -34,6 +34,11 @@ def test_correspondences_are_correct_and_cover_the_scene(world):
     assert len(pc) >= 500 and ok.mean() >= 0.90
     assert (sectors > 0).sum() >= 10  # all around the rig
     assert np.all(pc.n_views >= 3) and np.all(pc.sigma_m > 0) and np.median(pc.rms_px) < 0.5
+    # points flagged near-critical lie close to the vertical square's critical plane (Π0, x = y)
+    near = pc.tracks.near_critical
+    off_plane = np.abs(pc.X[:, 0] - pc.X[:, 1]) / np.sqrt(2) / np.linalg.norm(pc.X, axis=1)
+    print(f"near-critical points: {near.sum()}")
+    assert near.sum() > 0 and np.median(off_plane[near]) < 0.5 * np.median(off_plane[~near])
     # the expected error is honest: correct points are within a few sigma of the surface
     err = surface_error(world.scene, pc)[ok]
     assert np.median(err / pc.sigma_m[ok]) < 3
