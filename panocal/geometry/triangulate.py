@@ -111,24 +111,16 @@ def _midpoint_soa(C: NDArray, D: NDArray) -> NDArray:
     N, k = D.shape[1], D.shape[2]
     n2 = np.einsum("cnm,cnm->nm", D, D)
     w = n2 > 0
-    np.sqrt(n2, out=n2)
-    n2[~w] = 1.0
-    D /= n2[None]
+    if np.abs(n2[w] - 1.0).max(initial=0.0) > 1e-12:  # not unit already: normalise
+        np.sqrt(n2, out=n2)
+        n2[~w] = 1.0
+        D /= n2[None]
     cnt = w.sum(axis=0).astype(np.float64)
-    b0, b1, b2 = C.T @ w                                              # sum_i w_i C_i
     S = np.einsum("cnm,dnm->cdm", D, D)                              # sum_i d_i d_iᵀ
     a00, a11, a22 = cnt - S[0, 0], cnt - S[1, 1], cnt - S[2, 2]
     a01, a02, a12 = -S[0, 1], -S[0, 2], -S[1, 2]
-    dc, tmp = np.empty((2, k))
-    for i in range(N):
-        dx, dy, dz = D[0, i], D[1, i], D[2, i]
-        cx, cy, cz = C[i]
-        np.multiply(dx, cx, out=dc)
-        dc += np.multiply(dy, cy, out=tmp)
-        dc += np.multiply(dz, cz, out=tmp)
-        b0 -= np.multiply(dx, dc, out=tmp)
-        b1 -= np.multiply(dy, dc, out=tmp)
-        b2 -= np.multiply(dz, dc, out=tmp)
+    dc = np.einsum("cnm,nc->nm", D, C)                               # d_i . C_i
+    b0, b1, b2 = C.T @ w - np.einsum("cnm,nm->cm", D, dc)            # sum_i w_i C_i - d_i (d_i . C_i)
     return _solve_sym3((a00, a11, a22, a01, a02, a12), (b0, b1, b2), (cnt >= 2), np.nan)
 
 
