@@ -616,9 +616,10 @@ class _Fitter:
         rr = [np.repeat(np.arange(n_i), n_i), np.repeat(np.arange(n_i, n), n_i)]
         cc = [np.tile(np.arange(n_i), n_i), np.tile(np.arange(n_i), 6 * self.n_v)]
         vv = [Mi.ravel(), Ci.ravel()]
-        base = n_i + 6 * np.arange(self.n_v)[:, None, None]
-        rr.append((base + np.arange(6)[None, :, None] + 0 * np.arange(6)[None, None, :]).ravel())
-        cc.append((base + 0 * np.arange(6)[None, :, None] + np.arange(6)[None, None, :]).ravel())
+        base = n_i + 6 * np.arange(self.n_v)[:, None, None]           # the 6x6 blocks of W_p
+        shape = (self.n_v, 6, 6)
+        rr.append(np.broadcast_to(base + np.arange(6)[None, :, None], shape).ravel())
+        cc.append(np.broadcast_to(base + np.arange(6)[None, None, :], shape).ravel())
         vv.append(Wp.ravel())
         return csr_matrix((np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))), shape=(n, n))
 

@@ -19,12 +19,12 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from panocal.calibration.boards import parse_board
 from panocal.calibration.fit import FitOptions, MirrorPrior
 from panocal.errors import PanocalError
 from panocal.io import save_calibration
+from panocal.progress import stage_progress
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -69,15 +69,7 @@ def run(args: argparse.Namespace) -> int:
         console.print(f"[yellow]warning[/yellow] {escape(msg)}", soft_wrap=True, highlight=False)
 
     images = read_images(files, warn=warn)
-    columns = (TextColumn("{task.description:<10}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console, transient=True) as bar:
-        tasks = {}
-
-        def progress(stage: str, done: int, total: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total)
-            bar.update(tasks[stage], completed=done, total=total)
-
+    with stage_progress(console) as (_, progress):
         result = calibrate_images(images, board, prior=prior, options=options, progress=progress, warn=warn)
 
     if args.report:

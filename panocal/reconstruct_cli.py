@@ -23,9 +23,6 @@ from rich.markup import escape
 
 from panocal.errors import PanocalError
 
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm")
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="*", metavar="IMAGE", help="one image per camera (<camera>.png) or a folder")
     parser.add_argument("--rig", required=True, metavar="LAYOUT", help="layout file or built-in layout name")
@@ -38,12 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _images_by_camera(inputs, names) -> dict[str, Path]:
-    files = []
-    for s in inputs:
-        p = Path(s)
-        files += sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_EXTS) if p.is_dir() else [p]
+    from panocal.unwarp import collect_inputs
+
     out = {}
-    for f in files:
+    for f in collect_inputs(inputs):
         if f.stem in names:
             if f.stem in out:
                 raise PanocalError(f"{f}: a second image for camera {f.stem!r} (also {out[f.stem]})")
@@ -52,10 +47,9 @@ def _images_by_camera(inputs, names) -> dict[str, Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     from panocal.io import load_calibration
     from panocal.io.atomic import atomic_write_text
+    from panocal.progress import stage_progress
     from panocal.reconstruct.export import write_ply
     from panocal.reconstruct.matching import MatchOptions
     from panocal.reconstruct.pipeline import reconstruct_set
@@ -86,15 +80,7 @@ def run(args: argparse.Namespace) -> int:
     for n in files:
         c = check.camera(n)
         poses[n] = c.T_rig_cam if c.T_rig_cam is not None else np.asarray(calibs[n].T_rig_cam)
-    columns = (TextColumn("{task.description:<10}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console, transient=True) as bar:
-        tasks = {}
-
-        def progress(stage, done, total):
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total)
-            bar.update(tasks[stage], completed=done)
-
+    with stage_progress(console) as (_, progress):
         pc = reconstruct_set(images, {n: calibs[n].model for n in files}, poses, sigma_px=args.noise_px,
                              options=MatchOptions(min_views=args.min_views), progress=progress)
     out = Path(args.out)

@@ -26,9 +26,6 @@ from rich.table import Table
 
 from panocal.errors import PanocalError
 
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm")
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="rig_command", metavar="SUBCOMMAND", required=True)
     sub.add_parser("layouts", help="list the built-in layouts")
@@ -112,24 +109,25 @@ def _run_check(args) -> int:
 
 def _sets_by_camera(root: Path, names) -> dict[str, dict[str, Path]]:
     """camera -> {set name (file stem) -> image path}."""
+    from panocal.unwarp import collect_inputs
+
     if not root.is_dir():
         raise PanocalError(f"{root}: not a folder (expected one subfolder of images per camera)")
     out = {}
     for n in names:
         d = root / n
         if d.is_dir():
-            out[n] = {p.stem: p for p in sorted(d.iterdir()) if p.suffix.lower() in IMAGE_EXTS}
+            out[n] = {p.stem: p for p in collect_inputs([str(d)])}
     if not out:
         raise PanocalError(f"{root}: no subfolder named after a camera of the layout ({', '.join(names)})")
     return out
 
 
 def _run_calibrate(args) -> int:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     from panocal.calibration.boards import parse_board
     from panocal.calibration.detect import detect_board
     from panocal.io import Calibration, load_calibration, save_calibration
+    from panocal.progress import stage_progress
     from panocal.rigs.calibrate import calibrate_rig
     from panocal.rigs.check import check_rig
     from panocal.rigs.layout import load_layout
@@ -153,25 +151,25 @@ def _run_calibrate(args) -> int:
     set_names = sorted({s for per in files.values() for s in per})
     captures = []
     n_total = sum(len(per) for per in files.values())
-    columns = (TextColumn("{task.description:<10}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console, transient=True) as bar:
-        task = bar.add_task("detect", total=n_total)
+    done = 0
+    with stage_progress(console) as (bar, progress):
         for s in set_names:
             cap = {}
             for n, per in files.items():
                 if s not in per:
                     continue
+                done += 1
                 try:
                     img = read_image(per[s])
                 except PanocalError as exc:
-                    console.print(f"[yellow]warning[/yellow] skipped {escape(str(exc))}", soft_wrap=True,
-                                  highlight=False)
-                    bar.advance(task)
+                    bar.console.print(f"[yellow]warning[/yellow] skipped {escape(str(exc))}", soft_wrap=True,
+                                      highlight=False)
+                    progress("detect", done, n_total)
                     continue
                 det = detect_board(img, board, model=calibs[n].model, file=str(per[s]))
                 if det.found:
                     cap[n] = det
-                bar.advance(task)
+                progress("detect", done, n_total)
             captures.append(cap)
     shared = sum(1 for cap in captures if len(cap) >= 2)
     console.print(f"{len(set_names)} sets, {shared} with the board seen by two or more cameras", highlight=False)
@@ -189,7 +187,7 @@ def _run_calibrate(args) -> int:
             continue
         cal = calibs[n]
         new = Calibration(model=result.models[n], camera_name=n, image_size=cal.image_size,
-                          sigma=cal.sigma | ({k: v for k, v in result.sigma_intrinsics.get(n, {}).items()}),
+                          sigma=cal.sigma | result.sigma_intrinsics.get(n, {}),
                           rms_px=cal.rms_px, views=cal.views, metadata=cal.metadata, T_rig_cam=T,
                           rig={"layout": layout.name, "reference": result.reference,
                                "sigma_rotation_deg": result.sigma_rot_deg[i].tolist(),

@@ -53,12 +53,13 @@ def derotation(calib, source: str = "calibration") -> np.ndarray | None:
     """(3, 3) ``R_rig_cam`` to unwarp with: the rotation of the calibration's rig pose, or None.
 
     Raises PanocalError when the camera's axis is tilted beyond the derotation bound."""
+    from panocal.rigs.check import axis_tilt_deg
     from panocal.rigs.layout import Tolerances
 
     if calib.T_rig_cam is None:
         return None
     R = np.asarray(calib.T_rig_cam, float)[:3, :3]
-    tilt = math.degrees(math.atan2(float(np.hypot(R[0, 2], R[1, 2])), float(R[2, 2])))
+    tilt = axis_tilt_deg(R)
     bound = Tolerances().max_derotation_deg
     if tilt > bound:
         raise PanocalError(f"{source}: the camera's axis is tilted {tilt:.2f} degrees in its rig, beyond the "

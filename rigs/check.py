@@ -33,8 +33,8 @@ from panocal.errors import RigCheckError, RigLayoutError
 from panocal.geometry.poses import T_from_R_t
 from panocal.rigs.layout import RigLayout
 
-__all__ = ["CameraCheck", "RigCheck", "align_to_layout", "fit_layout_frame", "check_rig", "check_rig_files", "checked_rig",
-           "STATUSES"]
+__all__ = ["CameraCheck", "RigCheck", "align_to_layout", "axis_tilt_deg", "check_rig", "check_rig_files", "checked_rig",
+           "fit_layout_frame", "STATUSES"]
 
 STATUSES = ("ok", "tilted", "refused", "displaced", "missing")
 #: Weight of the camera axes against the centres in :func:`align_to_layout` (per tolerance).
@@ -222,7 +222,7 @@ def _evaluate(layout, T_rig_cam, T_align, sigmas, accept_derotation) -> list[Cam
                                    spec.offset_mm, note="no calibrated pose for this camera"))
             continue
         Tl = T_align @ T
-        tilt = _tilt_deg(Tl)
+        tilt = axis_tilt_deg(Tl)
         off = 1e3 * (Tl[:3, 3] - spec.position)
         s_rot, s_pos = sigmas.get(spec.name, (float("nan"), float("nan")))
         notes = []
@@ -245,8 +245,9 @@ def _evaluate(layout, T_rig_cam, T_align, sigmas, accept_derotation) -> list[Cam
     return out
 
 
-def _tilt_deg(T: NDArray) -> float:
-    """Angle between the camera axis (the pose's z column) and +z, degrees (atan2: exact near 0)."""
+def axis_tilt_deg(T: NDArray) -> float:
+    """Angle between a camera's axis (the z column of its pose or rotation) and +z, degrees
+    (atan2: exact near 0)."""
     z = T[:3, 2]
     return math.degrees(math.atan2(float(np.hypot(z[0], z[1])), float(z[2])))
 
@@ -259,7 +260,7 @@ def _misfit(layout, T_rig_cam, T_align) -> dict[str, float]:
         if T is None or not np.isfinite(T).all():
             continue
         Tl = T_align @ T
-        tilt = _tilt_deg(Tl)
+        tilt = axis_tilt_deg(Tl)
         off = 1e3 * float(np.linalg.norm(Tl[:3, 3] - spec.position))
         out[spec.name] = max(tilt / spec.tilt_deg, off / spec.offset_mm)
     return out
