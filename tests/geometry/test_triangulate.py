@@ -77,11 +77,15 @@ def test_gauss_newton_reaches_the_panorama_pixel_optimum():
     rng = np.random.default_rng(3)
     X = _points(20, rng)
     d, ae = _noisy(X, C, rng)
-    Xg = refine_gauss_newton(triangulate_midpoint(C, d), C, d, S)
+    Xm = triangulate_midpoint(C, d)
+    Xg = refine_gauss_newton(Xm, C, d, S, iters=2)
+    X1 = refine_gauss_newton(Xm, C, d, S)  # the default: one step from the midpoint
     for k in range(len(X)):  # an independent optimiser on the exact (atan2) pixel residuals
         ref = least_squares(lambda x: pano_residuals(x, C, ae[k], S).ravel(), X[k], xtol=1e-14, ftol=1e-14).x
         assert np.linalg.norm(Xg[k] - ref) < 1e-6 * np.linalg.norm(X[k])
-    assert np.sum(pano_residuals(Xg, C, ae, S) ** 2) < np.sum(pano_residuals(triangulate_midpoint(C, d), C, ae, S) ** 2)
+        # one step closes all but a small fraction of the midpoint's distance to the optimum
+        assert np.linalg.norm(X1[k] - ref) < 0.02 * np.linalg.norm(Xm[k] - ref) + 1e-9
+    assert np.sum(pano_residuals(X1, C, ae, S) ** 2) < np.sum(pano_residuals(Xm, C, ae, S) ** 2)
 
 
 # SPEC §7: median / p95 3-D error (mm), 1500 points x 10 draws, 0.5 px on a 4000 px panorama
