@@ -1,0 +1,221 @@
+"""A synthetic camera driver over :mod:`panocal.synth`, for the demo, the wizard and the tests.
+
+A :class:`SyntheticDriver` hands out frames made by a *source*: a callable ``source(sequence) ->
+image``. :func:`synthetic_rig` builds one driver per camera of a rig layout, whose sources are the
+cameras' ray-traced images of one synthetic scene (rendered once, then handed out frame after
+frame), so a session captured from them can be calibrated, checked and reconstructed.
+
+Like a real camera it runs free at ``fps`` (``grab`` waits for the next frame time), or per
+``grab`` call ("software"), or on a trigger pulse ("external": call :meth:`SyntheticDriver.pulse`,
+e.g. from :class:`panocal.capture.fake_trigger.FakeTriggerController`'s ``on_pulse``). Exposure and
+gain scale the image as a sensor would (relative to 10 ms at ISO 100).
+
+Faults are injected with :class:`Faults`: dropped frames (sequence gaps), an unplug at a given
+frame (``grab`` raises :class:`DeviceLost`) with the device coming back after a number of
+reconnection attempts or never, and timestamp jitter.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from panocal.capture.base import (CameraSettings, CaptureTimeout, DeviceLost, DeviceNotFound, Driver, Frame,
+                                  SettingError, as_image, monotonic_ns)
+
+__all__ = ["Faults", "SyntheticDriver", "synthetic_rig", "REFERENCE_EXPOSURE_US", "REFERENCE_ISO"]
+
+#: the exposure and gain at which a source's image is handed out unchanged
+REFERENCE_EXPOSURE_US = 10_000
+REFERENCE_ISO = 100.0
+
+
+@dataclass
+class Faults:
+    """Faults a synthetic camera shows.
+
+    Attributes
+    ----------
+    drop : sequence numbers that are skipped (the frame is lost: a gap in the sequence).
+    unplug_at : sequence number at which the device disappears (``grab`` raises DeviceLost);
+        None for never.
+    comes_back_after : reconnection attempts that fail before the device is back; None for never.
+    jitter_ns : standard deviation of the timestamp noise, ns.
+    latency_ns : delay from the trigger pulse (or frame time) to the timestamp, ns.
+    """
+
+    drop: frozenset[int] = frozenset()
+    unplug_at: int | None = None
+    comes_back_after: int | None = 0
+    jitter_ns: float = 0.0
+    latency_ns: int = 0
+    _failed_reopens: int = field(default=0, repr=False)
+    _unplugged: bool = field(default=False, repr=False)
+
+
+class SyntheticDriver(Driver):
+    """A camera whose frames come from ``source(sequence) -> (H, W[, C]) uint8/uint16 image``.
+
+    Parameters
+    ----------
+    name : the camera's name.
+    source : the frame maker; its images are handed out read-only (no copy).
+    fps : frame rate in free-running mode, Hz.
+    faults : faults to show (none by default).
+    seed : seed of the timestamp jitter.
+    device_id : what ``frame.metadata["device_id"]`` says.
+    """
+
+    trigger_modes = ("free", "software", "external")
+
+    def __init__(self, name: str, source: Callable[[int], NDArray], *, fps: float = 10.0,
+                 faults: Faults | None = None, seed: int = 0, device_id: str | None = None):
+        super().__init__(name)
+        self.source = source
+        self.fps = float(fps)
+        self.faults = faults or Faults()
+        self.device_id = device_id or f"synthetic:{name}"
+        self._rng = np.random.default_rng(seed)
+        self._seq = 0
+        self._next = 0
+        self._pulses: queue.Queue[tuple[int, int]] = queue.Queue()
+        self._lock = threading.Lock()
+
+    # ---- Driver -------------------------------------------------------------------------------
+    def _open(self) -> None:
+        f = self.faults
+        if f._unplugged:
+            if f.comes_back_after is None or f._failed_reopens < f.comes_back_after:
+                f._failed_reopens += 1
+                raise DeviceNotFound(f"{self.name}: synthetic device {self.device_id} is unplugged")
+            f._unplugged = False
+            f.unplug_at = None
+        # free-running frames fall on a grid of the host clock, so synthetic cameras at one rate
+        # are in phase (as genlocked cameras would be), also after a reconnection
+        period = int(1e9 / self.fps)
+        self._next = -(-monotonic_ns() // period) * period
+
+    def _close(self) -> None:
+        pass
+
+    def _apply(self, settings: CameraSettings) -> CameraSettings:
+        if settings.exposure_us is not None and not 1 <= settings.exposure_us <= 1_000_000:
+            raise SettingError(f"{self.name}: exposure {settings.exposure_us} us out of range 1-1000000")
+        if settings.gain is not None and not 100 <= settings.gain <= 1600:
+            raise SettingError(f"{self.name}: ISO {settings.gain} out of range 100-1600")
+        if settings.focus is not None and not 0 <= settings.focus <= 255:
+            raise SettingError(f"{self.name}: focus {settings.focus} out of range 0-255")
+        if settings.resolution is not None:
+            h, w = self.source(0).shape[:2]
+            if tuple(settings.resolution) != (w, h):
+                raise SettingError(f"{self.name}: resolution {settings.resolution[0]}x{settings.resolution[1]} "
+                                   f"not supported; this camera has {w}x{h}")
+        return settings
+
+    def _set_trigger_mode(self, mode: str) -> None:
+        with self._lock:
+            self._pulses = queue.Queue()
+
+    def pulse(self, number: int, t_ns: int | None = None) -> None:
+        """A trigger pulse reached the camera (external mode); the frame's time is ``t_ns``."""
+        if self.trigger_mode == "external" and self._is_open:
+            self._pulses.put((int(number), monotonic_ns() if t_ns is None else int(t_ns)))
+
+    def _grab(self, timeout_s: float) -> Frame:
+        f = self.faults
+        while True:
+            if f.unplug_at is not None and self._seq >= f.unplug_at:
+                f._unplugged = True
+                raise DeviceLost(f"{self.name}: synthetic device {self.device_id} was unplugged")
+            t = self._wait(timeout_s)
+            seq = self._seq
+            self._seq += 1
+            if seq not in f.drop:
+                break
+        img = self._expose(as_image(self.source(seq)))
+        jitter = int(self._rng.normal(0.0, f.jitter_ns)) if f.jitter_ns else 0
+        s = self.settings
+        meta = {"device_id": self.device_id, "source": "synthetic",
+                "exposure_us": s.exposure_us or REFERENCE_EXPOSURE_US, "gain": s.gain or REFERENCE_ISO}
+        return Frame(img, self.name, t + f.latency_ns + jitter, seq, meta)
+
+    # ---- internals ----------------------------------------------------------------------------
+    def _wait(self, timeout_s: float) -> int:
+        """Block until the next frame is due; its time, ns."""
+        if self.trigger_mode == "external":
+            try:
+                _, t = self._pulses.get(timeout=timeout_s)
+            except queue.Empty:
+                raise CaptureTimeout(f"{self.name}: no trigger pulse within {timeout_s:g} s") from None
+            return t
+        if self.trigger_mode == "software":
+            return monotonic_ns()
+        now = monotonic_ns()
+        if self._next - now > timeout_s * 1e9:
+            raise CaptureTimeout(f"{self.name}: no frame within {timeout_s:g} s")
+        if self._next > now:
+            time.sleep((self._next - now) / 1e9)
+        t = self._next
+        period = int(1e9 / self.fps)
+        self._next += period
+        if self._next < monotonic_ns() - period:  # the reader fell behind: frames were missed
+            self._next = -(-monotonic_ns() // period) * period
+        return t
+
+    def _expose(self, img: NDArray) -> NDArray:
+        s = self.settings
+        k = (s.exposure_us or REFERENCE_EXPOSURE_US) / REFERENCE_EXPOSURE_US * (s.gain or REFERENCE_ISO) / REFERENCE_ISO
+        if k == 1.0:
+            if img.flags.writeable:
+                img = img.view()
+                img.flags.writeable = False
+            return img
+        top = np.iinfo(img.dtype).max
+        return np.clip(np.rint(img * k), 0, top).astype(img.dtype)
+
+
+def synthetic_rig(layout, *, size: int = 640, seed: int = 0, fps: float = 10.0,
+                  faults: Mapping[str, Faults] | None = None, channels: int = 3,
+                  world=None) -> tuple[dict[str, SyntheticDriver], object]:
+    """One synthetic driver per camera of ``layout``, all seeing one ray-traced scene.
+
+    Parameters
+    ----------
+    layout : a :class:`panocal.rigs.layout.RigLayout` (or a layout name or path).
+    size : image width and height, px.
+    seed : seed of the scene and the images.
+    fps : frame rate of every camera, Hz.
+    faults : camera name -> faults for that camera.
+    channels : 3 for colour (BGR), 1 for grey.
+    world : a :class:`panocal.synth.scene.World` to use instead of rendering one.
+
+    Returns
+    -------
+    (drivers, world): camera name -> driver, in the layout's order; and the world (scene, rig,
+    images and ground truth), so that results can be checked against it.
+    """
+    from panocal.rigs.layout import RigLayout, load_layout
+    from panocal.synth.camera import default_camera
+    from panocal.synth.scene import make_world
+
+    if not isinstance(layout, RigLayout):
+        layout = load_layout(layout)
+    if world is None:
+        world = make_world(seed=seed, rig=layout.to_synthetic(default_camera(size, size)), n_points=300,
+                           size=(size, size), channels=channels)
+    faults = dict(faults or {})
+    drivers = {}
+    for i, name in enumerate(layout.names):
+        img = world.images[name]
+        if img.ndim == 3:
+            img = np.ascontiguousarray(img[..., ::-1])  # the renderer's RGB to the drivers' BGR
+        img.flags.writeable = False
+        drivers[name] = SyntheticDriver(name, lambda seq, img=img: img, fps=fps, faults=faults.get(name),
+                                        seed=seed + i)
+    return drivers, world
