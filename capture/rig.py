@@ -134,6 +134,7 @@ class RigCapture:
     grab_timeout_s : how long a set waits for a camera before it is formed without it, s.
     reconnect_attempts, reconnect_backoff_s : how a lost camera is brought back.
     on_event : called with a one-line message on losses, reconnections and give-ups.
+    rate_hz : hardware-triggered sets: pulses per second (None: as fast as the cameras answer).
 
     Examples
     --------
@@ -148,7 +149,8 @@ class RigCapture:
 
     def __init__(self, drivers: Mapping[str, Driver], *, trigger: TriggerController | None = None,
                  max_skew_ns: int = 5_000_000, grab_timeout_s: float = 1.0, reconnect_attempts: int = 5,
-                 reconnect_backoff_s: float = 0.5, on_event: Callable[[str], None] | None = None):
+                 reconnect_backoff_s: float = 0.5, on_event: Callable[[str], None] | None = None,
+                 rate_hz: float | None = None):
         if not drivers:
             raise CaptureError("rig capture: no cameras")
         self.drivers = dict(drivers)
@@ -165,6 +167,8 @@ class RigCapture:
                           for n, d in self.drivers.items()}
         self._index = 0
         self._started = False
+        self._period_s = None if not rate_hz else 1.0 / float(rate_hz)
+        self._next_fire = 0.0
 
     def _event(self, msg: str) -> None:
         self.on_event(msg)
@@ -265,6 +269,11 @@ class RigCapture:
         for g in self._grabbers.values():
             with g.cond:
                 g.frames.clear()
+        if self._period_s is not None:  # pace the pulses
+            wait = self._next_fire - time.monotonic()
+            if wait > 0:
+                self._stop.wait(wait)
+            self._next_fire = max(self._next_fire + self._period_s, time.monotonic())
         pulse = self.trigger.fire()
         t_fire = getattr(self.trigger, "last_fire_ns", None) or monotonic_ns()
         deadline = time.monotonic() + self.grab_timeout_s

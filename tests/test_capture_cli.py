@@ -1,0 +1,114 @@
+"""``panocal capture``: a take from synthetic cameras into a session, and every way a take can end."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from panocal import capture_cli
+from panocal.capture.session import DiskFullError, SessionReader, SessionWriter
+from panocal.capture.synthetic import Faults, synthetic_rig
+from panocal.cli import main
+
+
+@pytest.fixture(scope="module")
+def world():
+    return synthetic_rig("vertical-square", size=120, seed=3)[1]
+
+
+def test_a_synthetic_take_is_recorded_and_reads_back(tmp_path, world, monkeypatch, capsys):
+    monkeypatch.setattr(capture_cli, "make_drivers", lambda layout, args, console=None:
+                        synthetic_rig(layout, world=world, fps=args.fps)[0])
+    out = tmp_path / "take"
+    assert main(["capture", "--rig", "vertical-square", "--driver", "synthetic", "--sets", "4", "--fps", "20",
+                 "-o", str(out)]) == 0
+    assert "complete; 4 sets (0 incomplete)" in capsys.readouterr().err
+    r = SessionReader(out)
+    assert len(r) == 4 and r.cameras == ("a", "b", "c", "d") and r.manifest["status"] == "complete"
+    assert "vertical" in r.rig_layout
+    s = r.read_set(2)
+    assert s.complete
+    np.testing.assert_array_equal(s.frames["c"].image, world.images["c"][..., ::-1])  # stored as BGR
+
+
+def test_real_drivers_need_a_device_per_camera(tmp_path, capsys):
+    assert main(["capture", "--rig", "vertical-square", "--driver", "uvc", "--device", "a=/dev/video0",
+                 "-o", str(tmp_path / "x")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == "panocal: --driver uvc: no --device for camera(s) b, c, d"
+    assert main(["capture", "--rig", "vertical-square", "--driver", "uvc", "--device", "e=0",
+                 "-o", str(tmp_path / "x")]) == 1
+    assert "the rig has no camera 'e'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_camera_lost_for_good_ends_the_take_with_what_was_captured(tmp_path, world, monkeypatch, capsys):
+    def drivers(layout, args, console=None):
+        d = synthetic_rig(layout, world=world, fps=args.fps, faults={"b": Faults(unplug_at=3, comes_back_after=None)})[0]
+        d["b"].reconnect = lambda attempts=5, backoff_s=0.5, _r=d["b"].reconnect, **kw: _r(2, 0.01)
+        return d
+
+    monkeypatch.setattr(capture_cli, "make_drivers", drivers)
+    out = tmp_path / "take"
+    assert main(["capture", "--rig", "vertical-square", "--driver", "synthetic", "--duration", "20", "--fps", "50",
+                 "-o", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "device-lost" in err and "b: did not come back after 2 reconnection attempts" in err
+    r = SessionReader(out)
+    assert r.manifest["status"] == "device-lost" and len(r) >= 3
+    assert all(r.read_set(i).complete for i in range(3))
+
+
+def test_a_full_disk_stops_the_take_cleanly(tmp_path, world, monkeypatch, capsys):
+    monkeypatch.setattr(capture_cli, "make_drivers", lambda layout, args, console=None:
+                        synthetic_rig(layout, world=world, fps=args.fps)[0])
+    real = SessionWriter.write_set
+
+    def write_set(self, s):
+        if self.sets_written == 2:
+            raise DiskFullError(f"{self.path}: disk full while writing set {s.index} (no space left on device)")
+        real(self, s)
+
+    monkeypatch.setattr(SessionWriter, "write_set", write_set)
+    out = tmp_path / "take"
+    assert main(["capture", "--rig", "vertical-square", "--driver", "synthetic", "--sets", "10", "--fps", "50",
+                 "-o", str(out)]) == 1
+    assert "disk-full" in capsys.readouterr().err
+    r = SessionReader(out)
+    assert r.manifest["status"] == "disk-full" and len(r) == 2
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_ctrl_c_closes_the_session_with_everything_captured(tmp_path):
+    out = tmp_path / "take"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "panocal", "capture", "--rig", "vertical-square", "--driver",
+                          "synthetic", "--size", "96", "--duration", "60", "--fps", "20", "-o", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # wait for a few sets on disk
+            m = out / "manifest.json"
+            if m.exists():
+                try:
+                    if len(json.loads(m.read_text())["sets"]) >= 3:
+                        break
+                except (ValueError, KeyError):
+                    pass
+            time.sleep(0.1)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        p.kill()
+    assert p.returncode == 0, err.decode()
+    assert "Traceback" not in err.decode()
+    r = SessionReader(out)
+    assert r.manifest["status"] == "interrupted" and len(r) >= 3
+    assert all(r.read_set(i).complete for i in range(len(r)))
