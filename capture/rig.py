@@ -41,6 +41,12 @@ class CameraStats:
     lost: bool = False
     gone: bool = False
     last_error: str = ""
+    last_offset_ns: int = 0
+    max_offset_ns: int = 0
+
+    def rate_hz(self, since_ns: int) -> float:
+        dt = (monotonic_ns() - since_ns) / 1e9
+        return self.frames / dt if dt > 0 else 0.0
 
 
 @dataclass
@@ -258,6 +264,10 @@ class RigCapture:
             self.stats.sets += 1
             self.stats.incomplete += not s.complete
             self.stats.max_skew_ns = max(self.stats.max_skew_ns, s.skew_ns)
+            for c, f in s.frames.items():  # each camera's offset from the set's time
+                st = self.stats.cameras[c]
+                st.last_offset_ns = abs(f.timestamp_ns - s.timestamp_ns)
+                st.max_offset_ns = max(st.max_offset_ns, st.last_offset_ns)
         return s
 
     def _make(self, frames: dict[str, Frame], **kw) -> CaptureSet:

@@ -55,6 +55,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--focus", type=int, help="manual focus (lens position)")
     p.add_argument("--size", type=int, default=640, help="synthetic driver: image size, px")
     p.add_argument("--seed", type=int, default=0, help="synthetic driver: scene seed")
+    p.add_argument("--force", action="store_true", help="record even if the preflight fails")
+    p.add_argument("--preflight-only", action="store_true", help="run the preflight and stop")
 
 
 def _devices(layout, args) -> dict[str, str]:
@@ -133,62 +135,123 @@ class _Trigger:
             self.fake.close()
 
 
-def status_line(stats, writer, out_dir: Path, events: list[str]) -> Text:
-    """The live status: sets, rate, drops, incomplete sets, skew, written, disk left, last event."""
+def live_view(rig, writer, out_dir: Path, events: list[str], warnings: list[str]):
+    """The live view: a row per camera (rate, frames, drops, offset from the set time, state), the
+    take's totals (sets, rate, incomplete sets, skew, written, disk left), warnings and the last event."""
+    from rich.console import Group
+    from rich.table import Table
+
+    st = rig.stats
+    table = Table(box=None, pad_edge=False, header_style="bold")
+    for col in ("camera", "rate Hz", "frames", "drops", "unmatched", "offset ms", "state"):
+        table.add_column(col, justify="left" if col in ("camera", "state") else "right")
+    for name, c in st.cameras.items():
+        state = "[red]gone[/]" if c.gone else "[yellow]lost[/]" if c.lost else "[green]ok[/]"
+        table.add_row(name, f"{c.rate_hz(st.started_ns):.1f}", str(c.frames), str(c.dropped), str(c.unmatched),
+                      f"{c.last_offset_ns / 1e6:.2f}", state)
     free = shutil.disk_usage(out_dir).free
     t = Text()
-    t.append(f"sets {stats.sets}", style="bold")
-    t.append(f"  {stats.rate_hz:5.2f}/s  drops {stats.dropped}  incomplete {stats.incomplete}  "
-             f"max skew {stats.max_skew_ns / 1e6:.2f} ms  written {writer.bytes_written / 1e6:,.0f} MB  "
+    t.append(f"sets {st.sets}", style="bold")
+    t.append(f"  {st.rate_hz:5.2f}/s  incomplete {st.incomplete}  drops {st.dropped}  "
+             f"max skew {st.max_skew_ns / 1e6:.2f} ms  written {writer.bytes_written / 1e6:,.0f} MB  "
              f"disk left {free / 1e9:,.1f} GB")
-    lost = [n for n, c in stats.cameras.items() if c.lost or c.gone]
-    if lost:
-        t.append(f"  lost: {', '.join(lost)}", style="bold red")
+    parts = [table, t]
+    parts += [Text(f"warning: {w}", style="yellow") for w in warnings]
     if events:
-        t.append(f"\n{events[-1]}", style="yellow")
-    return t
+        parts.append(Text(events[-1], style="dim"))
+    return Group(*parts)
+
+
+def print_preflight(console: Console, rep) -> None:
+    from rich.table import Table
+
+    table = Table(title="preflight", box=None, header_style="bold")
+    table.add_column("item")
+    table.add_column("")
+    table.add_column("")
+    colour = {"ok": "green", "warn": "yellow", "fail": "red"}
+    for c in rep.checks:
+        table.add_row(c.item, f"[{colour[c.level]}]{c.level}[/]", c.message)
+    console.print(table)
 
 
 def run(args: argparse.Namespace) -> int:
-    from panocal.capture.rig import RigCapture
     from panocal.capture.base import CameraSettings
+    from panocal.capture.preflight import live_warnings, preflight
+    from panocal.capture.rig import RigCapture
     from panocal.capture.session import DiskFullError, SessionWriter
     from panocal.rigs.layout import load_layout
 
     console = Console(stderr=True)
     layout = load_layout(args.rig)
     calibrations = _calibrations(args.calib, layout)
+    if args.output.exists() and any(args.output.iterdir()) and not args.preflight_only:
+        raise PanocalError(f"{args.output}: exists and is not empty; choose a new session folder")
     drivers = make_drivers(layout, args, console)
     trig = _Trigger(args.trigger, drivers, args.fps)
     settings = CameraSettings(exposure_us=args.exposure_us, gain=args.gain, focus=args.focus)
+    planned = args.sets if args.sets is not None else (int(args.duration * args.fps) if args.duration else 10)
+    try:
+        rep = preflight(drivers, args.output, trigger=trig.trigger, layout=layout,
+                        calibrations=list(calibrations.values()), planned_sets=planned,
+                        expected_fps=None if args.trigger else args.fps)
+        if settings != CameraSettings():
+            for d in drivers.values():
+                d.configure(settings)
+    except BaseException:
+        for d in drivers.values():
+            d.close()
+        trig.close()
+        raise
+    print_preflight(console, rep)
+    if args.preflight_only or (not rep.ok and not args.force):
+        for d in drivers.values():
+            d.close()
+        if trig.trigger is not None:
+            trig.trigger.close()
+        trig.close()
+        if not rep.ok and not args.preflight_only:
+            first = rep.failures()[0]
+            raise PanocalError(f"preflight failed: {first.item}: {first.message} (--force records anyway)")
+        return 0 if rep.ok else 1
     events: list[str] = []
     writer = SessionWriter(args.output, cameras=layout.names, rig_layout=args.rig,
                            calibrations=calibrations, compression=args.compression,
                            metadata={"driver": args.driver, "rig": layout.name, "trigger": args.trigger or "",
-                                     "fps": args.fps, "max_skew_ms": args.max_skew_ms})
+                                     "fps": args.fps, "max_skew_ms": args.max_skew_ms,
+                                     "preflight": [c.__dict__ for c in rep.checks]})
     status, reason = "complete", ""
     rig = RigCapture(drivers, trigger=trig.trigger, max_skew_ns=int(args.max_skew_ms * 1e6),
                      grab_timeout_s=max(1.0, 3.0 / args.fps), on_event=events.append, rate_hz=args.fps)
     stop = threading.Event()
     old = signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    warned: list[str] = []
+    bytes_per_set = float(rep.bytes_per_set)
+
+    def view():
+        free = shutil.disk_usage(args.output).free
+        per_set = writer.bytes_written / writer.sets_written if writer.sets_written else bytes_per_set
+        w = live_warnings(rig.stats, free_bytes=free, bytes_per_set=per_set,
+                          expected_fps=args.fps, max_skew_ns=int(args.max_skew_ms * 1e6))
+        for line in w:
+            if line.split(":")[0] not in {x.split(":")[0] for x in warned}:
+                warned.append(line)
+        return live_view(rig, writer, args.output, events, w)
+
     try:
         rig.start()
-        if settings != CameraSettings():
-            for d in drivers.values():
-                d.configure(settings)
         n = args.sets if args.sets is not None else (None if args.duration is not None else 10)
-        with Live(status_line(rig.stats, writer, args.output, events), console=console,
-                  refresh_per_second=4, transient=True) as live:
+        with Live(view(), console=console, refresh_per_second=4, transient=True) as live:
             last = 0.0
             for s in rig.sets(n=n, duration_s=args.duration):
                 writer.write_set(s)
                 if time.monotonic() - last > STATUS_EVERY_S:
-                    live.update(status_line(rig.stats, writer, args.output, events))
+                    live.update(view())
                     last = time.monotonic()
                 if stop.is_set():
                     status, reason = "interrupted", "SIGTERM"
                     break
-            live.update(status_line(rig.stats, writer, args.output, events))
+            live.update(view())
         if rig.stop_reason == "device-lost":
             gone = [n for n, c in rig.stats.cameras.items() if c.gone]
             status, reason = "device-lost", "; ".join(rig.stats.cameras[n].last_error for n in gone)
@@ -204,12 +267,23 @@ def run(args: argparse.Namespace) -> int:
         rig.close()
         trig.close()
         writer.close(status=status, reason=reason)
-        _summary(console, rig, writer, status, reason)
+        _summary(console, rig, writer, status, reason, warned)
     return 0 if status in ("complete", "interrupted") else 1
 
 
-def _summary(console: Console, rig, writer, status: str, reason: str) -> None:
+def _summary(console: Console, rig, writer, status: str, reason: str, warned: list[str] = ()) -> None:
+    from rich.table import Table
+
     st = rig.stats
+    table = Table(title="take summary", box=None, header_style="bold")
+    for col in ("camera", "frames", "drops", "unmatched", "reconnects", "max offset ms", "state"):
+        table.add_column(col, justify="left" if col in ("camera", "state") else "right")
+    for name, c in st.cameras.items():
+        table.add_row(name, str(c.frames), str(c.dropped), str(c.unmatched), str(c.reconnects),
+                      f"{c.max_offset_ns / 1e6:.2f}", "gone" if c.gone else "ok")
+    console.print(table)
+    for w in warned:
+        console.print(f"warning during the take: {w}", style="yellow")
     console.print(f"session {writer.path}: {status}; {writer.sets_written} sets ({st.incomplete} incomplete), "
                   f"{st.dropped} dropped frames, max skew {st.max_skew_ns / 1e6:.2f} ms, "
                   f"{writer.bytes_written / 1e6:,.1f} MB" + (f" ({reason})" if reason and status != "complete" else ""))

@@ -51,7 +51,7 @@ def test_real_drivers_need_a_device_per_camera(tmp_path, capsys):
 
 def test_a_camera_lost_for_good_ends_the_take_with_what_was_captured(tmp_path, world, monkeypatch, capsys):
     def drivers(layout, args, console=None):
-        d = synthetic_rig(layout, world=world, fps=args.fps, faults={"b": Faults(unplug_at=3, comes_back_after=None)})[0]
+        d = synthetic_rig(layout, world=world, fps=args.fps, faults={"b": Faults(unplug_at=8, comes_back_after=None)})[0]  # 3 for the preflight
         d["b"].reconnect = lambda attempts=5, backoff_s=0.5, _r=d["b"].reconnect, **kw: _r(2, 0.01)
         return d
 
@@ -112,3 +112,79 @@ def test_ctrl_c_closes_the_session_with_everything_captured(tmp_path):
     r = SessionReader(out)
     assert r.manifest["status"] == "interrupted" and len(r) >= 3
     assert all(r.read_set(i).complete for i in range(len(r)))
+
+
+# ---- the field preflight and live warnings ---------------------------------------------------
+def _calibs(tmp_path, world, shift=None):
+    from panocal.io.calibfile import Calibration, save_calibration
+
+    paths = []
+    for i, name in enumerate(world.rig.names):
+        T = np.array(world.rig.T_rig_cam[i])
+        if shift and name in shift:
+            T[:3, 3] += shift[name]
+        paths.append(save_calibration(tmp_path / f"{name}.json",
+                                      Calibration(world.rig.models[i], camera_name=name, T_rig_cam=T)))
+    return [str(p) for p in paths]
+
+
+def test_preflight_checks_cameras_rig_and_disk(tmp_path, world, monkeypatch, capsys):
+    from panocal.capture import preflight as pf
+
+    drivers = synthetic_rig("vertical-square", world=world, fps=50)[0]
+    from panocal.rigs.layout import load_layout
+
+    layout = load_layout("vertical-square")
+    rep = pf.preflight(drivers, tmp_path / "take", layout=layout, calibrations=_calibs(tmp_path, world),
+                       planned_sets=100, expected_fps=50)
+    try:
+        assert rep.ok, rep.checks
+        items = {c.item: c for c in rep.checks}
+        assert items["camera a"].message.startswith("120x120x3 at") and items["rig check"].level == "ok"
+        assert rep.bytes_per_set == 4 * 120 * 120 * 3
+        assert all(d.is_open for d in drivers.values())             # left open for the take
+    finally:
+        for d in drivers.values():
+            d.close()
+    # a displaced camera fails the rig check; too little disk fails the disk check
+    monkeypatch.setattr(pf.shutil, "disk_usage", lambda p: type("U", (), {"free": 10_000})())
+    rep = pf.preflight(drivers, tmp_path / "take", layout=layout,
+                       calibrations=_calibs(tmp_path, world, shift={"c": [0.03, 0, 0]}), planned_sets=100)
+    bad = {c.item: c.message for c in rep.failures()}
+    assert "c: displaced" in bad["rig check"] and "100 sets need" in bad["disk"]
+
+
+def test_a_failed_preflight_refuses_the_take_in_one_line(tmp_path, world, monkeypatch, capsys):
+    def drivers(layout, args, console=None):
+        d = synthetic_rig(layout, world=world, fps=args.fps)[0]
+        d["b"].faults = Faults(comes_back_after=None)
+        d["b"].faults._unplugged = True
+        return d
+
+    monkeypatch.setattr(capture_cli, "make_drivers", drivers)
+    out = tmp_path / "take"
+    assert main(["capture", "--rig", "vertical-square", "--driver", "synthetic", "--sets", "3", "-o", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err.strip().splitlines()[-1] == ("panocal: preflight failed: camera b: b: synthetic device synthetic:b "
+                                            "is unplugged (--force records anyway)")
+    assert not out.exists()
+
+
+def test_live_warnings_say_what_is_about_to_go_wrong():
+    from panocal.capture.preflight import live_warnings
+    from panocal.capture.rig import CameraStats, CaptureStats
+
+    st = CaptureStats(sets=100, incomplete=20, started_ns=0,
+                      cameras={"a": CameraStats(frames=100), "b": CameraStats(frames=100, dropped=3),
+                               "c": CameraStats(lost=True), "d": CameraStats(gone=True, last_error="d: did not come back")})
+    st.started_ns = __import__("time").monotonic_ns() - 10 * 10**9        # 10 sets/s
+    w = live_warnings(st, free_bytes=200e6, bytes_per_set=1e6, expected_fps=10, max_skew_ns=5 * MS)
+    assert any(x.startswith("disk: 0.20 GB left, full in 0.3 min") for x in w)
+    assert "camera b: 3 frames dropped" in w and "camera c: lost, reconnecting" in w
+    assert "camera d: gone (d: did not come back)" in w and "20 of 100 sets incomplete" in w
+    assert not any(x.startswith("camera a") for x in w)
+    assert not any(x.startswith("disk") for x in live_warnings(st, free_bytes=1e12, bytes_per_set=1e6,
+                                                                 expected_fps=10, max_skew_ns=5 * MS))
+
+
+MS = 1_000_000
