@@ -129,62 +129,86 @@ def panorama_features(pano: NDArray, unwarper, n_features: int = 4000, valid: ND
     return Features(xy, rays, desc.astype(np.float32), col.astype(np.uint8))
 
 
-def _epipolar_mask(Ci, Cj, ri, rj, tol_rad: float, min_depth: float) -> NDArray:
-    """(Ki, Kj) bool: ray pairs on a common epipolar plane (within ``tol_rad``), meeting in front."""
+def _epipolar_pairs(Ci: NDArray, Cj: NDArray, ri: NDArray, rj: NDArray, tol_rad: float,
+                    min_depth: float) -> tuple[NDArray, NDArray]:
+    """(ii, jj) index pairs of rays ri (Ki, 3) and rj (Kj, 3) on a common epipolar plane (within
+    ``tol_rad``), facing the same way and meeting at least ``min_depth`` in front of both centres.
+
+    Every plane through the baseline b is an angle θ around it; a ray's plane is its θ, and ray j
+    is within ``tol`` of ray i's plane when s_j |sin(θ_j - θ_i)| < sin(tol) (s_j: the sine of the
+    ray's angle to b). So the candidates of ray j are the rays i whose θ lies within
+    asin(sin(tol) / s_j) of θ_j: a window search in the θ-sorted rays of i, then the exact tests on
+    the candidates only (not the Ki x Kj dense pairs)."""
     b = Cj - Ci
     L = float(np.linalg.norm(b))
     bu = b / L
-    ni = np.cross(bu, ri)                                            # normal of i's epipolar plane
-    si = np.linalg.norm(ni, axis=1)
-    nj = np.cross(bu, rj)
-    sj = np.linalg.norm(nj, axis=1)
+    e1 = np.cross(bu, [1.0, 0.0, 0.0] if abs(bu[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(bu, e1)
+    th_i, th_j = np.arctan2(ri @ e2, ri @ e1), np.arctan2(rj @ e2, rj @ e1)
+    ni, nj = np.cross(bu, ri), np.cross(bu, rj)                        # epipolar-plane normals
+    si, sj = np.linalg.norm(ni, axis=1), np.linalg.norm(nj, axis=1)
+    s_tol = math.sin(tol_rad)
+    with np.errstate(divide="ignore"):
+        w = np.arcsin(np.minimum(1.0, s_tol / sj)) + 1e-9               # window half-width, <= pi/2
+    order = np.argsort(th_i, kind="stable")
+    T = th_i[order]
+    T3 = np.concatenate([T - 2 * np.pi, T, T + 2 * np.pi])           # windows may wrap around
+    idx3 = np.concatenate([order, order, order])
+    lo, hi = np.searchsorted(T3, th_j - w, "left"), np.searchsorted(T3, th_j + w, "right")
+    cnt = hi - lo
+    jj = np.repeat(np.arange(len(rj)), cnt)
+    ii = idx3[np.repeat(lo - np.r_[0, np.cumsum(cnt)[:-1]], cnt) + np.arange(cnt.sum())]
+    # the exact tests on the candidates
     with np.errstate(invalid="ignore", divide="ignore"):
-        ni_u = ni / si[:, None]
-    # the angle of rj out of i's plane, and the planes must face the same way (same side of b)
-    off = np.abs(ni_u @ rj.T)                                         # sin of the angle out of the plane
-    same = (ni @ nj.T) > 0
-    # where they meet: in the plane, the triangle C_i, C_j, X with angles from the baseline
-    cos_i = ri @ bu
-    cos_j = rj @ bu
-    ai = np.arccos(np.clip(cos_i, -1, 1))[:, None]                    # angle at C_i between b and r_i
-    aj = np.arccos(np.clip(cos_j, -1, 1))[None, :]                    # angle at C_j between b and r_j
-    # r_j must be "ahead" of r_i along the baseline for the rays to meet: angle at X = aj - ai > 0
-    gamma = aj - ai
+        off = np.abs(np.einsum("kc,kc->k", ni[ii] / si[ii, None], rj[jj]))  # sin of the angle out of i's plane
+    same = np.einsum("kc,kc->k", ni[ii], nj[jj]) > 0                  # the same side of the baseline
+    ai = np.arccos(np.clip(ri @ bu, -1, 1))                            # angle at C_i between b and r_i
+    aj = np.arccos(np.clip(rj @ bu, -1, 1))
+    gamma = aj[jj] - ai[ii]                                            # the angle at X: r_j ahead of r_i
     with np.errstate(invalid="ignore", divide="ignore"):
-        depth_i = L * np.sin(np.pi - aj) / np.sin(gamma)              # law of sines: |X - C_i|
-        depth_j = L * np.sin(ai) / np.sin(gamma)
-    ok = (off < math.sin(tol_rad)) & same & (gamma > 1e-6) & (depth_i > min_depth) & (depth_j > min_depth)
-    ok &= (si[:, None] > 1e-6) & (sj[None, :] > 1e-6)
-    return ok
+        depth_i = L * np.sin(np.pi - aj[jj]) / np.sin(gamma)          # law of sines: |X - C_i|
+        depth_j = L * np.sin(ai[ii]) / np.sin(gamma)
+    ok = (off < s_tol) & same & (gamma > 1e-6) & (depth_i > min_depth) & (depth_j > min_depth)
+    ok &= (si[ii] > 1e-6) & (sj[jj] > 1e-6)
+    return ii[ok], jj[ok]
+
+
+def _best_two(key: NDArray, other: NDArray, d: NDArray, n: int) -> tuple[NDArray, NDArray, NDArray]:
+    """For each key value 0..n-1 over pairs (key, other, d): the other index of its smallest d
+    (-1 if none), that d and the second smallest (inf if none)."""
+    o = np.lexsort((d, key))
+    k, x, dd = key[o], other[o], d[o]
+    first = np.flatnonzero(np.r_[True, k[1:] != k[:-1]]) if len(k) else np.zeros(0, int)
+    best_o, best_d, second = np.full(n, -1), np.full(n, np.inf), np.full(n, np.inf)
+    best_o[k[first]], best_d[k[first]] = x[first], dd[first]
+    nxt = first + 1
+    has2 = nxt < len(k)
+    has2[has2] = k[nxt[has2]] == k[first[has2]]
+    second[k[first[has2]]] = dd[nxt[has2]]
+    return best_o, best_d, second
 
 
 def match_pair(fi: Features, fj: Features, Ci: NDArray, Cj: NDArray, pano_scale: float,
                opt: MatchOptions = MatchOptions()) -> NDArray:
-    """(M, 2) keypoint index pairs matched between two cameras (see the module docstring)."""
+    """(M, 2) keypoint index pairs matched between two cameras: among the pairs the epipolar
+    geometry allows, mutual nearest neighbours in descriptor space passing Lowe's ratio test both ways."""
     if not len(fi.xy) or not len(fj.xy):
         return np.zeros((0, 2), int)
-    ok = _epipolar_mask(Ci, Cj, fi.rays, fj.rays, opt.epi_tol_px / pano_scale, opt.min_depth_m)
-    # descriptor distances (squared), only where the geometry allows
-    a, b = fi.desc, fj.desc
-    d2 = (np.sum(a * a, axis=1)[:, None] + np.sum(b * b, axis=1)[None, :] - 2.0 * (a @ b.T)).astype(np.float64)
-    d2 = np.where(ok, np.maximum(d2, 0.0), np.inf)
-    if not np.isfinite(d2).any():
+    ii, jj = _epipolar_pairs(Ci, Cj, fi.rays, fj.rays, opt.epi_tol_px / pano_scale, opt.min_depth_m)
+    if not len(ii):
         return np.zeros((0, 2), int)
-    # mutual nearest neighbours with the ratio test in both directions
-    j_best = np.argmin(d2, axis=1)
-    i_best = np.argmin(d2, axis=0)
-    rows = np.arange(len(a))
-    mutual = i_best[j_best] == rows
-    best = d2[rows, j_best]
-    d2s = d2.copy()
-    d2s[rows, j_best] = np.inf
-    second_i = d2s.min(axis=1)
-    d2t = d2.copy()
-    d2t[i_best, np.arange(len(b))] = np.inf
-    second_j = d2t.min(axis=0)[j_best]
+    a, b = fi.desc, fj.desc
+    d2 = (np.einsum("kc,kc->k", a, a).astype(np.float64)[ii] + np.einsum("kc,kc->k", b, b)[jj]
+          - 2.0 * np.einsum("kc,kc->k", a[ii], b[jj]))                  # squared descriptor distances
+    d2 = np.maximum(d2, 0.0)
+    j_best, best, second_row = _best_two(ii, jj, d2, len(a))
+    i_best, _, second_col = _best_two(jj, ii, d2, len(b))
+    rows = np.flatnonzero(j_best >= 0)
+    jb = j_best[rows]
     r2 = opt.ratio * opt.ratio
-    keep = mutual & np.isfinite(best) & (best < r2 * second_i) & (best < r2 * second_j)
-    return np.stack([rows[keep], j_best[keep]], axis=1)
+    keep = (i_best[jb] == rows) & (best[rows] < r2 * second_row[rows]) & (best[rows] < r2 * second_col[jb])
+    return np.stack([rows[keep], jb[keep]], axis=1)
 
 
 def build_tracks(features: list[Features], C: NDArray, pano_scale: float,

@@ -106,3 +106,40 @@ def test_pycolmap_export_reprojects_like_panocal(world, tmp_path):
         assert np.allclose(img.projection_center(), pc.centres[k])
     rec.write(str(tmp_path))
     assert pycolmap.Reconstruction(str(tmp_path)).num_points3D() == len(pc)
+
+
+def _dense_epipolar_reference(Ci, Cj, ri, rj, tol_rad, min_depth):
+    """Every pair tested: the definition the window search must reproduce."""
+    b = Cj - Ci
+    L = np.linalg.norm(b)
+    bu = b / L
+    ni, nj = np.cross(bu, ri), np.cross(bu, rj)
+    si, sj = np.linalg.norm(ni, axis=1), np.linalg.norm(nj, axis=1)
+    off = np.abs((ni / si[:, None]) @ rj.T)
+    same = (ni @ nj.T) > 0
+    ai = np.arccos(np.clip(ri @ bu, -1, 1))[:, None]
+    aj = np.arccos(np.clip(rj @ bu, -1, 1))[None, :]
+    g = aj - ai
+    with np.errstate(invalid="ignore", divide="ignore"):
+        di, dj = L * np.sin(np.pi - aj) / np.sin(g), L * np.sin(ai) / np.sin(g)
+    ok = (off < np.sin(tol_rad)) & same & (g > 1e-6) & (di > min_depth) & (dj > min_depth)
+    return ok & (si[:, None] > 1e-6) & (sj[None, :] > 1e-6)
+
+
+@pytest.mark.parametrize("baseline", [[0, 0, 1.0], [1.0, 0, 0], [0.6, -0.8, 0.3]])
+def test_epipolar_window_search_finds_exactly_the_dense_pairs(baseline):
+    from panocal.reconstruct.matching import _epipolar_pairs
+
+    rng = np.random.default_rng(7)
+    Ci, Cj = np.zeros(3), np.array(baseline) * 0.7
+    X = rng.uniform(-6, 6, (600, 3))
+    X[:40] = Cj + np.array(baseline) * rng.uniform(1, 5, (40, 1)) + rng.normal(0, 0.05, (40, 3))  # near the baseline
+    ri = (X - Ci) / np.linalg.norm(X - Ci, axis=1, keepdims=True)
+    rj = X - Cj + rng.normal(0, 0.003, X.shape)                        # noisy partners
+    rj = np.concatenate([rj, rng.normal(size=(900, 3))])               # and clutter
+    rj /= np.linalg.norm(rj, axis=1, keepdims=True)
+    tol = 3 / 637.0
+    ref = _dense_epipolar_reference(Ci, Cj, ri, rj, tol, 0.2)
+    ii, jj = _epipolar_pairs(Ci, Cj, ri, rj, tol, 0.2)
+    assert ref.sum() > 300
+    assert set(zip(ii.tolist(), jj.tolist())) == set(zip(*np.nonzero(ref)))
