@@ -21,6 +21,7 @@ COMMANDS = {
     "calibrate": "panocal.calibrate_cli",
     "rig": "panocal.rig_cli",
     "reconstruct": "panocal.reconstruct_cli",
+    "session": "panocal.session_cli",
     "capture": "panocal.capture_cli",
 }
 
