@@ -12,7 +12,7 @@ Errors are :class:`CaptureError` subclasses, so the CLI prints one line naming t
 
 - :class:`DeviceNotFound`: no such device when opening;
 - :class:`DeviceLost`: the device went away (unplugged); ``reconnect()`` may bring it back;
-- :class:`CaptureTimeout`: no frame within the timeout;
+- :class:`CaptureTimeout`: no frame within the timeout (:class:`EndOfStream`: a finite source is done);
 - :class:`SettingError`: a setting was refused or did not take;
 - :class:`TriggerError`: the trigger controller failed or answered wrongly.
 """
@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from panocal.errors import PanocalError
 
 __all__ = [
-    "CaptureError", "DeviceNotFound", "DeviceLost", "CaptureTimeout", "SettingError", "TriggerError",
+    "CaptureError", "DeviceNotFound", "DeviceLost", "CaptureTimeout", "EndOfStream", "SettingError", "TriggerError",
     "CameraSettings", "Frame", "CaptureSet", "Driver", "TriggerStatus", "TriggerController", "monotonic_ns", "as_image",
 ]
 
@@ -52,6 +52,10 @@ class DeviceLost(CaptureError):
 
 class CaptureTimeout(CaptureError):
     """No frame came within the timeout."""
+
+
+class EndOfStream(CaptureTimeout):
+    """A finite source (a video file, a list of RAW files) has no more frames."""
 
 
 class SettingError(CaptureError):

@@ -52,7 +52,7 @@ import rawpy
 from numpy.typing import NDArray
 
 from panocal.capture.base import (
-    CaptureError, CaptureTimeout, DeviceNotFound, Driver, Frame, as_image, monotonic_ns,
+    CaptureError, CaptureTimeout, DeviceNotFound, Driver, EndOfStream, Frame, as_image, monotonic_ns,
 )
 from panocal.errors import ParameterError
 
@@ -324,7 +324,7 @@ class RawDriver(Driver):
     def _grab(self, timeout_s: float) -> Frame:
         if self.files is not None:
             if self.exhausted:
-                raise CaptureTimeout(f"{self.name}: no more files (all {len(self.files)} taken)")
+                raise EndOfStream(f"{self.name}: no more files (all {len(self.files)} taken)")
             path = self.files[self._next]
             self._next += 1
             return self._frame(path)

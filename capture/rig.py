@@ -13,7 +13,8 @@ One grabber thread per camera reads its driver. Dropped frames are found from se
 reported per set (``CaptureSet.dropped``). A camera that is lost (``DeviceLost``) is reconnected
 in its thread with backoff; meanwhile sets are formed without it and carry it in ``missing``. If it
 does not come back, :meth:`RigCapture.sets` ends and :attr:`RigCapture.stop_reason` says
-``device-lost``; every set delivered so far is intact.
+``device-lost``; every set delivered so far is intact. A finite source (a video file, a list of
+RAW files) that runs out ends the take with ``end-of-stream``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterator, Mapping
 
-from panocal.capture.base import (CaptureError, CaptureSet, CaptureTimeout, DeviceLost, Driver, Frame,
+from panocal.capture.base import (CaptureError, CaptureSet, CaptureTimeout, DeviceLost, Driver, EndOfStream, Frame,
                                   TriggerController, monotonic_ns)
 
 __all__ = ["RigCapture", "CameraStats", "CaptureStats"]
@@ -43,6 +44,7 @@ class CameraStats:
     last_error: str = ""
     last_offset_ns: int = 0
     max_offset_ns: int = 0
+    ended: bool = False
 
     def rate_hz(self, since_ns: int) -> float:
         dt = (monotonic_ns() - since_ns) / 1e9
@@ -86,6 +88,10 @@ class _Grabber(threading.Thread):
         while not self.stop_event.is_set():
             try:
                 frame = self.driver.grab(self.timeout_s)
+            except EndOfStream as exc:  # a finite source is done: so is the take, after its last set
+                self.stats.ended = True
+                self.stats.last_error = str(exc)
+                return
             except CaptureTimeout:
                 continue
             except DeviceLost as exc:
@@ -232,7 +238,8 @@ class RigCapture:
     @property
     def live(self) -> tuple[str, ...]:
         """Cameras currently delivering (not lost)."""
-        return tuple(n for n in self.cameras if not self.stats.cameras[n].lost and not self.stats.cameras[n].gone)
+        st = self.stats.cameras
+        return tuple(n for n in self.cameras if not (st[n].lost or st[n].gone or st[n].ended))
 
     # ---- sets ---------------------------------------------------------------------------------
     def sets(self, n: int | None = None, duration_s: float | None = None) -> Iterator[CaptureSet]:
@@ -244,6 +251,9 @@ class RigCapture:
         count = 0
         while (n is None or count < n) and (t_end is None or time.monotonic() < t_end):
             if self._stop.is_set():
+                break
+            if any(st.ended and not self._grabbers[c].frames for c, st in self.stats.cameras.items()):
+                self.stop_reason = self.stop_reason or "end-of-stream"
                 break
             s = self.capture_set()
             if s is None:

@@ -54,7 +54,8 @@ from pathlib import Path
 import cv2
 
 from panocal.capture.base import (
-    CameraSettings, CaptureTimeout, DeviceLost, DeviceNotFound, Driver, Frame, SettingError, as_image, monotonic_ns,
+    CameraSettings, CaptureTimeout, DeviceLost, DeviceNotFound, Driver, EndOfStream, Frame, SettingError, as_image,
+    monotonic_ns,
 )
 from panocal.errors import ParameterError
 
@@ -226,7 +227,7 @@ class UVCDriver(Driver):
     def _grab(self, timeout_s: float) -> Frame:
         cap = self._cap
         if self.exhausted:
-            raise CaptureTimeout(f"{self.name}: end of stream ({self._desc} has no more frames)")
+            raise EndOfStream(f"{self.name}: end of stream ({self._desc} has no more frames)")
         try:
             ok, image = cap.read()
         except cv2.error:
@@ -235,7 +236,7 @@ class UVCDriver(Driver):
         if not ok or image is None:
             if self._is_file:
                 self.exhausted = True
-                raise CaptureTimeout(f"{self.name}: end of stream ({self._desc}: {self._sequence} frames read)")
+                raise EndOfStream(f"{self.name}: end of stream ({self._desc}: {self._sequence} frames read)")
             raise DeviceLost(f"{self.name}: read failed on {self._desc} (unplugged, or it stopped streaming)")
         pos_msec = float(cap.get(cv2.CAP_PROP_POS_MSEC))
         timestamp_ns, source = self._capture_time(pos_msec, t_host)

@@ -136,3 +136,17 @@ def test_opening_fails_cleanly_when_a_camera_is_missing():
     with pytest.raises(DeviceNotFound, match="^b: "):
         RigCapture(drivers).start()
     assert not drivers["a"].is_open
+
+
+def test_finite_sources_end_the_take_after_their_last_frames():
+    from pathlib import Path
+
+    from panocal.capture.raw import RawDriver
+
+    dng = Path(__file__).resolve().parents[1] / "fixtures" / "raw" / "flat_patches.dng"
+    drivers = {n: RawDriver([dng] * 3, name=n) for n in "ab"}       # three stills per camera
+    with RigCapture(drivers, max_skew_ns=10**12) as rig:             # stills: grouped in file order
+        sets = list(rig.sets(n=100))
+    assert len(sets) == 3 and all(s.complete for s in sets)
+    assert rig.stop_reason == "end-of-stream"
+    assert sets[0].frames["a"].image.dtype == np.uint16
