@@ -219,6 +219,7 @@ def run(args: argparse.Namespace) -> int:
                            calibrations=calibrations, compression=args.compression,
                            metadata={"driver": args.driver, "rig": layout.name, "trigger": args.trigger or "",
                                      "fps": args.fps, "max_skew_ms": args.max_skew_ms,
+                                     **({"seed": args.seed, "size": args.size} if args.driver == "synthetic" else {}),
                                      "preflight": [c.__dict__ for c in rep.checks]})
     status, reason = "complete", ""
     rig = RigCapture(drivers, trigger=trig.trigger, max_skew_ns=int(args.max_skew_ms * 1e6),

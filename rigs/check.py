@@ -325,28 +325,39 @@ def check_rig(layout: RigLayout, T_rig_cam: Mapping[str, NDArray], *, sigmas: Ma
     return RigCheck(layout, cams, T_align, accept_derotation, notes)
 
 
+def check_rig_calibrations(layout: RigLayout, calibrations: Mapping[str, object], *, accept_derotation: bool = False,
+                           sources: Mapping[str, str] | None = None) -> RigCheck:
+    """:func:`check_rig` on calibrations (camera name -> :class:`~panocal.io.Calibration`, each
+    with its ``T_rig_cam``; the 1-sigma of the rig calibration is taken from its ``rig`` record).
+    ``sources`` names where each came from, for the messages."""
+    poses, sigmas = {}, {}
+    for name, cal in calibrations.items():
+        if cal.T_rig_cam is None:
+            src = (sources or {}).get(name, f"calibration of camera {name}")
+            raise RigCheckError(f"{src}: no T_rig_cam: this is a single-camera calibration; run panocal rig calibrate "
+                                "to place the camera in the rig")
+        poses[name] = np.asarray(cal.T_rig_cam, float)
+        rig = cal.rig or {}
+        s_rot, s_pos = rig.get("sigma_rotation_deg"), rig.get("sigma_position_mm")
+        sigmas[name] = (float(np.hypot(*s_rot[:2])) if s_rot else float("nan"),
+                        float(np.linalg.norm(s_pos)) if s_pos else float("nan"))
+    return check_rig(layout, poses, sigmas=sigmas, accept_derotation=accept_derotation)
+
+
 def check_rig_files(layout: RigLayout, calib_paths: Sequence, *, accept_derotation: bool = False) -> RigCheck:
     """:func:`check_rig` on calibration files (each with ``camera_name`` and ``T_rig_cam``)."""
     from panocal.io import load_calibration
 
-    poses, sigmas = {}, {}
+    calibs, sources = {}, {}
     for p in calib_paths:
         cal = load_calibration(p)
         if cal.camera_name is None:
             raise RigCheckError(f"{p}: no camera_name: the rig check matches calibrations to the layout's cameras "
                                 "by name (panocal rig calibrate writes it)")
-        if cal.T_rig_cam is None:
-            raise RigCheckError(f"{p}: no T_rig_cam: this is a single-camera calibration; run panocal rig calibrate "
-                                "to place the camera in the rig")
-        if cal.camera_name in poses:
+        if cal.camera_name in calibs:
             raise RigCheckError(f"{p}: a second calibration for camera {cal.camera_name!r}")
-        poses[cal.camera_name] = np.asarray(cal.T_rig_cam, float)
-        rig = cal.rig or {}
-        s_rot = rig.get("sigma_rotation_deg")
-        s_pos = rig.get("sigma_position_mm")
-        sigmas[cal.camera_name] = (float(np.hypot(*s_rot[:2])) if s_rot else float("nan"),
-                                   float(np.linalg.norm(s_pos)) if s_pos else float("nan"))
-    return check_rig(layout, poses, sigmas=sigmas, accept_derotation=accept_derotation)
+        calibs[cal.camera_name], sources[cal.camera_name] = cal, str(p)
+    return check_rig_calibrations(layout, calibs, accept_derotation=accept_derotation, sources=sources)
 
 
 def checked_rig(layout, calib_paths: Sequence, *, force: bool = False, accept_derotation: bool = False,

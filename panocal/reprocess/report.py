@@ -1,0 +1,138 @@
+"""The summary report of a reprocessed session: ``OUT/<session>/report.html``.
+
+A table of the sets (status, points, median error against the ground truth when the session has
+one, median 1-sigma, rig check, time, problem), a plot of the points per set
+(``points_per_set.png``) and a top view of every set's points in the rig frame (``cloud_top.png``).
+"""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+
+import numpy as np
+
+from panocal.report import agg_figure, html_page, img_tag, table_html
+
+__all__ = ["write_session_report", "MAX_PLOT_POINTS"]
+
+#: the top view draws at most this many points (an even subsample of every set's)
+MAX_PLOT_POINTS = 200_000
+
+
+def _mm(v) -> str:
+    return "-" if v is None else f"{1e3 * float(v):.1f}"
+
+
+def _plot_points_per_set(results, path: Path) -> None:
+    fig = agg_figure(8, 3.2)
+    ax = fig.subplots()
+    idx = np.array([r.index for r in results])
+    pts = np.array([r.points for r in results])
+    colour = ["#b00020" if r.status == "failed" else "#3b7dd8" for r in results]
+    ax.bar(idx, pts, color=colour, width=0.8)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("set")
+    ax.set_ylabel("points")
+    n_failed = sum(r.status == "failed" for r in results)
+    ax.set_title(f"points per set ({len(results)} sets" + (f", {n_failed} failed in red)" if n_failed else ")"))
+    fig.savefig(path, dpi=100, facecolor="white")
+
+
+def _merged_cloud(out: Path, results) -> tuple[np.ndarray, np.ndarray]:
+    from panocal.reconstruct.export import read_ply
+
+    from panocal.reprocess.jobs import POINTS, set_dir
+
+    Xs, cols = [], []
+    for r in results:
+        if r.status == "failed":
+            continue
+        try:
+            c = read_ply(set_dir(out, r.index) / POINTS)
+        except Exception:  # a damaged file shows as a gap in the plot, not a failed report
+            continue
+        Xs.append(np.stack([c["x"], c["y"], c["z"]], axis=1))
+        cols.append(np.stack([c["red"], c["green"], c["blue"]], axis=1))
+    if not Xs:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    X, col = np.concatenate(Xs), np.concatenate(cols)
+    if len(X) > MAX_PLOT_POINTS:
+        keep = np.linspace(0, len(X) - 1, MAX_PLOT_POINTS).astype(int)
+        X, col = X[keep], col[keep]
+    return X, col
+
+
+def _plot_top_view(X: np.ndarray, col: np.ndarray, centres: np.ndarray, path: Path, title: str) -> None:
+    fig = agg_figure(7, 6)
+    ax = fig.subplots()
+    if len(X):
+        ax.scatter(X[:, 0], X[:, 1], c=col / 255.0, s=2 if len(X) > 20_000 else 6, linewidths=0)
+    if len(centres):
+        ax.plot(centres[:, 0], centres[:, 1], "r^", ms=8, label="cameras")
+        ax.legend(loc="upper right")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title)
+    fig.savefig(path, dpi=100, facecolor="white")
+
+
+def write_session_report(run) -> Path:
+    """Write ``report.html`` and its two plots for a :class:`~panocal.reprocess.runner.SessionRun`."""
+    from panocal.io.atomic import atomic_write_text
+    from panocal.rigs.layout import layout_from_toml
+
+    p = run.plan
+    out = p.out
+    out.mkdir(parents=True, exist_ok=True)
+    results = sorted(run.results, key=lambda r: r.index)
+    _plot_points_per_set(results, out / "points_per_set.png")
+    X, col = _merged_cloud(out, results)
+    try:
+        centres = layout_from_toml(p.layout_text, p.layout_source).centres
+    except Exception:
+        centres = np.zeros((0, 3))
+    _plot_top_view(X, col, centres, out / "cloud_top.png",
+                   f"{len(X)} points of {sum(r.status != 'failed' for r in results)} sets, top view (rig frame)")
+
+    gt = p.ground_truth is not None
+    header = ["set", "status", "points"] + (["median error mm"] if gt else []) + \
+             ["median 1-sigma mm", "rig check", "time s", "problem"]
+    rows = []
+    for r in results:
+        row = [r.index, r.status, r.points] + ([_mm(r.median_error_m)] if gt else [])
+        row += [_mm(r.median_sigma_m), r.rig_check or "-", round(float(r.seconds), 2), r.message or ""]
+        rows.append(row)
+    table = table_html(header, rows)
+    # colour the status cells
+    table = table.replace("<td>failed</td>", '<td class="bad">failed</td>').replace("<td>done</td>",
+                                                                                   '<td class="ok">done</td>')
+    n = {s: run.count(s) for s in ("done", "skipped", "failed")}
+    pts = [r.points for r in results if r.status != "failed"]
+    errs = [r.median_error_m for r in results if r.median_error_m is not None]
+    check = p.rig_check
+    head = (f"<p>Session <code>{html.escape(str(p.path))}</code> (id {html.escape(p.session_id)}, "
+            f"{len(results)} sets, cameras {html.escape(', '.join(p.manifest.get('cameras') or []))}, "
+            f"recorded {html.escape(str(p.manifest.get('created')))}, status "
+            f"{html.escape(str(p.manifest.get('status')))}), layout {html.escape(p.layout_name)}.</p>"
+            f"<p>{n['done']} set(s) processed, {n['skipped']} already done (skipped), "
+            f"<span class=\"{'bad' if n['failed'] else 'ok'}\">{n['failed']} failed</span>; "
+            f"{sum(pts)} points in all"
+            + (f", median {int(np.median(pts))} per set" if pts else "")
+            + (f"; median error against the ground truth {1e3 * float(np.median(errs)):.1f} mm" if errs else "")
+            + f". Run on {html.escape(run.executor)} in {run.seconds:.1f} s.</p>"
+            f"<p class=\"{'ok' if check.ok else 'bad'}\">{html.escape(check.summary())}</p>")
+    cal_rows = [[cam, p.calibration_sources.get(cam, "")] for cam in sorted(p.calibrations)]
+    sections = [
+        ("Summary", head),
+        ("Points", img_tag("points_per_set.png", "points per set") + " "
+         + img_tag("cloud_top.png", "top view of the points of every set")),
+        ("Sets", table),
+        ("Calibrations", table_html(["camera", "file"], cal_rows)),
+    ]
+    page = html_page(f"reprocess: {p.name}", sections,
+                     footer=f"started {run.started}, finished {run.finished}; outputs in sets/<index>/")
+    return atomic_write_text(out / "report.html", page)

@@ -1,0 +1,77 @@
+"""Synthetic recorded sessions with known ground truth, for the tests, the benchmark and trying things out.
+
+:func:`synthetic_session` renders the synthetic room once for a layout's cameras
+(:func:`panocal.capture.synthetic.synthetic_rig`), writes each camera's exact rig calibration, and
+records a session whose every set is the rendered images with a little sensor noise of its own
+(seeded), so sets differ but all can be reconstructed. The manifest's metadata names the scene's
+seed (``ground_truth.synthetic_seed``), so reprocessing measures every set against the true surfaces.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["synthetic_session"]
+
+
+def synthetic_session(path: str | os.PathLike, *, layout: str = "vertical-square", sets: int = 3, size: int = 256,
+                      seed: int = 0, noise: float = 2.0, world=None,
+                      drop: Mapping[int, Sequence[str]] | None = None) -> Path:
+    """Record a synthetic session at ``path`` (a new folder).
+
+    Parameters
+    ----------
+    path : the session folder to create.
+    layout : a layout file or built-in name.
+    sets : number of sets.
+    size : image width and height, px.
+    seed : seed of the scene (the ground truth) and of the noise.
+    noise : standard deviation of each set's added noise, grey levels (0: every set the same).
+    world : a world from :func:`panocal.capture.synthetic.synthetic_rig` to reuse (it must match
+        ``layout``, ``size`` and ``seed``).
+    drop : set number -> cameras whose frames that set lacks (as if they had been dropped).
+
+    Returns
+    -------
+    Path : the session folder.
+    """
+    from panocal.capture.base import CaptureSet, Frame
+    from panocal.capture.session import SessionWriter
+    from panocal.capture.synthetic import synthetic_rig
+    from panocal.io import Calibration, save_calibration
+    from panocal.rigs.layout import load_layout
+
+    lay = load_layout(layout)
+    if world is None:
+        _, world = synthetic_rig(lay, size=size, seed=seed)
+    rig = world.rig
+    rng = np.random.default_rng(seed + 1)
+    with tempfile.TemporaryDirectory() as tmp:
+        calibs = {}
+        for name, model, T in zip(rig.names, rig.models, rig.T_rig_cam):
+            calibs[name] = save_calibration(Path(tmp) / f"{name}.json", Calibration(
+                model=model, camera_name=name, image_size=(size, size), T_rig_cam=T,
+                rig={"layout": lay.name}, metadata={"source": "panocal synthetic session (exact)"}))
+        with SessionWriter(path, cameras=lay.names, rig_layout=layout, calibrations=calibs,
+                           metadata={"driver": "synthetic", "rig": lay.name, "seed": int(seed),
+                                     "ground_truth": {"synthetic_seed": int(seed)}}) as w:
+            t0 = 1_000_000_000
+            for k in range(sets):
+                frames = {}
+                for i, name in enumerate(lay.names):
+                    if name in (drop or {}).get(k, ()):
+                        continue
+                    img = world.images[name]
+                    img = np.ascontiguousarray(img[..., ::-1]) if img.ndim == 3 else img  # RGB -> BGR, as drivers
+                    if noise > 0:
+                        img = np.clip(img + rng.normal(0.0, noise, img.shape), 0, 255).astype(np.uint8)
+                    ts = t0 + k * 100_000_000 + i * 1000
+                    frames[name] = Frame(image=img, camera=name, timestamp_ns=ts, sequence=k,
+                                         metadata={"source": "synthetic"})
+                w.write_set(CaptureSet.from_frames(k, frames, lay.names))
+    return Path(path)
