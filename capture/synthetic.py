@@ -182,7 +182,7 @@ class SyntheticDriver(Driver):
 
 def synthetic_rig(layout, *, size: int = 640, seed: int = 0, fps: float = 10.0,
                   faults: Mapping[str, Faults] | None = None, channels: int = 3,
-                  world=None) -> tuple[dict[str, SyntheticDriver], object]:
+                  world=None, noise: float = 0.0) -> tuple[dict[str, SyntheticDriver], object]:
     """One synthetic driver per camera of ``layout``, all seeing one ray-traced scene.
 
     Parameters
@@ -194,6 +194,9 @@ def synthetic_rig(layout, *, size: int = 640, seed: int = 0, fps: float = 10.0,
     faults : camera name -> faults for that camera.
     channels : 3 for colour (BGR), 1 for grey.
     world : a :class:`panocal.synth.scene.World` to use instead of rendering one.
+    noise : standard deviation of the sensor noise added to every frame (its own draw per frame,
+        seeded by the camera and the frame's sequence number), grey levels; 0 hands out the
+        rendered image itself.
 
     Returns
     -------
@@ -216,6 +219,18 @@ def synthetic_rig(layout, *, size: int = 640, seed: int = 0, fps: float = 10.0,
         if img.ndim == 3:
             img = np.ascontiguousarray(img[..., ::-1])  # the renderer's RGB to the drivers' BGR
         img.flags.writeable = False
-        drivers[name] = SyntheticDriver(name, lambda seq, img=img: img, fps=fps, faults=faults.get(name),
-                                        seed=seed + i)
+        source = (lambda seq, img=img: img) if not noise else _noisy(img, noise, (seed, i))
+        drivers[name] = SyntheticDriver(name, source, fps=fps, faults=faults.get(name), seed=seed + i)
     return drivers, world
+
+
+def _noisy(img: NDArray, sigma: float, key: tuple[int, int]) -> Callable[[int], NDArray]:
+    """A source handing out ``img`` with Gaussian noise of ``sigma`` grey levels, drawn per frame."""
+    top = np.iinfo(img.dtype).max
+
+    def source(seq: int) -> NDArray:
+        rng = np.random.default_rng((*key, seq))
+        out = img + rng.normal(0.0, sigma, img.shape).astype(np.float32)
+        return np.clip(np.rint(out), 0, top).astype(img.dtype)
+
+    return source

@@ -1,12 +1,20 @@
-"""Run panocal end to end on built-in synthetic data, and write an HTML page of the results.
+"""Run the whole story on built-in synthetic data, and write an HTML page of the results.
 
-    panocal demo [--out DIR] [--seed N] [--size PX]
+    panocal demo [--out DIR] [--seed N] [--size PX] [--sets N] [--executor inline|process|dask]
 
-Renders the paper's rig (four hyperbolic cameras on a vertical square) in a textured synthetic room,
-writes each camera's mirror image, calibration file and ground truth, unwarps every image to an
-equirectangular panorama, checks the rig against its layout, reconstructs the scene from the four
-images (points.ply) and measures it against the ground truth, and writes ``index.html`` showing all
-of it. Finishes in well under a minute on 2 cores.
+The paper's rig (four hyperbolic cameras on a vertical square) in a textured synthetic room, taken
+through every step a crew and a researcher would take with real hardware:
+
+1. calibrate each camera from views of a checkerboard through its mirror (images in ``boards/``);
+2. calibrate the rig from boards seen by several cameras at once (``rig-boards/``), writing one
+   calibration file per camera with its pose in the rig (``calib/``);
+3. check the rig against its layout (``rig-check/``);
+4. capture a session of synchronised sets from the synthetic cameras (``session/``, the same
+   format ``panocal capture`` records from real ones);
+5. reprocess the session: panoramas, rig check and a point cloud per set (``reprocessed/``), measured
+   against the true surfaces of the room;
+
+and ``index.html`` shows all of it. Takes about a minute on 2 cores.
 """
 
 from __future__ import annotations
@@ -20,124 +28,118 @@ from pathlib import Path
 import cv2
 import numpy as np
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from panocal.io import Calibration, save_calibration
-from panocal.reconstruct.evaluate import surface_error
-from panocal.reconstruct.export import write_ply
-from panocal.reconstruct.pipeline import reconstruct_set
-from panocal.rigs.check import checked_rig
-from panocal.panorama import PanoramaSpec, get_unwarper
 from panocal.io.atomic import atomic_write_text
-from panocal.report import agg_figure, html_page, img_tag
-from panocal.synth.camera import default_camera
-from panocal.synth.scene import SyntheticRig, make_world
+from panocal.report import agg_figure, html_page, img_tag, table_html
+
+LAYOUT = "vertical-square"
+BOARD = "checkerboard:9x6:0.05"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="panocal-demo", help="output folder (default: ./panocal-demo)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic world")
-    parser.add_argument("--size", type=int, default=800, help="mirror image size in px (square)")
-    parser.add_argument("--points", type=int, default=300, help="ground-truth points to draw")
+    parser.add_argument("--size", type=int, default=640, help="mirror image size in px (square)")
+    parser.add_argument("--sets", type=int, default=3, help="synchronised sets to capture")
+    parser.add_argument("--views", type=int, default=12, help="board views per camera for its calibration")
+    parser.add_argument("--executor", default="process", help="reprocessing executor (inline, process, dask)")
 
 
 def _to_bgr(img: np.ndarray) -> np.ndarray:
     return img[..., ::-1] if img.ndim == 3 else img
 
 
-def run(args: argparse.Namespace) -> int:
-    console = Console()
-    out = Path(args.out)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    (out / "calib").mkdir(exist_ok=True)
-    (out / "panoramas").mkdir(exist_ok=True)
-    t_start = time.perf_counter()
-    timings: dict[str, float] = {}
-    model = default_camera(args.size, args.size)
-    rig = SyntheticRig.vertical_square(model=model)
-
-    columns = (TextColumn("{task.description:<28}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-               TimeElapsedColumn())
-    with Progress(*columns, console=console) as progress:
-        task = progress.add_task("render the rig's images", total=1)
-        t0 = time.perf_counter()
-        world = make_world(seed=args.seed, rig=rig, n_points=args.points, size=(args.size, args.size))
-        timings["render"] = time.perf_counter() - t0
-        progress.advance(task)
-
-        task = progress.add_task("write images and ground truth", total=len(rig))
-        for name, model_i, T in zip(rig.names, rig.models, rig.T_rig_cam):
-            cv2.imwrite(str(out / "images" / f"{name}.png"), _to_bgr(world.images[name]))
-            save_calibration(out / "calib" / f"{name}.json",
-                             Calibration(model=model_i, camera_name=name, image_size=(args.size, args.size),
-                                         metadata={"source": "panocal demo (synthetic, exact)"}, T_rig_cam=T,
-                                         rig={"layout": "vertical-square"}))
-            progress.advance(task)
-        obs = world.observations
-        truth = {"points_rig_m": world.points.tolist(),
-                 "pixels": {n: np.where(np.isnan(obs.pixels(n)), None, obs.pixels(n)).tolist() for n in rig.names},
-                 "T_rig_cam": {n: T.tolist() for n, T in zip(rig.names, rig.T_rig_cam)}}
-        atomic_write_text(out / "ground_truth.json", json.dumps(truth))
-
-        task = progress.add_task("unwarp to panoramas", total=len(rig))
-        t0 = time.perf_counter()
-        panos = {}
-        for name, model_i in zip(rig.names, rig.models):
-            unwarper = get_unwarper(model_i, PanoramaSpec(width=4 * args.size), (args.size, args.size))
-            panos[name] = unwarper(world.images[name])
-            cv2.imwrite(str(out / "panoramas" / f"{name}_equirect.png"), _to_bgr(panos[name]))
-            progress.advance(task)
-        timings["unwarp"] = time.perf_counter() - t0
-
-        task = progress.add_task("rig check and reconstruction", total=1)
-        t0 = time.perf_counter()
-        check = checked_rig("vertical-square", sorted((out / "calib").glob("*.json")))
-        cloud = reconstruct_set(world.images, dict(zip(rig.names, rig.models)), dict(zip(rig.names, rig.T_rig_cam)))
-        write_ply(out / "points.ply", cloud.X, cloud.colour, cloud.sigma_m, cloud.n_views)
-        err = surface_error(world.scene, cloud)
-        timings["reconstruct"] = time.perf_counter() - t0
-        progress.advance(task)
-    _plot_cloud(cloud, err, out / "reconstruction.png")
-
-    seen = obs.visible
-    sections = [
-        ("The rig", f"<p>The paper's four cameras on a vertical square, centres (±0.3, ±0.3, ±0.3) m, "
-                    f"parallel axes. Mirror a = {model.a * 1e3:.1f} mm, b = {model.b * 1e3:.1f} mm "
-                    f"(b/a = {model.b / model.a:.3f}, xi = {model.to_unified()[0]:.4f}), f = {model.f:.1f} px, "
-                    f"{args.size}×{args.size} px images. {len(world.points)} ground-truth points, "
-                    f"seen by {seen.sum(axis=0).mean():.2f} cameras on average.</p>"),
-        ("Mirror images with ground truth",
-         "<p>Each camera's image as it comes off the sensor (mirrored by the mirror), with the true "
-         "pixel of every ground-truth point seen by it.</p>"
-         + "".join(_overlay(f"images/{n}.png", obs.pixels(n), args.size, n) for n in rig.names)),
-        ("Panoramas",
-         "<p>Each image unwarped to an equirectangular panorama (the paper's eq. 4): azimuth across, "
-         "elevation from the rim (top) to the lens' hole (bottom). The vertical pair a–b sees every point "
-         "in the same column.</p>"
-         + "".join(f"<figure>{img_tag(f'panoramas/{n}_equirect.png', width='100%')}"
-                   f"<figcaption>camera {n}</figcaption></figure>" for n in rig.names)),
-        ("Rig check", f"<p>{html.escape(check.summary())}</p>"),
-        ("Reconstruction",
-         f"<p>{len(cloud)} points from the four images (SIFT on the panoramas, matched along the rig's "
-         f"epipolar planes, tracks of three or four cameras, rays triangulated and refined on panorama "
-         f"pixels; <code>points.ply</code>). Against the true surfaces: median error "
-         f"{1e3 * np.median(err):.1f} mm, 90th percentile {1e3 * np.percentile(err, 90):.1f} mm, "
-         f"{np.mean(err < 3 * cloud.sigma_m):.1%} within three times their expected error (1-sigma at "
-         f"0.5 px noise, median {1e3 * np.median(cloud.sigma_m):.1f} mm).</p>"
-         + img_tag("reconstruction.png", "top view of the reconstructed points, coloured by their error")),
-    ]
-    total = time.perf_counter() - t_start
-    timing_text = ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())
-    page = html_page("panocal demo", sections, footer=f"seed {args.seed}; {timing_text}; total {total:.1f} s")
-    index = atomic_write_text(out / "index.html", page)
-    console.print(f"{check.summary()}")
-    console.print(f"reconstructed {len(cloud)} points: median error {1e3 * np.median(err):.1f} mm against the true "
-                  f"surfaces, {np.mean(err < 3 * cloud.sigma_m):.1%} within three times their expected error")
-    console.print(f"wrote {len(rig)} mirror images, calibrations, panoramas, ground truth and points.ply to {out}/")
-    console.print(f"open {index.resolve()}")
-    return 0
+def _write_png(path: Path, img: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), _to_bgr(img))
 
 
+# ---- 1 and 2: calibration ------------------------------------------------------------------------
+def calibrate_cameras(rig, board, out: Path, *, views: int, rng, advance) -> dict:
+    """Render ``views`` board views per camera, calibrate each camera from them; camera -> CalibResult."""
+    from panocal.calibration.calibrate import calibrate_images
+    from panocal.synth.boards import render_board_set
+    from panocal.synth.render import ImageEffects
+
+    results = {}
+    for c, name in enumerate(rig.names):
+        model = rig.models[c]
+        w, h = int(round(2 * model.cx + 1)), int(round(2 * model.cy + 1))
+        shots = render_board_set(model, board, views, rng=rng, width=w, height=h,
+                                 effects=ImageEffects(dtype="uint8"), supersample=2)
+        images = {}
+        for k, v in enumerate(shots):
+            images[f"{name}_{k:02d}.png"] = v.image
+            _write_png(out / "boards" / name / f"{k:02d}.png", v.image)
+        results[name] = calibrate_images(images, board)
+        if name == rig.names[0]:
+            from panocal.calibration.report import write_report
+
+            write_report(results[name], out / "calibration-report" / name, images=images,
+                         title=f"Calibration of camera {name}")
+        advance()
+    return results
+
+
+def calibrate_rig_from_boards(rig, layout, board, cams: dict, out: Path, *, sets: int, rng, advance):
+    """Render boards seen by several cameras at once, place every camera in the rig; write
+    ``calib/<camera>.json``. Returns (RigCalibResult, calibration paths, detections used)."""
+    from panocal.calibration.detect import detect_board
+    from panocal.rigs.calibrate import calibrate_rig
+    from panocal.synth.render import ImageEffects
+    from panocal.synth.rigboards import random_rig_board_poses, render_rig_board_sets
+
+    T, seen = random_rig_board_poses(rig, board, sets, rng=rng, min_cameras=2)
+    rendered = render_rig_board_sets(rig, board, T, rng=rng, effects=ImageEffects(dtype="uint8"), only=seen)
+    models = {n: cams[n].model for n in rig.names}
+    captures, n_det = [], 0
+    for k, imgs in enumerate(rendered):
+        cap = {}
+        for name, img in imgs.items():
+            _write_png(out / "rig-boards" / name / f"{k:02d}.png", img)
+            det = detect_board(img, board, model=models[name], file=f"{name}/{k:02d}.png")
+            if det.found:
+                cap[name] = det
+                n_det += 1
+        captures.append(cap)
+        advance()
+    res = calibrate_rig(models, captures, board, layout=layout, names=layout.names, refine_intrinsics=True)
+    paths = []
+    for i, n in enumerate(layout.names):
+        cr = cams[n]
+        cal = Calibration(model=res.models[n], camera_name=n, image_size=cr.image_size,
+                          sigma=dict(cr.sigma) | res.sigma_intrinsics.get(n, {}), rms_px=cr.rms_px,
+                          metadata={"source": "panocal demo (synthetic boards)"}, T_rig_cam=res.T_rig_cam[i],
+                          rig={"layout": layout.name, "reference": res.reference,
+                               "sigma_rotation_deg": res.sigma_rot_deg[i].tolist(),
+                               "sigma_position_mm": res.sigma_pos_mm[i].tolist(),
+                               "rms_px": res.camera_rms_px.get(n), "n_sets": res.n_sets.get(n)})
+        paths.append(save_calibration(out / "calib" / f"{n}.json", cal))
+    return res, paths, n_det
+
+
+# ---- 4: capture ------------------------------------------------------------------------------------
+def capture_session(layout, calib_paths, out: Path, *, size: int, seed: int, sets: int):
+    """Record ``sets`` synchronised sets from synthetic cameras into ``out``; returns (world, stats)."""
+    from panocal.capture.rig import RigCapture
+    from panocal.capture.session import SessionWriter
+    from panocal.capture.synthetic import synthetic_rig
+
+    drivers, world = synthetic_rig(layout, size=size, seed=seed, fps=20, noise=1.5)
+    calibs = {Path(p).stem: p for p in calib_paths}
+    meta = {"driver": "synthetic", "seed": seed, "size": size, "rig": layout.name,
+            "ground_truth": {"synthetic_seed": seed}, "source": "panocal demo"}
+    with SessionWriter(out, cameras=layout.names, rig_layout=LAYOUT, calibrations=calibs, metadata=meta) as w:
+        with RigCapture(drivers, max_skew_ns=5_000_000) as rig:
+            for s in rig.sets(n=sets):
+                w.write_set(s)
+        stats = rig.stats
+    return world, stats
+
+
+# ---- the page ----------------------------------------------------------------------------------------
 def _overlay(src: str, q: np.ndarray, size: int, name: str) -> str:
     dots = "".join(f'<circle cx="{x + 0.5:.1f}" cy="{y + 0.5:.1f}" r="{size / 200:.1f}"/>'
                    for x, y in q if np.isfinite(x))
@@ -146,18 +148,182 @@ def _overlay(src: str, q: np.ndarray, size: int, name: str) -> str:
             f"<figcaption>camera {name}</figcaption></figure>")
 
 
-def _plot_cloud(cloud, err, path: Path) -> None:
+def _plot_cloud(X, centres, err, path: Path) -> None:
     from matplotlib.colors import LogNorm
 
     fig = agg_figure(7, 6)
     ax = fig.subplots()
-    sc = ax.scatter(cloud.X[:, 0], cloud.X[:, 1], c=np.clip(err, 1e-4, None) * 1e3, s=4, cmap="viridis",
+    sc = ax.scatter(X[:, 0], X[:, 1], c=np.clip(err, 1e-4, None) * 1e3, s=4, cmap="viridis",
                     norm=LogNorm(vmin=1, vmax=100))
-    ax.plot(cloud.centres[:, 0], cloud.centres[:, 1], "r^", ms=8, label="cameras")
+    ax.plot(centres[:, 0], centres[:, 1], "r^", ms=8, label="cameras")
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title(f"{len(cloud)} reconstructed points, top view")
+    ax.set_title(f"{len(X)} reconstructed points of set 0, top view")
     ax.legend(loc="upper right")
-    fig.colorbar(sc, ax=ax, label="error against the true surface (mm)")
+    fig.colorbar(sc, ax=ax, label="distance to the true surface along the nearest camera's ray (mm)")
     fig.savefig(path, dpi=100, facecolor="white")
+
+
+def _calibration_rows(rig, cams, rig_res) -> list[list[object]]:
+    rows = []
+    for c, n in enumerate(rig.names):
+        true, cr, m = rig.models[c], cams[n], rig_res.models[n]
+        s = cr.sigma
+        rows.append([n, f"{cr.model.f:.2f} ± {s.get('f', float('nan')):.2f}", f"{m.f:.2f}", f"{true.f:.2f}",
+                     f"{cr.model.b / cr.model.a:.4f} ± {s.get('b/a', float('nan')):.4f}", f"{true.b / true.a:.4f}",
+                     f"({cr.model.cx:.2f}, {cr.model.cy:.2f})", f"({true.cx:.2f}, {true.cy:.2f})",
+                     f"{cr.rms_px:.3f}"])
+    return rows
+
+
+def _rig_rows(layout, rig, rig_res) -> list[list[object]]:
+    rows = []
+    for i, n in enumerate(layout.names):
+        t = rig_res.T_rig_cam[i][:3, 3]
+        e = 1e3 * np.linalg.norm(t - rig.T_rig_cam[i][:3, 3])
+        rows.append([n, "(" + ", ".join(f"{v:+.4f}" for v in t) + ")",
+                     "(" + ", ".join(f"{v:+.3f}" for v in layout.centres[i]) + ")", f"{e:.2f}",
+                     f"{np.linalg.norm(rig_res.sigma_pos_mm[i]):.2f}"])
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    from panocal.calibration.boards import parse_board
+    from panocal.capture.session import SessionReader
+    from panocal.reconstruct.evaluate import ray_surface_error
+    from panocal.reconstruct.export import read_ply
+    from panocal.reprocess import ReprocessOptions, reprocess
+    from panocal.rigs.check import check_rig_files
+    from panocal.rigs.layout import load_layout
+    from panocal.rigs.report import write_check_report
+    from panocal.synth.camera import default_camera
+
+    console = Console()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for sub in ("session", "reprocessed"):  # a demo run replaces the previous run's
+        p = out / sub
+        if p.exists():
+            import shutil
+
+            shutil.rmtree(p)
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    layout = load_layout(LAYOUT)
+    rig = layout.to_synthetic(default_camera(args.size, args.size))
+    board = parse_board(BOARD)
+    rng = np.random.default_rng(args.seed)
+    rig_sets = 12
+
+    columns = (TextColumn("{task.description:<34}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=console) as progress:
+        def stage(name, total):
+            task = progress.add_task(name, total=total)
+            return lambda: progress.advance(task)
+
+        t0 = time.perf_counter()
+        cams = calibrate_cameras(rig, board, out, views=args.views, rng=rng,
+                                 advance=stage("1 calibrate each camera", len(rig)))
+        timings["calibrate cameras"] = time.perf_counter() - t0
+        failed = [n for n, r in cams.items() if not r.ok]
+        if failed:
+            console.print(f"[red]calibration failed for {', '.join(failed)}: {cams[failed[0]].message}")
+            return 1
+
+        t0 = time.perf_counter()
+        rig_res, calib_paths, n_det = calibrate_rig_from_boards(rig, layout, board, cams, out, sets=rig_sets, rng=rng,
+                                                                advance=stage("2 calibrate the rig", rig_sets))
+        timings["calibrate rig"] = time.perf_counter() - t0
+
+        advance = stage("3 check the rig", 1)
+        check = check_rig_files(layout, calib_paths)
+        check_page = write_check_report(check, out / "rig-check")
+        advance()
+
+        advance = stage("4 capture a session", 1)
+        t0 = time.perf_counter()
+        world, cap_stats = capture_session(layout, calib_paths, out / "session", size=args.size, seed=args.seed,
+                                           sets=args.sets)
+        timings["capture"] = time.perf_counter() - t0
+        advance()
+
+        t0 = time.perf_counter()
+        advance = stage("5 reprocess the session", args.sets)
+        runs = reprocess([out / "session"], out / "reprocessed", executor=args.executor,
+                         workers=min(2, args.sets), options=ReprocessOptions(), on_result=lambda r: advance())
+        timings["reprocess"] = time.perf_counter() - t0
+    run0 = runs[0]
+    results = sorted(run0.results, key=lambda r: r.index)
+    bad = [r for r in results if r.status == "failed"]
+    set_dir = out / "reprocessed" / run0.plan.name / "sets" / f"{results[0].index:06d}"
+    ply = read_ply(set_dir / "points.ply")
+    pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(float)
+    err = ray_surface_error(world.scene, pts, rig.centres)
+    _plot_cloud(pts, rig.centres, err, out / "reconstruction.png")
+    reader = SessionReader(out / "session")
+    for name in layout.names:
+        _write_png(out / "images" / f"{name}.png", world.images[name])
+    panos = sorted((set_dir / "panoramas").glob("*.png"))
+
+    obs = world.observations
+    truth = {"points_rig_m": world.points.tolist(),
+             "pixels": {n: np.where(np.isnan(obs.pixels(n)), None, obs.pixels(n)).tolist() for n in rig.names},
+             "T_rig_cam": {n: T.tolist() for n, T in zip(rig.names, rig.T_rig_cam)}}
+    atomic_write_text(out / "ground_truth.json", json.dumps(truth))
+    model = rig.models[0]
+    medians = [r.median_error_m for r in results if r.median_error_m is not None]
+    report_rel = run0.report.relative_to(out) if run0.report else None
+    sections = [
+        ("The rig", f"<p>The paper's four cameras on a vertical square, centres (±0.3, ±0.3, ±0.3) m, "
+                    f"parallel axes. Mirror a = {model.a * 1e3:.1f} mm, b = {model.b * 1e3:.1f} mm "
+                    f"(b/a = {model.b / model.a:.3f}), f = {model.f:.1f} px, {args.size}×{args.size} px images, "
+                    f"in a textured synthetic room with ground truth.</p>"
+                    + "".join(_overlay(f"images/{n}.png", obs.pixels(n), args.size, n) for n in rig.names)),
+        ("1. Camera calibration",
+         f"<p>Each camera calibrated from {args.views} views of a {html.escape(BOARD)} board through its mirror "
+         f"(<code>boards/</code>; the same as <code>panocal calibrate --board {BOARD} boards/a -o a.json</code>). "
+         f"f, b/a and c with their 1-sigma, against the truth; the rig calibration (step 2) refines f, c and b/a "
+         f"with every board the rig saw. <a href='calibration-report/{rig.names[0]}/index.html'>Camera "
+         f"{rig.names[0]}'s calibration report</a>.</p>"
+         + table_html(["camera", "f (px)", "f after rig step", "true f", "b/a", "true b/a", "c (px)", "true c",
+                       "rms (px)"], _calibration_rows(rig, cams, rig_res))),
+        ("2. Rig calibration",
+         f"<p>{rig_sets} sets of boards seen by two or more cameras at once (<code>rig-boards/</code>), "
+         f"{n_det} detections; every camera's pose in the layout's frame (<code>calib/*.json</code>). "
+         f"{html.escape(rig_res.message)}</p>"
+         + table_html(["camera", "centre (m)", "layout (m)", "error against truth (mm)", "1-sigma (mm)"],
+                      _rig_rows(layout, rig, rig_res))),
+        ("3. Rig check", f"<p>{html.escape(check.summary())} "
+                         f"<a href='{check_page.relative_to(out)}'>Report</a>.</p>"),
+        ("4. Capture",
+         f"<p>{len(reader)} synchronised sets recorded from the synthetic cameras (with sensor noise) into "
+         f"<code>session/</code>: MCAP segments readable by Foxglove and a manifest, with the layout and the "
+         f"calibrations inside; max skew {cap_stats.max_skew_ns / 1e6:.2f} ms, "
+         f"{cap_stats.dropped} dropped frames. <code>panocal session info {out / 'session'}</code> lists it.</p>"),
+        ("5. Reprocessing",
+         f"<p>Every set unwarped to derotated panoramas, checked and reconstructed ({html.escape(run0.executor)}); "
+         f"{sum(r.points for r in results)} points in all, median error per set "
+         + ", ".join(f"{1e3 * m:.1f}" for m in medians) + " mm against the true surfaces"
+         + (f"; {len(bad)} set(s) failed" if bad else "")
+         + (f". <a href='{report_rel}'>Session report</a>" if report_rel else "") + ".</p>"
+         + img_tag("reconstruction.png", "top view of set 0's points, coloured by their error")
+         + "".join(f"<figure>{img_tag(str(p.relative_to(out)), width='100%')}<figcaption>panorama of camera "
+                   f"{p.stem}</figcaption></figure>" for p in panos)),
+    ]
+    total = time.perf_counter() - t_start
+    timing_text = ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())
+    page = html_page("panocal demo", sections, footer=f"seed {args.seed}; {timing_text}; total {total:.1f} s")
+    index = atomic_write_text(out / "index.html", page)
+    worst_f = max(abs(rig_res.models[n].f / rig.models[i].f - 1) for i, n in enumerate(rig.names))
+    worst_c = max(1e3 * np.linalg.norm(rig_res.T_rig_cam[i][:3, 3] - rig.T_rig_cam[i][:3, 3])
+                  for i in range(len(rig)))
+    console.print(f"calibrated {len(rig)} cameras and the rig: f within {100 * worst_f:.2f} % and centres within "
+                  f"{worst_c:.2f} mm of the truth")
+    console.print(check.summary())
+    console.print(f"captured {len(reader)} sets into {out / 'session'}; reprocessed: "
+                  f"{sum(r.points for r in results)} points, median error "
+                  + ", ".join(f"{1e3 * m:.1f}" for m in medians) + " mm per set")
+    console.print(f"open {index.resolve()}")
+    return 1 if bad or not check.ok else 0
+

@@ -16,33 +16,42 @@ def run_cli(*args):
     return subprocess.run([sys.executable, "-m", "panocal.cli", *args], capture_output=True, text=True)
 
 
-def test_demo_writes_images_calibrations_panoramas_and_a_page(tmp_path):
-    out = tmp_path / "demo"
-    res = run_cli("demo", "--out", str(out), "--size", "320", "--points", "100")
-    assert res.returncode == 0, res.stderr
-    assert str(out) in res.stdout and "index.html" in res.stdout
-    assert "rig check passed" in res.stdout and "reconstructed" in res.stdout
+def test_demo_runs_the_whole_story(tmp_path):
+    """Calibration, rig calibration and check, a captured session, reprocessing, and the page."""
+    from panocal.capture.session import SessionReader, verify_session
     from panocal.reconstruct.export import read_ply
+    from panocal.rigs.layout import load_layout
+    from panocal.synth.camera import default_camera
 
-    cloud = read_ply(out / "points.ply")
-    assert len(cloud) > 50 and np.all(cloud["views"] >= 3) and "Reconstruction" in (out / "index.html").read_text()
+    out = tmp_path / "demo"
+    res = run_cli("demo", "--out", str(out), "--sets", "2", "--executor", "inline")
+    assert res.returncode == 0, res.stderr
+    assert "rig check passed" in res.stdout and "index.html" in res.stdout
     page = (out / "index.html").read_text()
-    for name in "abcd":
-        img = cv2.imread(str(out / "images" / f"{name}.png"))
-        assert img.shape == (320, 320, 3) and img.std() > 10
-        assert f"images/{name}.png" in page and f"panoramas/{name}_equirect.png" in page
-        assert load_calibration(out / "calib" / f"{name}.json").camera_name == name
-        assert cv2.imread(str(out / "panoramas" / f"{name}_equirect.png")) is not None
-    truth = json.loads((out / "ground_truth.json").read_text())
-    assert len(truth["points_rig_m"]) == 100
-    # the ground-truth pixel of a point is where the demo's calibration projects it
-    calib = load_calibration(out / "calib" / "a.json")
-    T = np.array(truth["T_rig_cam"]["a"])
-    p = np.array(truth["points_rig_m"])
-    q = np.array([[np.nan, np.nan] if v[0] is None else v for v in truth["pixels"]["a"]], float)
-    q_model = calib.model.project((p - T[:3, 3]) @ T[:3, :3])
-    seen = np.isfinite(q[:, 0])
-    assert seen.sum() > 30 and np.abs(q_model[seen] - q[seen]).max() < 1e-9
+    for section in ("1. Camera calibration", "2. Rig calibration", "3. Rig check", "4. Capture", "5. Reprocessing"):
+        assert section in page
+    # the calibrations came from the board images, not from the truth: close to it, not equal
+    rig = load_layout("vertical-square").to_synthetic(default_camera(640, 640))
+    for i, name in enumerate("abcd"):
+        cal = load_calibration(out / "calib" / f"{name}.json")
+        assert cal.camera_name == name and 0 < abs(cal.model.f / rig.models[i].f - 1) < 0.01
+        assert np.linalg.norm(np.array(cal.T_rig_cam)[:3, 3] - rig.T_rig_cam[i][:3, 3]) < 0.005
+        assert len(list((out / "boards" / name).glob("*.png"))) == 12
+    # a session in the capture format, holding the calibrations, that verifies
+    r = SessionReader(out / "session")
+    assert len(r) == 2 and set(r.calibrations) == set("abcd") and verify_session(out / "session").ok
+    # reprocessed: a point cloud per set, measured against the truth, and a session report
+    sets = sorted((out / "reprocessed" / "session" / "sets").iterdir())
+    assert len(sets) == 2
+    for d in sets:
+        cloud = read_ply(d / "points.ply")
+        summary = json.loads((d / "summary.json").read_text())
+        assert len(cloud) > 300 and np.all(cloud["views"] >= 3)
+        assert summary["median_error_m"] < 0.06
+        assert len(list((d / "panoramas").glob("*.png"))) == 4
+    assert (out / "reprocessed" / "session" / "report.html").exists()
+    img = cv2.imread(str(out / "images" / "a.png"))
+    assert img.shape == (640, 640, 3) and img.std() > 10
 
 
 def test_info_prints_parameters_and_unified_values(tmp_path):

@@ -44,3 +44,16 @@ def surface_error(scene, cloud) -> NDArray:
     first = np.argmax(cloud.tracks.kp >= 0, axis=1)
     h = hits[np.arange(len(first)), first]
     return np.linalg.norm(h - cloud.X, axis=1)
+
+
+def ray_surface_error(scene, X: NDArray, centres: NDArray) -> NDArray:
+    """(P,) distance of points X (P, 3) to the scene along the ray from the nearest of the
+    ``centres`` (N, 3) through each point, m: :func:`surface_error` for points without tracks
+    (e.g. read back from a PLY)."""
+    X = np.asarray(X, float)
+    C = np.asarray(centres, float)
+    o = C[np.argmin(np.linalg.norm(X[:, None] - C[None], axis=-1), axis=1)]
+    d = X - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t, _, _ = scene.intersect(o, d)
+    return np.linalg.norm(o + t[:, None] * d - X, axis=1)

@@ -133,16 +133,19 @@ def rig_board_captures(rig, board: Board, T_rig_board: NDArray, *, rng: np.rando
 
 def render_rig_board_sets(rig, board: Board, T_rig_board: NDArray, *, rng: np.random.Generator,
                           effects: ImageEffects = ImageEffects(), supersample: int = 2,
-                          image_size=None) -> list[dict[str, NDArray]]:
+                          image_size=None, only: NDArray | None = None) -> list[dict[str, NDArray]]:
     """Rendered images of boards at known poses: one dict camera name -> image per set (every
-    camera, whether it sees the board or not)."""
+    camera, whether it sees the board or not, unless ``only`` (S, N) bool says which to render,
+    e.g. the ``seen`` of :func:`random_rig_board_poses`)."""
     sizes = _sizes(rig, image_size)
     T_cam_rig = invert_T(rig.T_rig_cam)
     env = environment(rng)
     out = []
-    for T in np.asarray(T_rig_board).reshape(-1, 4, 4):
+    for k, T in enumerate(np.asarray(T_rig_board).reshape(-1, 4, 4)):
         imgs = {}
         for c, name in enumerate(rig.names):
+            if only is not None and not only[k, c]:
+                continue
             shader = board_shader(board, T_cam_rig[c] @ T, env)
             imgs[name] = render_mirror_image(rig.models[c], *sizes[c], shader, effects=effects, rng=rng,
                                              supersample=supersample)
