@@ -27,6 +27,16 @@ from panocal.io import save_calibration
 from panocal.progress import stage_progress
 
 
+def add_mirror_arguments(parser: argparse.ArgumentParser, b_help: str = "transverse semi-axis b") -> None:
+    """The mirror's datasheet options (shared by ``calibrate`` and ``wizard``)."""
+    g = parser.add_argument_group("mirror datasheet (metres; one fixes the size)")
+    g.add_argument("--mirror-a", type=float, help="conjugate semi-axis a")
+    g.add_argument("--mirror-b", type=float, help=b_help)
+    g.add_argument("--mirror-e", type=float, help="half the focal distance, e = sqrt(a² + b²)")
+    g.add_argument("--rim-radius", type=float, help="radius of the mirror's rim")
+    g.add_argument("--mirror-ratio", type=float, help="the mirror's b/a (fixes its shape, i.e. xi)")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="+", metavar="IMAGE", help="board images (files or folders)")
     parser.add_argument("--board", required=True, help="checkerboard:COLSxROWS:SQUARE_M or "
@@ -34,12 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--out", required=True, help="calibration file to write (JSON)")
     parser.add_argument("--report", metavar="DIR", help="write an HTML report with plots to DIR")
     parser.add_argument("--camera-name", help="name of the camera in its rig")
-    g = parser.add_argument_group("mirror datasheet (metres; one fixes the size)")
-    g.add_argument("--mirror-a", type=float, help="conjugate semi-axis a")
-    g.add_argument("--mirror-b", type=float, help="transverse semi-axis b")
-    g.add_argument("--mirror-e", type=float, help="half the focal distance, e = sqrt(a² + b²)")
-    g.add_argument("--rim-radius", type=float, help="radius of the mirror's rim")
-    g.add_argument("--mirror-ratio", type=float, help="the mirror's b/a (fixes its shape, i.e. xi)")
+    add_mirror_arguments(parser)
     m = parser.add_argument_group("optional model terms")
     m.add_argument("--distortion", action="store_true", help="fit radial lens distortion k1, k2")
     m.add_argument("--tangential", action="store_true", help="also fit tangential distortion p1, p2")

@@ -23,6 +23,7 @@ COMMANDS = {
     "reconstruct": "panocal.reconstruct_cli",
     "session": "panocal.session_cli",
     "capture": "panocal.capture_cli",
+    "wizard": "panocal.wizard_cli",
     "reprocess": "panocal.reprocess_cli",
     "catalog": "panocal.catalog_cli",
 }
