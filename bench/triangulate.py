@@ -4,7 +4,7 @@ On SPEC §7's setup (vertical square of 1 m sides, points 1.5-10 m out, Z in [-1
 noise on 4000 px equirectangular panoramas) it times, in the same run:
 
   * ``pycolmap.triangulate_multi_view_point`` called once per point (as its users call it);
-  * panocal's midpoint (component-wise, all points at once) and the DLT;
+  * panocal's midpoint (a compiled loop over the points, all at once) and the DLT;
   * panocal's Gauss-Newton refinement on panorama pixels from the midpoint: one step (the
     default, which reaches the optimum to well below the noise) and two steps;
   * a memory copy of the observations (the floor),
@@ -59,6 +59,7 @@ def main():
     rng = np.random.default_rng(0)
     X, d = data(args.points, rng)
     n = len(X)
+    triangulate_midpoint(C, d[:10]), refine_gauss_newton(X[:10], C, d[:10], S)  # compiled (or loaded) before timing
 
     # pycolmap: cams_from_world are [I | -C] (rotation-free rig), rays in each camera's frame.
     # The methods take turns, round after round, and the ratios are per round: the machine's speed

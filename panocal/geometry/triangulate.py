@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -67,106 +68,78 @@ def triangulate_midpoint(C: ArrayLike, d: ArrayLike, visible: ArrayLike | None =
     d = check_shape(d, "...,3", "d")
     if d.ndim < 2 or d.shape[-2] != C.shape[0]:
         raise ParameterError(f"triangulate: d must be (..., {C.shape[0]}, 3) for {C.shape[0]} cameras, got {d.shape}")
-    d2 = d.reshape(-1, d.shape[-2], 3)
-    vis = None if visible is None else np.asarray(visible, bool).reshape(-1, d.shape[-2])
-    return _midpoint_blocks(C, d2, vis).reshape(*d.shape[:-2], 3)
+    d2 = np.ascontiguousarray(d.reshape(-1, d.shape[-2], 3))
+    vis = _visible(visible, d2.shape[:2])
+    out = np.empty((d2.shape[0], 3))
+    _midpoint_kernel(np.ascontiguousarray(C), d2, vis, out)
+    return out.reshape(*d.shape[:-2], 3)
 
 
 #: A point whose epipolar planes' conditioning (σ3/σ1) is below this is flagged near-critical.
 NEAR_CRITICAL = 0.02
 
-#: Points per block in the component-wise solvers: their temporaries stay in the CPU's cache.
-BLOCK = 8192
+
+def _visible(visible, shape) -> NDArray:
+    """(M, N) uint8 visibility for the kernels (1 everywhere when None)."""
+    if visible is None:
+        return np.ones(shape, np.uint8)
+    return np.ascontiguousarray(np.asarray(visible, bool).reshape(shape), dtype=np.uint8)
 
 
-def _blocks(d: NDArray, visible, clean: bool = True):
-    """(m0, m1, D) per block of points: D (3, N, m1 - m0) contiguous component arrays of the rays
-    d (M, N, 3), zero where ``visible`` (M, N) is False, and where the rays are not finite when
-    ``clean`` (the midpoint cleans its own blocks, only when it meets a non-finite ray). The
-    transpose is made per block, in the CPU's cache."""
-    M = d.shape[0]
-    finite = not clean or bool(np.isfinite(d).all())  # one pass over all, rather than a clean-up per block
-    for m0 in range(0, M, BLOCK):
-        m1 = min(M, m0 + BLOCK)
-        D = np.ascontiguousarray(d[m0:m1].transpose(2, 1, 0), dtype=np.float64)
-        if not finite:
-            np.nan_to_num(D, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
-        if visible is not None:
-            D *= visible[m0:m1].T[None]
-        yield m0, m1, D
+# The per-point solves are compiled (numba): a loop over points, each a sum over its cameras and a
+# 3x3 solve in registers. numpy's array-at-a-time form of the same arithmetic makes one pass over
+# memory per operation, 2-3 times slower. The kernels release the GIL.
+@numba.njit(cache=True, nogil=True)
+def _midpoint_kernel(C, d, vis, out):  # pragma: no cover - compiled
+    """out[m] = the midpoint of rays d[m] (N, 3) (any length; unseen: vis 0, zero or non-finite)
+    from centres C (N, 3): A X = b with A = sum_i (I - d_i d_iᵀ / |d_i|²), b = sum_i (...) C_i,
+    solved by the symmetric adjugate; NaN where A is singular (fewer than two rays, or parallel)."""
+    M, N = d.shape[0], d.shape[1]
+    for m in range(M):
+        a00 = a11 = a22 = a01 = a02 = a12 = 0.0
+        b0 = b1 = b2 = 0.0
+        for i in range(N):
+            x, y, z = d[m, i, 0], d[m, i, 1], d[m, i, 2]
+            n2 = x * x + y * y + z * z
+            if vis[m, i] == 0 or not (0.0 < n2 < np.inf):
+                continue
+            r = 1.0 / n2
+            p00, p11, p22 = 1.0 - x * x * r, 1.0 - y * y * r, 1.0 - z * z * r
+            p01, p02, p12 = -x * y * r, -x * z * r, -y * z * r
+            a00 += p00
+            a11 += p11
+            a22 += p22
+            a01 += p01
+            a02 += p02
+            a12 += p12
+            cx, cy, cz = C[i, 0], C[i, 1], C[i, 2]
+            b0 += p00 * cx + p01 * cy + p02 * cz
+            b1 += p01 * cx + p11 * cy + p12 * cz
+            b2 += p02 * cx + p12 * cy + p22 * cz
+        # A is dimensionless (sums of projectors): singular below an absolute determinant
+        x0, x1, x2, ok = _solve3(a00, a11, a22, a01, a02, a12, b0, b1, b2, 1e-12)
+        if ok:
+            out[m, 0], out[m, 1], out[m, 2] = x0, x1, x2
+        else:
+            out[m, 0] = out[m, 1] = out[m, 2] = np.nan
 
 
-def _midpoint_blocks(C: NDArray, d: NDArray, visible) -> NDArray:
-    """:func:`_midpoint_soa` block by block over rays d (M, N, 3); returns (M, 3)."""
-    out = np.empty((d.shape[0], 3))
-    for m0, m1, D in _blocks(d, visible, clean=False):
-        out[m0:m1] = _midpoint_soa(C, D).T
-    return out
-
-
-def _midpoint_soa(C: NDArray, D: NDArray) -> NDArray:
-    """The midpoint solve on component arrays D (3, N, k) (rays of any length, zero where unseen);
-    returns (3, k), NaN where fewer than two rays or parallel rays.
-
-    The rays are made unit, then the normal equations A X = b, A = sum_i (|d_i|² I - d_i d_iᵀ),
-    b = sum_i (|d_i|² I - d_i d_iᵀ) C_i, are built from the six sums S = sum_i d_i d_iᵀ (an unseen
-    ray has d_i = 0 and drops out: no masks, no counts) and solved by the symmetric adjugate."""
-    n2 = np.einsum("cnm,cnm->nm", D, D)                              # |d_i|², 0 or 1 when unit
-    t = n2 - 1.0
-    t *= n2
-    if not np.abs(t).max(initial=0.0) <= 1e-12:                      # not unit or not finite:
-        if not np.isfinite(n2).all():                                # unseen rays are zero
-            np.nan_to_num(D, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
-            n2 = np.einsum("cnm,cnm->nm", D, D)
-        n = np.sqrt(n2)                                              # normalise
-        n[n == 0] = 1.0
-        D /= n[None]
-        n2 = np.einsum("cnm,cnm->nm", D, D)
-    D0, D1, D2 = D
-    s00, s11, s22 = (np.einsum("nm,nm->m", u, u) for u in (D0, D1, D2))
-    s01, s02, s12 = (np.einsum("nm,nm->m", u, v) for u, v in ((D0, D1), (D0, D2), (D1, D2)))
-    a00, a11, a22 = s11 + s22, s00 + s22, s00 + s11                  # diagonal of A; off-diagonal -s
-    dc = np.einsum("cnm,nc->nm", D, C)                               # d_i . C_i
-    b = C.T @ n2
-    b -= np.einsum("cnm,nm->cm", D, dc)                              # sum_i |d_i|² C_i - d_i (d_i . C_i)
-    return _solve_sym3((a00, a11, a22, -s01, -s02, -s12), b, np.nan)
-
-
-def _solve_sym3(A, b, fill: float) -> NDArray:
-    """(3, k) solutions of k symmetric positive semi-definite 3x3 systems A x = b given by
-    components A = (a00, a11, a22, a01, a02, a12) and b = (b0, b1, b2), each (k,), by the
-    adjugate; ``fill`` where singular (det below 1e-12 of the diagonal's product)."""
-    a00, a11, a22, a01, a02, a12 = A
-    c00 = a11 * a22
-    c00 -= a12 * a12
-    c01 = a02 * a12
-    c01 -= a01 * a22
-    c02 = a01 * a12
-    c02 -= a02 * a11
-    c11 = a00 * a22
-    c11 -= a02 * a02
-    c12 = a01 * a02
-    c12 -= a00 * a12
-    c22 = a00 * a11
-    c22 -= a01 * a01
-    det = a00 * c00
-    det += a01 * c01
-    det += a02 * c02
-    lim = a00 * a11
-    lim *= a22
-    lim *= 1e-12
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.divide(1.0, det)
-    inv[~(det > lim)] = np.nan
-    out = np.empty((3, det.shape[0]))
-    for j, (u, v, w) in enumerate(((c00, c01, c02), (c01, c11, c12), (c02, c12, c22))):
-        x = np.multiply(u, b[0], out=out[j])
-        x += v * b[1]
-        x += w * b[2]
-        x *= inv
-    if not np.isnan(fill):
-        np.nan_to_num(out, copy=False, nan=fill)
-    return out
+@numba.njit(cache=True, nogil=True, inline="always")
+def _solve3(a00, a11, a22, a01, a02, a12, b0, b1, b2, det_min):  # pragma: no cover - compiled
+    """The solution of the symmetric system [[a00 a01 a02] [a01 a11 a12] [a02 a12 a22]] x = b by
+    the adjugate, and whether det > ``det_min`` (if not, x is 0)."""
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    if not det > det_min:
+        return 0.0, 0.0, 0.0, False
+    r = 1.0 / det
+    return ((c00 * b0 + c01 * b1 + c02 * b2) * r, (c01 * b0 + c11 * b1 + c12 * b2) * r,
+            (c02 * b0 + c12 * b1 + c22 * b2) * r, True)
 
 
 def triangulate_dlt(C: ArrayLike, d: ArrayLike, visible: ArrayLike | None = None) -> NDArray:
@@ -214,8 +187,8 @@ def refine_gauss_newton(X0: ArrayLike, C: ArrayLike, d: ArrayLike, pano_scale: f
     The residuals of camera i are ``s sin(az_pred - az_obs)`` and ``s sin(el_pred - el_obs)``
     (s = ``pano_scale``): the panorama-pixel residuals to third order (at 1 px on a 4000 px
     panorama the two differ by 1e-7 px), and free of atan2 and of the azimuth's wrap-around.
-    Everything is component arrays (structure of arrays), block by block in the CPU's cache: the
-    3x3 normal equations are accumulated camera by camera and solved by the adjugate.
+    Each point is refined on its own (a compiled loop): the 3x3 normal equations are accumulated
+    camera by camera and solved by the adjugate; cameras whose ray is unseen are left out.
 
     Parameters
     ----------
@@ -238,108 +211,88 @@ def refine_gauss_newton(X0: ArrayLike, C: ArrayLike, d: ArrayLike, pano_scale: f
     d = np.asarray(d, float)
     if d.ndim < 2 or d.shape[-2] != C.shape[0]:
         raise ParameterError(f"triangulate: d must be (..., {C.shape[0]}, 3) for {C.shape[0]} cameras, got {d.shape}")
-    flat = X0.reshape(-1, 3)
-    dd = d.reshape(flat.shape[0], -1, 3)
-    vv = None if visible is None else np.asarray(visible, bool).reshape(flat.shape[0], -1)
+    flat = np.ascontiguousarray(X0.reshape(-1, 3))
+    dd = np.ascontiguousarray(d.reshape(flat.shape[0], -1, 3))
     out = np.empty_like(flat)
-    for m0, m1, D in _blocks(dd, vv):
-        out[m0:m1] = _gauss_newton_soa(flat[m0:m1], C, D, float(pano_scale), iters)
+    _gauss_newton_kernel(flat, np.ascontiguousarray(C), dd, _visible(visible, dd.shape[:2]), float(pano_scale),
+                         int(iters), out)
     return out.reshape(X0.shape)
 
 
-def _gauss_newton_soa(X0: NDArray, C: NDArray, D: NDArray, s: float, iters: int) -> NDArray:
-    """Gauss-Newton for one block: X0 (k, 3), rays D (3, N, k), zero where unseen (which zeroes
-    that camera's residuals and Jacobian rows: no masks needed). The observation terms are scaled
-    by s once, so that every per-camera pass is as few array operations as it can be."""
-    N, k = D.shape[1], D.shape[2]
-    h = np.sqrt(D[0] * D[0] + D[1] * D[1])                          # (N, k): |horizontal part|
-    n = np.sqrt(h * h + D[2] * D[2])
-    n[n == 0] = 1.0
-    h /= n                                                            # cos of the observed elevation
-    sz = D[2] / n                                                     # sin of the observed elevation
-    hh = np.where(h > 0, h * n, 1.0)
-    shx, shy = D[0] * (s / hh), D[1] * (s / hh)                       # s x unit horizontal direction
-    sh, ssz = s * h, s * sz
-    x, y, z = (np.array(X0[:, j]) for j in range(3))
-    vx, vy, vz, rho, inr, inn, ra, re, t = np.empty((9, k))
+@numba.njit(cache=True, nogil=True, inline="always")
+def _observed(d, m, i):  # pragma: no cover - compiled
+    """Camera i's observation of point m as (cos el, sin el, unit horizontal x, y), or h < 0 when unseen."""
+    x, y, z = d[m, i, 0], d[m, i, 1], d[m, i, 2]
+    n = np.sqrt(x * x + y * y + z * z)
+    if not (0.0 < n < np.inf):
+        return -1.0, 0.0, 0.0, 0.0
+    hn = np.sqrt(x * x + y * y)
+    if hn > 0.0:
+        return hn / n, z / n, x / hn, y / hn
+    return 0.0, z / n, 0.0, 0.0
 
-    def residuals(i):
-        """Camera i's two residuals (px) at (x, y, z) into ra, re; leaves v, rho, 1/rho, 1/n."""
-        np.subtract(x, C[i, 0], out=vx)
-        np.subtract(y, C[i, 1], out=vy)
-        np.subtract(z, C[i, 2], out=vz)
-        np.multiply(vx, vx, out=rho)
-        np.add(rho, np.multiply(vy, vy, out=t), out=rho)
-        np.add(rho, np.multiply(vz, vz, out=t), out=inn)
-        np.sqrt(rho, out=rho)
-        np.sqrt(inn, out=inn)
-        np.divide(1.0, rho, out=inr)
-        np.divide(1.0, inn, out=inn)
-        np.multiply(shx[i], vy, out=ra)                               # s sin(az_pred - az_obs)
-        np.subtract(ra, np.multiply(shy[i], vx, out=t), out=ra)
-        np.multiply(ra, inr, out=ra)
-        np.multiply(vz, sh[i], out=re)                                # s sin(el_pred - el_obs)
-        np.subtract(re, np.multiply(rho, ssz[i], out=t), out=re)
-        np.multiply(re, inn, out=re)
 
-    def cost():
-        c = np.zeros(k)
-        for i in range(N):
-            residuals(i)
-            c += ra * ra
-            c += re * re
-        return c
+@numba.njit(cache=True, nogil=True)
+def _gn_pass(x, y, z, C, d, vis, m, s, want_normal):  # pragma: no cover - compiled
+    """The cost at (x, y, z) and, when ``want_normal``, the normal equations JᵀJ, Jᵀr (px)."""
+    cost = 0.0
+    H0 = H1 = H2 = H3 = H4 = H5 = g0 = g1 = g2 = 0.0
+    for i in range(C.shape[0]):
+        if vis[m, i] == 0:
+            continue
+        h, sz, hx, hy = _observed(d, m, i)
+        if h < 0.0:
+            continue
+        vx, vy, vz = x - C[i, 0], y - C[i, 1], z - C[i, 2]
+        rho = np.sqrt(vx * vx + vy * vy)
+        nn = np.sqrt(rho * rho + vz * vz)
+        if not (rho > 0.0):
+            continue
+        inr, inn = 1.0 / rho, 1.0 / nn
+        ra = s * (hx * vy - hy * vx) * inr                 # s sin(az_pred - az_obs)
+        re = s * (vz * h - rho * sz) * inn                 # s sin(el_pred - el_obs)
+        cost += ra * ra + re * re
+        if want_normal:
+            # d ra / dX = s (-hy, hx, 0) / rho - ra (vx, vy, 0) / rho^2
+            q = ra * inr * inr
+            ax = -s * hy * inr - q * vx
+            ay = s * hx * inr - q * vy
+            # d re / dX = s (-sz vx / rho, -sz vy / rho, h) / n - re v / n^2
+            m3 = re * inn * inn
+            f = s * sz * inr * inn + m3
+            ex, ey, ez = -vx * f, -vy * f, s * h * inn - m3 * vz
+            H0 += ax * ax + ex * ex
+            H1 += ay * ay + ey * ey
+            H2 += ez * ez
+            H3 += ax * ay + ex * ey
+            H4 += ex * ez
+            H5 += ey * ez
+            g0 += ax * ra + ex * re
+            g1 += ay * ra + ey * re
+            g2 += ez * re
+    return cost, H0, H1, H2, H3, H4, H5, g0, g1, g2
 
-    with np.errstate(divide="ignore", invalid="ignore"):
-        c0 = np.zeros(k)
+
+@numba.njit(cache=True, nogil=True)
+def _gauss_newton_kernel(X0, C, d, vis, s, iters, out):  # pragma: no cover - compiled
+    """out[m]: Gauss-Newton from X0[m]; X0[m] itself when the cost did not go down."""
+    for m in range(X0.shape[0]):
+        x, y, z = X0[m, 0], X0[m, 1], X0[m, 2]
+        c0 = np.inf
         for it in range(iters):
-            H0, H1, H2, H3, H4, H5, g0, g1, g2 = np.zeros((9, k))
-            for i in range(N):
-                residuals(i)
-                if it == 0:  # the starting cost, from the first pass's residuals
-                    c0 += ra * ra
-                    c0 += re * re
-                # d ra / dX = (-s hy, s hx, 0) / rho - ra (vx, vy, 0) / rho^2
-                q = ra * inr
-                q *= inr
-                ax = shy[i] * inr
-                ax += q * vx
-                ay = shx[i] * inr
-                ay -= q * vy                                          # ax carries the opposite sign
-                # d re / dX = (-s sz vx / rho, -s sz vy / rho, s h) / n - re v / n^2
-                m3 = re * inn
-                m3 *= inn
-                f = ssz[i] * inr
-                f *= inn
-                f += m3                                               # ex = -vx f, ey = -vy f
-                ez = sh[i] * inn
-                ez -= m3 * vz
-                ex = vx * f
-                ey = vy * f
-                H0 += ax * ax
-                H0 += ex * ex
-                H1 += ay * ay
-                H1 += ey * ey
-                H2 += ez * ez
-                H3 -= ax * ay
-                H3 += ex * ey
-                H4 -= ex * ez
-                H5 -= ey * ez
-                g0 -= ax * ra
-                g0 -= ex * re
-                g1 += ay * ra
-                g1 -= ey * re
-                g2 += ez * re
-            H = (H0, H1, H2, H3, H4, H5)
-            for a in H + (g0, g1, g2):
-                np.nan_to_num(a, copy=False)
-            step = _solve_sym3(H, (g0, g1, g2), 0.0)
-            x, y, z = x - step[0], y - step[1], z - step[2]
-        c1 = cost() if iters else c0
-    keep = ~(np.isfinite(c1) & (c1 <= c0))
-    out = np.stack([x, y, z], axis=-1)
-    out[keep] = X0[keep]
-    return out
+            cost, H0, H1, H2, H3, H4, H5, g0, g1, g2 = _gn_pass(x, y, z, C, d, vis, m, s, True)
+            if it == 0:
+                c0 = cost
+            det_min = 1e-12 * H0 * H1 * H2
+            sx, sy, sz_, ok = _solve3(H0, H1, H2, H3, H4, H5, g0, g1, g2, det_min)
+            if not ok:
+                break
+            x, y, z = x - sx, y - sy, z - sz_
+        c1 = _gn_pass(x, y, z, C, d, vis, m, s, False)[0] if iters else c0
+        if np.isfinite(c1) and c1 <= c0:
+            out[m, 0], out[m, 1], out[m, 2] = x, y, z
+        else:
+            out[m, 0], out[m, 1], out[m, 2] = X0[m, 0], X0[m, 1], X0[m, 2]
 
 
 class TriangulationResult(NamedTuple):
