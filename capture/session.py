@@ -76,6 +76,7 @@ import shutil
 import struct
 import sys
 import time
+import uuid
 import zlib
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -806,6 +807,7 @@ class SessionWriter:
         self._created_unix_ns = int(created.get("unix_ns", time.time_ns()))
         self._created_mono_ns = int(created.get("monotonic_ns", time.monotonic_ns()))
         self._created = created.get("created", _utc_iso(self._created_unix_ns))
+        self._uuid = str(created.get("uuid") or uuid.uuid4())  # the session's identity, kept by repair
         self._status = RECORDING
         self._reason = ""
         self._closed_at: str | None = None
@@ -1029,7 +1031,7 @@ class SessionWriter:
     def _session_info(self) -> Metadata:
         return Metadata(name="panocal.session", metadata={
             "format": FORMAT_NAME, "version": str(FORMAT_VERSION), "cameras": json.dumps(list(self.cameras)),
-            "created": self._created, "created_unix_ns": str(self._created_unix_ns),
+            "uuid": self._uuid, "created": self._created, "created_unix_ns": str(self._created_unix_ns),
             "created_monotonic_ns": str(self._created_mono_ns), "compression": self._compression,
             "segment_sets": str(self._segment_sets), "segment_bytes": str(self._segment_bytes),
             "metadata": json.dumps(self._metadata)})
@@ -1099,7 +1101,7 @@ class SessionWriter:
             segments.append(self._seg.entry())
         stats = dict(self._stats, bytes=self.bytes_written, segments=len(segments))
         head = {
-            "format": FORMAT_NAME, "version": FORMAT_VERSION, "cameras": list(self.cameras),
+            "format": FORMAT_NAME, "version": FORMAT_VERSION, "uuid": self._uuid, "cameras": list(self.cameras),
             "created": self._created, "clock": {"unix_ns": self._created_unix_ns, "monotonic_ns": self._created_mono_ns},
             "status": self._status, "reason": self._reason, "closed": self._closed_at,
             "compression": self._compression, "segment_sets": self._segment_sets, "segment_bytes": self._segment_bytes,
@@ -2096,6 +2098,7 @@ def _repair(root: Path, keep_backup: bool, progress: Progress | None) -> RepairR
         info = {"cameras": list(manifest["cameras"]), "compression": manifest.get("compression", "none"),
                 "segment_sets": manifest.get("segment_sets", 1000), "segment_bytes": manifest.get("segment_bytes", 2 * 1024**3),
                 "metadata": manifest.get("metadata") or {}, "created": manifest.get("created"),
+                "uuid": manifest.get("uuid"),
                 "clock": manifest.get("clock") or {}, "status": manifest["status"], "reason": manifest.get("reason", "")}
     else:
         for sc in scans:
@@ -2106,6 +2109,7 @@ def _repair(root: Path, keep_backup: bool, progress: Progress | None) -> RepairR
                             "segment_sets": int(i.get("segment_sets", 1000)),
                             "segment_bytes": int(i.get("segment_bytes", 2 * 1024**3)),
                             "metadata": json.loads(i.get("metadata", "{}")), "created": i.get("created"),
+                            "uuid": i.get("uuid"),
                             "clock": {"unix_ns": int(i.get("created_unix_ns", 0)),
                                       "monotonic_ns": int(i.get("created_monotonic_ns", 0))},
                             "status": RECORDING, "reason": ""}
@@ -2173,7 +2177,8 @@ def _repair(root: Path, keep_backup: bool, progress: Progress | None) -> RepairR
     try:
         w = SessionWriter(tmp, cameras=cameras, compression=info["compression"], metadata=info["metadata"],
                           segment_sets=info["segment_sets"], segment_bytes=info["segment_bytes"],
-                          _created={"created": info["created"], "unix_ns": info["clock"].get("unix_ns", time.time_ns()),
+                          _created={"created": info["created"], "uuid": info.get("uuid"),
+                                    "unix_ns": info["clock"].get("unix_ns", time.time_ns()),
                                     "monotonic_ns": info["clock"].get("monotonic_ns", time.monotonic_ns())}
                           if info.get("created") else None,
                           _rig_bytes=rig, _calib_bytes=calibs)

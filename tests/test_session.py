@@ -400,6 +400,7 @@ def test_repair_manifest_behind_and_ahead(tmp_path):
 def test_repair_without_manifest(tmp_path, rig_files):
     rig, calibs = rig_files
     sets = write_session(tmp_path / "s", n=5, segment_sets=2, rig_layout=rig, calibrations=calibs, compression="zstd")
+    uid = SessionReader(tmp_path / "s").manifest["uuid"]
     (tmp_path / "s" / "manifest.json").unlink()
     (tmp_path / "s" / "rig.toml").unlink()
     rep = repair_session(tmp_path / "s")
@@ -407,6 +408,7 @@ def test_repair_without_manifest(tmp_path, rig_files):
     assert verify_session(tmp_path / "s").ok
     r = SessionReader(tmp_path / "s")
     assert r.rig_layout == rig.read_text() and r.manifest["compression"] == "zstd"
+    assert r.manifest["uuid"] == uid and len(uid) == 36              # the session keeps its identity
     for got, want in zip(r, sets):
         assert_same_set(got, want)
 
