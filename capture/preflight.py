@@ -79,7 +79,8 @@ def preflight(drivers: Mapping[str, Driver], out_dir: str | Path, *, trigger: Tr
     calibrations : calibration files of the rig's cameras (with their rig poses).
     planned_sets : sets the take will record (None: unknown; the disk is then only reported).
     expected_fps : the rate the cameras should run at, Hz (a camera below 80 % of it is a warning).
-    frames : frames to grab from every camera.
+    frames : frames to grab from every camera (0: only open them, e.g. tethered RAW cameras
+        whose frames come when their shutter is pressed).
     timeout_s : how long to wait for each frame, s.
     """
     rep = PreflightReport(planned_sets=planned_sets)
@@ -89,8 +90,9 @@ def preflight(drivers: Mapping[str, Driver], out_dir: str | Path, *, trigger: Tr
         except CaptureError as exc:
             rep.add(f"camera {name}", "fail", str(exc))
             continue
-        if trigger is not None:
-            rep.add(f"camera {name}", "ok", "opened (frames come with the trigger)")
+        if trigger is not None or not frames:
+            why = "with the trigger" if trigger is not None else "when the camera writes them"
+            rep.add(f"camera {name}", "ok", f"opened (frames come {why})")
             continue
         rep.rates_hz[name] = rate
         rep.bytes_per_set += nbytes

@@ -30,11 +30,14 @@ tethered camera writes into (:meth:`RawDriver.watch`): new files are taken once 
 modification time have not changed for ``settle_s``; files present when the folder was first
 opened, and files already taken, are skipped.
 
-Frame timestamps: the capture time the file records (EXIF DateTimeOriginal, as LibRaw reads it;
-1 s resolution, camera clock in camera local time, read in the host's time zone), else the file's
-modification time; converted to the host monotonic clock with the current offset between the wall
-clock and :func:`~panocal.capture.base.monotonic_ns`. The wall-clock time is kept in the metadata
-(``capture_time``, ``capture_time_ns``, ``timestamp_source``: ``"exif"`` or ``"mtime"``).
+Frame timestamps are on the host monotonic clock, as every driver's: the moment the file reached
+its final size (watch mode: that is when the tethered camera delivered it, so the stills of one
+shot from several cameras fall together) or was read (list mode). The capture time the file
+records (EXIF DateTimeOriginal, as LibRaw reads it: 1 s resolution, camera clock in camera local
+time, read in the host's time zone), else the file's modification time, is in the metadata
+(``capture_time``, ``capture_time_ns`` and ``device_timestamp_ns``, Unix epoch;
+``timestamp_source``: ``"exif"`` or ``"mtime"``). Camera clocks are neither synchronised nor
+fine enough to group stills by.
 """
 
 from __future__ import annotations
@@ -234,11 +237,6 @@ def read_make_model(path: str | os.PathLike) -> tuple[str | None, str | None]:
         return None, None
 
 
-def _wall_to_monotonic_ns(wall_ns: int) -> int:
-    """A Unix-epoch time, ns, on the host monotonic clock (the current offset between the two)."""
-    return int(wall_ns - (time.time_ns() - monotonic_ns()))
-
-
 class RawDriver(Driver):
     """RAW stills as frames: from a list of files, or from a folder a tethered camera writes into.
 
@@ -333,8 +331,8 @@ class RawDriver(Driver):
             path = self._settled_file()
             if path is not None:
                 self._seen.add(str(path))
-                self._pending.pop(str(path), None)
-                return self._frame(path)
+                pending = self._pending.pop(str(path), None)
+                return self._frame(path, pending[2] if pending else None)  # when it reached its size
             now = monotonic_ns()
             if now >= deadline:
                 raise CaptureTimeout(f"{self.name}: no new file matching {' or '.join(self.patterns)} "
@@ -389,7 +387,7 @@ class RawDriver(Driver):
                 del self._pending[key]
         return min(ready)[2] if ready else None
 
-    def _frame(self, path: Path) -> Frame:
+    def _frame(self, path: Path, arrived_ns: int | None = None) -> Frame:
         image, meta = decode_raw(path, self.mode, white_balance=self.white_balance)
         if meta["capture_time_ns"] is not None:
             wall_ns, source = meta["capture_time_ns"], "exif"
@@ -400,7 +398,7 @@ class RawDriver(Driver):
         meta["timestamp_source"] = source
         meta["device_timestamp_ns"] = int(wall_ns)
         meta["device_id"] = str(self.folder if self.folder is not None else path.parent)
-        frame = Frame(image=image, camera=self.name, timestamp_ns=_wall_to_monotonic_ns(wall_ns),
+        frame = Frame(image=image, camera=self.name, timestamp_ns=monotonic_ns() if arrived_ns is None else arrived_ns,
                       sequence=self._sequence, metadata=meta)
         self._sequence += 1
         return frame

@@ -33,6 +33,8 @@ from rich.text import Text
 from panocal.errors import PanocalError
 
 STATUS_EVERY_S = 0.25
+#: RAW stills carry their capture time in whole seconds: frames of one shot may differ by one
+RAW_SKEW_MS = 1500.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -49,7 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="calibration files to store in the session (matched to cameras by their 'camera' name)")
     p.add_argument("--compression", choices=("none", "zstd", "lz4"), default="none")
     p.add_argument("--fps", type=float, default=10.0, help="frame rate (free-running cameras; trigger period)")
-    p.add_argument("--max-skew-ms", type=float, default=5.0, help="largest timestamp spread within a set")
+    p.add_argument("--max-skew-ms", type=float, help="largest timestamp spread within a set (default 5 ms; "
+                                                      "1500 ms for RAW stills, whose capture times are whole seconds)")
     p.add_argument("--exposure-us", type=int, help="manual exposure, microseconds")
     p.add_argument("--gain", type=float, help="manual gain (ISO on OAK)")
     p.add_argument("--focus", type=int, help="manual focus (lens position)")
@@ -183,6 +186,8 @@ def run(args: argparse.Namespace) -> int:
     from panocal.rigs.layout import load_layout
 
     console = Console(stderr=True)
+    if args.max_skew_ms is None:
+        args.max_skew_ms = RAW_SKEW_MS if args.driver == "raw" else 5.0
     layout = load_layout(args.rig)
     calibrations = _calibrations(args.calib, layout)
     if args.output.exists() and any(args.output.iterdir()) and not args.preflight_only:
@@ -194,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         rep = preflight(drivers, args.output, trigger=trig.trigger, layout=layout,
                         calibrations=list(calibrations.values()), planned_sets=planned,
-                        expected_fps=None if args.trigger else args.fps)
+                        expected_fps=None if args.trigger else args.fps, frames=0 if args.driver == "raw" else 3)
         if settings != CameraSettings():
             for d in drivers.values():
                 d.configure(settings)

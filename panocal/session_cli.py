@@ -60,7 +60,8 @@ def _run_info(args) -> int:
     status = m["status"] + (f" ({m['reason']})" if m.get("reason") else "")
     if m["status"] == "recording":
         status += " - not closed: the recorder is running or was killed (`panocal session repair` fixes it)"
-    lines = [f"session:    {r.path}", f"status:     {status}", f"id:         {m.get('uuid', '-')}", f"created:    {m.get('created', '?')}",
+    lines = [f"session:    {r.path}", f"status:     {status}", f"id:         {m.get('uuid', '-')}",
+             f"created:    {m.get('created', '?')}",
              f"cameras:    {', '.join(r.cameras)} ({len(r.cameras)})",
              f"sets:       {n} ({complete} complete, {n - complete} incomplete)"]
     missing: dict[str, int] = {}

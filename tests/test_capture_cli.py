@@ -188,3 +188,36 @@ def test_live_warnings_say_what_is_about_to_go_wrong():
 
 
 MS = 1_000_000
+
+
+def test_a_raw_take_from_tethered_watch_folders(tmp_path, capsys):
+    """The RAW driver through the CLI: four watch folders, stills arriving after the take started,
+    grouped by their (whole-second) capture times into sets."""
+    import shutil
+    import threading
+    from pathlib import Path
+
+    dng = Path(__file__).resolve().parents[1] / "fixtures" / "raw" / "flat_patches.dng"
+    folders = {n: tmp_path / f"cam_{n}" for n in "abcd"}
+    for f in folders.values():
+        f.mkdir()
+    out = tmp_path / "take"
+
+    def shoot():
+        time.sleep(1.0)
+        for k in range(2):
+            for n, f in folders.items():
+                shutil.copy(dng, f / f"IMG_{k:04d}.dng")
+            time.sleep(1.2)
+
+    t = threading.Thread(target=shoot)
+    t.start()
+    try:
+        rc = main(["capture", "--rig", "vertical-square", "--driver", "raw", "--sets", "2", "--fps", "1",
+                   *sum((["--device", f"{n}={f}"] for n, f in folders.items()), []), "-o", str(out)])
+    finally:
+        t.join()
+    assert rc == 0, capsys.readouterr().err
+    r = SessionReader(out)
+    assert len(r) == 2 and all(r.read_set(i).complete for i in range(2))
+    assert r.read_set(1).frames["d"].image.dtype == np.uint16

@@ -168,6 +168,7 @@ def test_bad_options():
 def test_driver_over_files(tmp_path):
     files = [RAW_DIR / "flat_patches.dng", RAW_DIR / "bggr.dng"]
     before = time.time_ns()
+    t_open = monotonic_ns()
     with RawDriver(files, name="still", mode="grey") as cam:
         frames = list(cam)
         assert cam.exhausted
@@ -180,11 +181,8 @@ def test_driver_over_files(tmp_path):
     # the first file records its capture time, the second has none: its mtime stands in
     assert a["timestamp_source"] == "exif" and a["device_timestamp_ns"] == a["capture_time_ns"]
     assert b["timestamp_source"] == "mtime" and b["device_timestamp_ns"] == files[1].stat().st_mtime_ns
-    # on the host monotonic clock: the wall-clock time minus the wall-to-monotonic offset
-    offset = time.time_ns() - monotonic_ns()
-    for f in frames:
-        assert abs(f.timestamp_ns - (f.metadata["device_timestamp_ns"] - offset)) < 50_000_000
-    assert frames[0].timestamp_ns < frames[1].timestamp_ns <= monotonic_ns()
+    # frame times are the host monotonic clock's (when read); the files' own times are metadata
+    assert t_open <= frames[0].timestamp_ns < frames[1].timestamp_ns <= monotonic_ns()
     assert a["device_timestamp_ns"] < before
 
 
@@ -221,6 +219,8 @@ def test_watch_takes_a_file_written_in_two_halves_once_complete(tmp_path):
     np.testing.assert_array_equal(frame.image, make_dng.default_scene())
     assert frame.metadata["source"] == str(target) and frame.sequence == 0
     assert t_got - done["t"] >= 0.9e9
+    # its time is when it reached its final size (on the host clock), not when it settled
+    assert abs(frame.timestamp_ns - done["t"]) < 0.3e9
 
 
 def test_watch_takes_a_half_file_that_stops_growing(tmp_path):
