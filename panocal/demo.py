@@ -171,7 +171,7 @@ def _calibration_rows(rig, cams, rig_res) -> list[list[object]]:
         true, cr, m = rig.models[c], cams[n], rig_res.models[n]
         s = cr.sigma
         rows.append([n, f"{cr.model.f:.2f} ± {s.get('f', float('nan')):.2f}", f"{m.f:.2f}", f"{true.f:.2f}",
-                     f"{cr.model.b / cr.model.a:.4f} ± {s.get('b/a', float('nan')):.4f}", f"{true.b / true.a:.4f}",
+                     f"{cr.model.b / cr.model.a:.4f} ± {s.get('b_over_a', float('nan')):.4f}", f"{true.b / true.a:.4f}",
                      f"({cr.model.cx:.2f}, {cr.model.cy:.2f})", f"({true.cx:.2f}, {true.cy:.2f})",
                      f"{cr.rms_px:.3f}"])
     return rows
