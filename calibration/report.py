@@ -734,6 +734,8 @@ def _parameter_rows(result: CalibResult) -> list[list[object]]:
         sd = result.sigma.get(n)
         if n in result.fixed:
             status = f"held fixed: {result.fixed[n]}"
+        elif n in ("a", "b", "e") and not rel:  # one datasheet value sets the size; b/a the rest
+            status = "given (datasheet)" if sd == 0 else "derived"
         elif sd is not None:
             status = "fitted"
         elif n in ("gamma", "e", "rim_image_radius", "a", "b"):
