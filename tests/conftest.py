@@ -1,11 +1,9 @@
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from panocal.testing import SHARED  # noqa: F401  (the shared third-party data)
-FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+from panocal.testing import FIXTURES, SHARED  # noqa: F401  (the test data)
 
 
 @pytest.fixture

@@ -192,12 +192,13 @@ MS = 1_000_000
 
 def test_a_raw_take_from_tethered_watch_folders(tmp_path, capsys):
     """The RAW driver through the CLI: four watch folders, stills arriving after the take started,
-    grouped by their (whole-second) capture times into sets."""
+    grouped into sets by when they arrived."""
     import shutil
     import threading
-    from pathlib import Path
 
-    dng = Path(__file__).resolve().parents[1] / "fixtures" / "raw" / "flat_patches.dng"
+    from panocal.testing import FIXTURES
+
+    dng = FIXTURES / "raw" / "flat_patches.dng"
     folders = {n: tmp_path / f"cam_{n}" for n in "abcd"}
     for f in folders.values():
         f.mkdir()

@@ -14,7 +14,7 @@ from panocal.capture.base import CaptureError, CaptureTimeout, DeviceNotFound, m
 from panocal.capture.raw import RawDriver, RawFileError, decode_raw, read_make_model
 from panocal.errors import ParameterError
 
-from conftest import FIXTURES
+from panocal.testing import FIXTURES
 
 RAW_DIR = FIXTURES / "raw"
 _spec = importlib.util.spec_from_file_location("make_dng", RAW_DIR / "make_dng.py")

@@ -139,11 +139,10 @@ def test_opening_fails_cleanly_when_a_camera_is_missing():
 
 
 def test_finite_sources_end_the_take_after_their_last_frames():
-    from pathlib import Path
-
     from panocal.capture.raw import RawDriver
+    from panocal.testing import FIXTURES
 
-    dng = Path(__file__).resolve().parents[1] / "fixtures" / "raw" / "flat_patches.dng"
+    dng = FIXTURES / "raw" / "flat_patches.dng"
     drivers = {n: RawDriver([dng] * 3, name=n) for n in "ab"}       # three stills per camera
     with RigCapture(drivers, max_skew_ns=10**12) as rig:             # stills: grouped in file order
         sets = list(rig.sets(n=100))
