@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterator, Mapping
 
-from panocal.capture.base import (CaptureError, CaptureSet, CaptureTimeout, DeviceLost, Driver, EndOfStream, Frame,
+from panocal.capture.base import (CaptureError, CaptureSet, CaptureTimeout, Driver, EndOfStream, Frame,
                                   TriggerController, monotonic_ns)
 
 __all__ = ["RigCapture", "CameraStats", "CaptureStats"]
@@ -94,10 +94,7 @@ class _Grabber(threading.Thread):
                 return
             except CaptureTimeout:
                 continue
-            except DeviceLost as exc:
-                self._lost(exc)
-                continue
-            except CaptureError as exc:  # any other device failure: treat as a loss
+            except CaptureError as exc:  # DeviceLost, or any other device failure: treat as a loss
                 self._lost(exc)
                 continue
             with self.cond:
@@ -175,15 +172,12 @@ class RigCapture:
         self.stop_reason = ""
         self._stop = threading.Event()
         self._grabbers = {n: _Grabber(d, self.stats.cameras[n], self._stop, min(0.25, grab_timeout_s),
-                                      reconnect_attempts, reconnect_backoff_s, self._event)
+                                      reconnect_attempts, reconnect_backoff_s, self.on_event)
                           for n, d in self.drivers.items()}
         self._index = 0
         self._started = False
         self._period_s = None if not rate_hz else 1.0 / float(rate_hz)
         self._next_fire = 0.0
-
-    def _event(self, msg: str) -> None:
-        self.on_event(msg)
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def __enter__(self) -> "RigCapture":

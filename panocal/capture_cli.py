@@ -62,42 +62,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preflight-only", action="store_true", help="run the preflight and stop")
 
 
-def _devices(layout, args) -> dict[str, str]:
-    devices = {}
-    for item in args.device:
-        name, sep, dev = item.partition("=")
-        if not sep or not name or not dev:
-            raise PanocalError(f"--device {item!r}: expected NAME=ID")
-        if name not in layout.names:
-            raise PanocalError(f"--device {item!r}: the rig has no camera {name!r} (cameras: {', '.join(layout.names)})")
-        devices[name] = dev
-    missing = [n for n in layout.names if n not in devices]
-    if missing and args.driver != "synthetic":
-        raise PanocalError(f"--driver {args.driver}: no --device for camera(s) {', '.join(missing)}")
-    return devices
-
-
 def make_drivers(layout, args, console: Console | None = None):
     """The rig's drivers for ``args.driver``: camera name -> Driver."""
-    devices = _devices(layout, args)
-    if args.driver == "synthetic":
-        from panocal.capture.synthetic import synthetic_rig
+    from panocal.capture.devices import make_drivers as real_drivers, parse_devices
 
-        if console is not None:
-            console.print(f"rendering the synthetic scene for {len(layout)} cameras at {args.size} px ...")
-        drivers, _ = synthetic_rig(layout, size=args.size, seed=args.seed, fps=args.fps)
-        return drivers
-    if args.driver == "oak":
-        from panocal.capture.oak import OAKDriver
+    if args.driver != "synthetic":
+        return real_drivers(args.driver, parse_devices(args.device, layout.names, driver=args.driver))
+    from panocal.capture.synthetic import synthetic_rig
 
-        return {n: OAKDriver(devices[n], name=n) for n in layout.names}
-    if args.driver == "uvc":
-        from panocal.capture.uvc import UVCDriver
-
-        return {n: UVCDriver(devices[n], name=n) for n in layout.names}
-    from panocal.capture.raw import RawDriver
-
-    return {n: RawDriver.watch(devices[n], name=n) for n in layout.names}
+    parse_devices(args.device, layout.names, driver=args.driver, required=False)  # the cameras need none
+    if console is not None:
+        console.print(f"rendering the synthetic scene for {len(layout)} cameras at {args.size} px ...")
+    drivers, _ = synthetic_rig(layout, size=args.size, seed=args.seed, fps=args.fps)
+    return drivers
 
 
 def _calibrations(paths, layout) -> dict[str, Path]:
@@ -116,7 +93,7 @@ def _calibrations(paths, layout) -> dict[str, Path]:
 class _Trigger:
     """The trigger for ``--trigger``: a serial controller, or a fake one wired to synthetic cameras."""
 
-    def __init__(self, port: str | None, drivers, fps: float):
+    def __init__(self, port: str | None, drivers):
         self.fake = None
         self.trigger = None
         if port is None:
@@ -134,11 +111,14 @@ class _Trigger:
         self.trigger = SerialTrigger(port, name=f"trigger {port}" if self.fake is None else "trigger (fake)")
 
     def close(self) -> None:
+        """Close the controller (safe twice) and stop the fake."""
+        if self.trigger is not None:
+            self.trigger.close()
         if self.fake is not None:
             self.fake.close()
 
 
-def live_view(rig, writer, out_dir: Path, events: list[str], warnings: list[str]):
+def live_view(rig, writer, free_bytes: int, events: list[str], warnings: list[str]):
     """The live view: a row per camera (rate, frames, drops, offset from the set time, state), the
     take's totals (sets, rate, incomplete sets, skew, written, disk left), warnings and the last event."""
     from rich.console import Group
@@ -152,12 +132,11 @@ def live_view(rig, writer, out_dir: Path, events: list[str], warnings: list[str]
         state = "[red]gone[/]" if c.gone else "[yellow]lost[/]" if c.lost else "[green]ok[/]"
         table.add_row(name, f"{c.rate_hz(st.started_ns):.1f}", str(c.frames), str(c.dropped), str(c.unmatched),
                       f"{c.last_offset_ns / 1e6:.2f}", state)
-    free = shutil.disk_usage(out_dir).free
     t = Text()
     t.append(f"sets {st.sets}", style="bold")
     t.append(f"  {st.rate_hz:5.2f}/s  incomplete {st.incomplete}  drops {st.dropped}  "
              f"max skew {st.max_skew_ns / 1e6:.2f} ms  written {writer.bytes_written / 1e6:,.0f} MB  "
-             f"disk left {free / 1e9:,.1f} GB")
+             f"disk left {free_bytes / 1e9:,.1f} GB")
     parts = [table, t]
     parts += [Text(f"warning: {w}", style="yellow") for w in warnings]
     if events:
@@ -193,9 +172,15 @@ def run(args: argparse.Namespace) -> int:
     if args.output.exists() and any(args.output.iterdir()) and not args.preflight_only:
         raise PanocalError(f"{args.output}: exists and is not empty; choose a new session folder")
     drivers = make_drivers(layout, args, console)
-    trig = _Trigger(args.trigger, drivers, args.fps)
+    trig = _Trigger(args.trigger, drivers)
     settings = CameraSettings(exposure_us=args.exposure_us, gain=args.gain, focus=args.focus)
     planned = args.sets if args.sets is not None else (int(args.duration * args.fps) if args.duration else 10)
+
+    def release() -> None:
+        for d in drivers.values():
+            d.close()
+        trig.close()
+
     try:
         rep = preflight(drivers, args.output, trigger=trig.trigger, layout=layout,
                         calibrations=list(calibrations.values()), planned_sets=planned,
@@ -204,17 +189,11 @@ def run(args: argparse.Namespace) -> int:
             for d in drivers.values():
                 d.configure(settings)
     except BaseException:
-        for d in drivers.values():
-            d.close()
-        trig.close()
+        release()
         raise
     print_preflight(console, rep)
     if args.preflight_only or (not rep.ok and not args.force):
-        for d in drivers.values():
-            d.close()
-        if trig.trigger is not None:
-            trig.trigger.close()
-        trig.close()
+        release()
         if not rep.ok and not args.preflight_only:
             first = rep.failures()[0]
             raise PanocalError(f"preflight failed: {first.item}: {first.message} (--force records anyway)")
@@ -242,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
         for line in w:
             if line.split(":")[0] not in {x.split(":")[0] for x in warned}:
                 warned.append(line)
-        return live_view(rig, writer, args.output, events, w)
+        return live_view(rig, writer, free, events, w)
 
     try:
         rig.start()

@@ -71,37 +71,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     m.add_argument("--tilt", action="store_true", help="fit the lens tilt against the mirror axis")
 
 
-def _devices(names, items: list[str]) -> dict[str, str]:
-    out = {}
-    for item in items:
-        name, sep, dev = item.partition("=")
-        if not sep:
-            name, dev = names[0], item
-        if name not in names:
-            raise PanocalError(f"--device {item!r}: no camera {name!r} (cameras: {', '.join(names)})")
-        if not dev:
-            raise PanocalError(f"--device {item!r}: expected [NAME=]ID")
-        out[name] = dev
-    missing = [n for n in names if n not in out]
-    if missing:
-        raise PanocalError(f"no --device for camera(s) {', '.join(missing)}")
-    return out
-
-
-def _real_drivers(driver: str, names, devices: dict[str, str]) -> dict:
-    if driver == "oak":
-        from panocal.capture.oak import OAKDriver
-
-        return {n: OAKDriver(devices[n], name=n) for n in names}
-    if driver == "uvc":
-        from panocal.capture.uvc import UVCDriver
-
-        return {n: UVCDriver(devices[n], name=n) for n in names}
-    from panocal.capture.raw import RawDriver
-
-    return {n: RawDriver.watch(devices[n], name=n) for n in names}
-
-
 def build_session(args: argparse.Namespace):
     """The :class:`~panocal.wizard.session.WizardSession` that ``args`` describe (not started)."""
     from panocal.calibration.boards import parse_board
@@ -131,8 +100,10 @@ def build_session(args: argparse.Namespace):
     if layout is not None and not given:
         raise PanocalError("the rig steps work in metres: give the mirror's size (--mirror-b, --mirror-a, --mirror-e "
                            "or --rim-radius)")
+    from panocal.capture.devices import make_drivers, parse_devices
+
     names = layout.names if layout is not None else (args.camera_name,)
-    drivers = _real_drivers(args.driver, names, _devices(names, args.device))
+    drivers = make_drivers(args.driver, parse_devices(args.device, names, driver=args.driver, bare=True))
     return WizardSession(drivers, board, args.out, fps=args.fps, layout=layout, rules=rules, criteria=criteria,
                          prior=MirrorPrior(b_over_a=args.mirror_ratio, **sizes), options=options)
 
