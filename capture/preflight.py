@@ -9,6 +9,7 @@ slowing down or dropping frames, skew near the limit, a camera lost).
 
 from __future__ import annotations
 
+import math
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,7 +98,7 @@ def preflight(drivers: Mapping[str, Driver], out_dir: str | Path, *, trigger: Tr
         rep.rates_hz[name] = rate
         rep.bytes_per_set += nbytes
         msg = f"{'x'.join(map(str, shape[1::-1]))}{'x' + str(shape[2]) if len(shape) > 2 else ''} at {rate:.1f} Hz"
-        slow = expected_fps is not None and rate == rate and rate < 0.8 * expected_fps
+        slow = expected_fps is not None and math.isfinite(rate) and rate < 0.8 * expected_fps
         rep.add(f"camera {name}", "warn" if slow else "ok", msg + (f" (expected {expected_fps:g} Hz)" if slow else ""))
     if trigger is not None:
         try:
@@ -105,15 +106,17 @@ def preflight(drivers: Mapping[str, Driver], out_dir: str | Path, *, trigger: Tr
             fw = trigger.firmware_version()
             status = trigger.status()
             rep.add("trigger", "ok", f"{getattr(trigger, 'name', 'trigger')}: {fw}, {status.pulses} pulses so far")
-            # one pulse, to see every camera answer it
+            # one pulse, to see every camera answer it (in the mode the take will use)
+            opened = {n: d for n, d in drivers.items() if d.is_open}
+            for d in opened.values():
+                d.set_trigger_mode("external")
             trigger.fire()
-            for name, d in drivers.items():
-                if d.is_open:
-                    try:
-                        f = d.grab(timeout_s)
-                        rep.bytes_per_set += int(f.image.nbytes)
-                    except CaptureError as exc:
-                        rep.add(f"camera {name}", "fail", f"no frame for a trigger pulse ({exc})")
+            for name, d in opened.items():
+                try:
+                    f = d.grab(timeout_s)
+                    rep.bytes_per_set += int(f.image.nbytes)
+                except CaptureError as exc:
+                    rep.add(f"camera {name}", "fail", f"no frame for a trigger pulse ({exc})")
         except CaptureError as exc:
             rep.add("trigger", "fail", str(exc))
     if layout is not None and calibrations:

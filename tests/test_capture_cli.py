@@ -222,3 +222,25 @@ def test_a_raw_take_from_tethered_watch_folders(tmp_path, capsys):
     r = SessionReader(out)
     assert len(r) == 2 and all(r.read_set(i).complete for i in range(2))
     assert r.read_set(1).frames["d"].image.dtype == np.uint16
+
+
+@pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs a pseudo-terminal")
+def test_preflight_fires_the_trigger_and_every_camera_answers_it(world):
+    from panocal.capture import preflight as pf
+    from panocal.capture.fake_trigger import FakeTriggerController
+    from panocal.capture.trigger import SerialTrigger
+
+    drivers = synthetic_rig("vertical-square", world=world, fps=0.05)[0]  # no free-running frame for 20 s
+    with FakeTriggerController() as fake:
+        for d in drivers.values():
+            fake.on_pulse(d.pulse)
+        trigger = SerialTrigger(fake.port)
+        try:
+            rep = pf.preflight(drivers, "/tmp", trigger=trigger, timeout_s=1.0)
+        finally:
+            trigger.close()
+            for d in drivers.values():
+                d.close()
+        assert rep.ok, rep.checks
+        assert fake.received["FIRE"] == 1 and rep.bytes_per_set == 4 * 120 * 120 * 3
+        assert {c.item: c.level for c in rep.checks}["trigger"] == "ok"
