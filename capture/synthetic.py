@@ -18,7 +18,6 @@ reconnection attempts or never, and timestamp jitter.
 from __future__ import annotations
 
 import queue
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Mapping
@@ -85,7 +84,6 @@ class SyntheticDriver(Driver):
         self._seq = 0
         self._next = 0
         self._pulses: queue.Queue[tuple[int, int]] = queue.Queue()
-        self._lock = threading.Lock()
 
     # ---- Driver -------------------------------------------------------------------------------
     def _open(self) -> None:
@@ -96,10 +94,7 @@ class SyntheticDriver(Driver):
                 raise DeviceNotFound(f"{self.name}: synthetic device {self.device_id} is unplugged")
             f._unplugged = False
             f.unplug_at = None
-        # free-running frames fall on a grid of the host clock, so synthetic cameras at one rate
-        # are in phase (as genlocked cameras would be), also after a reconnection
-        period = int(1e9 / self.fps)
-        self._next = -(-monotonic_ns() // period) * period
+        self._next = self._next_tick()
 
     def _close(self) -> None:
         pass
@@ -119,8 +114,7 @@ class SyntheticDriver(Driver):
         return settings
 
     def _set_trigger_mode(self, mode: str) -> None:
-        with self._lock:
-            self._pulses = queue.Queue()
+        self._pulses = queue.Queue()  # pulses from before the switch do not count
 
     def pulse(self, number: int, t_ns: int | None = None) -> None:
         """A trigger pulse reached the camera (external mode); the frame's time is ``t_ns``."""
@@ -162,11 +156,20 @@ class SyntheticDriver(Driver):
         if self._next > now:
             time.sleep((self._next - now) / 1e9)
         t = self._next
-        period = int(1e9 / self.fps)
-        self._next += period
-        if self._next < monotonic_ns() - period:  # the reader fell behind: frames were missed
-            self._next = -(-monotonic_ns() // period) * period
+        self._next += self._period_ns
+        if self._next < monotonic_ns() - self._period_ns:  # the reader fell behind: frames were missed
+            self._next = self._next_tick()
         return t
+
+    @property
+    def _period_ns(self) -> int:
+        return int(1e9 / self.fps)
+
+    def _next_tick(self) -> int:
+        """The next free-running frame time: frames fall on a grid of the host clock, so synthetic
+        cameras at one rate are in phase (as genlocked cameras would be), also after a reconnection."""
+        period = self._period_ns
+        return -(-monotonic_ns() // period) * period
 
     def _expose(self, img: NDArray) -> NDArray:
         s = self.settings
