@@ -14,8 +14,6 @@ import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-import numpy as np
-
 __all__ = ["synthetic_session"]
 
 
@@ -40,17 +38,15 @@ def synthetic_session(path: str | os.PathLike, *, layout: str = "vertical-square
     -------
     Path : the session folder.
     """
-    from panocal.capture.base import CaptureSet, Frame
+    from panocal.capture.base import CaptureSet
     from panocal.capture.session import SessionWriter
     from panocal.capture.synthetic import synthetic_rig
     from panocal.io import Calibration, save_calibration
     from panocal.rigs.layout import load_layout
 
     lay = load_layout(layout)
-    if world is None:
-        _, world = synthetic_rig(lay, size=size, seed=seed)
+    drivers, world = synthetic_rig(lay, size=size, seed=seed, noise=noise, world=world)
     rig = world.rig
-    rng = np.random.default_rng(seed + 1)
     with tempfile.TemporaryDirectory() as tmp:
         calibs = {}
         for name, model, T in zip(rig.names, rig.models, rig.T_rig_cam):
@@ -60,18 +56,14 @@ def synthetic_session(path: str | os.PathLike, *, layout: str = "vertical-square
         with SessionWriter(path, cameras=lay.names, rig_layout=layout, calibrations=calibs,
                            metadata={"driver": "synthetic", "rig": lay.name, "seed": int(seed),
                                      "ground_truth": {"synthetic_seed": int(seed)}}) as w:
-            t0 = 1_000_000_000
-            for k in range(sets):
-                frames = {}
-                for i, name in enumerate(lay.names):
-                    if name in (drop or {}).get(k, ()):
-                        continue
-                    img = world.images[name]
-                    img = np.ascontiguousarray(img[..., ::-1]) if img.ndim == 3 else img  # RGB -> BGR, as drivers
-                    if noise > 0:
-                        img = np.clip(img + rng.normal(0.0, noise, img.shape), 0, 255).astype(np.uint8)
-                    ts = t0 + k * 100_000_000 + i * 1000
-                    frames[name] = Frame(image=img, camera=name, timestamp_ns=ts, sequence=k,
-                                         metadata={"source": "synthetic"})
-                w.write_set(CaptureSet.from_frames(k, frames, lay.names))
+            for d in drivers.values():  # a frame per grab, each with its own noise
+                d.set_trigger_mode("software")
+                d.open()
+            try:
+                for k in range(sets):
+                    frames = {n: d.grab() for n, d in drivers.items() if n not in (drop or {}).get(k, ())}
+                    w.write_set(CaptureSet.from_frames(k, frames, lay.names))
+            finally:
+                for d in drivers.values():
+                    d.close()
     return Path(path)
