@@ -281,22 +281,21 @@ class SerialTrigger(TriggerController):
     def set_period(self, period_s: float) -> None:
         """Set the free-running period, s (0 clears it); the controller refuses periods out of its
         range (reference firmware: 1 ms to 60 s) with :class:`TriggerRefused`."""
-        us = self._to_us("period", period_s)
-        _, fields = self._command("PERIOD", us)
-        (got,) = self._ints("PERIOD", fields, 1)
-        if got != us:
-            raise TriggerError(f"{self._who}: set the period to {us} us, the controller reports {got} us")
-        self._want_period_us = us
+        self._want_period_us = self._set_us("PERIOD", "period", period_s)
 
     def set_pulse_width(self, width_s: float) -> None:
         """Set the width of every pulse, s (reference firmware: 10 µs to 100 ms, below the period)."""
-        us = self._to_us("pulse width", width_s)
-        _, fields = self._command("WIDTH", us)
-        (got,) = self._ints("WIDTH", fields, 1)
-        if got != us:
-            raise TriggerError(f"{self._who}: set the pulse width to {us} us, the controller reports {got} us")
-        self._want_width_us = us
+        self._want_width_us = us = self._set_us("WIDTH", "pulse width", width_s)
         self.pulse_width_s = us * 1e-6
+
+    def _set_us(self, command: str, what: str, seconds: float) -> int:
+        """Send ``command`` with ``seconds`` in µs; the µs the controller reports back, which must be those."""
+        us = self._to_us(what, seconds)
+        _, fields = self._command(command, us)
+        (got,) = self._ints(command, fields, 1)
+        if got != us:
+            raise TriggerError(f"{self._who}: set the {what} to {us} us, the controller reports {got} us")
+        return us
 
     def status(self) -> TriggerStatus:
         """Armed state, period, pulse count and firmware, as the controller reports them now."""
