@@ -1196,23 +1196,15 @@ class SessionWriter:
 
 
 def _read_rig_layout(session: Path, rig_layout) -> bytes:
-    p = Path(rig_layout)
-    if p.is_file():
-        try:
-            return p.read_bytes()
-        except OSError as exc:
-            raise SessionError(f"{p}: cannot read the rig layout: {exc.strerror}") from None
+    from panocal.rigs.layout import builtin_layouts, layout_file
+
+    p = layout_file(rig_layout)
+    if not p.is_file():
+        raise SessionError(f"{rig_layout}: no such rig layout file or built-in layout ({', '.join(builtin_layouts())})")
     try:
-        from panocal.rigs.layout import builtin_layouts
-
-        builtin = builtin_layouts()
-    except Exception:  # the rigs package is optional here
-        builtin = {}
-    if str(rig_layout) in builtin:
-        return Path(builtin[str(rig_layout)]).read_bytes()
-    raise SessionError(f"{rig_layout}: no such rig layout file or built-in layout"
-                       + (f" ({', '.join(builtin)})" if builtin else ""))
-
+        return p.read_bytes()
+    except OSError as exc:
+        raise SessionError(f"{p}: cannot read the rig layout: {exc.strerror}") from None
 
 
 # ---- reading: scanning a segment -----------------------------------------------------------------

@@ -212,6 +212,14 @@ def builtin_layouts() -> dict[str, Path]:
     return {p.stem: p for p in sorted(LAYOUT_DIR.glob("*.toml"))}
 
 
+def layout_file(path_or_name: str | os.PathLike) -> Path:
+    """The file of a layout: ``path_or_name`` itself, or the built-in layout of that name when
+    there is no such file (it is not read or checked here)."""
+    p = Path(path_or_name)
+    builtin = builtin_layouts()
+    return builtin[str(path_or_name)] if not p.exists() and str(path_or_name) in builtin else p
+
+
 def load_layout(path_or_name: str | os.PathLike, *, dimensions: Mapping[str, float] | None = None) -> RigLayout:
     """Read a layout file, or a built-in layout by name (see :func:`builtin_layouts`).
 
@@ -224,14 +232,11 @@ def load_layout(path_or_name: str | os.PathLike, *, dimensions: Mapping[str, flo
         version or key, a missing or mistyped value, a non-positive size or tolerance, fewer
         than two cameras, a duplicate name, an unknown dimension, or coincident centres.
     """
-    p = Path(path_or_name)
-    builtin = builtin_layouts()
-    if not p.exists() and str(path_or_name) in builtin:
-        p = builtin[str(path_or_name)]
+    p = layout_file(path_or_name)
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        known = ", ".join(builtin)
+        known = ", ".join(builtin_layouts())
         raise RigLayoutError(f"{p}: no such layout file (built-in layouts: {known})") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise RigLayoutError(f"{p}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None

@@ -101,11 +101,9 @@ def _utc(t: float | None = None) -> str:
 
 def _layout_text(rig: str) -> tuple[str, str]:
     """(TOML text, source) of a layout file or built-in layout name."""
-    from panocal.rigs.layout import builtin_layouts, load_layout
+    from panocal.rigs.layout import layout_file, load_layout
 
-    p = Path(rig)
-    if not p.exists() and rig in builtin_layouts():
-        p = builtin_layouts()[rig]
+    p = layout_file(rig)
     load_layout(p)  # the one-line error for a bad file
     return p.read_text("utf-8"), str(p)
 
