@@ -78,16 +78,9 @@ def make_drivers(layout, args, console: Console | None = None):
 
 
 def _calibrations(paths, layout) -> dict[str, Path]:
-    from panocal.io.calibfile import load_calibration
+    from panocal.io.calibfile import load_calibrations_by_camera
 
-    out = {}
-    for p in paths:
-        cal = load_calibration(p)
-        name = cal.camera_name or p.stem
-        if name not in layout.names:
-            raise PanocalError(f"{p}: camera {name!r} is not in the rig (cameras: {', '.join(layout.names)})")
-        out[name] = p
-    return out
+    return {n: p for n, (p, _) in load_calibrations_by_camera(paths, layout.names, "the rig").items()}
 
 
 class _Trigger:

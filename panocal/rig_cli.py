@@ -126,7 +126,8 @@ def _sets_by_camera(root: Path, names) -> dict[str, dict[str, Path]]:
 def _run_calibrate(args) -> int:
     from panocal.calibration.boards import parse_board
     from panocal.calibration.detect import detect_board
-    from panocal.io import Calibration, load_calibration, save_calibration
+    from panocal.io import Calibration, save_calibration
+    from panocal.io.calibfile import load_calibrations_by_camera
     from panocal.progress import stage_progress
     from panocal.rigs.calibrate import calibrate_rig
     from panocal.rigs.check import check_rig
@@ -136,14 +137,8 @@ def _run_calibrate(args) -> int:
     console = Console(stderr=True)
     layout = load_layout(args.rig)
     board = parse_board(args.board)
-    calibs = {}
-    for p in args.calib:
-        cal = load_calibration(p)
-        name = cal.camera_name or Path(p).stem
-        if name not in layout.names:
-            raise PanocalError(f"{p}: camera {name!r} is not in the layout {layout.name} "
-                               f"(cameras: {', '.join(layout.names)}); set camera_name in the file")
-        calibs[name] = cal
+    calibs = {n: cal for n, (_, cal) in
+              load_calibrations_by_camera(args.calib, layout.names, f"the layout {layout.name}").items()}
     missing = [n for n in layout.names if n not in calibs]
     if missing:
         raise PanocalError(f"no calibration for camera(s) {', '.join(missing)} of the layout {layout.name}")

@@ -43,7 +43,8 @@ from panocal.errors import CalibrationFileError, PanocalError
 from panocal.io.atomic import atomic_write_text
 from panocal.models import MODELS, CameraModel
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "Calibration", "load_calibration", "save_calibration"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "Calibration", "load_calibration", "save_calibration",
+           "load_calibrations_by_camera"]
 
 FORMAT = "panocal.calibration"
 FORMAT_VERSION = 1
@@ -131,6 +132,23 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
     except json.JSONDecodeError as exc:
         raise _fail(path, f"not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
     return calibration_from_dict(d, source=str(path))
+
+
+def load_calibrations_by_camera(paths, cameras, of: str) -> dict[str, tuple[Path, Calibration]]:
+    """Camera name -> (file, calibration) for calibration files of ``cameras``, matched by the
+    files' ``camera_name`` (else their stem). ``of`` names what the cameras belong to, for the
+    error a file of another camera gets, e.g. ``"the layout box"``."""
+    from panocal.errors import PanocalError
+
+    out = {}
+    for p in paths:
+        cal = load_calibration(p)
+        name = cal.camera_name or Path(p).stem
+        if name not in cameras:
+            raise PanocalError(f"{p}: camera {name!r} is not in {of} (cameras: {', '.join(cameras)}); "
+                               f"set camera_name in the file")
+        out[name] = (Path(p), cal)
+    return out
 
 
 def calibration_from_dict(d: Any, source: str = "<dict>") -> Calibration:

@@ -123,7 +123,7 @@ def plan_session(path: str | os.PathLike, out_root: str | os.PathLike, *,
         rig check (unless ``force``, which gives ``warn`` the check's summary instead).
     """
     from panocal.capture.session import SessionError, SessionReader, verify_session
-    from panocal.io import load_calibration
+    from panocal.io.calibfile import load_calibrations_by_camera
 
     root = Path(path).absolute()
     if not root.is_dir():
@@ -138,14 +138,9 @@ def plan_session(path: str | os.PathLike, out_root: str | os.PathLike, *,
     try:
         calibs = dict(r.calibrations)
         sources = {c: str(root / "calib" / f"{c}.json") for c in calibs}
-        for p in calib_files:
-            cal = load_calibration(p)
-            cam = cal.camera_name or Path(p).stem
-            if cam not in r.cameras:
-                raise PanocalError(f"{p}: camera {cam!r} is not a camera of the session {root.name} "
-                                   f"(cameras: {', '.join(r.cameras)}); set camera_name in the file")
-            calibs[cam] = Path(p).read_text("utf-8")
-            sources[cam] = str(Path(p).absolute())
+        for cam, (p, _) in load_calibrations_by_camera(calib_files, r.cameras, f"the session {root.name}").items():
+            calibs[cam] = p.read_text("utf-8")
+            sources[cam] = str(p.absolute())
         if not calibs:
             raise PanocalError(f"{root}: the session holds no calibrations; pass the rig calibration files with "
                                f"--calib")
