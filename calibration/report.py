@@ -39,7 +39,7 @@ from panocal.errors import ParameterError, check_shape
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
 from panocal.report import agg_figure, html_page, img_tag, table_html
 
-__all__ = ["Coverage", "coverage", "coverage_from_points", "write_report"]
+__all__ = ["Coverage", "coverage", "coverage_from_points", "image_direction", "write_report"]
 
 #: Colours shared by the plots.
 _C_INLIER = "#1f5fa8"
@@ -109,8 +109,8 @@ def _ring_name(i: int, n: int) -> str:
 _DIRECTIONS = ["right", "lower right", "bottom", "lower left", "left", "upper left", "top", "upper right"]
 
 
-def _image_direction(az_deg: float) -> str:
-    """Where azimuth ``az_deg`` points in the image (y down)."""
+def image_direction(az_deg: float) -> str:
+    """Where azimuth ``az_deg`` points in the image (y down): "right", "lower right", ..."""
     return _DIRECTIONS[int(math.floor(((az_deg % 360.0) + 22.5) / 45.0)) % 8]
 
 
@@ -119,7 +119,7 @@ def _image_span(a0: float, a1: float) -> str:
     names: list[str] = []
     probes = (a0 + 1.0, 0.5 * (a0 + a1), a1 - 1.0) if a1 - a0 > 135.0 else (a0 + 1.0, a1 - 1.0)
     for a in probes:
-        n = _image_direction(a)
+        n = image_direction(a)
         if not names or names[-1] != n:
             names.append(n)
     if len(names) == 3 and names[0] == names[2]:

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from panocal.calibration.report import coverage_from_points
+from panocal.calibration.report import coverage_from_points, image_direction
 from panocal.errors import ParameterError, check_shape
 
 __all__ = [
@@ -56,14 +56,6 @@ __all__ = [
 TILT_EDGES_DEG = (15.0, 30.0)
 #: The edge of the board that is farther from the camera, per direction bin (seen from the camera).
 TILT_DIRECTIONS = ("top", "right", "bottom", "left")
-
-_IMAGE_DIRECTIONS = ("right", "lower right", "bottom", "lower left", "left", "upper left", "top", "upper right")
-
-
-def image_direction(az_deg: float) -> str:
-    """Where azimuth ``az_deg`` points in the image (y down): "right", "lower right", ..."""
-    return _IMAGE_DIRECTIONS[int(math.floor(((az_deg % 360.0) + 22.5) / 45.0)) % 8]
-
 
 @dataclass(frozen=True)
 class AutoCaptureRules:
