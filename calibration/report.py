@@ -39,7 +39,7 @@ from panocal.errors import ParameterError, check_shape
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
 from panocal.report import agg_figure, html_page, img_tag, table_html
 
-__all__ = ["Coverage", "coverage", "coverage_from_points", "image_direction", "write_report"]
+__all__ = ["Coverage", "coverage", "coverage_from_points", "image_direction", "parameter_rows", "write_report"]
 
 #: Colours shared by the plots.
 _C_INLIER = "#1f5fa8"
@@ -713,7 +713,9 @@ def _param_values(result: CalibResult) -> dict[str, float | None]:
     return vals
 
 
-def _parameter_rows(result: CalibResult) -> list[list[object]]:
+def parameter_rows(result: CalibResult) -> list[list[object]]:
+    """The report's parameter table: [name, value, 1-sigma, unit, status, meaning] per parameter
+    (what the HTML report and the wizard show)."""
     vals = _param_values(result)
     rel = _relative_scale(result)
     optional = {"k1", "k2", "p1", "p2", "tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z",
@@ -810,7 +812,7 @@ def _summary(result: CalibResult) -> str:
 def _parameters(result: CalibResult) -> str:
     if result.model is None:
         return "<p>No model was fitted.</p>"
-    out = table_html(["parameter", "value", "1-sigma", "unit", "status", "meaning"], _parameter_rows(result))
+    out = table_html(["parameter", "value", "1-sigma", "unit", "status", "meaning"], parameter_rows(result))
     if result.fixed:
         items = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in result.fixed.items())
         out += f"<p>Held fixed:</p><ul>{items}</ul>"

@@ -679,7 +679,7 @@ class WizardSession:
         return p if p.is_file() else None
 
     def _result_json(self, st: CameraState) -> dict | None:
-        from panocal.calibration.report import _parameter_rows
+        from panocal.calibration.report import parameter_rows
 
         r = st.result
         if r is None:
@@ -688,7 +688,7 @@ class WizardSession:
                                "views_used": len(r.used_views), "views": len(r.views), "scale": r.scale}
         if r.model is not None:
             params = []
-            for name, value, sd, unit, status, doc in _parameter_rows(r):
+            for name, value, sd, unit, status, doc in parameter_rows(r):
                 params.append({"name": name, "value": _f(value), "sigma": _f(sd), "unit": unit, "status": status,
                                "meaning": doc})
             out["params"] = params
