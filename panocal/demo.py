@@ -107,16 +107,11 @@ def calibrate_rig_from_boards(rig, layout, board, cams: dict, out: Path, *, sets
         advance()
     res = calibrate_rig(models, captures, board, layout=layout, names=layout.names, refine_intrinsics=True)
     paths = []
-    for i, n in enumerate(layout.names):
+    for n in layout.names:
         cr = cams[n]
-        cal = Calibration(model=res.models[n], camera_name=n, image_size=cr.image_size,
-                          sigma=dict(cr.sigma) | res.sigma_intrinsics.get(n, {}), rms_px=cr.rms_px,
-                          metadata={"source": "panocal demo (synthetic boards)"}, T_rig_cam=res.T_rig_cam[i],
-                          rig={"layout": layout.name, "reference": res.reference,
-                               "sigma_rotation_deg": res.sigma_rot_deg[i].tolist(),
-                               "sigma_position_mm": res.sigma_pos_mm[i].tolist(),
-                               "rms_px": res.camera_rms_px.get(n), "n_sets": res.n_sets.get(n)})
-        paths.append(save_calibration(out / "calib" / f"{n}.json", cal))
+        single = Calibration(model=cr.model, camera_name=n, image_size=cr.image_size, sigma=dict(cr.sigma),
+                             rms_px=cr.rms_px, metadata={"source": "panocal demo (synthetic boards)"})
+        paths.append(save_calibration(out / "calib" / f"{n}.json", res.calibration(n, single, layout.name)))
     return res, paths, n_det
 
 

@@ -126,7 +126,7 @@ def _sets_by_camera(root: Path, names) -> dict[str, dict[str, Path]]:
 def _run_calibrate(args) -> int:
     from panocal.calibration.boards import parse_board
     from panocal.calibration.detect import detect_board
-    from panocal.io import Calibration, save_calibration
+    from panocal.io import save_calibration
     from panocal.io.calibfile import load_calibrations_by_camera
     from panocal.progress import stage_progress
     from panocal.rigs.calibrate import calibrate_rig
@@ -180,15 +180,7 @@ def _run_calibrate(args) -> int:
         T = result.T_rig_cam[i]
         if not np.isfinite(T).all():
             continue
-        cal = calibs[n]
-        new = Calibration(model=result.models[n], camera_name=n, image_size=cal.image_size,
-                          sigma=cal.sigma | result.sigma_intrinsics.get(n, {}),
-                          rms_px=cal.rms_px, views=cal.views, metadata=cal.metadata, T_rig_cam=T,
-                          rig={"layout": layout.name, "reference": result.reference,
-                               "sigma_rotation_deg": result.sigma_rot_deg[i].tolist(),
-                               "sigma_position_mm": result.sigma_pos_mm[i].tolist(),
-                               "rms_px": result.camera_rms_px.get(n), "n_sets": result.n_sets.get(n)})
-        written.append(save_calibration(out / f"{n}.json", new))
+        written.append(save_calibration(out / f"{n}.json", result.calibration(n, calibs[n], layout.name)))
     Console().print(f"wrote {len(written)} calibration(s) to {escape(str(out))}", highlight=False)
     sig = {n: (float(np.hypot(*result.sigma_rot_deg[i][:2])), float(np.linalg.norm(result.sigma_pos_mm[i])))
            for i, n in enumerate(layout.names)}

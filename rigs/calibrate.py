@@ -93,6 +93,19 @@ class RigCalibResult:
         """(4, 4) ``T_rig_cam`` of camera ``name``."""
         return self.T_rig_cam[self.names.index(name)]
 
+    def calibration(self, name: str, base, layout_name: str):
+        """Camera ``name``'s calibration file content: ``base`` (its single-camera
+        :class:`~panocal.io.Calibration`) with the model as refined here, the intrinsics' 1-sigma
+        from here where refined, its pose ``T_rig_cam`` and the rig record (layout, reference
+        camera, 1-sigma of the pose, RMS, sets)."""
+        i = self.names.index(name)
+        return dataclasses.replace(
+            base, model=self.models[name], camera_name=name, sigma=dict(base.sigma) | self.sigma_intrinsics.get(name, {}),
+            T_rig_cam=self.T_rig_cam[i],
+            rig={"layout": layout_name, "reference": self.reference,
+                 "sigma_rotation_deg": self.sigma_rot_deg[i].tolist(), "sigma_position_mm": self.sigma_pos_mm[i].tolist(),
+                 "rms_px": self.camera_rms_px.get(name), "n_sets": self.n_sets.get(name)})
+
 
 # ---------------------------------------------------------------------------------------------
 # initialisation
