@@ -130,7 +130,7 @@ def _run_calibrate(args) -> int:
     from panocal.io.calibfile import load_calibrations_by_camera
     from panocal.progress import stage_progress
     from panocal.rigs.calibrate import calibrate_rig
-    from panocal.rigs.check import check_rig
+    from panocal.rigs.check import check_rig_calibrations
     from panocal.rigs.layout import load_layout
     from panocal.unwarp import read_image
 
@@ -175,20 +175,13 @@ def _run_calibrate(args) -> int:
         raise PanocalError(result.message)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for i, n in enumerate(layout.names):
-        T = result.T_rig_cam[i]
-        if not np.isfinite(T).all():
-            continue
-        written.append(save_calibration(out / f"{n}.json", result.calibration(n, calibs[n], layout.name)))
-    Console().print(f"wrote {len(written)} calibration(s) to {escape(str(out))}", highlight=False)
-    sig = {n: (float(np.hypot(*result.sigma_rot_deg[i][:2])), float(np.linalg.norm(result.sigma_pos_mm[i])))
-           for i, n in enumerate(layout.names)}
-    poses = {n: result.T_rig_cam[i] for i, n in enumerate(layout.names) if np.isfinite(result.T_rig_cam[i]).all()}
-    check = check_rig(layout, poses, sigmas=sig, accept_derotation=args.accept_derotation)
+    placed = {n: result.calibration(n, calibs[n], layout.name) for n in layout.names
+              if np.isfinite(result.pose(n)).all()}
+    for n, cal in placed.items():
+        save_calibration(out / f"{n}.json", cal)
+    Console().print(f"wrote {len(placed)} calibration(s) to {escape(str(out))}", highlight=False)
+    check = check_rig_calibrations(layout, placed, accept_derotation=args.accept_derotation)
     _print_check(check, Console())
-    from panocal.io.atomic import atomic_write_text
-
     from panocal.rigs.report import write_check_report
 
     # beside, not among, the calibration files (out/*.json)

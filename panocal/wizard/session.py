@@ -590,9 +590,9 @@ class WizardSession:
 
     # ---- the rig ----------------------------------------------------------------------------
     def _rig_job(self, progress) -> str:
-        from panocal.io import Calibration, save_calibration
+        from panocal.io import save_calibration
         from panocal.rigs.calibrate import calibrate_rig
-        from panocal.rigs.check import check_rig
+        from panocal.rigs.check import check_rig_calibrations
         from panocal.rigs.report import write_check_report
 
         with self._lock:
@@ -620,25 +620,14 @@ class WizardSession:
                          "sigma_position_mm": [_f(x) for x in result.sigma_pos_mm[i]],
                          "position_m": [_f(x) for x in T[:3, 3]] if np.isfinite(T).all() else None})
         out = self.out_dir / "rig"
-        poses, sig = {}, {}
-        for i, n in enumerate(saved):
-            T = result.T_rig_cam[i]
-            if not np.isfinite(T).all():
-                continue
-            poses[n] = T
-            sig[n] = (float(np.hypot(*result.sigma_rot_deg[i][:2])), float(np.linalg.norm(result.sigma_pos_mm[i])))
-            cal = self.cameras[n].calibration
-            new = Calibration(model=result.models[n], camera_name=n, image_size=cal.image_size, sigma=cal.sigma,
-                              rms_px=cal.rms_px, views=cal.views, metadata=cal.metadata, T_rig_cam=T,
-                              rig={"layout": self.layout.name, "reference": result.reference,
-                                   "sigma_rotation_deg": result.sigma_rot_deg[i].tolist(),
-                                   "sigma_position_mm": result.sigma_pos_mm[i].tolist(),
-                                   "rms_px": result.camera_rms_px.get(n), "n_sets": result.n_sets.get(n)})
-            save_calibration(out / f"{n}.json", new)
+        placed = {n: result.calibration(n, self.cameras[n].calibration, self.layout.name) for n in saved
+                  if np.isfinite(result.pose(n)).all()}
+        for n, cal in placed.items():
+            save_calibration(out / f"{n}.json", cal)
         check = None
-        if poses:
+        if placed:
             progress("checking the rig against its layout")
-            check = check_rig(self.layout, poses, sigmas=sig)
+            check = check_rig_calibrations(self.layout, placed)
             write_check_report(check, out / "check")
         with self._lock:
             self.rig_result = {"ok": bool(result.ok), "message": result.message, "cameras": rows,
