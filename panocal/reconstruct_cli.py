@@ -76,10 +76,7 @@ def run(args: argparse.Namespace) -> int:
         console.print(f"[yellow]warning[/yellow] no image for camera(s) {', '.join(missing)}", highlight=False)
     images = {n: read_image(p) for n, p in files.items()}
     # the check's derotations put every camera into the layout's frame
-    poses = {}
-    for n in files:
-        c = check.camera(n)
-        poses[n] = c.T_rig_cam if c.T_rig_cam is not None else np.asarray(calibs[n].T_rig_cam)
+    poses = check.poses({n: calibs[n] for n in files})
     with stage_progress(console) as (_, progress):
         pc = reconstruct_set(images, {n: calibs[n].model for n in files}, poses, sigma_px=args.noise_px,
                              options=MatchOptions(min_views=args.min_views), progress=progress)

@@ -114,6 +114,16 @@ class RigCheck:
         """Camera name -> (3, 3) ``R_rig_cam`` for every camera the unwarp may derotate."""
         return {c.name: c.R_rig_cam for c in self.cameras if c.R_rig_cam is not None}
 
+    def poses(self, calibrations: Mapping[str, object]) -> dict[str, NDArray]:
+        """Camera name -> (4, 4) pose to reconstruct with, for the cameras of ``calibrations``: the
+        check's, in the layout's frame, where it placed the camera, else the calibration's
+        ``T_rig_cam``."""
+        out = {}
+        for name, cal in calibrations.items():
+            c = self.camera(name)
+            out[name] = c.T_rig_cam if c.T_rig_cam is not None else np.asarray(cal.T_rig_cam)
+        return out
+
     def failures(self) -> list[CameraCheck]:
         return [c for c in self.cameras if not (c.status == "ok" or (self.accept_derotation and c.status == "tilted"))]
 

@@ -353,10 +353,7 @@ def _run(job: SetJob, d: Path, t0: float) -> SetResult:
     if len(names) < 2:
         raise PanocalError(f"needs images of two or more calibrated cameras, has "
                            f"{', '.join(names) or 'none'} (missing: {', '.join(cs.missing) or 'none'})")
-    poses = {}
-    for n in names:
-        c = check.camera(n)
-        poses[n] = c.T_rig_cam if c.T_rig_cam is not None else np.asarray(calibs[n].T_rig_cam)
+    poses = check.poses({n: calibs[n] for n in names})
     images = {n: cs.frames[n].image for n in names}
     pc = reconstruct_set(images, {n: calibs[n].model for n in names}, poses, width=opts.pano_width,
                          options=MatchOptions(n_features=int(opts.n_features), min_views=int(opts.min_views)),
