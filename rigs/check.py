@@ -318,11 +318,14 @@ def check_rig(layout: RigLayout, T_rig_cam: Mapping[str, NDArray], *, sigmas: Ma
     ------
     RigLayoutError
         When a pose names a camera that the layout does not have.
+    RigCheckError
+        When a pose is not a finite (4, 4) rigid motion within 1 km (it would overflow the alignment).
     """
     extra = sorted(set(T_rig_cam) - set(layout.names))
     if extra:
         raise RigLayoutError(f"{layout.source}: calibration for camera(s) {', '.join(extra)} not in the layout "
                              f"(cameras: {', '.join(layout.names)})")
+    T_rig_cam = {n: _checked_pose(n, T) for n, T in T_rig_cam.items()}
     sigmas = dict(sigmas or {})
     notes = []
     if align:
@@ -333,6 +336,18 @@ def check_rig(layout: RigLayout, T_rig_cam: Mapping[str, NDArray], *, sigmas: Ma
         T_align = np.eye(4)
     cams = _evaluate(layout, T_rig_cam, T_align, sigmas, accept_derotation)
     return RigCheck(layout, cams, T_align, accept_derotation, notes)
+
+
+def _checked_pose(name: str, T) -> NDArray:
+    """``T`` as a (4, 4) float array, or :class:`RigCheckError` unless it is finite with its centre
+    within :data:`~panocal.io.limits.MAX_LENGTH_M` of the origin."""
+    from panocal.io.limits import MAX_LENGTH_M
+
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.all(np.abs(T[:3, 3]) <= MAX_LENGTH_M):
+        raise RigCheckError(f"{name}: its pose T_rig_cam must be a finite 4x4 rigid motion with its centre within "
+                            f"{MAX_LENGTH_M:g} m, got {np.array2string(T.ravel()[:16], precision=3)}")
+    return T
 
 
 def check_rig_calibrations(layout: RigLayout, calibrations: Mapping[str, object], *, accept_derotation: bool = False,

@@ -25,6 +25,12 @@ Every camera of a layout is rotation-free: its mirror axis is the rig's z axis (
 rig frame's origin and azimuth are whatever the positions say. Nothing in the file is evaluated:
 a position entry is a number or the text ``[sign][factor*]name``, parsed, never ``eval``'d.
 
+Limits (one line naming the file and the key when broken): a layout file is at most
+:data:`MAX_LAYOUT_BYTES`, has at most :data:`MAX_CAMERAS` cameras, each named by
+:func:`panocal.io.names.check_name`'s rule (so never ``.``, ``..`` or a path); every length and
+position is finite and within :data:`~panocal.io.limits.MAX_LENGTH_M` (1 km); angles are in
+(0, :data:`MAX_ANGLE_DEG`] degrees and offsets in (0, :data:`MAX_OFFSET_MM`] mm.
+
 Layouts for the paper's rigs ship with panocal (:func:`builtin_layouts`): ``vertical-square``,
 ``horizontal-square`` and ``box``; :func:`load_layout` takes their names as well as paths.
 """
@@ -32,7 +38,6 @@ Layouts for the paper's rigs ship with panocal (:func:`builtin_layouts`): ``vert
 from __future__ import annotations
 
 import difflib
-import math
 import os
 import re
 import tomllib
@@ -44,6 +49,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.errors import RigLayoutError
+from panocal.io.limits import MAX_LENGTH_M, DocumentError, NumberError, check_number, read_limited, short
+from panocal.io.names import UnsafeNameError, check_name
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "Tolerances", "CameraSpec", "RigLayout", "load_layout", "layout_from_dict",
            "layout_from_toml", "builtin_layouts", "LAYOUT_DIR"]
@@ -53,8 +60,14 @@ FORMAT_VERSION = 1
 LAYOUT_DIR = Path(__file__).resolve().parent / "layouts"
 #: Two centres closer than this are "coincident" (m).
 MIN_SEPARATION_M = 1e-3
-
-_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
+#: Largest layout file read (bytes); a 64-camera layout is a few kB.
+MAX_LAYOUT_BYTES = 2**20
+#: Most cameras a layout may have (the check compares every pair, the feasibility maps every triple).
+MAX_CAMERAS = 64
+#: Largest tilt tolerance or derotation bound, degrees.
+MAX_ANGLE_DEG = 90.0
+#: Largest offset tolerance, mm (1 km).
+MAX_OFFSET_MM = 1e6
 _EXPR_RE = re.compile(r"^\s*([+-])?\s*(?:(\d+(?:\.\d*)?|\.\d+)\s*\*\s*)?([A-Za-z_][A-Za-z0-9_]*)\s*$")
 _TOP_KEYS = {"format", "version", "name", "description", "dimensions", "tolerances", "cameras"}
 _CAMERA_KEYS = {"name", "position", "tilt_deg", "offset_mm"}
@@ -234,10 +247,12 @@ def load_layout(path_or_name: str | os.PathLike, *, dimensions: Mapping[str, flo
     """
     p = layout_file(path_or_name)
     try:
-        text = p.read_text(encoding="utf-8")
+        text = read_limited(p, MAX_LAYOUT_BYTES, "layout file").decode("utf-8")
     except FileNotFoundError:
         known = ", ".join(builtin_layouts())
         raise RigLayoutError(f"{p}: no such layout file (built-in layouts: {known})") from None
+    except DocumentError as exc:
+        raise RigLayoutError(f"{p}: {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise RigLayoutError(f"{p}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
     layout = layout_from_toml(text, str(p))
@@ -250,6 +265,10 @@ def layout_from_toml(text: str, source: str = "<layout>") -> RigLayout:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise RigLayoutError(f"{source}: not valid TOML ({exc})") from None
+    except ValueError as exc:  # Python's limit on integer digits
+        raise RigLayoutError(f"{source}: not valid TOML ({short(str(exc), 100)})") from None
+    except RecursionError:
+        raise RigLayoutError(f"{source}: not valid TOML (arrays or tables nested too deeply)") from None
     return layout_from_dict(d, source)
 
 
@@ -265,32 +284,37 @@ def _unknown(source: str, where: str, keys, known) -> None:
             raise _fail(source, f"{where}{k}", "unknown key" + hint)
 
 
+#: unit -> the largest value of a tolerance or size in it
+_LIMITS = {"m": MAX_LENGTH_M, "degrees": MAX_ANGLE_DEG, "mm": MAX_OFFSET_MM, "": MAX_LENGTH_M}
+
+
 def _number(source: str, key: str, v, *, positive: bool = True, unit: str = "") -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise _fail(source, key, f"must be a number{f' ({unit})' if unit else ''}, got {v!r}")
-    v = float(v)
-    if not math.isfinite(v):
-        raise _fail(source, key, f"must be finite, got {v!r}")
-    if positive and not v > 0:
-        raise _fail(source, key, f"must be > 0{f' {unit}' if unit else ''}, got {v:g}")
-    return v
+    """A finite number within the unit's limit (> 0 if ``positive``, else within +- the limit)."""
+    high = _LIMITS.get(unit, MAX_LENGTH_M)
+    try:
+        if positive:
+            return check_number(v, low=0.0, low_open=True, high=high, unit=unit)
+        return check_number(v, low=-high, high=high, unit=unit)
+    except NumberError as exc:
+        raise _fail(source, key, str(exc)) from None
 
 
 def _coordinate(source: str, key: str, v, dims: Mapping[str, float]) -> float:
     if isinstance(v, bool):
         raise _fail(source, key, f"must be a number or a dimension name, got {v!r}")
     if isinstance(v, (int, float)):
-        return _number(source, key, v, positive=False)
+        return _number(source, key, v, positive=False, unit="m")
     if isinstance(v, str):
         m = _EXPR_RE.match(v)
         if not m:
-            raise _fail(source, key, f"{v!r} is not a number or [sign][factor*]dimension such as '-tz' or '2*tx'")
+            raise _fail(source, key, f"{short(v)} is not a number or [sign][factor*]dimension such as '-tz' or '2*tx'")
         sign, factor, name = m.groups()
         if name not in dims:
             known = ", ".join(sorted(dims)) or "none defined"
             raise _fail(source, key, f"unknown dimension {name!r} (dimensions: {known})")
-        return (-1.0 if sign == "-" else 1.0) * (float(factor) if factor else 1.0) * dims[name]
-    raise _fail(source, key, f"must be a number or a dimension name, got {v!r}")
+        value = (-1.0 if sign == "-" else 1.0) * (float(factor) if factor else 1.0) * dims[name]
+        return _number(source, f"{key} ({v})", value, positive=False, unit="m")
+    raise _fail(source, key, f"must be a number or a dimension name, got {short(v)}")
 
 
 def layout_from_dict(d: Any, source: str = "<layout>") -> RigLayout:
@@ -305,11 +329,11 @@ def layout_from_dict(d: Any, source: str = "<layout>") -> RigLayout:
                                        f"version {FORMAT_VERSION})")
     _unknown(source, "", d, _TOP_KEYS)
     name = d.get("name")
-    if not isinstance(name, str) or not name.strip():
-        raise _fail(source, "name", f"must be a non-empty string, got {name!r}")
+    if not isinstance(name, str) or not name.strip() or len(name) > 200 or not name.isprintable():
+        raise _fail(source, "name", f"must be a non-empty line of at most 200 printable characters, got {short(name)}")
     desc = d.get("description", "")
-    if not isinstance(desc, str):
-        raise _fail(source, "description", f"must be a string, got {desc!r}")
+    if not isinstance(desc, str) or len(desc) > 10_000:
+        raise _fail(source, "description", f"must be a string of at most 10000 characters, got {short(desc)}")
 
     dims_in = d.get("dimensions", {})
     if not isinstance(dims_in, dict):
@@ -338,6 +362,8 @@ def layout_from_dict(d: Any, source: str = "<layout>") -> RigLayout:
         raise _fail(source, "cameras", "must be an array of tables ([[cameras]])")
     if len(cams_in) < 2:
         raise _fail(source, "cameras", f"a rig needs two or more cameras, the layout has {len(cams_in)}")
+    if len(cams_in) > MAX_CAMERAS:
+        raise _fail(source, "cameras", f"a layout has at most {MAX_CAMERAS} cameras, this one {len(cams_in)}")
     cams: list[CameraSpec] = []
     for i, c in enumerate(cams_in):
         where = f"cameras[{i}]"
@@ -345,8 +371,10 @@ def layout_from_dict(d: Any, source: str = "<layout>") -> RigLayout:
         cname = c.get("name")
         if cname is None:
             raise _fail(source, f"{where}.name", "missing: every camera needs a name")
-        if not isinstance(cname, str) or not _NAME_RE.match(cname):
-            raise _fail(source, f"{where}.name", f"must be letters, digits, '_', '-' or '.', got {cname!r}")
+        try:
+            check_name(cname, "camera name")
+        except UnsafeNameError as exc:
+            raise _fail(source, f"{where}.name", str(exc)) from None
         where = f"cameras[{i}] ({cname})"
         if any(cc.name == cname for cc in cams):
             first = next(j for j, cc in enumerate(cams) if cc.name == cname)
@@ -355,7 +383,7 @@ def layout_from_dict(d: Any, source: str = "<layout>") -> RigLayout:
         if pos is None:
             raise _fail(source, f"{where}.position", "missing: [x, y, z] in metres")
         if not isinstance(pos, list) or len(pos) != 3:
-            raise _fail(source, f"{where}.position", f"must be [x, y, z] (3 entries), got {pos!r}")
+            raise _fail(source, f"{where}.position", f"must be [x, y, z] (3 entries), got {short(pos)}")
         xyz = np.array([_coordinate(source, f"{where}.position[{k}]", v, dims) for k, v in enumerate(pos)])
         tilt = _number(source, f"{where}.tilt_deg", c["tilt_deg"], unit="degrees") if "tilt_deg" in c \
             else tol.tilt_deg

@@ -26,6 +26,14 @@ the model's parameter declarations, see :func:`panocal.models.param`)::
 Derived values (the mirror's ``e``) are written for convenience and checked on load. Files are
 written atomically (a temporary file renamed over the target), so a crash never leaves half a file.
 Reading never evaluates anything from the file.
+
+Every value is checked on load (:mod:`panocal.io.limits`): a file is at most
+:data:`MAX_CALIBRATION_BYTES`; every number is finite and within a sane range for its unit
+(:data:`PARAM_LIMITS`: a length within 1 km, a pixel quantity within 10^6 px, an angle within
+2 pi rad), ``image_size`` is two integers from 1 to 100000 px, 1-sigmas and RMS errors are
+non-negative, ``T_rig_cam`` is a rigid motion within 1 km, and ``camera_name`` (and the rig's
+``reference``) is a safe name (:func:`panocal.io.names.check_name`). A bad value gets one line
+naming the file and the key.
 """
 
 from __future__ import annotations
@@ -41,6 +49,9 @@ import numpy as np
 
 from panocal.errors import CalibrationFileError, PanocalError
 from panocal.io.atomic import atomic_write_text
+from panocal.io.limits import (MAX_IMAGE_SIDE, MAX_LENGTH_M, MAX_PIXELS, DocumentError, NumberError, check_int,
+                               check_number, load_json_text, read_limited, short)
+from panocal.io.names import UnsafeNameError, check_name
 from panocal.models import MODELS, CameraModel
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "Calibration", "load_calibration", "save_calibration",
@@ -48,6 +59,12 @@ __all__ = ["FORMAT", "FORMAT_VERSION", "Calibration", "load_calibration", "save_
 
 FORMAT = "panocal.calibration"
 FORMAT_VERSION = 1
+#: largest calibration file read (bytes); real ones are a few kB (plus one line per view).
+MAX_CALIBRATION_BYTES = 16 * 2**20
+#: unit -> bound on the absolute value of a model parameter in that unit (exclusive).
+PARAM_LIMITS = {"m": MAX_LENGTH_M, "px": MAX_PIXELS, "px/rad": MAX_PIXELS, "rad": 2 * math.pi, "1": 1e3}
+#: bound on any other unit, on a 1-sigma and on an RMS error (px).
+OTHER_LIMIT = 1e6
 
 
 @dataclass
@@ -122,15 +139,17 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = read_limited(path, MAX_CALIBRATION_BYTES, "calibration file").decode("utf-8")
     except OSError as exc:
         raise _fail(path, f"cannot read ({exc.strerror or exc})") from None
     except UnicodeDecodeError:
         raise _fail(path, "not a text file (expected a JSON calibration)") from None
+    except DocumentError as exc:
+        raise _fail(path, str(exc)) from None
     try:
-        d = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise _fail(path, f"not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+        d = load_json_text(text)
+    except DocumentError as exc:
+        raise _fail(path, str(exc)) from None
     return calibration_from_dict(d, source=str(path))
 
 
@@ -163,8 +182,9 @@ def calibration_from_dict(d: Any, source: str = "<dict>") -> Calibration:
         raise _fail(source, f"calibration format version {version} is {newer} this panocal "
                             f"(it reads version {FORMAT_VERSION})")
     name = d.get("model")
-    if name not in MODELS:
-        raise _fail(source, f"unknown camera model {name!r} (known: {', '.join(sorted(MODELS))})")
+    if not isinstance(name, str) or name not in MODELS:
+        raise _fail(source, f"unknown camera model {short(name)} (known: {', '.join(sorted(MODELS))})")
+    _check_param_ranges(MODELS[name], d, source)
     try:
         model = MODELS[name].from_dict(d)
     except KeyError as exc:
@@ -174,39 +194,102 @@ def calibration_from_dict(d: Any, source: str = "<dict>") -> Calibration:
 
     size = d.get("image_size")
     if size is not None:
-        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
-            raise _fail(source, f"'image_size' must be [width, height] in px, got {size!r}")
-        size = (size[0], size[1])
+        if not (isinstance(size, list) and len(size) == 2):
+            raise _fail(source, f"'image_size' must be [width, height] in px, got {short(size)}")
+        try:
+            size = tuple(check_int(v, low=1, high=MAX_IMAGE_SIDE, unit="px") for v in size)
+        except NumberError as exc:
+            raise _fail(source, f"'image_size' must be [width, height] in px: {exc} (in {short(size)})") from None
     sigma = d.get("sigma", {})
-    if not isinstance(sigma, dict) or not all(v is None or isinstance(v, (int, float)) for v in sigma.values()):
+    if not isinstance(sigma, dict):
         raise _fail(source, "'sigma' must map parameter names to numbers")
+    for k, v in sigma.items():
+        if v is not None:
+            _checked(source, f"sigma.{k}", v, low=0.0, high=OTHER_LIMIT, high_open=True)
     rms = d.get("rms_px")
-    if rms is not None and not isinstance(rms, (int, float)):
-        raise _fail(source, f"'rms_px' must be a number, got {rms!r}")
+    if rms is not None:
+        _checked(source, "rms_px", rms, low=0.0, high=OTHER_LIMIT, high_open=True, unit="px")
     views = d.get("views", [])
     if not isinstance(views, list) or not all(isinstance(v, dict) for v in views):
         raise _fail(source, "'views' must be a list of objects")
+    for i, v in enumerate(views):
+        if v.get("rms_px") is not None:
+            _checked(source, f"views[{i}].rms_px", v["rms_px"], low=0.0, high=OTHER_LIMIT, high_open=True, unit="px")
+        if "file" in v and not isinstance(v["file"], str):
+            raise _fail(source, f"'views[{i}].file' must be a string, got {short(v['file'])}")
     meta = d.get("metadata", {})
     if not isinstance(meta, dict):
         raise _fail(source, "'metadata' must be an object")
     cam_name = d.get("camera_name")
-    if cam_name is not None and not isinstance(cam_name, str):
-        raise _fail(source, f"'camera_name' must be a string, got {cam_name!r}")
+    if cam_name is not None:
+        _name(source, "'camera_name'", cam_name)
     T = d.get("T_rig_cam")
     if T is not None:
         ok = (isinstance(T, list) and len(T) == 4 and all(isinstance(r, list) and len(r) == 4 for r in T)
               and all(isinstance(v, (int, float)) and not isinstance(v, bool) for r in T for v in r))
         if not ok:
             raise _fail(source, "'T_rig_cam' must be a 4x4 array of numbers (the camera's pose in the rig, m)")
+        for i, r in enumerate(T):
+            for j, v in enumerate(r):
+                _checked(source, f"T_rig_cam[{i}][{j}]", v, low=-MAX_LENGTH_M, high=MAX_LENGTH_M, unit="m")
         T = np.array(T, dtype=float)
         R = T[:3, :3]
-        if not (np.all(np.isfinite(T)) and np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0
+        if not (np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0
                 and np.allclose(T[3], [0, 0, 0, 1])):
             raise _fail(source, "'T_rig_cam' is not a rigid motion (its 3x3 block must be a rotation, its last row "
                                 "0 0 0 1)")
     rig = d.get("rig", {})
     if not isinstance(rig, dict):
         raise _fail(source, "'rig' must be an object")
+    if rig.get("reference") is not None:
+        _name(source, "'rig.reference'", rig["reference"])
+    if rig.get("layout") is not None and not isinstance(rig["layout"], str):
+        raise _fail(source, f"'rig.layout' must be a string, got {short(rig['layout'])}")
+    for key, unit in (("sigma_rotation_deg", "degrees"), ("sigma_position_mm", "mm")):
+        s = rig.get(key)
+        if s is None:
+            continue
+        if not (isinstance(s, list) and len(s) == 3):
+            raise _fail(source, f"'rig.{key}' must be 3 numbers ({unit}), got {short(s)}")
+        for i, v in enumerate(s):
+            if v is not None:
+                _checked(source, f"rig.{key}[{i}]", v, low=0.0, high=OTHER_LIMIT, high_open=True, unit=unit)
     return Calibration(model=model, camera_name=cam_name, image_size=size,
                        sigma={k: (float("nan") if v is None else float(v)) for k, v in sigma.items()},
                        rms_px=None if rms is None else float(rms), views=views, metadata=meta, T_rig_cam=T, rig=rig)
+
+
+def _checked(source, key: str, value, **limits) -> float:
+    """``value`` checked by :func:`~panocal.io.limits.check_number`, else the file's one line."""
+    try:
+        return check_number(value, **limits)
+    except NumberError as exc:
+        raise _fail(source, f"'{key}' {exc}") from None
+
+
+def _name(source, key: str, value) -> str:
+    try:
+        return check_name(value, key)
+    except UnsafeNameError as exc:
+        raise _fail(source, str(exc)) from None
+
+
+def _check_param_ranges(cls, d: dict, source) -> None:
+    """Every model parameter present in ``d`` is finite and within :data:`PARAM_LIMITS` for its unit
+    (a list, such as the distortion, element by element; ``"rad,rad,m,m,m"`` gives one unit per
+    element). Missing keys and wrong types are left to the model's ``from_dict``."""
+    for f in cls.fields_info():
+        sec = f.metadata["section"]
+        section = d.get(sec)
+        if not isinstance(section, dict) or section.get(f.name) is None:
+            continue
+        v = section[f.name]
+        units = f.metadata["unit"].split(",")
+        values = v if isinstance(v, list) else [v]
+        for i, x in enumerate(values):
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                continue  # the model's own check names the type
+            unit = units[min(i, len(units) - 1)]
+            bound = PARAM_LIMITS.get(unit, OTHER_LIMIT)
+            key = f"{sec}.{f.name}" + (f"[{i}]" if isinstance(v, list) else "")
+            _checked(source, key, x, low=-bound, high=bound, low_open=True, high_open=True, unit=unit)
