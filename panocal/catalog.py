@@ -20,10 +20,17 @@ Tables (schema version 1, in ``PRAGMA user_version``)::
 :meth:`Catalog.add` is idempotent: a session is known by its id, a calibration by its sha256, an
 output by its folder; adding one again updates what changed (a moved path, a rerun) and reports it
 as unchanged otherwise.
+
+It is also safe when several processes add to one catalogue at once (``panocal catalog add`` in
+parallel, reprocess runs with ``--catalog``): every change, and the creation of the schema, is one
+``BEGIN IMMEDIATE`` transaction (writers queue on SQLite's lock, waiting up to ``busy_timeout``),
+and rows are upserts (``INSERT ... ON CONFLICT DO UPDATE``), so two adders of the same item give
+one row and no error.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -39,6 +46,7 @@ __all__ = ["Catalog", "CatalogError", "AddReport", "default_db_path", "SCHEMA_VE
 
 SCHEMA_VERSION = 1
 KINDS = ("sessions", "calibrations", "outputs")
+BUSY_TIMEOUT_S = 60.0  # how long a writer waits for another's transaction before giving up
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS sessions (
@@ -204,32 +212,70 @@ class Catalog:
                 raise CatalogError(f"{p}: cannot create the catalogue's folder {p.parent}: "
                                    f"{exc.strerror or exc}") from None
         try:
-            self.db = sqlite3.connect(str(p), timeout=10.0)
+            # autocommit mode: the transactions are ours (BEGIN IMMEDIATE in _write), and the timeout
+            # is SQLite's busy_timeout, which makes a writer wait for the lock another one holds
+            self.db = sqlite3.connect(str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None)
         except sqlite3.Error as exc:
             raise CatalogError(f"{p}: cannot open the catalogue: {exc}") from None
         self.db.row_factory = sqlite3.Row
         try:
-            version = self.db.execute("PRAGMA user_version").fetchone()[0]
-            if version > SCHEMA_VERSION:
-                raise CatalogError(f"{p}: catalogue schema version {version} is newer than this panocal's "
-                                   f"({SCHEMA_VERSION}); update panocal")
-            if version == 0:
-                tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-                if tables:
-                    raise CatalogError(f"{p}: an SQLite database but not a panocal catalogue (tables: "
-                                       f"{', '.join(sorted(tables))})")
-            self.db.execute("PRAGMA journal_mode=WAL")
+            self._check_version()
+            if self.db.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
+                self.db.execute("PRAGMA journal_mode=WAL")
             self.db.execute("PRAGMA foreign_keys=ON")
-            if version == 0:
-                with self.db:
-                    self.db.executescript(_SCHEMA)
-                    self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            if self._check_version() == 0:
+                with self._write():  # one creator; the others wait, then find the schema there
+                    if self._check_version() == 0:
+                        for stmt in _SCHEMA.split(";"):
+                            if stmt.strip():
+                                self.db.execute(stmt)
+                        self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
         except sqlite3.DatabaseError as exc:
             self.db.close()
             raise CatalogError(f"{p}: not a panocal catalogue ({exc})") from None
         except CatalogError:
             self.db.close()
             raise
+
+    def _check_version(self) -> int:
+        """The schema version; a newer one, or tables of another program, are errors."""
+        p = self.path
+        # one statement, so one snapshot: the version and the tables another process commits together
+        version, names = self.db.execute(
+            "SELECT (SELECT user_version FROM pragma_user_version), "
+            "(SELECT group_concat(name, char(10)) FROM sqlite_master WHERE type = 'table')").fetchone()
+        if version > SCHEMA_VERSION:
+            raise CatalogError(f"{p}: catalogue schema version {version} is newer than this panocal's "
+                               f"({SCHEMA_VERSION}); update panocal")
+        if version == 0:
+            tables = set(names.split("\n")) if names else set()
+            if tables:
+                raise CatalogError(f"{p}: an SQLite database but not a panocal catalogue (tables: "
+                                   f"{', '.join(sorted(tables))})")
+        return int(version)
+
+    @contextlib.contextmanager
+    def _write(self):
+        """One write transaction, taken at once (``BEGIN IMMEDIATE``): what it reads stays true until
+        it commits, as no other writer can start in between. Rolled back on any error."""
+        try:
+            self.db.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as exc:
+            raise CatalogError(f"{self.path}: cannot write to the catalogue ({exc}; another process held it "
+                               f"for more than {BUSY_TIMEOUT_S:.0f} s?)") from None
+        try:
+            yield
+            self.db.execute("COMMIT")
+        except sqlite3.Error as exc:
+            self._rollback()
+            raise CatalogError(f"{self.path}: cannot write to the catalogue ({exc})") from None
+        except BaseException:
+            self._rollback()
+            raise
+
+    def _rollback(self) -> None:
+        if self.db.in_transaction:
+            self.db.execute("ROLLBACK")
 
     def close(self) -> None:
         self.db.close()
@@ -299,7 +345,7 @@ class Catalog:
         finally:
             r.close()
         rep = AddReport()
-        with self.db:
+        with self._write():
             self._upsert("sessions", "id", row, ("path", "name", "created", "cameras", "sets", "status", "rig_layout",
                                                   "size_bytes", "metadata"), rep, "sessions")
             for cam, (f, data) in sorted(calibs.items()):
@@ -316,7 +362,7 @@ class Catalog:
         except OSError as exc:
             raise CatalogError(f"{p}: cannot read ({exc.strerror or exc})") from None
         rep = AddReport()
-        with self.db:
+        with self._write():
             self._calibration(p, data, rep)
         return rep
 
@@ -347,10 +393,12 @@ class Catalog:
                "sets": len(rec.get("sets") or []), "failed": int(counts.get("failed", 0)),
                "executor": rec.get("executor"), "created": rec.get("finished"),
                "options": json.dumps(rec.get("options") or {}, sort_keys=True), "record_sha256": _sha256(raw)}
-        with self.db:
+        with self._write():
+            known = self.db.execute("SELECT 1 FROM sessions WHERE id = ?", (sid,)).fetchone()
             if not known:  # the session folder is gone: what the record says of it
                 self.db.execute("INSERT INTO sessions (id, path, name, created, cameras, sets, status, rig_layout, "
-                                "size_bytes, metadata, added) VALUES (?, ?, ?, ?, ?, ?, ?, ?, NULL, '{}', ?)",
+                                "size_bytes, metadata, added) VALUES (?, ?, ?, ?, ?, ?, ?, ?, NULL, '{}', ?) "
+                                "ON CONFLICT (id) DO NOTHING",
                                 (sid, s.get("path", ""), s.get("name", ""), s.get("created"),
                                  json.dumps(s.get("cameras") or []), int(s.get("sets") or 0), s.get("status") or "",
                                  (rec.get("rig_layout") or {}).get("name"), _now()))
@@ -400,12 +448,15 @@ class Catalog:
         return row["sha256"]
 
     def _upsert(self, table: str, key: str, row: dict, columns: tuple[str, ...], rep: AddReport, kind: str) -> None:
+        """Insert ``row`` or update its changed ``columns``; call inside :meth:`_write` (which keeps the
+        row as read here until the commit)."""
         old = self.db.execute(f"SELECT * FROM {table} WHERE {key} = ?", (row[key],)).fetchone()
         item = (kind, str(row[key]), str(row.get("path", "")))
         if old is None:
             cols = list(row) + ["added"]
-            self.db.execute(f"INSERT INTO {table} ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
-                            [row[c] for c in row] + [_now()])
+            update = ", ".join(f"{c} = excluded.{c}" for c in columns)
+            self.db.execute(f"INSERT INTO {table} ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))}) "
+                            f"ON CONFLICT ({key}) DO UPDATE SET {update}", [row[c] for c in row] + [_now()])
             rep.added.append(item)
             return
         changed = [c for c in columns if old[c] != row[c]]

@@ -1,0 +1,95 @@
+"""Concurrent ``panocal catalog add``: several processes adding the same items to one catalogue at
+once (a fresh database each round, so they also race to create it) never fail, and the catalogue
+holds each item once."""
+
+import multiprocessing
+import os
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from panocal.catalog import Catalog
+from panocal.io import load_calibration, save_calibration
+from panocal.reprocess import ReprocessOptions, reprocess
+from panocal.reprocess.synthetic import synthetic_session
+
+PANOCAL = str(Path(sys.executable).parent / "panocal")
+EXPECTED = {"sessions": 1, "calibrations": 5, "outputs": 1, "session_calibrations": 8}
+
+
+@pytest.fixture(scope="module")
+def items(tmp_path_factory):
+    """A session (2 sets, 160 px), a recalibration of its camera b, and an output processed with it."""
+    root = tmp_path_factory.mktemp("catalog_conc")
+    old = os.environ.get("PANOCAL_CACHE")
+    os.environ["PANOCAL_CACHE"] = str(root / "cache")
+    session = synthetic_session(root / "take7", sets=2, size=160, seed=3)
+    cal = load_calibration(session / "calib" / "b.json")
+    cal.metadata = {"created": "2031-02-03T10:00:00Z"}
+    recal = save_calibration(root / "b-recal.json", cal)
+    reprocess([session], root / "out", executor="inline", options=ReprocessOptions(panoramas=False),
+              calib_files=[recal], report=False)
+    yield [str(session), str(recal), str(root / "out" / "take7")]
+    if old is None:
+        os.environ.pop("PANOCAL_CACHE", None)
+    else:
+        os.environ["PANOCAL_CACHE"] = old
+
+
+def _counts(db):
+    with sqlite3.connect(db) as c:
+        return {t: c.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in EXPECTED}
+
+
+def _adder(dbs, paths, barrier, per, out):
+    """Worker: for each database in turn, wait for the others at the barrier, then add the items
+    ``per`` times, each time with a fresh connection (as separate CLI runs do); put 'ok' or the
+    errors on ``out``."""
+    errors = []
+    for db in dbs:
+        barrier.wait(timeout=120)
+        for _ in range(per):
+            try:
+                with Catalog(db) as cat:
+                    cat.add(paths)
+            except Exception as exc:  # noqa: BLE001 -- the test reports whatever it was
+                errors.append(f"{type(exc).__name__}: {exc}")
+    out.put(errors)
+
+
+def test_four_processes_adding_the_same_items_at_once_never_fail(items, tmp_path):
+    """Before the fix: 'UNIQUE constraint failed: sessions.id' and 'not a panocal catalogue' (a
+    reader between the creator's statements) in some of these rounds."""
+    ctx = multiprocessing.get_context("spawn")
+    rounds, procs, per = 20, 4, 2
+    dbs = [str(tmp_path / f"cat{k}.sqlite") for k in range(rounds)]  # fresh each round: they race to create it
+    q, barrier = ctx.Queue(), ctx.Barrier(procs)
+    ps = [ctx.Process(target=_adder, args=(dbs, items, barrier, per, q)) for _ in range(procs)]
+    for p in ps:
+        p.start()
+    failures = [e for _ in ps for e in q.get(timeout=300)]
+    for p in ps:
+        p.join(30)
+    assert failures == [], f"{len(failures)} of {rounds * procs * per} adds failed: {failures[:3]}"
+    for db in dbs:
+        assert _counts(db) == EXPECTED, db
+        with Catalog(db) as cat:
+            assert cat.db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+            rep = cat.add(items)
+            assert not rep.added and not rep.updated and len(rep.unchanged) == 7
+
+
+def test_concurrent_cli_adds_exit_0_with_no_error(items, tmp_path):
+    for k in range(2):
+        db = tmp_path / f"cli{k}.sqlite"
+        ps = [subprocess.Popen([PANOCAL, "catalog", "add", "--db", str(db), *items], cwd=tmp_path,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(4)]
+        outs = [p.communicate(timeout=120) for p in ps]
+        for p, (out, err) in zip(ps, outs):
+            assert p.returncode == 0 and err == "", err
+            assert out.strip().splitlines()[-1].endswith(("added, 0 updated, 0 unchanged",
+                                                          "updated, 7 unchanged", "unchanged")), out
+        assert _counts(db) == EXPECTED
