@@ -5,8 +5,9 @@
     panocal wizard --driver uvc --device 0 --board checkerboard:9x6:0.03 --mirror-b 0.0125 -o DIR
     panocal wizard --rig box --driver oak --device a=ID ... --board ... --mirror-b 0.0125 -o DIR
 
-Open the printed URL in a browser (it is served on 127.0.0.1 unless --host says otherwise). The
-page shows the camera's live view with the detected corners (green when the board is steady), the
+Open the printed URL in a browser (it is served on 127.0.0.1 unless --host says otherwise). The URL
+carries this run's secret token (``/?token=...``): without it the page does not open and no request
+changes anything, so other web pages in the same browser cannot drive the wizard. The page shows the camera's live view with the detected corners (green when the board is steady), the
 coverage of the mirror image (rings x sectors around the principal point, and board tilt) and
 where to put the board next. Auto-capture keeps a view when the board has been steady for
 --steady-frames frames, adds coverage and is not a near duplicate of a kept view; "capture now"
@@ -78,6 +79,9 @@ def build_session(args: argparse.Namespace):
     from panocal.wizard.coverage import AutoCaptureRules, Criteria
     from panocal.wizard.session import WizardSession, synthetic_session
 
+    from panocal.io.names import check_name
+
+    check_name(args.camera_name, "camera name", "--camera-name")
     board = parse_board(args.board)
     rules = AutoCaptureRules(steady_frames=args.steady_frames, steady_px=args.steady_px,
                              duplicate_px=args.duplicate_px)
@@ -122,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         if args.auto:
             session.set_auto(True)
         server.start()
-        console.print(f"panocal wizard: open {server.url}  (output in {escape(str(Path(args.out)))}; Ctrl-C stops)",
+        console.print(f"panocal wizard: open {server.page_url}  (output in {escape(str(Path(args.out)))}; Ctrl-C stops)",
                       soft_wrap=True, highlight=False)
         if args.host not in ("127.0.0.1", "localhost", "::1"):
             console.print(f"[yellow]warning[/yellow] serving on {escape(args.host)}: other machines can reach the "
@@ -130,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
         if args.open:
             import webbrowser
 
-            webbrowser.open(server.url)
+            webbrowser.open(server.page_url)
         while True:
             time.sleep(0.5)
     except KeyboardInterrupt:

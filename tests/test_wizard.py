@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 
 import cv2
@@ -187,8 +188,17 @@ def test_live_view_and_coverage_plot_use_the_overlay_colours():
 # =============================================================================================
 # the HTTP API end to end
 # =============================================================================================
+def _split(url):
+    """The base URL and the token of a wizard's page URL (``http://127.0.0.1:PORT/?token=...``)."""
+    u = urllib.parse.urlsplit(url)
+    return f"{u.scheme}://{u.netloc}/", urllib.parse.parse_qs(u.query).get("token", [""])[0]
+
+
 def _get(url, path):
-    with urllib.request.urlopen(url + path.lstrip("/"), timeout=10) as r:
+    base, token = _split(url)
+    query = f"?token={token}" if path.lstrip("/") == "" else ""
+    req = urllib.request.Request(base + path.lstrip("/") + query, headers={"X-Panocal-Token": token})
+    with urllib.request.urlopen(req, timeout=10) as r:
         return r.status, r.headers.get("Content-Type"), r.read()
 
 
@@ -198,8 +208,9 @@ def _state(url):
 
 def _post(url, path, body=None, raw=None):
     data = raw if raw is not None else json.dumps(body or {}).encode()
-    req = urllib.request.Request(url + path.lstrip("/"), data=data, method="POST",
-                                 headers={"Content-Type": "application/json"})
+    base, token = _split(url)
+    req = urllib.request.Request(base + path.lstrip("/"), data=data, method="POST",
+                                 headers={"Content-Type": "application/json", "X-Panocal-Token": token})
     try:
         with urllib.request.urlopen(req, timeout=10) as r:
             return r.status, json.loads(r.read())
@@ -223,7 +234,7 @@ def wizard(tmp_path):
     server = WizardServer(session, "127.0.0.1", 0)
     session.start()
     server.start()
-    yield session, server, server.url
+    yield session, server, server.page_url
     server.stop()
     session.close()
 
@@ -316,7 +327,7 @@ def test_rig_step_through_the_api(tmp_path):
         session.cameras[n].calibration = Calibration(boards.truth(n), camera_name=n, image_size=(SIZE, SIZE))
     server = WizardServer(session, "127.0.0.1", 0).start()
     try:
-        url = server.url
+        url = server.page_url
         assert _state(url)["can_calibrate_rig"]
         code, j = _post(url, "/api/rig")
         assert code == 200, j
@@ -373,7 +384,7 @@ def test_full_rig_flow_through_the_api(tmp_path):
     server = WizardServer(session, "127.0.0.1", 0)
     session.start()
     server.start()
-    url = server.url
+    url = server.page_url
     try:
         for n in ("a", "b"):
             assert _state(url)["active"] == n

@@ -51,7 +51,7 @@ def wizard(tmp_path):
     server = WizardServer(session, "127.0.0.1", 0)
     session.start()
     server.start()
-    yield session, server.url
+    yield session, server.page_url
     server.stop()
     session.close()
 
@@ -77,8 +77,8 @@ def test_full_synthetic_calibration_through_the_page(wizard, page, tmp_path):
     assert page.is_disabled("#calibrate") and page.is_disabled("#save")
     assert "missing:" in page.inner_text("#missing")
 
-    # an action that cannot be done shows its one-line error on the page
-    page.evaluate("fetch('/api/save', {method: 'POST'}).then(poll)")
+    # an action that cannot be done shows its one-line error on the page (post(): the page's own, with the token)
+    page.evaluate("post('/api/save')")
     page.wait_for_selector("#error:has-text('nothing to save')", timeout=5_000)
     assert "\n" not in page.inner_text("#error")
 

@@ -46,6 +46,7 @@ from numpy.typing import NDArray
 from panocal.calibration.boards import Board, Checkerboard
 from panocal.calibration.fit import FitOptions, MirrorPrior
 from panocal.errors import PanocalError
+from panocal.io.names import check_name, output_path
 from panocal.wizard.coverage import AutoCaptureRules, CaptureCoverage, Criteria, PolarGrid, SteadyTracker, \
     ViewCoverage, corner_distance
 
@@ -152,6 +153,8 @@ class WizardSession:
                  options: FitOptions = FitOptions(), synthetic=None, max_skew_ms: float = 20.0):
         if not drivers:
             raise WizardError("wizard: no camera")
+        for n in drivers:   # a name becomes a folder and file names under out_dir
+            check_name(n, "camera name", "wizard")
         self.drivers = dict(drivers)
         self.names = tuple(self.drivers)
         if layout is not None and set(layout.names) != set(self.names):
@@ -406,13 +409,13 @@ class WizardSession:
         cov_views.append(view)
         st.result = None
         st.version += 1
-        d = self.out_dir / "views" / st.name
+        d = output_path(self.out_dir, "views", st.name)
         d.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(d / kv.file), kv.image)
+        cv2.imwrite(str(output_path(d, kv.file)), kv.image)
         for n, img in set_images.items():
-            sd = self.out_dir / "sets" / n
+            sd = output_path(self.out_dir, "sets", n)
             sd.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(sd / f"{st.name}-{kv.file}"), img)
+            cv2.imwrite(str(output_path(sd, f"{st.name}-{kv.file}")), img)
             if n == st.name:
                 self._rig_dets[(st.name, kv.number, n)] = det
             else:
@@ -472,8 +475,8 @@ class WizardSession:
             st.coverage.views.pop()
             st.result = None
             st.version += 1
-            for p in [self.out_dir / "views" / st.name / kv.file] + \
-                     [self.out_dir / "sets" / n / f"{st.name}-{kv.file}" for n in kv.set_images]:
+            for p in [output_path(self.out_dir, "views", st.name, kv.file)] + \
+                     [output_path(self.out_dir, "sets", n, f"{st.name}-{kv.file}") for n in kv.set_images]:
                 p.unlink(missing_ok=True)
             return self._done(f"{st.name}: deleted view {kv.number} ({len(st.views)} views left)")
 
@@ -513,7 +516,7 @@ class WizardSession:
         result = calibrate_images(images, self.board, prior=self.prior, options=self.options,
                                   progress=lambda stage, i, n: progress(f"{stage} {i}/{n}"))
         progress("writing the report")
-        report_dir = self.out_dir / "report" / st.name
+        report_dir = output_path(self.out_dir, "report", st.name)
         write_report(result, report_dir, images=images, title=f"Calibration of {st.name} (panocal wizard)")
         with self._lock:
             st.result = result
@@ -536,7 +539,7 @@ class WizardSession:
             if st.result is None or not st.result.ok:
                 raise WizardError(f"{st.name}: nothing to save: calibrate first")
             cal = st.result.to_calibration(camera_name=st.name, metadata={"tool": "panocal wizard"})
-            st.saved = save_calibration(self.out_dir / f"{st.name}.json", cal)
+            st.saved = save_calibration(output_path(self.out_dir, f"{st.name}.json"), cal)
             st.calibration = cal
             st.version += 1
             msg = f"saved {st.saved}"
@@ -619,16 +622,16 @@ class WizardSession:
                          "sigma_rotation_deg": [_f(x) for x in result.sigma_rot_deg[i]],
                          "sigma_position_mm": [_f(x) for x in result.sigma_pos_mm[i]],
                          "position_m": [_f(x) for x in T[:3, 3]] if np.isfinite(T).all() else None})
-        out = self.out_dir / "rig"
+        out = output_path(self.out_dir, "rig")
         placed = {n: result.calibration(n, self.cameras[n].calibration, self.layout.name) for n in saved
                   if np.isfinite(result.pose(n)).all()}
         for n, cal in placed.items():
-            save_calibration(out / f"{n}.json", cal)
+            save_calibration(output_path(out, f"{n}.json"), cal)
         check = None
         if placed:
             progress("checking the rig against its layout")
             check = check_rig_calibrations(self.layout, placed)
-            write_check_report(check, out / "check")
+            write_check_report(check, output_path(out, "check"))
         with self._lock:
             self.rig_result = {"ok": bool(result.ok), "message": result.message, "cameras": rows,
                                "shared_sets": shared, "n_sets": len(captures), "calibrated": saved,
@@ -662,9 +665,12 @@ class WizardSession:
     def report_file(self, camera: str, name: str) -> Path | None:
         """A file of ``camera``'s report folder (plain file names only), or None."""
         st = self.cameras.get(camera)
-        if st is None or st.report_dir is None or "/" in name or "\\" in name or name.startswith("."):
+        if st is None or st.report_dir is None or "\\" in name:
             return None
-        p = st.report_dir / name
+        try:
+            p = output_path(st.report_dir, name)
+        except PanocalError:
+            return None
         return p if p.is_file() else None
 
     def _result_json(self, st: CameraState) -> dict | None:
@@ -761,7 +767,7 @@ def synthetic_session(out_dir: str | Path, *, layout=None, board: Board | None =
             layout = load_layout(layout)
         rig = layout.to_synthetic(model)
     else:
-        rig = single_camera_rig(model, camera_name)
+        rig = single_camera_rig(model, check_name(camera_name, "camera name", "wizard"))
     board = board or Checkerboard(7, 5, 0.05)
     boards = SyntheticBoards(rig, board, size=(size, size), walk=walk or Walk(), seed=seed)
     drivers, trigger = synthetic_drivers(boards, fps=fps)

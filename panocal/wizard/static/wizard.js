@@ -3,6 +3,8 @@
 "use strict";
 
 const $ = (id) => document.getElementById(id);
+// this run's token, put into the page by the server; every action sends it (the images use its cookie)
+const TOKEN = document.querySelector('meta[name="panocal-token"]').content;
 let state = null;
 let coverageKey = "";
 let resultKey = "";
@@ -33,7 +35,7 @@ function cell(tr, text, cls) {
 
 async function post(path, body) {
   try {
-    const r = await fetch(path, {method: "POST", headers: {"Content-Type": "application/json"},
+    const r = await fetch(path, {method: "POST", headers: {"Content-Type": "application/json", "X-Panocal-Token": TOKEN},
                                  body: JSON.stringify(body || {})});
     const j = await r.json();
     showError(j.ok ? "" : j.error);
@@ -46,7 +48,7 @@ async function post(path, body) {
 
 async function poll() {
   try {
-    const r = await fetch("/api/state", {cache: "no-store"});
+    const r = await fetch("/api/state", {cache: "no-store", headers: {"X-Panocal-Token": TOKEN}});
     state = await r.json();
     render(state);
   } catch (e) {
