@@ -300,6 +300,17 @@ def test_a_camera_name_cannot_leave_the_output_folder(tmp_path, name):
     assert leaked == []
 
 
+def test_a_driver_or_layout_camera_name_is_checked_too(tmp_path):
+    from panocal.calibration.boards import Checkerboard
+    from panocal.io.names import UnsafeNameError
+    from panocal.wizard.session import WizardSession
+
+    for name in ("../x", "..", "/etc/x", 7):
+        with pytest.raises(UnsafeNameError, match="camera name"):
+            WizardSession({"a": object(), name: object()}, Checkerboard(7, 5, 0.05), tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
 def _console_script() -> str:
     return str(Path(sys.executable).parent / "panocal")
 
