@@ -25,6 +25,13 @@ A worker that dies (killed, out of memory, a crash in native code):
 * Dask: the scheduler reschedules the tasks of a dead worker on the others (its nanny restarts
   it); a task that was on ``distributed.scheduler.allowed-failures`` dead workers comes back as
   ``KilledWorker`` and is reported lost. ``retries`` reruns a task that raised.
+
+A parent that dies (``kill -9``, out of memory): the process pool's workers die with it, so none
+goes on writing into the output folder while a rerun works there. Each worker asks the kernel for
+``SIGKILL`` when its parent goes (Linux ``prctl(PR_SET_PDEATHSIG)``), and a watchdog thread in it
+checks ``os.getppid()`` twice a second (elsewhere, and should the parent thread that started it
+end first). The pool's multiprocessing resource tracker has no job of its own: it exits when the
+last of its clients (the parent and the workers) has gone.
 """
 
 from __future__ import annotations
@@ -33,6 +40,10 @@ import abc
 import logging
 import os
 import re
+import signal
+import sys
+import threading
+import time
 import uuid
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -41,7 +52,7 @@ from typing import Any
 from panocal.errors import PanocalError
 
 __all__ = ["Executor", "InlineExecutor", "ProcessExecutor", "DaskExecutor", "make_executor", "ExecutorError",
-           "EXECUTORS", "worker_setup"]
+           "EXECUTORS", "worker_setup", "die_with_parent"]
 
 EXECUTORS = ("inline", "process", "dask", "dask://HOST:PORT")
 Outcome = tuple[Any, Any, "str | None"]
@@ -70,10 +81,38 @@ def worker_setup() -> None:
         pass
 
 
-def _pool_init() -> None:
-    import signal
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+WATCHDOG_PERIOD_S = 0.5
 
+
+def die_with_parent(parent_pid: int) -> None:
+    """Make this process die when ``parent_pid`` (its parent) does: ``PR_SET_PDEATHSIG`` =
+    ``SIGKILL`` on Linux, and a daemon thread that kills this process once ``os.getppid()`` is no
+    longer ``parent_pid`` (re-parented to init or a subreaper), every :data:`WATCHDOG_PERIOD_S`."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass  # the watchdog below still does it
+    if os.getppid() != parent_pid:  # the parent died before we asked
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    def watch() -> None:
+        while True:
+            time.sleep(WATCHDOG_PERIOD_S)
+            if os.getppid() != parent_pid:
+                os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=watch, name="panocal-parent-watchdog", daemon=True).start()
+
+
+def _pool_init(parent_pid: int | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     worker_setup()
 
 
@@ -139,8 +178,9 @@ class ProcessExecutor(Executor):
         from concurrent.futures import ProcessPoolExecutor
 
         # spawn: the parent runs threads (progress bar, OpenCV), which fork would copy mid-flight
+        # the workers die with this process (die_with_parent), wherever it is killed
         return ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_pool_init)
+                                   initializer=_pool_init, initargs=(os.getpid(),))
 
     def run(self, fn, items):
         from concurrent.futures import FIRST_COMPLETED, wait

@@ -10,13 +10,20 @@ executor, then writes per session::
                                    the executor, and each set's status, points and result checksum
     OUT/<session>/calib/<camera>.json, rig.toml   copies of what the sets were processed with
     OUT/<session>/report.html      the summary report (:mod:`panocal.reprocess.report`)
+
+One run at a time writes an output folder: :func:`reprocess` holds ``OUT/.panocal-reprocess.lock``
+(:func:`output_lock`, an ``fcntl.flock`` that the kernel releases when its holder dies, so a
+killed run never blocks the next one) from the end of planning to the end; a second run on the
+same OUT is refused with one line naming the folder and the holder's pid.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import socket
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -27,9 +34,64 @@ from panocal.errors import PanocalError, RigCheckError
 from panocal.reprocess.executors import Executor, make_executor
 from panocal.reprocess.jobs import ReprocessOptions, SetJob, SetResult, check_rig_texts, run_set, sha256_text
 
-__all__ = ["SessionPlan", "SessionRun", "plan_session", "reprocess", "session_id", "ground_truth_of", "RECORD"]
+__all__ = ["SessionPlan", "SessionRun", "plan_session", "reprocess", "session_id", "ground_truth_of", "RECORD",
+           "LOCK", "output_lock", "OutputLockedError"]
 
 RECORD = "reprocess.json"
+LOCK = ".panocal-reprocess.lock"
+
+
+class OutputLockedError(PanocalError):
+    """Another run holds the output folder's lock."""
+
+
+@contextlib.contextmanager
+def output_lock(out_root: str | os.PathLike):
+    """Hold ``out_root/.panocal-reprocess.lock`` (creating the folder) for the ``with`` block.
+
+    An exclusive ``fcntl.flock`` on the file, not its existence, is the lock: the kernel drops it
+    when the holder's file is closed or the holder dies (``kill -9`` included), so a dead run's lock
+    never blocks. The holder writes its pid and host into the file for the message of the one
+    refused. Where ``fcntl`` is missing (Windows) nothing is locked.
+
+    Raises
+    ------
+    OutputLockedError : another process holds it (the message names the folder and its pid).
+    PanocalError : the folder or the lock file cannot be created.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    out = Path(out_root)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+    except OSError as exc:
+        raise PanocalError(f"{out}: cannot use as the output folder ({exc.strerror or exc})") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = os.pread(fd, 200, 0).decode("utf-8", "replace").split()
+            except OSError:
+                holder = []
+            who = f"pid {holder[0]}" + (f" on {holder[1]}" if len(holder) > 1 else "") if holder else "pid unknown"
+            raise OutputLockedError(f"{out}: another panocal reprocess ({who}) is writing into this output folder; "
+                                    f"wait for it to end or give another -o") from None
+        except OSError as exc:  # e.g. a file system without locks
+            raise PanocalError(f"{out / LOCK}: cannot lock the output folder ({exc.strerror or exc})") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode(), 0)
+        try:
+            yield
+        finally:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def session_id(manifest: dict) -> str:
@@ -244,6 +306,14 @@ def reprocess(sessions: Sequence[str | os.PathLike], out_root: str | os.PathLike
     if crash_once is not None:
         for p in plans:
             p.jobs = [replace(j, crash_marker=str(crash_once[1])) if j.index == crash_once[0] else j for j in p.jobs]
+    with output_lock(out_root):
+        return _run_plans(plans, out_root, executor=executor, workers=workers, options=options, report=report,
+                          catalog=catalog, on_planned=on_planned, on_result=on_result)
+
+
+def _run_plans(plans: list[SessionPlan], out_root: Path, *, executor, workers, options, report, catalog, on_planned,
+               on_result) -> list[SessionRun]:
+    """Run the planned jobs and write the records (holding the output folder's lock)."""
     if on_planned:
         on_planned(plans)
     jobs = [j for p in plans for j in p.jobs]

@@ -1,0 +1,176 @@
+"""``panocal reprocess`` and its processes: killed with SIGKILL, it leaves no worker (nor resource
+tracker) behind writing into its output folder, and two runs never write one output folder at once
+(a lock that dies with its holder)."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from panocal.reprocess.synthetic import synthetic_session
+
+PANOCAL = str(Path(sys.executable).parent / "panocal")
+pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+
+
+def _stat(pid: int) -> tuple[str, int, int] | None:
+    """(state, ppid, pgid) of a process from /proc/PID/stat, None when it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2:].split()  # after "pid (comm) "
+    return fields[0], int(fields[1]), int(fields[2])
+
+
+def _group(pgid: int) -> dict[int, tuple[str, int]]:
+    """Live (not zombie) processes of process group ``pgid``: pid -> (state, ppid)."""
+    out = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            st = _stat(int(d))
+            if st is not None and st[2] == pgid and st[0] not in ("Z", "X"):
+                out[int(d)] = (st[0], st[1])
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _wait(cond, timeout: float, step: float = 0.05):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        v = cond()
+        if v:
+            return v
+        time.sleep(step)
+    return cond()
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("procs")
+    old = os.environ.get("PANOCAL_CACHE")
+    os.environ["PANOCAL_CACHE"] = str(root / "cache")
+    s = synthetic_session(root / "take3", sets=6, size=160, seed=1)
+    yield s
+    if old is None:
+        os.environ.pop("PANOCAL_CACHE", None)
+    else:
+        os.environ["PANOCAL_CACHE"] = old
+
+
+def _start(session, out, cwd):
+    """``panocal reprocess`` with 2 process workers, in a process group of its own (its pid)."""
+    return subprocess.Popen([PANOCAL, "reprocess", str(session), "-o", str(out), "--executor", "process",
+                             "--workers", "2"], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+
+
+def _one_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("panocal: "), err
+    assert "internal error" not in lines[0] and "Traceback" not in err
+    return lines[0]
+
+
+def test_kill_9_of_reprocess_leaves_no_worker_and_its_lock_blocks_a_second_run_only_while_alive(session, tmp_path):
+    out = tmp_path / "out"
+    parent = _start(session, out, tmp_path)
+    pgid = parent.pid
+    try:
+        # the workers exist and have begun writing sets
+        workers = _wait(lambda: [p for p in _group(pgid) if p != parent.pid and "spawn_main" in _cmdline(p)]
+                        if (out / session.name / "sets").is_dir() else [], timeout=120)
+        assert len(workers) == 2, (parent.poll(), parent.stderr.read() if parent.poll() is not None else "")
+        # a second run on the same OUT is refused while the first runs, naming the folder and the holder
+        second = subprocess.run([PANOCAL, "reprocess", str(session), "-o", str(out), "--executor", "inline"],
+                                cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert second.returncode == 1
+        line = _one_line(second.stderr)
+        assert str(out) in line and f"pid {parent.pid}" in line
+        assert parent.poll() is None, "the first run must still be running for this test"
+        before = set(_group(pgid)) - {parent.pid}
+        assert set(workers) <= before
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+        # within a few seconds no process of the run is left (workers, resource tracker)
+        left = _wait(lambda: not (set(_group(pgid)) - {parent.pid}), timeout=5.0)
+        assert left, {p: _cmdline(p) for p in _group(pgid)}
+    finally:
+        try:
+            os.killpg(pgid, signal.SIGKILL)  # the group we started: clean up whatever survived
+        except ProcessLookupError:
+            pass
+        if parent.poll() is None:
+            parent.wait(10)
+    # the dead run's lock does not block: a rerun works and finishes every set
+    rerun = subprocess.run([PANOCAL, "reprocess", str(session), "-o", str(out), "--executor", "process",
+                            "--workers", "2"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert "6 sets:" in rerun.stdout and "0 failed" in rerun.stdout
+
+
+def test_the_lock_of_the_library_call(session, tmp_path):
+    """The lock is taken by :func:`panocal.reprocess.reprocess` (not only the CLI), released when it
+    returns, and names the holder."""
+    from panocal.errors import PanocalError
+    from panocal.reprocess.runner import LOCK, output_lock
+
+    out = tmp_path / "out"
+    with output_lock(out):
+        assert (out / LOCK).read_text().split()[0] == str(os.getpid())
+        # another open file description of the same lock (as a second process would have) is refused
+        with pytest.raises(PanocalError, match=rf"{out}: .*pid {os.getpid()}"):
+            with output_lock(out):
+                pass
+    with output_lock(out):  # released: taken again
+        pass
+
+
+_CHILD = """
+import sys, time
+from panocal.reprocess import executors
+if sys.argv[1] == "watchdog-only":
+    executors.sys.platform = "elsewhere"  # no prctl: the getppid watchdog alone
+executors.die_with_parent(int(sys.argv[2]))
+print("ready", flush=True)
+time.sleep(60)
+"""
+_PARENT = """
+import os, subprocess, sys, time
+child = subprocess.Popen([sys.executable, "-c", sys.argv[1], sys.argv[2], str(os.getpid())], stdout=subprocess.PIPE)
+child.stdout.readline()
+print(child.pid, flush=True)
+time.sleep(60)
+"""
+
+
+@pytest.mark.parametrize("how", ["prctl+watchdog", "watchdog-only"])
+def test_a_worker_dies_with_its_parent(how, tmp_path):
+    """:func:`die_with_parent`: the child of a parent killed with SIGKILL is gone within a second,
+    through PR_SET_PDEATHSIG and, where that is missing, the watchdog thread alone."""
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT, _CHILD, how], stdout=subprocess.PIPE, text=True,
+                              cwd=tmp_path, start_new_session=True)
+    try:
+        child = int(parent.stdout.readline())
+        assert _stat(child) is not None and _stat(child)[1] == parent.pid
+        t = time.monotonic()
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+        gone = _wait(lambda: _stat(child) is None or _stat(child)[0] in ("Z", "X"), timeout=3.0, step=0.01)
+        assert gone, f"child {child} still alive {time.monotonic() - t:.1f} s after its parent was killed"
+        assert time.monotonic() - t < (0.3 if how == "prctl+watchdog" else 1.5)
+    finally:
+        try:
+            os.killpg(parent.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
