@@ -26,11 +26,12 @@ import threading
 import time
 from pathlib import Path
 
-from rich.console import Console
 from rich.live import Live
+from rich.markup import escape
 from rich.text import Text
 
 from panocal.errors import PanocalError
+from panocal.terminal import Console  # emoji codes off: paths print verbatim
 
 STATUS_EVERY_S = 0.25
 #: RAW stills carry their capture time in whole seconds: frames of one shot may differ by one
@@ -146,7 +147,7 @@ def print_preflight(console: Console, rep) -> None:
     table.add_column("")
     colour = {"ok": "green", "warn": "yellow", "fail": "red"}
     for c in rep.checks:
-        table.add_row(c.item, f"[{colour[c.level]}]{c.level}[/]", c.message)
+        table.add_row(escape(c.item), f"[{colour[c.level]}]{c.level}[/]", escape(c.message))
     console.print(table)
 
 
@@ -257,13 +258,14 @@ def _summary(console: Console, rig, writer, status: str, reason: str, warned: li
     for col in ("camera", "frames", "drops", "unmatched", "reconnects", "max offset ms", "state"):
         table.add_column(col, justify="left" if col in ("camera", "state") else "right")
     for name, c in st.cameras.items():
-        table.add_row(name, str(c.frames), str(c.dropped), str(c.unmatched), str(c.reconnects),
+        table.add_row(escape(name), str(c.frames), str(c.dropped), str(c.unmatched), str(c.reconnects),
                       f"{c.max_offset_ns / 1e6:.2f}", "gone" if c.gone else "ok")
     console.print(table)
     for w in warned:
-        console.print(f"warning during the take: {w}", style="yellow")
-    console.print(f"session {writer.path}: {status}; {writer.sets_written} sets ({st.incomplete} incomplete), "
-                  f"{st.dropped} dropped frames, max skew {st.max_skew_ns / 1e6:.2f} ms, "
-                  f"{writer.bytes_written / 1e6:,.1f} MB" + (f" ({reason})" if reason and status != "complete" else ""))
+        console.print(f"warning during the take: {escape(str(w))}", style="yellow")
+    console.print(f"session {escape(str(writer.path))}: {status}; {writer.sets_written} sets ({st.incomplete} "
+                  f"incomplete), {st.dropped} dropped frames, max skew {st.max_skew_ns / 1e6:.2f} ms, "
+                  f"{writer.bytes_written / 1e6:,.1f} MB"
+                  + (f" ({escape(str(reason))})" if reason and status != "complete" else ""))
     if status == "device-lost":
-        console.print(f"panocal: {reason}", style="red")
+        console.print(f"panocal: {escape(str(reason))}", style="red")

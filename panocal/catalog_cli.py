@@ -22,9 +22,10 @@ from __future__ import annotations
 import argparse
 import json
 
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
+
+from panocal.terminal import Console  # emoji codes off: paths print verbatim
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

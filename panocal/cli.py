@@ -6,8 +6,11 @@ Run ``panocal <command> --help`` for the options of a command.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
 import sys
+import threading
 import traceback
 
 from panocal.errors import PanocalError
@@ -56,6 +59,65 @@ def _quiet_opencv() -> None:
         pass
 
 
+#: lines C libraries write to file descriptor 2 that panocal drops: libpng's own warnings and errors
+#: (e.g. "libpng warning: iCCP: known incorrect sRGB profile", printed by OpenCV's PNG decoder).
+#: panocal reports a file it cannot read in its own line.
+C_NOISE_PREFIXES = (b"libpng warning:", b"libpng error:")
+
+
+@contextlib.contextmanager
+def _filtered_c_stderr():
+    """While the command runs, what C code writes to fd 2 goes through a filter that drops
+    :data:`C_NOISE_PREFIXES` lines and passes every other line on; Python's ``sys.stderr`` (rich's
+    consoles, panocal's one-line errors) writes to the terminal directly, so it stays a terminal.
+
+    Only done when ``sys.stderr`` is the process's own fd 2 (not under pytest's capture)."""
+    try:
+        real = sys.stderr is sys.__stderr__ and sys.stderr is not None and sys.stderr.fileno() == 2
+    except (AttributeError, OSError, ValueError):
+        real = False
+    if not real:
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)                       # the terminal (or whatever fd 2 was)
+    read_end, write_end = os.pipe()
+    py_stderr = os.fdopen(os.dup(saved), "w", buffering=1, encoding=sys.stderr.encoding,
+                          errors=sys.stderr.errors)
+    os.dup2(write_end, 2)                   # C code and child processes write into the filter
+    os.close(write_end)
+
+    def pump() -> None:
+        buf = b""
+        with os.fdopen(read_end, "rb", buffering=0) as r:
+            while True:
+                chunk = r.read(65536)
+                if not chunk:
+                    break
+                buf += chunk
+                *lines, buf = buf.split(b"\n")
+                out = b"".join(line + b"\n" for line in lines if not line.lstrip().startswith(C_NOISE_PREFIXES))
+                if out:
+                    os.write(saved, out)
+        if buf and not buf.lstrip().startswith(C_NOISE_PREFIXES):
+            os.write(saved, buf)
+
+    thread = threading.Thread(target=pump, name="panocal-stderr-filter", daemon=True)
+    thread.start()
+    old_stderr = sys.stderr
+    sys.stderr = py_stderr
+    try:
+        yield
+    finally:
+        py_stderr.flush()
+        sys.stderr = old_stderr
+        os.dup2(saved, 2)                   # closes this process's write end of the pipe
+        thread.join(timeout=1.0)            # a child still holding it must not keep us waiting
+        py_stderr.close()
+        if not thread.is_alive():
+            os.close(saved)
+
+
 def _version() -> str:
     from panocal import __version__
 
@@ -70,6 +132,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    with _filtered_c_stderr():
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         return int(args._module.run(args) or 0)
     except KeyboardInterrupt:

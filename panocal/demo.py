@@ -27,12 +27,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from panocal.io import Calibration, save_calibration
 from panocal.io.atomic import atomic_write_text
 from panocal.report import agg_figure, html_page, img_tag, table_html
+from panocal.terminal import Console  # emoji codes off: paths print verbatim
+from panocal.terminal import shown as escape
 
 LAYOUT = "vertical-square"
 BOARD = "checkerboard:9x6:0.05"
@@ -223,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
         timings["calibrate cameras"] = time.perf_counter() - t0
         failed = [n for n, r in cams.items() if not r.ok]
         if failed:
-            console.print(f"[red]calibration failed for {', '.join(failed)}: {cams[failed[0]].message}")
+            console.print(f"[red]calibration failed for {', '.join(failed)}: {escape(cams[failed[0]].message)}")
             return 1
 
         t0 = time.perf_counter()
@@ -315,10 +316,10 @@ def run(args: argparse.Namespace) -> int:
                   for i in range(len(rig)))
     console.print(f"calibrated {len(rig)} cameras and the rig: f within {100 * worst_f:.2f} % and centres within "
                   f"{worst_c:.2f} mm of the truth")
-    console.print(check.summary())
-    console.print(f"captured {len(reader)} sets into {out / 'session'}; reprocessed: "
+    console.print(escape(check.summary()))
+    console.print(f"captured {len(reader)} sets into {escape(str(out / 'session'))}; reprocessed: "
                   f"{sum(r.points for r in results)} points, median error "
                   + ", ".join(f"{1e3 * m:.1f}" for m in medians) + " mm per set")
-    console.print(f"open {index.resolve()}")
+    console.print(f"open {escape(str(index.resolve()))}")
     return 1 if bad or not check.ok else 0
 

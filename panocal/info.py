@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import argparse
 
-from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from panocal.io import load_calibration
+from panocal.terminal import Console
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,8 +23,9 @@ def run(args: argparse.Namespace) -> int:
     for path in args.calib:
         calib = load_calibration(path)
         model = calib.model
-        title = f"{path}: {model.name}" + (f" ({calib.camera_name})" if calib.camera_name else "")
-        table = Table(title=title)
+        title = escape(f"{path}: {model.name}" + (f" ({calib.camera_name})" if calib.camera_name else ""))
+        console.print(title, soft_wrap=True, highlight=False)  # a path is never wrapped or cut
+        table = Table()
         table.add_column("section")
         table.add_column("parameter")
         table.add_column("value", justify="right")
@@ -38,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
                 if value is None:
                     continue
                 sigma = calib.sigma.get(name)
-                table.add_row(section, name, _fmt(value), "" if sigma is None else _fmt(sigma), units.get(name, ""))
+                table.add_row(escape(section), escape(name), escape(_fmt(value)), "" if sigma is None else _fmt(sigma), units.get(name, ""))
         if hasattr(model, "to_unified"):
             xi, gamma = model.to_unified()
             table.add_row("unified", "xi", _fmt(xi), "", "1")
