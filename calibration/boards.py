@@ -9,7 +9,9 @@ Board frame (``board``), the OpenCV convention
 
 :func:`parse_board` reads the command line's board specification,
 ``checkerboard:COLSxROWS:SQUARE_M`` (inner corners) or
-``charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]`` (squares).
+``charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]`` (squares). A board has 2 to :data:`MAX_BOARD_SIDE`
+corners (checkerboard) or squares (ChArUco) a side, and its squares and markers are from
+:data:`MIN_SQUARE_M` to :data:`MAX_SQUARE_M`; anything else is refused in one line naming ``--board``.
 """
 
 from __future__ import annotations
@@ -32,24 +34,31 @@ INK_ALBEDO = 0.04
 #: Texture resolution (texels per square) of a ChArUco board's print.
 CHARUCO_TEXELS_PER_SQUARE = 120
 
+#: Most inner corners (checkerboard) or squares (ChArUco) along a side of a board.
+MAX_BOARD_SIDE = 100
+#: Smallest and largest side of a square or marker, m (0.1 mm to 2 m).
+MIN_SQUARE_M = 1e-4
+MAX_SQUARE_M = 2.0
+
 
 # ---------------------------------------------------------------------------------------------
 # argument checks
 # ---------------------------------------------------------------------------------------------
 def _check_count(owner: str, name: str, value, minimum: int = 2) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ParameterError(f"{owner}: {name} must be an integer >= {minimum}, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not minimum <= value <= MAX_BOARD_SIDE:
+        raise ParameterError(f"{owner}: {name} must be an integer from {minimum} to {MAX_BOARD_SIDE}, got {value!r}")
     return int(value)
 
 
 def _check_length(owner: str, name: str, value, *, allow_zero: bool = False) -> float:
+    """A square, marker (``MIN_SQUARE_M`` to ``MAX_SQUARE_M``) or margin (``allow_zero``: 0 to 10 m)."""
     try:
         v = float(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ParameterError(f"{owner}: {name} must be a length in metres, got {value!r}") from None
-    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        rel = ">= 0" if allow_zero else "> 0"
-        raise ParameterError(f"{owner}: {name} must be a finite length {rel} m, got {value!r}")
+    low, high = (0.0, 10.0) if allow_zero else (MIN_SQUARE_M, MAX_SQUARE_M)
+    if not (math.isfinite(v) and low <= v <= high):
+        raise ParameterError(f"{owner}: {name} must be a finite length from {low:g} to {high:g} m, got {value!r}")
     return v
 
 
@@ -290,19 +299,23 @@ def parse_board(spec: str) -> Board:
     >>> parse_board("charuco:6x8:0.04:0.03:DICT_5X5_100").dictionary
     'DICT_5X5_100'
     """
-    usage = ("expected checkerboard:COLSxROWS:SQUARE_M or charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT], "
-             f"got {spec!r}")
+    shown = repr(str(spec)) if len(str(spec)) <= 80 else f"{str(spec)[:60]!r}...({len(str(spec))} characters)"
+    usage = f"--board {shown}: expected checkerboard:COLSxROWS:SQUARE_M or charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]"
     parts = str(spec).strip().split(":")
     kind = parts[0].lower()
     try:
-        cols, rows = (int(v) for v in parts[1].lower().split("x"))
+        counts = parts[1].lower().split("x")
+        if len(counts) != 2 or not all(c.strip().isdigit() and len(c.strip()) <= 6 for c in counts):
+            raise ValueError(counts)
+        cols, rows = (int(v) for v in counts)
         if kind == "checkerboard" and len(parts) == 3:
             return Checkerboard(cols, rows, float(parts[2]))
         if kind == "charuco" and len(parts) in (4, 5):
             return CharucoBoard(cols, rows, float(parts[2]), float(parts[3]),
                                 *(parts[4:5] or ["DICT_4X4_50"]))
-    except (IndexError, ValueError) as exc:
-        if isinstance(exc, ParameterError):
-            raise
-        raise ParameterError(f"board: {usage}") from None
-    raise ParameterError(f"board: {usage}")
+    except ParameterError as exc:
+        msg = str(exc).split(": ", 1)[-1]  # without the class name: the argument names the board
+        raise ParameterError(f"--board {shown}: {msg}") from None
+    except (IndexError, ValueError, OverflowError):
+        raise ParameterError(usage) from None
+    raise ParameterError(usage)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import argparse
 
-from rich.console import Console
+from panocal.terminal import Console
 from rich.markup import escape
 
 from panocal.errors import PanocalError
@@ -50,10 +50,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-verify", action="store_true", help="skip the checksum pass over each session first")
 
 
+def _check_numbers(args: argparse.Namespace) -> None:
+    """The numeric options, before any work: one line naming the option when absurd."""
+    from panocal.io.limits import MAX_IMAGE_SIDE, NumberError, check_int, check_number
+
+    checks = [("--noise-px", args.noise_px, lambda v: check_number(v, low=0, low_open=True, high=100, unit="px")),
+              ("--min-views", args.min_views, lambda v: check_int(v, low=2, high=64)),
+              ("--features", args.features, lambda v: check_int(v, low=1, high=1_000_000)),
+              ("--pano-width", args.pano_width, lambda v: check_int(v, low=16, high=MAX_IMAGE_SIDE, unit="px")),
+              ("--workers", args.workers, lambda v: check_int(v, low=1, high=1024))]
+    for flag, value, check in checks:
+        if value is not None:
+            try:
+                check(value)
+            except NumberError as exc:
+                raise PanocalError(f"{flag} {exc}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     from panocal.progress import stage_progress
     from panocal.reprocess import ReprocessOptions, reprocess
 
+    from panocal.io.outputs import check_output_dir
+
+    check_output_dir(args.out, "-o")
+    _check_numbers(args)
     console = Console(stderr=True)
     # "--calib CALIB... SESSION...": what follows --calib is calibration files (.json), then sessions
     sessions = [a for a in args.calib if not a.lower().endswith(".json")] + list(args.sessions)
