@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rich.console import Console
 from rich.markup import escape
 
 from panocal.calibration.boards import parse_board
@@ -25,6 +24,7 @@ from panocal.calibration.fit import FitOptions, MirrorPrior
 from panocal.errors import PanocalError
 from panocal.io import save_calibration
 from panocal.progress import stage_progress
+from panocal.terminal import Console
 
 
 def add_mirror_arguments(parser: argparse.ArgumentParser, b_help: str = "transverse semi-axis b") -> None:
@@ -56,12 +56,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     e.add_argument("--export-colmap", metavar="DIR", help="also write a COLMAP EUCM camera (cameras.txt)")
 
 
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Every output argument, before any work: -o and --export-opencv are files, --report and
+    --export-colmap folders, and --camera-name a safe name."""
+    from panocal.io.names import check_name
+    from panocal.io.outputs import check_output_dir, check_output_file
+
+    check_output_file(args.out, "-o")
+    if args.export_opencv:
+        check_output_file(args.export_opencv, "--export-opencv")
+    for value, flag in ((args.report, "--report"), (args.export_colmap, "--export-colmap")):
+        if value:
+            check_output_dir(value, flag)
+    if args.camera_name is not None:
+        check_name(args.camera_name, "camera name", "--camera-name")
+
+
 def run(args: argparse.Namespace) -> int:
     from panocal.calibration.calibrate import calibrate_images, read_images
     from panocal.unwarp import collect_inputs
 
     console = Console(stderr=True)
     board = parse_board(args.board)
+    _check_outputs(args)
     prior = MirrorPrior(a=args.mirror_a, b=args.mirror_b, e=args.mirror_e, rim_radius=args.rim_radius,
                         b_over_a=args.mirror_ratio)
     options = FitOptions(distortion=args.distortion or args.tangential, tangential=args.tangential, tilt=args.tilt,
@@ -81,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         from panocal.calibration.report import write_report
 
         index = write_report(result, args.report, images=images)
-        console.print(f"report: {index}", soft_wrap=True, highlight=False)
+        console.print(f"report: {escape(str(index))}", soft_wrap=True, highlight=False)
     for v in result.views:
         if not v.used:
             console.print(f"  not used: {escape(v.file)}: {escape(v.reason or '')}", soft_wrap=True, highlight=False)
@@ -97,5 +114,5 @@ def run(args: argparse.Namespace) -> int:
 
         export_colmap(result.model, args.export_colmap, result.image_size)
     Console().print(escape(result.message), soft_wrap=True, highlight=False)
-    Console().print(f"wrote {Path(path)}", soft_wrap=True, highlight=False)
+    Console().print(f"wrote {escape(str(Path(path)))}", soft_wrap=True, highlight=False)
     return 0

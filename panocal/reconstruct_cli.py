@@ -18,10 +18,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
 from rich.markup import escape
 
 from panocal.errors import PanocalError
+from panocal.terminal import Console  # emoji codes off: paths print verbatim
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="*", metavar="IMAGE", help="one image per camera (<camera>.png) or a folder")
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
         raise PanocalError(f"need images of two or more cameras named after them ({', '.join(names)}); found "
                            f"{', '.join(files) or 'none'}")
     if missing:
-        console.print(f"[yellow]warning[/yellow] no image for camera(s) {', '.join(missing)}", highlight=False)
+        console.print(f"[yellow]warning[/yellow] no image for camera(s) {escape(', '.join(missing))}", highlight=False)
     images = {n: read_image(p) for n, p in files.items()}
     # the check's derotations put every camera into the layout's frame
     poses = check.poses({n: calibs[n] for n in files})

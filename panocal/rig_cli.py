@@ -20,11 +20,11 @@ import json
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
 from panocal.errors import PanocalError
+from panocal.terminal import Console
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="rig_command", metavar="SUBCOMMAND", required=True)
@@ -61,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _print_check(check, console: Console) -> None:
     style = {"ok": "green", "tilted": "yellow", "refused": "red", "displaced": "red", "missing": "red"}
-    t = Table(title=f"rig check: {check.layout.name}", title_justify="left")
+    t = Table(title=f"rig check: {escape(check.layout.name)}", title_justify="left")
     for col, just in (("camera", "left"), ("status", "left"), ("tilt °", "right"), ("tol °", "right"),
                       ("offset mm", "right"), ("tol mm", "right"), ("± tilt °", "right"), ("± offset mm", "right"),
                       ("note", "left")):
@@ -85,8 +85,8 @@ def _run_layouts(args) -> int:
 
     for name, path in builtin_layouts().items():
         lay = load_layout(path)
-        Console().print(f"{name:18s} {len(lay)} cameras  {escape(lay.description)}  ({path})", soft_wrap=True,
-                        highlight=False)
+        Console().print(f"{escape(name):18s} {len(lay)} cameras  {escape(lay.description)}  ({escape(str(path))})",
+                        soft_wrap=True, highlight=False)
     return 0
 
 
@@ -95,6 +95,12 @@ def _run_check(args) -> int:
     from panocal.rigs.check import check_rig_files
     from panocal.rigs.layout import load_layout
 
+    from panocal.io.outputs import check_output_dir, check_output_file
+
+    if args.json:
+        check_output_file(args.json, "--json")
+    if args.report:
+        check_output_dir(args.report, "--report")
     layout = load_layout(args.rig)
     check = check_rig_files(layout, args.calib, accept_derotation=args.accept_derotation)
     _print_check(check, Console())
@@ -135,6 +141,9 @@ def _run_calibrate(args) -> int:
     from panocal.unwarp import read_image
 
     console = Console(stderr=True)
+    from panocal.io.outputs import check_output_dir
+
+    check_output_dir(args.out, "-o")
     layout = load_layout(args.rig)
     board = parse_board(args.board)
     calibs = {n: cal for n, (_, cal) in
@@ -194,13 +203,26 @@ def _run_feasibility(args) -> int:
     from panocal.rigs.feasibility import feasibility_maps, write_feasibility
     from panocal.rigs.layout import load_layout
 
+    from panocal.io.limits import MAX_IMAGE_SIDE, MAX_LENGTH_M, NumberError, check_int, check_number
+    from panocal.io.outputs import check_output_dir
+
+    checks = [("--target", args.target, lambda v: check_number(v, low=0, low_open=True, high=MAX_LENGTH_M, unit="m")),
+              ("--noise-px", args.noise_px, lambda v: check_number(v, low=0, low_open=True, high=100, unit="px")),
+              ("--pano-width", args.pano_width, lambda v: check_int(v, low=16, high=MAX_IMAGE_SIDE, unit="px")),
+              ("--extent", args.extent, lambda v: check_number(v, low=0, low_open=True, high=MAX_LENGTH_M, unit="m"))]
+    for flag, value, check in checks:
+        try:
+            check(value)
+        except NumberError as exc:
+            raise PanocalError(f"{flag} {exc}") from None
     layout = load_layout(args.rig)
-    with Console(stderr=True).status(f"mapping {layout.name} ..."):
+    check_output_dir(args.out, "-o")
+    with Console(stderr=True).status(f"mapping {escape(layout.name)} ..."):
         res = feasibility_maps(layout, extent_m=args.extent, pano_width=args.pano_width, sigma_px=args.noise_px,
                                target_m=args.target)
         paths = write_feasibility(res, args.out)
     crit = "none" if res.critical is None else "yes (drawn on the maps)"
-    Console().print(f"{layout.name}: {1e3 * args.target:g} mm or better out to {res.guaranteed_range_m:.2f} m in every "
+    Console().print(f"{escape(layout.name)}: {1e3 * args.target:g} mm or better out to {res.guaranteed_range_m:.2f} m in every "
                     f"direction (median {res.median_range_m:.2f} m) at {args.noise_px:g} px noise on "
                     f"{args.pano_width} px panoramas; smallest epipolar-plane conditioning {res.min_conditioning:.3g}; "
                     f"critical plane: {crit}; {len(res.circles)} orthogonality circle(s)", soft_wrap=True,

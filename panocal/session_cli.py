@@ -18,8 +18,9 @@ from __future__ import annotations
 
 import argparse
 
-from rich.console import Console
 from rich.markup import escape
+
+from panocal.terminal import Console  # emoji codes off: paths print verbatim
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

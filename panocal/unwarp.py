@@ -21,11 +21,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from panocal.errors import PanocalError
+from panocal.terminal import Console  # emoji codes off: paths print verbatim
 from panocal.io import load_calibration
 from panocal.io.atomic import atomic_write_bytes
 from panocal.panorama import PROJECTION_NAMES, PanoramaSpec, get_unwarper

@@ -31,10 +31,10 @@ import argparse
 import time
 from pathlib import Path
 
-from rich.console import Console
 from rich.markup import escape
 
 from panocal.errors import PanocalError
+from panocal.terminal import Console  # emoji codes off: paths print verbatim
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
