@@ -1260,6 +1260,7 @@ class _SegScan:
     bad_sets: list[tuple[int | None, str]] = field(default_factory=list)  # unreadable set records / chunks
     crc_prefix: int | None = None  # deep scans with crc_limit: crc32 of the first crc_limit bytes
     chunks: int = 0
+    skipped: list[tuple[int, int, str]] = field(default_factory=list)  # damage resynchronised past: (start, end, why)
 
     def set_by_index(self) -> dict[int, _SetLoc]:
         return {s.index: s for s in self.sets}
@@ -1300,104 +1301,253 @@ class _Src:
 
 
 _SMALL = 1 << 20  # messages below this are kept in memory by scans (set records)
+_RECORD_MAX = 64 << 20  # the longest record outside a chunk a scan reads (attachments are rig files)
+
+#: the records a panocal segment holds outside its chunks, and the mcap class that parses each
+_RECORD_CLASSES = {Opcode.HEADER: Header, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata,
+                   Opcode.ATTACHMENT: Attachment, Opcode.STATISTICS: Statistics, Opcode.CHUNK_INDEX: ChunkIndex,
+                   Opcode.ATTACHMENT_INDEX: AttachmentIndex, Opcode.METADATA_INDEX: MetadataIndex,
+                   Opcode.SUMMARY_OFFSET: SummaryOffset, Opcode.FOOTER: Footer, Opcode.DATA_END: DataEnd}
+_RESYNC_OPS = np.array(sorted({int(Opcode.CHUNK), int(Opcode.MESSAGE_INDEX)} | {int(o) for o in _RECORD_CLASSES}),
+                       np.uint8)
+_CHUNK_KINDS = (b"", b"zstd", b"lz4")
+
+
+class _BadFrame(ValueError):
+    """A chunk whose own length fields disagree with its record's length: its length cannot be trusted."""
+
+
+def _record_sound(op: int, data) -> bool:
+    """Whether ``data`` is exactly one body of a record of opcode ``op`` (not a chunk): it parses, and
+    the lengths inside it add up to its record's length. A record that passes is trusted to say where
+    the next one starts; one that fails is damage that the scan skips (:func:`_resync`)."""
+    if op == Opcode.MESSAGE_INDEX:
+        return len(data) >= 6 and (n := struct.unpack_from("<I", data, 2)[0]) % 16 == 0 and 6 + n == len(data)
+    cls = _RECORD_CLASSES.get(op)
+    if cls is None:
+        return False
+    stream = ReadDataStream(io.BytesIO(data))
+    try:
+        cls.read(stream)
+    except Exception:  # a length that runs past the body, bad UTF-8: not this record
+        return False
+    return stream.count == len(data)
+
+
+def _chunk_sound(src: "_Src", pos: int, ln: int) -> bool:
+    """Whether the chunk header at ``pos`` (``ln`` bytes of body) is consistent: a known compression,
+    its records length adding up to the record's length, a plausible uncompressed size."""
+    if ln < 40:
+        return False
+    start, end, usize, _crc, clen = struct.unpack("<QQQII", src.read(pos + 9, 32))
+    if clen > 4 or 40 + clen > ln or usize > _MAX_CHUNK or start > end:
+        return False
+    more = src.read(pos + 9 + 32, clen + 8)
+    kind, plen = more[:clen], struct.unpack_from("<Q", more, clen)[0]
+    return kind in _CHUNK_KINDS and 40 + clen + plen == ln and (kind != b"" or usize == plen)
+
+
+def _sound_at(src: "_Src", q: int, size: int) -> bool:
+    """Whether a sound record starts at offset ``q`` (see :func:`_record_sound`, :func:`_chunk_sound`);
+    a footer only at the end of the file."""
+    op, ln = struct.unpack("<BQ", src.read(q, 9))
+    if q + 9 + ln > size:
+        return False
+    if op == Opcode.CHUNK:
+        return _chunk_sound(src, q, ln)
+    if op == Opcode.FOOTER:
+        return ln == 20 and q + 9 + 20 + 8 == size and src.read(q + 29, 8) == MAGIC
+    if ln > _RECORD_MAX:
+        return False
+    return _record_sound(op, src.read(q + 9, ln))
+
+
+def _resync(src: "_Src", start: int, size: int) -> int | None:
+    """The offset of the first sound record at or after ``start``, or None.
+
+    Searched in windows of 1 MiB: numpy finds the bytes that are opcodes whose 8-byte length stays
+    inside the file (in pixel data, a few per MiB), and each of those is checked in full."""
+    window = 1 << 20
+    p = start
+    while p + 9 <= size:
+        a = np.frombuffer(src.read(p, min(window + 8, size - p)), np.uint8)
+        span = min(window, a.size - 8)
+        if span <= 0:
+            break
+        cand = np.flatnonzero(np.isin(a[:span], _RESYNC_OPS))
+        if cand.size:
+            lens = np.ascontiguousarray(a[cand[:, None] + np.arange(1, 9)]).view("<u8")[:, 0]
+            room = (size - p - 9 - cand).astype(np.uint64)
+            for c in cand[lens <= room]:
+                if _sound_at(src, p + int(c), size):
+                    return p + int(c)
+        p += span
+    return None
+
+
+def _footer_summary_start(src: "_Src", size: int) -> int | None:
+    """The summary start that a whole file's footer gives, or None."""
+    if size < 8 + 9 + 20 + 8 or src.read(size - 8, 8) != MAGIC:
+        return None
+    op, ln, summary_start = struct.unpack("<BQQ", src.read(size - 8 - 29, 17))
+    return summary_start if op == Opcode.FOOTER and ln == 20 else None
 
 
 def _scan_segment(path: Path, *, deep: bool = False, crc_limit: int | None = None, name: str | None = None,
-                  progress: Callable[[int], None] | None = None) -> _SegScan:
+                  progress: Callable[[int], None] | None = None, cameras: Sequence[str] | None = None) -> _SegScan:
     """Read a segment's records: the session description, attachments, the sets (set record + the
     images it lists) and the torn tail. A deep scan reads every byte: it checks the chunk CRCs and
-    the pixels' crc32 against the set records and collects one-line problems."""
+    the pixels' crc32 against the set records and collects one-line problems.
+
+    Every record's own lengths are checked before its length is trusted; at a damaged record the
+    scan resynchronises: it skips to the next sound record (:func:`_resync`), notes the skipped
+    bytes (``skipped``, and a problem), and goes on, so damage costs only the sets it touches. When
+    no sound record follows (a torn tail), the scan stops there (``stop``). A channel whose record
+    was lost is known from the session's cameras (the segment's description, else ``cameras``)."""
     name = name or f"{SEGMENTS}/{path.name}"
     size = path.stat().st_size
     scan = _SegScan(path=path, name=name, size=size)
     with open(path, "rb", buffering=0 if deep else 65536) as f:
         src = _Src(f, crc_limit if deep else None, progress)
-        if src.read(0, 8) != MAGIC:
-            scan.stop, scan.stop_offset = "not an MCAP file (bad magic)", 0
-            return scan
+        magic_ok = src.read(0, 8) == MAGIC
         scan.data_end = pos = 8
         pending: list[_Msg] = []
         last_chunk: list[_Msg] = []
         seen_chunk = False
+        sound = 0  # records read
+        filled = False
+
+        def topic_of(ch: int) -> str:
+            return scan.topics.get(ch, "")
+
+        def fill_topics() -> None:
+            """Channels whose record is lost: the writer numbers them 1..N for the cameras, N+1 the sets."""
+            cams = None
+            try:
+                cams = _names(json.loads(scan.info["cameras"]), "camera") if scan.info else None
+            except (ValueError, KeyError, TypeError):
+                cams = None
+            cams = cams or (list(cameras) if cameras else None)
+            if not cams:
+                return
+            want = {i + 1: f"/{c}/image" for i, c in enumerate(cams)}
+            want[len(cams) + 1] = SET_TOPIC
+            used = set(scan.topics.values())
+            for ch, topic in want.items():
+                if ch not in scan.topics and topic not in used:
+                    scan.topics[ch] = topic
+
         while pos < size:
+            why = None
+            op = ln = 0
             if size - pos < 9:
-                scan.stop, scan.stop_offset = f"truncated: a partial record at offset {pos}", pos
-                break
-            op, ln = struct.unpack("<BQ", src.read(pos, 9))
-            if op not in _KNOWN_OPCODES:
-                scan.stop, scan.stop_offset = f"unreadable record at offset {pos} (opcode 0x{op:02x})", pos
-                break
-            body, nxt = pos + 9, pos + 9 + ln
-            if nxt > size:
-                scan.stop, scan.stop_offset = (f"truncated: the record at offset {pos} needs {ln} bytes, "
-                                               f"{size - body} are left"), pos
-                break
-            consumed = False
-            if op == Opcode.CHUNK:
-                seen_chunk = True
-                scan.chunks += 1
-                consumed = deep
-                last_chunk = []
+                why = f"truncated: a partial record at offset {pos}"
+            else:
+                op, ln = struct.unpack("<BQ", src.read(pos, 9))
+                body, nxt = pos + 9, pos + 9 + ln
+                if op not in _KNOWN_OPCODES or op == Opcode.MESSAGE:
+                    why = f"unreadable record at offset {pos} (opcode 0x{op:02x})"
+                elif nxt > size:
+                    why = f"truncated: the record at offset {pos} needs {ln} bytes, {size - body} are left"
+                elif op != Opcode.CHUNK and ln > _RECORD_MAX:
+                    why = f"damaged record at offset {pos} (opcode 0x{op:02x}, length {ln})"
+            if why is None and op == Opcode.CHUNK:
+                if not filled:
+                    fill_topics()
+                    filled = True
                 try:
                     msgs = _chunk_messages(src, pos, ln, deep, scan.topics)
+                except _BadFrame as exc:
+                    why = f"damaged chunk header at offset {pos} ({exc})"
                 except ValueError as exc:
                     # unreadable: a placeholder that the message index after it names, so the set
                     # record can name the camera whose image this was
                     msgs = [_Msg(channel=None, sequence=None, log_time=0, publish_time=0, chunk_offset=pos,
                                  compression="?", payload_offset=body, payload_len=ln, uncompressed_size=0,
                                  problem=f"chunk unreadable: {exc}")]
-                for m in msgs:
-                    topic = scan.topics.get(m.channel, "") if m.channel is not None else None
-                    if topic == SET_TOPIC:
-                        _add_set(scan, m, pending, nxt)
-                        pending = []
-                    elif topic is None or topic.endswith("/image"):
-                        m.camera = topic[1:-len("/image")] if topic else ""
-                        pending.append(m)
-                        last_chunk.append(m)
-            elif op == Opcode.MESSAGE_INDEX:
+                if why is None:
+                    seen_chunk = True
+                    scan.chunks += 1
+                    last_chunk = []
+                    for m in msgs:
+                        topic = topic_of(m.channel) if m.channel is not None else None
+                        if topic == SET_TOPIC:
+                            _add_set(scan, m, pending, nxt)
+                            pending = []
+                        elif topic is None or topic.endswith("/image"):
+                            m.camera = topic[1:-len("/image")] if topic else ""
+                            pending.append(m)
+                            last_chunk.append(m)
+            elif why is None and op == Opcode.MESSAGE_INDEX:
                 data = src.read(body, ln)
-                consumed = True
-                if len(data) >= 2:
+                if not _record_sound(op, data):
+                    why = f"damaged message index at offset {pos}"
+                else:
                     ch = struct.unpack_from("<H", data)[0]
                     for m in last_chunk:
                         if m.channel is None:
                             m.channel = ch
-                            m.camera = scan.topics.get(ch, "")[1:-len("/image")]
-                            if scan.topics.get(ch) == SET_TOPIC:  # it was a set record
+                            m.camera = topic_of(ch)[1:-len("/image")]
+                            if topic_of(ch) == SET_TOPIC:  # it was a set record
                                 pending.remove(m)
                                 scan.problems.append(f"{name}: chunk at offset {m.chunk_offset}: set record "
                                                      f"{m.problem or 'unreadable'}")
                                 scan.bad_sets.append((None, f"set record {m.problem or 'unreadable'}"))
-                if scan.data_end == pos:
-                    scan.data_end = nxt
-            elif op in (Opcode.HEADER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.ATTACHMENT):
-                data = src.read(body, ln)
-                consumed = True
-                _small_record(scan, op, data, pos)
-                if not seen_chunk:
-                    scan.data_end = nxt
-            elif op == Opcode.FOOTER:
-                if deep:
-                    src.read(body, ln)
-                if nxt + 8 > size or src.read(nxt, 8) != MAGIC:
-                    scan.stop, scan.stop_offset = "truncated: no closing magic after the footer", nxt
+                    if scan.data_end == pos:
+                        scan.data_end = nxt
+            elif why is None and op == Opcode.FOOTER:
+                if ln != 20:
+                    why = f"damaged footer at offset {pos} (length {ln})"
                 else:
+                    src.read(body, ln)
+                    if nxt + 8 > size or src.read(nxt, 8) != MAGIC:
+                        scan.stop, scan.stop_offset = "truncated: no closing magic after the footer", nxt
+                    else:
+                        scan.footer = True
+                        if nxt + 8 != size:
+                            scan.stop, scan.stop_offset = (f"{size - nxt - 8} stray bytes after the end of the file",
+                                                           nxt + 8)
+                    sound += 1
+                    break
+            elif why is None and op == Opcode.DATA_END and not deep:
+                # the summary follows: a shallow scan only needs to know the file is whole (the
+                # footer says its summary starts right after this record)
+                if ln == 4 and _footer_summary_start(src, size) == nxt:
                     scan.footer = True
-                    if nxt + 8 != size:
-                        scan.stop, scan.stop_offset = f"{size - nxt - 8} stray bytes after the end of the file", nxt + 8
-                break
-            elif op == Opcode.DATA_END and not deep:
-                # the summary follows: a shallow scan only needs to know the file is whole
-                if size >= 8 + 9 + 20 + 8:
-                    f.seek(size - 8)
-                    scan.footer = f.read(8) == MAGIC
-                break
-            if deep and not consumed:
-                src.read(body, ln)
+                    sound += 1
+                    break
+                if ln != 4:
+                    why = f"damaged data end record at offset {pos}"
+                else:
+                    src.read(body, ln)
+            elif why is None:
+                data = src.read(body, ln)
+                if not _record_sound(op, data):
+                    why = f"damaged record at offset {pos} (opcode 0x{op:02x}, length {ln})"
+                elif op in (Opcode.HEADER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.ATTACHMENT):
+                    _small_record(scan, op, data, pos)
+                    if not seen_chunk:
+                        scan.data_end = nxt
+            if why is not None:
+                q = _resync(src, pos + 1, size)
+                if q is None:
+                    scan.stop, scan.stop_offset = why, pos
+                    if not magic_ok and not sound:
+                        scan.stop, scan.stop_offset = "not an MCAP file (bad magic)", 0
+                    break
+                scan.skipped.append((pos, q, why))
+                scan.problems.append(f"{name}: {why}; skipped {q - pos} bytes to the next sound record "
+                                     f"at offset {q}")
+                last_chunk = []
+                pos = q
+                continue
+            sound += 1
             if op not in (Opcode.CHUNK, Opcode.MESSAGE_INDEX):
                 last_chunk = []
             pos = nxt
+        if not magic_ok and sound:
+            scan.problems.insert(0, f"{name}: bad magic at offset 0 (the records after it are sound)")
+            scan.skipped.insert(0, (0, 8, "bad magic"))
         scan.tail = pending
         if deep:
             scan.crc_prefix = src.crc_to_limit()
@@ -1425,17 +1575,56 @@ def _small_record(scan: _SegScan, op: int, data: bytes, pos: int) -> None:
         scan.problems.append(f"{scan.name}: record at offset {pos} (opcode 0x{op:02x}) unreadable ({exc})")
 
 
+def _check_set_record(rec) -> int:
+    """A set record's fields (types, ranges, camera names; :class:`_Bad`); returns its index."""
+    if not isinstance(rec, dict):
+        raise _Bad("not an object")
+    index = _int(rec.get("index"), "index")
+    _int(rec.get("timestamp_ns"), "timestamp_ns")
+    _int(rec.get("skew_ns", 0), "skew_ns")
+    if rec.get("trigger") is not None:
+        _int(rec["trigger"], "trigger", -_I64)
+    _names(rec.get("cameras") or [], "cameras: camera")
+    _names(rec.get("missing") or [], "missing: camera")
+    dropped = rec.get("dropped") or {}
+    if not isinstance(dropped, dict):
+        raise _Bad(f"dropped must be an object, got {_shown(dropped)}")
+    for cam, n in dropped.items():
+        _int(n, f"dropped.{_name(cam, 'dropped: camera name')}")
+    frames = rec.get("frames")
+    if not isinstance(frames, dict):
+        raise _Bad("no frames")
+    for cam, fr in frames.items():
+        _name(cam, "camera name")
+        if not isinstance(fr, dict):
+            raise _Bad(f"frames.{cam} must be an object")
+        shape = fr.get("shape")
+        if not isinstance(shape, list) or len(shape) not in (2, 3):
+            raise _Bad(f"frames.{cam}.shape must be [height, width] or [height, width, channels], got {_shown(shape)}")
+        for k, x in enumerate(shape):
+            _int(x, f"frames.{cam}.shape[{k}]", 1, 1 << 16 if k < 2 else 64)
+        if fr.get("dtype") not in ("uint8", "uint16"):
+            raise _Bad(f"frames.{cam}.dtype must be uint8 or uint16, got {_shown(fr.get('dtype'))}")
+        if fr.get("crc32") is not None:
+            _int(fr["crc32"], f"frames.{cam}.crc32", 0, 0xFFFFFFFF)
+        _int(fr.get("timestamp_ns"), f"frames.{cam}.timestamp_ns")
+        _int(fr.get("sequence"), f"frames.{cam}.sequence", -_I64)
+        if fr.get("metadata") is not None and not isinstance(fr["metadata"], dict):
+            raise _Bad(f"frames.{cam}.metadata must be an object")
+    return index
+
+
 def _add_set(scan: _SegScan, m: _Msg, pending: list[_Msg], end: int) -> None:
     """A set record was found: it claims the pending images it lists."""
     what = f"set {m.sequence}" if m.sequence is not None else f"chunk at offset {m.chunk_offset}"
     try:
         if m.chunk_crc_bad:
             raise ValueError("checksum mismatch")
-        rec = json.loads(m.data)
-        index = int(rec["index"])
-        if not isinstance(rec.get("frames"), dict):
-            raise ValueError("no frames")
-    except (ValueError, KeyError, TypeError) as exc:
+        if m.data is None:
+            raise ValueError("too long for a set record")
+        rec = _json(m.data, "the set record")
+        index = _check_set_record(rec)
+    except (ValueError, UnicodeDecodeError) as exc:
         scan.problems.append(f"{scan.name}: {what}: set record unreadable ({exc})")
         scan.bad_sets.append((m.sequence, f"set record unreadable ({exc})"))
         return
@@ -1458,13 +1647,15 @@ def _chunk_messages(src: _Src, pos: int, ln: int, deep: bool, topics: Mapping[in
     fixed = src.read(body, 32)
     start, _end, usize, ucrc, clen = struct.unpack("<QQQII", fixed)
     if 32 + clen + 8 > ln:
-        raise ValueError("bad chunk header")
+        raise _BadFrame("bad chunk header")
     more = src.read(body + 32, clen + 8)
     kind = more[:clen].decode("utf-8", "replace")
     plen = struct.unpack_from("<Q", more, clen)[0]
     poff = body + 32 + clen + 8
     if poff + plen != body + ln:
-        raise ValueError(f"its records length ({plen}) does not match its record length")
+        raise _BadFrame(f"its records length ({plen}) does not match its record length")
+    if usize > _MAX_CHUNK:
+        raise ValueError(f"it says it holds {usize} bytes, more than {_MAX_CHUNK}")
     base = dict(chunk_offset=pos, compression=kind, payload_offset=poff, payload_len=plen, uncompressed_size=usize)
     if not deep and kind:
         # compressed, read shallowly: a panocal chunk holds one image (set records are never
@@ -1567,6 +1758,152 @@ def _image_problem(loc: _Msg, fr: Mapping, cam: str) -> str | None:
 
 # ---- reading ------------------------------------------------------------------------------------
 
+_I64 = (1 << 63) - 1
+_MAX_CHUNK = 1 << 31  # the largest chunk (uncompressed) a reader accepts: an image of 2 GiB
+
+
+class _Bad(ValueError):
+    """A value read from a session file that is not what the format allows (the message names it)."""
+
+
+def _shown(v) -> str:
+    s = repr(v)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def _int(v, what: str, lo: int = 0, hi: int = _I64) -> int:
+    """``v`` if it is an integer (not a bool) in [lo, hi], else :class:`_Bad`."""
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise _Bad(f"{what} must be an integer, got {_shown(v)}")
+    if not lo <= v <= hi:
+        raise _Bad(f"{what} must be in [{lo}, {hi}], got {_shown(v)}")
+    return v
+
+
+def _name(v, what: str) -> str:
+    from panocal.io.names import UnsafeNameError, check_name
+
+    try:
+        return check_name(v, what)
+    except UnsafeNameError as exc:
+        raise _Bad(str(exc)) from None
+
+
+def _names(v, what: str) -> list[str]:
+    if not isinstance(v, list):
+        raise _Bad(f"{what} must be a list of names, got {_shown(v)}")
+    return [_name(x, f"{what} name") for x in v]
+
+
+def _rel(v, what: str, folder: str | None) -> str:
+    """A path inside the session: ``name`` (folder None) or ``folder/name``, each part a safe name."""
+    parts = v.split("/") if isinstance(v, str) else None
+    if parts is None or len(parts) != (1 if folder is None else 2) or (folder is not None and parts[0] != folder):
+        want = "a file name" if folder is None else f"'{folder}/<name>'"
+        raise _Bad(f"{what} must be {want}, got {_shown(v)}")
+    _name(parts[-1], what)
+    return v
+
+
+def _reject_constant(c: str):
+    raise _Bad(f"{c} is not a number this format allows")
+
+
+def _finite_float(s: str) -> float:
+    x = float(s)
+    if not math.isfinite(x):
+        raise _Bad(f"{s[:20]} is not a finite number")
+    return x
+
+
+def _json(data, what: str):
+    """Parse JSON, refusing NaN, Infinity, numbers that overflow and nesting that exhausts the stack
+    (:class:`_Bad` with one line)."""
+    try:
+        return json.loads(data, parse_constant=_reject_constant, parse_float=_finite_float)
+    except _Bad:
+        raise
+    except RecursionError:
+        raise _Bad(f"{what} is nested too deeply") from None
+    except ValueError as exc:
+        if isinstance(exc, json.JSONDecodeError):
+            raise _Bad(f"{exc.msg} at line {exc.lineno}") from None
+        raise _Bad(str(exc).split(";")[0].split(":")[0]) from None
+
+
+def _check_manifest(m: dict) -> None:
+    """Every field of the manifest a reader uses: types, ranges, names (:class:`_Bad`)."""
+    cams = _names(m["cameras"], "cameras: camera")
+    if not cams or len(set(cams)) != len(cams):
+        raise _Bad(f"cameras must be unique names, at least one, got {_shown(cams)}")
+    if m.get("compression", "none") not in ("none", "zstd", "lz4"):
+        raise _Bad(f"compression must be none, zstd or lz4, got {_shown(m.get('compression'))}")
+    for key in ("segment_sets", "segment_bytes"):
+        if key in m:
+            _int(m[key], key, 1)
+    for key, typ in (("metadata", dict), ("clock", dict), ("stats", dict), ("reason", str)):
+        if m.get(key) is not None and not isinstance(m[key], typ):
+            raise _Bad(f"{key} must be a {typ.__name__}, got {_shown(m[key])}")
+    for k, v in (m.get("clock") or {}).items():
+        _int(v, f"clock.{k}")
+    if (m.get("stats") or {}).get("sets") is not None:
+        _int(m["stats"]["sets"], "stats.sets")
+
+    def file_entry(e, what, folder):
+        if not isinstance(e, dict):
+            raise _Bad(f"{what} must be an object, got {_shown(e)}")
+        _rel(e.get("file"), f"{what}.file", folder)
+        crc = e.get("crc32")
+        if crc is not None and not (isinstance(crc, str) and re.fullmatch(r"[0-9a-fA-F]{8}", crc)):
+            raise _Bad(f"{what}.crc32 must be 8 hex digits, got {_shown(crc)}")
+
+    if m.get("rig_layout") is not None:
+        file_entry(m["rig_layout"], "rig_layout", None)
+    calibs = m.get("calibrations")
+    if calibs is not None:
+        if not isinstance(calibs, dict):
+            raise _Bad(f"calibrations must be an object, got {_shown(calibs)}")
+        for cam, e in calibs.items():
+            if _name(cam, "calibrations: camera name") not in cams:
+                raise _Bad(f"calibrations: {cam} is not a camera of the session")
+            file_entry(e, f"calibrations.{cam}", "calib")
+    n_seg = len(m["segments"])
+    for k, e in enumerate(m["segments"]):
+        what = f"segments[{k}]"
+        if not isinstance(e, dict):
+            raise _Bad(f"{what} must be an object, got {_shown(e)}")
+        _rel(e.get("file"), f"{what}: segment file", SEGMENTS)
+        _int(e.get("bytes"), f"{what}.bytes")
+        for key in ("sets", "first_set", "last_set"):
+            if e.get(key) is not None:
+                _int(e[key], f"{what}.{key}")
+        if not isinstance(e.get("finished", True), bool):
+            raise _Bad(f"{what}.finished must be true or false, got {_shown(e.get('finished'))}")
+        crc = e.get("crc32")
+        if crc is not None and not (isinstance(crc, str) and re.fullmatch(r"[0-9a-fA-F]{8}", crc)):
+            raise _Bad(f"{what}.crc32 must be 8 hex digits, got {_shown(crc)}")
+    for k, e in enumerate(m["sets"]):
+        what = f"sets[{k}]"
+        if not isinstance(e, dict):
+            raise _Bad(f"{what} must be an object, got {_shown(e)}")
+        _int(e.get("index"), f"{what}.index")
+        _int(e.get("segment"), f"{what}.segment", 0, max(n_seg - 1, 0))
+        if not n_seg:
+            raise _Bad(f"{what}.segment: the manifest lists no segments")
+        _int(e.get("timestamp_ns"), f"{what}.timestamp_ns")
+        _int(e.get("skew_ns", 0), f"{what}.skew_ns")
+        if e.get("trigger") is not None:
+            _int(e["trigger"], f"{what}.trigger", -_I64)
+        if not isinstance(e.get("complete", True), bool):
+            raise _Bad(f"{what}.complete must be true or false, got {_shown(e.get('complete'))}")
+        _names(e.get("missing") or [], f"{what}.missing: camera")
+        dropped = e.get("dropped") or {}
+        if not isinstance(dropped, dict):
+            raise _Bad(f"{what}.dropped must be an object of camera: count, got {_shown(dropped)}")
+        for cam, n in dropped.items():
+            _int(n, f"{what}.dropped.{_name(cam, f'{what}.dropped: camera name')}")
+
+
 def _parse_manifest(root: Path) -> tuple[dict | None, str | None]:
     """The manifest, or None and why not (one line, without the path)."""
     p = root / MANIFEST
@@ -1577,23 +1914,20 @@ def _parse_manifest(root: Path) -> tuple[dict | None, str | None]:
     except (OSError, UnicodeDecodeError) as exc:
         return None, f"unreadable ({getattr(exc, 'strerror', None) or exc})"
     try:
-        m = json.loads(text)
-    except ValueError as exc:
-        return None, f"unreadable: {getattr(exc, 'msg', exc)} at line {getattr(exc, 'lineno', '?')} (truncated?)"
+        m = _json(text, "the manifest")
+    except _Bad as exc:
+        return None, f"unreadable: {exc} (truncated or edited?)"
     if not isinstance(m, dict) or m.get("format") != FORMAT_NAME:
-        return None, f"not a panocal session manifest (format {m.get('format') if isinstance(m, dict) else None!r})"
+        return None, f"not a panocal session manifest (format {_shown(m.get('format')) if isinstance(m, dict) else None})"
     if m.get("version") != FORMAT_VERSION:
-        return None, f"format version {m.get('version')!r}; this panocal reads version {FORMAT_VERSION}"
+        return None, f"format version {_shown(m.get('version'))}; this panocal reads version {FORMAT_VERSION}"
     for key, typ in (("cameras", list), ("segments", list), ("sets", list), ("status", str)):
         if not isinstance(m.get(key), typ):
             return None, f"no valid {key!r}"
     try:
-        for e in m["sets"]:
-            int(e["index"]), int(e["segment"]), int(e["timestamp_ns"])
-        for e in m["segments"]:
-            str(e["file"]), int(e["bytes"])
-    except (KeyError, TypeError, ValueError) as exc:
-        return None, f"a set or segment entry is malformed ({exc!r})"
+        _check_manifest(m)
+    except _Bad as exc:
+        return None, str(exc)
     return m, None
 
 
@@ -1739,7 +2073,7 @@ class SessionReader:
             p = self.path / segs[k]["file"]
             if not p.is_file():
                 raise SessionError(f"{p}: missing; `panocal session verify {self.path}` checks the session")
-            self._scans[k] = _scan_segment(p, name=segs[k]["file"])
+            self._scans[k] = _scan_segment(p, name=segs[k]["file"], cameras=self.cameras)
         return self._scans[k]
 
     def _file(self, k: int):
@@ -1753,6 +2087,12 @@ class SessionReader:
 
     def read_set(self, i: int, *, verify: bool = True) -> CaptureSet:
         """The i-th set (0 <= i < len); ``verify`` checks each image's crc32."""
+        k, scan, loc = self._locate(i)
+        frames = {cam: self._read_frame(k, scan, loc, cam, fr, verify=verify) for cam, fr in loc.record["frames"].items()}
+        return _capture_set(loc.record, frames, self.cameras)
+
+    def _locate(self, i: int) -> tuple[int, _SegScan, _SetLoc]:
+        """The i-th set's segment number, the segment's scan and where the set is in it."""
         n = len(self._entries)
         if not -n <= i < n:
             raise IndexError(f"{self.path}: set position {i} out of range (the session has {n} sets)")
@@ -1763,17 +2103,16 @@ class SessionReader:
         if loc is None:
             raise SessionError(f"{scan.path}: set {index} is in the manifest but not in the segment; "
                                f"`panocal session verify {self.path}` checks the session")
-        f = self._file(k)
-        frames = {}
-        for cam, fr in loc.record["frames"].items():
-            where = f"{scan.path}: set {index} camera {cam}"
-            m = loc.images.get(cam)
-            if m is None:
-                raise SessionError(f"{where}: image missing")
-            img = _read_image(f, m, fr, verify=verify, where=where)
-            frames[cam] = Frame(image=img, camera=cam, timestamp_ns=int(fr["timestamp_ns"]),
-                                sequence=int(fr["sequence"]), metadata=fr.get("metadata") or {})
-        return _capture_set(loc.record, frames, self.cameras)
+        return k, scan, loc
+
+    def _read_frame(self, k: int, scan: _SegScan, loc: _SetLoc, cam: str, fr: Mapping, *, verify: bool = True) -> Frame:
+        where = f"{scan.path}: set {loc.index} camera {cam}"
+        m = loc.images.get(cam)
+        if m is None:
+            raise SessionError(f"{where}: image missing")
+        img = _read_image(self._file(k), m, fr, verify=verify, where=where)
+        return Frame(image=img, camera=cam, timestamp_ns=int(fr["timestamp_ns"]), sequence=int(fr["sequence"]),
+                     metadata=fr.get("metadata") or {})
 
     def close(self) -> None:
         for f in self._files.values():
@@ -1900,6 +2239,8 @@ def verify_session(path: str | os.PathLike, *, progress: Progress | None = None)
             sizes[e["file"]] = 0
     total, done = sum(sizes.values()), 0
     seen: dict[int, str] = {}
+    hint = list(manifest["cameras"]) if manifest is not None else None
+    copies: dict[str, tuple[bytes, str]] = {}
     for k, e in enumerate(entries):
         name = e["file"]
         p = root / name
@@ -1911,7 +2252,7 @@ def verify_session(path: str | os.PathLike, *, progress: Progress | None = None)
         expected = e.get("bytes")
         finished = bool(e.get("finished", True))
         limit = expected if expected is not None and size >= expected else None
-        scan = _scan_segment(p, deep=True, crc_limit=limit, name=name,
+        scan = _scan_segment(p, deep=True, crc_limit=limit, name=name, cameras=hint,
                              progress=_byte_progress(progress, "verify", done, total))
         done += size
         rep.bytes_checked += size
@@ -1921,13 +2262,18 @@ def verify_session(path: str | os.PathLike, *, progress: Progress | None = None)
         P.extend(scan.problems)
         if scan.info is None:
             P.append(f"{name}: no panocal.session description record")
-        elif manifest is not None:
+        else:
             try:
-                cams = json.loads(scan.info.get("cameras", "[]"))
+                cams = _names(json.loads(scan.info.get("cameras", "[]")), "camera")
+            except _Bad as exc:
+                P.append(f"{name}: its session description: {exc}")
+                cams = None
             except ValueError:
                 cams = None
-            if cams != list(manifest["cameras"]):
+            if manifest is not None and cams != list(manifest["cameras"]):
                 P.append(f"{name}: its cameras {cams} differ from the manifest's {list(manifest['cameras'])}")
+        for k_, v_ in scan.attachments.items():
+            copies.setdefault(k_, (v_, name))
         torn = expected is not None and not finished and size > expected
         if expected is not None and size < expected:
             P.append(f"{name}: truncated: {size} bytes, the manifest says {expected}")
@@ -1981,7 +2327,25 @@ def verify_session(path: str | os.PathLike, *, progress: Progress | None = None)
         n_listed = e.get("sets")
         if n_listed is not None and n_listed != len(listed_sets):
             P.append(f"{MANIFEST}: {name} is said to hold {n_listed} sets, {len(listed_sets)} are listed in it")
+    if manifest is not None:
+        _verify_copies(root, manifest, copies, P)
     return rep
+
+
+def _verify_copies(root: Path, manifest: Mapping, copies: Mapping[str, tuple[bytes, str]], P: list[str]) -> None:
+    """rig.toml and calib/<camera>.json against the copies recorded in the segments (an edit that
+    also rewrote the manifest's crc32)."""
+    items = ([manifest["rig_layout"]] if manifest.get("rig_layout") else []) + list((manifest.get("calibrations") or {}).values())
+    for it in items:
+        rel = it["file"]
+        if rel not in copies:
+            continue
+        try:
+            data = (root / rel).read_bytes()
+        except OSError:
+            continue  # reported by _verify_files
+        if data != copies[rel][0] and not (it.get("crc32") and f"{zlib.crc32(data):08x}" != it["crc32"]):
+            P.append(f"{rel}: differs from the copy recorded in {copies[rel][1]}")
 
 
 def _verify_files(root: Path, manifest: Mapping, P: list[str]) -> None:
@@ -2016,8 +2380,8 @@ class RepairReport:
     segments_kept: int = 0  # sound, finished segments kept as they were (hard-linked)
     segments_rewritten: int = 0
     status: str = ""
-    backup: Path | None = None
-    notes: list[str] = field(default_factory=list)  # what was left out without losing a set
+    originals: list[Path] = field(default_factory=list)  # the files it replaced, kept as <file>.orig
+    notes: list[str] = field(default_factory=list)  # what was left out or restored without losing a set
 
     def summary(self) -> str:
         if not self.rewritten:
@@ -2025,12 +2389,30 @@ class RepairReport:
         s = (f"{self.path}: salvaged {len(self.salvaged)} set(s)"
              + (f" ({_ranges(self.salvaged)})" if self.salvaged else "")
              + f", dropped {len(self.dropped)}; status {self.status}")
-        return s + (f"; originals kept in {self.backup}" if self.backup else "")
+        if self.originals:
+            names = [str(p.relative_to(self.path)) for p in self.originals]
+            s += f"; the originals are kept as {', '.join(names[:4])}" + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+        return s
+
+
+REPAIR_JOURNAL = "journal.json"  # in REPAIR_TMP: the swap to finish, written once the repaired copy verified
 
 
 def _restore_interrupted_repair(root: Path) -> None:
-    """A repair that died between moving the originals away and moving the new files in: put the
-    originals back."""
+    """A repair that stopped part-way. If its repaired copy was complete and verified (its journal
+    is there), finish the swap; otherwise drop the copy (the originals were not touched yet). Also
+    puts back the originals that a repair of an older panocal moved to ``.repair-backup/``."""
+    journal = root / REPAIR_TMP / REPAIR_JOURNAL
+    if journal.is_file():
+        try:
+            plan = _json(journal.read_bytes(), "the repair journal")
+            moves = [(_journal_path(root / REPAIR_TMP, n), _journal_path(root, d), _journal_path(root, o))
+                     for n, d, o in plan["moves"]]
+            discard = bool(plan.get("discard_original"))
+        except (ValueError, KeyError, TypeError, OSError) as exc:
+            raise SessionError(f"{journal}: an interrupted repair's journal is unreadable ({exc}); the files it "
+                               f"names are in {root / REPAIR_TMP} and beside the originals (*.orig)") from None
+        _apply_moves(root, moves, discard)
     backup = root / REPAIR_BACKUP
     if backup.is_dir():
         for item in backup.iterdir():
@@ -2045,17 +2427,48 @@ def _restore_interrupted_repair(root: Path) -> None:
     shutil.rmtree(root / REPAIR_TMP, ignore_errors=True)
 
 
-def repair_session(path: str | os.PathLike, *, keep_backup: bool = False,
+def _journal_path(root: Path, rel) -> Path | None:
+    from panocal.io.names import output_path
+
+    return None if rel is None else output_path(root, str(rel))
+
+
+def _apply_moves(root: Path, moves: Sequence[tuple[Path | None, Path, Path | None]], discard: bool) -> None:
+    """The swap of a repair: for each (new, dst, orig), move ``dst`` aside to ``orig`` (when given)
+    and ``new`` to ``dst`` (when given). Idempotent, so an interrupted swap is finished by running it
+    again: a move whose ``new`` is gone was done."""
+    for new, dst, orig in moves:
+        if new is not None and not (new.exists() or new.is_symlink()):
+            continue  # done
+        if orig is not None and (dst.exists() or dst.is_symlink()) and not orig.exists():
+            os.replace(dst, orig)
+        if new is not None:
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(new, dst)
+    for d in {dst.parent for _, dst, _ in moves} | {root}:
+        _fsync_dir(d)
+    if discard:
+        for _, _, orig in moves:
+            if orig is not None:
+                orig.unlink(missing_ok=True)
+
+
+def repair_session(path: str | os.PathLike, *, discard_original: bool = False,
                    progress: Progress | None = None) -> RepairReport:
     """Salvage every complete set of a session whose writer was killed (or whose files were damaged).
 
     The segments are scanned record by record (the manifest may be a set behind or ahead, or
-    gone); every set whose record is there and whose images all match their crc32 is kept. Sound,
+    gone); at a damaged record the scan resynchronises on the next sound one, so every set whose
+    record is there and whose images all match their crc32 is kept, wherever the damage is. Sound,
     finished segments are kept as they are (hard links); the others' good sets are rewritten into
-    new segments; a consistent manifest is written. The originals are moved to
-    ``SESSION/.repair-backup/`` until the new files are in place, then deleted (``keep_backup``
-    keeps them in ``SESSION/backup-<time>/``). Status: the recorded one if the writer had closed
-    the session, otherwise ``interrupted``.
+    new segments; a consistent manifest is written. An edited ``rig.toml`` or calibration is put
+    back from the segments' own copy (or the repair is refused, naming it), never blessed.
+
+    The repair never destroys its input: the new files are written into ``SESSION/.repair/``,
+    verified, and only then swapped in; every file they replace is kept beside it as
+    ``<file>.orig`` (``segments/000001.mcap.orig``, ``manifest.json.orig``), unless
+    ``discard_original``. A repair killed during the swap is finished by the next one. Status: the
+    recorded one if the writer had closed the session, otherwise ``interrupted``.
     """
     root = Path(path)
     if not root.is_dir():
@@ -2065,69 +2478,70 @@ def repair_session(path: str | os.PathLike, *, keep_backup: bool = False,
         raise SessionError(f"{root}: the session is being written (or repaired) by another process; "
                            f"repair it once that has stopped")
     try:
-        return _repair(root, keep_backup, progress)
+        return _repair(root, discard_original, progress)
     finally:
         _unlock_session(lock)
 
 
-def _repair(root: Path, keep_backup: bool, progress: Progress | None) -> RepairReport:
-    _restore_interrupted_repair(root)
-    pre = verify_session(root)
-    if pre.ok:
-        m = _load_manifest(root)
-        (root / RESERVE).unlink(missing_ok=True)
-        return RepairReport(path=root, salvaged=[int(e["index"]) for e in m["sets"]], status=m["status"])
-    manifest, _why = _parse_manifest(root)
-    seg_files = sorted((root / SEGMENTS).glob("*.mcap")) if (root / SEGMENTS).is_dir() else []
-    total = sum(p.stat().st_size for p in seg_files)
-    scans, done = [], 0
-    for p in seg_files:
-        size = p.stat().st_size
-        scans.append(_scan_segment(p, deep=True, crc_limit=size, progress=_byte_progress(progress, "scan", done, total)))
-        done += size
-    info = None
-    if manifest is not None:
-        info = {"cameras": list(manifest["cameras"]), "compression": manifest.get("compression", "none"),
-                "segment_sets": manifest.get("segment_sets", 1000), "segment_bytes": manifest.get("segment_bytes", 2 * 1024**3),
-                "metadata": manifest.get("metadata") or {}, "created": manifest.get("created"),
-                "uuid": manifest.get("uuid"),
-                "clock": manifest.get("clock") or {}, "status": manifest["status"], "reason": manifest.get("reason", "")}
-    else:
-        for sc in scans:
-            if sc.info:
-                try:
-                    i = sc.info
-                    info = {"cameras": json.loads(i["cameras"]), "compression": i.get("compression", "none"),
-                            "segment_sets": int(i.get("segment_sets", 1000)),
-                            "segment_bytes": int(i.get("segment_bytes", 2 * 1024**3)),
-                            "metadata": json.loads(i.get("metadata", "{}")), "created": i.get("created"),
-                            "uuid": i.get("uuid"),
-                            "clock": {"unix_ns": int(i.get("created_unix_ns", 0)),
-                                      "monotonic_ns": int(i.get("created_monotonic_ns", 0))},
-                            "status": RECORDING, "reason": ""}
-                    break
-                except (KeyError, ValueError, TypeError):
-                    continue
-    if info is None:
-        raise SessionError(f"{root}: cannot repair: no readable manifest and no segment with a session description")
-    cameras = [str(c) for c in info["cameras"]]
-    rep = RepairReport(path=root, rewritten=True)
-    # the rig files: the session's copies, else the segments' attachments
-    attachments: dict[str, bytes] = {}
-    for sc in scans:
-        for k, v in sc.attachments.items():
-            attachments.setdefault(k, v)
+def _info_cameras(scan: _SegScan) -> list[str] | None:
+    try:
+        return _names(json.loads(scan.info["cameras"]), "camera") if scan.info else None
+    except (ValueError, KeyError, TypeError):
+        return None
 
-    def session_file(rel: str) -> bytes | None:
-        try:
-            return (root / rel).read_bytes()
-        except OSError:
-            return attachments.get(rel)
 
-    rig = session_file("rig.toml")
-    calibs = {c: d for c in cameras if (d := session_file(f"calib/{c}.json")) is not None}
+def _session_info_from_segment(i: Mapping) -> dict:
+    """What a segment's description says of its session (:class:`_Bad`, ValueError, KeyError or
+    TypeError when it is unusable)."""
+    cameras = _names(json.loads(i["cameras"]), "camera")
+    if not cameras:
+        raise _Bad("no cameras")
+    metadata = json.loads(i.get("metadata", "{}"))
+    if not isinstance(metadata, dict):
+        raise _Bad("metadata is not an object")
+    return {"cameras": cameras, "compression": i.get("compression", "none"),
+            "segment_sets": _int(int(i.get("segment_sets", 1000)), "segment_sets", 1),
+            "segment_bytes": _int(int(i.get("segment_bytes", 2 * 1024**3)), "segment_bytes", 1),
+            "metadata": metadata, "created": i.get("created"), "uuid": i.get("uuid"),
+            "clock": {"unix_ns": _int(int(i.get("created_unix_ns", 0)), "created_unix_ns"),
+                      "monotonic_ns": _int(int(i.get("created_monotonic_ns", 0)), "created_monotonic_ns")},
+            "status": RECORDING, "reason": ""}
 
-    # which sets are good, which segments can be kept whole
+
+def _recorded_file(root: Path, rel: str, crc: str | None, copies: Mapping[str, tuple[bytes, str]],
+                   notes: list[str]) -> bytes | None:
+    """The bytes of ``rig.toml`` or ``calib/<camera>.json`` that the repaired session keeps.
+
+    The recorded file is the segments' copy (an attachment whose CRC holds), else the manifest's
+    crc32. The session's file is kept when it matches; an edited or lost one is put back from the
+    segments' copy (noted); an edited one that cannot be put back refuses the repair
+    (:class:`SessionError` naming it): repair never blesses a changed file."""
+    try:
+        have = (root / rel).read_bytes()
+    except FileNotFoundError:
+        have = None
+    except OSError as exc:
+        raise SessionError(f"{root / rel}: unreadable ({exc.strerror}); repair needs it or the file gone") from None
+    copy, where = copies.get(rel, (None, None))
+    if have is not None and (copy is None or have == copy) and (crc is None or f"{zlib.crc32(have):08x}" == crc.lower()):
+        return have
+    if copy is not None:
+        notes.append(f"{rel}: {'missing' if have is None else 'differed from the recorded file'}; restored it from "
+                     f"the copy in {where}")
+        return copy
+    if have is None:
+        notes.append(f"{rel}: missing, and no segment holds a copy; left out of the repaired session")
+        return None
+    raise SessionError(f"{root / rel}: differs from the recorded file (crc32 {zlib.crc32(have):08x}, the manifest "
+                       f"says {crc}) and no segment holds a readable copy; repair will not bless it: put the "
+                       f"recorded file back, or delete it to repair without it")
+
+
+def _salvage_plan(scans: Sequence[_SegScan], cameras: Sequence[str], rep: RepairReport
+                  ) -> list[tuple[_SegScan, bool, list[_SetLoc]]]:
+    """Which sets are good (their record read, every image matching its crc32, indices increasing)
+    and which segments can be kept whole; what was lost goes to ``rep.dropped``, what was skipped
+    without a loss to ``rep.notes``."""
     plan: list[tuple[_SegScan, bool, list[_SetLoc]]] = []
     last = -1
     for sc in scans:
@@ -2145,22 +2559,98 @@ def _repair(root: Path, keep_backup: bool, progress: Progress | None) -> RepairR
             else:
                 good.append(s)
                 last = s.index
+        for start, end, why in sc.skipped:
+            rep.notes.append(f"{sc.name}: {why}; skipped bytes {start}-{end - 1}, read on from the next sound record")
         if sc.tail:
             seqs = sorted({m.sequence for m in sc.tail if m.sequence is not None})
             rep.dropped.append(f"{sc.name}: {_ranges(seqs) if seqs else 'a set'}: incomplete (images of "
                                f"{', '.join(sorted({m.camera for m in sc.tail}))} without a set record: the set "
                                f"being written when the writer stopped)")
         if sc.stop and not sc.chunks and not sc.sets and not sc.bad_sets:
-            rep.notes.append(f"{sc.name}: no set in it (the writer stopped while starting it); left out")
+            rep.notes.append(f"{sc.name}: no set in it ({sc.stop}); left out")
         elif sc.stop and not (sc.tail or sc.stop.startswith("truncated")):
             rep.dropped.append(f"{sc.name}: {sc.stop}; anything after it is lost")
         elif sc.stop and not sc.tail and sc.stop_offset is not None and sc.stop_offset >= sc.data_end:
             rep.dropped.append(f"{sc.name}: a set being written when the writer stopped ({sc.stop})")
         keep = (sc.footer and not sc.stop and not sc.problems and not sc.tail and not sc.bad_sets
-                and len(good) == len(sc.sets) and sc.info is not None
-                and json.loads(sc.info.get("cameras", "[]")) == cameras and sc.crc_prefix is not None)
+                and not sc.skipped and len(good) == len(sc.sets) and _info_cameras(sc) == list(cameras)
+                and sc.crc_prefix is not None)
         plan.append((sc, keep, good))
+    return plan
 
+
+def _orig_name(p: Path, taken: set[Path]) -> Path:
+    """``p.orig``, or ``p.orig.1``, ... the first name not in use."""
+    k = 0
+    while True:
+        q = p.with_name(p.name + ".orig" + (f".{k}" if k else ""))
+        if not (q.exists() or q.is_symlink()) and q not in taken:
+            taken.add(q)
+            return q
+        k += 1
+
+
+def _repair(root: Path, discard_original: bool, progress: Progress | None) -> RepairReport:
+    _restore_interrupted_repair(root)
+    pre = verify_session(root)
+    if pre.ok:
+        m = _load_manifest(root)
+        (root / RESERVE).unlink(missing_ok=True)
+        return RepairReport(path=root, salvaged=[int(e["index"]) for e in m["sets"]], status=m["status"])
+    rep = RepairReport(path=root, rewritten=True)
+    manifest, why = _parse_manifest(root)
+    if manifest is None and (root / MANIFEST).exists():
+        rep.notes.append(f"{MANIFEST}: {why}; rebuilt from the segments")
+    seg_files = sorted((root / SEGMENTS).glob("*.mcap")) if (root / SEGMENTS).is_dir() else []
+    total = sum(p.stat().st_size for p in seg_files)
+    hint = list(manifest["cameras"]) if manifest is not None else None
+    scans, done = [], 0
+    for p in seg_files:
+        size = p.stat().st_size
+        scans.append(_scan_segment(p, deep=True, crc_limit=size, cameras=hint,
+                                   progress=_byte_progress(progress, "scan", done, total)))
+        done += size
+    info = None
+    if manifest is not None:
+        info = {"cameras": list(manifest["cameras"]), "compression": manifest.get("compression", "none"),
+                "segment_sets": manifest.get("segment_sets", 1000), "segment_bytes": manifest.get("segment_bytes", 2 * 1024**3),
+                "metadata": manifest.get("metadata") or {}, "created": manifest.get("created"),
+                "uuid": manifest.get("uuid"),
+                "clock": manifest.get("clock") or {}, "status": manifest["status"], "reason": manifest.get("reason", "")}
+    else:
+        unusable = []
+        for sc in scans:
+            if sc.info:
+                try:
+                    info = _session_info_from_segment(sc.info)
+                    break
+                except (KeyError, ValueError, TypeError) as exc:
+                    unusable.append(f"{sc.name}: {exc}")
+        if info is None:
+            raise SessionError(f"{root}: cannot repair: no readable manifest ({MANIFEST}: {why}) and no segment with "
+                               f"a usable session description" + (f" ({unusable[0]})" if unusable else ""))
+    cameras = [str(c) for c in info["cameras"]]
+    # the rig files: the segments' copies are the recorded ones
+    copies: dict[str, tuple[bytes, str]] = {}
+    for sc in scans:
+        for k, v in sc.attachments.items():
+            copies.setdefault(k, (v, sc.name))
+    entries = {"rig.toml": (manifest or {}).get("rig_layout")}
+    entries.update({f"calib/{c}.json": ((manifest or {}).get("calibrations") or {}).get(c) for c in cameras})
+    rig = None
+    calibs: dict[str, bytes] = {}
+    for rel, entry in entries.items():
+        if entry is None and rel not in copies and not (root / rel).exists():
+            continue
+        data = _recorded_file(root, rel, (entry or {}).get("crc32"), copies, rep.notes)
+        if data is None:
+            continue
+        if rel == "rig.toml":
+            rig = data
+        else:
+            calibs[rel[len("calib/"):-len(".json")]] = data
+
+    plan = _salvage_plan(scans, cameras, rep)
     status = info["status"] if info["status"] in STATUSES else "interrupted"
     reason = info["reason"] if info["status"] in STATUSES else "the writer stopped without closing the session"
     tmp = root / REPAIR_TMP
@@ -2195,30 +2685,62 @@ def _repair(root: Path, keep_backup: bool, progress: Progress | None) -> RepairR
                             progress("rewrite", written, n_sets)
             rep.salvaged += [s.index for s in good]
         w.close(status, reason)
+        (tmp / RESERVE).unlink(missing_ok=True)
+        check = verify_session(tmp)
+        if not check.ok:
+            raise SessionError(f"{root}: the repaired copy does not verify ({check.problems[0]}); nothing was "
+                               f"changed")
+        moves = _plan_moves(root, tmp)
+        atomic_write_bytes(tmp / REPAIR_JOURNAL, json.dumps({
+            "discard_original": bool(discard_original),
+            "moves": [[None if n is None else str(n.relative_to(tmp)), str(d.relative_to(root)),
+                       None if o is None else str(o.relative_to(root))] for n, d, o in moves]}).encode())
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    # swap: originals to the backup folder, the new files in, then drop the backup
-    backup = root / REPAIR_BACKUP
-    backup.mkdir()
-    moved = [n for n in (MANIFEST, SEGMENTS, "rig.toml", "calib") if (root / n).exists()]
-    for n in moved:
-        os.replace(root / n, backup / n)
-    _fsync_dir(root)
-    for item in tmp.iterdir():
-        if item.name != RESERVE:
-            os.replace(item, root / item.name)
-    _fsync_dir(root)
+    # from here on the swap is journalled: a repair killed now is finished by the next one
+    _apply_moves(root, moves, discard_original)
     shutil.rmtree(tmp, ignore_errors=True)
     (root / RESERVE).unlink(missing_ok=True)
-    if keep_backup:
-        dst = root / f"backup-{datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')}"
-        os.replace(backup, dst)
-        rep.backup = dst
-    else:
-        shutil.rmtree(backup)
+    if not discard_original:
+        rep.originals = [o for _, _, o in moves if o is not None]
     rep.status = status
     return rep
+
+
+def _plan_moves(root: Path, tmp: Path) -> list[tuple[Path | None, Path, Path | None]]:
+    """The swap of a verified repaired copy ``tmp`` into ``root``: (new, dst, orig) for every file
+    that changes (segments, rig.toml, calib/, the manifest last); every file replaced or left
+    over is kept as ``orig``. A segment adopted as it was (the same file) is not moved."""
+    taken: set[Path] = set()
+    moves: list[tuple[Path | None, Path, Path | None]] = []
+
+    def move(new: Path | None, dst: Path) -> None:
+        there = dst.exists() or dst.is_symlink()
+        moves.append((new, dst, _orig_name(dst, taken) if there else None))
+
+    new_segs = sorted((tmp / SEGMENTS).glob("*.mcap"))
+    for n in new_segs:
+        d = root / SEGMENTS / n.name
+        if d.exists() and os.path.samefile(d, n):
+            continue
+        move(n, d)
+    names = {n.name for n in new_segs}
+    for d in sorted((root / SEGMENTS).glob("*.mcap")) if (root / SEGMENTS).is_dir() else []:
+        if d.name not in names:
+            move(None, d)
+    for n in [tmp / "rig.toml"] + sorted((tmp / "calib").glob("*.json")):
+        if not n.is_file():
+            continue
+        d = root / n.relative_to(tmp)
+        try:
+            if d.read_bytes() == n.read_bytes():
+                continue
+        except OSError:
+            pass
+        move(n, d)
+    move(tmp / MANIFEST, root / MANIFEST)
+    return moves
 
 
 # ---- export --------------------------------------------------------------------------------------
@@ -2228,45 +2750,93 @@ class ExportReport:
     outdir: Path
     sets: int
     images: int
+    skipped: list[str] = field(default_factory=list)  # one line per image or set not exported, and why
+
+
+def _export_error(path: Path, exc: OSError, n: int) -> SessionError:
+    done = f"the {n} image(s) exported before it are whole"
+    if exc.errno in _DISK_FULL:
+        return SessionError(f"{path}: disk full ({exc.strerror}); {done}; free some space and export again")
+    return SessionError(f"{path}: cannot write ({exc.strerror or exc}); {done}")
 
 
 def export_session(path: str | os.PathLike, outdir: str | os.PathLike, *, progress: Progress | None = None) -> ExportReport:
     """Write a session as plain files: ``outdir/<camera>/<set:06d>.png`` (16-bit PNG for uint16
     images; 2- or 5+-channel images, which PNG cannot hold, as ``.npy``) and ``outdir/timestamps.csv``
     with one row per set and camera: set, camera, timestamp_ns, sequence, skew_ns, complete
-    (timestamp and sequence empty for a camera missing from the set)."""
+    (timestamp and sequence empty for a camera missing from the set).
+
+    Every file is written atomically (a temporary name, then renamed), so an export stopped by a
+    full disk (:class:`SessionError`, one line) or a kill leaves only whole files. A damaged session
+    is exported as far as it is readable: an image that fails its checksum, or a set its segment
+    does not hold, is skipped and named in ``skipped`` (the session is only read, so read-only media
+    do). Output paths are built from the manifest's checked camera names and never leave ``outdir``."""
     import cv2
 
-    from panocal.io.atomic import atomic_write_text
+    from panocal.io.names import output_path
 
     out = Path(outdir)
+    if out.exists() and not out.is_dir():
+        raise SessionError(f"{out}: exists and is not a folder")
     n_images = 0
+    skipped: list[str] = []
     with SessionReader(path) as r:
-        for cam in r.cameras:
-            (out / cam).mkdir(parents=True, exist_ok=True)
+        try:
+            for cam in r.cameras:
+                output_path(out, cam).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise _export_error(out, exc, 0) from None
         rows = []
         for i in range(len(r)):
-            cs = r.read_set(i)
+            e = r.set_info(i)
+            index = int(e["index"])
+            try:
+                k, scan, loc = r._locate(i)
+            except SessionError as exc:
+                skipped.append(f"set {index}: {str(exc).split(': ', 1)[-1]}")
+                continue
+            rec = loc.record
             for cam in r.cameras:
-                fr = cs.frames.get(cam)
+                fr = rec["frames"].get(cam)
+                frame = None
                 if fr is not None:
-                    img = fr.image
+                    try:
+                        frame = r._read_frame(k, scan, loc, cam, fr)
+                    except SessionError as exc:
+                        where = f"{scan.path}: set {index} camera {cam}: "
+                        msg = str(exc)
+                        skipped.append(f"set {index} camera {cam}: {msg[len(where):] if msg.startswith(where) else msg}")
+                if frame is not None:
+                    img = frame.image
                     ch = 1 if img.ndim == 2 else img.shape[2]
+                    target = output_path(out, cam, f"{index:06d}.{'png' if ch in (1, 3, 4) else 'npy'}")
                     if ch in (1, 3, 4):
                         ok, buf = cv2.imencode(".png", img)
                         if not ok:
-                            raise SessionError(f"{out / cam}: cannot encode set {cs.index} as PNG")
-                        (out / cam / f"{cs.index:06d}.png").write_bytes(buf.tobytes())
+                            skipped.append(f"set {index} camera {cam}: cannot be encoded as PNG")
+                            frame = None
+                        data = buf.tobytes() if ok else b""
                     else:
-                        np.save(out / cam / f"{cs.index:06d}.npy", img)
-                    n_images += 1
-                rows.append([cs.index, cam, "" if fr is None else fr.timestamp_ns, "" if fr is None else fr.sequence,
-                             cs.skew_ns, int(cs.complete)])
+                        b = io.BytesIO()
+                        np.save(b, img, allow_pickle=False)
+                        data = b.getvalue()
+                    if frame is not None:
+                        try:
+                            atomic_write_bytes(target, data)
+                        except OSError as exc:
+                            raise _export_error(target, exc, n_images) from None
+                        n_images += 1
+                rows.append([index, cam, "" if frame is None else frame.timestamp_ns,
+                             "" if frame is None else frame.sequence, int(rec.get("skew_ns", 0)),
+                             int(not rec.get("missing"))])
             if progress is not None:
                 progress("export", i + 1, len(r))
         buf = io.StringIO()
         wr = csv.writer(buf, lineterminator="\n")
         wr.writerow(["set", "camera", "timestamp_ns", "sequence", "skew_ns", "complete"])
         wr.writerows(rows)
-        atomic_write_text(out / "timestamps.csv", buf.getvalue())
-        return ExportReport(outdir=out, sets=len(r), images=n_images)
+        try:
+            atomic_write_bytes(out / "timestamps.csv", buf.getvalue().encode("utf-8"))
+        except OSError as exc:
+            raise _export_error(out / "timestamps.csv", exc, n_images) from None
+        return ExportReport(outdir=out, sets=len(r), images=n_images, skipped=skipped)

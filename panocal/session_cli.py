@@ -2,7 +2,7 @@
 
     panocal session info SESSION
     panocal session verify SESSION
-    panocal session repair SESSION [--keep-backup]
+    panocal session repair SESSION [--discard-original]
     panocal session export SESSION -o OUT
 
 SESSION is a session folder (manifest.json, rig.toml, calib/, segments/*.mcap; the segments open in
@@ -10,8 +10,12 @@ Foxglove, one image topic per camera). ``info`` reads only the manifest: cameras
 rate, dropped frames, skew, size and how the recording ended. ``verify`` reads everything and checks
 every image's checksum; it prints one line per problem and exits with status 1 when there is any.
 ``repair`` salvages every complete set of a session whose recorder was killed or whose files were
-damaged, and rewrites a consistent manifest. ``export`` writes OUT/<camera>/<set>.png (16-bit PNG
-for 16-bit images) and OUT/timestamps.csv.
+damaged (it reads on past a damaged record, so only the sets the damage touches are lost), puts back
+an edited rig.toml or calibration from the segments' own copy, and rewrites a consistent manifest;
+it never destroys its input: every file it replaces is kept beside it as <file>.orig unless
+--discard-original is given. ``export`` writes OUT/<camera>/<set>.png (16-bit PNG for 16-bit images)
+and OUT/timestamps.csv, each file atomically; it exports every good image of a damaged session, lists
+what it skipped and then exits with status 1.
 """
 
 from __future__ import annotations
@@ -31,7 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     v.add_argument("session", metavar="SESSION", help="session folder")
     r = sub.add_parser("repair", help="salvage the complete sets of a damaged or unclosed session")
     r.add_argument("session", metavar="SESSION", help="session folder")
-    r.add_argument("--keep-backup", action="store_true", help="keep the original files in SESSION/backup-<time>/")
+    r.add_argument("--discard-original", action="store_true",
+                   help="delete the files the repair replaced (by default each is kept beside it as <file>.orig)")
+    # the originals are always kept now (as <file>.orig); the old flag that asked for it still parses
+    r.add_argument("--keep-backup", action="store_true", help=argparse.SUPPRESS)
     e = sub.add_parser("export", help="write OUT/<camera>/<set>.png and OUT/timestamps.csv")
     e.add_argument("session", metavar="SESSION", help="session folder")
     e.add_argument("-o", "--out", required=True, metavar="OUT", help="output folder")
@@ -117,7 +124,7 @@ def _run_repair(args) -> int:
 
     err = Console(stderr=True)
     with stage_progress(err) as (_bar, progress):
-        rep = repair_session(args.session, keep_backup=args.keep_backup, progress=progress)
+        rep = repair_session(args.session, discard_original=args.discard_original, progress=progress)
     out = Console()
     for d in rep.dropped:
         _print(out, f"dropped: {d}")
@@ -137,7 +144,15 @@ def _run_export(args) -> int:
     err = Console(stderr=True)
     with stage_progress(err) as (_bar, progress):
         rep = export_session(args.session, args.out, progress=progress)
-    _print(Console(), f"exported {rep.images} image(s) of {rep.sets} set(s) to {rep.outdir} (timestamps.csv beside them)")
+    out = Console()
+    for s in rep.skipped:
+        _print(out, f"skipped: {s}")
+    _print(out, f"exported {rep.images} image(s) of {rep.sets} set(s) to {rep.outdir} (timestamps.csv beside them)")
+    if rep.skipped:
+        from panocal.capture.session import SessionError
+
+        raise SessionError(f"{args.session}: {len(rep.skipped)} image(s) skipped (damaged or missing; listed above), "
+                           f"the others are exported to {rep.outdir}")
     return 0
 
 

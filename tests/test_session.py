@@ -365,9 +365,12 @@ def test_repair_manifest_behind_and_ahead(tmp_path):
     assert len(SessionReader(a)) == 3
     probs = verify_session(a).problems
     assert any("set 3 complete in the segment but not in the manifest" in p for p in probs), probs
-    rep = repair_session(a, keep_backup=True)
-    assert rep.salvaged == [0, 1, 2, 3] and rep.dropped == [] and rep.backup.is_dir()
-    assert (rep.backup / "segments" / "000000.mcap").exists()
+    seg_before = (a / "segments" / "000000.mcap").read_bytes()
+    rep = repair_session(a)
+    assert rep.salvaged == [0, 1, 2, 3] and rep.dropped == []
+    assert (a / "segments" / "000000.mcap.orig").read_bytes() == seg_before  # the input is kept
+    assert (a / "manifest.json.orig").read_bytes() == before
+    assert set(rep.originals) == {a / "segments" / "000000.mcap.orig", a / "manifest.json.orig"}
     assert verify_session(a).ok
     for got, want in zip(SessionReader(a), sets):
         assert_same_set(got, want)
