@@ -351,6 +351,13 @@ def _draw_poses(model, board: Board, m: int, rng: np.random.Generator, distance,
     return T_from_R_t(R, t)
 
 
+def _check_draws(name: str, value, minimum: int) -> int:
+    """A count of poses or draws (not a board side, so not capped as one): an integer >= ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ParameterError(f"random_board_poses: {name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
 def random_board_poses(model, board: Board, n: int, *, rng: np.random.Generator,
                        distance: tuple[float, float] = (0.4, 1.2), tilt_deg: tuple[float, float] = (0.0, 50.0),
                        roll_deg: tuple[float, float] = (-180.0, 180.0), wholly_visible: bool = True,
@@ -383,14 +390,14 @@ def random_board_poses(model, board: Board, n: int, *, rng: np.random.Generator,
     ParameterError
         For bad ranges, or when ``max_tries`` draws do not give ``n`` wholly visible poses.
     """
-    n = _check_count("random_board_poses", "n", n, minimum=0)
+    n = _check_draws("n", n, minimum=0)
     distance = _check_range("distance", distance, 1e-9, math.inf)
     tilt = _check_range("tilt_deg", tilt_deg, 0.0, 90.0)
     roll = _check_range("roll_deg", roll_deg, -360.0, 360.0)
     if image_size is None:
         image_size = (int(round(2 * model.cx + 1)), int(round(2 * model.cy + 1)))
     width, height = image_size
-    max_tries = 200 * n + 200 if max_tries is None else _check_count("random_board_poses", "max_tries", max_tries, 1)
+    max_tries = 200 * n + 200 if max_tries is None else _check_draws("max_tries", max_tries, minimum=1)
     if not wholly_visible:
         return _draw_poses(model, board, n, rng, distance, tilt, roll)
     kept: list[NDArray] = []
