@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         if args.auto:
             session.set_auto(True)
         server.start()
-        console.print(f"panocal wizard: open {server.page_url}  (output in {escape(str(Path(args.out)))}; Ctrl-C stops)",
+        console.print(f"panocal wizard: open {escape(server.page_url)}  (output in {escape(str(Path(args.out)))}; Ctrl-C stops)",
                       soft_wrap=True, highlight=False)
         if args.host not in ("127.0.0.1", "localhost", "::1"):
             console.print(f"[yellow]warning[/yellow] serving on {escape(args.host)}: other machines can reach the "
