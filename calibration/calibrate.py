@@ -3,13 +3,16 @@
 :func:`calibrate_images` runs the whole thing on images in memory or on disk:
 
 1. read the images (an unreadable or corrupt file is skipped with a warning naming it);
-2. find the mirror's rim and hole circles, and make a rough model from them;
-3. detect the board in every image, on the raw image and on perspective views unwarped with the
-   current model;
-4. fit (:func:`panocal.calibration.fit.fit_calibration`);
-5. re-detect the board where it was not found, with the fitted model, and refit while that finds
+2. set identical images aside (a copy adds no information, but a fit would count it);
+3. find the mirror's rim and hole circles, and make a rough model from them;
+4. detect the board in every image, on the raw image and on perspective views unwarped with the
+   current model, and set near-duplicate views aside (:mod:`panocal.calibration.duplicates`, the
+   wizard's rule): one view of each board position is used, and the result says how many were
+   dropped;
+5. fit (:func:`panocal.calibration.fit.fit_calibration`);
+6. re-detect the board where it was not found, with the fitted model, and refit while that finds
    more views;
-6. check the coverage of the mirror image, and say what to capture next when it is poor.
+7. check the coverage of the mirror image, and say what to capture next when it is poor.
 """
 
 from __future__ import annotations
@@ -21,11 +24,13 @@ from typing import Callable, Iterable
 import numpy as np
 from numpy.typing import NDArray
 
-from panocal.calibration.boards import Board
+from panocal.calibration.boards import Board, Checkerboard
+from panocal.calibration.duplicates import duplicate_threshold_px, find_duplicates, identical_images
 from panocal.calibration.detect import detect_board, estimate_mirror_circle, rough_model
 from panocal.calibration.fit import FitOptions, MirrorPrior, fit_calibration
 from panocal.calibration.result import CalibResult, Detection
 from panocal.errors import PanocalError
+from panocal.io.images import DEFAULT_MAX_PIXELS, read_image
 
 __all__ = ["CalibrationError", "calibrate_images", "read_images"]
 
@@ -34,17 +39,18 @@ class CalibrationError(PanocalError):
     """Calibration is impossible with this input; the message says what to do."""
 
 
-def read_images(paths: Iterable[str | Path], warn: Callable[[str], None] = lambda m: None) -> dict[str, NDArray]:
+def read_images(paths: Iterable[str | Path], warn: Callable[[str], None] = lambda m: None, *,
+                max_pixels: int = DEFAULT_MAX_PIXELS) -> dict[str, NDArray]:
     """Read images by path, keeping their depth (grey or colour, 8 or 16 bit).
 
-    Files that cannot be read are reported through ``warn`` (one line naming the file) and skipped.
+    Each image's size is checked from its header first (:func:`panocal.io.images.read_image`):
+    one of more than ``max_pixels`` pixels is not decoded. Files that cannot be read are reported
+    through ``warn`` (one line naming the file) and skipped.
     """
-    from panocal.unwarp import read_image
-
     out = {}
     for p in paths:
         try:
-            out[str(p)] = read_image(Path(p))
+            out[str(p)] = read_image(Path(p), max_pixels)
         except PanocalError as exc:
             warn(f"skipped {exc}")
     return out
@@ -53,7 +59,8 @@ def read_images(paths: Iterable[str | Path], warn: Callable[[str], None] = lambd
 def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorPrior = MirrorPrior(),
                      options: FitOptions = FitOptions(), max_rounds: int = 3, min_coverage: float = 0.5,
                      progress: Callable[[str, int, int], None] | None = None,
-                     warn: Callable[[str], None] = lambda m: None) -> CalibResult:
+                     warn: Callable[[str], None] = lambda m: None, drop_duplicates: bool = True,
+                     duplicate_px: float | None = None) -> CalibResult:
     """Calibrate one camera from its board images.
 
     Parameters
@@ -66,10 +73,15 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
     min_coverage : fraction of the mirror image's sectors that must hold corners.
     progress : ``progress(stage, done, total)`` for a progress bar.
     warn : receives one-line warnings (skipped images).
+    drop_duplicates : use one view of each board position: identical images and near-duplicate
+        views (mean corner distance at most ``duplicate_px``, default 2 % of the image's shorter
+        side) are not used, each with a reason naming the view it repeats.
+    duplicate_px : the near-duplicate threshold, px.
 
     Returns
     -------
-    CalibResult; its ``message`` explains a failure.
+    CalibResult; its ``message`` explains a failure and says how many duplicates were dropped
+    (``n_duplicates``).
 
     Raises
     ------
@@ -90,16 +102,34 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
     size = sizes.pop()
     names = list(images)
     report = progress or (lambda stage, i, n: None)
+    same = identical_images(images) if drop_duplicates else {}
+    distinct = [n for n in names if n not in same]
 
-    circle = estimate_mirror_circle(list(images.values()))
+    circle = estimate_mirror_circle([images[n] for n in distinct])
     # without the mirror's circle there is no rough model: detect on the raw images only, then
     # with the fitted model
     model = rough_model(circle, size) if circle.ok else None
     detections: list[Detection] = []
     for i, name in enumerate(names):
         report("detect", i, len(names))
+        if name in same:
+            detections.append(Detection(file=name, found=False, reason=f"duplicate of {same[name]} (identical image)"))
+            continue
         detections.append(detect_board(images[name], board, model=model, file=name, circle=circle))
     report("detect", len(names), len(names))
+    n_corners = len(board.object_points()) if isinstance(board, Checkerboard) else None
+    dup_px = duplicate_threshold_px(size, duplicate_px)
+    dropped = set(same)
+
+    def drop_near_duplicates() -> None:
+        if not drop_duplicates:
+            return
+        for k, (j, d) in find_duplicates(detections, dup_px, n_corners=n_corners).items():
+            detections[k] = Detection(file=names[k], found=False, method=detections[k].method,
+                                      reason=f"duplicate of {names[j]} (corners {d:.1f} px <= {dup_px:.1f} px apart)")
+            dropped.add(names[k])
+
+    drop_near_duplicates()
 
     found = [d for d in detections if d.found]
     if not found:
@@ -110,7 +140,7 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
     for _round in range(max_rounds - 1):
         if result.model is None:
             break
-        missing = [k for k, d in enumerate(detections) if not d.found]
+        missing = [k for k, d in enumerate(detections) if not d.found and names[k] not in dropped]
         if not missing:
             break
         gained = 0
@@ -123,8 +153,13 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
         report("re-detect", len(missing), len(missing))
         if not gained:
             break
+        drop_near_duplicates()
         result = fit_calibration(detections, board, size, prior=prior, options=options, circle=circle,
                                  init_model=result.model if result.ok else None)
+    if dropped:
+        result = replace(result, n_duplicates=len(dropped),
+                         message=f"{result.message}; {len(dropped)} duplicate view(s) dropped (one view of each "
+                                 "board position is used)")
     if not result.ok:
         return result
     return _check_coverage(result, min_coverage)

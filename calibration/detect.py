@@ -120,10 +120,9 @@ def _single_or_many(images) -> list:
 
 def _load(image, name: str = "image") -> NDArray:
     if isinstance(image, (str, Path)):
-        img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise PanocalError(f"{image}: cannot read the image")
-        return img
+        from panocal.io.images import read_image
+
+        return read_image(image)  # the header's size checked before decoding
     return np.asarray(image)
 
 
@@ -1451,7 +1450,8 @@ def detect_all(images, board: Board, *, model=None, files: Sequence[str] | None 
 
     Parameters
     ----------
-    images : sequence of (H, W[, C]) images, or of file names (read with ``cv2.imread``).
+    images : sequence of (H, W[, C]) images, or of file names (read with
+        :func:`panocal.io.images.read_image`, within its default pixel limit).
     board : the board.
     model : current camera model, or None.
     files : names for the results (default: the file names, or ``"0"``, ``"1"``, ...).

@@ -110,6 +110,8 @@ class CalibResult:
         ``"relative: b = 1 (no datasheet value given)"``.
     param_names : names of the fitted intrinsic parameters, in the order of ``covariance``.
     covariance : (P, P) covariance of those parameters.
+    n_duplicates : views dropped as duplicates of another view (identical images or near-duplicate
+        board positions, :mod:`panocal.calibration.duplicates`); their ``reason`` names the view kept.
     """
 
     ok: bool
@@ -124,6 +126,7 @@ class CalibResult:
     scale: str = ""
     param_names: tuple[str, ...] = ()
     covariance: NDArray | None = None
+    n_duplicates: int = 0
 
     def __bool__(self) -> bool:
         return self.ok
@@ -139,6 +142,8 @@ class CalibResult:
         meta = {"board": repr(self.board), "scale": self.scale}
         if self.fixed:
             meta["held_fixed"] = dict(self.fixed)
+        if self.n_duplicates:
+            meta["duplicate_views_dropped"] = int(self.n_duplicates)
         meta.update(metadata or {})
         return Calibration(model=self.model, camera_name=camera_name, image_size=self.image_size,
                            sigma=dict(self.sigma), rms_px=self.rms_px, views=[v.record() for v in self.views],

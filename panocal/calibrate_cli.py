@@ -10,6 +10,10 @@ without one they are reported relative to b = 1. --mirror-ratio gives the datash
 needed to fit lens distortion meaningfully (distortion and xi are degenerate together).
 
 Unreadable images are skipped with a warning; the exit status is 0 when the calibration succeeded.
+Images are checked from their header before decoding: one of more than --max-pixels pixels (default
+100M) is skipped. Duplicate views (identical images, or the board where another view has it: mean
+corner distance within 2 % of the image's shorter side, the wizard's rule) would make the fit look
+surer than it is: one view of each is used, and the output says how many were dropped.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from panocal.calibration.boards import parse_board
 from panocal.calibration.fit import FitOptions, MirrorPrior
 from panocal.errors import PanocalError
 from panocal.io import save_calibration
+from panocal.io.images import add_max_pixels_argument, parse_max_pixels
 from panocal.progress import stage_progress
 from panocal.terminal import Console
 
@@ -54,6 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     e = parser.add_argument_group("exports")
     e.add_argument("--export-opencv", metavar="YAML", help="also write cv2.omnidir's K, xi, D (FileStorage YAML)")
     e.add_argument("--export-colmap", metavar="DIR", help="also write a COLMAP EUCM camera (cameras.txt)")
+    add_max_pixels_argument(parser)
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
@@ -77,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
     from panocal.unwarp import collect_inputs
 
     console = Console(stderr=True)
+    max_pixels = parse_max_pixels(args.max_pixels)
     board = parse_board(args.board)
     _check_outputs(args)
     prior = MirrorPrior(a=args.mirror_a, b=args.mirror_b, e=args.mirror_e, rim_radius=args.rim_radius,
@@ -90,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     def warn(msg: str) -> None:
         console.print(f"[yellow]warning[/yellow] {escape(msg)}", soft_wrap=True, highlight=False)
 
-    images = read_images(files, warn=warn)
+    images = read_images(files, warn=warn, max_pixels=max_pixels)
     with stage_progress(console) as (_, progress):
         result = calibrate_images(images, board, prior=prior, options=options, progress=progress, warn=warn)
 
@@ -100,8 +107,11 @@ def run(args: argparse.Namespace) -> int:
         index = write_report(result, args.report, images=images)
         console.print(f"report: {escape(str(index))}", soft_wrap=True, highlight=False)
     for v in result.views:
-        if not v.used:
+        if not v.used and not (v.reason or "").startswith("duplicate of "):
             console.print(f"  not used: {escape(v.file)}: {escape(v.reason or '')}", soft_wrap=True, highlight=False)
+    if result.n_duplicates:
+        console.print(f"  dropped {result.n_duplicates} duplicate view(s): copies of another view's board position, "
+                      "one of each used (each named in the calibration file's views)", soft_wrap=True, highlight=False)
     if not result.ok:
         raise PanocalError(result.message)
     path = save_calibration(args.out, result.to_calibration(camera_name=args.camera_name))

@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--accept-derotation", action="store_true", help="let derotatable tilts pass the check")
     parser.add_argument("--noise-px", type=float, default=0.5, help="panorama noise for the uncertainties (px)")
     parser.add_argument("--min-views", type=int, default=3, help="cameras a point needs (default 3)")
+    from panocal.io.images import add_max_pixels_argument
+
+    add_max_pixels_argument(parser)
 
 
 def _images_by_camera(inputs, names) -> dict[str, Path]:
@@ -74,7 +77,10 @@ def run(args: argparse.Namespace) -> int:
                            f"{', '.join(files) or 'none'}")
     if missing:
         console.print(f"[yellow]warning[/yellow] no image for camera(s) {escape(', '.join(missing))}", highlight=False)
-    images = {n: read_image(p) for n, p in files.items()}
+    from panocal.io.images import parse_max_pixels
+
+    max_pixels = parse_max_pixels(args.max_pixels)
+    images = {n: read_image(p, max_pixels) for n, p in files.items()}
     # the check's derotations put every camera into the layout's frame
     poses = check.poses({n: calibs[n] for n in files})
     with stage_progress(console) as (_, progress):

@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--reference", help="camera that fixes the gauge (default: the one seeing most boards)")
     c.add_argument("--refine-intrinsics", action="store_true", help="also refine f, cx, cy and b/a of every camera")
     c.add_argument("--accept-derotation", action="store_true", help="let derotatable tilts pass the check")
+    from panocal.io.images import add_max_pixels_argument
+
+    add_max_pixels_argument(c)
 
     k = sub.add_parser("check", help="check calibrated camera poses against the layout")
     k.add_argument("--rig", required=True, metavar="LAYOUT", help="layout file or built-in layout name")
@@ -138,9 +141,11 @@ def _run_calibrate(args) -> int:
     from panocal.rigs.calibrate import calibrate_rig
     from panocal.rigs.check import check_rig_calibrations
     from panocal.rigs.layout import load_layout
+    from panocal.io.images import parse_max_pixels
     from panocal.unwarp import read_image
 
     console = Console(stderr=True)
+    max_pixels = parse_max_pixels(args.max_pixels)
     from panocal.io.outputs import check_output_dir
 
     check_output_dir(args.out, "-o")
@@ -164,7 +169,7 @@ def _run_calibrate(args) -> int:
                     continue
                 done += 1
                 try:
-                    img = read_image(per[s])
+                    img = read_image(per[s], max_pixels)
                 except PanocalError as exc:
                     bar.console.print(f"[yellow]warning[/yellow] skipped {escape(str(exc))}", soft_wrap=True,
                                       highlight=False)

@@ -4,9 +4,16 @@
                    INPUT... -o OUTDIR
 
 INPUT is image files or folders of them. Each output keeps the input's bit depth and channels and is
-written as OUTDIR/<name>_<projection>.png (16-bit PNG for 16-bit input, TIFF for float input).
-Files that cannot be read are reported by name and skipped; the exit status is 0 when every file
-was unwarped, 1 when any failed.
+written as OUTDIR/<name>_<projection>.png (16-bit PNG for 16-bit input, TIFF for float input), in
+the input's folder relative to the folder all inputs share: `unwarp shots/` writes OUTDIR/a_equirect.png
+for shots/a.png, and `unwarp day1/cam_a day1/cam_b` writes OUTDIR/cam_a/... and OUTDIR/cam_b/..., so
+two inputs of the same name never overwrite each other. Two inputs that would still write the same
+output (img.png and img.tif side by side) are refused before anything is written.
+
+Images are checked from their header first: one of more than --max-pixels pixels (default 100M) is
+not decoded. A file that cannot be read (missing, corrupt, too large, of another size than the
+calibration's) is reported by name in one line and skipped; the others are unwarped. The exit status
+is 0 when every file was unwarped, 1 when any was skipped (the last line says how many).
 
 A rig calibration file (``panocal rig calibrate``) holds the camera's pose in the rig, T_rig_cam:
 its rotation derotates the panorama into the rig frame, so that the panoramas of a slightly tilted
@@ -17,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from pathlib import Path
 
 import cv2
@@ -28,6 +36,8 @@ from panocal.errors import PanocalError
 from panocal.terminal import Console  # emoji codes off: paths print verbatim
 from panocal.io import load_calibration
 from panocal.io.atomic import atomic_write_bytes
+from panocal.io.images import DEFAULT_MAX_PIXELS, add_max_pixels_argument, parse_max_pixels
+from panocal.io.images import read_image as _read_image
 from panocal.panorama import PROJECTION_NAMES, PanoramaSpec, get_unwarper
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp", ".exr"}
@@ -47,6 +57,66 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fixed-point", action="store_true", help="fixed-point maps (faster, 1/32 px positions)")
     parser.add_argument("--no-derotate", action="store_true",
                         help="ignore the rig pose in the calibration file (no derotation into the rig frame)")
+    add_max_pixels_argument(parser)
+
+
+#: the largest output side, px (as the largest image side a file may declare)
+MAX_SIDE = 100_000
+
+
+def check_arguments(args: argparse.Namespace, max_pixels: int) -> None:
+    """Refuse non-finite or absurd numeric flags, one line naming the flag (PanocalError)."""
+    def bad(flag: str, want: str, got) -> PanocalError:
+        return PanocalError(f"{flag}: must be {want}, got {got!r}")
+
+    for flag, v in (("--width", args.width), ("--height", args.height)):
+        if v is not None and not 2 <= v <= MAX_SIDE:
+            raise bad(flag, f"an integer from 2 to {MAX_SIDE} px", v)
+    ranges = (("--azimuth-deg", args.azimuth_deg, -360.0, 360.0, "a number of degrees in [-360, 360]"),
+              ("--elevation-deg", args.elevation_deg, -90.0, 90.0, "a number of degrees in [-90, 90]"),
+              ("--fov-deg", args.fov_deg, 0.0, 180.0, "a number of degrees in (0, 180)"))
+    for flag, v, lo, hi, want in ranges:
+        if not (math.isfinite(v) and lo <= v <= hi) or (flag == "--fov-deg" and v in (lo, hi)):
+            raise bad(flag, want, v)
+    if args.width is not None:
+        w = args.width
+        h = (args.height or w) if args.projection == "perspective" else (args.height or w // 2)
+        if w * h > max_pixels:
+            raise PanocalError(f"--width: a {w}x{h} px output is over the limit of {max_pixels / 1e6:g} megapixels "
+                               f"(--max-pixels)")
+
+
+def plan_outputs(files: list[Path], out_dir: Path, tag: str) -> list[tuple[Path, Path]]:
+    """``(input, output without its suffix)`` per distinct input file, the input tree mirrored under
+    ``out_dir`` relative to the folder all inputs share (see the module docstring).
+
+    The same file given twice is planned once; two files that would write the same output raise
+    PanocalError naming both, and no output can leave ``out_dir``."""
+    seen: set[str] = set()
+    unique: list[tuple[Path, Path]] = []
+    for f in files:
+        key = os.path.realpath(f)
+        if key not in seen:  # the file's own name is kept (a link's, not its target's)
+            seen.add(key)
+            unique.append((f, Path(os.path.realpath(f.parent)) / f.name))
+    if not unique:
+        return []
+    common = Path(os.path.commonpath([str(r.parent) for _, r in unique]))
+    real_out = os.path.realpath(out_dir)
+    planned: dict[str, Path] = {}
+    plan = []
+    for f, real in unique:
+        rel = real.parent.relative_to(common)
+        dst = out_dir.joinpath(*rel.parts, f"{real.stem}_{tag}")
+        if os.path.commonpath([real_out, os.path.realpath(dst)]) != real_out:
+            raise PanocalError(f"{f}: its output {dst} would leave the output folder {out_dir}")
+        key = os.path.normcase(str(dst)).casefold()
+        if key in planned:
+            raise PanocalError(f"{planned[key]} and {f} would both be written to {dst}.png; "
+                               "rename one or unwarp them separately")
+        planned[key] = f
+        plan.append((f, dst))
+    return plan
 
 
 def derotation(calib, source: str = "calibration") -> np.ndarray | None:
@@ -80,15 +150,11 @@ def collect_inputs(inputs: list[str]) -> list[Path]:
     return files
 
 
-def read_image(path: Path) -> np.ndarray:
-    """Read an image with its depth and channels, or raise PanocalError naming the file."""
-    if not path.exists():
-        raise PanocalError(f"{path}: no such file")
-    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data is not None and data.size else None
-    if img is None:
-        raise PanocalError(f"{path}: cannot read image (corrupt or unsupported format)")
-    return img
+def read_image(path: Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """Read an image with its depth and channels, or raise PanocalError naming the file: the
+    shared reader :func:`panocal.io.images.read_image` (header checked against ``max_pixels``
+    before decoding)."""
+    return _read_image(path, max_pixels)
 
 
 def write_image(path: Path, img: np.ndarray) -> Path:
@@ -102,6 +168,8 @@ def write_image(path: Path, img: np.ndarray) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
+    max_pixels = parse_max_pixels(args.max_pixels)
+    check_arguments(args, max_pixels)
     calib = load_calibration(args.calib)
     R = None if args.no_derotate else derotation(calib, args.calib)
     spec = PanoramaSpec(projection=args.projection, width=args.width, height=args.height,
@@ -113,28 +181,43 @@ def run(args: argparse.Namespace) -> int:
     if not files:
         raise PanocalError("no input images found in " + ", ".join(args.inputs))
     out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    plan = plan_outputs(files, out_dir, args.projection)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise PanocalError(f"-o {out_dir}: exists and is not a folder")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise PanocalError(f"-o {out_dir}: cannot create the output folder ({exc.strerror or exc})") from None
     failed: list[str] = []
     done = 0
     columns = (TextColumn("unwarp"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                TextColumn("{task.fields[name]}"))
     with Progress(*columns, console=console, transient=False) as progress:
-        task = progress.add_task("unwarp", total=len(files), name="")
-        for path in files:
-            progress.update(task, name=path.name)
+        task = progress.add_task("unwarp", total=len(plan), name="")
+        for path, dst in plan:
+            progress.update(task, name=escape(path.name))
             try:
-                img = read_image(path)
+                img = read_image(path, max_pixels)
                 size = calib.image_size or (img.shape[1], img.shape[0])
                 if (img.shape[1], img.shape[0]) != tuple(size):
                     raise PanocalError(f"{path}: image is {img.shape[1]}x{img.shape[0]} px but {args.calib} is "
                                        f"for {size[0]}x{size[1]}")
                 unwarper = get_unwarper(calib.model, spec, size, fixed_point=args.fixed_point)
-                write_image(out_dir / f"{path.stem}_{args.projection}.png", unwarper(img))
+                try:
+                    pano = unwarper(img)
+                except (cv2.error, MemoryError) as exc:
+                    raise PanocalError(f"{path}: cannot unwarp it ({type(exc).__name__}: "
+                                       f"{str(exc).strip().splitlines()[-1] if str(exc).strip() else ''})") from None
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                try:
+                    write_image(dst.with_name(dst.name + ".png"), pano)
+                except OSError as exc:
+                    raise PanocalError(f"{dst}: cannot write it ({exc.strerror or exc})") from None
                 done += 1
             except PanocalError as exc:
                 failed.append(str(exc))
                 progress.console.print(f"[red]skipped[/red] {escape(str(exc))}", soft_wrap=True, highlight=False)
             progress.advance(task)
-    console.print(f"unwarped {done} of {len(files)} image(s) into {out_dir}"
-                  + (f"; {len(failed)} failed" if failed else ""), soft_wrap=True, highlight=False)
+    console.print(escape(f"unwarped {done} of {len(plan)} image(s) into {out_dir}"
+                         + (f"; {len(failed)} skipped" if failed else "")), soft_wrap=True, highlight=False)
     return 1 if failed else 0

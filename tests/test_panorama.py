@@ -186,8 +186,9 @@ def test_cli_unwarps_files_and_folders_and_reports_bad_files(tmp_path, rng):
     assert "broken.png: cannot read image" in res.stderr + res.stdout
     assert "small.png: image is 320x320 px" in res.stderr + res.stdout
     assert "Traceback" not in res.stderr + res.stdout
-    a = cv2.imread(str(out / "a_equirect.png"), cv2.IMREAD_UNCHANGED)
-    b = cv2.imread(str(out / "b_equirect.png"), cv2.IMREAD_UNCHANGED)
+    # the input tree is mirrored relative to the inputs' common folder (tmp_path)
+    a = cv2.imread(str(out / "in" / "a_equirect.png"), cv2.IMREAD_UNCHANGED)
+    b = cv2.imread(str(out / "in" / "b_equirect.png"), cv2.IMREAD_UNCHANGED)
     assert a.dtype == np.uint8 and a.ndim == 2 and a.shape[1] == 512
     assert b.dtype == np.uint16 and b.shape[2] == 3
     # every good file gives exit status 0

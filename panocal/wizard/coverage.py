@@ -22,7 +22,8 @@ Auto-capture (:class:`AutoCaptureRules`)
     (:class:`SteadyTracker`). A steady view is kept when it adds coverage (it covers a cell that
     fewer than ``cell_target`` views cover, or a tilt bin no view has) and is not a near duplicate:
     its mean corner distance to every kept view is above ``duplicate_px``
-    (:func:`corner_distance`).
+    (:func:`corner_distance`, from :mod:`panocal.calibration.duplicates`: ``panocal calibrate``
+    drops duplicates by the same rule).
 
 Enough to calibrate (:class:`Criteria`)
     At least ``min_views`` views, corners in at least ``min_sectors`` of the sectors (any ring),
@@ -44,6 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from panocal.calibration.duplicates import corner_distance, duplicate_threshold_px
 from panocal.calibration.report import coverage_from_points, image_direction
 from panocal.errors import ParameterError, check_shape
 
@@ -84,7 +86,9 @@ class AutoCaptureRules:
                                  f"{self.steady_px}, {self.duplicate_px}")
 
     def duplicate_threshold_px(self, image_size: tuple[int, int]) -> float:
-        return float(self.duplicate_px) if self.duplicate_px is not None else 0.02 * min(image_size)
+        """The near-duplicate threshold, px: the rule ``panocal calibrate`` drops duplicates by
+        (:func:`panocal.calibration.duplicates.duplicate_threshold_px`)."""
+        return duplicate_threshold_px(image_size, self.duplicate_px)
 
 
 @dataclass(frozen=True)
@@ -266,38 +270,8 @@ def _tilt_bin_name(b: int) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# corner distances
+# steadiness (corner_distance lives in panocal.calibration.duplicates)
 # ---------------------------------------------------------------------------------------------
-def corner_distance(q_a: ArrayLike, ids_a: ArrayLike, q_b: ArrayLike, ids_b: ArrayLike, *,
-                    n_corners: int | None = None, min_common: int = 4) -> float:
-    """Mean distance between the corners two detections share, px (inf when they share too few).
-
-    With ``n_corners`` (a checkerboard's corner count), the board's half turn is allowed for: a
-    plain checkerboard's ids are known only up to it, so the smaller of the distances with ids
-    ``i`` and ``n_corners - 1 - i`` is taken.
-
-    Examples
-    --------
-    >>> q = np.array([[0.0, 0], [1, 0], [2, 0], [3, 0]])
-    >>> corner_distance(q, [0, 1, 2, 3], q + [0, 2], [0, 1, 2, 3])
-    2.0
-    >>> corner_distance(q[::-1], [0, 1, 2, 3], q, [0, 1, 2, 3], n_corners=4)
-    0.0
-    """
-    qa = check_shape(q_a, "N,2", "q_a")
-    qb = check_shape(q_b, "N,2", "q_b")
-    ia = np.asarray(ids_a, dtype=int).reshape(-1)
-    ib = np.asarray(ids_b, dtype=int).reshape(-1)
-    best = math.inf
-    turns = [ib] if n_corners is None else [ib, n_corners - 1 - ib]
-    for jb in turns:
-        common, xa, xb = np.intersect1d(ia, jb, return_indices=True)
-        if len(common) < min_common:
-            continue
-        best = min(best, float(np.mean(np.linalg.norm(qa[xa] - qb[xb], axis=1))))
-    return best
-
-
 class SteadyTracker:
     """Whether the board has held still: found in ``n_frames`` consecutive frames, moving less than
     ``max_motion_px`` between each of them.

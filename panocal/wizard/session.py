@@ -514,6 +514,7 @@ class WizardSession:
         from panocal.calibration.report import write_report
 
         result = calibrate_images(images, self.board, prior=self.prior, options=self.options,
+                                  duplicate_px=self.rules.duplicate_px,  # the rule the views were kept by
                                   progress=lambda stage, i, n: progress(f"{stage} {i}/{n}"))
         progress("writing the report")
         report_dir = output_path(self.out_dir, "report", st.name)
