@@ -172,6 +172,26 @@ class DiskFullError(SessionError):
 
 # ---- crc32 -------------------------------------------------------------------------------------
 
+try:  # zlib-ng's SIMD crc32 (PCLMULQDQ/VPCLMULQDQ): ~16 GB/s against zlib 1.2's 1.5-3.5 GB/s
+    from zlib_ng.zlib_ng import crc32 as _crc32
+except ImportError:  # pragma: no cover - zlib-ng is a dependency; zlib gives the same values
+    _crc32 = zlib.crc32
+
+
+def crc32(data, value: int = 0) -> int:
+    """``zlib.crc32(data, value)``, bit for bit (CRC-32/ISO-HDLC, the one of MCAP and of every
+    crc32 in a session), through zlib-ng's vectorised code when it is installed.
+
+    The writer computes one per image (48 MB per set of four 12-megapixel cameras): with zlib's
+    own that was the writer's main CPU cost, which decides its speed while another process takes
+    a core. Releases the GIL for large buffers, as zlib's does.
+
+    >>> crc32(b"123456789") == zlib.crc32(b"123456789") == 0xCBF43926
+    True
+    """
+    return _crc32(data, value)
+
+
 def _gf2_times(mat: list[int], vec: int) -> int:
     s = 0
     i = 0
@@ -563,7 +583,7 @@ class _Segment:
         n = _writev_all(self.fd, [p for p, _ in pieces])
         crc = self.crc
         for p, c in pieces:
-            crc = zlib.crc32(p, crc) if c is None else crc32_combine(crc, c, memoryview(p).nbytes)
+            crc = crc32(p, crc) if c is None else crc32_combine(crc, c, memoryview(p).nbytes)
         self.crc = crc
         self.offset += n
         return n
@@ -915,14 +935,14 @@ class SessionWriter:
         log_time = int(cs.timestamp_ns)
         # the images' crc32 are computed by a worker thread, each while the one before is written
         bodies = [_byte_view(img) for _, _, img in frames]
-        crcs = [self._crc_pool().submit(zlib.crc32, b) if b.nbytes >= _SMALL else None for b in bodies]
+        crcs = [self._crc_pool().submit(crc32, b) if b.nbytes >= _SMALL else None for b in bodies]
         try:
             frame_records = {}
             for (cam, fr, img), body, crc in zip(frames, bodies, crcs):
                 h, w, big, step = _image_layout(img)
                 enc = image_encoding(img, fr.metadata.get("encoding") if isinstance(fr.metadata.get("encoding"), str) else None)
                 head = _image_prefix(int(fr.timestamp_ns), cam, h, w, enc, big, step, img.nbytes)
-                crc = zlib.crc32(body) if crc is None else crc
+                crc = crc32(body) if crc is None else crc
                 seg.add_message(order[cam] + 1, index, log_time, int(fr.timestamp_ns), head, body, crc)
                 frame_records[cam] = {"timestamp_ns": int(fr.timestamp_ns), "sequence": int(fr.sequence),
                                       "shape": list(img.shape), "dtype": img.dtype.name, "encoding": enc,

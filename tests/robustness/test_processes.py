@@ -174,3 +174,55 @@ def test_a_worker_dies_with_its_parent(how, tmp_path):
             os.killpg(parent.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
+
+
+def test_the_writers_crc32_is_zlibs_bit_for_bit_and_several_times_faster(tmp_path, monkeypatch):
+    """The recorder's per-image crc32 (48 MB per set of four 12 MP cameras) was its main CPU cost,
+    which decides its speed while another process takes a core (bench/record.py). It now goes
+    through zlib-ng's vectorised crc32: the same values as zlib's (verify checks those), several
+    times faster, and it is what the writer uses for every image."""
+    import zlib
+
+    import numpy as np
+
+    import panocal.capture.session as S
+    from panocal.capture.base import CaptureSet, Frame
+
+    rng = np.random.default_rng(1)
+    for n in (0, 1, 7, 4096, 65537, 1 << 20):
+        b = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert S.crc32(b) == zlib.crc32(b)
+        assert S.crc32(b[n // 3:], S.crc32(b[:n // 3])) == zlib.crc32(b)  # running values chain alike
+        assert S.crc32(b, 0x12345678) == zlib.crc32(b, 0x12345678)
+    img16 = rng.integers(0, 65536, (300, 400), dtype=np.uint16)
+    assert S.crc32(memoryview(img16).cast("B")) == zlib.crc32(img16.tobytes())
+
+    big = memoryview(rng.integers(0, 256, 12_000_000, dtype=np.uint8)).cast("B")
+
+    def best(fn) -> float:
+        out = float("inf")
+        for _ in range(5):
+            t = time.perf_counter()
+            fn(big)
+            out = min(out, time.perf_counter() - t)
+        return out
+
+    fast, slow = best(S.crc32), best(zlib.crc32)
+    assert fast * 2.5 <= slow, f"crc32 of 12 MB: {fast * 1e3:.1f} ms, zlib's {slow * 1e3:.1f} ms"
+
+    # the writer computes every image's crc32 with it, and stores zlib's value
+    calls = []
+    real = S._crc32
+    monkeypatch.setattr(S, "_crc32", lambda data, value=0: calls.append(memoryview(data).nbytes) or real(data, value))
+    cams = ("c0", "c1")
+    imgs = [rng.integers(0, 256, (1200, 1000), dtype=np.uint8) for _ in cams]  # above the pool's 1 MiB
+    with S.SessionWriter(tmp_path / "s", cameras=cams) as w:
+        w.write_set(CaptureSet.from_frames(0, {c: Frame(im, c, 1000, 0, {}) for c, im in zip(cams, imgs)}, cams))
+    assert calls.count(imgs[0].nbytes) == len(cams)
+    assert S.verify_session(tmp_path / "s").ok
+    r = S.SessionReader(tmp_path / "s")
+    try:
+        cs = r.read_set(0)
+        assert all(np.array_equal(cs.frames[c].image, im) for c, im in zip(cams, imgs))
+    finally:
+        r.close()
