@@ -42,6 +42,28 @@ def add_mirror_arguments(parser: argparse.ArgumentParser, b_help: str = "transve
     g.add_argument("--mirror-ratio", type=float, help="the mirror's b/a (fixes its shape, i.e. xi)")
 
 
+#: the largest mirror size (a, b, e, rim radius) and b/a the datasheet options accept
+MAX_MIRROR_M = 1.0
+MAX_MIRROR_RATIO = 1e3
+
+
+def check_mirror_arguments(args: argparse.Namespace) -> None:
+    """The datasheet options finite, > 0 and within :data:`MAX_MIRROR_M` (sizes, m) or
+    :data:`MAX_MIRROR_RATIO` (b/a); else PanocalError, one line naming the flag."""
+    from panocal.io.limits import NumberError, check_number
+
+    for flag, value, high, unit in (("--mirror-a", args.mirror_a, MAX_MIRROR_M, "m"),
+                                    ("--mirror-b", args.mirror_b, MAX_MIRROR_M, "m"),
+                                    ("--mirror-e", args.mirror_e, MAX_MIRROR_M, "m"),
+                                    ("--rim-radius", args.rim_radius, MAX_MIRROR_M, "m"),
+                                    ("--mirror-ratio", args.mirror_ratio, MAX_MIRROR_RATIO, "")):
+        if value is not None:
+            try:
+                check_number(value, low=0.0, low_open=True, high=high, unit=unit)
+            except NumberError as exc:
+                raise PanocalError(f"{flag}: {exc}") from None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="+", metavar="IMAGE", help="board images (files or folders)")
     parser.add_argument("--board", required=True, help="checkerboard:COLSxROWS:SQUARE_M or "
@@ -84,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
 
     console = Console(stderr=True)
     max_pixels = parse_max_pixels(args.max_pixels)
+    check_mirror_arguments(args)
     board = parse_board(args.board)
     _check_outputs(args)
     prior = MirrorPrior(a=args.mirror_a, b=args.mirror_b, e=args.mirror_e, rim_radius=args.rim_radius,

@@ -333,3 +333,20 @@ def test_unwarp_output_folder_that_is_a_file_is_one_line(calib, tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert err == "panocal: -o taken: exists and is not a folder"
     assert (tmp_path / "taken").read_text() == "keep me"
+
+
+@pytest.mark.parametrize("flag,value", [
+    ("--mirror-b", "nan"), ("--mirror-b", "1e300"), ("--mirror-a", "-0.01"), ("--mirror-e", "inf"),
+    ("--rim-radius", "0"), ("--mirror-ratio", "nan"), ("--mirror-ratio", "1e9"),
+])
+def test_calibrate_refuses_absurd_mirror_flags_naming_the_flag(tmp_path, flag, value, capsys, monkeypatch):
+    """``--mirror-b 1e300`` was accepted, and nan was refused as "mirror prior: b ..." without the flag."""
+    from panocal.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    cv2.imwrite(str(tmp_path / "a.png"), _image())
+    assert main(["calibrate", "--board", "checkerboard:9x6:0.06", "a.png", "-o", "c.json", f"{flag}={value}"]) == 1
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"panocal: {flag}: "), lines
+    assert "internal error" not in lines[0]
+    assert not (tmp_path / "c.json").exists()
