@@ -79,8 +79,14 @@ def _jpeg(f: BinaryIO) -> tuple[int, int]:
     f.seek(2)
     while f.tell() < _HEADER_LIMIT:
         b = _read(f, 1)
-        if b != b"\xff":
-            raise _BadHeader(f"no marker at byte {f.tell() - 1}")
+        if b != b"\xff":  # stray bytes before a marker (libjpeg warns and goes on): find the next 0xFF
+            at = f.tell()
+            chunk = f.read(1 << 16)
+            k = chunk.find(b"\xff")
+            if k < 0:
+                raise _BadHeader(f"no marker after byte {at - 1}")
+            f.seek(at + k)
+            continue
         m = _read(f, 1)[0]
         while m == 0xFF:  # fill bytes
             m = _read(f, 1)[0]

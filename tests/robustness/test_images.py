@@ -350,3 +350,16 @@ def test_calibrate_refuses_absurd_mirror_flags_naming_the_flag(tmp_path, flag, v
     assert len(lines) == 1 and lines[0].startswith(f"panocal: {flag}: "), lines
     assert "internal error" not in lines[0]
     assert not (tmp_path / "c.json").exists()
+
+
+def test_jpeg_with_stray_bytes_before_a_marker_is_still_read(tmp_path):
+    """libjpeg skips stray bytes before a marker (with a warning); the header reader must too, or
+    it would refuse files OpenCV reads."""
+    from panocal.io.images import image_size_from_header, read_image
+
+    ok, buf = cv2.imencode(".jpg", _image())
+    data = buf.tobytes()
+    k = data.index(b"\xff\xdb")  # the first quantisation table
+    (tmp_path / "stray.jpg").write_bytes(data[:k] + b"\x00\x13\x37" + data[k:])
+    assert image_size_from_header(tmp_path / "stray.jpg")[:2] == (SIZE, SIZE)
+    assert read_image(tmp_path / "stray.jpg").shape == (SIZE, SIZE)
