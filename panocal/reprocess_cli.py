@@ -17,6 +17,10 @@ process), ``dask`` (a local Dask cluster, started and stopped here) or ``dask://
 running Dask scheduler whose workers see the same paths). The results are the same whichever runs
 them; a set whose worker dies is run again. ``--catalog DB`` registers the sessions and outputs in a
 catalogue (``panocal catalog``). Exit status 1 when any set failed (one line per set).
+
+One run at a time writes an OUT: a second run on it is refused with one line naming OUT and the
+pid of the run that holds it (``OUT/.panocal-reprocess.lock``, released by the kernel when that run
+ends or is killed). The worker processes die with the run, ``kill -9`` included.
 """
 
 from __future__ import annotations
