@@ -10,7 +10,9 @@ reads them through :func:`read_image`, which
    100 megapixels; the ``--max-pixels`` flag of those commands raises it), so that a small file
    declaring a huge image (a 388 kB PNG of 20000 x 20000 px decodes to 400 MB, and to 22.5 GB
    inside a calibration) costs nothing;
-3. only then decodes it with OpenCV, keeping its depth and channels.
+3. only then reads the file (at most 32 bytes per declared pixel plus 16 MB of metadata: a file
+   longer than its image can be is refused, and a FIFO cannot fill the memory) and decodes it
+   with OpenCV, keeping its depth and channels.
 
 Every failure is an :class:`ImageError` with one line naming the file.
 """
@@ -40,6 +42,12 @@ DEFAULT_MAX_PIXELS = 100_000_000
 #: how far into a file a header may reach (JPEG segments before the frame header, TIFF IFDs, EXR
 #: attributes), bytes
 _HEADER_LIMIT = 16 << 20
+
+
+#: an image file holds at most this many bytes per declared pixel (4 channels of float64) plus
+#: this much metadata; reading stops there
+_MAX_BYTES_PER_PIXEL = 32
+_METADATA_BYTES = 16 << 20
 
 
 class ImageError(PanocalError):
@@ -332,7 +340,12 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
             if w * h > max_pixels:
                 raise _too_large(p, w, h, fmt, max_pixels)
             f.seek(0)
-            data = np.frombuffer(f.read(), dtype=np.uint8)
+            limit = w * h * _MAX_BYTES_PER_PIXEL + _METADATA_BYTES
+            raw = f.read(limit + 1)  # never more: a FIFO or a long file cannot fill the memory
+            if len(raw) > limit:
+                raise ImageError(f"{p}: cannot read image (the file holds more than {limit} bytes, more than a "
+                                 f"{w}x{h} px image can)")
+            data = np.frombuffer(raw, dtype=np.uint8)
     except FileNotFoundError:
         raise ImageError(f"{p}: no such file") from None
     except IsADirectoryError:

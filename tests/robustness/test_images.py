@@ -363,3 +363,17 @@ def test_jpeg_with_stray_bytes_before_a_marker_is_still_read(tmp_path):
     (tmp_path / "stray.jpg").write_bytes(data[:k] + b"\x00\x13\x37" + data[k:])
     assert image_size_from_header(tmp_path / "stray.jpg")[:2] == (SIZE, SIZE)
     assert read_image(tmp_path / "stray.jpg").shape == (SIZE, SIZE)
+
+
+def test_a_file_far_larger_than_its_declared_image_is_not_read_whole(tmp_path):
+    """A header declaring 2x2 px followed by endless bytes (a FIFO, a crafted file) was read into
+    memory whole before decoding: reading stops past what such an image can hold."""
+    from panocal.io.images import ImageError, read_image
+
+    p = tmp_path / "tiny_but_long.png"
+    with open(p, "wb") as f:
+        f.write(crafted_png(2, 2, full=False)[:-12])  # no IEND: the junk follows the IDAT
+        f.write(bytes(17 << 20))
+    with pytest.raises(ImageError, match=r"tiny_but_long.png: cannot read image \(the file holds more than "
+                                         r"\d+ bytes, more than a 2x2 px image can\)"):
+        read_image(p)
