@@ -260,7 +260,9 @@ def load_layout(path_or_name: str | os.PathLike, *, dimensions: Mapping[str, flo
 
 
 def layout_from_toml(text: str, source: str = "<layout>") -> RigLayout:
-    """Parse and validate layout TOML text."""
+    """Parse and validate layout TOML text (at most :data:`MAX_LAYOUT_BYTES` characters)."""
+    if len(text) > MAX_LAYOUT_BYTES:
+        raise RigLayoutError(f"{source}: larger than the {MAX_LAYOUT_BYTES // 2**10} kiB a layout file may be")
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -272,3 +272,13 @@ def test_rig_check_refuses_a_non_finite_or_absurd_pose_instead_of_hanging():
     with pytest.raises(RigCheckError, match="b: .*T_rig_cam"):
         check_rig(layout, bad)
     assert check_rig(layout, poses).ok
+
+
+def test_layout_text_from_a_session_is_held_to_the_same_limits():
+    """Sessions and the reprocess jobs parse a copy of rig.toml: the same size and camera limits."""
+    from panocal.rigs.layout import layout_from_toml
+
+    with pytest.raises(RigLayoutError, match=r"rig\.toml: larger than"):
+        layout_from_toml(PAIR + "#" * MAX_LAYOUT_BYTES, "rig.toml")
+    with pytest.raises(RigLayoutError, match=rf"rig\.toml: cameras: a layout has at most {MAX_CAMERAS}"):
+        layout_from_toml(_many_cameras(MAX_CAMERAS + 1), "rig.toml")
