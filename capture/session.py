@@ -1328,8 +1328,8 @@ _RECORD_CLASSES = {Opcode.HEADER: Header, Opcode.SCHEMA: Schema, Opcode.CHANNEL:
                    Opcode.ATTACHMENT: Attachment, Opcode.STATISTICS: Statistics, Opcode.CHUNK_INDEX: ChunkIndex,
                    Opcode.ATTACHMENT_INDEX: AttachmentIndex, Opcode.METADATA_INDEX: MetadataIndex,
                    Opcode.SUMMARY_OFFSET: SummaryOffset, Opcode.FOOTER: Footer, Opcode.DATA_END: DataEnd}
-_RESYNC_OPS = np.array(sorted({int(Opcode.CHUNK), int(Opcode.MESSAGE_INDEX)} | {int(o) for o in _RECORD_CLASSES}),
-                       np.uint8)
+_RESYNC_HEADER_OPS = np.array([Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.ATTACHMENT, Opcode.CHUNK],
+                              np.uint8)
 _CHUNK_KINDS = (b"", b"zstd", b"lz4")
 
 
@@ -1367,42 +1367,85 @@ def _chunk_sound(src: "_Src", pos: int, ln: int) -> bool:
     return kind in _CHUNK_KINDS and 40 + clen + plen == ln and (kind != b"" or usize == plen)
 
 
-def _sound_at(src: "_Src", q: int, size: int) -> bool:
-    """Whether a sound record starts at offset ``q`` (see :func:`_record_sound`, :func:`_chunk_sound`);
-    a footer only at the end of the file."""
+def _index_after(src: "_Src", q: int, size: int) -> bool:
+    """Whether a sound, non-empty message index starts at ``q`` (a panocal writer follows every chunk
+    with one)."""
+    if q + 15 > size:
+        return False
+    op, ln, _ch, n = struct.unpack("<BQHI", src.read(q, 15))
+    return op == Opcode.MESSAGE_INDEX and n >= 16 and n % 16 == 0 and ln == 6 + n and q + 9 + ln <= size
+
+
+def _sound_at(src: "_Src", q: int, size: int, *, header: bool) -> bool:
+    """Whether the scan can resume at offset ``q``: a chunk that holds a message, is consistent
+    (:func:`_chunk_sound`) and is followed by its message index; or, in the header part of the file
+    (``header``: before the first chunk), a schema, channel, metadata or attachment record that
+    parses to exactly its length. Random bytes (pixels) pass these checks with a probability far
+    below 2**-64; the summary's records are not resumed at (the footer is, see :func:`_resync`)."""
     op, ln = struct.unpack("<BQ", src.read(q, 9))
     if q + 9 + ln > size:
         return False
     if op == Opcode.CHUNK:
-        return _chunk_sound(src, q, ln)
-    if op == Opcode.FOOTER:
-        return ln == 20 and q + 9 + 20 + 8 == size and src.read(q + 29, 8) == MAGIC
-    if ln > _RECORD_MAX:
-        return False
-    return _record_sound(op, src.read(q + 9, ln))
+        if not (ln >= 40 + 31 and _chunk_sound(src, q, ln)):
+            return False
+        clen = struct.unpack("<I", src.read(q + 9 + 28, 4))[0]
+        if clen == 0:  # uncompressed: its records start with a message that fits in them
+            iop, iln = struct.unpack("<BQ", src.read(q + 9 + 40, 9))
+            if iop != Opcode.MESSAGE or not 22 <= iln <= ln - 40 - 9:
+                return False
+        return _index_after(src, q + 9 + ln, size)
+    if header and op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.ATTACHMENT) and ln <= _RECORD_MAX:
+        return _record_sound(op, src.read(q + 9, ln))
+    return False
 
 
-def _resync(src: "_Src", start: int, size: int) -> int | None:
-    """The offset of the first sound record at or after ``start``, or None.
+def _u_at(a: NDArray, idx: NDArray, n: int) -> NDArray:
+    """The little-endian unsigned integers of ``n`` (4 or 8) bytes at offsets ``idx`` of ``a``."""
+    return np.ascontiguousarray(a[idx[:, None] + np.arange(n)]).view(f"<u{n}")[:, 0]
 
-    Searched in windows of 1 MiB: numpy finds the bytes that are opcodes whose 8-byte length stays
-    inside the file (in pixel data, a few per MiB), and each of those is checked in full."""
+
+def _resync(src: "_Src", start: int, size: int, *, header: bool = False) -> int | None:
+    """Where the scan resumes after damage at ``start - 1``: the first offset >= ``start`` where
+    :func:`_sound_at` holds, else the data end or the footer of a whole file, else None.
+
+    Searched in windows of 1 MiB: numpy keeps the chunk opcodes whose length stays in the file and
+    whose records length and compression agree with it (none, in pixel data), and each of those is
+    checked in full."""
+    summary = _footer_summary_start(src, size)
+    ends = []  # the data end record and the footer, when the file is whole
+    if summary is not None and summary - 13 >= start:
+        op, ln = struct.unpack("<BQ", src.read(summary - 13, 9))
+        if op == Opcode.DATA_END and ln == 4:
+            ends.append(summary - 13)
+    if size - 37 >= start and summary is not None:
+        ends.append(size - 37)
+    limit = ends[0] if ends else size
     window = 1 << 20
+    ops = _RESYNC_HEADER_OPS if header else np.array([Opcode.CHUNK], np.uint8)
     p = start
-    while p + 9 <= size:
-        a = np.frombuffer(src.read(p, min(window + 8, size - p)), np.uint8)
-        span = min(window, a.size - 8)
+    while p + 9 <= limit:
+        a = np.frombuffer(src.read(p, min(window + 64, size - p)), np.uint8)
+        span = min(window, a.size - 8, limit - p)
         if span <= 0:
             break
-        cand = np.flatnonzero(np.isin(a[:span], _RESYNC_OPS))
+        cand = np.flatnonzero(np.isin(a[:span], ops))
         if cand.size:
-            lens = np.ascontiguousarray(a[cand[:, None] + np.arange(1, 9)]).view("<u8")[:, 0]
             room = (size - p - 9 - cand).astype(np.uint64)
-            for c in cand[lens <= room]:
-                if _sound_at(src, p + int(c), size):
+            lens = _u_at(a, cand + 1, 8)
+            keep = lens <= room
+            chunk = (a[cand] == Opcode.CHUNK) & (cand + 53 <= a.size)
+            if chunk.any():  # a chunk's records length must agree: ln == 40 + clen + plen, clen in 0, 3, 4
+                c = cand[chunk]
+                clen = _u_at(a, c + 37, 4).astype(np.int64)
+                ok = np.isin(clen, (0, 3, 4))
+                plen = np.where(ok, _u_at(a, c + 41 + np.where(ok, clen, 0), 8), 0)
+                agree = ok & (plen == lens[chunk] - np.uint64(40) - clen.astype(np.uint64)) & (lens[chunk] >= 71)
+                keep[np.flatnonzero(chunk)] &= agree
+            for c in cand[keep]:
+                if p + int(c) < limit and _sound_at(src, p + int(c), size, header=header):
                     return p + int(c)
         p += span
-    return None
+    return ends[0] if ends else None
 
 
 def _footer_summary_start(src: "_Src", size: int) -> int | None:
@@ -1549,7 +1592,7 @@ def _scan_segment(path: Path, *, deep: bool = False, crc_limit: int | None = Non
                     if not seen_chunk:
                         scan.data_end = nxt
             if why is not None:
-                q = _resync(src, pos + 1, size)
+                q = _resync(src, pos + 1, size, header=not seen_chunk)
                 if q is None:
                     scan.stop, scan.stop_offset = why, pos
                     if not magic_ok and not sound:

@@ -153,6 +153,41 @@ def test_damaged_chunk_length_loses_only_its_set(tmp_path):
         assert all(same_images(got[i], sets[i]) for i in (0, 1, 3, 4))
 
 
+def dark_set(i: int, size: int = 256) -> CaptureSet:
+    """Images like a catadioptric camera's at night: black (0) outside the mirror's circle, dark noise
+    (0-15: bytes that look like MCAP opcodes, with runs of zeros that look like small lengths) inside."""
+    rng = np.random.default_rng(100 + i)
+    yy, xx = np.mgrid[:size, :size]
+    inside = (yy - size / 2) ** 2 + (xx - size / 2) ** 2 < (0.45 * size) ** 2
+    t = 10**9 + i * 10**8
+    a = np.where(inside, rng.integers(0, 16, (size, size)), 0).astype(np.uint8)
+    b = np.where(inside, rng.integers(0, 40, (size, size)), 0).astype(np.uint16)
+    return CaptureSet.from_frames(i, {"a": Frame(a, "a", t, i), "b": Frame(b, "b", t + 500, i)}, CAMS)
+
+
+def test_resync_in_dark_images_finds_the_next_chunk(tmp_path):
+    """Dark pixels hold many byte patterns that look like the start of a small record; resync must
+    not stop at any of them (it did, and lost the sets after the damage) and must stay fast."""
+    s = tmp_path / "s"
+    sets = [dark_set(i) for i in range(5)]
+    with SessionWriter(s, cameras=CAMS) as w:
+        for cs in sets:
+            w.write_set(cs)
+    seg = s / "segments" / "000000.mcap"
+    _heads, ranges = layout(seg.read_bytes())
+    start = dict((i, a) for i, a, _ in ranges)[2]
+    flip(seg, start + 2)  # the length of set 2's first chunk
+    t0 = time.perf_counter()
+    probs = verify_session(s).problems
+    took = time.perf_counter() - t0
+    assert sum("skipped" in p for p in probs) == 1, probs  # one damaged record, one skip
+    assert took < 5, took
+    rep = repair_session(s)
+    assert rep.salvaged == [0, 1, 3, 4], rep.summary()
+    got = {cs.index: cs for cs in SessionReader(s)}
+    assert all(same_images(got[i], sets[i]) for i in (0, 1, 3, 4))
+
+
 def test_sweep_every_record_header_byte(tmp_path, monkeypatch, capsys):
     """Flip every byte of every record header of a small session (5 sets, rig and calibration
     attachments), one at a time, and repair: no set whose bytes were untouched is ever lost, and every
