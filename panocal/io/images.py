@@ -20,9 +20,11 @@ Every failure is an :class:`ImageError` with one line naming the file.
 from __future__ import annotations
 
 import argparse
+import io
 import math
 import os
 import re
+import stat
 import struct
 from pathlib import Path
 from typing import BinaryIO
@@ -336,13 +338,18 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
     p = Path(path)
     try:
         with open(p, "rb") as f:
-            w, h, fmt = _size_of(f, p)
+            regular = stat.S_ISREG(os.fstat(f.fileno()).st_mode)
+            # a pipe or device cannot seek: its header is looked for in its first megabyte
+            head = b"" if regular else f.read(1 << 20)
+            w, h, fmt = _size_of(f if regular else io.BytesIO(head), p)
             if w * h > max_pixels:
                 raise _too_large(p, w, h, fmt, max_pixels)
-            f.seek(0)
             limit = w * h * _MAX_BYTES_PER_PIXEL + _METADATA_BYTES
-            raw = f.read(limit + 1)  # never more: a FIFO or a long file cannot fill the memory
-            if len(raw) > limit:
+            if regular:
+                f.seek(0)
+            rest = _read_at_most(f, limit - len(head), regular)  # never more than an image can hold
+            raw = None if rest is None else head + rest
+            if raw is None:
                 raise ImageError(f"{p}: cannot read image (the file holds more than {limit} bytes, more than a "
                                  f"{w}x{h} px image can)")
             data = np.frombuffer(raw, dtype=np.uint8)
@@ -352,7 +359,24 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
         raise ImageError(f"{p}: is a folder, not an image") from None
     except OSError as exc:
         raise ImageError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    except MemoryError:
+        raise ImageError(f"{p}: not enough memory to read it") from None
     return decode_image(data, p)
+
+
+def _read_at_most(f: BinaryIO, limit: int, regular: bool) -> bytes | None:
+    """The rest of ``f`` from its position, or None if it holds more than ``limit`` bytes (a
+    regular file by its size, anything else by reading 16 MB chunks up to the limit)."""
+    if regular:
+        return f.read() if os.fstat(f.fileno()).st_size - f.tell() <= limit else None
+    chunks, total = [], 0
+    while total <= limit:
+        b = f.read(min(1 << 24, limit + 1 - total))
+        if not b:
+            return b"".join(chunks)
+        chunks.append(b)
+        total += len(b)
+    return None
 
 
 _SUFFIX = {"": 1, "k": 10 ** 3, "m": 10 ** 6, "g": 10 ** 9}

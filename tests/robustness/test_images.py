@@ -377,3 +377,31 @@ def test_a_file_far_larger_than_its_declared_image_is_not_read_whole(tmp_path):
     with pytest.raises(ImageError, match=r"tiny_but_long.png: cannot read image \(the file holds more than "
                                          r"\d+ bytes, more than a 2x2 px image can\)"):
         read_image(p)
+
+
+def test_a_fifo_of_endless_bytes_after_a_small_header_stops_at_the_limit(tmp_path):
+    import threading
+
+    from panocal.io.images import ImageError, read_image
+
+    fifo = tmp_path / "endless.png"
+    os.mkfifo(fifo)
+    stop = threading.Event()
+
+    def feed():
+        try:
+            with open(fifo, "wb") as f:
+                f.write(crafted_png(2, 2, full=False)[:-12])
+                while not stop.is_set():
+                    f.write(bytes(1 << 20))
+        except (BrokenPipeError, OSError):
+            pass
+
+    t = threading.Thread(target=feed, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(ImageError, match="endless.png: cannot read image \\(the file holds more than"):
+            read_image(fifo)
+    finally:
+        stop.set()
+        t.join(timeout=10)
