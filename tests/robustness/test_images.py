@@ -190,20 +190,26 @@ def test_calibrate_refuses_a_huge_png_from_its_header_in_small_memory(huge_png, 
     assert not (tmp_path / "c.json").exists()
 
 
-def test_every_command_that_reads_images_has_max_pixels(tmp_path):
+def test_every_command_that_reads_images_has_max_pixels(capsys):
+    from panocal.cli import build_parser
+
+    parser = build_parser()
     for cmd in (["calibrate"], ["unwarp"], ["reconstruct"], ["rig", "calibrate"]):
-        res = run([*cmd, "--help"], tmp_path)
-        assert res.returncode == 0 and "--max-pixels" in res.stdout, cmd
+        with pytest.raises(SystemExit) as e:
+            parser.parse_args([*cmd, "--help"])
+        assert e.value.code == 0 and "--max-pixels" in capsys.readouterr().out, cmd
 
 
-def test_max_pixels_flag_lowers_and_raises_the_limit(calib, tmp_path):
+def test_max_pixels_flag_lowers_and_raises_the_limit(calib, tmp_path, capsys, monkeypatch):
+    from panocal.cli import main
+
+    monkeypatch.chdir(tmp_path)
     cv2.imwrite(str(tmp_path / "a.png"), _image())
-    res = run(["unwarp", "--calib", calib, "a.png", "-o", "out", "--max-pixels", "1000"], tmp_path)
-    lines = assert_clean(res)
-    assert res.returncode == 1 and any("a.png: the PNG declares 320x320 px" in ln and "--max-pixels 102400" in ln
-                                       for ln in lines), lines
-    res = run(["unwarp", "--calib", calib, "a.png", "-o", "out", "--max-pixels", "102400"], tmp_path)
-    assert res.returncode == 0, res.stderr
+    assert main(["unwarp", "--calib", str(calib), "a.png", "-o", "out", "--max-pixels", "1000"]) == 1
+    lines = capsys.readouterr().err.splitlines()
+    assert any("a.png: the PNG declares 320x320 px" in ln and "--max-pixels 102400" in ln for ln in lines), lines
+    assert main(["unwarp", "--calib", str(calib), "a.png", "-o", "out", "--max-pixels", "102400"]) == 0
+    assert (tmp_path / "out" / "a_equirect.png").exists()
     res = run(["unwarp", "--calib", calib, "a.png", "-o", "out", "--max-pixels", "nan"], tmp_path)
     lines = assert_clean(res)
     assert res.returncode == 1 and lines == ["panocal: --max-pixels: expected a pixel count between 1 and 1e12 "
