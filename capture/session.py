@@ -2090,6 +2090,43 @@ class SessionReader:
         self._scans: dict[int, _SegScan] = {}
         self._files: dict[int, Any] = {}
 
+    @classmethod
+    def _from_segments(cls, path: str | os.PathLike) -> "SessionReader":
+        """A reader of a session whose manifest is unusable: the sets its segments hold, found by
+        scanning them (read only; export uses it, so a damaged session on read-only media is
+        exported). :class:`SessionError` when no segment has a usable session description."""
+        root = Path(path)
+        files = sorted((root / SEGMENTS).glob("*.mcap")) if (root / SEGMENTS).is_dir() else []
+        scans = [_scan_segment(p) for p in files]
+        cams, why = None, "no segment files"
+        for sc in scans:
+            try:
+                cams = _session_info_from_segment(sc.info or {})["cameras"]
+                break
+            except (KeyError, ValueError, TypeError) as exc:
+                why = f"{sc.name}: {exc}"
+        if not cams:
+            raise SessionError(f"{root}: no segment has a usable session description ({why})")
+        self = cls.__new__(cls)
+        self.path = root
+        entries, seen = [], set()
+        for k, sc in enumerate(scans):
+            for s in sc.sets:
+                if s.index in seen:
+                    continue
+                seen.add(s.index)
+                rec = s.record
+                entries.append({"index": s.index, "segment": k, "timestamp_ns": int(rec["timestamp_ns"]),
+                                "skew_ns": int(rec.get("skew_ns", 0)), "missing": list(rec.get("missing") or []),
+                                "complete": not rec.get("missing"), "dropped": dict(rec.get("dropped") or {})})
+        self.manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "cameras": list(cams), "status": RECORDING,
+                         "segments": [{"file": sc.name, "bytes": sc.size} for sc in scans], "sets": entries}
+        self.cameras = tuple(cams)
+        self._entries = entries
+        self._scans = dict(enumerate(scans))
+        self._files = {}
+        return self
+
     @property
     def status(self) -> str:
         return self.manifest["status"]
@@ -2814,6 +2851,7 @@ class ExportReport:
     sets: int
     images: int
     skipped: list[str] = field(default_factory=list)  # one line per image or set not exported, and why
+    manifest_problem: str | None = None  # why the manifest was unusable (the sets were found in the segments)
 
 
 def _export_error(path: Path, exc: OSError, n: int) -> SessionError:
@@ -2832,8 +2870,9 @@ def export_session(path: str | os.PathLike, outdir: str | os.PathLike, *, progre
     Every file is written atomically (a temporary name, then renamed), so an export stopped by a
     full disk (:class:`SessionError`, one line) or a kill leaves only whole files. A damaged session
     is exported as far as it is readable: an image that fails its checksum, or a set its segment
-    does not hold, is skipped and named in ``skipped`` (the session is only read, so read-only media
-    do). Output paths are built from the manifest's checked camera names and never leave ``outdir``."""
+    does not hold, is skipped and named in ``skipped``; with an unusable manifest, the sets are
+    found in the segments (``manifest_problem`` says why). The session is only read, so read-only
+    media do. Output paths are built from the manifest's checked camera names and never leave ``outdir``."""
     import cv2
 
     from panocal.io.names import output_path
@@ -2843,7 +2882,20 @@ def export_session(path: str | os.PathLike, outdir: str | os.PathLike, *, progre
         raise SessionError(f"{out}: exists and is not a folder")
     n_images = 0
     skipped: list[str] = []
-    with SessionReader(path) as r:
+    manifest_problem = None
+    try:
+        reader = SessionReader(path)
+    except SessionError:
+        root = Path(path)
+        m, why = _parse_manifest(root) if root.is_dir() else (None, None)
+        if why is None:
+            raise
+        try:
+            reader = SessionReader._from_segments(root)
+        except SessionError as exc:
+            raise SessionError(f"{root / MANIFEST}: {why}; and {str(exc).split(': ', 1)[-1]}") from None
+        manifest_problem = why
+    with reader as r:
         try:
             for cam in r.cameras:
                 output_path(out, cam).mkdir(parents=True, exist_ok=True)
@@ -2902,4 +2954,4 @@ def export_session(path: str | os.PathLike, outdir: str | os.PathLike, *, progre
             atomic_write_bytes(out / "timestamps.csv", buf.getvalue().encode("utf-8"))
         except OSError as exc:
             raise _export_error(out / "timestamps.csv", exc, n_images) from None
-        return ExportReport(outdir=out, sets=len(r), images=n_images, skipped=skipped)
+        return ExportReport(outdir=out, sets=len(r), images=n_images, skipped=skipped, manifest_problem=manifest_problem)

@@ -21,6 +21,7 @@ what it skipped and then exits with status 1.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from rich.markup import escape
 
@@ -148,11 +149,16 @@ def _run_export(args) -> int:
     for s in rep.skipped:
         _print(out, f"skipped: {s}")
     _print(out, f"exported {rep.images} image(s) of {rep.sets} set(s) to {rep.outdir} (timestamps.csv beside them)")
-    if rep.skipped:
-        from panocal.capture.session import SessionError
+    from panocal.capture.session import MANIFEST, SessionError
 
-        raise SessionError(f"{args.session}: {len(rep.skipped)} image(s) skipped (damaged or missing; listed above), "
-                           f"the others are exported to {rep.outdir}")
+    skipped = (f"{len(rep.skipped)} image(s) skipped (damaged or missing; listed above), the others are exported"
+               if rep.skipped else "")
+    if rep.manifest_problem:
+        raise SessionError(f"{Path(args.session) / MANIFEST}: {rep.manifest_problem}; exported the sets the segments "
+                           f"hold instead" + (f"; {skipped}" if skipped else "")
+                           + f" (`panocal session repair {args.session}` rebuilds the manifest)")
+    if rep.skipped:
+        raise SessionError(f"{args.session}: {skipped} to {rep.outdir}")
     return 0
 
 

@@ -484,3 +484,29 @@ def test_export_skips_a_set_missing_from_its_segment(tmp_path):
     rep = S.export_session(s, tmp_path / "o")
     assert rep.images == 4 and any("set 2" in x for x in rep.skipped) and any("set 3" in x for x in rep.skipped)
     assert len(list((tmp_path / "o").rglob("*.png"))) == 4
+
+
+def test_export_with_a_truncated_manifest_on_read_only_media(tmp_path, cli_env):
+    """Repair cannot run on read-only media; export still gets every image, from the segments."""
+    import cv2
+
+    s = tmp_path / "s"
+    sets = record(s, 4, segment_sets=2)
+    text = (s / "manifest.json").read_text()
+    (s / "manifest.json").write_text(text[:len(text) // 2])
+    ro = tmp_path / "ro"
+    mounted = (_mount(ro, "--bind", src=str(s), fstype=None) and
+               subprocess.run(["mount", "-o", "remount,ro,bind", str(ro)], capture_output=True).returncode == 0)
+    try:
+        r = run_cli(["session", "export", ro if mounted else s, "-o", tmp_path / "o"], tmp_path, cli_env)
+        err = one_line_error(r)
+        assert "manifest.json: unreadable" in err and "exported the sets the segments hold" in err, err
+        assert "exported 8 image(s) of 4 set(s)" in r.stdout, r.stdout
+        for cs in sets:
+            for c, f in cs.frames.items():
+                got = cv2.imread(str(tmp_path / "o" / c / f"{cs.index:06d}.png"), cv2.IMREAD_UNCHANGED)
+                np.testing.assert_array_equal(got, f.image)
+        assert (tmp_path / "o" / "timestamps.csv").read_text().count("\n") == 1 + 4 * 2
+    finally:
+        if mounted:
+            subprocess.run(["umount", "-l", str(ro)], capture_output=True)

@@ -84,17 +84,26 @@ def test_segment_with_traversing_camera_name(tmp_path, monkeypatch, bad):
 
 
 def test_export_paths_stay_inside_out_for_a_crafted_manifest(tmp_path):
-    """Only the manifest is edited (the segments are sound): its camera list and segment paths."""
+    """Only the manifest is edited (the segments are sound): its camera list and segment paths. The
+    manifest's names are refused; export takes the cameras from the segments instead (and says
+    why), so every output is inside ``-o``."""
     s = record(tmp_path / "s")
     man = json.loads((s / "manifest.json").read_text())
-    for key, value in (("cameras", ["a", "../../x"]), ("cameras", ["a", "/abs/x"]), ("cameras", ["a", ".."])):
-        m = dict(man, **{key: value})
-        (s / "manifest.json").write_text(json.dumps(m))
+    for k, value in enumerate((["a", "../../x"], ["a", "/abs/x"], ["a", ".."])):
+        (s / "manifest.json").write_text(json.dumps(dict(man, cameras=value)))
         probs = verify_session(s).problems
         assert probs and probs[0].startswith("manifest.json: ") and repr(value[1]) in probs[0], probs
         with pytest.raises(SessionError, match="manifest.json"):
-            S.export_session(s, tmp_path / "out")
+            SessionReader(s)
+        out = tmp_path / f"out{k}"
+        before = files_under(tmp_path)
+        rep = S.export_session(s, out)
+        assert rep.manifest_problem and repr(value[1]) in rep.manifest_problem
+        assert rep.images == 4 and sorted(p.name for p in out.iterdir()) == ["a", "b", "timestamps.csv"]
+        assert all(out in p.parents or p == out for p in files_under(tmp_path) - before)
         assert not (tmp_path / "x").exists()
+        r = run_cli(["session", "export", s, "-o", tmp_path / f"cli{k}"], tmp_path)
+        assert_one_line(r, str(s / "manifest.json"), repr(value[1]), "exported the sets the segments hold")
     m = json.loads(json.dumps(man))
     m["segments"][0]["file"] = "../../../etc/passwd"
     (s / "manifest.json").write_text(json.dumps(m))
