@@ -108,7 +108,7 @@ RESERVE = ".reserve"
 REPAIR_TMP = ".repair"
 REPAIR_BACKUP = ".repair-backup"
 _DISK_FULL = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
-_CAMERA_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+_CAMERA_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")  # as panocal.io.names.check_name, which the readers use
 Progress = Callable[[str, int, int], None]
 
 #: ROS 2 sensor_msgs/msg/Image with its dependencies, in the concatenated form rosbag2 writes
@@ -783,8 +783,8 @@ class SessionWriter:
             raise SessionError(f"{self._path}: a session needs at least one camera")
         for c in cams:
             if not _CAMERA_NAME.match(c):
-                raise SessionError(f"{self._path}: camera name {c!r} must be letters, digits, '_', '-' or '.' "
-                                   f"(it names a topic and a file)")
+                raise SessionError(f"{self._path}: camera name {c!r} must be 1 to 64 letters, digits, '_', '-' or "
+                                   f"'.', not starting with '.' or '-' (it names a topic and a file)")
         if len(set(cams)) != len(cams):
             raise SessionError(f"{self._path}: camera names must be unique, got {', '.join(cams)}")
         if compression not in ("none", "zstd", "lz4"):

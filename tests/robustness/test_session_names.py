@@ -189,3 +189,14 @@ def test_crafted_manifest_cli(tmp_path, case):
     assert "manifest.json" in r.stdout and "rebuilt" in r.stdout, r.stdout
     assert (s / "manifest.json.orig").read_text() == text
     assert verify_session(s).ok and len(SessionReader(s)) == 2
+
+
+def test_writer_and_reader_agree_on_names(tmp_path):
+    """The writer refuses a name the readers would refuse (one of 65 characters was written, and the
+    session could then not be read)."""
+    from panocal.io.names import check_name
+
+    with pytest.raises(SessionError, match="camera name"):
+        SessionWriter(tmp_path / "long", cameras=["a" * 65])
+    s = record(tmp_path / "s", cams=("a" * 64, "b"))
+    assert check_name("a" * 64) and len(SessionReader(s)) == 2 and verify_session(s).ok
