@@ -38,6 +38,14 @@ Why this layout
 * **Integrity**: the crc32 of every image's bytes is computed once while writing (it also gives
   the chunk CRC and the segment's running crc32 without a second pass) and stored in the set
   record, so :func:`verify_session` names the set and camera of a damaged image.
+* **Damage costs only what it touches.** The readers trust a record's length only when the record's
+  own length fields agree with it; at a damaged record they resynchronise on the next sound chunk
+  (one holding a message and followed by its message index), so a flipped header byte loses at most
+  the set it is in. :func:`repair_session` never destroys its input: it builds the repaired files
+  beside the session, verifies them, swaps them in (journalled, so a killed repair is finished by the
+  next) and keeps every file it replaced as ``<file>.orig``. Every name and number read from a
+  manifest or a set record is checked (camera names with :func:`panocal.io.names.check_name`)
+  before it is used.
 * **Speed**: images are written straight from the array's buffer (``writev`` of the small MCAP/CDR
   headers and a memoryview of the pixels; no copy into a chunk buffer, which mcap's own Writer
   would make several times), each image's crc32 is computed by a worker thread while its pixels
