@@ -35,6 +35,7 @@ import hashlib
 import json
 import os
 import sqlite3
+import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -219,23 +220,43 @@ class Catalog:
             raise CatalogError(f"{p}: cannot open the catalogue: {exc}") from None
         self.db.row_factory = sqlite3.Row
         try:
-            self._check_version()
-            if self.db.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
-                self.db.execute("PRAGMA journal_mode=WAL")
-            self.db.execute("PRAGMA foreign_keys=ON")
-            if self._check_version() == 0:
-                with self._write():  # one creator; the others wait, then find the schema there
-                    if self._check_version() == 0:
-                        for stmt in _SCHEMA.split(";"):
-                            if stmt.strip():
-                                self.db.execute(stmt)
-                        self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            deadline = time.monotonic() + BUSY_TIMEOUT_S
+            while True:
+                try:
+                    self._set_up()
+                    break
+                except sqlite3.OperationalError as exc:
+                    # a journal-mode switch or a first read racing another process's is refused
+                    # at once (SQLITE_BUSY without the busy handler): try again shortly
+                    if "locked" not in str(exc) and "busy" not in str(exc) or time.monotonic() > deadline:
+                        raise
+                    self._rollback()
+                    time.sleep(0.02)
         except sqlite3.DatabaseError as exc:
             self.db.close()
             raise CatalogError(f"{p}: not a panocal catalogue ({exc})") from None
         except CatalogError:
             self.db.close()
             raise
+
+    def _set_up(self) -> None:
+        """WAL journal, foreign keys, and the schema when the file is new (idempotent)."""
+        self._check_version()
+        if self.db.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
+            self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA foreign_keys=ON")
+        if self._check_version() == 0:
+            self.db.execute("BEGIN IMMEDIATE")  # one creator; the others wait, then find the schema there
+            try:
+                if self._check_version() == 0:
+                    for stmt in _SCHEMA.split(";"):
+                        if stmt.strip():
+                            self.db.execute(stmt)
+                    self.db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+                self.db.execute("COMMIT")
+            except BaseException:
+                self._rollback()
+                raise
 
     def _check_version(self) -> int:
         """The schema version; a newer one, or tables of another program, are errors."""

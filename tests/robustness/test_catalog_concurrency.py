@@ -93,3 +93,33 @@ def test_concurrent_cli_adds_exit_0_with_no_error(items, tmp_path):
             assert out.strip().splitlines()[-1].endswith(("added, 0 updated, 0 unchanged",
                                                           "updated, 7 unchanged", "unchanged")), out
         assert _counts(db) == EXPECTED
+
+
+def _opener(dbs, barrier, out):
+    errors = []
+    for db in dbs:
+        barrier.wait(timeout=120)
+        try:
+            Catalog(db).close()
+        except Exception as exc:  # noqa: BLE001
+            errors.append(f"{type(exc).__name__}: {exc}")
+    out.put(errors)
+
+
+def test_four_processes_creating_one_catalogue_at_once_never_fail(tmp_path):
+    """The race to create a catalogue (switch it to WAL, create the schema): before the fix about 3
+    in 100 opens failed with 'not a panocal catalogue (database is locked)' or '... (tables: ...)'."""
+    ctx = multiprocessing.get_context("spawn")
+    dbs = [str(tmp_path / f"c{k}.sqlite") for k in range(100)]
+    q, barrier = ctx.Queue(), ctx.Barrier(4)
+    ps = [ctx.Process(target=_opener, args=(dbs, barrier, q)) for _ in range(4)]
+    for p in ps:
+        p.start()
+    failures = [e for _ in ps for e in q.get(timeout=300)]
+    for p in ps:
+        p.join(30)
+    assert failures == [], f"{len(failures)} of {4 * len(dbs)} opens failed: {failures[:3]}"
+    for db in dbs[::10]:
+        with sqlite3.connect(db) as c:
+            assert c.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+            assert c.execute("PRAGMA user_version").fetchone()[0] == 1

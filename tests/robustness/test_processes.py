@@ -91,9 +91,16 @@ def test_kill_9_of_reprocess_leaves_no_worker_and_its_lock_blocks_a_second_run_o
         workers = _wait(lambda: [p for p in _group(pgid) if p != parent.pid and "spawn_main" in _cmdline(p)]
                         if (out / session.name / "sets").is_dir() else [], timeout=120)
         assert len(workers) == 2, (parent.poll(), parent.stderr.read() if parent.poll() is not None else "")
-        # a second run on the same OUT is refused while the first runs, naming the folder and the holder
-        second = subprocess.run([PANOCAL, "reprocess", str(session), "-o", str(out), "--executor", "inline"],
-                                cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        # a second run on the same OUT is refused while the first runs, naming the folder and the
+        # holder (the first run's workers are stopped meanwhile, so it cannot finish first)
+        for w in workers:
+            os.kill(w, signal.SIGSTOP)
+        try:
+            second = subprocess.run([PANOCAL, "reprocess", str(session), "-o", str(out), "--executor", "inline"],
+                                    cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        finally:
+            for w in workers:
+                os.kill(w, signal.SIGCONT)
         assert second.returncode == 1
         line = _one_line(second.stderr)
         assert str(out) in line and f"pid {parent.pid}" in line
