@@ -966,8 +966,7 @@ class SessionWriter:
                       "complete": not missing, "frames": frame_records}
             data = json.dumps(record, separators=(",", ":"), allow_nan=False).encode()
             seg.add_message(len(self.cameras) + 1, index, log_time, log_time, data, compress=False)
-            os.fsync(seg.fd)
-            seg.sets += 1
+            seg.sets += 1  # (the mark restores these if the set is discarded)
             seg.first_set = index if seg.first_set is None else seg.first_set
             seg.last_set = index
             seg.data_end = seg.offset
@@ -978,7 +977,7 @@ class SessionWriter:
             stats_before = copy.deepcopy(self._stats)
             self._count(entry)
             try:
-                self._write_manifest()
+                self._commit_set(seg)
             except BaseException:
                 self._set_lines.pop()
                 self._stats = stats_before
@@ -994,6 +993,31 @@ class SessionWriter:
                 raise SessionError(f"{where}: cannot be recorded ({exc}); the set was discarded") from None
             raise
         self._last_index = index
+
+    def _commit_set(self, seg: _Segment) -> None:
+        """Make the set just written durable and list it in the manifest.
+
+        The segment is fsync'd while the crc thread writes the new manifest, fsync'd, under a
+        temporary name (``.manifest.json.next``; the two flushes share the file system's journal
+        commit instead of queueing one after the other, ~20 ms per set); only once both are on disk
+        is it renamed over ``manifest.json``. So the manifest never lists a set that is not durable,
+        and is always whole; an error in either discards the set (the caller rolls it back).
+        """
+        text = self._manifest_text().encode()
+        nxt = self._path / f".{MANIFEST}.next"
+        fut = self._crc_pool().submit(atomic_write_bytes, nxt, text)
+        try:
+            try:
+                os.fsync(seg.fd)
+            finally:
+                exc = fut.exception()  # waits for it, whatever the fsync did
+            if exc is not None:
+                raise exc
+            os.replace(nxt, self._path / MANIFEST)
+        except BaseException:
+            nxt.unlink(missing_ok=True)
+            raise
+        self._manifest_size = len(text)
 
     def _adopt_segment(self, scan: "_SegScan") -> None:
         """Repair: take a sound, finished segment of another copy of this session as it is (a hard
@@ -2873,7 +2897,8 @@ def export_session(path: str | os.PathLike, outdir: str | os.PathLike, *, progre
     """Write a session as plain files: ``outdir/<camera>/<set:06d>.png`` (16-bit PNG for uint16
     images; 2- or 5+-channel images, which PNG cannot hold, as ``.npy``) and ``outdir/timestamps.csv``
     with one row per set and camera: set, camera, timestamp_ns, sequence, skew_ns, complete
-    (timestamp and sequence empty for a camera missing from the set).
+    (timestamp and sequence empty for a camera missing from the set or whose image was skipped; a
+    set that could not be found has no rows).
 
     Every file is written atomically (a temporary name, then renamed), so an export stopped by a
     full disk (:class:`SessionError`, one line) or a kill leaves only whole files. A damaged session
@@ -2917,6 +2942,8 @@ def export_session(path: str | os.PathLike, outdir: str | os.PathLike, *, progre
                 k, scan, loc = r._locate(i)
             except SessionError as exc:
                 skipped.append(f"set {index}: {str(exc).split(': ', 1)[-1]}")
+                if progress is not None:
+                    progress("export", i + 1, len(r))
                 continue
             rec = loc.record
             for cam in r.cameras:
