@@ -49,8 +49,11 @@ Why this layout
 * **Speed**: images are written straight from the array's buffer (``writev`` of the small MCAP/CDR
   headers and a memoryview of the pixels; no copy into a chunk buffer, which mcap's own Writer
   would make several times), each image's crc32 is computed by a worker thread while its pixels
-  are written (the chunk CRC is filled in once known), and write-back of each image is started at
-  once (``sync_file_range`` on Linux) so the disk works while the next one is handed over.
+  are written (zlib-ng's vectorised crc32, :func:`crc32`; the chunk CRC is filled in once known),
+  write-back of each image is started at once (``sync_file_range`` on Linux) so the disk works
+  while the next one is handed over, and the manifest is written while the segment is fsync'd
+  (renamed in once both are on disk). Little CPU beyond the kernel's copies, so a competing load
+  (a live view) slows recording little: ``bench/record.py`` measures it.
 
 The API::
 
