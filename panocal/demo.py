@@ -25,12 +25,12 @@ import json
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from panocal.io import Calibration, save_calibration
 from panocal.io.atomic import atomic_write_text
+from panocal.io.images import write_image
 from panocal.report import agg_figure, html_page, img_tag, table_html
 from panocal.terminal import Console  # emoji codes off: paths print verbatim
 from panocal.terminal import shown as escape
@@ -53,8 +53,7 @@ def _to_bgr(img: np.ndarray) -> np.ndarray:
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), _to_bgr(img))
+    write_image(path, _to_bgr(img))
 
 
 # ---- 1 and 2: calibration ------------------------------------------------------------------------

@@ -35,9 +35,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from panocal.errors import PanocalError
 from panocal.terminal import Console  # emoji codes off: paths print verbatim
 from panocal.io import load_calibration
-from panocal.io.atomic import atomic_write_bytes
 from panocal.io.images import DEFAULT_MAX_PIXELS, add_max_pixels_argument, parse_max_pixels
 from panocal.io.images import read_image as _read_image
+from panocal.io.images import write_image  # noqa: F401  (re-exported: unwarp's writer)
 from panocal.panorama import PROJECTION_NAMES, PanoramaSpec, get_unwarper
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp", ".exr"}
@@ -155,15 +155,6 @@ def read_image(path: Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     shared reader :func:`panocal.io.images.read_image` (header checked against ``max_pixels``
     before decoding)."""
     return _read_image(path, max_pixels)
-
-
-def write_image(path: Path, img: np.ndarray) -> Path:
-    if img.dtype == np.float32 or img.dtype == np.float64:
-        path = path.with_suffix(".tiff")
-    ok, buf = cv2.imencode(path.suffix, img)
-    if not ok:
-        raise PanocalError(f"{path}: cannot encode output image")
-    return atomic_write_bytes(path, buf.tobytes(), fsync=False)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from panocal.errors import PanocalError
 
 __all__ = ["DEFAULT_MAX_PIXELS", "ImageError", "ImageTooLargeError", "image_size_from_header", "check_image_size",
-           "read_image", "decode_image", "parse_max_pixels", "add_max_pixels_argument"]
+           "read_image", "decode_image", "write_image", "parse_max_pixels", "add_max_pixels_argument"]
 
 #: the largest image (width x height, pixels) read unless ``--max-pixels`` says otherwise: 100
 #: megapixels, over any mirror camera's sensor, and at most 800 MB decoded (16-bit RGBA)
@@ -405,3 +405,29 @@ def add_max_pixels_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-pixels", metavar="N", default=None,
                         help=f"refuse images of more pixels than this, from their header before decoding "
                              f"(default {DEFAULT_MAX_PIXELS // 10 ** 6}M; e.g. 250M)")
+
+
+def write_image(path: str | os.PathLike, img: NDArray, *, fsync: bool = False) -> Path:
+    """Encode ``img`` by ``path``'s suffix and write it atomically (a temporary name, then a rename).
+
+    A crash or a full disk leaves no partial file under ``path``. Float images go to ``.tiff``
+    (the returned path says so).
+
+    Parameters
+    ----------
+    path : path
+        The output file; its suffix picks the format (``.png``, ``.jpg``, ``.tiff``, ...).
+    img : (H, W) or (H, W, C) ndarray
+        The image, in OpenCV's channel order (BGR), any depth OpenCV writes.
+    """
+    import cv2
+
+    from panocal.io.atomic import atomic_write_bytes
+
+    path = Path(path)
+    if img.dtype in (np.float32, np.float64):
+        path = path.with_suffix(".tiff")
+    ok, buf = cv2.imencode(path.suffix, img)
+    if not ok:
+        raise ImageError(f"{path}: cannot encode the image as {path.suffix or 'no format'}")
+    return atomic_write_bytes(path, buf.tobytes(), fsync=fsync)

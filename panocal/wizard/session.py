@@ -46,6 +46,7 @@ from numpy.typing import NDArray
 from panocal.calibration.boards import Board, Checkerboard
 from panocal.calibration.fit import FitOptions, MirrorPrior
 from panocal.errors import PanocalError
+from panocal.io.images import write_image
 from panocal.io.names import check_name, output_path
 from panocal.wizard.coverage import AutoCaptureRules, CaptureCoverage, Criteria, PolarGrid, SteadyTracker, \
     ViewCoverage, corner_distance
@@ -395,8 +396,6 @@ class WizardSession:
         return f"kept view {st.views[-1].number}" + (f": {adds}" if adds else " (manual)")
 
     def _keep(self, st: CameraState, s, frame, det, view: ViewCoverage, manual: bool) -> None:
-        import cv2
-
         g = st.coverage.grid
         m = np.mean(det.corners_px, axis=0)
         az = math.degrees(math.atan2(m[1] - g.centre_px[1], m[0] - g.centre_px[0])) % 360.0
@@ -411,11 +410,11 @@ class WizardSession:
         st.version += 1
         d = output_path(self.out_dir, "views", st.name)
         d.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(output_path(d, kv.file)), kv.image)
+        write_image(output_path(d, kv.file), kv.image)
         for n, img in set_images.items():
             sd = output_path(self.out_dir, "sets", n)
             sd.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(output_path(sd, f"{st.name}-{kv.file}")), img)
+            write_image(output_path(sd, f"{st.name}-{kv.file}"), img)
             if n == st.name:
                 self._rig_dets[(st.name, kv.number, n)] = det
             else:
