@@ -58,6 +58,7 @@ from panocal.capture.base import (
     CaptureError, CaptureTimeout, DeviceNotFound, Driver, EndOfStream, Frame, as_image, monotonic_ns,
 )
 from panocal.errors import ParameterError
+from panocal.io.images import DEFAULT_MAX_PIXELS
 
 __all__ = ["RawFileError", "decode_raw", "RawDriver", "DECODE_MODES", "WHITE_BALANCES", "read_make_model"]
 
@@ -125,8 +126,8 @@ def _params(white_balance: str) -> rawpy.Params:
                         user_flip=0, adjust_maximum_thr=0.0, **wb)
 
 
-def decode_raw(path: str | os.PathLike, mode: str = "rgb", *,
-               white_balance: str = "none") -> tuple[NDArray[np.uint16], dict[str, Any]]:
+def decode_raw(path: str | os.PathLike, mode: str = "rgb", *, white_balance: str = "none",
+               max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[NDArray[np.uint16], dict[str, Any]]:
     """Decode a RAW file to linear 16-bit data for calibration.
 
     Parameters
@@ -135,6 +136,8 @@ def decode_raw(path: str | os.PathLike, mode: str = "rgb", *,
     mode : ``"rgb"``, ``"grey"`` or ``"mosaic"`` (see the module docstring).
     white_balance : ``"none"`` (unit multipliers, the default) or ``"camera"`` (as shot);
         ignored for ``"mosaic"``.
+    max_pixels : the largest sensor (raw width x raw height, pixels) decoded; the size is read
+        from the file's header (LibRaw's identify) before anything is unpacked.
 
     Returns
     -------
@@ -157,6 +160,10 @@ def decode_raw(path: str | os.PathLike, mode: str = "rgb", *,
     _check_file(path)
     try:
         with rawpy.imread(str(path)) as raw:
+            sizes = raw.sizes
+            if sizes.raw_width * sizes.raw_height > max_pixels:
+                raise RawFileError(f"{path}: its header declares a {sizes.raw_width}x{sizes.raw_height} px sensor, "
+                                   f"over the limit of {max_pixels} pixels (--max-pixels raises it)")
             raw.unpack()
             meta = _metadata(raw, path)
             if mode == "mosaic":

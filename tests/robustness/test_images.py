@@ -411,3 +411,16 @@ def test_a_fifo_of_endless_bytes_after_a_small_header_stops_at_the_limit(tmp_pat
     finally:
         stop.set()
         t.join(timeout=10)
+
+
+def test_a_raw_file_is_refused_from_its_header_over_the_pixel_limit():
+    """RAW stills: LibRaw's identify gives the sensor size before anything is unpacked; over the
+    limit is one RawFileError naming the file and the flag, under it decodes as before."""
+    from panocal.capture.raw import RawFileError, decode_raw
+    from panocal.testing import FIXTURES
+
+    dng = FIXTURES / "raw" / "flat_patches.dng"
+    img, _ = decode_raw(dng, "grey")
+    with pytest.raises(RawFileError, match=r"flat_patches\.dng: .*over the limit of 100 pixels.*--max-pixels"):
+        decode_raw(dng, "grey", max_pixels=100)
+    assert decode_raw(dng, "grey", max_pixels=img.size)[0].shape == img.shape
