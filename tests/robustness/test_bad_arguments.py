@@ -1,13 +1,11 @@
 """Bad command-line arguments and hostile file names: one line naming the argument before any
 work, paths shown as they are (no rich markup or emoji), and no libpng noise (issue 13 item 11)."""
 
-import json
 import os
 import struct
 import subprocess
 import sys
 import zlib
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -18,24 +16,8 @@ from panocal.errors import ParameterError
 from panocal.io import save_calibration
 from panocal.synth.camera import default_camera
 
-PANOCAL = str(Path(sys.executable).parent / "panocal")
-
-
-def panocal(tmp_path, *args, timeout=120):
-    """The installed console script; a wide terminal, so that rich does not wrap the paths."""
-    return subprocess.run([PANOCAL, *map(str, args)], capture_output=True, text=True, cwd=tmp_path,
-                          timeout=timeout, env=os.environ | {"COLUMNS": "1000"})
-
-
-def assert_one_line(res, *expected):
-    assert res.returncode == 1, (res.returncode, res.stderr)
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1, res.stderr
-    line = lines[0]
-    assert line.startswith("panocal: ") and "internal error" not in line and "Traceback" not in res.stderr, line
-    for e in expected:
-        assert e in line, line
-    return line
+from panocal.testing import assert_one_line
+from panocal.testing import run_panocal as panocal
 
 
 def _png(path, crc_error=False):

@@ -2,9 +2,6 @@
 error, a hang or the OOM killer (issue 13 items 5, 7 and 11)."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,24 +11,8 @@ from panocal.io import Calibration, load_calibration, save_calibration
 from panocal.rigs.layout import MAX_CAMERAS, MAX_LAYOUT_BYTES, load_layout
 from panocal.synth.camera import default_camera
 
-PANOCAL = str(Path(sys.executable).parent / "panocal")
-
-
-def panocal(tmp_path, *args, timeout=120):
-    return subprocess.run([PANOCAL, *map(str, args)], capture_output=True, text=True, cwd=tmp_path,
-                          timeout=timeout)
-
-
-def assert_one_line(res, *expected):
-    """The CLI failed (exit 1) with one line on stderr, starting ``panocal:``, naming ``expected``."""
-    assert res.returncode == 1, (res.returncode, res.stderr)
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1, res.stderr
-    line = lines[0]
-    assert line.startswith("panocal: ") and "internal error" not in line and "Traceback" not in res.stderr, line
-    for e in expected:
-        assert e in line, line
-    return line
+from panocal.testing import assert_one_line
+from panocal.testing import run_panocal as panocal
 
 
 # ---------------------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ import panocal.capture.session as S
 from panocal.capture.base import CaptureSet, Frame
 from panocal.capture.session import SessionError, SessionReader, SessionWriter, repair_session, verify_session
 
-PANOCAL = str(Path(sys.executable).parent / "panocal")
+from panocal.testing import assert_one_line, run_panocal
 CAMS = ("a", "b")
 SET_CHANNEL = len(CAMS) + 1
 
@@ -101,15 +101,10 @@ def cli_env(tmp_path):
 
 
 def run_cli(args, cwd, env=None):
-    return subprocess.run([PANOCAL, *map(str, args)], cwd=cwd, capture_output=True, text=True, env=env, timeout=120)
+    return run_panocal(cwd, *args, env=env)
 
 
-def one_line_error(r) -> str:
-    err = r.stderr.strip()
-    assert r.returncode == 1, (r.returncode, r.stdout, r.stderr)
-    assert len(err.splitlines()) == 1 and err.startswith("panocal: "), err
-    assert "internal error" not in err and "Traceback" not in r.stderr
-    return err
+one_line_error = assert_one_line
 
 
 # ---- item 1: resynchronise past a damaged record -----------------------------------------------

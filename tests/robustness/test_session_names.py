@@ -7,10 +7,7 @@ manifest for info, verify, repair and export, never an internal error."""
 from __future__ import annotations
 
 import json
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +17,7 @@ import panocal.capture.session as S
 from panocal.capture.base import CaptureSet, Frame
 from panocal.capture.session import SessionError, SessionReader, SessionWriter, verify_session
 
-PANOCAL = str(Path(sys.executable).parent / "panocal")
+from panocal.testing import assert_one_line, run_panocal
 
 
 def record(path: Path, cams=("a", "b"), n: int = 2) -> Path:
@@ -37,19 +34,8 @@ def files_under(root: Path) -> set[Path]:
     return {p for p in root.rglob("*")}
 
 
-def run_cli(args, cwd):
-    env = dict(os.environ, COLUMNS="200", NO_COLOR="1")
-    return subprocess.run([PANOCAL, *map(str, args)], cwd=cwd, capture_output=True, text=True, env=env, timeout=120)
-
-
-def assert_one_line(r, *needles) -> str:
-    err = r.stderr.strip()
-    assert r.returncode == 1, (r.returncode, r.stdout, r.stderr)
-    assert len(err.splitlines()) == 1 and err.startswith("panocal: "), r.stderr
-    assert "internal error" not in err and "Traceback" not in r.stderr, r.stderr
-    for n in needles:
-        assert n in err, err
-    return err
+def run_cli(args, cwd, env=None):
+    return run_panocal(cwd, *args, env=env)
 
 
 # ---- item 5: camera names that would leave the output folder -----------------------------------
