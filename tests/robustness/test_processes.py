@@ -291,3 +291,29 @@ def test_the_manifest_is_written_while_the_segment_is_flushed_and_never_lists_a_
     w.close()
     assert [cs.index for cs in S.SessionReader(tmp_path / "s")] == [0, 1, 3]
     assert S.verify_session(tmp_path / "s").ok
+
+
+def test_kill_9_of_reprocess_on_dask_leaves_no_worker(session, tmp_path):
+    """The Dask executor's local cluster: its worker processes (distributed's nanny children) go
+    with the run too, so ``--executor dask`` leaves nothing behind writing into OUT either."""
+    pytest.importorskip("distributed")
+    out = tmp_path / "out"
+    parent = subprocess.Popen([PANOCAL, "reprocess", str(session), "-o", str(out), "--executor", "dask",
+                               "--workers", "2"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, start_new_session=True)
+    pgid = parent.pid
+    try:
+        workers = _wait(lambda: [p for p in _group(pgid) if p != parent.pid]
+                        if (out / session.name / "sets").is_dir() else [], timeout=180)
+        assert workers, (parent.poll(), parent.stderr.read() if parent.poll() is not None else "")
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+        left = _wait(lambda: not (set(_group(pgid)) - {parent.pid}), timeout=10.0)
+        assert left, {p: _cmdline(p) for p in _group(pgid)}
+    finally:
+        try:
+            os.killpg(pgid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        if parent.poll() is None:
+            parent.wait(10)
