@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--board", default="checkerboard:7x5:0.05",
                         help="checkerboard:COLSxROWS:SQUARE_M or charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT] "
                              "(default: the synthetic board, checkerboard:7x5:0.05)")
-    parser.add_argument("-o", "--out", default="panocal-wizard", metavar="DIR",
+    parser.add_argument("-o", "--out", "--output", default="panocal-wizard", metavar="DIR",
                         help="folder for the kept views, the report and the calibrations (default: ./panocal-wizard)")
     parser.add_argument("--camera-name", default="cam", help="name of a single camera (default: cam)")
     parser.add_argument("--host", default="127.0.0.1", help="address to serve on (default: 127.0.0.1, this machine)")
@@ -142,7 +142,19 @@ def run(args: argparse.Namespace) -> int:
     finally:
         server.stop()
         session.close()
-    saved = [str(st.saved) for st in session.cameras.values() if st.saved]
-    if saved:
-        console.print("saved: " + escape(", ".join(saved)), soft_wrap=True, highlight=False)
+    print_outputs(console, session, args.rig)
     return 0
+
+
+def print_outputs(console, session, rig_arg: str | None = None) -> None:
+    """Say which calibration files to use: the rig's (with the rig pose) after a rig calibration, else
+    each saved camera's."""
+    files = [str(p) for p in session.output_files()]
+    if not files:
+        return
+    rig = bool(session.rig_result and session.rig_result.get("files"))
+    head = f"rig calibration ({session.layout.name}): " if rig else "saved: "
+    console.print(head + escape(", ".join(files)), soft_wrap=True, highlight=False)
+    if rig:
+        console.print(f"check it again with: panocal rig check --rig {escape(rig_arg or session.layout.name)} --calib "
+                      + escape(" ".join(files)), soft_wrap=True, highlight=False)

@@ -9,7 +9,10 @@ Routes
     ``GET /report/<camera>/<file>``        a file of that camera's calibration report
     ``POST /api/auto`` ``{"on": true}``    start / stop auto-capture
     ``POST /api/capture``                  keep the current view now
-    ``POST /api/delete``                   delete the last kept view
+    ``GET /rig/<file>``                    a file of the rig check's report (``rig.png``: the plot of the rig)
+    ``POST /api/delete`` ``{"number": 3}``  delete kept view 3 of the active camera (no number: the last one)
+    ``POST /api/controls`` ``{"camera": "a", "exposure_us": 5000, "gain": 400, "focus": 120}``
+                                           set a camera's exposure / gain / focus (fields left out: unchanged)
     ``POST /api/calibrate``                calibrate the active camera (runs in the background)
     ``POST /api/save``                     save its calibration (rigs: next camera, rig steps)
     ``POST /api/camera`` ``{"name": "b"}`` make another camera of the rig the active one
@@ -238,6 +241,13 @@ class _Handler(BaseHTTPRequestHandler):
                         ctype = mimetypes.guess_type(p.name)[0] or "application/octet-stream"
                         return self._send(200, p.read_bytes(), ctype)
                 return self._error(404, f"no report file {path}")
+            if path.startswith("/rig/"):
+                name = path[len("/rig/"):]
+                p = self.session.rig_file(name) if _REPORT_FILE.match(name) else None
+                if p is not None:
+                    ctype = mimetypes.guess_type(p.name)[0] or "application/octet-stream"
+                    return self._send(200, p.read_bytes(), ctype)
+                return self._error(404, f"no rig report file {path}")
             return self._error(404, f"no such page: {path}")
         except _Refused as exc:
             return self._refuse(exc)
@@ -322,7 +332,10 @@ class _Handler(BaseHTTPRequestHandler):
         actions = {
             "/api/auto": lambda b: s.set_auto(_field(b, "on", bool, True)),
             "/api/capture": lambda b: s.capture_now(),
-            "/api/delete": lambda b: s.delete_last(),
+            "/api/delete": lambda b: s.delete_view(_field(b, "number", int, None, optional=True)),
+            "/api/controls": lambda b: s.set_controls(_field(b, "camera", str, None, optional=True),
+                                                      **{k: _field(b, k, (int, float), None, optional=True)
+                                                         for k in ("exposure_us", "gain", "focus")}),
             "/api/calibrate": lambda b: s.calibrate(),
             "/api/save": lambda b: s.save(),
             "/api/camera": lambda b: s.select_camera(_field(b, "name", str, "")),
@@ -358,11 +371,15 @@ class _Handler(BaseHTTPRequestHandler):
     do_PUT = do_DELETE = do_PATCH = do_OPTIONS = _other_method
 
 
-def _field(body: dict, key: str, kind: type, default):
-    """``body[key]`` if it is a ``kind`` (``default`` if absent), else a 400."""
+def _field(body: dict, key: str, kind, default, *, optional: bool = False):
+    """``body[key]`` if it is a ``kind`` (``default`` if absent; with ``optional`` also if null), else a 400."""
     v = body.get(key, default)
-    if not isinstance(v, kind):
-        raise _Refused(400, f"bad request: {key!r} must be a {'boolean' if kind is bool else 'string'}, not {v!r:.40}")
+    if optional and v is None:
+        return None
+    bad_bool = bool not in (kind if isinstance(kind, tuple) else (kind,)) and isinstance(v, bool)
+    if not isinstance(v, kind) or bad_bool:
+        what = {bool: "boolean", str: "string", int: "whole number"}.get(kind, "number")
+        raise _Refused(400, f"bad request: {key!r} must be a {what}, not {v!r:.40}")
     return v
 
 

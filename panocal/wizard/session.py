@@ -175,6 +175,7 @@ class WizardSession:
         self.cameras = {n: CameraState(n) for n in self.names}
         self.active = self.names[0]
         self.auto = False
+        self._auto_wanted = False      # the operator's choice: calibrating pauses auto-capture, the next camera resumes it
         self.message = "press start auto-capture, then hold the board still where the hint says"
         self.error = ""
         self.job: dict | None = None
@@ -187,8 +188,8 @@ class WizardSession:
         self._latest = None            # the latest CaptureSet
         self._tracker = SteadyTracker(rules.steady_frames, rules.steady_px, self._n_corners)
         self._live: dict[str, bytes] = {}
-        self._detection: dict = {"found": False, "steady": False, "n_corners": 0, "motion_px": None,
-                                 "verdict": "", "seconds": None, "sequence": None}
+        # camera -> the detection of its latest processed frame (the one its live view shows)
+        self._detections: dict[str, dict] = {}
         self._rig_dets: dict[tuple[str, int, str], Any] = {}   # (owner, view number, camera) -> Detection
         self._rig_queue: queue.Queue = queue.Queue()
         self._threads: list[threading.Thread] = []
@@ -361,9 +362,9 @@ class WizardSession:
                 verdict = "steady: start auto-capture or capture now"
             elif not found:
                 verdict = "no board in view"
-            self._detection = {"found": found, "steady": bool(steady), "n_corners": int(det.n_corners) if found else 0,
-                               "motion_px": _f(self._tracker.motion_px), "verdict": verdict, "seconds": seconds,
-                               "sequence": int(frame.sequence), "camera": name}
+            detection = {"found": found, "steady": bool(steady), "n_corners": int(det.n_corners) if found else 0,
+                         "motion_px": _f(self._tracker.motion_px), "verdict": verdict, "seconds": seconds,
+                         "sequence": int(frame.sequence), "camera": name}
             self._last_det = (s, frame, det) if found else None
             self._frames_processed += 1
             target = st.coverage.target_cell(self._last_azimuth(st)) if st.coverage is not None else None
@@ -371,7 +372,10 @@ class WizardSession:
         label = ("steady" if steady else "moving") if found else "no board"
         img = draw.live_view(frame.image, corners_px=det.corners_px if found else None, steady=steady, grid=grid,
                              target=target, label=f"{name}: {label}")
-        self._live[name] = draw.encode(img, ".jpg", 80)
+        jpeg = draw.encode(img, ".jpg", 80)
+        with self._lock:   # the live view and the text under it always come from the same frame
+            self._live[name] = jpeg
+            self._detections[name] = detection
 
     # =========================================================================================
     # keeping views
@@ -447,7 +451,7 @@ class WizardSession:
         with self._lock:
             if on:
                 self._require_idle("start auto-capture", self.active)
-            self.auto = bool(on)
+            self.auto = self._auto_wanted = bool(on)
             return self._done("auto-capture on: hold the board still where the hint says" if on else "auto-capture off")
 
     def capture_now(self) -> str:
@@ -465,19 +469,87 @@ class WizardSession:
             return self._done(f"{st.name}: {verdict}")
 
     def delete_last(self) -> str:
+        """Delete the active camera's last kept view."""
+        return self.delete_view(None)
+
+    def delete_view(self, number: int | None) -> str:
+        """Delete the active camera's kept view ``number`` (None: the last one): its coverage, its files
+        and its rig images go with it."""
         with self._lock:
             self._require_idle("delete a view", self.active)
             st = self.cameras[self.active]
             if not st.views:
                 raise WizardError(f"{st.name}: no view to delete")
-            kv = st.views.pop()
-            st.coverage.views.pop()
+            if number is None:
+                i = len(st.views) - 1
+            else:
+                found = [k for k, v in enumerate(st.views) if v.number == number]
+                if not found:
+                    raise WizardError(f"{st.name}: no view {number} (kept: "
+                                      f"{', '.join(str(v.number) for v in st.views)})")
+                i = found[0]
+            kv = st.views.pop(i)
+            st.coverage.views.pop(i)
+            for k in [k for k in self._rig_dets if k[0] == st.name and k[1] == kv.number]:
+                del self._rig_dets[k]
             st.result = None
             st.version += 1
             for p in [output_path(self.out_dir, "views", st.name, kv.file)] + \
                      [output_path(self.out_dir, "sets", n, f"{st.name}-{kv.file}") for n in kv.set_images]:
                 p.unlink(missing_ok=True)
             return self._done(f"{st.name}: deleted view {kv.number} ({len(st.views)} views left)")
+
+    def set_controls(self, camera: str | None = None, *, exposure_us=None, gain=None, focus=None) -> str:
+        """Set ``camera``'s (default: the active one's) exposure (µs), gain (ISO or the driver's unit) and
+        focus (the driver's unit) through its driver's :meth:`~panocal.capture.base.Driver.configure`;
+        None leaves a control as it is. The driver checks the ranges; a refused value is a
+        :class:`WizardError` naming the camera and the control."""
+        from panocal.capture.base import CameraSettings, CaptureError
+
+        name = camera or self.active
+        if name not in self.cameras:
+            raise WizardError(f"no camera {name!r} (cameras: {', '.join(self.names)})")
+        vals = {}
+        for key, v, integer in (("exposure_us", exposure_us, True), ("gain", gain, False), ("focus", focus, True)):
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise WizardError(f"{name}: {key} must be a finite number >= 0, not {v!r:.40}")
+            if integer and float(v) != int(v):
+                raise WizardError(f"{name}: {key} must be a whole number, not {v!r}")
+            vals[key] = int(v) if integer else float(v)
+        if not vals:
+            raise WizardError(f"{name}: no control given (exposure_us, gain, focus)")
+        try:
+            got = self.drivers[name].configure(CameraSettings(**vals))
+        except CaptureError as exc:
+            raise WizardError(_one_line(exc)) from None
+        with self._lock:
+            shown = ", ".join(f"{k} {getattr(got, k)}" for k in vals)
+            return self._done(f"{name}: {shown}")
+
+    def _controls_json(self, name: str) -> dict:
+        """The driver's current exposure, gain and focus (None: the camera's automatic value)."""
+        st = getattr(self.drivers[name], "settings", None)
+        return {k: (getattr(st, k, None) if st is not None else None) for k in ("exposure_us", "gain", "focus")}
+
+    def output_files(self) -> list[Path]:
+        """The calibration files to use: with a rig calibration, ``rig/<camera>.json`` of every placed
+        camera (they carry the rig pose, as ``panocal rig check`` needs); else each saved
+        ``<camera>.json``."""
+        with self._lock:
+            rig = [Path(p) for p in (self.rig_result or {}).get("files", [])]
+            return rig or [st.saved for st in self.cameras.values() if st.saved]
+
+    def rig_file(self, name: str) -> Path | None:
+        """A file of the rig check's report folder (``rig/check/``: ``rig.png``, ``index.html``), or None."""
+        if self.rig_result is None or "\\" in name:
+            return None
+        try:
+            p = output_path(self.out_dir, "rig", "check", name)
+        except PanocalError:
+            return None
+        return p if p.is_file() else None
 
     def select_camera(self, name: str) -> str:
         with self._lock:
@@ -547,7 +619,8 @@ class WizardSession:
                 todo = [n for n in self.names if self.cameras[n].saved is None]
                 if todo:
                     self._select(todo[0])
-                    msg += f"; next: camera {todo[0]}"
+                    self.auto = self._auto_wanted   # auto-capture goes on for the next camera if it was on
+                    msg += f"; next: camera {todo[0]}" + ("" if not self.auto else " (auto-capture on)")
                 if sum(self.cameras[n].calibration is not None for n in self.names) >= 2:
                     self._start_job("rig calibration", self._rig_job)
                     self.message = msg + "; rig calibration ..."
@@ -625,8 +698,7 @@ class WizardSession:
         out = output_path(self.out_dir, "rig")
         placed = {n: result.calibration(n, self.cameras[n].calibration, self.layout.name) for n in saved
                   if np.isfinite(result.pose(n)).all()}
-        for n, cal in placed.items():
-            save_calibration(output_path(out, f"{n}.json"), cal)
+        files = [save_calibration(output_path(out, f"{n}.json"), cal) for n, cal in placed.items()]
         check = None
         if placed:
             progress("checking the rig against its layout")
@@ -635,6 +707,9 @@ class WizardSession:
         with self._lock:
             self.rig_result = {"ok": bool(result.ok), "message": result.message, "cameras": rows,
                                "shared_sets": shared, "n_sets": len(captures), "calibrated": saved,
+                               "files": [str(f) for f in files],
+                               "plot": "/rig/rig.png" if check is not None else None,
+                               "report": "/rig/index.html" if check is not None else None,
                                "check": None if check is None else {"ok": bool(check.ok), "summary": check.summary(),
                                                                     "rows": check.rows(), "notes": list(check.notes)}}
             self.rig_version += 1
@@ -707,7 +782,7 @@ class WizardSession:
                                      "views": [{"number": v.number, "file": v.file, "manual": v.manual,
                                                 "tilt_deg": _f(v.coverage.tilt_deg), "azimuth_deg": _f(v.azimuth_deg)}
                                                for v in st.views],
-                                     "result": self._result_json(st)}
+                                     "result": self._result_json(st), "controls": self._controls_json(n)}
                 if cov is not None:
                     missing = cov.missing()
                     c["coverage"] = {"grid": cov.grid.to_json(), "cell_views": cov.cell_views.tolist(),
@@ -725,7 +800,10 @@ class WizardSession:
                     "board": _board_text(self.board), "synthetic": self.synthetic is not None,
                     "out_dir": str(self.out_dir), "active": self.active, "auto": self.auto,
                     "job": dict(self.job) if self.job else None, "message": self.message, "error": self.error,
-                    "detection": dict(self._detection), "frames_processed": self._frames_processed,
+                    "detection": dict(self._detections.get(self.active) or
+                                      {"found": False, "steady": False, "n_corners": 0, "motion_px": None,
+                                       "verdict": "", "seconds": None, "sequence": None, "camera": self.active}),
+                    "frames_processed": self._frames_processed,
                     "can_calibrate": bool(can_cal), "busy": self._busy(self.active),
                     "can_save": bool(self.job is None and st.result is not None and st.result.ok),
                     "can_calibrate_rig": bool(self.layout is not None and self.job is None and

@@ -10,6 +10,13 @@ let coverageKey = "";
 let resultKey = "";
 let rigKey = "";
 let liveCamera = null;
+let controlsKey = "";
+// what each plot of the calibration report shows
+const PLOT_CAPTIONS = {
+  "residuals.png": "Reprojection residuals of every corner (px), by position in the image and as a histogram",
+  "coverage.png": "Where the kept views' corners fall in the mirror image",
+  "view_rms.png": "RMS reprojection error of each view (px); views left out are marked",
+};
 
 function showError(msg) {
   const el = $("error");
@@ -88,13 +95,15 @@ function render(s) {
     }
   }
 
-  // detection
+  // detection (of the active camera's latest frame: the one its live view shows)
   const d = s.detection || {};
-  let line = "waiting for the camera ...";
-  if (d.sequence !== null && d.sequence !== undefined) {
+  const who = s.mode === "rig" ? cam.name + ": " : "";
+  let line = "waiting for " + (s.mode === "rig" ? "camera " + cam.name : "the camera") + " ...";
+  if (d.camera === cam.name && d.sequence !== null && d.sequence !== undefined) {
     line = d.found ? `board found (${d.n_corners} corners)` + (d.steady ? ", steady" : ", moving") +
       (d.motion_px !== null ? `, motion ${d.motion_px.toFixed(2)} px` : "") : "no board in view";
     if (d.verdict) line += " \u2014 " + d.verdict;
+    line = who + line;
   }
   $("detection").textContent = line;
 
@@ -116,17 +125,28 @@ function render(s) {
 
   // views and coverage
   $("n-views").textContent = cam.n_views;
+  $("views-camera").textContent = s.mode === "rig" ? "(camera " + cam.name + ")" : "";
   const views = $("views");
-  if (views.dataset.key !== cam.name + ":" + cam.version) {
-    views.dataset.key = cam.name + ":" + cam.version;
+  if (views.dataset.key !== cam.name + ":" + cam.version + ":" + s.busy) {
+    views.dataset.key = cam.name + ":" + cam.version + ":" + s.busy;
     views.textContent = "";
-    for (const v of cam.views) {
+    for (const v of cam.views) {   // every kept view, each with its own delete button
       const li = document.createElement("li");
-      li.textContent = `view ${v.number}: azimuth ${num(v.azimuth_deg, 3)}\u00b0, tilt ${num(v.tilt_deg, 2)}\u00b0` +
-        (v.manual ? " (manual)" : "");
+      li.dataset.number = v.number;
+      li.appendChild(document.createTextNode(`view ${v.number}: azimuth ${num(v.azimuth_deg, 3)}\u00b0, ` +
+        `tilt ${num(v.tilt_deg, 2)}\u00b0` + (v.manual ? " (manual)" : "")));
+      const del = document.createElement("button");
+      del.type = "button";
+      del.className = "delete-view";
+      del.textContent = "delete";
+      del.title = "delete view " + v.number;
+      del.disabled = s.busy;
+      del.onclick = () => post("/api/delete", {number: v.number});
+      li.appendChild(del);
       views.appendChild(li);
     }
   }
+  renderControls(s, cam);
   const cov = cam.coverage;
   $("hint").textContent = cov ? cov.hint : "waiting for the first frame ...";
   const missing = $("missing");
@@ -185,12 +205,42 @@ function renderResult(cam) {
   const plots = $("plots");
   plots.textContent = "";
   for (const src of res.plots || []) {
+    const file = src.split("/").pop();
+    const fig = document.createElement("figure");
     const img = document.createElement("img");
     img.src = src + "?v=" + cam.version;
-    img.alt = src.split("/").pop();
-    plots.appendChild(img);
+    img.alt = PLOT_CAPTIONS[file] || file;
+    const cap = document.createElement("figcaption");
+    cap.textContent = PLOT_CAPTIONS[file] || file;
+    fig.appendChild(img);
+    fig.appendChild(cap);
+    plots.appendChild(fig);
   }
 }
+
+function renderControls(s, cam) {
+  // the inputs show the camera's values; never overwrite what the operator is typing
+  $("controls-camera").textContent = s.mode === "rig" ? "(camera " + cam.name + ")" : "";
+  const c = cam.controls || {};
+  const key = cam.name + ":" + JSON.stringify(c);
+  if (key === controlsKey) return;
+  controlsKey = key;
+  for (const [id, k] of [["exposure", "exposure_us"], ["gain", "gain"], ["focus", "focus"]]) {
+    const el = $(id);
+    if (document.activeElement !== el) el.value = c[k] === null || c[k] === undefined ? "" : c[k];
+  }
+}
+
+$("controls-form").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  const body = {camera: liveCamera};
+  for (const [id, k] of [["exposure", "exposure_us"], ["gain", "gain"], ["focus", "focus"]]) {
+    const v = $(id).value.trim();
+    if (v !== "") body[k] = Number(v);
+  }
+  controlsKey = "";
+  post("/api/controls", body);
+});
 
 function renderRig(s) {
   const rig = s.rig;
@@ -213,6 +263,14 @@ function renderRig(s) {
     cell(tr, c.sigma_position_mm.map((v) => num(v, 2)).join(", "), "num");
     tb.appendChild(tr);
   }
+  const fig = $("rig-figure");
+  fig.hidden = !rig.plot;
+  if (rig.plot) {
+    $("rig-plot").src = rig.plot + "?v=" + s.rig_version;
+    $("rig-report").href = rig.report;
+  }
+  $("rig-files").textContent = rig.files && rig.files.length ?
+    "rig calibration files (with each camera's pose in the rig): " + rig.files.join(", ") : "";
   const chk = rig.check;
   $("check-summary").textContent = chk ? chk.summary : "";
   $("check-summary").className = chk && chk.ok ? "ok" : "bad";
