@@ -134,8 +134,19 @@ class RigCheck:
             n_tilted = sum(c.status == "tilted" for c in self.cameras)
             extra = f" ({n_tilted} tilted camera(s) accepted for derotation)" if n_tilted else ""
             return f"rig check passed: {len(self.cameras)} cameras within the tolerances of {self.layout.name}{extra}"
-        return (f"rig check FAILED for {self.layout.name}: "
-                + "; ".join(f"{c.name} {c.status}: {c.note}" for c in bad))
+        return (f"rig check FAILED for {self.layout.name}: " + self.counts()
+                + "; ".join(f"{c.name} {c.status}: {c.note}" for c in bad if c.status != "missing"))
+
+    def counts(self) -> str:
+        """``"the layout box has 8 cameras, 4 calibrations were given (none for e, f, g, h); "`` when
+        some camera has none, else ``""``."""
+        missing = [c.name for c in self.cameras if c.status == "missing"]
+        if not missing:
+            return ""
+        given = len(self.cameras) - len(missing)
+        return (f"the layout {self.layout.name} has {len(self.cameras)} cameras, {given} calibration"
+                f"{'' if given == 1 else 's'} {'was' if given == 1 else 'were'} given (none for {', '.join(missing)})"
+                + ("; " if len(missing) < len(self.failures()) else ""))
 
     def rows(self) -> list[dict]:
         """The table's rows (JSON-friendly)."""
@@ -166,8 +177,15 @@ class RigCheck:
     def require(self, force: bool = False) -> "RigCheck":
         """Raise :class:`RigCheckError` unless the check passed (or ``force``)."""
         if not self.ok and not force:
-            raise RigCheckError(self.summary() + " (re-level or re-mount the camera and re-run the rig calibration; "
-                                "--force reconstructs anyway, with the paper's parallel-axis geometry broken)")
+            statuses = {c.status for c in self.failures()}
+            advice = []
+            if "missing" in statuses:
+                advice.append("pass the rig calibration file of every camera of the layout with --calib "
+                              "(panocal rig calibrate writes them)")
+            if statuses - {"missing"}:
+                advice.append("re-level or re-mount the camera and re-run the rig calibration")
+            raise RigCheckError(self.summary() + " (" + "; ".join(advice) + "; --force reconstructs anyway, with "
+                                "the paper's parallel-axis geometry broken)")
         return self
 
 
@@ -229,7 +247,7 @@ def _evaluate(layout, T_rig_cam, T_align, sigmas, accept_derotation) -> list[Cam
         T = T_rig_cam.get(spec.name)
         if T is None or not np.isfinite(T).all():
             out.append(CameraCheck(spec.name, "missing", float("nan"), np.full(3, np.nan), spec.tilt_deg,
-                                   spec.offset_mm, note="no calibrated pose for this camera"))
+                                   spec.offset_mm, note=f"no calibration was given for {spec.name}"))
             continue
         Tl = T_align @ T
         tilt = axis_tilt_deg(Tl)
@@ -323,8 +341,11 @@ def check_rig(layout: RigLayout, T_rig_cam: Mapping[str, NDArray], *, sigmas: Ma
     """
     extra = sorted(set(T_rig_cam) - set(layout.names))
     if extra:
+        none = [n for n in layout.names if n not in T_rig_cam]
         raise RigLayoutError(f"{layout.source}: calibration for camera(s) {', '.join(extra)} not in the layout "
-                             f"(cameras: {', '.join(layout.names)})")
+                             f"{layout.name} (cameras: {', '.join(layout.names)})"
+                             + (f"; no calibration was given for {', '.join(none)}" if none else "")
+                             + " (the rig check matches calibration files to cameras by their camera_name)")
     T_rig_cam = {n: _checked_pose(n, T) for n, T in T_rig_cam.items()}
     sigmas = dict(sigmas or {})
     notes = []
@@ -355,6 +376,7 @@ def check_rig_calibrations(layout: RigLayout, calibrations: Mapping[str, object]
     """:func:`check_rig` on calibrations (camera name -> :class:`~panocal.io.Calibration`, each
     with its ``T_rig_cam``; the 1-sigma of the rig calibration is taken from its ``rig`` record).
     ``sources`` names where each came from, for the messages."""
+    _same_layout(layout, calibrations)
     poses, sigmas = {}, {}
     for name, cal in calibrations.items():
         if cal.T_rig_cam is None:
@@ -367,6 +389,24 @@ def check_rig_calibrations(layout: RigLayout, calibrations: Mapping[str, object]
         sigmas[name] = (float(np.hypot(*s_rot[:2])) if s_rot else float("nan"),
                         float(np.linalg.norm(s_pos)) if s_pos else float("nan"))
     return check_rig(layout, poses, sigmas=sigmas, accept_derotation=accept_derotation)
+
+
+def _same_layout(layout: RigLayout, calibrations: Mapping[str, object]) -> None:
+    """:class:`RigCheckError` when the calibrations say (in their ``rig.layout``) that they were made
+    for another layout: checked against this one, their poses would only give absurd tilts."""
+    made_for = sorted({str((cal.rig or {}).get("layout")) for cal in calibrations.values()
+                       if (cal.rig or {}).get("layout") not in (None, layout.name)})
+    if not made_for:
+        return
+    given = list(calibrations)
+    none = [n for n in layout.names if n not in calibrations]
+    other = " or ".join(made_for)
+    raise RigCheckError(f"the layout {layout.name} has {len(layout)} cameras, {len(given)} calibration"
+                        f"{'' if len(given) == 1 else 's'} {'was' if len(given) == 1 else 'were'} given "
+                        f"({', '.join(given)}), made for the layout {other}"
+                        + (f"; none for {', '.join(none)}" if none else "")
+                        + f": check them with --rig {made_for[0]}, or pass the rig calibration files of "
+                          f"{layout.name}")
 
 
 def check_rig_files(layout: RigLayout, calib_paths: Sequence, *, accept_derotation: bool = False) -> RigCheck:
