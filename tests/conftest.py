@@ -14,6 +14,19 @@ def rng():
 def pytest_addoption(parser):
     parser.addoption("--hardware", action="store_true", help="run tests that need real devices")
     parser.addoption("--run-slow", action="store_true", help="run slow tests even when CI is set")
+    # which devices the hardware tests (tests/hardware) open; without them they look for attached ones
+    hw = parser.getgroup("hardware", "device checks (tests/hardware, with --hardware)")
+    hw.addoption("--oak-id", action="append", default=[], metavar="ID",
+                 help="OAK device id or USB/IP name to check (repeatable; default: every OAK depthai lists)")
+    hw.addoption("--uvc-index", action="append", default=[], metavar="N|PATH",
+                 help="UVC camera index or /dev/video path to check (repeatable; default: every uvcvideo camera)")
+    hw.addoption("--raw-folder", metavar="DIR", help="folder a tethered RAW camera writes into")
+    hw.addoption("--raw-pattern", default="*", metavar="GLOB", help="RAW file names in --raw-folder (default: *)")
+    hw.addoption("--trigger-port", metavar="PORT", help="serial port of the trigger controller")
+    hw.addoption("--trigger-oak", action="append", default=[], metavar="ID",
+                 help="OAK wired to the trigger controller ('all': every OAK found); for the pulse count")
+    hw.addoption("--prompt-timeout", type=float, default=60.0, metavar="S",
+                 help="how long an unplug/replug or shutter prompt waits, s (default: 60)")
 
 
 def pytest_collection_modifyitems(config, items):
@@ -21,7 +34,8 @@ def pytest_collection_modifyitems(config, items):
     skip_slow = pytest.mark.skip(reason="slow; skipped in CI (a faster test covers the same code; --run-slow runs it)")
     in_ci = bool(os.environ.get("CI")) and not config.getoption("--run-slow")
     for item in items:
-        if "hardware" in item.keywords and not config.getoption("--hardware"):
+        # the marker, not the keyword: every test in tests/hardware has the folder's name as a keyword
+        if item.get_closest_marker("hardware") is not None and not config.getoption("--hardware"):
             item.add_marker(skip_hw)
         if "slow" in item.keywords and in_ci:
             item.add_marker(skip_slow)
