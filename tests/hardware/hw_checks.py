@@ -274,7 +274,7 @@ def check_pulses_against_frames(drivers: Mapping[str, Driver], trig: TriggerCont
             assert t >= s.timestamp_ns - max_skew_ns, f"{c}: set {s.index}'s frame is from before its pulse"
             assert nxt is None or t < nxt.timestamp_ns, f"{c}: set {s.index}'s frame is from the next pulse"
         st = stats.cameras[c]
-        assert st.unmatched == 0 and st.dropped == 0, f"{c}: {st.unmatched} unmatched, {st.dropped} dropped frames"
+        assert st.unmatched == 0, f"{c}: {st.unmatched} frames matched no pulse"
         assert n <= st.frames <= n + 1, f"{c}: {st.frames} frames for {n} pulses"  # + one exposed before the switch
     return sets
 

@@ -74,3 +74,22 @@ def test_replug_check_fails_when_the_camera_was_not_unplugged():
     with camera() as cam:
         with pytest.raises(AssertionError, match="still delivering frames 0.3 s after it was unplugged"):
             hw_checks.check_camera_replug(cam, lambda: None, lambda: None, lost_within_s=0.3)
+
+
+def test_uvc_discovery_takes_the_capture_node_of_uvcvideo_cameras_only(tmp_path):
+    dev, sysfs = tmp_path / "dev", tmp_path / "sys"
+    drivers = tmp_path / "drivers"
+    for d in ("uvcvideo", "bcm2835-codec"):
+        (drivers / d).mkdir(parents=True)
+    nodes = {"video0": ("uvcvideo", 0), "video1": ("uvcvideo", 1),      # a webcam: capture + metadata node
+             "video2": ("bcm2835-codec", 0), "video3": ("uvcvideo", 0)}  # a codec, a second webcam
+    dev.mkdir()
+    for name, (driver, index) in nodes.items():
+        (dev / name).touch()
+        node = sysfs / name
+        (node / "device").mkdir(parents=True)
+        (node / "name").write_text("cam\n")
+        (node / "index").write_text(f"{index}\n")
+        (node / "device" / "driver").symlink_to(drivers / driver)
+    (dev / "video4").touch()                                              # no sysfs entry: kept
+    assert hw_checks.find_uvc_cameras(dev, sysfs) == [str(dev / n) for n in ("video0", "video3", "video4")]
