@@ -30,11 +30,11 @@ REASONS = {
 }
 
 
-def run_hardware_tests(tmp_path, *options):
+def run_hardware_tests(tmp_path, *options, paths=(HERE,)):
     """``pytest -m hardware tests/hardware -rs OPTIONS`` in a subprocess (stdin not a tty);
     returns (the run, {test id: (outcome, message)})."""
     xml = tmp_path / "junit.xml"
-    cmd = [sys.executable, "-m", "pytest", "-m", "hardware", str(HERE), "-rs", "-p", "no:cacheprovider",
+    cmd = [sys.executable, "-m", "pytest", "-m", "hardware", *map(str, paths), "-rs", "-p", "no:cacheprovider",
            f"--junitxml={xml}", *options]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL,
                          env=os.environ | {"COLUMNS": "1000"})
@@ -94,10 +94,11 @@ def test_with_a_trigger_port_and_a_raw_folder_the_tests_run_and_the_prompts_skip
     tether.mkdir()
     with FakeTriggerController() as fake:
         res, results = run_hardware_tests(tmp_path, "--hardware", "--trigger-port", fake.port,
-                                          "--raw-folder", str(tether), "--prompt-timeout", "5")
+                                          "--raw-folder", str(tether), "--prompt-timeout", "5",
+                                          paths=(HERE / "test_hw_trigger.py", HERE / "test_hw_raw.py"))
         fired = fake.received["FIRE"]
-    outcomes = {test_id.rsplit("::", 1)[1].split("[")[0]: r for test_id, r in results.items()
-                if "test_hw_trigger" in test_id or "test_hw_raw" in test_id}
+    outcomes = {test_id.rsplit("::", 1)[1].split("[")[0]: r for test_id, r in results.items()}
+    assert len(outcomes) == len(results) == FILES["test_hw_trigger.py"] + FILES["test_hw_raw.py"], sorted(results)
     passed = {"test_trigger_handshake_version_and_status", "test_trigger_fired_pulses_are_counted",
               "test_trigger_free_running_period"}
     assert {k for k, (o, _) in outcomes.items() if o == "passed"} == passed, (outcomes, res.stdout[-3000:])
