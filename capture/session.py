@@ -14,14 +14,35 @@ A session is a folder::
 
 Why this layout
 ---------------
-* **MCAP, so other tools read it.** Each camera is a topic ``/<camera>/image`` of ROS 2
-  ``sensor_msgs/msg/Image`` messages (schema encoding ``ros2msg``, message encoding ``cdr``), which
-  Foxglove shows as images; log time is the set's time, publish time the frame's capture time.
-  The per-set record (index, time, skew, trigger, drops, missing cameras, the frames' sequence
-  numbers, metadata and crc32) is a JSON message on ``/panocal/set`` written *after* the set's
-  images: a set is complete exactly when its set record is there. Every segment also carries the
-  rig layout and calibrations as attachments and the session's description as a metadata record,
-  so a lone segment explains itself.
+* **MCAP with the ``ros2`` profile, so ROS 2 tools and Foxglove read it** (``rosbags``,
+  ``mcap-ros2-support``; both in the tests). Every channel is CDR with a ``ros2msg``
+  schema, the real ROS 2 definitions with their dependencies concatenated as rosbag2 writes them:
+
+  - ``/<camera>/image``: ``sensor_msgs/msg/Image``, ``frame_id`` the camera's name;
+  - ``/<camera>/camera_info``: ``sensor_msgs/msg/CameraInfo``, one per image (same stamp and
+    frame), for each camera whose calibration is a central hyperbolic model of that image size:
+    Mei's unified model, ``distortion_model = "mei"``, ``d = [xi, k1, k2, p1, p2]``,
+    ``k = [fx, 0, cx, 0, fy, cy, 0, 0, 1]`` with ``fy = -fx`` (see :func:`camera_info` for exactly
+    what the fields hold and why);
+  - ``/tf_static``: ``tf2_msgs/msg/TFMessage``, once at the start of every segment (before its first
+    set, offered transient-local like rosbag2 records it): parent ``rig``, one child per camera whose
+    calibration has ``T_rig_cam`` (:func:`rig_transform`);
+  - ``/panocal/set``: the per-set record (index, time, skew, trigger, drops, missing cameras, the
+    frames' timestamps, sequence numbers, metadata and crc32) as JSON text in a
+    ``std_msgs/msg/String`` (its JSON schema is in the channel's metadata), written *after* the set's
+    images and camera infos: a set is complete exactly when its set record is there.
+
+  **Clocks.** Log times, publish times and header stamps are on the wall clock (ns since 1970,
+  UTC), so tools show the date of the take: ``wall = created_unix_ns + (monotonic -
+  created_monotonic_ns)``, through the pair of clock readings taken when the session was created
+  (in the manifest's ``clock`` and the segment's ``panocal.session`` metadata; repair keeps it).
+  A message's log time is its set's time, an image's header stamp and publish time its frame's
+  capture time. The host monotonic clock the capture works in stays in the set records
+  (``timestamp_ns`` of the set and of each frame) and in the manifest, and is what
+  :class:`SessionReader` gives back. Every segment also carries the rig layout and calibrations as
+  attachments and the session's description as a metadata record, so a lone segment explains
+  itself. (Sessions written before the ``ros2`` profile, with JSON set records and monotonic log
+  times, still read.)
 * **Crash safety by construction.** Each image is its own MCAP chunk (with its CRC), the set record
   another; after every set the segment is fsync'd, so everything written is readable by a stream
   reader even though the footer (summary, indexes) only comes when the segment is closed. A writer
@@ -105,6 +126,8 @@ __all__ = [
     "SessionError", "DiskFullError", "SessionWriter", "SessionReader", "VerifyReport", "RepairReport",
     "ExportReport", "verify_session", "repair_session", "export_session", "encode_image", "decode_image",
     "RosImage", "image_encoding", "crc32_combine", "STATUSES", "FORMAT_VERSION", "IMAGE_SCHEMA", "SET_TOPIC",
+    "CAMERA_INFO_SCHEMA", "TF_SCHEMA", "TF_STATIC_TOPIC", "RIG_FRAME", "camera_info", "encode_camera_info",
+    "encode_tf_message", "rig_transform", "encode_string", "set_record_json", "STRING_SCHEMA",
 ]
 
 FORMAT_NAME = "panocal-session"
@@ -145,6 +168,98 @@ MSG: builtin_interfaces/Time
 int32 sec
 uint32 nanosec
 """
+
+#: ROS 2 std_msgs/msg/String: the set records' JSON
+STRING_SCHEMA = "string data\n"
+
+#: ROS 2 sensor_msgs/msg/CameraInfo with its dependencies (concatenated as rosbag2 writes them)
+CAMERA_INFO_SCHEMA = """\
+# Meta information for a camera (panocal: the unified model of the camera's calibration, see
+# panocal.capture.session.camera_info)
+
+std_msgs/Header header
+uint32 height
+uint32 width
+string distortion_model
+float64[] d
+float64[9] k
+float64[9] r
+float64[12] p
+uint32 binning_x
+uint32 binning_y
+sensor_msgs/RegionOfInterest roi
+
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+
+================================================================================
+MSG: sensor_msgs/RegionOfInterest
+uint32 x_offset
+uint32 y_offset
+uint32 height
+uint32 width
+bool do_rectify
+"""
+
+#: ROS 2 tf2_msgs/msg/TFMessage with its dependencies (concatenated as rosbag2 writes them)
+TF_SCHEMA = """\
+geometry_msgs/TransformStamped[] transforms
+
+================================================================================
+MSG: geometry_msgs/TransformStamped
+std_msgs/Header header
+string child_frame_id
+geometry_msgs/Transform transform
+
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+
+================================================================================
+MSG: geometry_msgs/Transform
+geometry_msgs/Vector3 translation
+geometry_msgs/Quaternion rotation
+
+================================================================================
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z
+
+================================================================================
+MSG: geometry_msgs/Quaternion
+float64 x 0
+float64 y 0
+float64 z 0
+float64 w 1
+"""
+
+#: the distortion_model of the CameraInfo messages: Mei's unified model, d = [xi, k1, k2, p1, p2]
+UNIFIED_DISTORTION_MODEL = "mei"
+TF_STATIC_TOPIC = "/tf_static"
+RIG_FRAME = "rig"
+#: how rosbag2 records /tf_static (transient local, reliable, keep last 1), so ``ros2 bag play``
+#: republishes it latched
+_TF_STATIC_QOS = ("- history: 1\n  depth: 1\n  reliability: 1\n  durability: 1\n"
+                  "  deadline:\n    sec: 9223372036\n    nsec: 854775807\n"
+                  "  lifespan:\n    sec: 9223372036\n    nsec: 854775807\n  liveliness: 1\n"
+                  "  liveliness_lease_duration:\n    sec: 9223372036\n    nsec: 854775807\n"
+                  "  avoid_ros_namespace_conventions: false\n")
+#: the camera's ROS frame (its frame_id) from its mirror frame: a half turn about x, p_cam = F p_mirror
+_F_CAM_MIRROR = np.diag([1.0, -1.0, -1.0])
 
 SET_SCHEMA = {
     "title": "panocal.SetRecord",
@@ -408,6 +523,178 @@ def decode_image(data) -> RosImage:
     return RosImage(**fields, data=mv[off:off + n], data_offset=off)
 
 
+# ---- CDR: sensor_msgs/msg/CameraInfo and tf2_msgs/msg/TFMessage ------------------------------------
+
+class _Cdr:
+    """Little-endian CDR (XCDR1, as ROS 2's rmw writes it); alignment counts from after the 4-byte
+    encapsulation header."""
+
+    def __init__(self):
+        self.b = bytearray()
+
+    def align(self, n: int) -> None:
+        self.b += b"\0" * (-len(self.b) % n)
+
+    def u32(self, *v: int) -> None:
+        self.align(4)
+        self.b += struct.pack(f"<{len(v)}I", *v)
+
+    def f64(self, *v: float) -> None:
+        self.align(8)
+        self.b += struct.pack(f"<{len(v)}d", *v)
+
+    def string(self, s: str) -> None:
+        _cdr_str(self.b, s)
+
+    def header(self, stamp_ns: int, frame_id: str) -> None:
+        sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        if not -2**31 <= sec < 2**31:
+            raise ValueError(f"stamp {stamp_ns} ns does not fit a ROS Time (int32 seconds)")
+        self.align(4)
+        self.b += struct.pack("<iI", sec, nanosec)
+        self.string(frame_id)
+
+    def message(self) -> bytes:
+        return _CDR_LE + bytes(self.b)
+
+
+def camera_info(calibration, width: int | None = None, height: int | None = None) -> dict | None:
+    """The fields of the ``sensor_msgs/msg/CameraInfo`` equivalent to a calibration, or None when it
+    has none (not a central hyperbolic camera: another model, or a lens misalignment).
+
+    ``calibration`` is a :class:`panocal.io.calibfile.Calibration` or a
+    :class:`~panocal.models.HyperbolicCamera`; ``width``, ``height`` (px) default to its
+    ``image_size``. The fields describe Mei's unified model exactly as cv2.omnidir (and Kalibr's
+    ``omni`` + ``radtan``) use it, for points in the camera's ROS frame (``frame_id`` = the camera's
+    name), which is the mirror frame turned half a turn about its x axis (``p_cam = diag(1, -1, -1)
+    p_mirror``: z from the mirror's focus towards the lens, a proper rotation so that tf can carry it):
+
+    * ``distortion_model`` = ``"mei"``; ``d`` = [xi, k1, k2, p1, p2]: the mirror parameter and
+      omnidir's radial (k1, k2) and tangential (p1, p2) coefficients;
+    * ``k`` = [fx, 0, cx, 0, fy, 0, 0, 0, 1] (row-major 3x3, px) with fx = gamma, **fy = -gamma**:
+      a mirror image has odd parity, so in a right-handed camera frame one focal length is negative;
+      pixel (0, 0) is the centre of the top-left pixel (ROS's convention too);
+    * ``r`` = identity, ``p`` = [k | 0] (no rectification: the image is the raw mirror image).
+
+    Then ``cv2.omnidir.projectPoints(p_cam, 0, 0, K, xi, [k1, k2, p1, p2])`` gives the pixel that
+    panocal's model gives for ``p_mirror``. The unified model also images directions the mirror does
+    not reflect: only the annulus between the lens' hole and the mirror's rim holds image.
+
+    >>> from panocal.models import HyperbolicCamera
+    >>> ci = camera_info(HyperbolicCamera(a=0.015, b=0.0125, f=900.0, cx=639.5, cy=639.5), 1280, 1280)
+    >>> ci["distortion_model"], round(ci["d"][0], 4), ci["k"][4] == -ci["k"][0] < 0
+    ('mei', 0.9082, True)
+    """
+    from panocal.models import HyperbolicCamera
+
+    model = getattr(calibration, "model", calibration)
+    size = getattr(calibration, "image_size", None)
+    if not isinstance(model, HyperbolicCamera) or any(model.misalignment):
+        return None
+    if width is None or height is None:
+        if size is None:
+            return None
+        width, height = size
+    ocv = model.opencv_params()
+    (g, _, cx), _, _ = ocv["K"].tolist()
+    k1, k2, p1, p2 = ocv["D"][0].tolist()
+    # p_cam = F p_mirror = (x, -y, -z) where omnidir's frame has p_cv = (x, y, -z): the y of the
+    # normalised point changes sign, so fy and p1 do
+    values = [float(ocv["xi"][0, 0]), k1, k2, -p1, p2]
+    k = [g, 0.0, cx, 0.0, -g, float(model.cy), 0.0, 0.0, 1.0]
+    if not all(math.isfinite(v) for v in values + k):
+        return None
+    return {"height": int(height), "width": int(width), "distortion_model": UNIFIED_DISTORTION_MODEL,
+            "d": values, "k": k, "r": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
+            "p": [k[0], 0.0, k[2], 0.0, 0.0, k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0]}
+
+
+def encode_camera_info(info: Mapping, frame_id: str, stamp_ns: int) -> bytes:
+    """A CDR-encoded ``sensor_msgs/msg/CameraInfo`` of the fields of :func:`camera_info`."""
+    c = _Cdr()
+    c.header(stamp_ns, frame_id)
+    c.u32(int(info["height"]), int(info["width"]))
+    c.string(info["distortion_model"])
+    c.u32(len(info["d"]))
+    if info["d"]:
+        c.f64(*info["d"])
+    c.f64(*info["k"])
+    c.f64(*info["r"])
+    c.f64(*info["p"])
+    c.u32(0, 0)  # binning
+    c.u32(0, 0, 0, 0)  # roi: the whole image
+    c.b += b"\0"  # do_rectify: false
+    return c.message()
+
+
+def rig_transform(T_rig_cam) -> tuple[list[float], list[float]]:
+    """The tf transform (translation [x, y, z] in the calibration's length unit, rotation quaternion
+    [x, y, z, w]) from the rig frame to a camera's ROS frame (see :func:`camera_info`), from its
+    ``T_rig_cam`` (4, 4): mirror frame -> rig frame.
+
+    >>> rig_transform(np.eye(4))
+    ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
+    """
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(T_rig_cam, dtype=float)
+    R = T[:3, :3] @ _F_CAM_MIRROR
+    q = Rotation.from_matrix(R).as_quat()
+    q = -q if q[3] < 0 else q
+    return [float(v) for v in T[:3, 3]], [float(v) + 0.0 for v in q]
+
+
+def encode_tf_message(transforms: Sequence[tuple[str, str, Sequence[float], Sequence[float]]], stamp_ns: int) -> bytes:
+    """A CDR-encoded ``tf2_msgs/msg/TFMessage`` of (parent frame, child frame, translation [x, y, z],
+    rotation [x, y, z, w]) transforms, all stamped ``stamp_ns``."""
+    c = _Cdr()
+    c.u32(len(transforms))
+    for parent, child, t, q in transforms:
+        c.header(stamp_ns, parent)
+        c.string(child)
+        c.f64(*t)
+        c.f64(*q)
+    return c.message()
+
+
+def encode_string(text: str) -> bytes:
+    """A CDR-encoded ``std_msgs/msg/String`` (how a set record's JSON is carried, see the module doc)."""
+    c = _Cdr()
+    c.string(text)
+    return c.message()
+
+
+def set_record_json(data: bytes) -> bytes:
+    """The JSON text of a set record message: a CDR ``std_msgs/msg/String`` (sessions written since
+    the ros2 profile), or bare JSON (older sessions); ValueError when it is neither."""
+    data = bytes(data)
+    if data[:1] == b"{":
+        return data
+    if len(data) < 9 or data[:4] != _CDR_LE:
+        raise ValueError("neither JSON nor a CDR std_msgs/msg/String")
+    n = struct.unpack_from("<I", data, 4)[0]
+    if not (n >= 1 and 8 + n <= len(data) <= 8 + n + 3 and data[7 + n] == 0):
+        raise ValueError(f"its CDR string length ({n}) does not match its {len(data)} bytes")
+    return data[8:7 + n]
+
+
+def _ros_calibration(data: bytes, source: str) -> tuple[dict | None, list | None]:
+    """(camera_info fields without the image size, T_rig_cam) of a calibration file's bytes; None
+    for what it does not give (or when it is not a panocal calibration: the session keeps the file
+    anyway)."""
+    from panocal.io.calibfile import calibration_from_dict
+    from panocal.io.limits import load_json_text
+
+    try:
+        cal = calibration_from_dict(load_json_text(data.decode("utf-8")), source)
+        info = camera_info(cal, 1, 1)
+    except (PanocalError, ValueError, UnicodeDecodeError):
+        return None, None
+    if info is not None:
+        info["size"] = tuple(cal.image_size) if cal.image_size is not None else None
+    return info, (None if cal.T_rig_cam is None else np.asarray(cal.T_rig_cam, dtype=float).tolist())
+
+
 # ---- MCAP records --------------------------------------------------------------------------------
 
 from mcap.data_stream import ReadDataStream, RecordBuilder  # noqa: E402
@@ -587,6 +874,7 @@ class _Segment:
         self.data_end = 0  # offset after the last complete set (or after the header)
         self.finished = False
         self.deferred: list | None = None  # chunks whose CRC is still to be filled in (see settle)
+        self.statics = False  # whether /tf_static was written (before the segment's first set)
 
     # pieces: (buffer, crc32 of it or None to compute)
     def write(self, pieces: list[tuple[Any, int | None]]) -> int:
@@ -601,18 +889,19 @@ class _Segment:
 
     def mark(self) -> tuple:
         self.settle()
-        return (self.offset, self.crc, len(self.chunks), self.sets, self.first_set, self.last_set, self.data_end)
+        return (self.offset, self.crc, len(self.chunks), self.sets, self.first_set, self.last_set, self.data_end,
+                self.statics)
 
     def rollback(self, mark: tuple) -> None:
         """Cut the file back to ``mark`` (the space of what came after is freed)."""
-        (self.offset, self.crc, n_chunks, self.sets, self.first_set, self.last_set, self.data_end) = mark
+        (self.offset, self.crc, n_chunks, self.sets, self.first_set, self.last_set, self.data_end, self.statics) = mark
         del self.chunks[n_chunks:]
         self.deferred = None
         os.ftruncate(self.fd, self.offset)
         os.lseek(self.fd, self.offset, os.SEEK_SET)
 
     def start(self, library: str, schemas, channels, metadata: Metadata, attachments: list[Attachment]) -> None:
-        pieces = [MAGIC, _record_bytes(Header(profile="", library=library))]
+        pieces = [MAGIC, _record_bytes(Header(profile="ros2", library=library))]
         self.schemas, self.channels = list(schemas), list(channels)
         pieces.append(_record_bytes(*self.schemas, *self.channels))
         at = sum(len(p) for p in pieces)
@@ -839,6 +1128,17 @@ class SessionWriter:
         self._created_mono_ns = int(created.get("monotonic_ns", time.monotonic_ns()))
         self._created = created.get("created", _utc_iso(self._created_unix_ns))
         self._uuid = str(created.get("uuid") or uuid.uuid4())  # the session's identity, kept by repair
+        # what ROS 2 tools get of the calibrations: camera infos and the rig's static transforms
+        self._camera_infos: dict[str, dict] = {}
+        tf = []
+        for c in cams:
+            if c in calib_texts:
+                info, T = _ros_calibration(calib_texts[c], f"calib/{c}.json")
+                if info is not None:
+                    self._camera_infos[c] = info
+                if T is not None:
+                    tf.append((RIG_FRAME, c, *rig_transform(T)))
+        self._tf_static = tf
         self._status = RECORDING
         self._reason = ""
         self._closed_at: str | None = None
@@ -867,10 +1167,10 @@ class SessionWriter:
             for c, data in calib_texts.items():
                 atomic_write_bytes(self._path / "calib" / f"{c}.json", data)
                 self._calibs[c] = {"file": f"calib/{c}.json", "crc32": f"{zlib.crc32(data):08x}"}
-            self._attachments = ([Attachment(create_time=self._created_unix_ns, log_time=self._created_mono_ns,
+            self._attachments = ([Attachment(create_time=self._created_unix_ns, log_time=self._created_unix_ns,
                                              name="rig.toml", media_type="application/toml", data=rig_text)]
                                  if rig_text is not None else [])
-            self._attachments += [Attachment(create_time=self._created_unix_ns, log_time=self._created_mono_ns,
+            self._attachments += [Attachment(create_time=self._created_unix_ns, log_time=self._created_unix_ns,
                                              name=f"calib/{c}.json", media_type="application/json", data=d)
                                   for c, d in calib_texts.items()]
             self._grow_reserve(1 << 20)
@@ -943,38 +1243,50 @@ class SessionWriter:
             self._raise_os(exc, index, "before writing")
         seg = self._seg
         mark = seg.mark()
-        log_time = int(cs.timestamp_ns)
+        log_time = self._wall_ns(cs.timestamp_ns)  # the set's time, on the wall clock (see the module doc)
         # the images' crc32 are computed by a worker thread, each while the one before is written
         bodies = [_byte_view(img) for _, _, img in frames]
         crcs = [self._crc_pool().submit(crc32, b) if b.nbytes >= _SMALL else None for b in bodies]
         try:
+            if self._tf_static and not seg.statics:  # the rig's transforms open every segment
+                seg.add_message(2 * len(self.cameras) + 2, 0, log_time, log_time,
+                                encode_tf_message(self._tf_static, log_time), compress=False)
+                seg.statics = True
             frame_records = {}
+            infos = []
             for (cam, fr, img), body, crc in zip(frames, bodies, crcs):
                 h, w, big, step = _image_layout(img)
                 enc = image_encoding(img, fr.metadata.get("encoding") if isinstance(fr.metadata.get("encoding"), str) else None)
-                head = _image_prefix(int(fr.timestamp_ns), cam, h, w, enc, big, step, img.nbytes)
+                stamp = self._wall_ns(fr.timestamp_ns)
+                head = _image_prefix(stamp, cam, h, w, enc, big, step, img.nbytes)
                 crc = crc32(body) if crc is None else crc
-                seg.add_message(order[cam] + 1, index, log_time, int(fr.timestamp_ns), head, body, crc)
+                seg.add_message(order[cam] + 1, index, log_time, stamp, head, body, crc)
+                info = self._camera_infos.get(cam)
+                if info is not None and info["size"] in (None, (w, h)):  # (not for another image size)
+                    infos.append((self._info_channel(cam), stamp,
+                                  encode_camera_info(dict(info, width=w, height=h), cam, stamp)))
                 frame_records[cam] = {"timestamp_ns": int(fr.timestamp_ns), "sequence": int(fr.sequence),
                                       "shape": list(img.shape), "dtype": img.dtype.name, "encoding": enc,
                                       "crc32": crc, "metadata": _jsonable(dict(fr.metadata))}
+            for channel, stamp, msg in infos:  # after the images: their crc32s are still being computed
+                seg.add_message(channel, index, log_time, stamp, msg, compress=False)
             seg.settle()
             for rec in frame_records.values():
                 if not isinstance(rec["crc32"], int):
                     rec["crc32"] = rec["crc32"].result()
-            record = {"index": index, "timestamp_ns": log_time, "skew_ns": int(cs.skew_ns),
+            record = {"index": index, "timestamp_ns": int(cs.timestamp_ns), "skew_ns": int(cs.skew_ns),
                       "trigger": None if cs.trigger is None else int(cs.trigger),
                       "dropped": {str(k): int(v) for k, v in cs.dropped.items()},
                       "cameras": list(cs.cameras) or list(self.cameras), "missing": missing,
                       "complete": not missing, "frames": frame_records}
-            data = json.dumps(record, separators=(",", ":"), allow_nan=False).encode()
+            data = encode_string(json.dumps(record, separators=(",", ":"), allow_nan=False))
             seg.add_message(len(self.cameras) + 1, index, log_time, log_time, data, compress=False)
             seg.sets += 1  # (the mark restores these if the set is discarded)
             seg.first_set = index if seg.first_set is None else seg.first_set
             seg.last_set = index
             seg.data_end = seg.offset
             entry = {"index": index, "segment": seg.number, "complete": not missing, "missing": missing,
-                     "timestamp_ns": log_time, "skew_ns": int(cs.skew_ns), "trigger": record["trigger"],
+                     "timestamp_ns": int(cs.timestamp_ns), "skew_ns": int(cs.skew_ns), "trigger": record["trigger"],
                      "dropped": record["dropped"]}
             self._set_lines.append(json.dumps(entry, separators=(",", ":")))
             stats_before = copy.deepcopy(self._stats)
@@ -1096,11 +1408,22 @@ class SessionWriter:
 
         seg = _Segment(self._path / SEGMENTS / f"{number:06d}.mcap", number, self._compression)
         schemas = [Schema(id=1, name="sensor_msgs/msg/Image", encoding="ros2msg", data=IMAGE_SCHEMA.encode()),
-                   Schema(id=2, name="panocal.SetRecord", encoding="jsonschema", data=json.dumps(SET_SCHEMA).encode())]
+                   Schema(id=2, name="std_msgs/msg/String", encoding="ros2msg", data=STRING_SCHEMA.encode())]
         channels = [Channel(id=i + 1, topic=f"/{c}/image", message_encoding="cdr", schema_id=1,
                             metadata={"camera": c}) for i, c in enumerate(self.cameras)]
-        channels.append(Channel(id=len(self.cameras) + 1, topic=SET_TOPIC, message_encoding="json", schema_id=2,
-                                metadata={}))
+        channels.append(Channel(id=len(self.cameras) + 1, topic=SET_TOPIC, message_encoding="cdr", schema_id=2,
+                                metadata={"content": "application/json", "json_schema": json.dumps(SET_SCHEMA)}))
+        if self._camera_infos:
+            schemas.append(Schema(id=3, name="sensor_msgs/msg/CameraInfo", encoding="ros2msg",
+                                  data=CAMERA_INFO_SCHEMA.encode()))
+            channels += [Channel(id=self._info_channel(c), topic=f"/{c}/camera_info", message_encoding="cdr",
+                                 schema_id=3, metadata={"camera": c, "distortion_model": UNIFIED_DISTORTION_MODEL,
+                                                        "d": "xi, k1, k2, p1, p2 (cv2.omnidir)"})
+                         for c in self.cameras if c in self._camera_infos]
+        if self._tf_static:
+            schemas.append(Schema(id=4, name="tf2_msgs/msg/TFMessage", encoding="ros2msg", data=TF_SCHEMA.encode()))
+            channels.append(Channel(id=2 * len(self.cameras) + 2, topic=TF_STATIC_TOPIC, message_encoding="cdr",
+                                    schema_id=4, metadata={"offered_qos_profiles": _TF_STATIC_QOS}))
         try:
             seg.start(f"panocal {__version__}", schemas, channels, self._session_info(), self._attachments)
             os.fsync(seg.fd)
@@ -1109,6 +1432,16 @@ class SessionWriter:
             seg.path.unlink(missing_ok=True)
             raise
         self._seg = seg
+
+    def _info_channel(self, camera: str) -> int:
+        """The channel of a camera's CameraInfo: N+2 .. 2N+1 after the N image channels and the set
+        records' (N+1); /tf_static is 2N+2."""
+        return len(self.cameras) + 2 + self.cameras.index(camera)
+
+    def _wall_ns(self, monotonic_ns: int) -> int:
+        """A time of the host's monotonic clock (ns) on the wall clock (ns since 1970, UTC), through
+        the pair of readings taken when the session was created (kept by repair)."""
+        return max(0, self._created_unix_ns + (int(monotonic_ns) - self._created_mono_ns))
 
     def _roll(self) -> None:
         """Finish the current segment and start the next."""
@@ -1530,6 +1863,8 @@ def _scan_segment(path: Path, *, deep: bool = False, crc_limit: int | None = Non
                 return
             want = {i + 1: f"/{c}/image" for i, c in enumerate(cams)}
             want[len(cams) + 1] = SET_TOPIC
+            want.update({len(cams) + 2 + i: f"/{c}/camera_info" for i, c in enumerate(cams)})
+            want[2 * len(cams) + 2] = TF_STATIC_TOPIC
             used = set(scan.topics.values())
             for ch, topic in want.items():
                 if ch not in scan.topics and topic not in used:
@@ -1586,7 +1921,9 @@ def _scan_segment(path: Path, *, deep: bool = False, crc_limit: int | None = Non
                         if m.channel is None:
                             m.channel = ch
                             m.camera = topic_of(ch)[1:-len("/image")]
-                            if topic_of(ch) == SET_TOPIC:  # it was a set record
+                            if topic_of(ch) and not topic_of(ch).endswith("/image") and topic_of(ch) != SET_TOPIC:
+                                pending.remove(m)  # a camera info or /tf_static: not part of the set's data
+                            elif topic_of(ch) == SET_TOPIC:  # it was a set record
                                 pending.remove(m)
                                 scan.problems.append(f"{name}: chunk at offset {m.chunk_offset}: set record "
                                                      f"{m.problem or 'unreadable'}")
@@ -1720,7 +2057,7 @@ def _add_set(scan: _SegScan, m: _Msg, pending: list[_Msg], end: int) -> None:
             raise ValueError("checksum mismatch")
         if m.data is None:
             raise ValueError("too long for a set record")
-        rec = _json(m.data, "the set record")
+        rec = _json(set_record_json(m.data), "the set record")
         index = _check_set_record(rec)
     except (ValueError, UnicodeDecodeError) as exc:
         scan.problems.append(f"{scan.name}: {what}: set record unreadable ({exc})")
@@ -1799,7 +2136,7 @@ def _chunk_messages(src: _Src, pos: int, ln: int, deep: bool, topics: Mapping[in
                      chunk_crc_bad=crc_bad, **base)
             if topics.get(ch) == SET_TOPIC:
                 m.data = bytes(data)
-            else:
+            elif topics.get(ch, "/image").endswith("/image"):  # (camera infos and /tf_static are not read)
                 try:
                     img = decode_image(data)
                     m.crc, m.n_data = zlib.crc32(img.data), len(img.data)

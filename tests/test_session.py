@@ -180,17 +180,17 @@ def test_mcap_reader_lists_topics_and_decodes(tmp_path, rig_files):
         for t in ("/a/image", "/b/image", "/c/image"):
             enc, schema = topics[t]
             assert enc == "cdr" and schema.name == "sensor_msgs/msg/Image" and schema.encoding == "ros2msg"
-        assert topics["/panocal/set"][0] == "json" and topics["/panocal/set"][1].encoding == "jsonschema"
+        assert topics["/panocal/set"][0] == "cdr" and topics["/panocal/set"][1].name == "std_msgs/msg/String"
         n_img, records = 0, []
         for schema, channel, msg in reader.iter_messages():
             if channel.topic == "/panocal/set":
-                records.append(json.loads(msg.data))
+                records.append(json.loads(S.set_record_json(msg.data)))
                 continue
             cam = channel.topic.split("/")[1]
             want = sets[msg.sequence].frames[cam]
             img = decode_image(msg.data)
-            assert img.frame_id == cam and img.stamp_ns == want.timestamp_ns == msg.publish_time
-            assert msg.log_time == sets[msg.sequence].timestamp_ns
+            assert img.frame_id == cam and img.stamp_ns == msg.publish_time  # wall clock: tests/test_session_ros2.py
+            assert img.stamp_ns - msg.log_time == want.timestamp_ns - sets[msg.sequence].timestamp_ns
             np.testing.assert_array_equal(img.to_array(), want.image)
             assert img.encoding == {"a": "mono8", "b": "bgr8", "c": "mono16"}[cam]
             n_img += 1
