@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from panocal.calibration.result import CalibResult, ViewResult
 from panocal.errors import ParameterError, check_shape
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
+from panocal.io.calibfile import RELATIVE_UNIT
 from panocal.report import agg_figure, html_page, img_tag, table_html
 
 __all__ = ["Coverage", "coverage", "coverage_from_points", "image_direction", "parameter_rows", "write_report"]
@@ -694,6 +695,11 @@ def _relative_scale(result: CalibResult) -> bool:
     return "relative" in (result.scale or "").lower()
 
 
+def _rim_given(result: CalibResult) -> bool:
+    """Whether the rim radius came from the datasheet (the scale note names it), not the rim circle."""
+    return not _relative_scale(result) and "rim_radius = " in (result.scale or "")
+
+
 def _param_values(result: CalibResult) -> dict[str, float | None]:
     m = result.model
     if m is None:
@@ -729,10 +735,8 @@ def parameter_rows(result: CalibResult) -> list[list[object]]:
         if n in optional and not mentioned and not v:
             continue  # an option that is off (no distortion, no hole, ...)
         unit, doc = _PARAM_DOC.get(n, ("", ""))
-        if rel and unit == "m" and n not in ("rim_radius",):
-            unit = "relative (b = 1)"
-        elif rel and n == "rim_radius":
-            unit = "m (given)"
+        if rel and unit == "m":  # every length, the rim radius too: measured from the rim circle at b = 1
+            unit = RELATIVE_UNIT
         sd = result.sigma.get(n)
         if n in result.fixed:
             status = f"held fixed: {result.fixed[n]}"
@@ -742,8 +746,10 @@ def parameter_rows(result: CalibResult) -> list[list[object]]:
             status = "fitted"
         elif n in ("gamma", "e", "rim_image_radius", "a", "b"):
             status = "derived"
-        elif n in ("rim_radius", "hole_radius"):
-            status = "given"
+        elif n == "rim_radius":
+            status = "given (datasheet)" if _rim_given(result) else "measured (rim circle)"
+        elif n == "hole_radius":
+            status = "measured (lens reflection)"
         else:
             status = "fitted" if n in ("xi", "b_over_a", "f", "cx", "cy") else ""
         sd_cell: object = "\N{EM DASH}" if sd is None else (float(sd) if math.isfinite(sd) else "n/a")

@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 from panocal.calibration.boards import Board
 from panocal.io import Calibration
+from panocal.io.calibfile import scale_from_note
 from panocal.models import HyperbolicCamera
 
 __all__ = ["Detection", "ViewResult", "CalibResult"]
@@ -147,4 +148,9 @@ class CalibResult:
         meta.update(metadata or {})
         return Calibration(model=self.model, camera_name=camera_name, image_size=self.image_size,
                            sigma=dict(self.sigma), rms_px=self.rms_px, views=[v.record() for v in self.views],
-                           metadata=meta)
+                           metadata=meta, scale=scale_from_note(self.scale))
+
+    @property
+    def relative(self) -> bool:
+        """Whether the lengths (a, b, e, the rim radius, the lens offsets) are relative to b = 1."""
+        return scale_from_note(self.scale) == "relative"

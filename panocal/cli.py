@@ -8,7 +8,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import inspect
 import os
+import re
 import sys
 import threading
 import traceback
@@ -43,10 +45,80 @@ def build_parser() -> argparse.ArgumentParser:
         doc = (module.__doc__ or "").strip()
         p = sub.add_parser(name, help=doc.splitlines()[0] if doc else None, description=doc,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
-        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
         module.add_arguments(p)
         p.set_defaults(_module=module)
+        _finish_subcommands(p, module, [name])
+    _strip_markup(parser)
     return parser
+
+
+def strip_rst(text: str | None) -> str | None:
+    """Help text without reStructuredText markup (docstrings are written in it; ``--help`` is not
+    rendered): ````x```` and ```x``` -> ``x``, ``:func:`~a.b.c``` -> ``c``, ```text <url>`_`` ->
+    ``text``, a literal block's ``::`` -> ``:``.
+
+    >>> strip_rst("Run ``panocal <command> --help``; see :func:`~panocal.io.load_calibration`::")
+    'Run panocal <command> --help; see load_calibration:'
+    """
+    if not text:
+        return text
+    text = re.sub(r":[a-z]+(?::[a-z]+)?:`~?([^`]*?)`", lambda m: _role_target(m.group(1)), text)
+    text = re.sub(r"`([^`<]+?)\s*<[^`>]*>`_+", r"\1", text)
+    text = re.sub(r"``(.+?)``", r"\1", text, flags=re.S)
+    text = re.sub(r"(?<![\w`])`([^`]+)`(?![\w`])", r"\1", text)
+    return re.sub(r"(?<=\S)::(?=\s*$)", ":", text, flags=re.M)
+
+
+def _role_target(target: str) -> str:
+    """The text a role shows: ``a.b.c`` -> ``c`` (as Sphinx does for ``~a.b.c``), ``text <x>`` -> ``text``."""
+    if "<" in target:
+        return target.split("<", 1)[0].strip()
+    return target.rsplit(".", 1)[-1] if "." in target and " " not in target else target
+
+
+def _sub_actions(parser: argparse.ArgumentParser) -> list:
+    return [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+
+
+def _finish_subcommands(parser: argparse.ArgumentParser, module, path: list[str]) -> None:
+    """Give ``parser`` and every sub-subcommand below it ``--debug`` (so that it may follow the
+    subcommand: ``panocal rig check --debug``) and a description: the sub-subcommand's help line,
+    the module docstring's usage lines for it and the docstring of its ``_run_<name>`` function."""
+    if "--debug" not in parser._option_string_actions:
+        parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                            help="show tracebacks on errors")
+    for sub in _sub_actions(parser):
+        helps = {a.dest: a.help for a in sub._choices_actions}
+        for name, child in sub.choices.items():
+            if not child.description:
+                parts = [helps.get(name) or ""]
+                usage = " ".join(["panocal", *path, name])
+                lines = [ln.strip() for ln in (module.__doc__ or "").splitlines()
+                         if ln.strip() == usage or ln.strip().startswith(usage + " ")]
+                if lines:
+                    parts.append("\n".join("    " + ln for ln in lines))
+                fn = getattr(module, "_run_" + name.replace("-", "_"), None)
+                if fn is not None and fn.__doc__:
+                    parts.append(inspect.cleandoc(fn.__doc__))
+                text = "\n\n".join(p for p in parts if p)
+                if text:
+                    child.description = text[0].upper() + text[1:]
+                    child.formatter_class = argparse.RawDescriptionHelpFormatter
+            _finish_subcommands(child, module, [*path, name])
+
+
+def _strip_markup(parser: argparse.ArgumentParser) -> None:
+    """:func:`strip_rst` on every description and help text of ``parser`` and its subcommands."""
+    parser.description = strip_rst(parser.description)
+    parser.epilog = strip_rst(parser.epilog)
+    for a in parser._actions:
+        if isinstance(a.help, str):
+            a.help = strip_rst(a.help)
+    for sub in _sub_actions(parser):
+        for a in sub._choices_actions:
+            a.help = strip_rst(a.help)
+        for child in sub.choices.values():
+            _strip_markup(child)
 
 
 def _quiet_opencv() -> None:
@@ -142,6 +214,10 @@ def _run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("panocal: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `panocal ... | head`: the reader has gone; nothing to say, nobody to say it to
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except PanocalError as exc:
         if args.debug:
             traceback.print_exc()

@@ -1,6 +1,6 @@
 """Recorded capture sessions: show, check, repair and export them.
 
-    panocal session info SESSION
+    panocal session info SESSION [--json]
     panocal session verify SESSION
     panocal session repair SESSION [--discard-original]
     panocal session export SESSION -o OUT
@@ -21,6 +21,7 @@ what it skipped and then exits with status 1.
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from rich.markup import escape
@@ -32,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="session_command", metavar="SUBCOMMAND", required=True)
     i = sub.add_parser("info", help="cameras, sets, duration, rate, drops, skew, size, status (from the manifest)")
     i.add_argument("session", metavar="SESSION", help="session folder")
+    i.add_argument("--json", action="store_true", help="print JSON (the same facts, in their units: ns, s, bytes)")
     v = sub.add_parser("verify", help="check every file and image checksum; exit status 1 on any problem")
     v.add_argument("session", metavar="SESSION", help="session folder")
     r = sub.add_parser("repair", help="salvage the complete sets of a damaged or unclosed session")
@@ -42,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--keep-backup", action="store_true", help=argparse.SUPPRESS)
     e = sub.add_parser("export", help="write OUT/<camera>/<set>.png and OUT/timestamps.csv")
     e.add_argument("session", metavar="SESSION", help="session folder")
-    e.add_argument("-o", "--out", required=True, metavar="OUT", help="output folder")
+    e.add_argument("-o", "--out", "--output", required=True, metavar="OUT", help="output folder")
 
 
 def _duration(s: float) -> str:
@@ -58,6 +60,8 @@ def _print(console: Console, text: str) -> None:
 
 
 def _run_info(args) -> int:
+    """What the manifest says: cameras, sets, duration, rate, dropped frames, skew, size, status
+    (``--json``: the same as a JSON object)."""
     from panocal.capture.session import SessionReader, _size
 
     r = SessionReader(args.session)
@@ -66,6 +70,9 @@ def _run_info(args) -> int:
     sets = m["sets"]
     n = len(sets)
     complete = sum(1 for e in sets if e.get("complete"))
+    if getattr(args, "json", False):
+        print(json.dumps(_info_dict(r), indent=2, allow_nan=False))
+        return 0
     status = m["status"] + (f" ({m['reason']})" if m.get("reason") else "")
     if m["status"] == "recording":
         status += " - not closed: the recorder is running or was killed (`panocal session repair` fixes it)"
@@ -105,6 +112,33 @@ def _run_info(args) -> int:
     return 0
 
 
+def _info_dict(r) -> dict:
+    """``session info --json``: path, status, reason, id, created, cameras, sets (total, complete,
+    incomplete), missing (camera -> sets without it), duration_s and rate_sets_per_s (None below
+    two sets), dropped (camera -> frames), max_skew_ns, bytes, segments, compression, rig_layout
+    (file or None), calibrations (camera names)."""
+    m = r.manifest
+    sets = m["sets"]
+    n = len(sets)
+    complete = sum(1 for e in sets if e.get("complete"))
+    missing: dict[str, int] = {}
+    dropped: dict[str, int] = {}
+    for e in sets:
+        for c in e.get("missing") or []:
+            missing[c] = missing.get(c, 0) + 1
+        for c, k in (e.get("dropped") or {}).items():
+            dropped[c] = dropped.get(c, 0) + int(k)
+    span = (int(sets[-1]["timestamp_ns"]) - int(sets[0]["timestamp_ns"])) / 1e9 if n >= 2 else None
+    return {"path": str(r.path), "status": m["status"], "reason": m.get("reason"), "id": m.get("uuid"),
+            "created": m.get("created"), "cameras": list(r.cameras),
+            "sets": {"total": n, "complete": complete, "incomplete": n - complete}, "missing": missing,
+            "duration_s": span, "rate_sets_per_s": (n - 1) / span if span else None, "dropped": dropped,
+            "max_skew_ns": max((int(e.get("skew_ns", 0)) for e in sets), default=0),
+            "bytes": sum(int(s.get("bytes", 0)) for s in m["segments"]), "segments": len(m["segments"]),
+            "compression": m.get("compression", "none"),
+            "rig_layout": (m.get("rig_layout") or {}).get("file"), "calibrations": sorted(m.get("calibrations") or [])}
+
+
 def _run_verify(args) -> int:
     from panocal.capture.session import verify_session
     from panocal.progress import stage_progress
@@ -112,6 +146,8 @@ def _run_verify(args) -> int:
     err = Console(stderr=True)
     with stage_progress(err) as (_bar, progress):
         rep = verify_session(args.session, progress=progress)
+        if rep.bytes_checked:  # the reader reports large reads only: the last records end the bar here
+            progress("verify", rep.bytes_checked, rep.bytes_checked)
     out = Console()
     for p in rep.problems:
         _print(out, p)

@@ -20,8 +20,15 @@ the model's parameter declarations, see :func:`panocal.models.param`)::
                                                     # mirror frame -> rig frame (panocal rig calibrate)
       "rig": {"layout": "vertical-square", "reference": "a",   # optional, with T_rig_cam
               "sigma_rotation_deg": [0.004, 0.003, 0.002], "sigma_position_mm": [0.08, 0.06, 0.08]},
+      "scale": "absolute",                          # or "relative" (optional, see below)
       "metadata": {...}                             # optional, free-form
     }
+
+``scale`` says what the lengths (``a``, ``b``, ``e``, ``rim_radius``, the lens offsets) are in:
+``"absolute"``, metres (a datasheet value fixed the size), or ``"relative"``, units of the mirror's
+``b`` (``b = 1``; images alone fix only the mirror's shape). Files written before the field existed
+are read as today's calibrations imply: relative when their ``metadata.scale`` note (what
+``panocal calibrate`` writes) says so, absolute otherwise (:func:`scale_from_note`).
 
 Derived values (the mirror's ``e``) are written for convenience and checked on load. Files are
 written atomically (a temporary file renamed over the target), so a crash never leaves half a file.
@@ -55,7 +62,7 @@ from panocal.io.names import UnsafeNameError, check_name
 from panocal.models import MODELS, CameraModel
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "Calibration", "load_calibration", "save_calibration",
-           "load_calibrations_by_camera"]
+           "load_calibrations_by_camera", "SCALES", "RELATIVE_UNIT", "scale_from_note", "length_unit"]
 
 FORMAT = "panocal.calibration"
 FORMAT_VERSION = 1
@@ -65,6 +72,38 @@ MAX_CALIBRATION_BYTES = 16 * 2**20
 PARAM_LIMITS = {"m": MAX_LENGTH_M, "px": MAX_PIXELS, "px/rad": MAX_PIXELS, "rad": 2 * math.pi, "1": 1e3}
 #: bound on any other unit, on a 1-sigma and on an RMS error (px).
 OTHER_LIMIT = 1e6
+#: what a file's ``scale`` may be: lengths in metres, or relative to the mirror's b
+SCALES = ("absolute", "relative")
+#: the unit printed for a length of a relative calibration
+RELATIVE_UNIT = "relative (b = 1)"
+
+
+def scale_from_note(note: object) -> str:
+    """``"relative"`` or ``"absolute"`` from a calibration's scale note (``CalibResult.scale``,
+    the ``metadata.scale`` of files older than the ``scale`` field).
+
+    >>> scale_from_note("relative: a, b, e are given relative to b = 1 (no datasheet value was given)")
+    'relative'
+    >>> scale_from_note("absolute, from the datasheet (b = 0.025 m)"), scale_from_note(None)
+    ('absolute', 'absolute')
+    """
+    return "relative" if isinstance(note, str) and note.strip().lower().startswith("relative") else "absolute"
+
+
+def length_unit(unit: str, scale: str) -> str:
+    """``unit`` as printed for a calibration of ``scale``: metres become :data:`RELATIVE_UNIT` when
+    the scale is relative (element by element for a list's ``"rad,rad,m,m,m"``).
+
+    >>> length_unit("m", "relative"), length_unit("m", "absolute"), length_unit("px", "relative")
+    ('relative (b = 1)', 'm', 'px')
+    >>> length_unit("rad,rad,m,m,m", "relative")
+    'rad,rad,b,b,b: relative (b = 1)'
+    """
+    if scale != "relative" or "m" not in unit.split(","):
+        return unit
+    if unit == "m":
+        return RELATIVE_UNIT
+    return ",".join("b" if u == "m" else u for u in unit.split(",")) + ": " + RELATIVE_UNIT
 
 
 @dataclass
@@ -82,6 +121,8 @@ class Calibration:
     metadata : free-form JSON-serialisable information (tool version, date, board, ...).
     T_rig_cam : (4, 4) the camera's pose in its rig (mirror frame -> rig frame, m), or None.
     rig : what the rig calibration says about that pose (layout, reference camera, 1-sigma).
+    scale : ``"absolute"`` (lengths in m) or ``"relative"`` (in units of b); None: inferred from
+        ``metadata["scale"]`` (:func:`scale_from_note`), as for files older than the field.
     """
 
     model: CameraModel
@@ -93,6 +134,17 @@ class Calibration:
     metadata: dict[str, Any] = field(default_factory=dict)
     T_rig_cam: Any = None
     rig: dict[str, Any] = field(default_factory=dict)
+    scale: str | None = None
+
+    @property
+    def scale_kind(self) -> str:
+        """``"absolute"`` or ``"relative"``: :attr:`scale`, else what ``metadata["scale"]`` implies."""
+        return self.scale if self.scale in SCALES else scale_from_note((self.metadata or {}).get("scale"))
+
+    @property
+    def relative(self) -> bool:
+        """Whether the lengths are relative to the mirror's b (b = 1) rather than in metres."""
+        return self.scale_kind == "relative"
 
     def to_json_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"format": FORMAT, "version": FORMAT_VERSION}
@@ -111,6 +163,7 @@ class Calibration:
             d["T_rig_cam"] = [[float(v) for v in row] for row in self.T_rig_cam]
         if self.rig:
             d["rig"] = self.rig
+        d["scale"] = self.scale_kind
         if self.metadata:
             d["metadata"] = self.metadata
         return d
@@ -254,9 +307,15 @@ def calibration_from_dict(d: Any, source: str = "<dict>") -> Calibration:
         for i, v in enumerate(s):
             if v is not None:
                 _checked(source, f"rig.{key}[{i}]", v, low=0.0, high=OTHER_LIMIT, high_open=True, unit=unit)
+    scale = d.get("scale")
+    if scale is None:
+        scale = scale_from_note(meta.get("scale"))  # a file older than the field
+    elif scale not in SCALES:
+        raise _fail(source, f"'scale' must be \"absolute\" (lengths in m) or \"relative\" (b = 1), got {short(scale)}")
     return Calibration(model=model, camera_name=cam_name, image_size=size,
                        sigma={k: (float("nan") if v is None else float(v)) for k, v in sigma.items()},
-                       rms_px=None if rms is None else float(rms), views=views, metadata=meta, T_rig_cam=T, rig=rig)
+                       rms_px=None if rms is None else float(rms), views=views, metadata=meta, T_rig_cam=T, rig=rig,
+                       scale=scale)
 
 
 def _checked(source, key: str, value, **limits) -> float:
