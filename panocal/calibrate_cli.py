@@ -68,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="+", metavar="IMAGE", help="board images (files or folders)")
     parser.add_argument("--board", required=True, help="checkerboard:COLSxROWS:SQUARE_M or "
                                                        "charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]")
-    parser.add_argument("-o", "--out", required=True, help="calibration file to write (JSON)")
+    parser.add_argument("-o", "--out", "--output", required=True, help="calibration file to write (JSON)")
     parser.add_argument("--report", metavar="DIR", help="write an HTML report with plots to DIR")
     parser.add_argument("--camera-name", help="name of the camera in its rig")
     add_mirror_arguments(parser)

@@ -47,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     stop = p.add_mutually_exclusive_group()
     stop.add_argument("--sets", type=int, help="stop after N sets")
     stop.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    p.add_argument("-o", "--output", required=True, type=Path, metavar="SESSION", help="session folder to create")
+    p.add_argument("-o", "--output", "--out", required=True, type=Path, metavar="SESSION", help="session folder to create")
     p.add_argument("--calib", nargs="*", default=[], type=Path, metavar="CALIB",
                    help="calibration files to store in the session (matched to cameras by their 'camera' name)")
     p.add_argument("--compression", choices=("none", "zstd", "lz4"), default="none")

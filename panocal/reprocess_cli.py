@@ -35,7 +35,7 @@ from panocal.errors import PanocalError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sessions", nargs="*", metavar="SESSION", help="session folders")
-    parser.add_argument("-o", "--out", required=True, metavar="OUT", help="output folder (OUT/<session>/...)")
+    parser.add_argument("-o", "--out", "--output", required=True, metavar="OUT", help="output folder (OUT/<session>/...)")
     parser.add_argument("--executor", default="process", metavar="EXECUTOR",
                         help="inline, process (default), dask or dask://HOST:PORT")
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: the CPUs)")

@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--rig", required=True, metavar="LAYOUT", help="layout file or built-in layout name")
     c.add_argument("--board", required=True, help="checkerboard:COLSxROWS:SQUARE_M or charuco:...")
     c.add_argument("--calib", nargs="+", required=True, metavar="CALIB", help="each camera's calibration file")
-    c.add_argument("-o", "--out", required=True, metavar="OUT_DIR", help="folder for the rig calibration files")
+    c.add_argument("-o", "--out", "--output", required=True, metavar="OUT_DIR", help="folder for the rig calibration files")
     c.add_argument("--reference", help="camera that fixes the gauge (default: the one seeing most boards)")
     c.add_argument("--refine-intrinsics", action="store_true", help="also refine f, cx, cy and b/a of every camera")
     c.add_argument("--accept-derotation", action="store_true", help="let derotatable tilts pass the check")
@@ -55,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     f = sub.add_parser("feasibility", help="map the conditioning and expected 3-D error around a rig")
     f.add_argument("--rig", required=True, metavar="LAYOUT", help="layout file or built-in layout name")
-    f.add_argument("-o", "--out", required=True, metavar="DIR", help="folder for the plots and numbers")
+    f.add_argument("-o", "--out", "--output", required=True, metavar="DIR", help="folder for the plots and numbers")
     f.add_argument("--target", type=float, default=0.01, help="3-D error to find the range for, m (default 0.01)")
     f.add_argument("--noise-px", type=float, default=0.5, help="panorama pixel noise, px (default 0.5)")
     f.add_argument("--pano-width", type=int, default=4000, help="panorama width, px (default 4000)")

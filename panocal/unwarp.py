@@ -46,7 +46,7 @@ IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".pp
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("inputs", nargs="+", metavar="INPUT", help="image files or folders of images")
     parser.add_argument("--calib", required=True, help="calibration file of the camera that took them")
-    parser.add_argument("-o", "--out", required=True, help="output folder")
+    parser.add_argument("-o", "--out", "--output", required=True, help="output folder")
     parser.add_argument("--projection", choices=PROJECTION_NAMES, default="equirect")
     parser.add_argument("--width", type=int, default=None,
                         help="output width in px (default: the mirror's angular resolution; 640 for perspective)")
@@ -183,7 +183,9 @@ def run(args: argparse.Namespace) -> int:
     done = 0
     columns = (TextColumn("unwarp"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                TextColumn("{task.fields[name]}"))
-    with Progress(*columns, console=console, transient=False) as progress:
+    from panocal.progress import progress_bar
+
+    with progress_bar(console, *columns) as progress:
         task = progress.add_task("unwarp", total=len(plan), name="")
         for path, dst in plan:
             progress.update(task, name=escape(path.name))
