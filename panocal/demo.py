@@ -40,7 +40,7 @@ BOARD = "checkerboard:9x6:0.05"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default="panocal-demo", help="output folder (default: ./panocal-demo)")
+    parser.add_argument("-o", "--out", "--output", default="panocal-demo", help="output folder (default: ./panocal-demo)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic world")
     parser.add_argument("--size", type=int, default=640, help="mirror image size in px (square)")
     parser.add_argument("--sets", type=int, default=3, help="synchronised sets to capture")
@@ -110,7 +110,8 @@ def calibrate_rig_from_boards(rig, layout, board, cams: dict, out: Path, *, sets
     for n in layout.names:
         cr = cams[n]
         single = Calibration(model=cr.model, camera_name=n, image_size=cr.image_size, sigma=dict(cr.sigma),
-                             rms_px=cr.rms_px, metadata={"source": "panocal demo (synthetic boards)"})
+                             rms_px=cr.rms_px, metadata={"source": "panocal demo (synthetic boards)"},
+                             scale="relative" if cr.relative else "absolute")
         paths.append(save_calibration(out / "calib" / f"{n}.json", res.calibration(n, single, layout.name)))
     return res, paths, n_det
 
@@ -212,7 +213,9 @@ def run(args: argparse.Namespace) -> int:
     rig_sets = 12
 
     columns = (TextColumn("{task.description:<34}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console) as progress:
+    from panocal.progress import progress_bar
+
+    with progress_bar(console, *columns) as progress:
         def stage(name, total):
             task = progress.add_task(name, total=total)
             return lambda: progress.advance(task)
