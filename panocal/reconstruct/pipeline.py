@@ -16,12 +16,57 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from panocal.errors import ParameterError
+from panocal.errors import PanocalError, ParameterError
 from panocal.geometry.uncertainty import expected_error, triangulation_covariance
 from panocal.panorama import PanoramaSpec, default_width, get_unwarper
 from panocal.reconstruct.matching import MatchOptions, Tracks, build_tracks, panorama_features
 
-__all__ = ["PointCloud", "reconstruct_set"]
+__all__ = ["PointCloud", "reconstruct_set", "EmptyReconstructionError", "views_shortfall", "empty_reason",
+           "require_points"]
+
+
+class EmptyReconstructionError(PanocalError):
+    """A reconstruction that would give no points; the message says why in one line."""
+
+
+def views_shortfall(names, min_views: int) -> str | None:
+    """Why ``names`` (the cameras with an image) cannot give a single track of ``min_views``
+    cameras, or None when they can: checked before any work, so an empty result is never written."""
+    names = list(names)
+    if len(names) >= max(2, int(min_views)):
+        return None
+    given = f"{len(names)} camera{'s' if len(names) != 1 else ''} given ({', '.join(names) or 'none'})"
+    if len(names) < 2:
+        return f"{given}; a point needs two or more cameras"
+    return (f"{given}; tracks need {int(min_views)} (--min-views {int(min_views)}): give images of "
+            f"{int(min_views)} or more cameras, or pass --min-views {len(names)}")
+
+
+def empty_reason(cloud: "PointCloud", min_views: int) -> str:
+    """One line saying why ``cloud`` holds no points: the stage where the correspondences ran out."""
+    st = cloud.tracks.stats
+    feats = dict(zip(cloud.names, st.get("features", [])))
+    short = views_shortfall(cloud.names, min_views)
+    if short:
+        return short
+    bare = [n for n, k in feats.items() if k == 0]
+    if len(cloud.names) - len(bare) < max(2, min_views):
+        return (f"no points: no features on the panorama(s) of {', '.join(bare)} (blank, dark or out-of-focus "
+                f"images?), {len(cloud.names) - len(bare)} camera(s) left; tracks need {min_views} (--min-views)")
+    pairs = st.get("pair_matches", {})
+    if not any(pairs.values()):
+        return (f"no points: no camera pair has a match ({', '.join(f'{n} {k}' for n, k in feats.items())} "
+                "features); are the images of one moment, and the calibrations of these cameras?")
+    views = st.get("by_views") or {}
+    return (f"no points: {st.get('components', 0)} candidate tracks from {sum(pairs.values())} pair matches, none "
+            f"seen by {min_views} or more cameras within the residual bound (--min-views {min_views}{'; by views ' + str(views) if views else ''})")
+
+
+def require_points(cloud: "PointCloud", min_views: int) -> "PointCloud":
+    """``cloud``, or :class:`EmptyReconstructionError` with :func:`empty_reason` when it has no points."""
+    if not len(cloud):
+        raise EmptyReconstructionError(empty_reason(cloud, min_views))
+    return cloud
 
 
 @dataclass(eq=False)
