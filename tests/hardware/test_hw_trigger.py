@@ -41,7 +41,8 @@ def test_trigger_fired_pulses_are_counted(trig):
 
 @hardware
 def test_trigger_free_running_period(trig):
-    hw_checks.check_free_running(trig, period_s=0.02, duration_s=2.0)
+    # 10 Hz, capture's default rate; capture itself fires each set (FIRE), this checks ARM/PERIOD
+    hw_checks.check_free_running(trig, period_s=0.1, duration_s=3.0)
 
 
 @hardware
@@ -94,8 +95,8 @@ def test_controller_checks_pass_against_the_fake(fake):
         st = hw_checks.check_controller(trig)
         assert st.pulses == 0
         assert hw_checks.check_fire_count(trig, n=10) == list(range(1, 11))
-        n = hw_checks.check_free_running(trig, period_s=0.02, duration_s=0.5)
-    assert 20 <= n <= 30 and fake.pulses == 10 + n
+        n = hw_checks.check_free_running(trig, period_s=0.05, duration_s=0.5)
+    assert 8 <= n <= 12 and fake.pulses == 10 + n
     assert fake.received["ARM"] == 1 and not fake.armed and fake.period_us == 0
 
 
