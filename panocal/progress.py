@@ -8,8 +8,10 @@
   last records of a segment, does not leave a bar stopped short);
 * elsewhere (stderr piped to a file or a CI log, ``2>&1 | cat``), a :class:`LineProgress`: the same
   ``add_task`` / ``update`` / ``advance`` calls print plain lines, ``stage: done/total (pct %)``,
-  when a task starts, at most every :data:`LINE_INTERVAL_S` seconds while it runs, and once when
-  it ends (no control codes, nothing overwritten).
+  every :data:`LINE_INTERVAL_S` seconds while a task runs, and a last one when it ends (no control
+  codes, nothing overwritten). A task done within the first interval prints nothing, so a quick
+  command (or one that fails at once) prints only its result or its one-line error.
+  ``$PANOCAL_PROGRESS_S`` sets the interval (seconds; 0: a line for every step).
 
 :func:`stage_progress` wraps it with a ``progress(stage, done, total)`` callback (the library's long
 functions call one) that opens a task per stage the first time it is named.
@@ -17,16 +19,22 @@ functions call one) that opens a task per stage the first time it is named.
 >>> from io import StringIO
 >>> from panocal.terminal import Console
 >>> buf = StringIO()
->>> with stage_progress(Console(file=buf)) as (bar, progress):
-...     progress("verify", 0, 10)
-...     progress("verify", 9, 10)
+>>> clock = iter(range(0, 100, 3)).__next__      # a clock that moves 3 s per reading
+>>> with LineProgress(Console(file=buf), interval_s=5, clock=clock) as bar:
+...     task = bar.add_task("verify", total=10)
+...     for _ in range(9):
+...         bar.advance(task)
 >>> print(buf.getvalue().strip())
-verify: 0/10 (0 %)
-verify: 10/10 (100 %) done
+verify: 2/10 (20 %)
+verify: 4/10 (40 %)
+verify: 6/10 (60 %)
+verify: 8/10 (80 %)
+verify: 10/10 (100 %) done in 30.0 s
 """
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -38,8 +46,16 @@ from panocal.terminal import Console  # the CLI's consoles: emoji codes off
 
 __all__ = ["stage_progress", "progress_bar", "LineProgress", "Bars", "LINE_INTERVAL_S"]
 
-#: seconds between two plain progress lines of one task (when not on a terminal)
+#: seconds between two plain progress lines of one task (when not on a terminal; $PANOCAL_PROGRESS_S)
 LINE_INTERVAL_S = 5.0
+
+
+def _interval_s() -> float:
+    try:
+        v = float(os.environ.get("PANOCAL_PROGRESS_S", LINE_INTERVAL_S))
+    except ValueError:
+        return LINE_INTERVAL_S
+    return v if 0 <= v < 1e6 else LINE_INTERVAL_S
 
 
 class Bars(Progress):
@@ -57,10 +73,10 @@ class LineProgress:
     """The part of rich's Progress that panocal uses (``add_task``, ``update``, ``advance``,
     ``console``, a context manager), printing plain lines to ``console`` instead of bars."""
 
-    def __init__(self, console: Console, interval_s: float = LINE_INTERVAL_S,
+    def __init__(self, console: Console, interval_s: float | None = None,
                  clock: Callable[[], float] = time.monotonic):
         self.console = console
-        self.interval_s = interval_s
+        self.interval_s = _interval_s() if interval_s is None else interval_s
         self._clock = clock
         self._tasks: dict[int, dict] = {}
 
@@ -69,7 +85,7 @@ class LineProgress:
 
     def __exit__(self, exc_type, exc_val, exc_tb) -> None:
         for tid, t in self._tasks.items():
-            if t["ended"]:
+            if t["ended"] or t["last"] is None:  # ended, or quick: nothing was printed, nothing to close
                 continue
             if exc_type is None:
                 if t["total"] is not None:
@@ -99,17 +115,19 @@ class LineProgress:
         if advance is not None:
             t["completed"] += advance
         now = self._clock()
-        if t["total"] is not None and t["completed"] >= t["total"] and t["total"] > 0:
-            self._line(task_id, "done")
-        elif t["last"] is None or now - t["last"] >= self.interval_s:
-            self._line(task_id)
+        finished = t["total"] is not None and t["completed"] >= t["total"] and t["total"] > 0
+        since = now - (t["t0"] if t["last"] is None else t["last"])
+        if finished and (t["last"] is not None or since >= self.interval_s):
+            self._line(task_id, "done", now)
+        elif not finished and since >= self.interval_s:
+            self._line(task_id, "", now)
 
     def advance(self, task_id: int, advance: float = 1) -> None:
         self.update(task_id, advance=advance)
 
-    def _line(self, task_id: int, end: str = "") -> None:
+    def _line(self, task_id: int, end: str = "", now: float | None = None) -> None:
         t = self._tasks[task_id]
-        t["last"] = self._clock()
+        t["last"] = self._clock() if now is None else now
         done, total = t["completed"], t["total"]
         text = f"{t['description'].strip()}: {_n(done)}"
         if total is not None:

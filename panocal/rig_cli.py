@@ -222,7 +222,10 @@ def _run_feasibility(args) -> int:
             raise PanocalError(f"{flag} {exc}") from None
     layout = load_layout(args.rig)
     check_output_dir(args.out, "-o")
-    with Console(stderr=True).status(f"mapping {escape(layout.name)} ..."):
+    err = Console(stderr=True)
+    if not err.is_terminal:  # no spinner in a log: one plain line
+        err.print(f"mapping {escape(layout.name)} ...", highlight=False)
+    with err.status(f"mapping {escape(layout.name)} ..."):
         res = feasibility_maps(layout, extent_m=args.extent, pano_width=args.pano_width, sigma_px=args.noise_px,
                                target_m=args.target)
         paths = write_feasibility(res, args.out)

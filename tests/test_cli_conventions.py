@@ -21,9 +21,9 @@ PANOCAL = str(Path(sys.executable).parent / "panocal")
 OUT_FLAGS = {"-o", "--out", "--output"}
 
 
-def run(cwd, *args, timeout=120):
+def run(cwd, *args, timeout=120, env=None):
     """The installed script with stdout and stderr piped (not a terminal) and no $COLUMNS."""
-    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"} | {"NO_COLOR": "1"}
+    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"} | {"NO_COLOR": "1"} | (env or {})
     return subprocess.run([PANOCAL, *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=timeout,
                           env=env)
 
@@ -136,6 +136,8 @@ def test_output_flags(tmp_path):
 def test_progress_is_plain_lines_when_not_on_a_terminal(tmp_path):
     _capture(tmp_path, "--output")
     res = run(tmp_path, "session", "verify", "take")
+    assert res.returncode == 0 and res.stderr == "", res.stderr  # a quick job: no progress lines at all
+    res = run(tmp_path, "session", "verify", "take", env={"PANOCAL_PROGRESS_S": "0"})  # a line per step
     assert res.returncode == 0, res.stderr
     assert "\r" not in res.stderr and "\x1b" not in res.stderr
     lines = res.stderr.strip().splitlines()
@@ -171,8 +173,14 @@ def test_line_progress_prints_every_few_seconds_and_at_the_end():
             t[0] = i * 0.5
             p.advance(task)
     lines = buf.getvalue().splitlines()
-    assert lines[0] == "unwarp: 1/100 (1 %)" and lines[-1].startswith("unwarp: 100/100 (100 %) done")
-    assert 9 <= len(lines) <= 12  # one line per 5 s of a 50 s job, plus the last
+    assert lines[0] == "unwarp: 11/100 (11 %)" and lines[-1] == "unwarp: 100/100 (100 %) done in 49.5 s"
+    assert len(lines) == 10  # one line per 5 s of a 50 s job, the last when it ends
+    buf = StringIO()
+    with LineProgress(Console(file=buf), interval_s=5.0, clock=lambda: 1.0) as p:  # a quick job: silent
+        task = p.add_task("unwarp", total=3)
+        for i in range(3):
+            p.advance(task)
+    assert buf.getvalue() == ""
 
 
 def test_piped_tables_are_not_wrapped_or_cut(tmp_path):
