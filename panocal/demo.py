@@ -31,7 +31,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from panocal.io import Calibration, save_calibration
 from panocal.io.atomic import atomic_write_text
 from panocal.io.images import write_image
-from panocal.report import agg_figure, html_page, img_tag, table_html
+from panocal.report import agg_figure, figure_tag, html_page, img_tag, table_html
 from panocal.terminal import Console  # emoji codes off: paths print verbatim
 from panocal.terminal import shown as escape
 
@@ -141,23 +141,30 @@ def _overlay(src: str, q: np.ndarray, size: int, name: str) -> str:
                    for x, y in q if np.isfinite(x))
     return (f'<figure class="overlay"><div class="stack">{img_tag(src)}'
             f'<svg viewBox="0 0 {size} {size}" class="dots">{dots}</svg></div>'
-            f"<figcaption>camera {name}</figcaption></figure>")
+            f"<figcaption>camera {name}: red circles mark where the room's {int(np.isfinite(q[:, 0]).sum())} "
+            f"ground-truth points (<code>ground_truth.json</code>) appear in its image</figcaption></figure>")
 
 
-def _plot_cloud(X, centres, err, path: Path) -> None:
-    from matplotlib.colors import LogNorm
+def _plot_cloud(X, centres, err, path: Path, names=None) -> None:
+    """Top (x-y) and side (x-z) views of the points X (N, 3) (rig frame, m), coloured by their error
+    err (N,) (m) on a log scale spanning the errors' 1-99 % range, with every camera named."""
+    from panocal.report import camera_markers, error_norm
 
-    fig = agg_figure(7, 6)
-    ax = fig.subplots()
-    sc = ax.scatter(X[:, 0], X[:, 1], c=np.clip(err, 1e-4, None) * 1e3, s=4, cmap="viridis",
-                    norm=LogNorm(vmin=1, vmax=100))
-    ax.plot(centres[:, 0], centres[:, 1], "r^", ms=8, label="cameras")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(f"{len(X)} reconstructed points of set 0, top view")
-    ax.legend(loc="upper right")
-    fig.colorbar(sc, ax=ax, label="distance to the true surface along the nearest camera's ray (mm)")
+    names = list(names) if names is not None else [str(i) for i in range(len(centres))]
+    err_mm = np.clip(np.asarray(err, float), 1e-7, None) * 1e3
+    norm = error_norm(err_mm)
+    fig = agg_figure(13, 6.2)
+    axs = fig.subplots(1, 2)
+    for ax, dims, title in ((axs[0], (0, 1), "top view"), (axs[1], (0, 2), "side view")):
+        sc = ax.scatter(X[:, dims[0]], X[:, dims[1]], c=err_mm, s=5, cmap="viridis", norm=norm, linewidths=0)
+        camera_markers(ax, centres, names, dims)
+        ax.set_aspect("equal")
+        ax.set_xlabel(f"{'xyz'[dims[0]]} (m)")
+        ax.set_ylabel(f"{'xyz'[dims[1]]} (m)")
+        ax.set_title(f"{len(X)} reconstructed points of set 0, {title}")
+        ax.legend(loc="upper right", fontsize=8)
+    fig.colorbar(sc, ax=axs, extend="both", shrink=0.9,
+                 label="error (mm): distance to the true surface along the nearest camera's ray")
     fig.savefig(path, dpi=100, facecolor="white")
 
 
@@ -258,7 +265,7 @@ def run(args: argparse.Namespace) -> int:
     ply = read_ply(set_dir / "points.ply")
     pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(float)
     err = ray_surface_error(world.scene, pts, rig.centres)
-    _plot_cloud(pts, rig.centres, err, out / "reconstruction.png")
+    _plot_cloud(pts, rig.centres, err, out / "reconstruction.png", names=rig.names)
     reader = SessionReader(out / "session")
     for name in layout.names:
         _write_png(out / "images" / f"{name}.png", world.images[name])
@@ -276,7 +283,9 @@ def run(args: argparse.Namespace) -> int:
         ("The rig", f"<p>The paper's four cameras on a vertical square, centres (±0.3, ±0.3, ±0.3) m, "
                     f"parallel axes. Mirror a = {model.a * 1e3:.1f} mm, b = {model.b * 1e3:.1f} mm "
                     f"(b/a = {model.b / model.a:.3f}), f = {model.f:.1f} px, {args.size}×{args.size} px images, "
-                    f"in a textured synthetic room with ground truth.</p>"
+                    f"in a textured synthetic room with ground truth. The red circles on each camera's "
+                    f"mirror image mark where the room's ground-truth points (<code>ground_truth.json</code>) "
+                    f"appear in it.</p>"
                     + "".join(_overlay(f"images/{n}.png", obs.pixels(n), args.size, n) for n in rig.names)),
         ("1. Camera calibration",
          f"<p>Each camera calibrated from {args.views} views of a {html.escape(BOARD)} board through its mirror "
@@ -305,7 +314,9 @@ def run(args: argparse.Namespace) -> int:
          + ", ".join(f"{1e3 * m:.1f}" for m in medians) + " mm against the true surfaces"
          + (f"; {len(bad)} set(s) failed" if bad else "")
          + (f". <a href='{report_rel}'>Session report</a>" if report_rel else "") + ".</p>"
-         + img_tag("reconstruction.png", "top view of set 0's points, coloured by their error")
+         + figure_tag("reconstruction.png", "Set 0's points from above and from the side, coloured by their "
+                                            "error against the true surfaces (log scale; the triangles are "
+                                            "the cameras, named, with the height the top view hides)")
          + "".join(f"<figure>{img_tag(str(p.relative_to(out)), width='100%')}<figcaption>panorama of camera "
                    f"{p.stem}</figcaption></figure>" for p in panos)),
     ]

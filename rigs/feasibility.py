@@ -557,15 +557,6 @@ def circle_trace(circle: OrthogonalityCircle, sl: SliceMap, *, n: int = 181,
 # ---------------------------------------------------------------------------------------------
 # output
 # ---------------------------------------------------------------------------------------------
-def _figure(w_in: float, h_in: float):
-    """A matplotlib Figure on the Agg canvas (no pyplot, no global backend switch; fixed layout: fast)."""
-    from panocal.report import agg_figure
-
-    fig = agg_figure(w_in, h_in, constrained=False)
-    fig.subplots_adjust(left=0.055, right=0.95, bottom=0.1, top=0.92, wspace=0.28)
-    return fig
-
-
 def _slug(sl: SliceMap) -> str:
     """A file-name part for a slice: ``z+0.300m`` or ``az045.0deg``."""
     if sl.kind == "horizontal":
@@ -638,12 +629,13 @@ def _overlay(ax, result: FeasibilityResult, sl: SliceMap, scale: float, rng: Ran
     ax.set_aspect("equal")
 
 
-def _plot_slice(result: FeasibilityResult, sl: SliceMap, rng: RangeProfile | None, cond_max: float = 1.0) -> bytes:
+def _slice_figure(result: FeasibilityResult, sl: SliceMap, rng: RangeProfile | None, cond_max: float = 1.0):
+    """The figure of one slice: the conditioning and the expected-error maps side by side; when the rig
+    is small on them, a second row zooms on the rig (own axes, never an inset over the map). The
+    legend and the notes sit below the maps, never on them. Returns the matplotlib Figure."""
     from matplotlib import colors
 
     scale = float(np.ptp(result.centres, axis=0).max()) or 1.0
-    fig = _figure(13.0, 5.8)
-    axs = fig.subplots(1, 2)
     h = result.step_m / 2
     pu, pv = sl.plot_u, sl.plot_v
     lims = (pu[0] - h, pu[-1] + h, pv[0] - h, pv[-1] + h)
@@ -670,36 +662,55 @@ def _plot_slice(result: FeasibilityResult, sl: SliceMap, rng: RangeProfile | Non
         kv = np.flatnonzero(np.abs(pv - c0[1]) <= w)
         zl = (pu[ku[0]] - h, pu[ku[-1]] + h, pv[kv[0]] - h, pv[kv[-1]] + h)
 
-    for k, (ax, (data, kw)) in enumerate(zip(axs, layers)):
+    from panocal.report import agg_figure
+
+    fig = agg_figure(13.0, 12.0 if zoom else 6.6)
+    axs = fig.subplots(2 if zoom else 1, 2, squeeze=False)
+    for k, (data, kw) in enumerate(layers):
+        ax = axs[0, k]
         im = ax.imshow(data, origin="lower", extent=lims, interpolation="nearest", **kw)
-        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02,
-                     label="\u03c3\u2083/\u03c3\u2081 of the epipolar planes" if k == 0 else "expected 3-D error (m)")
+        label = "\u03c3\u2083/\u03c3\u2081 of the epipolar planes" if k == 0 else "expected 3-D error (m)"
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, label=label)
         if k == 1 and contour:
             ax.contour(pu, pv, errc, levels=[result.target_m], colors="w", linewidths=1.2)
             ax.plot([], [], "w-", label=f"error = {1e3 * result.target_m:g} mm")
-        _overlay(ax, result, sl, scale, rng, lims, traces)
+        _overlay(ax, result, sl, scale, rng, lims, traces, notes=False)
         ax.set_xlabel(xl)
         ax.set_ylabel(yl)
         if zoom:
-            ins = ax.inset_axes([0.64, 0.02, 0.34, 0.34])
-            ins.imshow(data[np.ix_(kv, ku)], origin="lower", extent=zl, interpolation="nearest", **kw)
+            ins = axs[1, k]
+            im = ins.imshow(data[np.ix_(kv, ku)], origin="lower", extent=zl, interpolation="nearest", **kw)
+            fig.colorbar(im, ax=ins, fraction=0.046, pad=0.02, label=label)
             if k == 1 and contour:
                 ins.contour(pu[ku], pv[kv], errc[np.ix_(kv, ku)], levels=[result.target_m], colors="w",
                             linewidths=1.0)
             _overlay(ins, result, sl, scale, rng, zl, traces, notes=False, labels=False)
-            ins.set_xticks([])
-            ins.set_yticks([])
-            ins.text(0.03, 0.97, f"zoom: \u00b1{w:.2g} m", transform=ins.transAxes, color="w", fontsize=7, va="top")
-            for sp in ins.spines.values():
-                sp.set_edgecolor("w")
-    axs[0].set_title(f"{result.layout_name}, {sl.label}: plane conditioning (min {sl.conditioning.min():.3g})",
-                     fontsize=10)
-    axs[1].set_title(f"ray triangulation, \u03c3 = {result.sigma_px:g} px, W = {result.pano_width_px:g} px "
-                     f"(grey: seen by < 2)", fontsize=10)
-    handles, labels = axs[1].get_legend_handles_labels()
-    if handles:
-        leg = axs[1].legend(handles, labels, loc="upper right", fontsize=7, framealpha=0.8)
-        leg.get_frame().set_facecolor("0.9")
+            ins.set_xlabel(xl)
+            ins.set_ylabel(yl)
+            ins.set_title(f"zoom on the rig (\u00b1{w:.2g} m), cameras named", fontsize=10)
+    axs[0, 0].set_title(f"{result.layout_name}, {sl.label}: plane conditioning (min {sl.conditioning.min():.3g})",
+                        fontsize=10)
+    axs[0, 1].set_title(f"ray triangulation, \u03c3 = {result.sigma_px:g} px, W = {result.pano_width_px:g} px "
+                        f"(grey: seen by < 2)", fontsize=10)
+    notes = []
+    crit = result.critical
+    if crit is not None and crit.ndim == 2:
+        notes.append("collinear centres: every point is critical")
+    elif crit is not None and plane_trace(crit, sl, scale=scale)[0] == "whole":
+        notes.append("this slice lies in the critical plane")
+    handles, labels = axs[0, 1].get_legend_handles_labels()
+    if handles:   # below the maps, outside every axes
+        leg = fig.legend(handles, labels, loc="outside lower center", ncols=min(len(handles), 4), fontsize=8,
+                         title="; ".join(notes) or None, title_fontsize=9)
+        leg.get_frame().set_facecolor("0.95")
+    elif notes:
+        fig.supxlabel("; ".join(notes), fontsize=9)
+    return fig
+
+
+def _plot_slice(result: FeasibilityResult, sl: SliceMap, rng: RangeProfile | None, cond_max: float = 1.0) -> bytes:
+    """The PNG of :func:`_slice_figure`."""
+    fig = _slice_figure(result, sl, rng, cond_max)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90, facecolor="white")
     return buf.getvalue()
@@ -774,8 +785,12 @@ def _index_html(result: FeasibilityResult, pngs: list[tuple[str, SliceMap]], sum
     table = table_html(["slice", "guaranteed range (m)", "median range (m)", "min outer range (m)",
                         "min \u03c3\u2083/\u03c3\u2081", "median \u03c3\u2083/\u03c3\u2081",
                         f"fraction of map \u2264 {1e3 * result.target_m:g} mm"], rows)
-    figs = "".join(f"<figure>{img_tag(name, sl.label, '100%')}<figcaption>{html.escape(sl.label)}</figcaption>"
-                   "</figure>" for name, sl in pngs)
+    what = (": left, how well the epipolar planes through a point are conditioned (\u03c3\u2083/\u03c3\u2081, "
+            "0 where the epipolar-plane method fails); right, the expected 3-D error of a point triangulated "
+            "from its rays (log colours; the white line is the target error). Where the rig is small on the "
+            "map, the row below zooms on it. The legend under the maps names every line and marker.")
+    figs = "".join(f"<figure>{img_tag(name, sl.label, '100%')}<figcaption>{html.escape(sl.label + what)}"
+                   "</figcaption></figure>" for name, sl in pngs)
     return html_page(f"Rig feasibility: {result.layout_name}",
                      [("Summary", head + table), ("Maps", figs)],
                      footer=f"panocal {__version__}; numbers in feasibility.npz and summary.json")

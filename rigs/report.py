@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
-from panocal.report import agg_figure, html_page, img_tag, table_html
+from panocal.report import agg_figure, figure_tag, html_page, table_html
 from panocal.rigs.check import RigCheck
 
 __all__ = ["write_check_report"]
@@ -91,6 +91,11 @@ def write_check_report(check: RigCheck, out_dir) -> Path:
     page = html_page(f"rig check: {check.layout.name}", [
         ("verdict", f"<p>{html.escape(check.summary())}</p>" + "".join(f"<p>{html.escape(n)}</p>" for n in check.notes)),
         ("cameras", table),
-        ("where they are", img_tag("rig.png", "layout places (+), measured centres (dots), tolerance circles")),
+        ("where they are", figure_tag(
+            "rig.png", "+: each camera's place in the layout; dot: its calibrated centre, the offset magnified "
+                       "as the titles say; dashed circle: the offset tolerance, magnified alike; line from the dot: "
+                       "the camera's axis (side view, its lean magnified 10 times) or the way it leans (top view, "
+                       "a tolerance's worth drawn a tenth of the rig). Colours: green ok, amber tilted, red "
+                       "refused or displaced, grey missing.")),
     ], footer=f"layout: {check.layout.source}")
     return atomic_write_text(out / "index.html", page)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from panocal.report import agg_figure, html_page, img_tag, table_html
+from panocal.report import agg_figure, figure_tag, html_page, table_html
 
 __all__ = ["write_session_report", "MAX_PLOT_POINTS"]
 
@@ -25,19 +25,33 @@ def _mm(v) -> str:
 
 
 def _plot_points_per_set(results, path: Path) -> None:
-    fig = agg_figure(8, 3.2)
+    """Bars of the points of each set; a failed set (no points) gets a hatched red bar the height of
+    the axes, labelled "failed", so that it shows."""
+    from matplotlib.patches import Patch
+    from matplotlib.ticker import MaxNLocator
+
+    fig = agg_figure(8, 3.4)
     ax = fig.subplots()
     idx = np.array([r.index for r in results])
     pts = np.array([r.points for r in results])
-    colour = ["#b00020" if r.status == "failed" else "#3b7dd8" for r in results]
-    ax.bar(idx, pts, color=colour, width=0.8)
-    from matplotlib.ticker import MaxNLocator
-
+    failed = np.array([r.status == "failed" for r in results], bool)
+    ax.bar(idx[~failed], pts[~failed], color="#3b7dd8", width=0.8)
+    top = max(int(pts[~failed].max()) if (~failed).any() else 0, 1)
+    ax.set_ylim(0, 1.12 * top)
+    if failed.any():
+        ax.bar(idx[failed], np.full(failed.sum(), 1.12 * top), width=0.8, color="#fde7e9", edgecolor="#b00020",
+               hatch="//", linewidth=1.2)
+        for i in idx[failed]:
+            ax.text(i, 0.56 * top, "failed", rotation=90, ha="center", va="center", color="#b00020",
+                    fontsize=9, fontweight="bold", bbox=dict(facecolor="white", edgecolor="none", pad=1.5))
+        ax.legend(handles=[Patch(color="#3b7dd8", label="points"),
+                           Patch(facecolor="#fde7e9", edgecolor="#b00020", hatch="//", label="failed: no points")],
+                  loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("set")
     ax.set_ylabel("points")
-    n_failed = sum(r.status == "failed" for r in results)
-    ax.set_title(f"points per set ({len(results)} sets" + (f", {n_failed} failed in red)" if n_failed else ")"))
+    n_failed = int(failed.sum())
+    ax.set_title(f"points per set ({len(results)} sets" + (f", {n_failed} failed)" if n_failed else ")"))
     fig.savefig(path, dpi=100, facecolor="white")
 
 
@@ -65,13 +79,18 @@ def _merged_cloud(out: Path, results) -> tuple[np.ndarray, np.ndarray]:
     return X, col
 
 
-def _plot_top_view(X: np.ndarray, col: np.ndarray, centres: np.ndarray, path: Path, title: str) -> None:
+def _plot_top_view(X: np.ndarray, col: np.ndarray, centres: np.ndarray, path: Path, title: str,
+                   names=None) -> None:
+    """Top view of the points X (N, 3) (rig frame, m) in their colours col (N, 3) uint8, with the
+    cameras' centres (M, 3) named (cameras one above the other share a marker and a label)."""
+    from panocal.report import camera_markers
+
     fig = agg_figure(7, 6)
     ax = fig.subplots()
     if len(X):
         ax.scatter(X[:, 0], X[:, 1], c=col / 255.0, s=2 if len(X) > 20_000 else 6, linewidths=0)
     if len(centres):
-        ax.plot(centres[:, 0], centres[:, 1], "r^", ms=8, label="cameras")
+        camera_markers(ax, centres, list(names) if names is not None else [str(i) for i in range(len(centres))])
         ax.legend(loc="upper right")
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
@@ -92,11 +111,13 @@ def write_session_report(run) -> Path:
     _plot_points_per_set(results, out / "points_per_set.png")
     X, col = _merged_cloud(out, results)
     try:
-        centres = layout_from_toml(p.layout_text, p.layout_source).centres
+        lay = layout_from_toml(p.layout_text, p.layout_source)
+        centres, names = lay.centres, list(lay.names)
     except Exception:
-        centres = np.zeros((0, 3))
+        centres, names = np.zeros((0, 3)), []
     _plot_top_view(X, col, centres, out / "cloud_top.png",
-                   f"{len(X)} points of {sum(r.status != 'failed' for r in results)} sets, top view (rig frame)")
+                   f"{len(X)} points of {sum(r.status != 'failed' for r in results)} sets, top view (rig frame)",
+                   names=names)
 
     gt = p.ground_truth is not None
     header = ["set", "status", "points"] + (["median error mm"] if gt else []) + \
@@ -128,8 +149,10 @@ def write_session_report(run) -> Path:
     cal_rows = [[cam, p.calibration_sources.get(cam, "")] for cam in sorted(p.calibrations)]
     sections = [
         ("Summary", head),
-        ("Points", img_tag("points_per_set.png", "points per set") + " "
-         + img_tag("cloud_top.png", "top view of the points of every set")),
+        ("Points", figure_tag("points_per_set.png", "Points reconstructed in each set (a failed set: a hatched "
+                                                    "red bar, it has none)")
+         + figure_tag("cloud_top.png", "The points of every set from above, in their image colours; the "
+                                       "triangles are the cameras (named, with the height the top view hides)")),
         ("Sets", table),
         ("Calibrations", table_html(["camera", "file"], cal_rows)),
     ]
