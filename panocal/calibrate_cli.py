@@ -9,6 +9,11 @@ datasheet value (--mirror-a, --mirror-b, --mirror-e or --rim-radius, metres) for
 without one they are reported relative to b = 1. --mirror-ratio gives the datasheet's b/a, which is
 needed to fit lens distortion meaningfully (distortion and xi are degenerate together).
 
+IMAGES may be a recorded session's folder (``panocal capture``): every set's image of the camera
+``--camera NAME`` (not needed when the session has one camera), which is then the calibration's
+camera name unless --camera-name says otherwise. A segment file (``segments/000000.mcap``) is
+refused with a hint to pass the session folder.
+
 Unreadable images are skipped with a warning; the exit status is 0 when the calibration succeeded.
 Images are checked from their header before decoding: one of more than --max-pixels pixels (default
 100M) is skipped. Duplicate views (identical images, or the board where another view has it: mean
@@ -71,6 +76,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--out", "--output", required=True, help="calibration file to write (JSON)")
     parser.add_argument("--report", metavar="DIR", help="write an HTML report with plots to DIR")
     parser.add_argument("--camera-name", help="name of the camera in its rig")
+    parser.add_argument("--camera", metavar="NAME",
+                        help="with a session folder as IMAGE: calibrate this camera from every set's image of it "
+                             "(not needed for a session of one camera); also the default --camera-name")
     add_mirror_arguments(parser)
     m = parser.add_argument_group("optional model terms")
     m.add_argument("--distortion", action="store_true", help="fit radial lens distortion k1, k2")
@@ -100,9 +108,40 @@ def _check_outputs(args: argparse.Namespace) -> None:
         check_name(args.camera_name, "camera name", "--camera-name")
 
 
-def run(args: argparse.Namespace) -> int:
-    from panocal.calibration.calibrate import calibrate_images, read_images
+def _read_inputs(args: argparse.Namespace, max_pixels: int, warn) -> dict:
+    """label -> image of every input: image files, folders of them, and session folders (every
+    set's image of ``--camera``, labelled ``<session>/set <N>/<camera>``). A session's segment file
+    (``.mcap``) is refused with a hint to pass its folder. Sets ``args.camera_name`` to the session's
+    camera when it is not given."""
+    from panocal.calibration.calibrate import read_images
+    from panocal.io.inputs import is_session, refuse_segment, session_camera_images
     from panocal.unwarp import collect_inputs
+
+    files, images, cams = [], {}, set()
+    for item in args.images:
+        refuse_segment(item, "--camera NAME")
+        if is_session(item):
+            cam, got = session_camera_images(item, args.camera, max_pixels=max_pixels, warn=warn)
+            if not got:
+                raise PanocalError(f"{item}: no set holds an image of camera {cam}")
+            cams.add(cam)
+            images.update(got)
+        else:
+            for f in collect_inputs([item]):
+                refuse_segment(f, "--camera NAME")
+                files.append(f)
+    if args.camera is not None and not cams:
+        raise PanocalError(f"--camera {args.camera}: only with a session folder as input (plain images are all "
+                           "of the one camera calibrated)")
+    if not files and not images:
+        raise PanocalError("no input images found in " + ", ".join(args.images))
+    if args.camera_name is None and len(cams) == 1:
+        args.camera_name = next(iter(cams))
+    return read_images(files, warn=warn, max_pixels=max_pixels) | images
+
+
+def run(args: argparse.Namespace) -> int:
+    from panocal.calibration.calibrate import calibrate_images
 
     console = Console(stderr=True)
     max_pixels = parse_max_pixels(args.max_pixels)
@@ -113,14 +152,10 @@ def run(args: argparse.Namespace) -> int:
                         b_over_a=args.mirror_ratio)
     options = FitOptions(distortion=args.distortion or args.tangential, tangential=args.tangential, tilt=args.tilt,
                          offset=args.offset)
-    files = collect_inputs(args.images)
-    if not files:
-        raise PanocalError("no input images found in " + ", ".join(args.images))
-
     def warn(msg: str) -> None:
         console.print(f"[yellow]warning[/yellow] {escape(msg)}", soft_wrap=True, highlight=False)
 
-    images = read_images(files, warn=warn, max_pixels=max_pixels)
+    images = _read_inputs(args, max_pixels, warn)
     with stage_progress(console) as (_, progress):
         result = calibrate_images(images, board, prior=prior, options=options, progress=progress, warn=warn)
 

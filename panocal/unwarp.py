@@ -3,7 +3,9 @@
     panocal unwarp --calib CALIB.json [--projection equirect|cylindrical|perspective] [--width W]
                    INPUT... -o OUTDIR
 
-INPUT is image files or folders of them. Each output keeps the input's bit depth and channels and is
+INPUT is image files or folders of them, or a recorded session's folder (every set's image of
+``--camera NAME``, by default the calibration's camera: written as OUTDIR/<camera>/<set>_<projection>.png;
+a segment file, ``.mcap``, is refused with a hint to pass the folder). Each output keeps the input's bit depth and channels and is
 written as OUTDIR/<name>_<projection>.png (16-bit PNG for 16-bit input, TIFF for float input), in
 the input's folder relative to the folder all inputs share: `unwarp shots/` writes OUTDIR/a_equirect.png
 for shots/a.png, and `unwarp day1/cam_a day1/cam_b` writes OUTDIR/cam_a/... and OUTDIR/cam_b/..., so
@@ -23,6 +25,7 @@ camera are parallel-axis again (``--no-derotate`` to leave it). A tilt beyond 2 
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import os
 from pathlib import Path
@@ -55,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--elevation-deg", type=float, default=-30.0, help="perspective only: viewing elevation")
     parser.add_argument("--fov-deg", type=float, default=70.0, help="perspective only: horizontal field of view")
     parser.add_argument("--fixed-point", action="store_true", help="fixed-point maps (faster, 1/32 px positions)")
+    parser.add_argument("--camera", metavar="NAME",
+                        help="with a session folder as INPUT: the camera whose images to unwarp (default: the "
+                             "calibration's camera, or the session's only one)")
     parser.add_argument("--no-derotate", action="store_true",
                         help="ignore the rig pose in the calibration file (no derotation into the rig frame)")
     add_max_pixels_argument(parser)
@@ -157,10 +163,40 @@ def read_image(path: Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     return _read_image(path, max_pixels)
 
 
+def _session_items(session: str, args: argparse.Namespace, calib, out_dir: Path, max_pixels: int, console,
+                   skipped: list[str]):
+    """The unwarp items of a session folder: every set's image of one camera (``--camera``, else the
+    calibration's camera when the session has it, else the session's only camera), written as
+    ``OUTDIR/<camera>/<set:06d>_<projection>.png``; and their number (the sets that hold it). An
+    image the session cannot give (damage) is printed and added to ``skipped``."""
+    from panocal.io.inputs import open_session, session_camera_frames
+    from panocal.io.names import output_path
+
+    camera = args.camera
+    with open_session(session) as r:
+        if camera is None and calib.camera_name in r.cameras:
+            camera = calib.camera_name
+    def warn(msg: str) -> None:
+        skipped.append(msg)
+        console.print(f"[red]skipped[/red] {escape(msg.removeprefix('skipped '))}", soft_wrap=True, highlight=False)
+
+    cam, frames = session_camera_frames(session, camera, max_pixels=max_pixels, warn=warn)
+    with open_session(session) as r:
+        n = sum(1 for i in range(len(r)) if cam not in (r.set_info(i).get("missing") or []))
+    where = Path(session)
+    return ((f"{where.name}: set {index}", f"{where}: set {index} camera {cam}",
+             output_path(out_dir, cam, f"{index:06d}_{args.projection}"), lambda img=img: img)
+            for index, img in frames), n
+
+
 def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     max_pixels = parse_max_pixels(args.max_pixels)
     check_arguments(args, max_pixels)
+    from panocal.io.inputs import is_session, refuse_segment
+
+    for item in args.inputs:
+        refuse_segment(item, "--camera NAME")
     calib = load_calibration(args.calib)
     R = None if args.no_derotate else derotation(calib, args.calib)
     spec = PanoramaSpec(projection=args.projection, width=args.width, height=args.height,
@@ -168,11 +204,21 @@ def run(args: argparse.Namespace) -> int:
                         fov=math.radians(args.fov_deg), R_rig_cam=R)
     if R is not None:
         console.print("derotating into the rig frame by the calibration's T_rig_cam", highlight=False)
-    files = collect_inputs(args.inputs)
-    if not files:
+    sessions = [a for a in args.inputs if is_session(a)]
+    files = collect_inputs([a for a in args.inputs if not is_session(a)])
+    for f in files:
+        refuse_segment(f, "--camera NAME")
+    if not files and not sessions:
         raise PanocalError("no input images found in " + ", ".join(args.inputs))
+    if args.camera is not None and not sessions:
+        raise PanocalError(f"--camera {args.camera}: only with a session folder as input")
     out_dir = Path(args.out)
     plan = plan_outputs(files, out_dir, args.projection)
+    items, total = [(path.name, path, dst, lambda path=path: read_image(path, max_pixels)) for path, dst in plan], len(plan)
+    skipped_in_sessions: list[str] = []
+    for sp in sessions:
+        more, n = _session_items(sp, args, calib, out_dir, max_pixels, console, skipped_in_sessions)
+        items, total = itertools.chain(items, more), total + n
     if out_dir.exists() and not out_dir.is_dir():
         raise PanocalError(f"-o {out_dir}: exists and is not a folder")
     try:
@@ -186,11 +232,11 @@ def run(args: argparse.Namespace) -> int:
     from panocal.progress import progress_bar
 
     with progress_bar(console, *columns) as progress:
-        task = progress.add_task("unwarp", total=len(plan), name="")
-        for path, dst in plan:
-            progress.update(task, name=escape(path.name))
+        task = progress.add_task("unwarp", total=total, name="")
+        for name, path, dst, load in items:
+            progress.update(task, name=escape(name))
             try:
-                img = read_image(path, max_pixels)
+                img = load()
                 size = calib.image_size or (img.shape[1], img.shape[0])
                 if (img.shape[1], img.shape[0]) != tuple(size):
                     raise PanocalError(f"{path}: image is {img.shape[1]}x{img.shape[0]} px but {args.calib} is "
@@ -211,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
                 failed.append(str(exc))
                 progress.console.print(f"[red]skipped[/red] {escape(str(exc))}", soft_wrap=True, highlight=False)
             progress.advance(task)
-    console.print(escape(f"unwarped {done} of {len(plan)} image(s) into {out_dir}"
+    failed += skipped_in_sessions
+    console.print(escape(f"unwarped {done} of {total} image(s) into {out_dir}"
                          + (f"; {len(failed)} skipped" if failed else "")), soft_wrap=True, highlight=False)
     return 1 if failed else 0

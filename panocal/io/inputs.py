@@ -31,7 +31,8 @@ from panocal.io.images import DEFAULT_MAX_PIXELS
 from panocal.io.names import check_name
 
 __all__ = ["InputError", "is_session", "refuse_segment", "open_session", "set_position", "session_set_images",
-           "session_camera_images", "exported_set_files", "is_export_layout", "SET_FILE"]
+           "session_camera_images", "session_camera_frames", "choose_camera",
+           "exported_set_files", "is_export_layout", "SET_FILE"]
 
 #: an exported set's file name: the set number, six digits (``panocal session export``)
 SET_FILE = "{index:06d}"
@@ -133,30 +134,44 @@ def choose_camera(reader, camera: str | None, flag: str = "--camera") -> str:
     return camera
 
 
+def session_camera_frames(path: str | os.PathLike, camera: str | None, *, max_pixels: int = DEFAULT_MAX_PIXELS,
+                          warn=lambda msg: None):
+    """``(camera, iterator of (set number, image))``: every set's image of one camera of the session
+    at ``path`` (see :func:`choose_camera`), read one at a time. A set without that camera is passed
+    over; an image that cannot be read (checksum, damage) is reported through ``warn`` (one line)
+    and skipped, as unreadable files are. The camera is checked before the iterator is returned."""
+    reader = open_session(path)
+    try:
+        cam = choose_camera(reader, camera)
+    except BaseException:
+        reader.close()
+        raise
+
+    def frames():
+        from panocal.capture.session import SessionError
+
+        with reader as r:
+            for i in range(len(r)):
+                index = int(r.set_info(i)["index"])
+                try:
+                    k, scan, loc = r._locate(i)
+                    fr = loc.record["frames"].get(cam)
+                    if fr is None:
+                        continue
+                    img = r._read_frame(k, scan, loc, cam, fr).image
+                    yield index, _check_pixels(img, f"{r.path}: set {index} camera {cam}", max_pixels)
+                except (SessionError, InputError) as exc:
+                    warn(f"skipped {exc}")
+
+    return cam, frames()
+
+
 def session_camera_images(path: str | os.PathLike, camera: str | None, *, max_pixels: int = DEFAULT_MAX_PIXELS,
                           warn=lambda msg: None) -> tuple[str, dict[str, NDArray]]:
-    """``(camera, label -> image)``: every set's image of one camera of the session at ``path``
-    (see :func:`choose_camera`), labelled ``<session>/set <N>/<camera>``. A set without that
-    camera is passed over; an image that cannot be read (checksum, damage) is reported through
-    ``warn`` (one line) and skipped, as unreadable files are."""
-    from panocal.capture.session import SessionError
-
-    out: dict[str, NDArray] = {}
-    with open_session(path) as r:
-        cam = choose_camera(r, camera)
-        for i in range(len(r)):
-            index = int(r.set_info(i)["index"])
-            label = f"{r.path.name}/set {index}/{cam}"
-            try:
-                k, scan, loc = r._locate(i)
-                fr = loc.record["frames"].get(cam)
-                if fr is None:
-                    continue
-                img = r._read_frame(k, scan, loc, cam, fr).image
-                out[label] = _check_pixels(img, f"{r.path}: set {index} camera {cam}", max_pixels)
-            except (SessionError, InputError) as exc:
-                warn(f"skipped {exc}")
-    return cam, out
+    """``(camera, label -> image)`` of :func:`session_camera_frames`, labelled ``<session>/set <N>/<camera>``."""
+    cam, frames = session_camera_frames(path, camera, max_pixels=max_pixels, warn=warn)
+    name = Path(path).name
+    return cam, {f"{name}/set {index}/{cam}": img for index, img in frames}
 
 
 def is_export_layout(folder: str | os.PathLike, names: Iterable[str]) -> bool:

@@ -353,11 +353,17 @@ def _run(job: SetJob, d: Path, t0: float) -> SetResult:
     if len(names) < 2:
         raise PanocalError(f"needs images of two or more calibrated cameras, has "
                            f"{', '.join(names) or 'none'} (missing: {', '.join(cs.missing) or 'none'})")
+    from panocal.reconstruct.pipeline import require_points, views_shortfall
+
+    short = views_shortfall(names, int(opts.min_views))
+    if short:  # a set that cannot give a point is a failed set with its reason, not an empty cloud
+        raise PanocalError(short)
     poses = check.poses({n: calibs[n] for n in names})
     images = {n: cs.frames[n].image for n in names}
     pc = reconstruct_set(images, {n: calibs[n].model for n in names}, poses, width=opts.pano_width,
                          options=MatchOptions(n_features=int(opts.n_features), min_views=int(opts.min_views)),
                          sigma_px=float(opts.noise_px), keep_panoramas=opts.panoramas)
+    require_points(pc, int(opts.min_views))
     timings = {k: round(float(v), 4) for k, v in pc.timings_s.items()}
 
     median_error = None

@@ -139,3 +139,19 @@ def test_no_points_with_enough_cameras_fails_with_the_stage_that_ran_out(rig_fil
     assert line.startswith("panocal: no points: no features on the panorama(s) of a, b"), res.stderr
     assert "internal error" not in res.stderr and "Traceback" not in res.stderr
     assert not (out / "points.ply").exists()
+
+
+def test_reprocess_counts_a_set_that_cannot_give_points_as_failed_with_its_reason(tmp_path):
+    """A set with images of two cameras (tracks need 3): a failed set that says why, not an empty cloud."""
+    from panocal.reprocess.jobs import DONE, POINTS, set_dir
+    from panocal.reprocess.synthetic import synthetic_session
+
+    session = synthetic_session(tmp_path / "gaps", sets=2, size=256, seed=0, drop={1: ("c", "d")})
+    res = run_panocal(tmp_path, "reprocess", session, "-o", tmp_path / "o", "--executor", "inline", timeout=300)
+    assert res.returncode == 1, res.stderr
+    failed = [ln for ln in res.stderr.splitlines() if ln.startswith("failed:")]
+    assert failed == ["failed: gaps: set 1: 2 cameras given (a, b); tracks need 3 (--min-views 3): give images of 3 "
+                      "or more cameras, or pass --min-views 2"], res.stderr
+    assert not (set_dir(tmp_path / "o" / "gaps", 1) / POINTS).exists()
+    assert not (set_dir(tmp_path / "o" / "gaps", 1) / DONE).exists()
+    assert (set_dir(tmp_path / "o" / "gaps", 0) / DONE).exists()
