@@ -294,3 +294,21 @@ def test_rig_controls_name_the_camera(tmp_path):
         assert cams["b"]["controls"]["exposure_us"] == 4000 and cams["a"]["controls"]["exposure_us"] is None
         with pytest.raises(WizardError, match="no control given"):
             session.set_controls("a")
+
+
+def test_no_frames_error_goes_when_frames_come_again(tmp_path):
+    """A slow start (or a loaded machine) shows "no frames ... for 5 s"; once frames come, the line
+    goes (it stayed on the page for good, over a working live view)."""
+    session = synthetic_session(tmp_path / "w", size=SIZE, fps=20, walk=FAST)
+    with session:
+        with session._lock:
+            session.error = "no frames from the camera(s) for 6 s"
+        t_end = time.monotonic() + 20
+        while time.monotonic() < t_end and session.status()["error"]:
+            time.sleep(0.1)
+        assert session.status()["error"] == ""
+        # any other error stays until an action succeeds
+        with session._lock:
+            session.error = "cam: something else"
+        time.sleep(1.0)
+        assert session.status()["error"] == "cam: something else"

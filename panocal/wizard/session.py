@@ -53,6 +53,7 @@ from panocal.wizard.coverage import AutoCaptureRules, CaptureCoverage, Criteria,
 
 #: Seconds without a frame before the page says so.
 NO_FRAMES_S = 5.0
+_NO_FRAMES = "no frames from the camera(s)"
 
 __all__ = ["WizardError", "KeptView", "CameraState", "WizardSession", "synthetic_session"]
 
@@ -275,11 +276,14 @@ class WizardSession:
                     quiet = time.monotonic() - t_last
                     if quiet > NO_FRAMES_S and not self.error:
                         with self._lock:
-                            self.error = f"no frames from the camera(s) for {quiet:.0f} s"
+                            self.error = f"{_NO_FRAMES} for {quiet:.0f} s"
                 s = self._latest
             t_last = time.monotonic()
             if self._stop.is_set() or s is None:
                 break
+            with self._lock:   # frames again: the "no frames" line is no longer true
+                if self.error.startswith(_NO_FRAMES):
+                    self.error = ""
             seen = s.index
             try:
                 self._process(s)
