@@ -4,7 +4,10 @@
 
 - **hardware-triggered** when a :class:`~panocal.capture.base.TriggerController` is given: the
   cameras are put in external-trigger mode, every set is one pulse (``fire()``), and each camera's
-  frame for it is the first one timestamped after the pulse (within ``max_skew_ns``);
+  frame for it is the first one timestamped after the pulse (within ``max_skew_ns``); a camera
+  whose driver says it still owes the pulse's frame (``owes_frame(pulse)``, the synthetic driver
+  rendering on demand) is waited for past ``grab_timeout_s``, so a simulated trigger gives complete
+  sets however loaded the machine is;
 - **software-grouped** otherwise: every camera runs free, and a set is formed whenever every live
   camera has a frame within ``max_skew_ns`` of the others (frames no other camera matches are
   discarded and counted as unmatched).
@@ -28,7 +31,11 @@ from typing import Callable, Iterator, Mapping
 from panocal.capture.base import (CaptureError, CaptureSet, CaptureTimeout, Driver, EndOfStream, Frame,
                                   TriggerController, monotonic_ns)
 
-__all__ = ["RigCapture", "CameraStats", "CaptureStats"]
+__all__ = ["RigCapture", "CameraStats", "CaptureStats", "OWED_WAIT_S"]
+
+#: how long a triggered set waits, at most, for a frame its camera says is still coming
+#: (``owes_frame``: synthetic cameras rendering on demand), s; only a hung source reaches it
+OWED_WAIT_S = 600.0
 
 
 @dataclass
@@ -97,6 +104,7 @@ class _Grabber(threading.Thread):
             except CaptureError as exc:  # DeviceLost, or any other device failure: treat as a loss
                 self._lost(exc)
                 continue
+            taken = getattr(self.driver, "frame_taken", None)
             with self.cond:
                 if self.last_seq is not None and frame.sequence > self.last_seq + 1:
                     gap = frame.sequence - self.last_seq - 1
@@ -105,6 +113,8 @@ class _Grabber(threading.Thread):
                 self.last_seq = frame.sequence
                 self.stats.frames += 1
                 self.frames.append(frame)
+                if taken is not None:  # the driver no longer owes it: it is in the queue
+                    taken(frame)
                 while len(self.frames) > 64:  # nobody is consuming: keep the newest
                     self.frames.popleft()
                     self.stats.unmatched += 1
@@ -303,12 +313,23 @@ class RigCapture:
                         frames[name] = g.frames.popleft()
                         break
                     left = deadline - time.monotonic()
-                    if left <= 0 or self.stats.cameras[name].lost or self._stop.is_set():
+                    if self.stats.cameras[name].lost or self._stop.is_set():
+                        break
+                    if left <= 0 and not (left > -OWED_WAIT_S and self._owes(name, pulse)):
                         break
                     g.cond.wait(min(left, 0.05))
         if not frames and self._stop.is_set():
             return None
         return self._make(frames, trigger=pulse, timestamp_ns=t_fire)
+
+    def _owes(self, name: str, pulse: int) -> bool:
+        """Whether camera ``name`` said that pulse ``pulse``'s frame is still coming (a synthetic
+        camera rendering on demand: its frame is waited for past ``grab_timeout_s``)."""
+        owes = getattr(self.drivers[name], "owes_frame", None)
+        try:
+            return bool(owes is not None and owes(pulse))
+        except Exception:  # a driver that cannot tell owes nothing
+            return False
 
     def _grouped_set(self) -> CaptureSet | None:
         deadline = time.monotonic() + self.grab_timeout_s

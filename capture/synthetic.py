@@ -7,8 +7,16 @@ frame), so a session captured from them can be calibrated, checked and reconstru
 
 Like a real camera it runs free at ``fps`` (``grab`` waits for the next frame time), or per
 ``grab`` call ("software"), or on a trigger pulse ("external": call :meth:`SyntheticDriver.pulse`,
-e.g. from :class:`panocal.capture.fake_trigger.FakeTriggerController`'s ``on_pulse``). Exposure and
-gain scale the image as a sensor would (relative to 10 ms at ISO 100).
+e.g. from :class:`panocal.capture.fake_trigger.FakeTriggerController`'s ``on_pulse``, or from a
+:class:`SyntheticTrigger`, the simulated trigger of a synthetic rig). Exposure and gain scale the
+image as a sensor would (relative to 10 ms at ISO 100).
+
+A trigger is a logical event: in external mode every pulse gives exactly one frame, rendered on
+demand and timestamped with the pulse's time, however long the rendering takes (a loaded machine,
+a slow source); only a ``drop`` fault loses one. :meth:`SyntheticDriver.owes_frame` tells
+:class:`panocal.capture.rig.RigCapture` that a pulse's frame is still coming, so a triggered
+synthetic rig gives complete sets whatever the load (free-running cameras, like real ones, do miss
+frames when the reader falls behind).
 
 Faults are injected with :class:`Faults`: dropped frames (sequence gaps), an unplug at a given
 frame (``grab`` raises :class:`DeviceLost`) with the device coming back after a number of
@@ -26,9 +34,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.capture.base import (CameraSettings, CaptureTimeout, DeviceLost, DeviceNotFound, Driver, Frame,
-                                  SettingError, as_image, monotonic_ns)
+                                  SettingError, TriggerController, TriggerStatus, as_image,
+                                  monotonic_ns)
 
-__all__ = ["Faults", "SyntheticDriver", "synthetic_rig", "REFERENCE_EXPOSURE_US", "REFERENCE_ISO"]
+__all__ = ["Faults", "SyntheticDriver", "SyntheticTrigger", "synthetic_rig", "REFERENCE_EXPOSURE_US", "REFERENCE_ISO"]
 
 #: the exposure and gain at which a source's image is handed out unchanged
 REFERENCE_EXPOSURE_US = 10_000
@@ -84,6 +93,7 @@ class SyntheticDriver(Driver):
         self._seq = 0
         self._next = 0
         self._pulses: queue.Queue[tuple[int, int]] = queue.Queue()
+        self._received: set[int] = set()   # pulses taken in external mode whose frame is still owed
 
     # ---- Driver -------------------------------------------------------------------------------
     def _open(self) -> None:
@@ -115,11 +125,25 @@ class SyntheticDriver(Driver):
 
     def _set_trigger_mode(self, mode: str) -> None:
         self._pulses = queue.Queue()  # pulses from before the switch do not count
+        self._received = set()
 
     def pulse(self, number: int, t_ns: int | None = None) -> None:
         """A trigger pulse reached the camera (external mode); the frame's time is ``t_ns``."""
         if self.trigger_mode == "external" and self._is_open:
+            self._received.add(int(number))
             self._pulses.put((int(number), monotonic_ns() if t_ns is None else int(t_ns)))
+
+    def owes_frame(self, number: int) -> bool:
+        """Whether pulse ``number`` reached this camera and its frame has not been handed out yet
+        (it is waiting or being rendered): it will come, however long that takes. False for a pulse
+        that never arrived, one whose frame was dropped (a ``drop`` fault), and outside external mode."""
+        return self.trigger_mode == "external" and self._is_open and int(number) in self._received
+
+    def frame_taken(self, frame: Frame) -> None:
+        """The consumer holds ``frame``: its pulse is no longer owed (called by RigCapture's grabber
+        once the frame is in its queue, so that no moment exists in which the frame is neither owed
+        nor delivered)."""
+        self._received.discard(frame.metadata.get("pulse"))
 
     def _grab(self, timeout_s: float) -> Frame:
         f = self.faults
@@ -127,29 +151,32 @@ class SyntheticDriver(Driver):
             if f.unplug_at is not None and self._seq >= f.unplug_at:
                 f._unplugged = True
                 raise DeviceLost(f"{self.name}: synthetic device {self.device_id} was unplugged")
-            t = self._wait(timeout_s)
+            t, pulse = self._wait(timeout_s)
             seq = self._seq
             self._seq += 1
             if seq not in f.drop:
                 break
+            self._received.discard(pulse)  # a dropped frame: its pulse is answered with nothing
         img = self._expose(as_image(self.source(seq)))
         jitter = int(self._rng.normal(0.0, f.jitter_ns)) if f.jitter_ns else 0
         s = self.settings
         meta = {"device_id": self.device_id, "source": "synthetic",
                 "exposure_us": s.exposure_us or REFERENCE_EXPOSURE_US, "gain": s.gain or REFERENCE_ISO}
+        if pulse is not None:
+            meta["pulse"] = pulse
         return Frame(img, self.name, t + f.latency_ns + jitter, seq, meta)
 
     # ---- internals ----------------------------------------------------------------------------
-    def _wait(self, timeout_s: float) -> int:
-        """Block until the next frame is due; its time, ns."""
+    def _wait(self, timeout_s: float) -> tuple[int, int | None]:
+        """Block until the next frame is due; (its time in ns, its trigger pulse's number or None)."""
         if self.trigger_mode == "external":
             try:
-                _, t = self._pulses.get(timeout=timeout_s)
+                number, t = self._pulses.get(timeout=timeout_s)
             except queue.Empty:
                 raise CaptureTimeout(f"{self.name}: no trigger pulse within {timeout_s:g} s") from None
-            return t
+            return t, number
         if self.trigger_mode == "software":
-            return monotonic_ns()
+            return monotonic_ns(), None
         now = monotonic_ns()
         if self._next - now > timeout_s * 1e9:
             raise CaptureTimeout(f"{self.name}: no frame within {timeout_s:g} s")
@@ -159,7 +186,7 @@ class SyntheticDriver(Driver):
         self._next += self._period_ns
         if self._next < monotonic_ns() - self._period_ns:  # the reader fell behind: frames were missed
             self._next = self._next_tick()
-        return t
+        return t, None
 
     @property
     def _period_ns(self) -> int:
@@ -181,6 +208,62 @@ class SyntheticDriver(Driver):
             return img
         top = np.iinfo(img.dtype).max
         return np.clip(np.rint(img * k), 0, top).astype(img.dtype)
+
+
+class SyntheticTrigger(TriggerController):
+    """The simulated trigger controller of a synthetic rig: :meth:`fire` sends one pulse to every
+    driver at once (no serial line, no wall clock: a pulse is a logical event and each camera
+    answers it with exactly one frame, see :meth:`SyntheticDriver.owes_frame`).
+
+    Parameters
+    ----------
+    drivers : camera name -> driver (a mapping or an iterable of drivers); those with a ``pulse``
+        method are wired to the trigger.
+    name : what error messages call it.
+
+    Attributes
+    ----------
+    pulses : pulses fired so far (the number of the last one).
+    last_fire_ns : host monotonic time of the last pulse, ns (what every frame of it is stamped with).
+    """
+
+    def __init__(self, drivers, *, name: str = "trigger (synthetic)"):
+        items = drivers.values() if isinstance(drivers, Mapping) else drivers
+        self.drivers = [d for d in items if hasattr(d, "pulse")]
+        self.name = name
+        self.pulses = 0
+        self.last_fire_ns: int | None = None
+        self.period_s: float | None = None
+        self.armed = False
+
+    def close(self) -> None:
+        self.armed = False
+
+    def fire(self) -> int:
+        """Fire one pulse at every driver now; returns its number (1, 2, ...)."""
+        self.pulses += 1
+        self.last_fire_ns = t = monotonic_ns()
+        for d in self.drivers:
+            d.pulse(self.pulses, t)
+        return self.pulses
+
+    def arm(self, armed: bool = True) -> None:
+        """Free-running pulses are not simulated: RigCapture paces :meth:`fire` itself (``rate_hz``)."""
+        if armed:
+            raise SettingError(f"{self.name}: a synthetic trigger fires on request only (use RigCapture's rate_hz)")
+        self.armed = False
+
+    def set_period(self, period_s: float) -> None:
+        if not (np.isfinite(period_s) and period_s > 0):
+            raise SettingError(f"{self.name}: period {period_s} s must be a positive number")
+        self.period_s = float(period_s)
+
+    def status(self) -> TriggerStatus:
+        return TriggerStatus(armed=self.armed, period_s=self.period_s or 0.0, pulses=self.pulses,
+                             firmware=self.firmware_version())
+
+    def firmware_version(self) -> str:
+        return "panocal-synthetic-trigger"
 
 
 def synthetic_rig(layout, *, size: int = 640, seed: int = 0, fps: float = 10.0,

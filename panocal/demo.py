@@ -22,7 +22,9 @@ from __future__ import annotations
 import argparse
 import html
 import json
+import os
 import time
+import urllib.parse
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +48,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sets", type=int, default=3, help="synchronised sets to capture")
     parser.add_argument("--views", type=int, default=12, help="board views per camera for its calibration")
     parser.add_argument("--executor", default="process", help="reprocessing executor (inline, process, dask)")
+
+
+def _href(path: Path, root: Path) -> str:
+    """The link from a page in ``root`` to ``path``: relative, URL-quoted, with ``/``; both are
+    resolved first, so that a relative ``--out`` (the default) and absolute outputs mix."""
+    rel = os.path.relpath(Path(path).resolve(), Path(root).resolve())
+    return urllib.parse.quote(Path(rel).as_posix())
 
 
 def _to_bgr(img: np.ndarray) -> np.ndarray:
@@ -118,20 +127,30 @@ def calibrate_rig_from_boards(rig, layout, board, cams: dict, out: Path, *, sets
 
 # ---- 4: capture ------------------------------------------------------------------------------------
 def capture_session(layout, calib_paths, out: Path, *, size: int, seed: int, sets: int):
-    """Record ``sets`` synchronised sets from synthetic cameras into ``out``; returns (world, stats)."""
+    """Record ``sets`` synchronised sets from synthetic cameras into ``out``; returns (world, stats).
+
+    The cameras are triggered by a simulated trigger (one frame per pulse, rendered on demand), so
+    every set is complete however loaded the machine is; an incomplete one raises PanocalError."""
     from panocal.capture.rig import RigCapture
     from panocal.capture.session import SessionWriter
-    from panocal.capture.synthetic import synthetic_rig
+    from panocal.capture.synthetic import SyntheticTrigger, synthetic_rig
+    from panocal.errors import PanocalError
 
     drivers, world = synthetic_rig(layout, size=size, seed=seed, fps=20, noise=1.5)
     calibs = {Path(p).stem: p for p in calib_paths}
     meta = {"driver": "synthetic", "seed": seed, "size": size, "rig": layout.name,
             "ground_truth": {"synthetic_seed": seed}, "source": "panocal demo"}
     with SessionWriter(out, cameras=layout.names, rig_layout=LAYOUT, calibrations=calibs, metadata=meta) as w:
-        with RigCapture(drivers, max_skew_ns=5_000_000) as rig:
+        with RigCapture(drivers, trigger=SyntheticTrigger(drivers), max_skew_ns=5_000_000) as rig:
             for s in rig.sets(n=sets):
+                if not s.complete:
+                    raise PanocalError(f"demo: set {s.index} of the synthetic capture lacks camera(s) "
+                                       f"{', '.join(s.missing)} ({rig.stop_reason or 'no frame'})")
                 w.write_set(s)
         stats = rig.stats
+        if stats.sets < sets:
+            raise PanocalError(f"demo: the synthetic capture ended after {stats.sets} of {sets} sets "
+                               f"({rig.stop_reason})")
     return world, stats
 
 
@@ -202,6 +221,8 @@ def run(args: argparse.Namespace) -> int:
     from panocal.rigs.report import write_check_report
     from panocal.synth.camera import default_camera
 
+    from panocal.errors import PanocalError
+
     console = Console()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -233,8 +254,8 @@ def run(args: argparse.Namespace) -> int:
         timings["calibrate cameras"] = time.perf_counter() - t0
         failed = [n for n, r in cams.items() if not r.ok]
         if failed:
-            console.print(f"[red]calibration failed for {', '.join(failed)}: {escape(cams[failed[0]].message)}")
-            return 1
+            raise PanocalError(f"demo: calibration failed for camera(s) {', '.join(failed)}: "
+                               f"{cams[failed[0]].message}")
 
         t0 = time.perf_counter()
         rig_res, calib_paths, n_det = calibrate_rig_from_boards(rig, layout, board, cams, out, sets=rig_sets, rng=rng,
@@ -261,7 +282,10 @@ def run(args: argparse.Namespace) -> int:
     run0 = runs[0]
     results = sorted(run0.results, key=lambda r: r.index)
     bad = [r for r in results if r.status == "failed"]
-    set_dir = out / "reprocessed" / run0.plan.name / "sets" / f"{results[0].index:06d}"
+    good = [r for r in results if r.status != "failed"]
+    if not good:  # nothing to show: say why, in one line
+        raise PanocalError(f"demo: {failure_reason(results, check)}")
+    set_dir = out / "reprocessed" / run0.plan.name / "sets" / f"{good[0].index:06d}"
     ply = read_ply(set_dir / "points.ply")
     pts = np.stack([ply["x"], ply["y"], ply["z"]], axis=1).astype(float)
     err = ray_surface_error(world.scene, pts, rig.centres)
@@ -278,7 +302,7 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_text(out / "ground_truth.json", json.dumps(truth))
     model = rig.models[0]
     medians = [r.median_error_m for r in results if r.median_error_m is not None]
-    report_rel = run0.report.relative_to(out) if run0.report else None
+    report_rel = _href(run0.report, out) if run0.report else None
     sections = [
         ("The rig", f"<p>The paper's four cameras on a vertical square, centres (±0.3, ±0.3, ±0.3) m, "
                     f"parallel axes. Mirror a = {model.a * 1e3:.1f} mm, b = {model.b * 1e3:.1f} mm "
@@ -302,7 +326,7 @@ def run(args: argparse.Namespace) -> int:
          + table_html(["camera", "centre (m)", "layout (m)", "error against truth (mm)", "1-sigma (mm)"],
                       _rig_rows(layout, rig, rig_res))),
         ("3. Rig check", f"<p>{html.escape(check.summary())} "
-                         f"<a href='{check_page.relative_to(out)}'>Report</a>.</p>"),
+                         f"<a href='{_href(check_page, out)}'>Report</a>.</p>"),
         ("4. Capture",
          f"<p>{len(reader)} synchronised sets recorded from the synthetic cameras (with sensor noise) into "
          f"<code>session/</code>: MCAP segments readable by Foxglove and a manifest, with the layout and the "
@@ -317,7 +341,7 @@ def run(args: argparse.Namespace) -> int:
          + figure_tag("reconstruction.png", "Set 0's points from above and from the side, coloured by their "
                                             "error against the true surfaces (log scale; the triangles are "
                                             "the cameras, named, with the height the top view hides)")
-         + "".join(f"<figure>{img_tag(str(p.relative_to(out)), width='100%')}<figcaption>panorama of camera "
+         + "".join(f"<figure>{img_tag(_href(p, out), width='100%')}<figcaption>panorama of camera "
                    f"{p.stem}</figcaption></figure>" for p in panos)),
     ]
     total = time.perf_counter() - t_start
@@ -334,5 +358,21 @@ def run(args: argparse.Namespace) -> int:
                   f"{sum(r.points for r in results)} points, median error "
                   + ", ".join(f"{1e3 * m:.1f}" for m in medians) + " mm per set")
     console.print(f"open {escape(str(index.resolve()))}")
-    return 1 if bad or not check.ok else 0
+    reason = failure_reason(results, check)
+    if reason:
+        raise PanocalError(f"demo: {reason}; the page {index} shows the rest")
+    return 0
+
+
+def failure_reason(results, check) -> str | None:
+    """Why the demo failed, in one line (None if it did not): the reprocessed sets that failed,
+    with the first one's message, and a rig check that did not pass."""
+    parts = []
+    bad = [r for r in results if r.status == "failed"]
+    if bad:
+        parts.append(f"{len(bad)} of {len(results)} sets failed reprocessing (set {bad[0].index}: "
+                     f"{bad[0].message or 'no reason given'})")
+    if not check.ok:
+        parts.append(check.summary())
+    return "; ".join(parts) or None
 
