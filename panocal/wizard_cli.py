@@ -11,13 +11,18 @@ changes anything, so other web pages in the same browser cannot drive the wizard
 coverage of the mirror image (rings x sectors around the principal point, and board tilt) and
 where to put the board next. Auto-capture keeps a view when the board has been steady for
 --steady-frames frames, adds coverage and is not a near duplicate of a kept view; "capture now"
-keeps the current view, "delete last" drops the last one. Calibrate is enabled once coverage
+keeps the current view, "delete last" drops the last one and each view of the list has its own
+"delete". "Camera controls" sets the active camera's exposure (µs), gain and focus through its driver
+(as ``panocal capture`` does; the driver refuses values out of its range). Calibrate is enabled once coverage
 suffices (the page lists what is missing); the page then shows the parameters with their 1-sigma
 uncertainties and the report's plots, and "save" writes DIR/<camera>.json.
 
 With --rig, each camera of the layout is calibrated in turn; after each camera is saved, the rig
 calibration and the rig check run on the kept sets (every camera's image of each kept moment)
-and their tables appear on the page (files in DIR/rig/).
+and their tables and a plot of the rig appear on the page. Auto-capture, once on, goes on for each
+next camera after a save. The rig's calibration files, with each camera's pose in the rig, are
+DIR/rig/<camera>.json (what ``panocal rig check`` and the reconstruction want); the wizard lists
+them when it stops (DIR/<camera>.json are the single-camera calibrations).
 
 The synthetic driver (the default) shows a rendered checkerboard that a synthetic person holds
 still, moves, and holds still again around the mirror, so the wizard runs anywhere. The other

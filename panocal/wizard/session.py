@@ -15,9 +15,11 @@ A :class:`WizardSession` owns the cameras (one, or a rig's) and three kinds of t
 
 The HTTP threads (:mod:`panocal.wizard.server`) only read snapshots and call the actions
 (:meth:`~WizardSession.set_auto`, :meth:`~WizardSession.capture_now`,
-:meth:`~WizardSession.delete_last`, :meth:`~WizardSession.calibrate`, :meth:`~WizardSession.save`,
+:meth:`~WizardSession.delete_last`, :meth:`~WizardSession.delete_view`,
+:meth:`~WizardSession.set_controls`, :meth:`~WizardSession.calibrate`, :meth:`~WizardSession.save`,
 :meth:`~WizardSession.select_camera`, :meth:`~WizardSession.calibrate_rig`), which never wait for
-detection or a job. An action that cannot be done raises :class:`WizardError` with a one-line reason.
+detection or a job. Each camera's live view and the detection shown under it are stored together
+(the same frame); the state reports the active camera's only. An action that cannot be done raises :class:`WizardError` with a one-line reason.
 
 Output folder (``out_dir``)::
 
@@ -26,7 +28,9 @@ Output folder (``out_dir``)::
                                      (``panocal rig calibrate --images sets`` reads it)
     report/<camera>/index.html ...   the calibration report and its plots
     <camera>.json                    the saved calibration
-    rig/<camera>.json, rig/check/    rigs: the rig calibration and the rig check's report
+    rig/<camera>.json, rig/check/    rigs: the rig calibration (with each camera's rig pose: the files
+                                     to use, :meth:`WizardSession.output_files`) and the rig check's
+                                     report (``rig.png``: the plot of the rig)
 """
 
 from __future__ import annotations
