@@ -28,7 +28,7 @@ import urllib.parse
 from pathlib import Path
 
 import numpy as np
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
 from panocal.io import Calibration, save_calibration
 from panocal.io.atomic import atomic_write_text

@@ -12,7 +12,6 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -123,7 +122,7 @@ def test_demo_capture_stage_is_complete_with_a_slow_renderer(tmp_path, monkeypat
 
 def test_failing_demo_step_prints_its_reason(tmp_path):
     """One board view per camera cannot calibrate: the demo exits 1 with one line saying so."""
-    res = run_panocal(tmp_path, "demo", "--views", "1", "--size", "200", "--out", "d", timeout=300)
+    res = run_panocal(tmp_path, "demo", "--views", "1", "--out", "d", timeout=300)
     assert_one_line(res, "demo: calibration failed for camera", "at least 3 are needed")
 
 
