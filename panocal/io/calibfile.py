@@ -121,8 +121,9 @@ class Calibration:
     metadata : free-form JSON-serialisable information (tool version, date, board, ...).
     T_rig_cam : (4, 4) the camera's pose in its rig (mirror frame -> rig frame, m), or None.
     rig : what the rig calibration says about that pose (layout, reference camera, 1-sigma).
-    scale : ``"absolute"`` (lengths in m) or ``"relative"`` (in units of b); None: inferred from
-        ``metadata["scale"]`` (:func:`scale_from_note`), as for files older than the field.
+    scale : ``"absolute"`` (lengths in m) or ``"relative"`` (in units of b); None (the default) is
+        resolved on construction from ``metadata["scale"]`` (:func:`scale_from_note`), as for files
+        older than the field.
     """
 
     model: CameraModel
@@ -135,6 +136,12 @@ class Calibration:
     T_rig_cam: Any = None
     rig: dict[str, Any] = field(default_factory=dict)
     scale: str | None = None
+
+    def __post_init__(self):
+        if self.scale is None:  # as for a file older than the field
+            self.scale = scale_from_note((self.metadata or {}).get("scale"))
+        elif self.scale not in SCALES:
+            raise ValueError(f"Calibration.scale must be one of {SCALES}, got {self.scale!r}")
 
     @property
     def scale_kind(self) -> str:
