@@ -129,10 +129,16 @@ def run(args: argparse.Namespace) -> int:
     from panocal.rigs.check import checked_rig
 
     console = Console(stderr=True)
-    try:
-        check_int(args.min_views, low=2, high=64)
-    except NumberError as exc:
-        raise PanocalError(f"--min-views: {exc}") from None
+    from panocal.io.limits import check_number
+    from panocal.io.outputs import check_output_dir
+
+    for flag, check in (("--min-views", lambda: check_int(args.min_views, low=2, high=64)),
+                        ("--noise-px", lambda: check_number(args.noise_px, low=0, low_open=True, high=100, unit="px"))):
+        try:
+            check()
+        except NumberError as exc:
+            raise PanocalError(f"{flag}: {exc}") from None
+    check_output_dir(args.out, "-o")
     # "--calib CALIB... IMAGES...": what follows --calib is calibration files (.json) then images
     calib = list(args.calib or [])
     args.images = [a for a in calib if not a.lower().endswith(".json")] + list(args.images)
