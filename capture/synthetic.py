@@ -26,6 +26,7 @@ reconnection attempts or never, and timestamp jitter.
 from __future__ import annotations
 
 import queue
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Mapping
@@ -94,6 +95,7 @@ class SyntheticDriver(Driver):
         self._next = 0
         self._pulses: queue.Queue[tuple[int, int]] = queue.Queue()
         self._received: set[int] = set()   # pulses taken in external mode whose frame is still owed
+        self._owed_lock = threading.Lock()
 
     # ---- Driver -------------------------------------------------------------------------------
     def _open(self) -> None:
@@ -125,25 +127,31 @@ class SyntheticDriver(Driver):
 
     def _set_trigger_mode(self, mode: str) -> None:
         self._pulses = queue.Queue()  # pulses from before the switch do not count
-        self._received = set()
+        with self._owed_lock:
+            self._received = set()
 
     def pulse(self, number: int, t_ns: int | None = None) -> None:
         """A trigger pulse reached the camera (external mode); the frame's time is ``t_ns``."""
         if self.trigger_mode == "external" and self._is_open:
-            self._received.add(int(number))
+            with self._owed_lock:
+                self._received.add(int(number))
+                if len(self._received) > 4096:  # grabbed without a RigCapture (no frame_taken): stay bounded
+                    self._received.discard(min(self._received))
             self._pulses.put((int(number), monotonic_ns() if t_ns is None else int(t_ns)))
 
     def owes_frame(self, number: int) -> bool:
         """Whether pulse ``number`` reached this camera and its frame has not been handed out yet
         (it is waiting or being rendered): it will come, however long that takes. False for a pulse
         that never arrived, one whose frame was dropped (a ``drop`` fault), and outside external mode."""
-        return self.trigger_mode == "external" and self._is_open and int(number) in self._received
+        with self._owed_lock:
+            return self.trigger_mode == "external" and self._is_open and int(number) in self._received
 
     def frame_taken(self, frame: Frame) -> None:
         """The consumer holds ``frame``: its pulse is no longer owed (called by RigCapture's grabber
         once the frame is in its queue, so that no moment exists in which the frame is neither owed
         nor delivered)."""
-        self._received.discard(frame.metadata.get("pulse"))
+        with self._owed_lock:
+            self._received.discard(frame.metadata.get("pulse"))
 
     def _grab(self, timeout_s: float) -> Frame:
         f = self.faults
@@ -156,7 +164,8 @@ class SyntheticDriver(Driver):
             self._seq += 1
             if seq not in f.drop:
                 break
-            self._received.discard(pulse)  # a dropped frame: its pulse is answered with nothing
+            with self._owed_lock:
+                self._received.discard(pulse)  # a dropped frame: its pulse is answered with nothing
         img = self._expose(as_image(self.source(seq)))
         jitter = int(self._rng.normal(0.0, f.jitter_ns)) if f.jitter_ns else 0
         s = self.settings
