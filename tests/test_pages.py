@@ -345,14 +345,16 @@ def test_whole_rig_flow_through_the_page(tmp_path, browser):
     shots = tmp_path / "shots"
     shots.mkdir()
     try:
-        page = browser.new_page(viewport={"width": 1400, "height": 1000})
+        page = browser.new_page()
+        page.set_viewport_size({"width": 1400, "height": 1000})
         page.goto(server.page_url)
         page.wait_for_selector("#detection:has-text('board found')", timeout=60_000)
         page.click("#auto")
         for k, n in enumerate(("a", "b")):
             page.wait_for_function(f"document.getElementById('views-camera').textContent.includes('{n}')",
                                    timeout=30_000)
-            assert page.inner_text("#auto") == "Stop auto-capture", f"auto-capture is off for camera {n}"
+            # on for camera a by the click; for camera b by itself (no click after the save)
+            page.wait_for_selector("#auto:has-text('Stop auto-capture')", timeout=10_000)
             page.wait_for_function("document.querySelectorAll('#views li').length >= 3", timeout=120_000)
             if n == "a":   # delete a chosen view (the first) from the list
                 first = page.locator("#views li").first.get_attribute("data-number")
