@@ -673,7 +673,10 @@ def _slice_figure(result: FeasibilityResult, sl: SliceMap, rng: RangeProfile | N
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, label=label)
         if k == 1 and contour:
             ax.contour(pu, pv, errc, levels=[result.target_m], colors="w", linewidths=1.2)
-            ax.plot([], [], "w-", label=f"error = {1e3 * result.target_m:g} mm")
+            from matplotlib import patheffects
+
+            ax.plot([], [], "w-", lw=1.5, label=f"error = {1e3 * result.target_m:g} mm",  # outlined: shows in the legend
+                    path_effects=[patheffects.Stroke(linewidth=3.2, foreground="k"), patheffects.Normal()])
         _overlay(ax, result, sl, scale, rng, lims, traces, notes=False)
         ax.set_xlabel(xl)
         ax.set_ylabel(yl)
