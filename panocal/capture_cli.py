@@ -24,6 +24,7 @@ import shutil
 import signal
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from rich.live import Live
@@ -31,6 +32,7 @@ from rich.markup import escape
 from rich.text import Text
 
 from panocal.errors import PanocalError
+from panocal.progress import line_interval_s
 from panocal.terminal import Console  # emoji codes off: paths print verbatim
 
 STATUS_EVERY_S = 0.25
@@ -138,6 +140,39 @@ def live_view(rig, writer, free_bytes: int, events: list[str], warnings: list[st
     return Group(*parts)
 
 
+def status_line(rig, writer, free_bytes: int, warnings: list[str]) -> str:
+    """The live view as one plain line, for a console that is not a terminal (a log, ``| tee``):
+    the take's totals, each camera's frames and drops, and the warnings."""
+    st = rig.stats
+    cams = ", ".join(f"{n} {c.frames} frames {c.dropped} drops" + (" GONE" if c.gone else " lost" if c.lost else "")
+                     for n, c in st.cameras.items())
+    line = (f"capture: sets {st.sets} ({st.rate_hz:.2f}/s), incomplete {st.incomplete}, max skew "
+            f"{st.max_skew_ns / 1e6:.2f} ms, written {writer.bytes_written / 1e6:,.0f} MB, disk left "
+            f"{free_bytes / 1e9:,.1f} GB; {cams}")
+    return line + "".join(f"; warning: {w}" for w in warnings)
+
+
+class _PlainStatus:
+    """:class:`rich.live.Live`'s ``update`` for a console that is not a terminal: a plain status line
+    every :func:`panocal.progress.line_interval_s` seconds and one at the end (Live itself shows
+    nothing there until the take is over)."""
+
+    def __init__(self, console: Console, line: Callable[[], str]):
+        self.console, self.line, self.every_s = console, line, line_interval_s()
+        self._last = time.monotonic()
+
+    def __enter__(self) -> "_PlainStatus":
+        return self
+
+    def update(self, _renderable=None) -> None:
+        if time.monotonic() - self._last >= self.every_s:
+            self.console.print(self.line(), markup=False, highlight=False, soft_wrap=True)
+            self._last = time.monotonic()
+
+    def __exit__(self, *exc) -> None:
+        self.console.print(self.line(), markup=False, highlight=False, soft_wrap=True)
+
+
 def print_preflight(console: Console, rep) -> None:
     from rich.table import Table
 
@@ -220,7 +255,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         rig.start()
         n = args.sets if args.sets is not None else (None if args.duration is not None else 10)
-        with Live(view(), console=console, refresh_per_second=4, transient=True) as live:
+        shown_live = (Live(view(), console=console, refresh_per_second=4, transient=True) if console.is_terminal
+                      else _PlainStatus(console, lambda: status_line(rig, writer, shutil.disk_usage(args.output).free,
+                                                                     warned)))
+        with shown_live as live:
             last = 0.0
             for s in rig.sets(n=n, duration_s=args.duration):
                 writer.write_set(s)

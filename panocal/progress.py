@@ -44,13 +44,14 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from panocal.terminal import Console  # the CLI's consoles: emoji codes off
 
-__all__ = ["stage_progress", "progress_bar", "LineProgress", "Bars", "LINE_INTERVAL_S"]
+__all__ = ["stage_progress", "progress_bar", "LineProgress", "Bars", "LINE_INTERVAL_S", "line_interval_s"]
 
 #: seconds between two plain progress lines of one task (when not on a terminal; $PANOCAL_PROGRESS_S)
 LINE_INTERVAL_S = 5.0
 
 
-def _interval_s() -> float:
+def line_interval_s() -> float:
+    """Seconds between two plain progress lines: ``$PANOCAL_PROGRESS_S``, else :data:`LINE_INTERVAL_S`."""
     try:
         v = float(os.environ.get("PANOCAL_PROGRESS_S", LINE_INTERVAL_S))
     except ValueError:
@@ -76,7 +77,7 @@ class LineProgress:
     def __init__(self, console: Console, interval_s: float | None = None,
                  clock: Callable[[], float] = time.monotonic):
         self.console = console
-        self.interval_s = _interval_s() if interval_s is None else interval_s
+        self.interval_s = line_interval_s() if interval_s is None else interval_s
         self._clock = clock
         self._tasks: dict[int, dict] = {}
 

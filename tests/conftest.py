@@ -6,6 +6,13 @@ import pytest
 from panocal.testing import FIXTURES, SHARED  # noqa: F401  (the test data)
 
 
+# Plain progress lines (printed when stderr is not a terminal) come every $PANOCAL_PROGRESS_S
+# seconds: here once an hour, so that a command slowed down by a loaded machine does not add
+# progress lines to the output a test reads (one-line errors). Tests of the progress lines set
+# their own interval.
+os.environ.setdefault("PANOCAL_PROGRESS_S", "3600")
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)

@@ -212,3 +212,17 @@ def test_piped_text_is_not_wrapped():
     buf = StringIO()
     Console(file=buf, width=40).print("word " * 60)  # a width asked for is kept
     assert buf.getvalue().count("\n") > 1
+
+
+def test_piped_capture_shows_its_status_as_plain_lines(tmp_path):
+    """``panocal capture ... 2>&1 | tee log``: the live view (rich Live, which shows nothing when the
+    console is not a terminal) becomes a plain status line every few seconds and one at the end."""
+    from panocal.testing import run_panocal
+
+    res = run_panocal(tmp_path, "capture", "--rig", "vertical-square", "--driver", "synthetic", "--size", "96",
+                      "--sets", "6", "--fps", "10", "-o", "take", env={"PANOCAL_PROGRESS_S": "0.2"}, timeout=300)
+    assert res.returncode == 0, res.stderr
+    lines = [ln for ln in (res.stdout + res.stderr).splitlines() if ln.startswith("capture: sets ")]
+    assert len(lines) >= 2, res.stdout + res.stderr
+    assert "\x1b[" not in res.stdout + res.stderr                      # no control codes
+    assert lines[-1].startswith("capture: sets 6 ") and "a " in lines[-1] and "d " in lines[-1]
