@@ -5,13 +5,16 @@ database is one file (stdlib :mod:`sqlite3`, WAL journal so readers never block 
 on a local disk, WAL does not work over network file systems). Its default place is
 ``~/.local/share/panocal/catalog.sqlite``; ``$PANOCAL_CATALOG`` or an explicit path overrides it.
 
-Tables (schema version 1, in ``PRAGMA user_version``)::
+Tables (schema version 2, in ``PRAGMA user_version``; a version 1 catalogue gains the ``scale``
+column when it is opened)::
 
     sessions              id (the manifest's uuid/id, else a hash of its creation time and cameras),
                           path, name, created, cameras (JSON list), sets, status, rig_layout (name),
                           size_bytes, metadata (JSON), added
     calibrations          sha256 (of the file's bytes), path, camera, created (the file's date or
-                          mtime), model, params (JSON: name -> value), rms_px, layout, has_rig_pose, added
+                          mtime), model, params (JSON: name -> value), rms_px, layout, has_rig_pose, added,
+                          scale ('absolute': lengths in m, 'relative': in units of b; NULL if added by
+                          version 1)
     session_calibrations  session_id, calibration (sha256), camera, role ('captured': the session's
                           own copy; 'processed': what an output was made with), output_id ('' when captured)
     outputs               id, session_id, path, set_first, set_last, sets, failed, executor, created,
@@ -45,7 +48,7 @@ from panocal.errors import PanocalError
 
 __all__ = ["Catalog", "CatalogError", "AddReport", "default_db_path", "SCHEMA_VERSION", "KINDS"]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 KINDS = ("sessions", "calibrations", "outputs")
 BUSY_TIMEOUT_S = 60.0  # how long a writer waits for another's transaction before giving up
 
@@ -73,7 +76,8 @@ CREATE TABLE IF NOT EXISTS calibrations (
     rms_px REAL,
     layout TEXT,
     has_rig_pose INTEGER NOT NULL,
-    added TEXT NOT NULL
+    added TEXT NOT NULL,
+    scale TEXT
 );
 CREATE TABLE IF NOT EXISTS outputs (
     id TEXT PRIMARY KEY,
@@ -257,6 +261,20 @@ class Catalog:
             except BaseException:
                 self._rollback()
                 raise
+        if self._check_version() == 1:
+            self._migrate_from_1()
+
+    def _migrate_from_1(self) -> None:
+        """Version 1 -> 2: calibrations record their scale (NULL for those added before)."""
+        self.db.execute("BEGIN IMMEDIATE")  # one migrator; the others wait, then find version 2
+        try:
+            if self._check_version() == 1:
+                self.db.execute("ALTER TABLE calibrations ADD COLUMN scale TEXT")
+                self.db.execute("PRAGMA user_version = 2")
+            self.db.execute("COMMIT")
+        except BaseException:
+            self._rollback()
+            raise
 
     def _check_version(self) -> int:
         """The schema version; a newer one, or tables of another program, are errors."""
@@ -459,13 +477,16 @@ class Catalog:
         params = {n: float(v) for n, v in zip(model.param_names(), model.params)}
         row = {"sha256": _sha256(data), "path": str(path), "camera": cal.camera_name or camera, "created": created,
                "model": model.name, "params": json.dumps(params), "rms_px": cal.rms_px,
-               "layout": (cal.rig or {}).get("layout"), "has_rig_pose": int(cal.T_rig_cam is not None)}
-        old = self.db.execute("SELECT path FROM calibrations WHERE sha256 = ?", (row["sha256"],)).fetchone()
+               "layout": (cal.rig or {}).get("layout"), "has_rig_pose": int(cal.T_rig_cam is not None),
+               "scale": cal.scale_kind}
+        old = self.db.execute("SELECT path, scale FROM calibrations WHERE sha256 = ?", (row["sha256"],)).fetchone()
         if old is not None and Path(old["path"]).exists():
-            rep.unchanged.append(("calibrations", row["sha256"], old["path"]))  # keep where it was first found
-            return row["sha256"]
+            if old["scale"] is not None:
+                rep.unchanged.append(("calibrations", row["sha256"], old["path"]))  # keep where it was first found
+                return row["sha256"]
+            row["path"] = old["path"]  # added by schema version 1: record its scale, keep where it was found
         self._upsert("calibrations", "sha256", row, ("path", "camera", "created", "model", "params", "rms_px",
-                                                      "layout", "has_rig_pose"), rep, "calibrations")
+                                                      "layout", "has_rig_pose", "scale"), rep, "calibrations")
         return row["sha256"]
 
     def _upsert(self, table: str, key: str, row: dict, columns: tuple[str, ...], rep: AddReport, kind: str) -> None:
@@ -559,7 +580,7 @@ class Catalog:
 
     def _links(self, cond: str, value: str) -> list[dict]:
         return [_row(r) for r in self.db.execute(
-            "SELECT sc.role, sc.camera, sc.output_id, c.sha256, c.path, c.created, c.model, c.params, c.rms_px "
+            "SELECT sc.role, sc.camera, sc.output_id, c.sha256, c.path, c.created, c.model, c.params, c.rms_px, c.scale "
             f"FROM session_calibrations sc JOIN calibrations c ON c.sha256 = sc.calibration WHERE sc.{cond} "
             "ORDER BY sc.role, sc.output_id, sc.camera", (value,))]
 

@@ -90,7 +90,9 @@ def _table(kind: str, rows: list[dict]) -> Table:
 
 def _calib_line(c: dict) -> str:
     params = ", ".join(f"{k}={v:.6g}" for k, v in (c.get("params") or {}).items())
-    return f"  {c['camera']}: {c['sha256'][:12]} {c['path']} ({c.get('created') or '-'}; {c['model']} {params})"
+    scale = {"relative": "; lengths relative (b = 1)", "absolute": "; lengths in m"}.get(c.get("scale") or "", "")
+    return (f"  {c['camera']}: {c['sha256'][:12]} {c['path']} ({c.get('created') or '-'}; {c['model']} {params}"
+            f"{scale})")
 
 
 def run(args: argparse.Namespace) -> int:

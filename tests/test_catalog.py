@@ -141,3 +141,32 @@ def test_bad_database_paths_are_one_line_errors(tmp_path, capsys, monkeypatch):
     assert default_db_path().parts[-4:] == (".local", "share", "panocal", "catalog.sqlite")
     assert main(["catalog", "--db", str(tmp_path / "c.sqlite"), "add", str(tmp_path / "nothing")]) == 1
     assert capsys.readouterr().err.strip() == f"panocal: {tmp_path / 'nothing'}: no such file or folder"
+
+
+def test_calibration_lines_say_their_scale_and_a_version_1_catalogue_gains_it(items, tmp_path, capsys):
+    """`which-calibration` prints each calibration's lengths as relative (b = 1) or in m; a catalogue
+    made by schema version 1 (no scale column) is migrated when opened and learns the scale of a
+    calibration added again."""
+    db = tmp_path / "v1.sqlite"
+    with Catalog(db) as cat:
+        cat.add([items["session"]])
+    con = sqlite3.connect(db)  # back to what schema version 1 had
+    con.execute("ALTER TABLE calibrations DROP COLUMN scale")
+    con.execute("PRAGMA user_version = 1")
+    con.commit()
+    con.close()
+    with Catalog(db) as cat:
+        assert cat.db.execute("PRAGMA user_version").fetchone()[0] == 2
+        assert {r[0] for r in cat.db.execute("SELECT scale FROM calibrations")} == {None}
+        cat.add([items["session"]])
+        assert {r[0] for r in cat.db.execute("SELECT scale FROM calibrations")} == {"absolute"}
+    assert load_calibration(items["session"] / "calib" / "a.json").scale_kind == "absolute"  # synthetic: known b
+    assert main(["catalog", "which-calibration", str(items["session"]), "--db", str(db)]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("  ")]
+    assert len(lines) == 4 and all(ln.endswith("; lengths in m)") for ln in lines), lines
+    from panocal.catalog_cli import _calib_line
+
+    row = {"camera": "a", "sha256": "0" * 64, "path": "a.json", "created": None, "model": "hyperbolic",
+           "params": {"a": 0.7, "b": 1.0}, "scale": "relative"}
+    assert _calib_line(row).endswith("a=0.7, b=1; lengths relative (b = 1))")
+    assert _calib_line(row | {"scale": None}).endswith("a=0.7, b=1)")  # added by schema version 1

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from panocal.catalog import Catalog
+from panocal.catalog import SCHEMA_VERSION, Catalog
 from panocal.io import load_calibration, save_calibration
 from panocal.reprocess import ReprocessOptions, reprocess
 from panocal.reprocess.synthetic import synthetic_session
@@ -122,4 +122,4 @@ def test_four_processes_creating_one_catalogue_at_once_never_fail(tmp_path):
     for db in dbs[::10]:
         with sqlite3.connect(db) as c:
             assert c.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
-            assert c.execute("PRAGMA user_version").fetchone()[0] == 1
+            assert c.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
