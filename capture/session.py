@@ -2635,8 +2635,12 @@ def _size(n: int) -> str:
     return f"{n} B"
 
 
-def _ranges(indices: Sequence[int]) -> str:
-    """'set 3', 'sets 3-7, 9'."""
+def number_ranges(indices: Sequence[int]) -> str:
+    """Set numbers as runs: ``'3-7, 9'`` (``''`` for none).
+
+    >>> number_ranges([9, 3, 4, 5, 6, 7])
+    '3-7, 9'
+    """
     xs = sorted(set(int(i) for i in indices))
     parts, i = [], 0
     while i < len(xs):
@@ -2645,7 +2649,12 @@ def _ranges(indices: Sequence[int]) -> str:
             j += 1
         parts.append(str(xs[i]) if i == j else f"{xs[i]}-{xs[j]}")
         i = j + 1
-    return ("set " if len(xs) == 1 else "sets ") + ", ".join(parts)
+    return ", ".join(parts)
+
+
+def _ranges(indices: Sequence[int]) -> str:
+    """'set 3', 'sets 3-7, 9'."""
+    return ("set " if len(set(indices)) == 1 else "sets ") + number_ranges(indices)
 
 
 def _byte_progress(progress: Progress | None, stage: str, done_before: int, total: int):

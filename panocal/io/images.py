@@ -20,6 +20,7 @@ Every failure is an :class:`ImageError` with one line naming the file.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import math
 import os
@@ -271,15 +272,24 @@ def image_size_from_header(path: str | os.PathLike) -> tuple[int, int, str]:
     (20000, 20000, 'PNG')
     """
     p = Path(path)
-    try:
+    with _file_errors(p):
         with open(p, "rb") as f:
             return _size_of(f, p)
+
+
+@contextlib.contextmanager
+def _file_errors(p: Path):
+    """Opening or reading ``p`` fails as one :class:`ImageError` line naming it."""
+    try:
+        yield
     except FileNotFoundError:
         raise ImageError(f"{p}: no such file") from None
     except IsADirectoryError:
         raise ImageError(f"{p}: is a folder, not an image") from None
     except OSError as exc:
         raise ImageError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    except MemoryError:
+        raise ImageError(f"{p}: not enough memory to read it") from None
 
 
 def _too_large(source, w: int, h: int, fmt: str, max_pixels: int) -> ImageTooLargeError:
@@ -336,7 +346,7 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
         The file is missing, not an image, or corrupt; one line naming it.
     """
     p = Path(path)
-    try:
+    with _file_errors(p):
         with open(p, "rb") as f:
             regular = stat.S_ISREG(os.fstat(f.fileno()).st_mode)
             # a pipe or device cannot seek: its header is looked for in its first megabyte
@@ -353,14 +363,6 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
                 raise ImageError(f"{p}: cannot read image (the file holds more than {limit} bytes, more than a "
                                  f"{w}x{h} px image can)")
             data = np.frombuffer(raw, dtype=np.uint8)
-    except FileNotFoundError:
-        raise ImageError(f"{p}: no such file") from None
-    except IsADirectoryError:
-        raise ImageError(f"{p}: is a folder, not an image") from None
-    except OSError as exc:
-        raise ImageError(f"{p}: cannot read ({exc.strerror or exc})") from None
-    except MemoryError:
-        raise ImageError(f"{p}: not enough memory to read it") from None
     return decode_image(data, p)
 
 

@@ -75,15 +75,9 @@ def open_session(path: str | os.PathLike):
 
 
 def _ranges(xs: Sequence[int]) -> str:
-    xs = sorted(set(int(i) for i in xs))
-    parts, i = [], 0
-    while i < len(xs):
-        j = i
-        while j + 1 < len(xs) and xs[j + 1] == xs[j] + 1:
-            j += 1
-        parts.append(str(xs[i]) if i == j else f"{xs[i]}-{xs[j]}")
-        i = j + 1
-    return ", ".join(parts) or "none"
+    from panocal.capture.session import number_ranges
+
+    return number_ranges(xs) or "none"
 
 
 def set_position(reader, index: int | None, flag: str = "--set") -> int:
