@@ -36,3 +36,23 @@ def assert_one_line(res: subprocess.CompletedProcess, *expected: str) -> str:
     for e in expected:
         assert e in line, line
     return line
+
+
+#: a rig layout of two cameras side by side, 0.5 m apart (the wizard's and the pages' tests)
+PAIR_LAYOUT = """format = "panocal.rig-layout"
+version = 1
+name = "pair"
+description = "two cameras side by side, 0.5 m apart"
+[dimensions]
+tx = 0.25
+[tolerances]
+tilt_deg = 0.5
+offset_mm = 5.0
+max_derotation_deg = 2.0
+[[cameras]]
+name = "a"
+position = ["tx", 0.0, 0.0]
+[[cameras]]
+name = "b"
+position = ["-tx", 0.0, 0.0]
+"""

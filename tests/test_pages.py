@@ -22,25 +22,9 @@ import pytest
 import panocal.report
 from panocal.io import Calibration
 from panocal.rigs.layout import layout_from_toml, load_layout
+from panocal.testing import PAIR_LAYOUT as PAIR  # two cameras 0.5 m apart
 
 SIZE = 480
-PAIR = """format = "panocal.rig-layout"
-version = 1
-name = "pair"
-description = "two cameras side by side, 0.5 m apart"
-[dimensions]
-tx = 0.25
-[tolerances]
-tilt_deg = 0.5
-offset_mm = 5.0
-max_derotation_deg = 2.0
-[[cameras]]
-name = "a"
-position = ["tx", 0.0, 0.0]
-[[cameras]]
-name = "b"
-position = ["-tx", 0.0, 0.0]
-"""
 
 
 @pytest.fixture

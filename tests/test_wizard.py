@@ -28,27 +28,11 @@ from panocal.wizard.coverage import (AutoCaptureRules, CaptureCoverage, Criteria
 from panocal.wizard.server import WizardServer
 from panocal.wizard.session import KeptView, WizardError, synthetic_session
 from panocal.wizard.synthetic_board import SyntheticBoards, Walk, single_camera_rig
+from panocal.testing import PAIR_LAYOUT as PAIR  # two cameras 0.5 m apart
 
 SIZE = 480
 BOARD = Checkerboard(7, 5, 0.05)
 FAST = Walk(hold=8, settle=2, move=0)  # the synthetic person, hurried
-PAIR = """format = "panocal.rig-layout"
-version = 1
-name = "pair"
-description = "two cameras side by side, 0.5 m apart"
-[dimensions]
-tx = 0.25
-[tolerances]
-tilt_deg = 0.5
-offset_mm = 5.0
-max_derotation_deg = 2.0
-[[cameras]]
-name = "a"
-position = ["tx", 0.0, 0.0]
-[[cameras]]
-name = "b"
-position = ["-tx", 0.0, 0.0]
-"""
 
 
 # =============================================================================================

@@ -26,26 +26,10 @@ from panocal.wizard.coverage import ViewCoverage
 from panocal.wizard.server import WizardServer
 from panocal.wizard.session import KeptView, WizardError, synthetic_session
 from panocal.wizard.synthetic_board import Walk
+from panocal.testing import PAIR_LAYOUT as PAIR  # two cameras 0.5 m apart
 
 SIZE = 480
 FAST = Walk(hold=8, settle=2, move=0)
-PAIR = """format = "panocal.rig-layout"
-version = 1
-name = "pair"
-description = "two cameras side by side, 0.5 m apart"
-[dimensions]
-tx = 0.25
-[tolerances]
-tilt_deg = 0.5
-offset_mm = 5.0
-max_derotation_deg = 2.0
-[[cameras]]
-name = "a"
-position = ["tx", 0.0, 0.0]
-[[cameras]]
-name = "b"
-position = ["-tx", 0.0, 0.0]
-"""
 
 
 def _split(url):
