@@ -22,6 +22,7 @@ from panocal.errors import PanocalError
 COMMANDS = {
     "demo": "panocal.demo",
     "info": "panocal.info",
+    "compare": "panocal.compare_cli",
     "unwarp": "panocal.unwarp",
     "calibrate": "panocal.calibrate_cli",
     "rig": "panocal.rig_cli",
