@@ -22,6 +22,7 @@ equivalent in either and is refused with :class:`~panocal.errors.ParameterError`
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import tempfile
@@ -29,12 +30,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from panocal.errors import CalibrationFileError, ParameterError
 from panocal.io.atomic import atomic_write_text
 from panocal.models import HyperbolicCamera
+from panocal.models.hyperbolic import S_cv_mirror
 
-__all__ = ["OPENCV_FRAME_NOTE", "export_colmap", "export_opencv", "read_colmap", "read_opencv"]
+__all__ = ["OPENCV_FRAME_NOTE", "P_ocam_mirror", "export_colmap", "export_kalibr", "export_ocamcalib", "export_opencv",
+           "fit_ocamcalib", "read_colmap", "read_opencv"]
 
 #: The ``frame`` note written into every OpenCV file.
 OPENCV_FRAME_NOTE = (
@@ -300,3 +304,267 @@ def read_colmap(path: str | os.PathLike, camera_id: int | None = None):
     if camera_id not in cams:
         raise CalibrationFileError(f"{folder}: no camera with id {camera_id} (ids {sorted(cams.keys())})")
     return cams[camera_id]
+
+
+# ---------------------------------------------------------------------------------------------
+# OCamCalib (Scaramuzza's toolbox, calib_results.txt)
+# ---------------------------------------------------------------------------------------------
+#: How panocal's mirror frame maps to OCamCalib's: ``p_ocam = P_ocam_mirror @ p_mirror``. OCamCalib's
+#: x runs along image rows and y along columns (its centre is "row column"), z is the polynomial's
+#: axis; the image centre sees -z in both frames.
+P_ocam_mirror = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _check_radial(fn: str, model, what: str) -> HyperbolicCamera:
+    """``model`` if it is a HyperbolicCamera with no lens tilt or offset; else ParameterError naming what is lost."""
+    if not isinstance(model, HyperbolicCamera):
+        raise ParameterError(f"{fn}: model must be a HyperbolicCamera, got {type(model).__name__}")
+    rx, ry, tx, ty, tz = model.misalignment
+    if rx or ry:
+        raise ParameterError(f"{fn}: the model has a lens tilt (rx, ry) = ({rx:g}, {ry:g}) rad, which {what} "
+                             "cannot hold (it would be lost); refit without --tilt to export it")
+    if tx or ty or tz:
+        raise ParameterError(f"{fn}: the model has a lens offset (tx, ty, tz) = ({tx:g}, {ty:g}, {tz:g}) from the "
+                             f"mirror focus (non-central), which {what} cannot hold (it would be lost); "
+                             "refit without --offset to export it")
+    return model
+
+
+def _radial_range(model: HyperbolicCamera, w: int, h: int) -> tuple[float, float]:
+    """Image radii (px) from (cx, cy) that see the mirror: from the hole to the rim, within the image."""
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+    r_max = float(np.max(np.hypot(corners[:, 0] - model.cx, corners[:, 1] - model.cy)))
+    r_rim = float(model.rim_image_radius)
+    if math.isfinite(r_rim) and r_rim > 0:
+        r_max = min(r_max, r_rim)
+    r_min = float(model.hole_radius or 0.0)
+    return r_min, r_max
+
+
+def _elevation_profile(model: HyperbolicCamera, r: NDArray) -> NDArray:
+    """Elevation (rad) of the ray seen at image radius ``r`` (n,) px: atan(z / |(x, y)|) of the mirror-frame
+    direction, along +x from (cx, cy) (the model is rotationally symmetric once tilt and tangential
+    distortion are excluded)."""
+    q = np.stack([model.cx + r, np.full_like(r, model.cy)], axis=-1)
+    d = model.rays(q)[1] if not model.is_ideal else model.unproject_ideal(q)
+    return np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1]))
+
+
+def _fit_poly(x: NDArray, y: NDArray, degree: int, skip_linear: bool = False) -> NDArray:
+    """Least-squares polynomial coefficients ``c[0] + c[1] x + ...`` (lowest first), fitted on x scaled to
+    [-1, 1] for conditioning; ``skip_linear`` holds c[1] = 0 (OCamCalib's direct polynomial)."""
+    s = float(np.max(np.abs(x))) or 1.0
+    powers = [k for k in range(degree + 1) if not (skip_linear and k == 1)]
+    A = (x[:, None] / s) ** np.array(powers)[None, :]
+    sol, *_ = np.linalg.lstsq(A, y, rcond=None)
+    c = np.zeros(degree + 1)
+    c[powers] = sol / s ** np.array(powers, dtype=float)
+    return c
+
+
+def fit_ocamcalib(model: HyperbolicCamera, image_size: tuple[int, int], *, max_error_px: float = 0.1,
+                  n_samples: int = 2000) -> dict[str, Any]:
+    """Fit OCamCalib's direct polynomial ``ss`` and inverse polynomial ``invpol`` to ``model``.
+
+    The direct polynomial gives the ray ``(x, y, ss(rho))`` of an image point at distance ``rho`` (px)
+    from the centre (``ss[1] = 0`` as in the toolbox); the inverse gives ``rho = invpol(theta)`` for a ray
+    of elevation ``theta = atan(z / |(x, y)|)`` (rad). Both are least-squares fits over the image radii
+    that see the mirror (hole to rim, within the image), of the smallest degree that reaches 0.01 px
+    (``ss`` up to degree 10, ``invpol`` up to 20).
+
+    Returns
+    -------
+    dict: ``ss`` (n,), ``invpol`` (m,) coefficients lowest power first; ``xc``, ``yc`` the centre (row,
+    column) px; ``c, d, e`` the affine part (1, 0, 0); ``height``, ``width``; ``error_px``, the largest
+    pixel error of either polynomial against the model over the fitted radii (for ``ss``: the model's
+    projection of the polynomial's ray against the pixel it came from).
+
+    Raises
+    ------
+    ParameterError
+        For a model with lens tilt, lens offset or tangential distortion (OCamCalib's model is
+        rotationally symmetric: they would be lost), a bad ``image_size``, or a fit error above
+        ``max_error_px``.
+    """
+    fn = "export_ocamcalib"
+    model = _check_radial(fn, model, "OCamCalib's polynomial model")
+    w, h = _check_size(fn, image_size)
+    k1, k2, p1, p2 = model.distortion
+    if p1 or p2:
+        raise ParameterError(f"{fn}: the model has tangential lens distortion (p1, p2) = ({p1:g}, {p2:g}), which "
+                             "OCamCalib's rotationally symmetric polynomial cannot hold (it would be lost); "
+                             "refit without --tangential to export it")
+    if not (math.isfinite(max_error_px) and max_error_px > 0):
+        raise ParameterError(f"{fn}: max_error_px must be a positive number, got {max_error_px!r}")
+    r0, r1 = _radial_range(model, w, h)
+    r = np.linspace(r0 + 1e-6 * max(r1, 1.0), r1, n_samples)
+    theta = _elevation_profile(model, r)
+    ok = np.isfinite(theta)
+    r, theta = r[ok], theta[ok]
+    if len(r) < 50:
+        raise ParameterError(f"{fn}: the model sees too little of the mirror within the {w}x{h} image to fit")
+    z = r * np.tan(theta)  # the ray (rho, 0, z) has elevation theta
+    c = np.array([model.cx, model.cy])
+
+    def pixels(dirs_mirror):
+        return model.project(dirs_mirror, check=False)
+
+    def direct_error(ss):
+        zp = np.polyval(ss[::-1], r)
+        d = np.stack([r, np.zeros_like(r), zp], axis=-1)  # the ray along +x in the mirror frame
+        q = pixels(d)
+        return float(np.nanmax(np.abs(q - (c + np.stack([r, np.zeros_like(r)], axis=-1))))) if np.all(
+            np.isfinite(q)) else math.inf
+
+    def inverse_error(inv):
+        return float(np.max(np.abs(np.polyval(inv[::-1], theta) - r)))
+
+    best = None
+    for deg in range(2, 11):
+        ss = _fit_poly(r, z, deg, skip_linear=True)
+        err = direct_error(ss)
+        if best is None or err < best[1]:
+            best = (ss, err)
+        if err < 0.01:
+            break
+    ss, err_ss = best
+    best = None
+    for deg in range(1, 21):
+        inv = _fit_poly(theta, r, deg)
+        err = inverse_error(inv)
+        if best is None or err < best[1]:
+            best = (inv, err)
+        if err < 0.01:
+            break
+    invpol, err_inv = best
+    error = max(err_ss, err_inv)
+    if not error <= max_error_px:
+        raise ParameterError(f"{fn}: OCamCalib's polynomials fit this model to {error:.3g} px at worst, above the "
+                             f"{max_error_px:g} px allowed; the export would not image like the calibration")
+    return {"ss": ss, "invpol": invpol, "xc": float(model.cy), "yc": float(model.cx), "c": 1.0, "d": 0.0,
+            "e": 0.0, "height": h, "width": w, "error_px": error, "error_ss_px": err_ss, "error_invpol_px": err_inv}
+
+
+def export_ocamcalib(model: HyperbolicCamera, path: str | os.PathLike, image_size: tuple[int, int], *,
+                     max_error_px: float = 0.1) -> tuple[Path, float]:
+    """Write the model as OCamCalib's ``calib_results.txt`` (atomically), polynomials fitted by
+    :func:`fit_ocamcalib`.
+
+    The file holds, in the toolbox's order and wording (read by its ``get_ocam_model``): the direct
+    polynomial (``ocam_model.ss``: length then coefficients, lowest power first), the inverse
+    polynomial (``ocam_model.invpol``), the centre "row column" (``xc yc``, pixel (0, 0) the centre of
+    the top-left pixel, C convention), the affine parameters ``c d e`` (1 0 0) and the image size
+    "height width". Rays are in OCamCalib's frame, ``p_ocam = P_ocam_mirror @ p_mirror`` (x along rows,
+    y along columns, z the mirror axis); its ``world2cam`` returns (row, column).
+
+    Returns
+    -------
+    (path written, the fit's largest error in px).
+
+    Raises
+    ------
+    ParameterError
+        As :func:`fit_ocamcalib` (nothing is written then).
+    """
+    fit = fit_ocamcalib(model, image_size, max_error_px=max_error_px)
+
+    def row(coeffs):
+        return f"{len(coeffs)} " + " ".join(f"{v:.17e}" for v in coeffs)
+
+    text = (
+        "#polynomial coefficients for the DIRECT mapping function (ocam_model.ss in MATLAB). "
+        "These are used by cam2world\n\n"
+        f"{row(fit['ss'])}\n\n"
+        "#polynomial coefficients for the inverse mapping function (ocam_model.invpol in MATLAB). "
+        "These are used by world2cam\n\n"
+        f"{row(fit['invpol'])}\n\n"
+        "#center: \"row\" and \"column\", starting from 0 (C convention)\n\n"
+        f"{fit['xc']:.17g} {fit['yc']:.17g}\n\n"
+        "#affine parameters \"c\", \"d\", \"e\"\n\n"
+        f"{fit['c']:.17g} {fit['d']:.17g} {fit['e']:.17g}\n\n"
+        "#image size: \"height\" and \"width\"\n\n"
+        f"{fit['height']} {fit['width']}\n\n"
+        f"#panocal: fitted to a hyperbolic catadioptric calibration, largest error {fit['error_px']:.3g} px; "
+        "rays p_ocam = (y, x, z) of panocal's mirror frame\n"
+    )
+    return atomic_write_text(Path(path), text), fit["error_px"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Kalibr (camchain YAML, omni camera model, radtan distortion)
+# ---------------------------------------------------------------------------------------------
+def _yaml_list(values) -> str:
+    return "[" + ", ".join(repr(float(v)) for v in values) + "]"
+
+
+def export_kalibr(models, path: str | os.PathLike, image_sizes, *, poses=None, rostopics=None) -> Path:
+    """Write a Kalibr camchain YAML (atomically): each camera as ``camera_model: omni`` with
+    ``distortion_model: radtan``.
+
+    Parameters
+    ----------
+    models : a :class:`~panocal.models.HyperbolicCamera`, or a list of them (a rig; cam0, cam1, ...).
+    path : output ``.yaml`` file.
+    image_sizes : (width, height) px, or a list of them, one per camera.
+    poses : for a rig, a list of (4, 4) ``T_mirror_i_from_rig`` (rig points to camera i's mirror frame);
+        each camera after the first gets ``T_cn_cnm1``, the transform from camera n-1's frame to camera
+        n's, in Kalibr's (OpenCV) camera frames ``p_cv = S_cv_mirror @ p_mirror`` (same unit as the poses).
+    rostopics : one ROS topic per camera (default ``/camN/image_raw``).
+
+    The unified model is exact: ``intrinsics: [xi, fu, fv, pu, pv]`` = (xi, gamma, gamma, cx, cy) and
+    ``distortion_coeffs: [k1, k2, r1, r2]`` are omnidir's (see
+    :meth:`~panocal.models.HyperbolicCamera.opencv_params`); Kalibr's pixel (0, 0) is the centre of the
+    top-left pixel, like panocal's. ``cam_overlaps`` lists every other camera (the mirrors see all
+    round). Points go in as ``S_cv_mirror @ p_mirror``.
+
+    Raises
+    ------
+    ParameterError
+        For a model with lens tilt or offset (the omni model cannot hold them), bad sizes or poses.
+    """
+    fn = "export_kalibr"
+    single = isinstance(models, HyperbolicCamera)
+    models = [models] if single else list(models)
+    sizes = [image_sizes] if single else list(image_sizes)
+    if not models or len(sizes) != len(models):
+        raise ParameterError(f"{fn}: give one image size per camera ({len(models)} cameras, {len(sizes)} sizes)")
+    if poses is not None and len(poses) != len(models):
+        raise ParameterError(f"{fn}: give one pose per camera ({len(models)} cameras, {len(poses)} poses)")
+    if rostopics is not None and len(rostopics) != len(models):
+        raise ParameterError(f"{fn}: give one rostopic per camera ({len(models)} cameras, {len(rostopics)} topics)")
+    if len(models) > 1 and poses is None:
+        raise ParameterError(f"{fn}: a rig of {len(models)} cameras needs their poses for T_cn_cnm1")
+    T_cv = []
+    if poses is not None:
+        S4 = np.eye(4)
+        S4[:3, :3] = S_cv_mirror
+        for i, T in enumerate(poses):
+            T = np.asarray(T, dtype=float)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]) or \
+                    not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9) or np.linalg.det(T[:3, :3]) < 0:
+                raise ParameterError(f"{fn}: pose {i} must be a finite 4x4 rigid transform [R t; 0 0 0 1]")
+            T_cv.append(S4 @ T)  # rig -> camera i's OpenCV frame
+    lines = ["# panocal: Kalibr camchain (omni + radtan); points go in as S_cv_mirror @ p_mirror, "
+             "S_cv_mirror = diag(1, 1, -1)"]
+    for i, (model, size) in enumerate(zip(models, sizes)):
+        model = _check_radial(fn, model, "Kalibr's omni camera model")
+        w, h = _check_size(fn, size)
+        ocv = model.opencv_params()
+        xi, gamma = float(ocv["xi"][0, 0]), float(ocv["K"][0, 0])
+        topic = f"/cam{i}/image_raw" if rostopics is None else str(rostopics[i])
+        if not topic or any(ch in topic for ch in "\n\r\"'#:[]{},") or topic != topic.strip():
+            raise ParameterError(f"{fn}: rostopic {topic!r} must be a plain ROS topic name")
+        lines.append(f"cam{i}:")
+        if i > 0:
+            T = T_cv[i] @ np.linalg.inv(T_cv[i - 1])
+            lines.append("  T_cn_cnm1:")
+            lines.extend(f"  - {_yaml_list(r)}" for r in T)
+        others = [j for j in range(len(models)) if j != i]
+        lines.append(f"  cam_overlaps: [{', '.join(str(j) for j in others)}]")
+        lines.append("  camera_model: omni")
+        lines.append(f"  distortion_coeffs: {_yaml_list(ocv['D'][0])}")
+        lines.append("  distortion_model: radtan")
+        lines.append(f"  intrinsics: {_yaml_list([xi, gamma, gamma, model.cx, model.cy])}")
+        lines.append(f"  resolution: [{w}, {h}]")
+        lines.append(f"  rostopic: {topic}")
+    return atomic_write_text(Path(path), "\n".join(lines) + "\n")

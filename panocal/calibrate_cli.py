@@ -89,6 +89,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     e = parser.add_argument_group("exports")
     e.add_argument("--export-opencv", metavar="YAML", help="also write cv2.omnidir's K, xi, D (FileStorage YAML)")
     e.add_argument("--export-colmap", metavar="DIR", help="also write a COLMAP EUCM camera (cameras.txt)")
+    e.add_argument("--export-ocamcalib", metavar="FILE",
+                   help="also write OCamCalib's calib_results.txt (polynomials fitted to the model, within 0.1 px)")
+    e.add_argument("--export-kalibr", metavar="FILE", help="also write a Kalibr camchain YAML (omni + radtan)")
     add_max_pixels_argument(parser)
 
 
@@ -101,11 +104,31 @@ def _check_outputs(args: argparse.Namespace) -> None:
     check_output_file(args.out, "-o")
     if args.export_opencv:
         check_output_file(args.export_opencv, "--export-opencv")
+    _check_format_exports(args)
     for value, flag in ((args.report, "--report"), (args.export_colmap, "--export-colmap")):
         if value:
             check_output_dir(value, flag)
     if args.camera_name is not None:
         check_name(args.camera_name, "camera name", "--camera-name")
+
+
+def _check_format_exports(args: argparse.Namespace) -> None:
+    """--export-ocamcalib and --export-kalibr: writable files, and no model term the format would lose."""
+    from panocal.io.outputs import check_output_file
+
+    lost = {"--export-ocamcalib": (("tilt", "the lens tilt"), ("offset", "the lens offset"),
+                                   ("tangential", "the tangential distortion")),
+            "--export-kalibr": (("tilt", "the lens tilt"), ("offset", "the lens offset"))}
+    for flag, terms in lost.items():
+        value = getattr(args, flag[2:].replace("-", "_"), None)
+        if not value:
+            continue
+        check_output_file(value, flag)
+        for attr, what in terms:
+            if getattr(args, attr, False):
+                fmt = "OCamCalib's polynomial model" if flag == "--export-ocamcalib" else "Kalibr's omni model"
+                raise PanocalError(f"{flag} {value}: {fmt} cannot hold {what} that --{attr} fits (it would be lost); "
+                                   f"drop --{attr} or the export")
 
 
 def _read_inputs(args: argparse.Namespace, max_pixels: int, warn) -> dict:
@@ -181,6 +204,15 @@ def run(args: argparse.Namespace) -> int:
         from panocal.calibration.export import export_colmap
 
         export_colmap(result.model, args.export_colmap, result.image_size)
+    if getattr(args, "export_ocamcalib", None):
+        from panocal.calibration.export import export_ocamcalib
+
+        _, fit_px = export_ocamcalib(result.model, args.export_ocamcalib, result.image_size)
+        console.print(f"OCamCalib polynomials fit the model to {fit_px:.3g} px at worst", highlight=False)
+    if getattr(args, "export_kalibr", None):
+        from panocal.calibration.export import export_kalibr
+
+        export_kalibr(result.model, args.export_kalibr, result.image_size)
     Console().print(escape(result.message), soft_wrap=True, highlight=False)
     Console().print(f"wrote {escape(str(Path(path)))}", soft_wrap=True, highlight=False)
     return 0
