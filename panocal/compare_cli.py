@@ -25,7 +25,7 @@ from panocal.terminal import Console, shown
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("calib_a", metavar="A.json", help="the first calibration (its valid image area is sampled)")
     parser.add_argument("calib_b", metavar="B.json", help="the second calibration of the same camera")
-    parser.add_argument("-o", "--out", metavar="DIR", help="write diff.png (the map) and index.html to DIR")
+    parser.add_argument("-o", "--out", "--output", metavar="DIR", help="write diff.png (the map) and index.html to DIR")
     parser.add_argument("--step", type=str, default=None, metavar="PX",
                         help="grid spacing of the sampled pixels (default: 1/60 of the image's larger side)")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
