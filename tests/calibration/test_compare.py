@@ -70,6 +70,19 @@ def test_one_percent_focal_length_grows_with_radius_as_the_pinhole_says():
     assert np.corrcoef(r, d.diff_px)[0, 1] > 0.999
 
 
+def test_rotation_and_focal_change_together_are_told_apart():
+    # B = A turned by a known rotation AND with f + 1 %: the rotation is fitted away, the 1 % stays
+    R_true = Rotation.from_rotvec(np.radians([0.3, 0.6, -2.0])).as_matrix()
+    B = Rotated(dataclasses.replace(A, f=A.f * 1.01), R_true)
+    d = projection_difference(A, B, SIZE)
+    angle = np.degrees(np.linalg.norm(Rotation.from_matrix(d.R @ R_true.T).as_rotvec()))
+    assert angle < 0.05, angle
+    finite = np.isfinite(d.diff_px)
+    r = np.linalg.norm(d.q - [A.cx, A.cy], axis=1)[finite]
+    assert finite.mean() > 0.9
+    assert np.max(np.abs(d.diff_px[finite] - 0.01 * r)) < 0.05
+
+
 def test_different_models_or_sizes_are_one_clear_error():
     ca = Calibration(model=A, image_size=SIZE)
     with pytest.raises(CompareError, match="different image sizes"):
@@ -103,3 +116,10 @@ def test_cli_different_image_sizes_is_one_line(tmp_path):
     assert_one_line(run_panocal(tmp_path, "compare", "a.json", "b.json"), "a.json", "b.json", "image sizes")
     assert_one_line(run_panocal(tmp_path, "compare", "a.json", "missing.json"), "missing.json")
     assert_one_line(run_panocal(tmp_path, "compare", "a.json", "a.json", "--step", "nan"), "--step")
+    (tmp_path / "f").write_text("x")
+    assert_one_line(run_panocal(tmp_path, "compare", "a.json", "a.json", "-o", "f"), "-o", "f")
+    # a path that looks like rich markup is printed as it is
+    save_calibration(tmp_path / "[red]x.json", Calibration(model=A, image_size=SIZE))
+    res = run_panocal(tmp_path, "compare", "[red]x.json", "a.json", "-o", "[b]out")
+    assert res.returncode == 0, res.stderr
+    assert "[b]out" in res.stdout and (tmp_path / "[b]out" / "diff.png").is_file()
