@@ -23,14 +23,14 @@ RADIAL = default_camera(distortion=(0.012, -0.003, 0.0, 0.0))
 DISTORTED = default_camera(distortion=(0.012, -0.003, 4e-4, -2.5e-4))
 
 
-def visible_points(model, n, rng):
+def visible_points(model, n, rng, fraction=0.95):
     """(n', 3) random mirror-frame points the model sees, at 0.3 to 5 m, spread over the annulus."""
     r = np.sqrt(rng.uniform((model.hole_radius + 1) ** 2, (model.rim_image_radius - 1) ** 2, n))
     az = rng.uniform(-math.pi, math.pi, n)
     q = np.stack([model.cx + r * np.cos(az), model.cy + r * np.sin(az)], axis=-1)
     p = model.unproject(q) * rng.uniform(0.3, 5.0, (n, 1))
     p = p[np.all(np.isfinite(model.project(p)), axis=-1)]
-    assert len(p) > 0.95 * n
+    assert len(p) > fraction * n
     return p
 
 
@@ -218,3 +218,31 @@ def test_cli_refuses_an_export_that_would_lose_a_model_term_before_any_work(tmp_
                       "--export-ocamcalib", "imgs")
     assert_one_line(res, "--export-ocamcalib", "folder")
     assert not (tmp_path / "c.json").exists()
+
+
+def test_cli_writes_both_exports_and_they_image_like_the_calibration(tmp_path, rng):
+    import cv2
+
+    from panocal.calibration.boards import Checkerboard
+    from panocal.io import load_calibration
+    from panocal.synth.boards import render_board_set
+
+    size = 640
+    truth = default_camera(size, size)
+    views = render_board_set(truth, Checkerboard(9, 6, 0.06), 8, rng=np.random.default_rng(21), width=size,
+                             height=size, distance=(0.3, 0.8))
+    (tmp_path / "imgs").mkdir()
+    for i, v in enumerate(views):
+        cv2.imwrite(str(tmp_path / "imgs" / f"view{i}.png"), v.image)
+    res = run_panocal(tmp_path, "calibrate", "--board", "checkerboard:9x6:0.06", "imgs", "-o", "c.json",
+                      "--export-ocamcalib", "calib_results.txt", "--export-kalibr", "camchain.yaml")
+    assert res.returncode == 0, res.stderr
+    assert "OCamCalib polynomials fit the model to" in res.stderr
+    model = load_calibration(tmp_path / "c.json").model
+    p = visible_points(model, 300, rng, fraction=0.5)  # a fitted model's rim may reach past the image
+    want = model.project(p)
+    m = read_ocam(tmp_path / "calib_results.txt")
+    assert np.abs(world2cam(m, p[:, [1, 0, 2]])[:, ::-1] - want).max() < 0.05
+    cam = yaml.safe_load((tmp_path / "camchain.yaml").read_text())["cam0"]
+    assert cam["resolution"] == [size, size]
+    assert np.abs(kalibr_project(cam, p * [1.0, 1.0, -1.0]) - want).max() < 1e-6
