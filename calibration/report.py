@@ -831,6 +831,25 @@ def _parameters(result: CalibResult) -> str:
 # =============================================================================================
 # the page
 # =============================================================================================
+def _uncertainty_section(result: CalibResult, path: Path) -> str | None:
+    """The projection-uncertainty heat maps (:mod:`panocal.calibration.uncertainty`) with their
+    caption and, where the boards never went, the warning; None without a model or covariance."""
+    from panocal.calibration.uncertainty import coverage_warning, plot_uncertainty
+
+    if result.model is None or result.image_size is None:
+        return None
+    try:
+        png, caption = plot_uncertainty(result, path)
+    except ParameterError:
+        return None
+    body = f"<figure>{img_tag(png.name, 'projection uncertainty', '100%')}<figcaption>{html.escape(caption)}" \
+           "</figcaption></figure>"
+    warning = coverage_warning(result, report=None)
+    if warning:
+        body += f"<p><b>Warning:</b> {html.escape(warning.replace('; see --report', ''))}</p>"
+    return body
+
+
 def write_report(result: CalibResult, out_dir: str | os.PathLike, *, images: Mapping[str, ArrayLike] | None = None,
                  title: str | None = None, max_thumbnails: int = 24,
                  coverage_grid: tuple[int, int] = (8, 3)) -> Path:
@@ -885,6 +904,10 @@ def write_report(result: CalibResult, out_dir: str | os.PathLike, *, images: Map
         else:
             body += '<p class="ok">Every cell of the annulus has corners.</p>'
         sections.append(("Coverage", body))
+
+    unc = _uncertainty_section(result, out / "uncertainty.png")
+    if unc is not None:
+        sections.append(("Projection uncertainty", unc))
 
     sections.append(("Views", _views_table(result) if result.views else "<p>No views.</p>"))
 

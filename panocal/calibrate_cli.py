@@ -193,6 +193,12 @@ def run(args: argparse.Namespace) -> int:
     if result.n_duplicates:
         console.print(f"  dropped {result.n_duplicates} duplicate view(s): copies of another view's board position, "
                       "one of each used (each named in the calibration file's views)", soft_wrap=True, highlight=False)
+    if result.ok:
+        from panocal.calibration.uncertainty import coverage_warning
+
+        line = coverage_warning(result, report=str(index) if args.report else None)
+        if line:
+            warn(line)
     if not result.ok:
         raise PanocalError(result.message)
     path = save_calibration(args.out, result.to_calibration(camera_name=args.camera_name))
