@@ -15,6 +15,7 @@ to the mirror's b = 1 otherwise.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -271,7 +272,9 @@ def uncovered_region(result: CalibResult, umap: UncertaintyMap, *, n_azimuth: in
     sectors = sorted({j for i, j in cov.empty_cells if i == i0})
     e = cov.azimuth_edges_deg
     parts = [f"{e[a]:.0f}-{e[b + 1]:.0f} deg" for a, b in _runs(sectors, n_azimuth)]
-    where = (f"beyond radius {cov.radius_edges_px[i0]:.0f} px around ({cov.centre_px[0]:.0f}, {cov.centre_px[1]:.0f}) "
+    r0, r1 = cov.radius_edges_px[i0], cov.radius_edges_px[i0 + 1]
+    ring_text = f"beyond radius {r0:.0f} px" if i0 == n_radius - 1 else f"at radius {r0:.0f}-{r1:.0f} px"
+    where = (f"{ring_text} around ({cov.centre_px[0]:.0f}, {cov.centre_px[1]:.0f}) "
              f"in azimuth {', '.join(parts)}")
     return UncoveredRegion(where=where, fraction_covered=0.0, sigma_px=worst, covered_sigma_px=med)
 
@@ -295,9 +298,12 @@ def coverage_warning(result: CalibResult, report: str | None = None, *, distance
     projection uncertainty there is 2.1 px (0.2 px where the boards went; report: r/index.html)"``.
     """
     try:
-        umap = projection_uncertainty(result, distance)
-        reg = uncovered_region(result, umap)
-    except ParameterError:
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            umap = projection_uncertainty(result, distance)
+            reg = uncovered_region(result, umap)
+    except (ParameterError, ValueError, ArithmeticError, np.linalg.LinAlgError):
+        # a warning only: a model whose uncertainty cannot be mapped gets none, the calibration stands
         return None
     if reg is None:
         return None
@@ -312,7 +318,19 @@ def coverage_warning(result: CalibResult, report: str | None = None, *, distance
 def plot_uncertainty(result: CalibResult, path, distances=(1.0, None)) -> tuple[object, str]:
     """Heat maps with labelled contours of the projection uncertainty at each of ``distances``
     (calibration's unit; None = infinity), side by side, with the used corners dotted, written
-    atomically as a PNG to ``path``. Returns (path, caption)."""
+    atomically as a PNG to ``path``. Returns (path, caption).
+
+    Raises
+    ------
+    ParameterError
+        Without a model, an image size, a finite covariance or any mappable pixel.
+    """
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _plot_uncertainty(result, path, distances)
+
+
+def _plot_uncertainty(result: CalibResult, path, distances):
     import io as _io
     from pathlib import Path
 
@@ -320,6 +338,8 @@ def plot_uncertainty(result: CalibResult, path, distances=(1.0, None)) -> tuple[
     from panocal.report import agg_figure
 
     maps = [projection_uncertainty(result, d) for d in distances]
+    if not any(np.isfinite(u.sigma_px).any() for u in maps):
+        raise ParameterError("projection uncertainty: no pixel of the image could be mapped")
     fig = agg_figure(6.2 * len(maps), 5.6)
     unit = "b" if result.relative else "m"
     q = [np.asarray(v.corners_px)[v.inliers] if len(v.inliers) == len(v.corners_px) else np.asarray(v.corners_px)

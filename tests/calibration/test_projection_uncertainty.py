@@ -17,20 +17,20 @@ from panocal.calibration.uncertainty import (
     projection_jacobian,
     projection_uncertainty,
 )
-from panocal.synth.boards import board_points_px, random_board_poses, render_board_set
+from panocal.synth.boards import board_points_px, random_board_poses
 from panocal.synth.camera import default_camera
 
 BOARD = Checkerboard(9, 6, 0.06)
 SIZE = (1280, 1280)
 
 
-def _fit(poses, cam, rng, options=FitOptions(distortion=True)):
+def _fit(poses, cam, rng):
     P = BOARD.object_points()
     dets = []
     for i, T in enumerate(poses):
         q = board_points_px(cam, P, T, *SIZE) + rng.normal(scale=0.2, size=(len(P), 2))
         dets.append(Detection(file=f"v{i:02d}.png", found=True, corners_px=q, ids=np.arange(len(P)), method="truth"))
-    res = fit_calibration(dets, BOARD, SIZE, options=options)
+    res = fit_calibration(dets, BOARD, SIZE, options=FitOptions(distortion=True))
     assert res.ok, res.message
     return res
 
@@ -91,8 +91,23 @@ def test_no_board_views_means_larger_uncertainty(fits):
         covered, beyond = np.nanmedian(u.sigma_px[r < 400]), np.nanmedian(u.sigma_px[(r > 600) & (r < 900)])
         assert beyond > 2.5 * covered, (covered, beyond)
     line = coverage_warning(inner, report="r/index.html")
-    assert line is not None and line.startswith("the boards covered 0 % of the image beyond radius ")
+    assert line is not None and line.startswith("the boards covered 0 % of the image ") and " radius " in line
     assert "projection uncertainty there is" in line and "report: r/index.html" in line
+
+
+def test_without_a_covariance_the_sigmas_serve_and_without_either_it_says_so(fits):
+    import dataclasses
+
+    from panocal.errors import ParameterError
+
+    _, _, res = fits
+    full = projection_uncertainty(res, 1.0, step_px=160)
+    diag = projection_uncertainty(dataclasses.replace(res, covariance=None), 1.0, step_px=160)
+    ok = np.isfinite(full.sigma_px)
+    assert np.isfinite(diag.sigma_px[ok]).all() and diag.sigma_px[ok].max() > 0
+    with pytest.raises(ParameterError, match="neither a covariance nor sigmas"):
+        projection_uncertainty(dataclasses.replace(res, covariance=None, sigma={}), 1.0)
+    assert coverage_warning(dataclasses.replace(res, covariance=None, sigma={})) is None
 
 
 def test_report_has_the_uncertainty_map(fits, tmp_path):
@@ -119,17 +134,24 @@ def _run(tmp_path, images, *flags):
 
 @pytest.fixture(scope="module")
 def rendered():
+    """(boards only within 35 % of the image size of the centre, boards anywhere): name -> image."""
+    from panocal.synth.boards import environment, render_board_view
+
     cam = default_camera(640, 640)
-    views = render_board_set(cam, BOARD, 40, rng=np.random.default_rng(3), width=640, height=640,
-                             distance=(0.25, 0.6), supersample=2)
-    c = np.array([cam.cx, cam.cy])
-    r = [np.nanmax(np.linalg.norm(v.corners_px - c, axis=1)) for v in views]
-    return cam, views, r
+    rng = np.random.default_rng(3)
+    poses = random_board_poses(cam, BOARD, 60, rng=rng, image_size=(640, 640), distance=(0.25, 0.6))
+    P = BOARD.object_points()
+    r = [np.nanmax(np.hypot(*(board_points_px(cam, P, T, 640, 640) - [cam.cx, cam.cy]).T)) for T in poses]
+    inner = [i for i, ri in enumerate(r) if ri < 0.35 * 640][:8]
+    anywhere = list(range(14))
+    env = environment(rng)
+    img = {i: render_board_view(cam, BOARD, poses[i], 640, 640, rng=rng, supersample=2, background=env).image
+           for i in sorted(set(inner) | set(anywhere))}
+    return ({f"v{i:02d}.png": img[i] for i in inner}, {f"v{i:02d}.png": img[i] for i in anywhere})
 
 
 def test_cli_warns_where_the_boards_never_went(rendered, tmp_path):
-    cam, views, r = rendered
-    inner = {f"v{i:02d}.png": v.image for i, (v, ri) in enumerate(zip(views, r)) if ri < 0.35 * 640}
+    inner, _ = rendered
     assert len(inner) >= 6
     res = _run(tmp_path, inner, "--distortion")
     assert res.returncode == 0, res.stderr
@@ -139,8 +161,7 @@ def test_cli_warns_where_the_boards_never_went(rendered, tmp_path):
 
 
 def test_cli_does_not_warn_when_coverage_is_good(rendered, tmp_path):
-    cam, views, r = rendered
-    images = {f"v{i:02d}.png": v.image for i, v in enumerate(views[:14])}
+    _, images = rendered
     res = _run(tmp_path, images)
     assert res.returncode == 0, res.stderr
     assert "the boards covered" not in res.stderr, res.stderr
