@@ -9,7 +9,9 @@ order of ``CalibResult.param_names``), the pixel covariance is Sigma = J C J^T (
 shows sqrt of its largest eigenvalue, px: the 1-sigma of where that point lands in the image.
 
 Lengths (the distance) are in the calibration's unit: metres with a datasheet scale, or relative
-to the mirror's b = 1 otherwise.
+to the mirror's b = 1 otherwise. For a central model (no lens offset) the intrinsics send every
+point of a ray to one pixel, so the maps at a distance and at infinity coincide; a lens offset
+(non-central) makes them differ. Only the intrinsics' covariance is propagated (not the board poses').
 """
 
 from __future__ import annotations
@@ -341,7 +343,7 @@ def _plot_uncertainty(result: CalibResult, path, distances):
     if not any(np.isfinite(u.sigma_px).any() for u in maps):
         raise ParameterError("projection uncertainty: no pixel of the image could be mapped")
     fig = agg_figure(6.2 * len(maps), 5.6)
-    unit = "b" if result.relative else "m"
+    unit = "(relative to b = 1)" if result.relative else "m"
     q = [np.asarray(v.corners_px)[v.inliers] if len(v.inliers) == len(v.corners_px) else np.asarray(v.corners_px)
          for v in result.used_views if v.corners_px is not None]
     q = np.concatenate(q) if q else np.zeros((0, 2))
@@ -377,5 +379,7 @@ def _plot_uncertainty(result: CalibResult, path, distances):
     caption = ("Projection uncertainty: the 1-sigma (px, largest axis of the pixel covariance J C J^T) of where "
                "the point seen by each pixel lands in the image when the fitted parameters vary within their "
                f"covariance C ({len(result.param_names) or 'diagonal'} parameters), for a point along the pixel's "
-               f"ray and for a direction at infinity. Orange dots: the used board corners. {desc}.")
+               f"ray and for a direction at infinity. Orange dots: the used board corners. {desc}."
+               + (" The model is central (no lens offset), so every point of a ray lands on the same pixel and "
+                  "the two maps coincide." if result.model.central else ""))
     return out, caption
