@@ -166,3 +166,40 @@ def test_cli_does_not_warn_when_coverage_is_good(rendered, tmp_path):
     assert res.returncode == 0, res.stderr
     assert "the boards covered" not in res.stderr, res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_non_central_model_monte_carlo_and_distance_matter(fits):
+    """With a lens offset the camera is not central: the map depends on the distance, and the
+    propagated 1-sigma still matches sampling (the reflection-point solver inside project)."""
+    import dataclasses
+
+    _, _, res = fits
+    base = base_parameters(res)
+    base.update(offset_x=0.02, offset_z=0.05)
+    names = (*res.param_names, "offset_x", "offset_z")
+    n0 = len(res.param_names)
+    C = np.zeros((len(names), len(names)))
+    C[:n0, :n0] = res.covariance
+    C[n0, n0] = C[n0 + 1, n0 + 1] = 0.005**2
+    nc = dataclasses.replace(res, model=model_from_parameters(res, base), param_names=names, covariance=C)
+    assert not nc.model.central
+    near, far = projection_uncertainty(nc, 0.3, step_px=160), projection_uncertainty(nc, None, step_px=160)
+    ok = np.isfinite(near.sigma_px) & np.isfinite(far.sigma_px)
+    assert ok.sum() > 20 and np.median(np.abs(near.sigma_px[ok] / far.sigma_px[ok] - 1)) > 0.05
+    X, Y = np.meshgrid(near.xs, near.ys)
+    # not the image's far corners, where the rays graze the mirror: some sampled models' reflection
+    # points jump there by hundreds of px (the projection is far from linear over the 1-sigma)
+    ok &= np.hypot(X - nc.model.cx, Y - nc.model.cy) < 650
+    q = np.stack([X[ok], Y[ok]], -1)
+    p = points_for_pixels(nc.model, q, 0.3)
+    rng = np.random.default_rng(2)
+    theta = rng.multivariate_normal(np.zeros(len(names)), C, size=600)
+    qs = np.empty((len(theta), len(q), 2))
+    for k, dt in enumerate(theta):
+        v = dict(base)
+        v.update({n: base[n] + d for n, d in zip(names, dt)})
+        qs[k] = model_from_parameters(nc, v).project(p, check=False, q_init=q)
+    d = qs - qs.mean(0)
+    mc = np.sqrt(np.linalg.eigvalsh(np.einsum("kni,knj->nij", d, d) / (len(theta) - 1))[:, -1])
+    ratio = mc / near.sigma_px[ok]
+    assert abs(np.median(ratio) - 1) < 0.05 and np.all(np.abs(ratio - 1) < 0.15), ratio
