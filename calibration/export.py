@@ -389,7 +389,7 @@ def fit_ocamcalib(model: HyperbolicCamera, image_size: tuple[int, int], *, max_e
     fn = "export_ocamcalib"
     model = _check_radial(fn, model, "OCamCalib's polynomial model")
     w, h = _check_size(fn, image_size)
-    k1, k2, p1, p2 = model.distortion
+    p1, p2 = model.distortion[2:]
     if p1 or p2:
         raise ParameterError(f"{fn}: the model has tangential lens distortion (p1, p2) = ({p1:g}, {p2:g}), which "
                              "OCamCalib's rotationally symmetric polynomial cannot hold (it would be lost); "
@@ -544,8 +544,8 @@ def export_kalibr(models, path: str | os.PathLike, image_sizes, *, poses=None, r
                     not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9) or np.linalg.det(T[:3, :3]) < 0:
                 raise ParameterError(f"{fn}: pose {i} must be a finite 4x4 rigid transform [R t; 0 0 0 1]")
             T_cv.append(S4 @ T)  # rig -> camera i's OpenCV frame
-    lines = ["# panocal: Kalibr camchain (omni + radtan); points go in as S_cv_mirror @ p_mirror, "
-             "S_cv_mirror = diag(1, 1, -1)"]
+    lines = [("# panocal: Kalibr camchain (omni + radtan); points go in as S_cv_mirror @ p_mirror, "
+              "S_cv_mirror = diag(1, 1, -1)")]
     for i, (model, size) in enumerate(zip(models, sizes)):
         model = _check_radial(fn, model, "Kalibr's omni camera model")
         w, h = _check_size(fn, size)

@@ -6,14 +6,13 @@ OmniProjection with RadialTangentialDistortion), not by panocal's code.
 """
 
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
-
 from panocal.calibration.export import export_kalibr, export_ocamcalib
+
 from panocal.errors import ParameterError
 from panocal.synth.camera import default_camera
 from panocal.testing import assert_one_line, run_panocal
@@ -109,9 +108,9 @@ def test_ocamcalib_file_projects_like_the_model(tmp_path, rng, model):
 
 
 @pytest.mark.parametrize("overrides, lost", [
-    (dict(misalignment=(0.01, 0.0, 0.0, 0.0, 0.0)), "lens tilt"),
-    (dict(misalignment=(0.0, 0.0, 0.0005, 0.0, 0.0)), "lens offset"),
-    (dict(distortion=(0.01, 0.0, 4e-4, 0.0)), "tangential"),
+    ({"misalignment": (0.01, 0.0, 0.0, 0.0, 0.0)}, "lens tilt"),
+    ({"misalignment": (0.0, 0.0, 0.0005, 0.0, 0.0)}, "lens offset"),
+    ({"distortion": (0.01, 0.0, 4e-4, 0.0)}, "tangential"),
 ])
 def test_ocamcalib_refuses_what_it_cannot_hold(tmp_path, overrides, lost):
     with pytest.raises(ParameterError, match=lost) as info:
@@ -192,8 +191,8 @@ def test_kalibr_rig_chains_the_cameras(tmp_path, rng):
 
 
 @pytest.mark.parametrize("overrides, lost", [
-    (dict(misalignment=(0.0, 0.01, 0.0, 0.0, 0.0)), "lens tilt"),
-    (dict(misalignment=(0.0, 0.0, 0.0, 0.0, 0.001)), "lens offset"),
+    ({"misalignment": (0.0, 0.01, 0.0, 0.0, 0.0)}, "lens tilt"),
+    ({"misalignment": (0.0, 0.0, 0.0, 0.0, 0.001)}, "lens offset"),
 ])
 def test_kalibr_refuses_what_it_cannot_hold(tmp_path, overrides, lost):
     with pytest.raises(ParameterError, match=lost):
@@ -222,8 +221,8 @@ def test_cli_refuses_an_export_that_would_lose_a_model_term_before_any_work(tmp_
 
 def test_cli_writes_both_exports_and_they_image_like_the_calibration(tmp_path, rng):
     import cv2
-
     from panocal.calibration.boards import Checkerboard
+
     from panocal.io import load_calibration
     from panocal.synth.boards import render_board_set
 
