@@ -166,7 +166,7 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
 
 
 def _check_coverage(result: CalibResult, min_coverage: float) -> CalibResult:
-    from panocal.calibration.report import coverage
+    from panocal.calibration.coverage import coverage
 
     cov = coverage(result)
     if cov.fraction < min_coverage:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from panocal.calibration.coverage import coverage
 from panocal.calibration.result import CalibResult
 
 from panocal.errors import ParameterError
@@ -232,8 +233,6 @@ class UncoveredRegion:
 
 
 def _cell_masks(result: CalibResult, xs: NDArray, ys: NDArray, n_azimuth: int, n_radius: int):
-    from panocal.calibration.report import coverage
-
     cov = coverage(result, n_azimuth, n_radius, used_only=True)
     X, Y = np.meshgrid(xs, ys)
     c = cov.centre_px

@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from panocal.calibration.duplicates import corner_distance, duplicate_threshold_px
-from panocal.calibration.report import coverage_from_points, image_direction
+from panocal.calibration.coverage import coverage_from_points, image_direction
 from panocal.errors import ParameterError, check_shape
 
 __all__ = [
