@@ -113,6 +113,10 @@ class CalibResult:
     covariance : (P, P) covariance of those parameters.
     n_duplicates : views dropped as duplicates of another view (identical images or near-duplicate
         board positions, :mod:`panocal.calibration.duplicates`); their ``reason`` names the view kept.
+    selection : how the model was chosen when no model flags were given (None when the user forced
+        one): ``{"criterion": str, "folds": int, "candidates": [{"model", "terms", "label",
+        "status", "rms_px", "cv_rms_px", "bic", "n_params", "significance", "note"}, ...],
+        "chosen": label, "reasons": [str, ...]}``, see :mod:`panocal.calibration.select`.
     """
 
     ok: bool
@@ -128,6 +132,7 @@ class CalibResult:
     param_names: tuple[str, ...] = ()
     covariance: NDArray | None = None
     n_duplicates: int = 0
+    selection: dict | None = None
 
     def __bool__(self) -> bool:
         return self.ok
@@ -145,6 +150,8 @@ class CalibResult:
             meta["held_fixed"] = dict(self.fixed)
         if self.n_duplicates:
             meta["duplicate_views_dropped"] = int(self.n_duplicates)
+        if self.selection is not None:
+            meta["model_selection"] = self.selection
         meta.update(metadata or {})
         return Calibration(model=self.model, camera_name=camera_name, image_size=self.image_size,
                            sigma=dict(self.sigma), rms_px=self.rms_px, views=[v.record() for v in self.views],
