@@ -7,7 +7,12 @@ line           :class:`LineCamera`                  eq. (1)
 line_motion    :class:`LineMotionCamera`            eq. (2)
 panorama       :class:`PanoramaCamera`              eqs. (3)-(4), equirectangular or cylindrical
 hyperbolic     :class:`HyperbolicCamera`            eqs. (5)-(14), SPEC §1-§2
+paraboloid     :class:`ParaboloidCamera`            paraboloidal mirror, telecentric lens (Mei, xi = 1)
+unified        :class:`UnifiedCamera`               Mei's unified model with distortion (cv2.omnidir)
 ============== =================================== ==========================================
+
+The three catadioptric families share the mirror frame, ``to_unified``, ``opencv_params`` and the
+EUCM conversion to COLMAP; ``unified`` is the generic central fallback with no metric mirror.
 
 Every model projects (..., 3) points of its own frame to pixels and back, vectorised over any
 leading batch axes; unknown names raise :class:`~panocal.errors.PanocalError`.
@@ -27,16 +32,36 @@ from panocal.models.hyperbolic import (
     unified_from_hyperbolic,
 )
 from panocal.models.line import LineCamera, LineMotionCamera
-from panocal.models.panorama import PanoramaCamera, cylinder_point, equirect_from_cylinder
+from panocal.models.panorama import (
+    PanoramaCamera,
+    cylinder_point,
+    equirect_from_cylinder,
+)
+from panocal.models.paraboloid import (
+    ParaboloidCamera,
+    paraboloid_project,
+    paraboloid_project_jacobians,
+    paraboloid_unproject,
+)
+from panocal.models.unified import (
+    UnifiedCamera,
+    unified_lift,
+    unified_project,
+    unified_project_jacobians,
+    unified_unproject,
+)
 
 __all__ = [
+    "CATADIOPTRIC_MODELS",
     "MODELS",
     "CameraModel",
     "HyperbolicCamera",
     "LineCamera",
     "LineMotionCamera",
     "PanoramaCamera",
+    "ParaboloidCamera",
     "S_cv_mirror",
+    "UnifiedCamera",
     "cylinder_point",
     "equirect_from_cylinder",
     "get_model",
@@ -44,14 +69,25 @@ __all__ = [
     "hyperbolic_project",
     "hyperbolic_project_jacobians",
     "hyperbolic_unproject",
+    "paraboloid_project",
+    "paraboloid_project_jacobians",
+    "paraboloid_unproject",
     "param",
     "unified_from_hyperbolic",
+    "unified_lift",
+    "unified_project",
+    "unified_project_jacobians",
+    "unified_unproject",
 ]
 
 #: Every model by name. The only place models are listed.
 MODELS: dict[str, type[CameraModel]] = {
-    cls.name: cls for cls in (LineCamera, LineMotionCamera, PanoramaCamera, HyperbolicCamera)
+    cls.name: cls for cls in (LineCamera, LineMotionCamera, PanoramaCamera, HyperbolicCamera, ParaboloidCamera,
+                              UnifiedCamera)
 }
+
+#: The catadioptric (mirror-frame) families a calibration can produce.
+CATADIOPTRIC_MODELS: tuple[str, ...] = ("hyperbolic", "paraboloid", "unified")
 
 
 def get_model(name: str) -> type[CameraModel]:

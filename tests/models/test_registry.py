@@ -4,7 +4,16 @@ import numpy as np
 import pytest
 
 from panocal.errors import PanocalError
-from panocal.models import MODELS, HyperbolicCamera, LineCamera, LineMotionCamera, PanoramaCamera, get_model
+from panocal.models import (
+    MODELS,
+    HyperbolicCamera,
+    LineCamera,
+    LineMotionCamera,
+    PanoramaCamera,
+    ParaboloidCamera,
+    UnifiedCamera,
+    get_model,
+)
 
 
 def _unit_circle(t):
@@ -19,6 +28,12 @@ EXAMPLES = {
     "hyperbolic": (HyperbolicCamera(a=0.015, b=0.0125, f=900.0, cx=640.0, cy=640.0, rim_radius=0.035,
                                     hole_radius=90.0),
                    lambda r: 640.0 + r.uniform(100, 600, (50, 1)) * _unit_circle(r.uniform(0, 2 * np.pi, 50))),
+    "paraboloid": (ParaboloidCamera(h=0.02, magnification=20000.0, cx=640.0, cy=640.0, rim_radius=0.03,
+                                    hole_radius=80.0, distortion=(0.03, -0.004, 0.001, -0.0005)),
+                   lambda r: 640.0 + r.uniform(60, 640, (50, 1)) * _unit_circle(r.uniform(0, 2 * np.pi, 50))),
+    "unified": (UnifiedCamera(xi=1.3, gamma=900.0, cx=640.0, cy=640.0, rim_radius=600.0, hole_radius=70.0,
+                              distortion=(0.04, -0.003, 0.0008, 0.0004)),
+                lambda r: 640.0 + r.uniform(50, 650, (50, 1)) * _unit_circle(r.uniform(0, 2 * np.pi, 50))),
 }
 
 

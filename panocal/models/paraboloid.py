@@ -1,0 +1,225 @@
+"""Paraboloidal catadioptric camera: an orthographic (telecentric) lens looking into a paraboloidal mirror.
+
+Frame (the *mirror frame* M, as for every catadioptric model): origin at the mirror's focus F, +z
+along the axis pointing away from the lens. The mirror is the paraboloid
+
+    z = (x² + y²)/(2h) - h/2,
+
+vertex at z = -h/2, h the mirror's radius at the focus's height (metres, or 1 for a relative
+size). The telecentric lens below it images the mirror orthographically along +z with
+``magnification`` px per metre, so the mirror point ``x`` is seen at ``c + magnification * x_xy``.
+Every ray aimed at F reflects into a ray parallel to the axis, so the camera is central (single
+viewpoint F). In polar form the mirror point along the unit direction d from F is ``h / (1 - d_z) * d``
+and the ideal projection is Mei's unified model with xi = 1 and gamma = magnification * h:
+
+    q = c + gamma * d_xy / (1 - d_z),     u = (q - c)/gamma,  d = (2u, |u|² - 1) / (|u|² + 1).
+
+Only gamma is observable from images; h fixes the metric size. Lens distortion (k1, k2, p1, p2)
+acts on the unified plane u (cv2.omnidir's convention), so :meth:`ParaboloidCamera.opencv_params`
+is ``K = [[gamma, 0, cx], [0, gamma, cy], [0, 0, 1]]``, ``xi = 1`` and the distortion unchanged.
+The maths lives in pure functions of the flat parameter vector ``(h, magnification, cx, cy)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from panocal.errors import ParameterError
+from panocal.models.base import CameraModel, param
+from panocal.models.unified import (
+    UnifiedPlaneCamera,
+    _check_common,
+    unified_lift,
+    unified_project_jacobians,
+)
+
+__all__ = [
+    "ParaboloidCamera",
+    "paraboloid_project",
+    "paraboloid_project_jacobians",
+    "paraboloid_unproject",
+    "paraboloid_visible",
+]
+
+
+def _split(params):
+    return tuple(np.asarray(params, dtype=float)[..., i] for i in range(4))
+
+
+def paraboloid_project(p_mirror: ArrayLike, params: ArrayLike) -> NDArray:
+    """Ideal projection ``c + magnification * h * p_xy / (|p| - p_z)``, without visibility tests.
+
+    Parameters
+    ----------
+    p_mirror : (..., 3) points in the mirror frame (unit of h).
+    params : (4,) ``h, magnification, cx, cy`` (h in the points' unit, magnification px per that unit, cx, cy px).
+
+    Returns
+    -------
+    (..., 2) pixels; meaningful where :func:`paraboloid_visible` holds.
+    """
+    return paraboloid_project_jacobians(p_mirror, params)[0]
+
+
+def paraboloid_project_jacobians(p_mirror: ArrayLike, params: ArrayLike):
+    """Projection with its analytic Jacobians.
+
+    Returns
+    -------
+    q : (..., 2) pixels.
+    J_p : (..., 2, 3) d q / d p_mirror, px per unit length.
+    J_params : (..., 2, 4) d q / d (h, magnification, cx, cy).
+    """
+    h, mag, cx, cy = _split(params)
+    gamma = mag * h
+    q, J_p, Ju = unified_project_jacobians(p_mirror, np.stack([np.ones_like(gamma), gamma, cx, cy], axis=-1))
+    J = np.array(Ju, copy=True)
+    # d q / d gamma = u; gamma = mag * h
+    J[..., :, 0] = Ju[..., :, 1] * mag[..., None]
+    J[..., :, 1] = Ju[..., :, 1] * h[..., None]
+    return q, J_p, J
+
+
+def paraboloid_visible(p_mirror: ArrayLike, params: ArrayLike, rim_radius=None, hole_radius=None) -> NDArray:
+    """(...,) bool: the ray from F meets the mirror (d_z < 1), the point is outside the mirror
+    (|p| - p_z > h), the mirror point is within the rim radius (unit of h) and the pixel is outside
+    the hole radius (px)."""
+    p = np.asarray(p_mirror, dtype=float)
+    h, _, cx, cy = _split(params)
+    R = np.linalg.norm(p, axis=-1)
+    D = R - p[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = (R > 0) & (D > h)
+        if rim_radius is not None:
+            ok &= h * np.linalg.norm(p[..., :2], axis=-1) <= rim_radius * D
+        if hole_radius is not None:
+            q = paraboloid_project(p, params)
+            ok &= np.linalg.norm(q - np.stack([cx, cy], -1), axis=-1) >= hole_radius
+    return ok
+
+
+def paraboloid_unproject(q: ArrayLike, params: ArrayLike, rim_radius=None, hole_radius=None) -> NDArray:
+    """Pixel -> unit ray from F in the mirror frame; NaN beyond the rim (unit of h) or in the hole (px).
+
+    Parameters
+    ----------
+    q : (..., 2) pixels.
+    params : (4,) ``h, magnification, cx, cy``.
+
+    Returns
+    -------
+    (..., 3) unit rays ``(2u, |u|² - 1)/(|u|² + 1)``, u = (q - c)/(magnification h).
+    """
+    q = np.asarray(q, dtype=float)
+    h, mag, cx, cy = _split(params)
+    m = q - np.stack([cx, cy], axis=-1)
+    d = unified_lift(m / np.asarray(mag * h)[..., None], 1.0)
+    rho = np.linalg.norm(m, axis=-1)
+    ok = np.ones(rho.shape, bool)
+    if rim_radius is not None:
+        ok &= rho <= mag * rim_radius  # the mirror point is imaged orthographically
+    if hole_radius is not None:
+        ok &= rho >= hole_radius
+    return np.where(ok[..., None], d, np.nan)
+
+
+@dataclass(frozen=True)
+class ParaboloidCamera(UnifiedPlaneCamera, CameraModel):
+    """A telecentric lens looking along the axis of a paraboloidal mirror.
+
+    Parameters
+    ----------
+    h : the mirror's radius at the focus's height (twice the focal length of the parabola), m.
+    magnification : the telecentric lens' magnification, px per metre of the mirror.
+    cx, cy : principal point (the axis' image), px ((0, 0) is the centre of the top-left pixel).
+    rim_radius : radius of the mirror rim, m; None for an unlimited mirror.
+    hole_radius : radius in px of the central disc where the lens sees itself; None for none.
+    distortion : (k1, k2, p1, p2) on the unified plane u = (q_ideal - c)/gamma (omnidir's convention).
+
+    Examples
+    --------
+    >>> cam = ParaboloidCamera(h=0.02, magnification=25000.0, cx=639.5, cy=639.5, rim_radius=0.03)
+    >>> q = cam.project([1.0, 0.5, -0.3])
+    >>> bool(np.allclose(cam.project(cam.unproject(q)), q))
+    True
+    """
+
+    name: ClassVar[str] = "paraboloid"
+    #: Intrinsics a rig calibration refines: h and magnification enter the images only as their
+    #: product gamma, so the magnification stands for both (h keeps the metric size).
+    rig_intrinsics: ClassVar[tuple[str, ...]] = ("magnification", "cx", "cy")
+
+    h: float = param("m", "mirror", doc="mirror radius at the focus's height")
+    magnification: float = param("px/m", "camera", doc="telecentric lens magnification")
+    cx: float = param("px", "camera", doc="principal point x")
+    cy: float = param("px", "camera", doc="principal point y")
+    rim_radius: float | None = param("m", "mirror", fitted=False, default=None, doc="mirror rim radius")
+    hole_radius: float | None = param("px", "camera", fitted=False, default=None,
+                                      doc="image radius of the lens' own reflection")
+    distortion: tuple[float, float, float, float] = param("1", "camera", fitted=False, default=(0.0, 0.0, 0.0, 0.0),
+                                                          doc="k1, k2, p1, p2 on the unified plane")
+
+    def check_params(self) -> None:
+        if not self.h > 0:
+            raise ParameterError(f"paraboloid: h must be > 0, got {self.h}")
+        if not self.magnification > 0:
+            raise ParameterError(f"paraboloid: magnification must be > 0 px/m, got {self.magnification}")
+        _check_common(self)
+
+    # ---- hooks of UnifiedPlaneCamera ----------------------------------------------------------
+    def _mirror_visible(self, p: NDArray) -> NDArray:
+        return paraboloid_visible(p, self.params, self.rim_radius, None)
+
+    def _ray_ok(self, d: NDArray) -> NDArray:
+        ok = np.isfinite(d[..., 0])
+        if self.rim_radius is not None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ok &= self.h * np.linalg.norm(d[..., :2], axis=-1) <= self.rim_radius * (1.0 - d[..., 2])
+        return ok
+
+    def _project_jac(self, p: NDArray):
+        return paraboloid_project_jacobians(p, self.params)
+
+    # ---- derived quantities -----------------------------------------------------------------
+    @property
+    def gamma(self) -> float:
+        """Generalised focal length of the equivalent unified model, magnification * h, px."""
+        return float(self.magnification * self.h)
+
+    def to_unified(self) -> tuple[float, float]:
+        """``(xi, gamma) = (1, magnification * h)`` of Mei's unified model (cv2.omnidir)."""
+        return 1.0, self.gamma
+
+    @classmethod
+    def from_unified(cls, gamma: float, cx: float, cy: float, *, h: float | None = None,
+                     **options) -> ParaboloidCamera:
+        """Build from the unified model's gamma (xi = 1); h fixes the mirror's size (default 1, relative)."""
+        h = 1.0 if h is None else float(h)
+        return cls(h=h, magnification=float(gamma) / h, cx=float(cx), cy=float(cy), **options)
+
+    @classmethod
+    def from_pycolmap(cls, camera, *, h: float | None = None, **options) -> ParaboloidCamera:
+        """Inverse of :meth:`to_pycolmap` (requires EUCM with alpha = 0.5, beta = 1, fx = fy)."""
+        xi, gamma, cx, cy = cls._unified_from_pycolmap("paraboloid", camera)
+        if not np.isclose(xi, 1.0, rtol=0, atol=1e-9):
+            raise ParameterError(f"paraboloid: EUCM camera must have alpha = 0.5 (xi = 1), got alpha = "
+                                 f"{float(camera.params[4])}")
+        return cls.from_unified(gamma, cx, cy, h=h, **options)
+
+    @property
+    def rim_elevation(self) -> float:
+        """Elevation (rad), seen from F, of the rim: the top of what the mirror sees (pi/2 if unlimited)."""
+        if self.rim_radius is None:
+            return math.pi / 2
+        r = self.rim_radius
+        return math.atan2(r * r / (2.0 * self.h) - self.h / 2.0, r)
+
+    @property
+    def rim_image_radius(self) -> float:
+        """Radius (px) of the rim circle in the image (ideal model): magnification * rim_radius (inf if unlimited)."""
+        return math.inf if self.rim_radius is None else float(self.magnification * self.rim_radius)
