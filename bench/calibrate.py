@@ -7,15 +7,24 @@ Synthetic sets (default camera, 1280x1280, 30 wholly visible views of a 9x6 chec
   tilt       lens tilted by up to 0.5 degree against the mirror axis
   tilt+dist  the same with mild radial distortion (k1 = 0.02 on the pinhole's normalised plane)
 
-and the real images of ../shared/data (OpenCV's own corners, opencv_corners_ours.npz).
+the failure-mode sets of :mod:`panocal.synth.failure_sets` (a paraboloid with a telecentric lens,
+the pinhole off the focus, a wide-angle lens, JPEG + low contrast + vignetting, boards cut by the
+rim, and ideal / tilt for regression), and the real images of ../shared/data (OpenCV's own corners,
+opencv_corners_ours.npz).
 
 For each: f and b/a error (%), principal point error (px), RMS (px), median angular error of the
 back-projected rays over the mirror image against ground truth (mrad), and wall time (s).
 omnidir is run as its users run it (xi and distortion free), and with distortion fixed at 0.
+Every set also gets the default ("auto") row: :func:`panocal.calibration.select.select_model`, what
+``panocal calibrate`` does with no model flags, with the model it chose. On the failure-mode sets
+the auto row is set against the best explicit model (the true family and terms forced, or the
+set's alternatives where the true family cannot be fitted without a datasheet value) and the noise
+floor (the true model's RMS on the same corners).
 
-    python bench/calibrate.py [--seeds 3] [--views 20]
+    python bench/calibrate.py [--seeds 3] [--views 20] [--sets NAME,...]
 
-The last line is the headline: panocal's worst f error over the tilted sets against omnidir's.
+The last line is the headline: the worst ratio of auto's ray error to the best explicit model's
+over the sets, and auto's RMS against cv2.omnidir's on the real images.
 """
 
 from __future__ import annotations
@@ -33,9 +42,11 @@ import numpy as np
 from panocal.calibration.boards import Checkerboard
 from panocal.calibration.fit import FitOptions, MirrorPrior, fit_calibration
 from panocal.calibration.result import Detection
+from panocal.calibration.select import select_model
 from panocal.models import HyperbolicCamera, S_cv_mirror
 from panocal.synth.boards import board_points_px, random_board_poses
 from panocal.synth.camera import default_camera
+from panocal.synth.failure_sets import FAILURE_SETS, make_set, ray_error_mrad
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 CRIT = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-8)  # as in OpenCV's omnidir sample
@@ -102,17 +113,35 @@ def omnidir_to_model(K, xi, D, b=1.0):
     return HyperbolicCamera.from_unified(xi, gamma, K[0, 2], K[1, 2], b=b)
 
 
-def evaluate(name, cam, size, board, dets, rows, options, prior=MirrorPrior()):
+def hyperbolic_errors(m, cam):
+    """(f error %, b/a error %) of a fitted model against the truth; NaN unless both are hyperbolic."""
+    if m is None or getattr(m, "name", "") != "hyperbolic" or getattr(cam, "name", "") != "hyperbolic":
+        return float("nan"), float("nan")
+    return 100 * (m.f / cam.f - 1), 100 * ((m.b / m.a) / (cam.b / cam.a) - 1)
+
+
+def evaluate(name, cam, size, board, dets, rows, options, prior=MirrorPrior(), chosen=None):
     q_grid, d_true = mirror_grid(cam)
-    t0 = time.perf_counter()
-    res = fit_calibration(dets, board, size, options=options, prior=prior)
-    t_ours = time.perf_counter() - t0
-    m = res.model
-    d_ours = m.unproject(q_grid)
-    ok = np.isfinite(d_ours[:, 0])
-    rows.append((name, "panocal", 100 * (m.f / cam.f - 1), 100 * ((m.b / m.a) / (cam.b / cam.a) - 1),
-                 math.hypot(m.cx - cam.cx, m.cy - cam.cy), res.rms_px,
-                 1e3 * float(np.median(angular_error(d_ours[ok], d_true[ok]))), t_ours, res.ok))
+    for method in ("panocal", "panocal auto"):
+        t0 = time.perf_counter()
+        if method == "panocal":
+            res = fit_calibration(dets, board, size, options=options, prior=prior)
+        else:
+            res = select_model(dets, board, size, prior=prior)
+            if chosen is not None:
+                chosen[name] = res.selection["chosen"] if res.selection else "-"
+        t_ours = time.perf_counter() - t0
+        m = res.model
+        if m is None:
+            rows.append((name, method, *(float("nan"),) * 3, res.rms_px or float("nan"), float("nan"), t_ours, False))
+            continue
+        d_ours = m.unproject(q_grid)
+        ok = np.isfinite(d_ours[:, 0])
+        rows.append((name, method, *hyperbolic_errors(m, cam), math.hypot(m.cx - cam.cx, m.cy - cam.cy), res.rms_px,
+                     1e3 * float(np.median(angular_error(d_ours[ok], d_true[ok]))), t_ours, res.ok))
+        if method == "panocal":
+            first = res
+    res = first
     for label, flags in (("omnidir (xi, D free)", 0),
                          ("omnidir (D = 0)", cv2.omnidir.CALIB_FIX_K1 | cv2.omnidir.CALIB_FIX_K2
                           | cv2.omnidir.CALIB_FIX_P1 | cv2.omnidir.CALIB_FIX_P2)):
@@ -126,13 +155,71 @@ def evaluate(name, cam, size, board, dets, rows, options, prior=MirrorPrior()):
     return res
 
 
+class OmnidirRays:
+    """cv2.omnidir's calibration as a model with ``rays(q)`` (for :func:`ray_error_mrad`)."""
+
+    def __init__(self, K, xi, D):
+        self.K, self.xi, self.D = K, xi, D
+
+    def rays(self, q):
+        d = omnidir_rays(self.K, self.xi, self.D, np.asarray(q, dtype=float).reshape(-1, 2))
+        return np.zeros_like(d), d
+
+
+def label_of(options):
+    """'unified + radial + tangential' for FitOptions keyword arguments."""
+    terms = [t for t, k in (("tilt", "tilt"), ("radial", "distortion"), ("tangential", "tangential"),
+                            ("offset", "offset")) if options.get(k)]
+    return " + ".join([options.get("model", "hyperbolic"), *terms])
+
+
+def failure_rows(name, seed, n_views, rows):
+    """The auto row, every explicit model's row and omnidir's for one failure-mode set."""
+    s = make_set(name, seed=seed, n_views=n_views)
+    floor = s.true_rms_px
+    key = f"{name} #{seed}"
+
+    def add(method, model_label, res, t):
+        m = res.model
+        ray = ray_error_mrad(m, s.model, s.image_size) if m is not None else float("nan")
+        rows.append(dict(set=key, kind=name, method=method, model=model_label, rms=res.rms_px or float("nan"),
+                         floor=floor, ray=ray, errs=hyperbolic_errors(m, s.model), time=t, ok=bool(res.ok)))
+
+    t0 = time.perf_counter()
+    auto = select_model(s.detections, s.board, s.image_size, prior=s.prior)
+    add("auto", (auto.selection or {}).get("chosen") or "-", auto, time.perf_counter() - t0)
+    for opts in (s.explicit, *s.alternatives):
+        t0 = time.perf_counter()
+        res = fit_calibration(s.detections, s.board, s.image_size, prior=s.prior, options=FitOptions(**opts))
+        add("explicit", label_of(opts), res, time.perf_counter() - t0)
+    try:
+        t, rms, K, xi, D = run_omnidir(s.board, s.detections, s.image_size, 0)
+    except cv2.error as exc:  # omnidir gives up on some sets
+        rows.append(dict(set=key, kind=name, method="omnidir", model=f"failed: {str(exc).splitlines()[0][:40]}",
+                         rms=float("nan"), floor=floor, ray=float("nan"), errs=(float("nan"),) * 2, time=0.0,
+                         ok=False))
+        return
+    om = omnidir_to_model(K, xi, D)
+    errs = hyperbolic_errors(om, s.model) if om is not None and not np.any(D) else (float("nan"),) * 2
+    rows.append(dict(set=key, kind=name, method="omnidir", model=f"xi {float(np.ravel(xi)[0]):.3f}, D free",
+                     rms=rms, floor=floor, ray=ray_error_mrad(OmnidirRays(K, xi, D), s.model, s.image_size),
+                     errs=errs, time=t, ok=True))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--views", type=int, default=30)
+    ap.add_argument("--sets", default=",".join(FAILURE_SETS),
+                    help="failure-mode sets to run (comma-separated; default all), or 'none'")
     args = ap.parse_args()
+    failure_names = [] if args.sets == "none" else [n.strip() for n in args.sets.split(",") if n.strip()]
+    for n in failure_names:
+        if n not in FAILURE_SETS:
+            ap.error(f"--sets: unknown failure set {n!r}; known: {', '.join(FAILURE_SETS)}")
     rows = []
     notes = []
+    chosen = {}
     for seed in range(args.seeds):
         rng = np.random.default_rng(100 + seed)
         tilt = rng.uniform(-0.5, 0.5, 2)
@@ -147,9 +234,14 @@ def main():
         sets.append(("tilt+dist, no datasheet", cam_d, FitOptions(tilt=True, distortion=True), MirrorPrior()))
         for name, cam, opts, prior in sets:
             board, dets = synthetic_set(cam, args.views, np.random.default_rng(1000 * seed + len(name)))
-            res = evaluate(f"{name} #{seed}", cam, (1280, 1280), board, dets, rows, opts, prior)
+            res = evaluate(f"{name} #{seed}", cam, (1280, 1280), board, dets, rows, opts, prior, chosen)
             if res.fixed and seed == 0:
                 notes.append(f"{name}: held fixed: " + "; ".join(f"{k} {v}" for k, v in res.fixed.items()))
+
+    frows = []
+    for seed in range(args.seeds):
+        for name in failure_names:
+            failure_rows(name, seed, args.views, frows)
 
     real = SHARED / "opencv_omnidir_catadioptric" / "opencv_corners_ours.npz"
     real_rows = []
@@ -159,14 +251,20 @@ def main():
         board = Checkerboard(cols, rws, float(z["square_mm"]) / 1000.0)
         dets = [Detection(file=str(n), found=True, corners_px=z["image_points"][i].reshape(-1, 2),
                           ids=np.arange(cols * rws), method="opencv") for i, n in enumerate(z["names"])]
+        t0 = time.perf_counter()
+        res = select_model(dets, board, (1280, 960))
+        real_rows.append((f"panocal auto: {(res.selection or {}).get('chosen') or '-'}", res.rms_px,
+                          time.perf_counter() - t0, res.ok, len(res.used_views)))
         for label, opts in (("no distortion", FitOptions()),
                             ("radial distortion + tilt", FitOptions(distortion=True, tilt=True)),
-                            ("radial + tangential distortion", FitOptions(distortion=True, tangential=True))):
+                            ("radial + tangential distortion", FitOptions(distortion=True, tangential=True)),
+                            ("unified + radial + tangential", FitOptions(model="unified", distortion=True,
+                                                                         tangential=True))):
             t0 = time.perf_counter()
             res = fit_calibration(dets, board, (1280, 960), options=opts)
-            real_rows.append((f"panocal, {label}", res.rms_px, time.perf_counter() - t0, res.ok))
+            real_rows.append((f"panocal, {label}", res.rms_px, time.perf_counter() - t0, res.ok, len(res.used_views)))
         t, rms, K, xi, D = run_omnidir(board, dets, (1280, 960), 0)
-        real_rows.append(("omnidir (xi, D free)", rms, t, True))
+        real_rows.append(("omnidir (xi, D free)", rms, t, True, len(dets)))
     else:
         notes.append(f"real data not found at {real}; skipped")
 
@@ -174,11 +272,11 @@ def main():
           f"{'ray mrad':>8s} {'time s':>7s}")
     for name, method, fe, be, ce, rms, ang, t, ok in rows:
         print(f"{name:30s} {method:22s} {fe:8.3f} {be:9.3f} {ce:8.2f} {rms:7.3f} {ang:8.3f} {t:7.3f}"
-              + ("" if ok else "  FAILED"))
+              + ("" if ok else "  FAILED") + (f"  [{chosen[name]}]" if method == "panocal auto" else ""))
     print()
     print("summary over seeds (worst |error|, median time):")
     for kind in ("ideal", "tilt", "tilt+dist, datasheet b/a", "tilt+dist, no datasheet"):
-        for method in ("panocal", "omnidir (xi, D free)", "omnidir (D = 0)"):
+        for method in ("panocal", "panocal auto", "omnidir (xi, D free)", "omnidir (D = 0)"):
             sel = [r for r in rows if r[0].startswith(kind + " #") and r[1] == method]
             if not sel:
                 continue
@@ -188,16 +286,61 @@ def main():
                   f"time {statistics.median(r[7] for r in sel):.3f} s")
     for n in notes:
         print("note:", n)
+
+    ratios = []
+    if frows:
+        print()
+        print("failure-mode sets (panocal.synth.failure_sets; corner level, "
+              f"{args.views} views, 1280 px): auto = the default, no model flags")
+        print(f"{'set':34s} {'method':9s} {'model':34s} {'f err %':>8s} {'b/a err %':>9s} {'rms px':>7s} "
+              f"{'floor':>6s} {'ray mrad':>8s} {'time s':>7s}")
+        for r in frows:
+            print(f"{r['set']:34s} {r['method']:9s} {r['model'][:34]:34s} {r['errs'][0]:8.3f} {r['errs'][1]:9.3f} "
+                  f"{r['rms']:7.3f} {r['floor']:6.3f} {r['ray']:8.3f} {r['time']:7.2f}"
+                  + ("" if r["ok"] else "  FAILED"))
+        print()
+        print("per set (over seeds): auto's choice; worst auto rms / floor; median ray error (mrad) of auto, the best "
+              "explicit model and omnidir; worst auto / best explicit ray ratio")
+        for name in failure_names:
+            for seed in range(args.seeds):
+                key = f"{name} #{seed}"
+                auto = next(r for r in frows if r["set"] == key and r["method"] == "auto")
+                expl = [r for r in frows if r["set"] == key and r["method"] == "explicit" and r["ok"]]
+                best = min(expl, key=lambda r: r["ray"]) if expl else None
+                ratio = auto["ray"] / best["ray"] if best and auto["ok"] and best["ray"] > 0 else float("inf")
+                ratios.append((ratio, key, auto, best))
+            mine = [x for x in ratios if x[1].startswith(name + " #")]
+            choices = sorted({x[2]["model"] for x in mine})
+            om = [r["ray"] for r in frows if r["kind"] == name and r["method"] == "omnidir"]
+            best_rays = [x[3]["ray"] for x in mine if x[3] is not None]
+            print(f"  {name:28s} auto: {', '.join(choices):40s} rms/floor "
+                  f"{max(x[2]['rms'] / x[2]['floor'] for x in mine):.3f}  ray auto "
+                  f"{statistics.median(x[2]['ray'] for x in mine):.3f} best explicit "
+                  f"{statistics.median(best_rays) if best_rays else float('nan'):.3f} omnidir "
+                  f"{statistics.median(om) if om else float('nan'):.3f}  ratio {max(x[0] for x in mine):.3f}"
+                  + ("" if all(x[2]["ok"] for x in mine) else "  AUTO FAILED"))
+    real_auto = real_om = None
     if real_rows:
         print("real images (OpenCV's corners, 17 views):")
-        for label, rms, t, ok in real_rows:
-            print(f"  {label:36s} rms {rms:.3f} px  time {t:.3f} s" + ("" if ok else "  FAILED"))
+        for label, rms, t, ok, n_used in real_rows:
+            print(f"  {label:44s} rms {rms:.3f} px  views {n_used:2d}  time {t:.3f} s" + ("" if ok else "  FAILED"))
+        real_auto, real_om = real_rows[0], real_rows[-1]
     ours = [abs(r[2]) for r in rows if r[1] == "panocal" and r[0].startswith("tilt #")]
     theirs = [abs(r[2]) for r in rows if r[1] == "omnidir (xi, D free)" and r[0].startswith("tilt #")]
     t_ours = statistics.median(r[7] for r in rows if r[1] == "panocal")
     t_om = statistics.median(r[7] for r in rows if r[1] == "omnidir (xi, D free)")
-    print(f"headline: tilted lens, worst f error panocal {max(ours):.3f} % vs omnidir {max(theirs):.2f} %; "
+    print(f"tilted lens: worst f error panocal {max(ours):.3f} % vs omnidir {max(theirs):.2f} %; "
           f"median time panocal {t_ours:.2f} s vs omnidir {t_om:.2f} s ({t_om / t_ours:.2f}x)")
+    head = "headline:"
+    if ratios:
+        worst = max(ratios, key=lambda x: x[0])
+        n_fail = sum(not x[2]["ok"] for x in ratios)
+        head += (f" auto's ray error at worst {worst[0]:.2f}x the best explicit model's ({worst[1]}: "
+                 f"{worst[2]['model']}), {len(ratios) - n_fail} of {len(ratios)} failure-mode fits succeeded;")
+    if real_auto is not None:
+        head += (f" real images: auto rms {real_auto[1]:.3f} px ({real_auto[0].split(': ', 1)[1]}) vs omnidir "
+                 f"{real_om[1]:.3f} px")
+    print(head)
     return 0
 
 

@@ -99,6 +99,9 @@ class FailureSet:
     explicit : the family and terms of the true model, as keyword arguments of
         :class:`~panocal.calibration.fit.FitOptions` (the "best explicit model" a user who knew the
         camera would force), e.g. ``{"model": "hyperbolic", "tilt": True}``.
+    alternatives : other explicit models worth forcing, as ``explicit`` (the generic unified model
+        with the true distortion terms where the true family cannot be fitted without a datasheet
+        value the user does not have, as the hyperbola's xi with free lens distortion).
     views : with ``render=True``, the rendered :class:`~panocal.synth.boards.BoardView` of each pose
         (images of ``look``; their ``corners_px`` are the exact truth, NaN where not visible).
     look : the defects of the rendered images.
@@ -116,6 +119,7 @@ class FailureSet:
     truth_px: list[NDArray]
     detections: list[Detection]
     explicit: dict
+    alternatives: tuple[dict, ...] = ()
     views: list[BoardView] | None = None
     look: Look = field(default_factory=Look)
     seed: int = 0
@@ -250,6 +254,10 @@ def _wide_angle(width, height, rng):
     f = base.rim_image_radius / (r_u * (1.0 + k1 * r_u**2 + k2 * r_u**4))
     cam = default_camera(width, height, f=f, distortion=(k1, k2, p1, p2))
     return cam, {"model": "hyperbolic", "distortion": True, "tangential": True}, MirrorPrior()
+
+
+#: per set, the explicit models other than the true family that a user who knew the lens could force
+_ALTERNATIVES = {"wide-angle": ({"model": "unified", "distortion": True, "tangential": True},)}
 
 
 def _jpeg(width, height, rng):
@@ -388,7 +396,8 @@ def _make(name: str, spec: _Spec, *, seed: int, n_views: int, width: int, height
         views = [_render(model, board, T, width, height, rng, env, spec.look) for T in poses]
     return FailureSet(name=name, description=spec.description, model=model, board=board, prior=prior,
                       noise_px=spec.noise_px, image_size=(int(width), int(height)), poses=poses, truth_px=truth,
-                      detections=dets, explicit=explicit, views=views, look=spec.look, seed=int(seed))
+                      detections=dets, explicit=explicit, alternatives=_ALTERNATIVES.get(name, ()), views=views,
+                      look=spec.look, seed=int(seed))
 
 
 #: Every failure set by name -> its builder ``build(*, seed, n_views, width, height, render) -> FailureSet``.
