@@ -109,9 +109,13 @@ def projection_difference(A, B, image_size: tuple[int, int], step: float | None 
         raise CompareError("the two calibrations see no common part of the image")
     R0 = _kabsch(ray_a[both], ray_b[both])
 
+    # points far along the rays (at infinity, as mrcal compares): a unit ray's point of a calibration at a
+    # relative scale (b = 1) lies inside its mirror, which B would not see
+    far = 1e6
+
     def project_b(R: NDArray) -> NDArray:
         with np.errstate(all="ignore"):
-            return np.asarray(B.project(ray_a @ R.T, check=False), dtype=float)
+            return np.asarray(B.project(far * ray_a @ R.T, check=False), dtype=float)
 
     fit = np.all(np.isfinite(project_b(R0)), axis=-1) & both
 
@@ -123,7 +127,7 @@ def projection_difference(A, B, image_size: tuple[int, int], step: float | None 
     sol = least_squares(resid, rv0, method="lm" if fit.sum() * 2 >= 3 else "trf", x_scale=1e-3)
     R = Rotation.from_rotvec(sol.x).as_matrix()
     with np.errstate(all="ignore"):
-        qb = np.asarray(B.project(ray_a @ R.T), dtype=float)
+        qb = np.asarray(B.project(far * ray_a @ R.T), dtype=float)
     diff = np.linalg.norm(qb - q, axis=-1)
     return ProjectionDiff(q=q, diff_px=diff, R=R, rotation_deg=float(np.degrees(np.linalg.norm(sol.x))),
                           step=step, image_size=(int(image_size[0]), int(image_size[1])))

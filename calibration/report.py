@@ -10,7 +10,17 @@ them by relative path and fetches nothing, so the folder can be moved or zipped 
 * ``coverage.png``: where the used corners lie in polar coordinates around the principal point
   (azimuth, radius in px), on a grid of sectors of the usable annulus between the hole and the rim.
   Empty cells are hatched, and the page says where to put the board next.
+* ``uncertainty.png``: the projection uncertainty over the image (:mod:`panocal.calibration.uncertainty`).
+* ``halves.png``: the used views split into two halves (alternate views), each refitted with the same
+  model, and the difference in projection between the two after the best-fitting rotation
+  (:mod:`panocal.calibration.halves`), with its median and 90th percentile.
 * ``view_NNN.png`` (with ``images=``): thumbnails of the views with their detected corners.
+
+The page shows the model family's own numbers (:func:`parameter_rows`): a hyperbolic mirror's a, b,
+e, b/a and the lens' f; a paraboloid's h and its telecentric lens' magnification; for the generic
+central (unified) model only xi, gamma, the principal point and the distortion, with no mirror numbers.
+The model selection (``CalibResult.selection``) is a table of every candidate tried, the chosen one
+marked, and the reasons; without one, the user's flags forced the model.
 
 :func:`coverage` computes that grid and its hints on its own, so the calibration pipeline can use it
 to refuse a set of views that leaves part of the mirror unconstrained.
@@ -38,12 +48,14 @@ from panocal.calibration.coverage import (  # noqa: F401  (re-exported: the repo
 )
 from panocal.calibration.coverage import used_corners as _used_corners
 from panocal.calibration.coverage import view_arrays as _view_arrays
+from panocal.calibration.halves import HalfSplit, half_split  # noqa: F401  (re-exported: the report's halves)
 from panocal.errors import ParameterError
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
 from panocal.io.calibfile import RELATIVE_UNIT
 from panocal.report import agg_figure, html_page, img_tag, table_html
 
-__all__ = ["Coverage", "coverage", "coverage_from_points", "image_direction", "parameter_rows", "write_report"]
+__all__ = ["Coverage", "HalfSplit", "coverage", "coverage_from_points", "half_split", "image_direction",
+           "parameter_rows", "write_report"]
 
 #: Colours shared by the plots.
 _C_INLIER = "#1f5fa8"
@@ -83,10 +95,7 @@ def _draw_circles(ax, result: CalibResult) -> None:
         return
     from matplotlib.patches import Circle
 
-    try:
-        r_rim = float(m.rim_image_radius) if m.rim_radius is not None else None
-    except Exception:
-        r_rim = None
+    r_rim = _rim_image_radius(m)
     if r_rim:
         ax.add_patch(Circle((m.cx, m.cy), r_rim, fill=False, ls="--", lw=1.2, color=_C_RIM, label="mirror rim"))
     if m.hole_radius:
@@ -379,6 +388,64 @@ _PARAM_DOC = {
 }
 
 
+#: the paraboloid's parameters: a paraboloidal mirror z = (x² + y²) / (2h) - h/2 seen by a telecentric lens
+_PARABOLOID_DOC = {
+    "h": ("m", ("mirror parameter: its radius at the focus's height, "
+               "z = (x\N{SUPERSCRIPT TWO} + y\N{SUPERSCRIPT TWO}) / 2h - h/2")),
+    "magnification": ("px/m", "magnification of the telecentric (orthographic) lens"),
+    "gamma": ("px", "unified-model focal length, magnification x h"),
+    "xi": ("1", "unified-model mirror parameter (cv2.omnidir xi): 1 for every paraboloid"),
+    "cx": ("px", "principal point x"),
+    "cy": ("px", "principal point y"),
+    "rim_radius": ("m", "mirror rim radius"),
+    "rim_image_radius": ("px", "image radius of the rim"),
+    "hole_radius": ("px", "image radius of the lens' own reflection"),
+    "k1": ("1", "radial distortion (unified plane)"), "k2": ("1", "radial distortion (unified plane)"),
+    "p1": ("1", "tangential distortion (unified plane)"), "p2": ("1", "tangential distortion (unified plane)"),
+}
+
+#: the unified model's parameters: a generic central camera, no mirror
+_UNIFIED_DOC = {
+    "xi": ("1", "Mei's unified-model parameter (cv2.omnidir xi), not a mirror's shape"),
+    "gamma": ("px", "unified-model focal length"),
+    "cx": ("px", "principal point x"),
+    "cy": ("px", "principal point y"),
+    "rim_radius": ("px", "image radius of the edge of the field of view (the rim circle)"),
+    "hole_radius": ("px", "image radius of the blind centre (the lens' own reflection)"),
+    "k1": ("1", "radial distortion (cv2.omnidir's, unified plane)"),
+    "k2": ("1", "radial distortion (cv2.omnidir's, unified plane)"),
+    "p1": ("1", "tangential distortion (cv2.omnidir's, unified plane)"),
+    "p2": ("1", "tangential distortion (cv2.omnidir's, unified plane)"),
+}
+
+#: what each family is, in one phrase (the summary's model row)
+_FAMILY_PHRASE = {
+    "hyperbolic": "a hyperbolic mirror seen by a pinhole lens at its second focus",
+    "paraboloid": "a paraboloidal mirror seen by a telecentric (orthographic) lens",
+    "unified": "a generic central model (Mei's unified model with distortion, as cv2.omnidir): "
+               "it maps rays to pixels and claims no mirror, so it has no mirror numbers",
+}
+
+#: the numbers of a mirror that only some families have: never shown for the others
+_MIRROR_ONLY = {"hyperbolic": {"h", "magnification"},
+                "paraboloid": {"a", "b", "e", "b_over_a", "f", "tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z"},
+                "unified": {"a", "b", "e", "b_over_a", "f", "h", "magnification", "rim_image_radius",
+                            "tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z"}}
+
+#: a paraboloid's length unit at a relative scale
+PARABOLOID_RELATIVE_UNIT = "relative (h = 1)"
+
+
+def _family(model) -> str:
+    """``"hyperbolic"``, ``"paraboloid"`` or ``"unified"`` (a model of another name counts as hyperbolic)."""
+    name = getattr(model, "name", "hyperbolic")
+    return name if name in _FAMILY_PHRASE else "hyperbolic"
+
+
+def _family_doc(family: str) -> dict[str, tuple[str, str]]:
+    return {"paraboloid": _PARABOLOID_DOC, "unified": _UNIFIED_DOC}.get(family, _PARAM_DOC)
+
+
 def _relative_scale(result: CalibResult) -> bool:
     return "relative" in (result.scale or "").lower()
 
@@ -388,60 +455,110 @@ def _rim_given(result: CalibResult) -> bool:
     return not _relative_scale(result) and "rim_radius = " in (result.scale or "")
 
 
+def _rim_image_radius(m) -> float | None:
+    try:
+        return float(m.rim_image_radius) if m.rim_radius is not None else None
+    except Exception:  # a rim the model cannot image (e.g. beyond its field of view)
+        return None
+
+
 def _param_values(result: CalibResult) -> dict[str, float | None]:
+    """Every parameter the result's model family has, by name (None where an option is unset)."""
     m = result.model
     if m is None:
         return {}
+    family = _family(m)
     xi, gamma = m.to_unified()
-    vals: dict[str, float | None] = {"xi": xi, "b_over_a": m.b / m.a, "f": m.f, "cx": m.cx, "cy": m.cy,
-                                     "gamma": gamma, "a": m.a, "b": m.b, "e": m.e, "rim_radius": m.rim_radius}
-    try:
-        vals["rim_image_radius"] = float(m.rim_image_radius) if m.rim_radius is not None else None
-    except Exception:
-        vals["rim_image_radius"] = None
+    vals: dict[str, float | None] = {"xi": xi}
+    if family == "hyperbolic":
+        vals.update({"b_over_a": m.b / m.a, "f": m.f})
+    vals.update({"cx": m.cx, "cy": m.cy, "gamma": gamma})
+    if family == "hyperbolic":
+        vals.update({"a": m.a, "b": m.b, "e": m.e})
+    elif family == "paraboloid":
+        vals.update({"h": m.h, "magnification": m.magnification})
+    vals["rim_radius"] = m.rim_radius
+    if family != "unified":
+        vals["rim_image_radius"] = _rim_image_radius(m)
     vals["hole_radius"] = m.hole_radius
-    for k, v in zip(("k1", "k2", "p1", "p2"), m.distortion):
+    for k, v in zip(("k1", "k2", "p1", "p2"), getattr(m, "distortion", ())):
         vals[k] = v
-    for k, v in zip(("tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z"), m.misalignment):
+    for k, v in zip(("tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z"), getattr(m, "misalignment", ())):
         vals[k] = v
     return vals
 
 
+def _unit(family: str, name: str, unit: str, rel: bool) -> str:
+    """The unit printed for a parameter: lengths at a relative scale in the family's relative unit."""
+    if not rel:
+        return unit
+    if family == "paraboloid":
+        if unit == "m":
+            return PARABOLOID_RELATIVE_UNIT
+        if unit == "px/m":
+            return "px per h: " + PARABOLOID_RELATIVE_UNIT
+        return unit
+    if family == "hyperbolic" and unit == "m":  # every length, the rim radius too: measured from the rim at b = 1
+        return RELATIVE_UNIT
+    return unit
+
+
+def _status(family: str, n: str, result: CalibResult, rel: bool) -> str:
+    sd = result.sigma.get(n)
+    if n in result.fixed:
+        return f"held fixed: {result.fixed[n]}"
+    if family == "hyperbolic" and n in ("a", "b", "e") and not rel:  # one datasheet value sets the size
+        return "given (datasheet)" if sd == 0 else "derived"
+    if family == "paraboloid":
+        if n == "h":
+            if rel:
+                return "set to 1 (relative scale, no datasheet value)"
+            return "given (datasheet)" if sd == 0 else "derived (datasheet scale)"
+        if n == "magnification":
+            return "derived (gamma / h)"
+        if n == "xi":
+            return "1 by the family (a paraboloid)"
+        if n == "gamma":
+            return "fitted"
+    if sd is not None:
+        return "fitted"
+    if n in ("gamma", "e", "rim_image_radius", "a", "b"):
+        return "derived"
+    if n == "rim_radius":
+        if family == "unified":
+            return "measured (rim circle)"
+        return "given (datasheet)" if _rim_given(result) else "measured (rim circle)"
+    if n == "hole_radius":
+        return "measured (lens reflection)"
+    return "fitted" if n in ("xi", "b_over_a", "f", "cx", "cy") else ""
+
+
 def parameter_rows(result: CalibResult) -> list[list[object]]:
     """The report's parameter table: [name, value, 1-sigma, unit, status, meaning] per parameter
-    (what the HTML report and the wizard show)."""
+    (what the HTML report and the wizard show), for the result's model family: a hyperbola's a, b, e,
+    b/a and f; a paraboloid's h and magnification; the unified model's xi and gamma only (no mirror)."""
     vals = _param_values(result)
+    if not vals:
+        return []
+    family = _family(result.model)
+    doc_of = _family_doc(family)
     rel = _relative_scale(result)
     optional = {"k1", "k2", "p1", "p2", "tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z",
                 "rim_radius", "rim_image_radius", "hole_radius"}
-    names = [n for n in _PARAM_DOC if n in vals]
-    names += [n for n in list(result.sigma) + list(result.fixed) if n not in names]
+    foreign = _MIRROR_ONLY[family]
+    names = [n for n in doc_of if n in vals]
+    names += [n for n in list(result.sigma) + list(result.fixed) if n not in names and n not in foreign]
     rows = []
     for n in names:
         v = vals.get(n)
         mentioned = n in result.sigma or n in result.fixed
         if n in optional and not mentioned and not v:
             continue  # an option that is off (no distortion, no hole, ...)
-        unit, doc = _PARAM_DOC.get(n, ("", ""))
-        if rel and unit == "m":  # every length, the rim radius too: measured from the rim circle at b = 1
-            unit = RELATIVE_UNIT
+        unit, doc = doc_of.get(n, _PARAM_DOC.get(n, ("", "")))
         sd = result.sigma.get(n)
-        if n in result.fixed:
-            status = f"held fixed: {result.fixed[n]}"
-        elif n in ("a", "b", "e") and not rel:  # one datasheet value sets the size; b/a the rest
-            status = "given (datasheet)" if sd == 0 else "derived"
-        elif sd is not None:
-            status = "fitted"
-        elif n in ("gamma", "e", "rim_image_radius", "a", "b"):
-            status = "derived"
-        elif n == "rim_radius":
-            status = "given (datasheet)" if _rim_given(result) else "measured (rim circle)"
-        elif n == "hole_radius":
-            status = "measured (lens reflection)"
-        else:
-            status = "fitted" if n in ("xi", "b_over_a", "f", "cx", "cy") else ""
         sd_cell: object = "\N{EM DASH}" if sd is None else (float(sd) if math.isfinite(sd) else "n/a")
-        rows.append([n, "\N{EM DASH}" if v is None else float(v), sd_cell, unit, status, doc])
+        rows.append([n, "\N{EM DASH}" if v is None else float(v), sd_cell, _unit(family, n, unit, rel),
+                     _status(family, n, result, rel), doc])
     return rows
 
 
@@ -484,7 +601,8 @@ def _summary(result: CalibResult) -> str:
     used = result.used_views
     n_inl = sum(int(_view_arrays(v)[2].sum()) for v in used)
     n_det = sum(len(_view_arrays(v)[0]) for v in used)
-    facts: list[list[object]] = [["model", result.model.name if result.model is not None else "(none)"]]
+    m = result.model
+    facts: list[list[object]] = [["model", f"{m.name}: {_FAMILY_PHRASE[_family(m)]}" if m is not None else "(none)"]]
     if result.rms_px is not None:
         facts.append(["rms reprojection error (px)", float(result.rms_px)])
     facts.append(["views used", f"{len(used)} of {len(result.views)}"])
@@ -510,10 +628,108 @@ def _parameters(result: CalibResult) -> str:
     if result.fixed:
         items = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in result.fixed.items())
         out += f"<p>Held fixed:</p><ul>{items}</ul>"
-    note = result.scale or "not stated"
-    out += (f"<p><b>Scale:</b> {html.escape(note)}. Images determine only the mirror's shape b/a (equivalently xi), "
-            "f, cx and cy; the absolute size of a, b and e comes from a datasheet value (SPEC §2).</p>")
+    note = html.escape(result.scale or "not stated")
+    family = _family(result.model)
+    if family == "hyperbolic":
+        out += (f"<p><b>Scale:</b> {note}. Images determine only the mirror's shape b/a (equivalently xi), "
+                "f, cx and cy; the absolute size of a, b and e comes from a datasheet value (SPEC §2).</p>")
+    elif family == "paraboloid":
+        out += (f"<p><b>Scale:</b> {note}. A paraboloidal mirror seen by a telecentric lens is central with xi = 1: "
+                "images determine gamma = magnification \N{MULTIPLICATION SIGN} h, cx and cy, not h and the "
+                "magnification apart; the absolute h comes from a datasheet value (the rim radius), and without one "
+                "h = 1 and the magnification is in px per h.</p>")
+    else:
+        out += ("<p><b>A generic central model, not a mirror.</b> The unified model (Mei's, exactly as "
+                "cv2.omnidir: xi, gamma, cx, cy and its distortion) says where each ray lands in the image, which "
+                "is what the panorama, the rigs and the reconstruction need. It claims no mirror: there are no "
+                "mirror numbers (no size, shape or focal length of a mirror and lens), and xi and gamma are not "
+                "those of any physical mirror. The rim and hole radii are image radii (px). The calibrator uses "
+                "this model when neither a hyperbolic mirror with a pinhole nor a paraboloid with a telecentric "
+                "lens fits the views.</p>")
     return out + _correlations(result)
+
+
+def _num_cell(v: object, fmt: str) -> str:
+    """A right-aligned number cell; an em dash for None, "n/a" for what is not a finite number."""
+    if v is None:
+        return '<td class="num">\N{EM DASH}</td>'
+    if isinstance(v, int) and not isinstance(v, bool) and fmt == "d":
+        return f'<td class="num">{v:d}</td>'
+    try:
+        x = float(v)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return '<td class="num">n/a</td>'
+    return f'<td class="num">{format(x, fmt)}</td>' if math.isfinite(x) else '<td class="num">n/a</td>'
+
+
+def _significance(sig: object) -> str:
+    """``"k1 48.2σ, k2 3.1σ"``: each added term's |value| / sigma."""
+    if not isinstance(sig, Mapping) or not sig:
+        return "\N{EM DASH}"
+    parts = []
+    for name, v in sig.items():
+        try:
+            x = float(v)
+        except (TypeError, ValueError):
+            x = math.nan
+        parts.append(f"{name} {x:.1f}\N{GREEK SMALL LETTER SIGMA}" if math.isfinite(x) else f"{name} n/a")
+    return ", ".join(parts)
+
+
+_STATUS_STYLE = {"ok": "color:#0a7d28", "failed": "color:#b00020", "unphysical": "color:#b00020",
+                 "not tried": "color:#777777"}
+
+
+def _selection(result: CalibResult) -> str:
+    """The model selection (``result.selection``): every candidate tried, the chosen one marked, and
+    the reasons; without a selection, that the user's flags forced the model."""
+    sel = result.selection
+    if not isinstance(sel, Mapping):
+        model = result.model.name if result.model is not None else "the model"
+        return (f"<p>Model forced by the user's flags: {html.escape(model)} with the terms the flags asked for; "
+                "no other model was tried. Without model flags, <code>panocal calibrate</code> tries the "
+                "hyperbolic, paraboloid and unified families with their optional terms and keeps a term only "
+                "where held-out views support it.</p>")
+    chosen = str(sel.get("chosen", ""))
+    criterion = sel.get("criterion")
+    folds = sel.get("folds")
+    out = ""
+    if criterion or folds:
+        out += "<p><b>Criterion:</b> " + html.escape(str(criterion or "not stated"))
+        if (isinstance(folds, (int, float)) and not isinstance(folds, bool) and math.isfinite(folds) and folds > 0
+                and "fold" not in str(criterion)):
+            out += f" (held-out rms from {int(folds)}-fold cross-validation over views)"
+        out += ".</p>"
+    head = ("model", "status", "rms (px)", "held-out rms (px)", "BIC", "parameters",
+            "significance of its added terms (|value| / 1-sigma)", "note")
+    rows = []
+    candidates = sel.get("candidates")
+    for c in candidates if isinstance(candidates, (list, tuple)) else []:
+        if not isinstance(c, Mapping):
+            continue
+        label = str(c.get("label", "?"))
+        status = str(c.get("status", ""))
+        is_chosen = label == chosen
+        n_params = c.get("n_params")
+        counted = isinstance(n_params, (int, float)) and not isinstance(n_params, bool) and math.isfinite(n_params)
+        n_cell = _num_cell(int(n_params) if counted else None, "d")  # a count: no decimals
+        cells = [f"<td>{html.escape(label)}" + (" <b>(chosen)</b>" if is_chosen else "") + "</td>",
+                 f'<td style="{_STATUS_STYLE.get(status, "")}">{html.escape(status)}</td>',
+                 _num_cell(c.get("rms_px"), ".4g"), _num_cell(c.get("cv_rms_px"), ".4g"),
+                 _num_cell(c.get("bic"), ".1f"), n_cell, f"<td>{html.escape(_significance(c.get('significance')))}</td>",
+                 f"<td>{html.escape(str(c.get('note') or ''))}</td>"]
+        attrs = ' class="chosen" style="background:#e3f3e6;font-weight:600"' if is_chosen else ""
+        rows.append(f"<tr{attrs}>" + "".join(cells) + "</tr>")
+    if rows:
+        out += ('<div class="scroll"><table><thead><tr>' + "".join(f"<th>{html.escape(h)}</th>" for h in head) +
+                "</tr></thead><tbody>" + "".join(rows) + "</tbody></table></div>")
+    else:
+        out += "<p>No candidate model is recorded.</p>"
+    out += f"<p><b>Chosen:</b> {html.escape(chosen) if chosen else 'none'}.</p>"
+    reasons = sel.get("reasons")
+    if isinstance(reasons, (list, tuple)) and reasons:
+        out += "<p><b>Why:</b></p><ul>" + "".join(f"<li>{html.escape(str(r))}</li>" for r in reasons) + "</ul>"
+    return out
 
 
 # =============================================================================================
@@ -526,10 +742,18 @@ def _uncertainty_section(result: CalibResult, path: Path) -> str | None:
 
     if result.model is None or result.image_size is None:
         return None
+    family = _family(result.model)
     try:
         png, caption = plot_uncertainty(result, path)
     except ParameterError:
         return None
+    except (ArithmeticError, AttributeError, TypeError, ValueError) as exc:
+        if family == "hyperbolic":
+            raise
+        # the map propagates the hyperbolic parameterisation; another family's parameters may not fit it
+        return (f"<p>The projection-uncertainty map is not available for the {html.escape(family)} model: "
+                "its propagation of the covariance does not take this family's parameters "
+                f"({html.escape(type(exc).__name__)}).</p>")
     body = f"<figure>{img_tag(png.name, 'projection uncertainty', '100%')}<figcaption>{html.escape(caption)}" \
            "</figcaption></figure>"
     warning = coverage_warning(result, report=None)
@@ -538,9 +762,53 @@ def _uncertainty_section(result: CalibResult, path: Path) -> str | None:
     return body
 
 
+def _views_list(result: CalibResult, indices: list[int]) -> str:
+    return ", ".join(f"{k} ({html.escape(result.views[k].file)})" for k in indices)
+
+
+def _halves_section(result: CalibResult, path: Path, prior=None) -> str | None:
+    """The two halves of the used views, each refitted, and the map of their difference
+    (:mod:`panocal.calibration.halves`); None without a model (nothing to split)."""
+    from panocal.calibration.halves import MIN_VIEWS, half_split, plot_half_split
+
+    if result.model is None:
+        return None
+    split = half_split(result, prior=prior)
+    if split.reason is not None:
+        return (f"<p><b>Skipped:</b> {html.escape(split.reason)}.</p><p>With at least {MIN_VIEWS} used views the "
+                "report splits them into two halves (alternate views), refits each with the same model and maps "
+                "where the two disagree.</p>")
+    png = plot_half_split(split, result, path)
+    a, b = split.results
+    rows = [["median difference", f"{split.median_px:.3g} px"], ["90th percentile", f"{split.p90_px:.3g} px"],
+            ["max", f"{split.max_px:.3g} px"], ["fitted rotation between the halves", f"{split.rotation_deg:.4f} deg"],
+            ["pixels compared", str(int(np.isfinite(split.diff.diff_px).sum()))],
+            ["half A", f"{len(split.indices[0])} views, rms {a.rms_px:.3g} px"],
+            ["half B", f"{len(split.indices[1])} views, rms {b.rms_px:.3g} px"]]
+    rms = result.rms_px if result.rms_px is not None and math.isfinite(result.rms_px) else None
+    verdict = ""
+    if rms is not None:
+        verdict = (f" For comparison, the calibration's rms reprojection error is {rms:.3g} px. Where the boards "
+                   "went, a difference of the order of the corners' noise says that either half alone gives the same "
+                   "camera; one many times larger says that the calibration depends on which views it got (too few "
+                   "views, or a model that fits each set of views differently).")
+    caption = ("The used views are split into two halves, alternate views in input order (A: the 1st, 3rd, 5th, "
+               "... used view; B: the 2nd, 4th, ...), and each half is refitted with the same model family and "
+               "terms. The map is |project_B(R ray_A(q)) − q| (px) over A's valid image area, after "
+               "the rotation R that best maps A's rays onto B's (a camera turned on its mount is no change of "
+               "calibration), as panocal compare does for two files. Dots: each half's corners; where no board "
+               "went the difference is extrapolation.")
+    return (f"<p>Two halves: median {split.median_px:.3g} px, 90 % {split.p90_px:.3g} px over the image.{verdict}</p>"
+            + table_html(["figure", "value"], rows)
+            + f"<figure>{img_tag(png.name, 'difference in projection between the two halves', '860px')}"
+              f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+            + f"<details><summary>Views of each half</summary><p>A: {_views_list(result, split.indices[0])}</p>"
+              f"<p>B: {_views_list(result, split.indices[1])}</p></details>")
+
+
 def write_report(result: CalibResult, out_dir: str | os.PathLike, *, images: Mapping[str, ArrayLike] | None = None,
                  title: str | None = None, max_thumbnails: int = 24,
-                 coverage_grid: tuple[int, int] = (8, 3)) -> Path:
+                 coverage_grid: tuple[int, int] = (8, 3), prior=None, compare_halves: bool = True) -> Path:
     """Write ``index.html`` and its PNG plots for a calibration result into ``out_dir``.
 
     Parameters
@@ -554,6 +822,10 @@ def write_report(result: CalibResult, out_dir: str | os.PathLike, *, images: Map
     title : page title (default ``"Calibration report"``).
     max_thumbnails : at most this many thumbnails.
     coverage_grid : (n_azimuth, n_radius) of the coverage grid.
+    prior : the :class:`~panocal.calibration.fit.MirrorPrior` the calibration used, for the refits of
+        the two halves of the views (default: what the result implies, see
+        :func:`panocal.calibration.halves.half_split`).
+    compare_halves : refit each half of the used views and map their difference (``halves.png``).
 
     Returns
     -------
@@ -562,7 +834,8 @@ def write_report(result: CalibResult, out_dir: str | os.PathLike, *, images: Map
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     title = title or "Calibration report"
-    sections: list[tuple[str, str]] = [("Summary", _summary(result)), ("Parameters", _parameters(result))]
+    sections: list[tuple[str, str]] = [("Summary", _summary(result)), ("Model selection", _selection(result)),
+                                       ("Parameters", _parameters(result))]
 
     res = _plot_residuals(result, out / "residuals.png")
     if res is not None:
@@ -596,6 +869,10 @@ def write_report(result: CalibResult, out_dir: str | os.PathLike, *, images: Map
     unc = _uncertainty_section(result, out / "uncertainty.png")
     if unc is not None:
         sections.append(("Projection uncertainty", unc))
+
+    halves = _halves_section(result, out / "halves.png", prior) if compare_halves else None
+    if halves is not None:
+        sections.append(("Two halves of the views", halves))
 
     sections.append(("Views", _views_table(result) if result.views else "<p>No views.</p>"))
 
