@@ -23,9 +23,9 @@ def test_every_set_the_issue_names_is_there():
 
 @pytest.mark.parametrize("name", ALL)
 def test_deterministic_per_seed(name):
-    a = make_set(name, seed=4, n_views=5, width=640, height=640)
-    b = make_set(name, seed=4, n_views=5, width=640, height=640)
-    c = make_set(name, seed=5, n_views=5, width=640, height=640)
+    a = make_set(name, seed=4, n_views=4)
+    b = make_set(name, seed=4, n_views=4)
+    c = make_set(name, seed=5, n_views=4)
     assert a.model == b.model and a.prior == b.prior and a.explicit == b.explicit
     np.testing.assert_array_equal(a.poses, b.poses)
     for da, db in zip(a.detections, b.detections):
@@ -77,6 +77,8 @@ def test_each_set_has_its_failure_mode():
     rim = s.model.project([math.cos(s.model.rim_elevation) * (1 - 1e-9), 0.0, math.sin(s.model.rim_elevation)],
                           check=False)
     assert rim[0] - s.model.cx == pytest.approx(0.96 * 640, rel=0.02)
+    # without a datasheet b/a the hyperbola cannot hold xi with free distortion: the unified model is the alternative
+    assert s.alternatives == ({"model": "unified", "distortion": True, "tangential": True},)
 
     s = make_set("jpeg-lowcontrast-vignetting", seed=0, n_views=4)
     assert s.look.jpeg_quality == 60 and s.look.contrast == 0.3 and s.look.effects.vignetting == 0.6
@@ -110,11 +112,13 @@ def _subpix_error(img, truth):
 
 @pytest.mark.parametrize("name", ALL)
 def test_rendered_corners_match_the_truth_within_the_noise(name):
-    s = make_set(name, seed=1, n_views=2, width=512, height=512, render=True)
+    # ChArUco's markers sit 1/8 square from each corner and pull cornerSubPix off it in small images
+    size = 640 if name == "rim-cut" else 448
+    s = make_set(name, seed=1, n_views=2, width=size, height=size, render=True)
     assert list(s.images) == [d.file for d in s.detections]
     err = []
     for view, det, truth in zip(s.views, s.detections, s.truth_px):
-        assert view.image.shape == (512, 512) and view.image.dtype == np.uint8
+        assert view.image.shape == (size, size) and view.image.dtype == np.uint8
         np.testing.assert_array_equal(view.corner_ids[view.visible], det.ids)
         np.testing.assert_allclose(view.corners_px[view.visible], truth, atol=1e-9)
         err.append(_subpix_error(view.image, truth))
