@@ -87,7 +87,7 @@ def _prior_of(result: CalibResult):
     m = result.model
     if getattr(m, "name", "") != "hyperbolic":
         return MirrorPrior()
-    ratio = m.b / m.a if "datasheet" in str(result.fixed.get("xi", "")) else None
+    ratio = m.b / m.a if str(result.fixed.get("xi", "")).startswith("from the datasheet") else None
     return MirrorPrior(b=None if result.relative else float(m.b), b_over_a=ratio)
 
 

@@ -277,3 +277,17 @@ def test_calibrate_command_report_has_the_selection_and_the_halves(tmp_path):
     assert 'src="halves.png"' in halves and (tmp_path / "rep" / "halves.png").is_file()
     median = float(re.search(r"median ([0-9.eE+-]+) px", halves).group(1))
     assert math.isfinite(median) and median < 2.0
+
+
+def test_refits_keep_the_datasheet_shape_but_not_a_held_xi():
+    """xi held at the distortion-free fit's value is each half's own to find; xi from the datasheet's
+    b/a is the same for both halves."""
+    from panocal.calibration.halves import _prior_of
+
+    cam = default_camera()
+    held = _result(cam, [], fixed={"xi": "held at 0.908, the value of the distortion-free fit: ...; give the "
+                                         "datasheet's b/a (--mirror-ratio) to fix xi from the mirror instead"})
+    assert _prior_of(held).b_over_a is None and _prior_of(held).b == pytest.approx(cam.b)
+    given = _result(cam, [], fixed={"xi": "from the datasheet b/a = 0.833333 (xi = 0.908)"},
+                    scale="relative: a, b, e are given relative to b = 1")
+    assert _prior_of(given).b_over_a == pytest.approx(cam.b / cam.a) and _prior_of(given).b is None
