@@ -1,4 +1,9 @@
-"""Export a calibrated :class:`~panocal.models.HyperbolicCamera` to OpenCV (cv2.omnidir) and COLMAP.
+"""Export a calibrated catadioptric camera (any family: :class:`~panocal.models.HyperbolicCamera`,
+:class:`~panocal.models.ParaboloidCamera`, :class:`~panocal.models.UnifiedCamera`) to OpenCV
+(cv2.omnidir), COLMAP, OCamCalib and Kalibr.
+
+Every family converts to Mei's unified model through its ``opencv_params()``, the common path of
+every export here.
 
 Both targets use Mei's unified model (SPEC §2) in the *OpenCV frame*: a point goes in as
 ``p_cv = S_cv_mirror @ p_mirror`` with ``S_cv_mirror = diag(1, 1, -1)``, a reflection (the OpenCV
@@ -8,7 +13,7 @@ the OpenCV file carries the matrix and a note, and this docstring is the COLMAP 
 * :func:`export_opencv` writes a ``cv2.FileStorage`` YAML with ``K`` (3, 3), ``xi`` (1, 1), ``D`` (1, 4)
   (omnidir's k1, k2, p1, p2), ``image_width``, ``image_height``, ``S_cv_mirror`` (3, 3) and a ``frame``
   note; :func:`read_opencv` reads it back. Lens distortion is exported exactly (rescaled, see
-  :meth:`~panocal.models.HyperbolicCamera.opencv_params`).
+  each model's ``opencv_params()``).
 * :func:`export_colmap` writes a COLMAP text model (``cameras.txt`` plus the empty ``images.txt``,
   ``points3D.txt``, ``rigs.txt``, ``frames.txt``) holding one EUCM camera; :func:`read_colmap`
   reads the camera back. COLMAP puts pixel (0, 0) at the top-left *corner* of the image, so its
@@ -34,7 +39,7 @@ from numpy.typing import NDArray
 
 from panocal.errors import CalibrationFileError, ParameterError
 from panocal.io.atomic import atomic_write_text
-from panocal.models import HyperbolicCamera
+from panocal.models import CameraModel, HyperbolicCamera
 from panocal.models.hyperbolic import S_cv_mirror
 
 __all__ = ["OPENCV_FRAME_NOTE", "P_ocam_mirror", "export_colmap", "export_kalibr", "export_ocamcalib", "export_opencv",
@@ -47,7 +52,7 @@ OPENCV_FRAME_NOTE = (
     "rays returned by omnidir map back as d_mirror = S_cv_mirror @ d_cv. The mirror frame has its origin at the "
     "mirror focus and +z along the mirror axis away from the lens. Pixel (0, 0) is the centre of the top-left "
     "pixel. The unified model also images directions the mirror does not reflect: use only pixels between "
-    "hole_radius_px and rim_radius_px from (cx, cy). See panocal HyperbolicCamera.opencv_params."
+    "hole_radius_px and rim_radius_px from (cx, cy). See panocal's opencv_params of the model."
 )
 
 
@@ -63,11 +68,18 @@ def _check_size(fn: str, image_size) -> tuple[int, int]:
     return w, h
 
 
-def _check_model(fn: str, model) -> HyperbolicCamera:
-    if not isinstance(model, HyperbolicCamera):
-        raise ParameterError(f"{fn}: model must be a HyperbolicCamera, got {type(model).__name__}")
-    if any(model.misalignment):
-        raise ParameterError(f"{fn}: the model has a lens misalignment {model.misalignment} (rx, ry, tx, ty, tz), "
+def _check_catadioptric(fn: str, model) -> None:
+    """ParameterError unless ``model`` converts to the unified model (a catadioptric family)."""
+    if not (isinstance(model, CameraModel) and callable(getattr(model, "opencv_params", None))):
+        raise ParameterError(f"{fn}: model must be a catadioptric camera model (hyperbolic, paraboloid or unified), "
+                             f"got {type(model).__name__}")
+
+
+def _check_model(fn: str, model) -> CameraModel:
+    _check_catadioptric(fn, model)
+    misalignment = tuple(getattr(model, "misalignment", ()))
+    if any(misalignment):
+        raise ParameterError(f"{fn}: the model has a lens misalignment {misalignment} (rx, ry, tx, ty, tz), "
                              "which makes it non-central; the unified model has no equivalent. "
                              "Refit with the misalignment held at zero to export it.")
     return model
@@ -76,12 +88,12 @@ def _check_model(fn: str, model) -> HyperbolicCamera:
 # ---------------------------------------------------------------------------------------------
 # OpenCV
 # ---------------------------------------------------------------------------------------------
-def export_opencv(model: HyperbolicCamera, path: str | os.PathLike, image_size: tuple[int, int]) -> Path:
+def export_opencv(model: CameraModel, path: str | os.PathLike, image_size: tuple[int, int]) -> Path:
     """Write the model's cv2.omnidir parameters as an OpenCV FileStorage YAML file (atomically).
 
     Parameters
     ----------
-    model : a central :class:`~panocal.models.HyperbolicCamera` (distortion allowed).
+    model : a central catadioptric model of any family (distortion allowed).
     path : output file; ``.yaml`` or ``.yml`` (``.xml`` and ``.json`` also work: FileStorage picks
         the format from the name).
     image_size : (width, height) of the mirror images, px.
@@ -92,8 +104,10 @@ def export_opencv(model: HyperbolicCamera, path: str | os.PathLike, image_size: 
 
     Nodes: ``K`` (3, 3) px, ``xi`` (1, 1), ``D`` (1, 4) omnidir's (k1, k2, p1, p2), ``image_width``,
     ``image_height`` (px), ``S_cv_mirror`` (3, 3), ``frame`` (how to use them), and for reference
-    ``model`` (``"hyperbolic"``), ``mirror_a``, ``mirror_b`` (the model's length unit), ``f`` (px),
-    ``rim_radius_px`` and ``hole_radius_px`` (the usable annulus, px; 0 when unknown / none).
+    ``model`` (the family's name), its own parameters (a mirror dimension as ``mirror_<name>`` in
+    the model's length unit, e.g. ``mirror_a``, ``mirror_b``, ``mirror_h``; a camera one under its
+    name, e.g. ``f``, ``magnification``, ``gamma``), ``rim_radius_px`` and ``hole_radius_px`` (the
+    usable annulus, px; 0 when unknown / none).
 
     Raises
     ------
@@ -117,9 +131,9 @@ def export_opencv(model: HyperbolicCamera, path: str | os.PathLike, image_size: 
     ocv = model.opencv_params()
     fs = cv2.FileStorage(path.name, cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY)
     if path.suffix.lower() in (".yaml", ".yml"):
-        fs.writeComment("panocal: hyperbolic catadioptric camera as cv2.omnidir parameters (K, xi, D).")
+        fs.writeComment(f"panocal: {model.name} catadioptric camera as cv2.omnidir parameters (K, xi, D).")
         fs.writeComment("Project with cv2.omnidir.projectPoints(S_cv_mirror @ p_mirror, rvec=0, tvec=0, K, xi, D).")
-    fs.write("model", "hyperbolic")
+    fs.write("model", model.name)
     fs.write("K", ocv["K"])
     fs.write("xi", ocv["xi"])
     fs.write("D", ocv["D"])
@@ -127,13 +141,25 @@ def export_opencv(model: HyperbolicCamera, path: str | os.PathLike, image_size: 
     fs.write("image_height", h)
     fs.write("S_cv_mirror", ocv["S_cv_mirror"])
     fs.write("frame", OPENCV_FRAME_NOTE)
-    fs.write("mirror_a", float(model.a))
-    fs.write("mirror_b", float(model.b))
-    fs.write("f", float(model.f))
+    for key, value in _reference_values(model).items():
+        fs.write(key, value)
     fs.write("rim_radius_px", float(model.rim_image_radius) if model.rim_radius is not None else 0.0)
     fs.write("hole_radius_px", float(model.hole_radius or 0.0))
     text = fs.releaseAndGetString()
     return atomic_write_text(path, text)
+
+
+def _reference_values(model) -> dict[str, float]:
+    """The model's own fitted parameters for an OpenCV file: ``mirror_<name>`` for a mirror dimension,
+    the name for a camera one (cx, cy and xi are in K and xi already)."""
+    sections = {f.name: f.metadata["section"] for f in model.fields_info()}
+    return {(f"mirror_{n}" if sections[n] == "mirror" else n): float(getattr(model, n))
+            for n in model.param_names() if n not in ("cx", "cy", "xi")}
+
+
+#: the reference values :func:`read_opencv` reads back when present
+_REFERENCE_KEYS = ("mirror_a", "mirror_b", "mirror_h", "f", "magnification", "gamma", "rim_radius_px",
+                   "hole_radius_px")
 
 
 def read_opencv(path: str | os.PathLike) -> dict[str, Any]:
@@ -143,8 +169,8 @@ def read_opencv(path: str | os.PathLike) -> dict[str, Any]:
     -------
     dict with ``K`` (3, 3), ``xi`` (1, 1), ``D`` (1, 4) float arrays, ``image_size`` (width, height)
     or None, ``S_cv_mirror`` (3, 3) (diag(1, 1, -1) if the file has none), ``frame`` (str or None),
-    and whichever of ``model``, ``mirror_a``, ``mirror_b``, ``f``, ``rim_radius_px``,
-    ``hole_radius_px`` the file holds.
+    and whichever of ``model``, ``mirror_a``, ``mirror_b``, ``mirror_h``, ``f``, ``magnification``,
+    ``gamma``, ``rim_radius_px``, ``hole_radius_px`` the file holds.
 
     Raises
     ------
@@ -189,7 +215,7 @@ def read_opencv(path: str | os.PathLike) -> dict[str, Any]:
         mn = fs.getNode("model")
         if not mn.empty():
             out["model"] = mn.string()
-        for key in ("mirror_a", "mirror_b", "f", "rim_radius_px", "hole_radius_px"):
+        for key in _REFERENCE_KEYS:
             node = fs.getNode(key)
             if not node.empty():
                 out[key] = float(node.real())
@@ -201,13 +227,13 @@ def read_opencv(path: str | os.PathLike) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 # COLMAP
 # ---------------------------------------------------------------------------------------------
-def export_colmap(model: HyperbolicCamera, out_dir: str | os.PathLike, image_size: tuple[int, int], *,
+def export_colmap(model: CameraModel, out_dir: str | os.PathLike, image_size: tuple[int, int], *,
                   camera_id: int = 1) -> list[Path]:
     """Write the model as a COLMAP text model holding one EUCM camera.
 
     Parameters
     ----------
-    model : an ideal :class:`~panocal.models.HyperbolicCamera` (no distortion, no misalignment).
+    model : an ideal catadioptric model of any family (no distortion, no misalignment).
     out_dir : folder for the text model (created if needed); existing files of the same names are
         replaced, each atomically.
     image_size : (width, height) of the mirror images, px.
@@ -315,11 +341,10 @@ def read_colmap(path: str | os.PathLike, camera_id: int | None = None):
 P_ocam_mirror = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _check_radial(fn: str, model, what: str) -> HyperbolicCamera:
-    """``model`` if it is a HyperbolicCamera with no lens tilt or offset; else ParameterError naming what is lost."""
-    if not isinstance(model, HyperbolicCamera):
-        raise ParameterError(f"{fn}: model must be a HyperbolicCamera, got {type(model).__name__}")
-    rx, ry, tx, ty, tz = model.misalignment
+def _check_radial(fn: str, model, what: str) -> CameraModel:
+    """``model`` if it is a catadioptric model with no lens tilt or offset; else ParameterError naming what is lost."""
+    _check_catadioptric(fn, model)
+    rx, ry, tx, ty, tz = tuple(getattr(model, "misalignment", ())) or (0.0,) * 5
     if rx or ry:
         raise ParameterError(f"{fn}: the model has a lens tilt (rx, ry) = ({rx:g}, {ry:g}) rad, which {what} "
                              "cannot hold (it would be lost); refit without --tilt to export it")
@@ -330,7 +355,7 @@ def _check_radial(fn: str, model, what: str) -> HyperbolicCamera:
     return model
 
 
-def _radial_range(model: HyperbolicCamera, w: int, h: int) -> tuple[float, float]:
+def _radial_range(model: CameraModel, w: int, h: int) -> tuple[float, float]:
     """Image radii (px) from (cx, cy) that see the mirror: from the hole to the rim, within the image."""
     corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
     r_max = float(np.max(np.hypot(corners[:, 0] - model.cx, corners[:, 1] - model.cy)))
@@ -341,7 +366,7 @@ def _radial_range(model: HyperbolicCamera, w: int, h: int) -> tuple[float, float
     return r_min, r_max
 
 
-def _elevation_profile(model: HyperbolicCamera, r: NDArray) -> NDArray:
+def _elevation_profile(model: CameraModel, r: NDArray) -> NDArray:
     """Elevation (rad) of the ray seen at image radius ``r`` (n,) px: atan(z / |(x, y)|) of the mirror-frame
     direction, along +x from (cx, cy) (the model is rotationally symmetric once tilt and tangential
     distortion are excluded)."""
@@ -362,7 +387,7 @@ def _fit_poly(x: NDArray, y: NDArray, degree: int, skip_linear: bool = False) ->
     return c
 
 
-def fit_ocamcalib(model: HyperbolicCamera, image_size: tuple[int, int], *, max_error_px: float = 0.1,
+def fit_ocamcalib(model: CameraModel, image_size: tuple[int, int], *, max_error_px: float = 0.1,
                   n_samples: int = 2000) -> dict[str, Any]:
     """Fit OCamCalib's direct polynomial ``ss`` and inverse polynomial ``invpol`` to ``model``.
 
@@ -445,7 +470,7 @@ def fit_ocamcalib(model: HyperbolicCamera, image_size: tuple[int, int], *, max_e
             "e": 0.0, "height": h, "width": w, "error_px": error, "error_ss_px": err_ss, "error_invpol_px": err_inv}
 
 
-def export_ocamcalib(model: HyperbolicCamera, path: str | os.PathLike, image_size: tuple[int, int], *,
+def export_ocamcalib(model: CameraModel, path: str | os.PathLike, image_size: tuple[int, int], *,
                      max_error_px: float = 0.1) -> tuple[Path, float]:
     """Write the model as OCamCalib's ``calib_results.txt`` (atomically), polynomials fitted by
     :func:`fit_ocamcalib`.
@@ -484,7 +509,7 @@ def export_ocamcalib(model: HyperbolicCamera, path: str | os.PathLike, image_siz
         f"{fit['c']:.17g} {fit['d']:.17g} {fit['e']:.17g}\n\n"
         "#image size: \"height\" and \"width\"\n\n"
         f"{fit['height']} {fit['width']}\n\n"
-        f"#panocal: fitted to a hyperbolic catadioptric calibration, largest error {fit['error_px']:.3g} px; "
+        f"#panocal: fitted to a {model.name} catadioptric calibration, largest error {fit['error_px']:.3g} px; "
         "rays p_ocam = (y, x, z) of panocal's mirror frame\n"
     )
     return atomic_write_text(Path(path), text), fit["error_px"]
@@ -503,7 +528,7 @@ def export_kalibr(models, path: str | os.PathLike, image_sizes, *, poses=None, r
 
     Parameters
     ----------
-    models : a :class:`~panocal.models.HyperbolicCamera`, or a list of them (a rig; cam0, cam1, ...).
+    models : a catadioptric model of any family, or a list of them (a rig; cam0, cam1, ...).
     path : output ``.yaml`` file.
     image_sizes : (width, height) px, or a list of them, one per camera.
     poses : for a rig, a list of (4, 4) ``T_mirror_i_from_rig`` (rig points to camera i's mirror frame);
@@ -513,7 +538,7 @@ def export_kalibr(models, path: str | os.PathLike, image_sizes, *, poses=None, r
 
     The unified model is exact: ``intrinsics: [xi, fu, fv, pu, pv]`` = (xi, gamma, gamma, cx, cy) and
     ``distortion_coeffs: [k1, k2, r1, r2]`` are omnidir's (see
-    :meth:`~panocal.models.HyperbolicCamera.opencv_params`); Kalibr's pixel (0, 0) is the centre of the
+    each family's ``opencv_params()``); Kalibr's pixel (0, 0) is the centre of the
     top-left pixel, like panocal's. ``cam_overlaps`` lists every other camera (the mirrors see all
     round). Points go in as ``S_cv_mirror @ p_mirror``.
 
@@ -523,7 +548,7 @@ def export_kalibr(models, path: str | os.PathLike, image_sizes, *, poses=None, r
         For a model with lens tilt or offset (the omni model cannot hold them), bad sizes or poses.
     """
     fn = "export_kalibr"
-    single = isinstance(models, HyperbolicCamera)
+    single = isinstance(models, CameraModel)
     models = [models] if single else list(models)
     sizes = [image_sizes] if single else list(image_sizes)
     if not models or len(sizes) != len(models):

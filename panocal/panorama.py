@@ -1,4 +1,5 @@
-"""Hyperbolic image -> panorama: the paper's camera-model transformation (§4, SPEC §1 and §3).
+"""Mirror image -> panorama: the paper's camera-model transformation (§4, SPEC §1 and §3), for every
+catadioptric family (hyperbolic, paraboloid, unified).
 
 An :class:`Unwarper` holds the remap table from one calibration to one output view and applies it
 with ``cv2.remap``. Tables are built once per (calibration, output spec, image size), kept in memory,
@@ -147,7 +148,8 @@ def pixel_from_direction(model: CameraModel, d: ArrayLike) -> NDArray:
     (b = 1) would see unit vectors as points inside its mirror; a non-central model images points,
     not directions.
     """
-    return model.project(np.asarray(d, dtype=float) * 1e6 * max(getattr(model, "e", 1.0), 1e-9))
+    size = getattr(model, "mirror_size", None) or 1.0  # each family's own mirror length (None: no mirror)
+    return model.project(np.asarray(d, dtype=float) * 1e6 * max(size, 1e-9))
 
 
 def default_width(model: CameraModel) -> int:

@@ -9,7 +9,9 @@ captures, each a mapping camera name -> board :class:`~panocal.calibration.resul
    tree (most shared sets first) from the reference camera places every connected camera. Cameras
    that share no set with the rest are reported by name.
 3. Every camera pose (``T_rig_cam``, the reference camera's fixed), every board pose and,
-   optionally, every camera's f, cx, cy and b/a are refined jointly by ``least_squares`` on the
+   optionally, every camera's intrinsics (those its family names in ``rig_intrinsics``: a
+   hyperbolic camera's f, cx, cy and b/a; a paraboloid's magnification, cx, cy; a unified
+   camera's gamma, cx, cy) are refined jointly by ``least_squares`` on the
    reprojection error (a robust loss, then the outlier corners out, then plain least squares),
    with the Jacobian's sparsity given: a camera's parameters touch only its own corners, a
    board's only its own set's.
@@ -40,10 +42,17 @@ from panocal.calibration.result import Detection
 from panocal.errors import ParameterError
 from panocal.geometry.poses import T_from_R_t, T_from_rt, invert_T, transform
 
-__all__ = ["RigCalibResult", "calibrate_rig", "INTRINSICS"]
+__all__ = ["RigCalibResult", "calibrate_rig", "INTRINSICS", "rig_intrinsics"]
 
-#: The intrinsics refined with ``refine_intrinsics``: f, cx, cy and the shape b/a (a held).
+#: The intrinsics refined with ``refine_intrinsics`` for a hyperbolic camera: f, cx, cy and the shape
+#: b/a (a held). Every family names its own (:func:`rig_intrinsics`).
 INTRINSICS = ("f", "cx", "cy", "b")
+
+
+def rig_intrinsics(model) -> tuple[str, ...]:
+    """The parameters of ``model`` a rig calibration refines: its family's ``rig_intrinsics`` (none
+    for a model that names none)."""
+    return tuple(getattr(type(model), "rig_intrinsics", ()))
 
 
 @dataclass
@@ -259,14 +268,17 @@ class _Problem:
         self.keys = keys
         self.n_cam_par = 6 * len(self.free_cams)
         self.n_set_par = 6 * len(self.sets)
-        self.n_int = len(INTRINSICS) if intrinsics else 0
-        self.n = self.n_cam_par + self.n_set_par + self.n_int * len(self.names)
-        self.scale_int = np.array([[m_scale for m_scale in self._int_scale(models[n])] for n in self.names]) \
-            if intrinsics else None
+        # each camera's refined intrinsics (its family's), and where they start in x
+        self.int_names = [rig_intrinsics(models[n]) if intrinsics else () for n in self.names]
+        self.int_offset = list(self.n_cam_par + self.n_set_par
+                               + np.concatenate([[0], np.cumsum([len(t) for t in self.int_names])]).astype(int))
+        self.n = int(self.int_offset[-1])
+        self.scale_int = [self._int_scale(models[n], self.int_names[i]) for i, n in enumerate(self.names)]
 
     @staticmethod
-    def _int_scale(model):
-        return (model.f * 1e-3, 1.0, 1.0, model.b * 1e-3)  # parameters in units of ~their sensitivity
+    def _int_scale(model, names) -> NDArray:
+        """Units of ~each parameter's sensitivity: 1 px for the principal point, 1e-3 of the value otherwise."""
+        return np.array([1.0 if n in ("cx", "cy") else abs(float(getattr(model, n))) * 1e-3 or 1e-3 for n in names])
 
     def _poses(self, x):
         T_cam = []
@@ -285,11 +297,12 @@ class _Problem:
 
     def model_of(self, x, i: int):
         m = self.models[self.names[i]]
-        if not self.intrinsics:
+        names = self.int_names[i]
+        if not names:
             return m
-        k = self.n_cam_par + self.n_set_par + self.n_int * i
-        d = x[k:k + self.n_int] * self.scale_int[i]
-        return dataclasses.replace(m, f=m.f + d[0], cx=m.cx + d[1], cy=m.cy + d[2], b=m.b + d[3])
+        k = self.int_offset[i]
+        d = x[k:k + len(names)] * self.scale_int[i]
+        return dataclasses.replace(m, **{n: float(getattr(m, n)) + float(dn) for n, dn in zip(names, d)})
 
     def pose_dicts(self, x) -> tuple[dict, dict]:
         """The current poses as the (T_rig_cam, T_rig_board) dicts a new problem starts from."""
@@ -320,9 +333,7 @@ class _Problem:
             if n != self.reference:
                 k = 6 * self.free_cams.index(n)
                 cols += list(range(k, k + 6))
-            if self.intrinsics:
-                k = self.n_cam_par + self.n_set_par + self.n_int * i
-                cols += list(range(k, k + self.n_int))
+            cols += list(range(self.int_offset[i], self.int_offset[i + 1]))
             for c in cols:
                 A[2 * sel, c] = 1
                 A[2 * sel + 1, c] = 1
@@ -351,7 +362,9 @@ def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, 
     board : the board.
     reference : the camera that fixes the gauge (default: the one seeing the board most often);
         without a layout its frame is the rig frame.
-    refine_intrinsics : also refine every camera's f, cx, cy and b/a.
+    refine_intrinsics : also refine every camera's intrinsics, those its family names in
+        ``rig_intrinsics`` (hyperbolic: f, cx, cy and b/a; paraboloid: magnification, cx, cy, as h
+        enters the images only through gamma = magnification h; unified: gamma, cx, cy).
     layout : a :class:`~panocal.rigs.layout.RigLayout`: express the result in its frame.
     outlier_px : corners farther than this from their projection after the robust round are
         dropped (default max(1 px, 5 sigma)).
@@ -453,9 +466,9 @@ def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, 
             sig_pos[k] = 1e3 * d[3:]
         if refine_intrinsics:
             out_models[nme] = prob.model_of(x, i)
-            c = prob.n_cam_par + prob.n_set_par + prob.n_int * i
-            d = np.sqrt(np.clip(np.diag(cov)[c:c + prob.n_int], 0, None)) * prob.scale_int[i]
-            sig_int[nme] = dict(zip(INTRINSICS, d.tolist()))
+            c0, c1 = prob.int_offset[i], prob.int_offset[i + 1]
+            d = np.sqrt(np.clip(np.diag(cov)[c0:c1], 0, None)) * prob.scale_int[i]
+            sig_int[nme] = dict(zip(prob.int_names[i], d.tolist()))
         sel = prob.cam == i
         cam_rms[nme] = float(np.sqrt(np.mean(np.sum(rr[sel] ** 2, axis=1))))
     T_rig_board = np.full((len(captures), 4, 4), np.nan)

@@ -239,7 +239,8 @@ def _undistort(xd: NDArray, k: NDArray, iters: int = 20) -> NDArray:
         det = J00 * J11 - J01 * J10
         step = np.stack([(J11 * r[..., 0] - J01 * r[..., 1]) / det, (-J10 * r[..., 0] + J00 * r[..., 1]) / det], axis=-1)
         xn = xn - step
-        if not np.abs(step).max(initial=0.0) > 1e-15:  # converged (NaN steps end it too)
+        size = np.abs(step)
+        if not size[np.isfinite(size)].max(initial=0.0) > 1e-15:  # converged (a NaN pixel's steps aside)
             break
     return xn
 
@@ -280,6 +281,8 @@ class HyperbolicCamera(CameraModel):
     """
 
     name: ClassVar[str] = "hyperbolic"
+    #: Intrinsics a rig calibration refines: f, the principal point and the shape b/a (a held).
+    rig_intrinsics: ClassVar[tuple[str, ...]] = ("f", "cx", "cy", "b")
 
     a: float = param("m", "mirror", doc="conjugate semi-axis")
     b: float = param("m", "mirror", doc="transverse semi-axis")
@@ -329,6 +332,11 @@ class HyperbolicCamera(CameraModel):
 
     def derived_values(self):
         return {"mirror": {"e": self.e}}
+
+    @property
+    def mirror_size(self) -> float:
+        """A length of the mirror, in the model's length unit (e): what "far outside the mirror" is scaled by."""
+        return self.e
 
     @property
     def asymptote_elevation(self) -> float:

@@ -187,6 +187,11 @@ class ParaboloidCamera(UnifiedPlaneCamera, CameraModel):
 
     # ---- derived quantities -----------------------------------------------------------------
     @property
+    def mirror_size(self) -> float:
+        """A length of the mirror, in the model's length unit (h): what "far outside the mirror" is scaled by."""
+        return float(self.h)
+
+    @property
     def gamma(self) -> float:
         """Generalised focal length of the equivalent unified model, magnification * h, px."""
         return float(self.magnification * self.h)

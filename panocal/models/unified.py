@@ -204,19 +204,23 @@ class UnifiedPlaneCamera:
         """True when there is no lens distortion."""
         return not any(self.distortion)
 
-    def _elevation_at(self, r_px: float) -> float:
-        xi, gamma = self.to_unified()
-        d = unified_lift(np.array([r_px / gamma, 0.0]), xi)
-        if not np.isfinite(d[0]):  # beyond the lift's domain (xi > 1): its edge
-            return math.asin(float(_view_limit(xi)))
-        return math.atan2(float(d[2]), float(d[0]))
+    def _elevation_at(self, r_px: float, highest: bool) -> float:
+        """The highest (or lowest) elevation (rad) the camera sees on the image circle of radius ``r_px``
+        about (cx, cy), real pixels (distortion included; 720 azimuths)."""
+        t = np.linspace(-math.pi, math.pi, 720, endpoint=False)
+        q = np.stack([self.cx + r_px * np.cos(t), self.cy + r_px * np.sin(t)], axis=-1)
+        d = self.unproject(q)
+        eta = np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1]))
+        if not np.isfinite(eta).any():  # beyond the lift's domain (xi > 1): its edge
+            return math.asin(float(_view_limit(self.to_unified()[0])))
+        return float(np.nanmax(eta) if highest else np.nanmin(eta))
 
     @property
     def hole_elevation(self) -> float:
-        """Elevation (rad) at the hole radius (ideal model): the bottom of the view (-pi/2 if no hole)."""
+        """Lowest elevation (rad) seen just outside the hole: the bottom of the view (-pi/2 if no hole)."""
         if not self.hole_radius:
             return -math.pi / 2
-        return self._elevation_at(self.hole_radius * (1 + 1e-12) + 1e-9)
+        return self._elevation_at(self.hole_radius * (1 + 1e-12) + 1e-9, highest=False)
 
     def opencv_params(self) -> dict:
         """cv2.omnidir parameters: ``K`` (3,3), ``xi`` (1,1), ``D`` (1,4), and ``S_cv_mirror``.
@@ -415,6 +419,9 @@ class UnifiedCamera(UnifiedPlaneCamera, CameraModel):
             raise ParameterError(f"unified: gamma must be > 0 px, got {self.gamma}")
         _check_common(self)
 
+    #: A length of the mirror: none (the model claims no mirror, every distance is outside it).
+    mirror_size: ClassVar[None] = None
+
     @property
     def _rim_px(self) -> float | None:  # type: ignore[override]
         return self.rim_radius
@@ -438,10 +445,10 @@ class UnifiedCamera(UnifiedPlaneCamera, CameraModel):
 
     @property
     def rim_elevation(self) -> float:
-        """Elevation (rad) of the top of the view: at the rim radius, else the field of view's edge (ideal model)."""
+        """Highest elevation (rad) seen: on the rim's image circle (distortion included), else the field of view's edge."""
         if self.rim_radius is None:
             return math.asin(float(_view_limit(self.xi)))
-        return self._elevation_at(self.rim_radius * (1 - 1e-12))
+        return self._elevation_at(self.rim_radius * (1 - 1e-12), highest=True)
 
     @property
     def rim_image_radius(self) -> float:
