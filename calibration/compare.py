@@ -26,7 +26,7 @@ __all__ = ["CompareError", "ProjectionDiff", "projection_difference", "compare_c
 
 
 class CompareError(PanocalError, ValueError):
-    """Two calibrations cannot be compared (different models or image sizes, no common image area)."""
+    """Two calibrations cannot be compared (different kinds of model or image sizes, no common image area)."""
 
 
 @dataclass
@@ -135,8 +135,13 @@ def projection_difference(A, B, image_size: tuple[int, int], step: float | None 
 
 def compare_calibrations(path_a, cal_a, path_b, cal_b, step: float | None = None) -> ProjectionDiff:
     """:func:`projection_difference` of two :class:`~panocal.io.calibfile.Calibration` of one camera
-    (read from ``path_a``, ``path_b``, named in errors): same model, same image size."""
-    if cal_a.model.name != cal_b.model.name:
+    (read from ``path_a``, ``path_b``, named in errors): same model (or two catadioptric families:
+    the comparison is of projections, and a calibration may have chosen another family for the same
+    camera), same image size."""
+    from panocal.models import CATADIOPTRIC_MODELS
+
+    both_catadioptric = {cal_a.model.name, cal_b.model.name} <= set(CATADIOPTRIC_MODELS)
+    if cal_a.model.name != cal_b.model.name and not both_catadioptric:
         raise CompareError(f"{path_a} and {path_b}: different camera models ({cal_a.model.name} and "
                            f"{cal_b.model.name}); compare calibrations of one model")
     size_a, size_b = cal_a.image_size, cal_b.image_size

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from panocal.calibration.boards import Board
 from panocal.io import Calibration
 from panocal.io.calibfile import scale_from_note
-from panocal.models import HyperbolicCamera
+from panocal.models import CameraModel
 
 __all__ = ["Detection", "ViewResult", "CalibResult"]
 
@@ -98,7 +98,9 @@ class CalibResult:
     ----------
     ok : whether the fit succeeded. A failed result has a ``message`` and maybe no model.
     message : a one-paragraph summary for the user (what was fitted, what was held and why).
-    model : the fitted :class:`~panocal.models.HyperbolicCamera` (None if no fit was possible).
+    model : the fitted camera model of one of the catadioptric families (:class:`~panocal.models.HyperbolicCamera`,
+        :class:`~panocal.models.ParaboloidCamera`, :class:`~panocal.models.UnifiedCamera`); None if no
+        fit was possible.
     sigma : 1-sigma uncertainty of every fitted parameter, by name, in the parameter's unit
         (``xi``, ``b_over_a``, ``f``, ``cx``, ``cy``, and ``a``, ``b``, ``e`` where the scale is known,
         plus any optional terms: ``k1``..``p2``, ``tilt_x``, ``tilt_y``, ``offset_x``..``offset_z``).
@@ -121,7 +123,7 @@ class CalibResult:
 
     ok: bool
     message: str
-    model: HyperbolicCamera | None = None
+    model: CameraModel | None = None
     sigma: dict[str, float] = field(default_factory=dict)
     rms_px: float | None = None
     views: list[ViewResult] = field(default_factory=list)

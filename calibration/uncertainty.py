@@ -39,28 +39,46 @@ def _dist_scale(xi: float) -> NDArray:
     return np.array([s**-2, s**-4, 1.0 / s, 1.0 / s])
 
 
+def _carries_misalignment(model) -> bool:
+    """Whether the model's family has a lens tilt and offset (the hyperbolic one)."""
+    return any(f.name == "misalignment" for f in model.fields_info())
+
+
 def base_parameters(result: CalibResult) -> dict[str, float]:
     """Every model parameter in the covariance's convention (xi, gamma, cx, cy; k1..p2 on the
-    unified model's normalised plane; tilts rad; offsets in the calibration's unit), fixed ones too."""
+    unified model's normalised plane, omnidir's; tilts rad; offsets in the calibration's unit), fixed
+    ones too, for every family (a paraboloid's xi is 1, a family without a lens misalignment has
+    zero tilts and offsets)."""
     m = result.model
     xi, gamma = m.to_unified()
     v = {"xi": xi, "gamma": gamma, "cx": float(m.cx), "cy": float(m.cy)}
-    k = np.asarray(m.distortion, dtype=float) / _dist_scale(xi)
+    mis = tuple(getattr(m, "misalignment", ())) or (0.0,) * len(MIS_NAMES)
+    if _carries_misalignment(m):  # distortion on the pinhole's plane: rescaled to the unified plane
+        k = np.asarray(m.distortion, dtype=float) / _dist_scale(xi)
+    else:  # already on the unified plane (omnidir's convention)
+        k = np.asarray(m.distortion, dtype=float)
     v.update({n: float(x) for n, x in zip(DIST_NAMES, k)})
-    v.update({n: float(x) for n, x in zip(MIS_NAMES, m.misalignment)})
+    v.update({n: float(x) for n, x in zip(MIS_NAMES, mis)})
     return v
 
 
 def model_from_parameters(result: CalibResult, values: dict[str, float]):
     """The model (no rim or hole limits) for parameter ``values`` (the :func:`base_parameters`
-    convention); the mirror's size stays the result's b."""
-    from panocal.models.hyperbolic import HyperbolicCamera
+    convention). A family with a lens misalignment (hyperbolic) is rebuilt as itself, the mirror's
+    size staying the result's b; any other (central, distortion on the unified plane) as the
+    :class:`~panocal.models.UnifiedCamera` that projects exactly as it does, so that xi too may be
+    perturbed (a paraboloid's xi = 1 is no free parameter of its own)."""
+    from panocal.models import HyperbolicCamera, UnifiedCamera
 
     xi = values["xi"]
-    dist = np.array([values[n] for n in DIST_NAMES]) * _dist_scale(xi)
-    return HyperbolicCamera.from_unified(xi, values["gamma"], values["cx"], values["cy"], b=result.model.b,
-                                         distortion=tuple(float(d) for d in dist),
-                                         misalignment=tuple(float(values[n]) for n in MIS_NAMES))
+    k = np.array([values[n] for n in DIST_NAMES])
+    if _carries_misalignment(result.model):
+        dist = k * _dist_scale(xi)
+        return HyperbolicCamera.from_unified(xi, values["gamma"], values["cx"], values["cy"], b=result.model.b,
+                                             distortion=tuple(float(d) for d in dist),
+                                             misalignment=tuple(float(values[n]) for n in MIS_NAMES))
+    return UnifiedCamera(xi=xi, gamma=values["gamma"], cx=values["cx"], cy=values["cy"],
+                         distortion=tuple(float(d) for d in k))
 
 
 def _covariance(result: CalibResult) -> tuple[tuple[str, ...], NDArray]:

@@ -235,3 +235,68 @@ def test_a_pixel_that_sees_nothing_does_not_change_the_rays_of_the_others(rng, f
     with_nan = model.unproject(np.vstack([[np.nan, np.nan], q]))[1:]
     assert np.abs(with_nan - alone).max() < 1e-14
     assert np.abs(alone - p / np.linalg.norm(p, axis=1, keepdims=True)).max() < 1e-12
+
+
+# ---------------------------------------------------------------------------------------------
+# projection uncertainty and comparison
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("family", ["paraboloid", "unified"])
+def test_projection_uncertainty_of_the_new_families(family):
+    """With the covariance of (gamma, cx, cy) diag(1, 0.25, 0.25) and no distortion, a pixel moves by
+    u d gamma + d c: its 1-sigma is sqrt(0.25 + |u|²), u the unified-plane point."""
+    from panocal.calibration.result import CalibResult
+    from panocal.calibration.uncertainty import (
+        base_parameters,
+        model_from_parameters,
+        projection_uncertainty,
+    )
+
+    model = dataclasses.replace(FAMILIES[family], distortion=(0.0, 0.0, 0.0, 0.0))
+    res = CalibResult(ok=True, message="", model=model, image_size=SIZE, param_names=("gamma", "cx", "cy"),
+                      covariance=np.diag([1.0, 0.25, 0.25]))
+    base = base_parameters(res)
+    assert base["xi"] == model.to_unified()[0] and base["gamma"] == pytest.approx(model.to_unified()[1])
+    q = np.array([[400.0, 330.0], [200.0, 250.0]])
+    p = model.unproject(q) * 1e3
+    assert np.abs(model_from_parameters(res, base).project(p, check=False) - q).max() < 1e-9
+    umap = projection_uncertainty(res, None, step_px=40)
+    X, Y = np.meshgrid(umap.xs, umap.ys)
+    ok = np.isfinite(umap.sigma_px)
+    assert ok.sum() > 50
+    u = np.hypot(X[ok] - model.cx, Y[ok] - model.cy) / model.to_unified()[1]
+    assert np.abs(umap.sigma_px[ok] - np.sqrt(0.25 + u**2)).max() < 1e-4
+    # with distortion the model's coefficients are omnidir's: base_parameters passes them through
+    res_d = dataclasses.replace(res, model=FAMILIES[family])
+    assert [base_parameters(res_d)[k] for k in ("k1", "k2", "p1", "p2")] == list(FAMILIES[family].distortion)
+
+
+def test_calibrations_of_one_camera_in_two_families_compare():
+    """Model selection may pick another family after a trip: the comparison is of projections, so a
+    hyperbolic calibration and its unified twin differ by nothing, and a real change shows."""
+    from panocal.calibration.compare import CompareError, compare_calibrations
+
+    from panocal.io import Calibration
+    from panocal.models import PanoramaCamera, UnifiedCamera
+
+    hyp = FAMILIES["hyperbolic"]
+    xi, gamma = hyp.to_unified()
+    s = math.sqrt(1 - xi * xi)
+    k1, k2 = hyp.distortion[:2]
+    twin = UnifiedCamera(xi=xi, gamma=gamma, cx=hyp.cx, cy=hyp.cy, distortion=(k1 * s**2, k2 * s**4, 0.0, 0.0),
+                         rim_radius=hyp.rim_image_radius, hole_radius=hyp.hole_radius)
+    ca = Calibration(model=hyp, image_size=SIZE)
+    d = compare_calibrations("a.json", ca, "b.json", Calibration(model=twin, image_size=SIZE))
+    st = d.stats()
+    assert st["max_px"] < 1e-6 and st["rotation_deg"] < 1e-6 and st["n"] > 500
+    moved = dataclasses.replace(twin, gamma=gamma * 1.002)
+    st = compare_calibrations("a.json", ca, "b.json", Calibration(model=moved, image_size=SIZE)).stats()
+    assert 0.05 < st["max_px"] < 1.0
+    par = FAMILIES["paraboloid"]
+    st = compare_calibrations("a.json", Calibration(model=par, image_size=SIZE), "b.json",
+                              Calibration(model=UnifiedCamera(xi=1.0, gamma=par.gamma, cx=par.cx, cy=par.cy,
+                                                              distortion=par.distortion), image_size=SIZE)).stats()
+    assert st["max_px"] < 1e-6
+    with pytest.raises(CompareError, match="different camera models"):
+        compare_calibrations("a.json", ca, "b.json",
+                             Calibration(model=PanoramaCamera(f_s=100.0, eta_top=0.5, width=640.0, height=480.0),
+                                         image_size=SIZE))

@@ -88,3 +88,16 @@ def test_cli_reports_a_bad_family_file_in_one_line(tmp_path, case):
     p = tmp_path / "bad.json"
     p.write_text(json.dumps(doc))
     assert_one_line(panocal(tmp_path, "info", p), str(p), *expected)
+
+
+def test_cli_shows_files_of_both_families(tmp_path):
+    paths = []
+    for family in sorted(GOOD):
+        p = tmp_path / f"{family}.json"
+        p.write_text(json.dumps(_doc(tmp_path, family)))
+        paths.append(p)
+    res = panocal(tmp_path, "info", "--json", *paths)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert [o["model"] for o in out] == sorted(GOOD)
+    assert out[0]["unified"]["xi"] == 1.0 and out[1]["unified"]["xi"] == 1.3
