@@ -585,11 +585,10 @@ def camera_info(calibration, width: int | None = None, height: int | None = None
     >>> ci["distortion_model"], round(ci["d"][0], 4), ci["k"][4] == -ci["k"][0] < 0
     ('mei', 0.9082, True)
     """
-    from panocal.models import HyperbolicCamera
-
     model = getattr(calibration, "model", calibration)
     size = getattr(calibration, "image_size", None)
-    if not isinstance(model, HyperbolicCamera) or any(model.misalignment):
+    # every catadioptric family converts to the unified model; a misaligned (non-central) lens does not
+    if not callable(getattr(model, "opencv_params", None)) or any(getattr(model, "misalignment", ())):
         return None
     if width is None or height is None:
         if size is None:

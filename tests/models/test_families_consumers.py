@@ -300,3 +300,19 @@ def test_calibrations_of_one_camera_in_two_families_compare():
         compare_calibrations("a.json", ca, "b.json",
                              Calibration(model=PanoramaCamera(f_s=100.0, eta_top=0.5, width=640.0, height=480.0),
                                          image_size=SIZE))
+
+
+@pytest.mark.parametrize("family", sorted(FAMILIES))
+def test_ros_camera_info_of_every_family_images_like_the_model(rng, family):
+    """A session's CameraInfo (Mei model, fy = -gamma in the right-handed camera frame (x, -y, -z))
+    is written for every family, not only the hyperbolic one."""
+    import panocal.capture.session as S
+
+    model = dataclasses.replace(FAMILIES[family], distortion=(0.012, -0.002, 4e-4, -2.5e-4))
+    info = S.camera_info(model, *SIZE)
+    assert info is not None and info["distortion_model"] == "mei"
+    K = np.array(info["k"]).reshape(3, 3)
+    p = FMT.visible_points(model, 300, rng)
+    q, _ = cv2.omnidir.projectPoints((p * [1.0, -1.0, -1.0]).reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K,
+                                     info["d"][0], np.array(info["d"][1:]))
+    assert np.abs(q.reshape(-1, 2) - model.project(p)).max() < 1e-6
