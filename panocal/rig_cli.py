@@ -38,7 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--calib", nargs="+", required=True, metavar="CALIB", help="each camera's calibration file")
     c.add_argument("-o", "--out", "--output", required=True, metavar="OUT_DIR", help="folder for the rig calibration files")
     c.add_argument("--reference", help="camera that fixes the gauge (default: the one seeing most boards)")
-    c.add_argument("--refine-intrinsics", action="store_true", help="also refine f, cx, cy and b/a of every camera")
+    c.add_argument("--refine-intrinsics", action="store_true",
+                   help="also refine every camera's intrinsics (hyperbolic: f, cx, cy, b/a; paraboloid: "
+                        "magnification, cx, cy; unified: gamma, cx, cy)")
     c.add_argument("--accept-derotation", action="store_true", help="let derotatable tilts pass the check")
     from panocal.io.images import add_max_pixels_argument
 
