@@ -179,3 +179,17 @@ def test_batches_dicts_and_bad_input(rng):
         ParaboloidCamera(h=1.0, magnification=float("inf"), cx=0.0, cy=0.0)
     with pytest.raises(ShapeError, match=r"params must be \(4,\) \[h, magnification, cx, cy\]"):
         CAM.with_params([1.0, 2.0, 3.0])
+
+
+def test_pure_functions_are_the_model(rng):
+    from panocal.models import paraboloid_project, paraboloid_unproject
+    from panocal.models.paraboloid import paraboloid_visible
+
+    p, q = visible_points(CAM, rng, 500)
+    assert np.abs(paraboloid_project(p, CAM.params) - CAM.project_ideal(p, check=False)).max() < 1e-9
+    grid = rng.uniform(0, 1280, (2000, 2))
+    assert np.array_equal(paraboloid_unproject(grid, CAM.params, CAM.rim_radius, CAM.hole_radius),
+                          CAM.unproject(grid), equal_nan=True)
+    pts = rng.normal(size=(2000, 3))
+    vis = paraboloid_visible(pts, CAM.params, CAM.rim_radius, CAM.hole_radius)
+    assert np.array_equal(vis, np.isfinite(CAM.project(pts)[:, 0]))

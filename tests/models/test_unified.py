@@ -153,3 +153,14 @@ def test_dicts_batches_and_bad_input(rng):
         UnifiedCamera(xi=0.5, gamma=0.0, cx=0.0, cy=0.0)
     with pytest.raises(ParameterError, match="distortion must be"):
         UnifiedCamera(xi=0.5, gamma=1.0, cx=0.0, cy=0.0, distortion=(0.1, 0.0))
+
+
+def test_pure_functions_are_the_model(rng):
+    from panocal.models import unified_project, unified_unproject
+
+    cam = cam_of(1.3, rim_radius=550.0, hole_radius=60.0)
+    p, _ = visible_points(cam, rng, 500)
+    assert np.array_equal(unified_project(p, cam.params), cam.project_ideal(p, check=False))
+    grid = rng.uniform(0, 1280, (2000, 2))
+    assert np.array_equal(unified_unproject(grid, cam.params, cam.rim_radius, cam.hole_radius),
+                          cam.unproject(grid), equal_nan=True)
