@@ -9,7 +9,8 @@
    current model, and set near-duplicate views aside (:mod:`panocal.calibration.duplicates`, the
    wizard's rule): one view of each board position is used, and the result says how many were
    dropped;
-5. fit (:func:`panocal.calibration.fit.fit_calibration`);
+5. fit (:func:`panocal.calibration.fit.fit_calibration` with the model the options force, or the
+   model chosen from the data, :func:`panocal.calibration.select.select_model`);
 6. re-detect the board where it was not found, with the fitted model, and refit while that finds
    more views;
 7. check the coverage of the mirror image, and say what to capture next when it is poor.
@@ -29,6 +30,7 @@ from panocal.calibration.duplicates import duplicate_threshold_px, find_duplicat
 from panocal.calibration.detect import detect_board, estimate_mirror_circle, rough_model
 from panocal.calibration.fit import FitOptions, MirrorPrior, fit_calibration
 from panocal.calibration.result import CalibResult, Detection
+from panocal.calibration.select import quick_model, select_model
 from panocal.errors import PanocalError
 from panocal.io.images import DEFAULT_MAX_PIXELS, read_image
 
@@ -57,7 +59,7 @@ def read_images(paths: Iterable[str | Path], warn: Callable[[str], None] = lambd
 
 
 def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorPrior = MirrorPrior(),
-                     options: FitOptions = FitOptions(), max_rounds: int = 3, min_coverage: float = 0.5,
+                     options: FitOptions | None = None, max_rounds: int = 3, min_coverage: float = 0.5,
                      progress: Callable[[str, int, int], None] | None = None,
                      warn: Callable[[str], None] = lambda m: None, drop_duplicates: bool = True,
                      duplicate_px: float | None = None) -> CalibResult:
@@ -68,7 +70,8 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
     images : file name -> image (H, W[, C]), all from the same camera.
     board : the board.
     prior : datasheet values of the mirror.
-    options : optional model terms.
+    options : the model family and terms to fit; None (the default) chooses them from the data
+        (:func:`panocal.calibration.select.select_model`).
     max_rounds : detect -> fit rounds at most.
     min_coverage : fraction of the mirror image's sectors that must hold corners.
     progress : ``progress(stage, done, total)`` for a progress bar.
@@ -136,11 +139,24 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
         lines = "; ".join(f"{d.file}: {d.reason}" for d in detections)
         raise CalibrationError(f"no board found in any of the {len(detections)} images ({lines})")
 
-    result = fit_calibration(detections, board, size, prior=prior, options=options, circle=circle)
+    def fit(init_model=None, final: bool = False) -> CalibResult:
+        if options is not None:
+            return fit_calibration(detections, board, size, prior=prior, options=options, circle=circle,
+                                   init_model=init_model)
+        if final:
+            return select_model(detections, board, size, prior=prior, circle=circle, init_model=init_model,
+                                progress=report)
+        # a model for the re-detection only: the chosen one comes once every board is found
+        return quick_model(detections, board, size, prior=prior, circle=circle, init_model=init_model)
+
+    def missing_views() -> list[int]:
+        return [k for k, d in enumerate(detections) if not d.found and names[k] not in dropped]
+
+    result = fit(final=not missing_views() or max_rounds < 2)
     for _round in range(max_rounds - 1):
         if result.model is None:
             break
-        missing = [k for k, d in enumerate(detections) if not d.found and names[k] not in dropped]
+        missing = missing_views()
         if not missing:
             break
         gained = 0
@@ -154,8 +170,9 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
         if not gained:
             break
         drop_near_duplicates()
-        result = fit_calibration(detections, board, size, prior=prior, options=options, circle=circle,
-                                 init_model=result.model if result.ok else None)
+        result = fit(result.model if result.ok else None)
+    if options is None and result.selection is None:
+        result = fit(result.model if result.ok else None, final=True)
     if dropped:
         result = replace(result, n_duplicates=len(dropped),
                          message=f"{result.message}; {len(dropped)} duplicate view(s) dropped (one view of each "

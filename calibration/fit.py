@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,17 +42,25 @@ from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix, diags
 from scipy.spatial.transform import Rotation
 
+from panocal.calibration import families
 from panocal.calibration.boards import Board, CharucoBoard, Checkerboard
 from panocal.calibration.result import CalibResult, Detection, ViewResult
 from panocal.errors import ParameterError
 from panocal.geometry import T_from_rt
-from panocal.models import HyperbolicCamera, hyperbolic_from_unified, unified_from_hyperbolic
+from panocal.models import (
+    CameraModel, HyperbolicCamera, ParaboloidCamera, UnifiedCamera, unified_from_hyperbolic,
+)
 
 __all__ = ["FitOptions", "MirrorPrior", "fit_calibration", "init_gamma_from_lines", "pose_from_rays"]
 
+#: The model families the fitter knows, most physical first: a hyperbolic mirror seen by a pinhole,
+#: a paraboloid seen by a telecentric lens, and the generic central (unified) model.
+FAMILIES = ("hyperbolic", "paraboloid", "unified")
 DIST_NAMES = ("k1", "k2", "p1", "p2")
 MAX_TILT = math.radians(3.0)  # rad: the largest lens tilt the fit will consider
 TILT_NAMES = ("tilt_x", "tilt_y")
+#: xi's range in the optimiser: a hyperbola's xi is below 1; the unified model's may pass it
+XI_BOUNDS = {"hyperbolic": (1e-3, 1.0 - 1e-6), "unified": (1e-3, 5.0)}
 OFFSET_NAMES = ("offset_x", "offset_y", "offset_z")
 
 
@@ -139,6 +147,7 @@ class FitOptions:
     min_views : fewer usable views is an error.
     """
 
+    model: str = "hyperbolic"
     distortion: bool = False
     tangential: bool = False
     tilt: bool = False
@@ -151,6 +160,38 @@ class FitOptions:
     min_views: int = 3
     xi_starts: tuple[float, ...] = (0.98, 0.9, 0.75, 0.5)
     jacobian: str = "analytic"
+
+    def __post_init__(self):
+        if self.model not in FAMILIES:
+            raise ParameterError(f"unknown model family {self.model!r}; known: {', '.join(FAMILIES)}")
+        if self.model != "hyperbolic" and (self.tilt or self.offset):
+            raise ParameterError(f"the lens tilt and offset are terms of the hyperbolic model; the {self.model} "
+                                 "model has neither (its distortion terms absorb a small decentring)")
+
+    @property
+    def terms(self) -> tuple[str, ...]:
+        """The optional terms, by name: a subset of ``("tilt", "radial", "tangential", "offset")``."""
+        return tuple(t for t, on in (("tilt", self.tilt), ("radial", self.distortion),
+                                     ("tangential", self.tangential), ("offset", self.offset)) if on)
+
+    @property
+    def label(self) -> str:
+        """``"hyperbolic"``, ``"paraboloid + radial + tangential"``, ..."""
+        return " + ".join((self.model,) + self.terms)
+
+    def with_terms(self, model: str, terms) -> "FitOptions":
+        """A copy fitting the family ``model`` with exactly the optional ``terms``."""
+        terms = set(terms)
+        return replace(self, model=model, tilt="tilt" in terms, distortion="radial" in terms,
+                       tangential="tangential" in terms, offset="offset" in terms)
+
+    @classmethod
+    def for_model(cls, model, **settings) -> "FitOptions":
+        """The options that refit exactly the family and the terms a fitted ``model`` has."""
+        k = tuple(getattr(model, "distortion", (0.0, 0.0, 0.0, 0.0)))
+        mis = tuple(getattr(model, "misalignment", (0.0,) * 5))
+        return cls(model=model.name, distortion=any(k), tangential=any(k[2:]), tilt=any(mis[:2]),
+                   offset=any(mis[2:]), **settings)
 
 
 @dataclass
@@ -236,7 +277,7 @@ def pose_from_rays(P_board: NDArray, d: NDArray) -> NDArray | None:
     u, v, w = d[:, 0:1], d[:, 1:2], d[:, 2:3]
     z = np.zeros_like(x)
     A = np.vstack([np.hstack([z, -w * x, v * x]), np.hstack([w * x, z, -u * x])])
-    _, _, vt = np.linalg.svd(A)
+    _, _, vt = np.linalg.svd(A, full_matrices=False)  # (2N, 9): the full U would be 2N x 2N
     Hn = vt[-1].reshape(3, 3)
     N = np.array([[s, 0, -s * mu[0]], [0, s, -s * mu[1]], [0, 0, 1.0]])
     H = Hn @ N
@@ -257,8 +298,13 @@ def pose_from_rays(P_board: NDArray, d: NDArray) -> NDArray | None:
 class _Fitter:
     """Residuals, Jacobian sparsity and model building for one problem and one layout."""
 
-    def __init__(self, prob: _Problem, layout: _Layout, b_scale: float, jac_mode: str = "analytic"):
+    def __init__(self, prob: _Problem, layout: _Layout, b_scale: float, jac_mode: str = "analytic",
+                 family: str = "hyperbolic"):
         self.jac_mode = jac_mode
+        self.family = family
+        # the hyperbolic model keeps its distortion on the pinhole's normalised plane; the paraboloid
+        # and the unified model on the unified plane, where the optimiser works (see dist_scale)
+        self.pinhole = family == "hyperbolic"
         self.prob = prob
         self.layout = layout
         self.b = b_scale
@@ -316,16 +362,22 @@ class _Fitter:
         """
         return self.dist_scale_of(self.value(x_i, "xi"))
 
-    @staticmethod
-    def dist_scale_of(xi: float) -> NDArray:
+    def dist_scale_of(self, xi: float) -> NDArray:
+        if not self.pinhole:
+            return np.ones(4)
         s = math.sqrt(1.0 - xi**2)
         return np.array([s**-2, s**-4, 1.0 / s, 1.0 / s])
 
-    def model(self, x_i: NDArray, **limits) -> HyperbolicCamera:
+    def model(self, x_i: NDArray, **limits) -> CameraModel:
+        """The family's model at the optimiser's vector, at the fit's scale (b, or h, = ``self.b``)."""
         v = lambda n, d=0.0: self.value(x_i, n, d)  # noqa: E731
-        dist = np.array([v(n) for n in DIST_NAMES]) * self.dist_scale(x_i)
+        dist = tuple(np.array([v(n) for n in DIST_NAMES]) * self.dist_scale(x_i))
+        if self.family == "paraboloid":
+            return ParaboloidCamera.from_unified(v("gamma"), v("cx"), v("cy"), h=self.b, distortion=dist, **limits)
+        if self.family == "unified":
+            return UnifiedCamera(xi=v("xi"), gamma=v("gamma"), cx=v("cx"), cy=v("cy"), distortion=dist, **limits)
         return HyperbolicCamera.from_unified(
-            v("xi"), v("gamma"), v("cx"), v("cy"), b=self.b, distortion=tuple(dist),
+            v("xi"), v("gamma"), v("cx"), v("cy"), b=self.b, distortion=dist,
             misalignment=tuple(v(n) for n in TILT_NAMES + OFFSET_NAMES), **limits)
 
     def project(self, x: NDArray) -> NDArray:
@@ -355,13 +407,15 @@ class _Fitter:
         The chain: board point -> ``p = R(w) P + t`` -> unified ``m = p_xy / (xi |p| - p_z)`` ->
         pinhole coordinates ``s m`` (``s = sqrt(1 - xi²)``) -> lens tilt (a homography) ->
         distortion -> ``q = c + (gamma / s) x``. The distortion columns are those of the optimiser's
-        terms (see :meth:`dist_scale`); xi and distortion are never free together (SPEC §2).
+        terms (see :meth:`dist_scale`); xi and distortion are never free together in the hyperbolic
+        model (SPEC §2). The paraboloid and the unified model distort the unified plane itself: the
+        same chain with s = 1 and no tilt.
         """
         n_i = self.n_i
         x_i, poses = x[:n_i], x[n_i:].reshape(self.n_v, 6)
         v = lambda n: self.value(x_i, n)  # noqa: E731
         xi, gamma = v("xi"), v("gamma")
-        s = math.sqrt(1.0 - xi * xi)
+        s = math.sqrt(1.0 - xi * xi) if self.pinhole else 1.0
         f = gamma / s
         view = self.prob.view
         rot = Rotation.from_rotvec(poses[:, :3])
@@ -379,7 +433,7 @@ class _Fitter:
         dm_dp -= (m / D[:, None])[:, :, None] * dD_dp[:, None, :]
         dm_dxi = -m * (Rn / D)[:, None]
         x0 = s * m
-        dx0_dxi = s * dm_dxi - (xi / s) * m
+        dx0_dxi = s * dm_dxi - (xi / s) * m if self.pinhole else dm_dxi
         # tilt
         rx, ry = v("tilt_x"), v("tilt_y")
         tilted = bool(rx or ry) or "tilt_x" in self.layout.names
@@ -428,11 +482,13 @@ class _Fitter:
         Ji = np.zeros((N, 2, n_i))
         names = self.canonical_names
         if "xi" in names:
-            df_dxi = gamma * xi / s**3
+            df_dxi = gamma * xi / s**3 if self.pinhole else 0.0
             Ji[:, :, names.index("xi")] = xd * df_dxi + f * np.einsum("nij,nj->ni", JdJ1, dx0_dxi)
-        Ji[:, :, names.index("gamma")] = xd / s
-        Ji[:, 0, names.index("cx")] = 1.0
-        Ji[:, 1, names.index("cy")] = 1.0
+        if "gamma" in names:
+            Ji[:, :, names.index("gamma")] = xd / s
+        for j, n in enumerate(("cx", "cy")):
+            if n in names:
+                Ji[:, j, names.index(n)] = 1.0
         for j, n in enumerate(DIST_NAMES):
             if n in names:
                 Ji[:, :, names.index(n)] = f * dxd_dk[:, :, j] * kscale[j]
@@ -534,8 +590,9 @@ class _Fitter:
         lo = np.full(self.n_i + 6 * self.n_v, -np.inf)
         hi = np.full(self.n_i + 6 * self.n_v, np.inf)
         if "xi" in self.layout.names:
-            lo[self.layout.index("xi")], hi[self.layout.index("xi")] = 1e-3, 1.0 - 1e-6
-        lo[self.layout.index("gamma")] = 1e-3
+            lo[self.layout.index("xi")], hi[self.layout.index("xi")] = XI_BOUNDS[self.family]
+        if "gamma" in self.layout.names:
+            lo[self.layout.index("gamma")] = 1e-3
         # a misalignment is small: a tilt of a few degrees at most (beyond, the tilt would be
         # imitating some other defect of the model, as on a mirror that is not hyperbolic)
         for n in TILT_NAMES:
@@ -666,10 +723,27 @@ def _rms(r: NDArray) -> float:
     return float(np.sqrt(np.mean(np.sum(r.reshape(-1, 2) ** 2, axis=1)))) if r.size else float("nan")
 
 
+@dataclass
+class FitState:
+    """Where a fit ended, for refits of parts of its views (the model selection's held-out folds).
+
+    ``fitter`` and ``x`` (its full vector: intrinsics, then one pose per view of ``fitter.prob``),
+    ``inliers`` (detection index -> (n_corners,) bool) and ``detections``, ``board``, ``options``."""
+
+    fitter: _Fitter
+    x: NDArray
+    inliers: dict[int, NDArray]
+    detections: list[Detection]
+    board: Board
+    options: FitOptions
+
+
 def fit_calibration(detections: list[Detection], board: Board, image_size: tuple[int, int], *,
                     prior: MirrorPrior = MirrorPrior(), options: FitOptions = FitOptions(),
-                    circle=None, init_model: HyperbolicCamera | None = None) -> CalibResult:
-    """Calibrate one camera from board detections.
+                    circle=None, init_model: CameraModel | None = None) -> CalibResult:
+    """Calibrate one camera from board detections, with the model family and terms of ``options``.
+
+    :func:`panocal.calibration.select.select_model` chooses those from the data instead.
 
     Parameters
     ----------
@@ -686,7 +760,16 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
     -------
     CalibResult (falsy with a message when the fit fails).
     """
+    return fit_with_state(detections, board, image_size, prior=prior, options=options, circle=circle,
+                          init_model=init_model)[0]
+
+
+def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[int, int], *,
+                   prior: MirrorPrior = MirrorPrior(), options: FitOptions = FitOptions(), circle=None,
+                   init_model: CameraModel | None = None) -> tuple[CalibResult, FitState | None]:
+    """:func:`fit_calibration`, and the :class:`FitState` it ended in (None when it failed early)."""
     t_start = time.perf_counter()
+    family = options.model
     if options.tangential and options.tilt:
         raise ParameterError("tangential distortion and the lens tilt cannot both be free: they are nearly "
                              "degenerate together (and with the principal point); fit the tilt, or tangential "
@@ -696,10 +779,16 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
     if options.offset and not prior.has_scale:
         raise ParameterError("fitting the lens offset needs the mirror's size: give one of --mirror-a, "
                              "--mirror-b, --mirror-e or --rim-radius (metres)")
-    ratio = prior.implied_ratio()
+    if family == "paraboloid" and (prior.implied_ratio() is not None or any(
+            getattr(prior, n) is not None for n in ("a", "b", "e"))):
+        raise ParameterError("a paraboloidal mirror has no a, b, e or b/a (those describe a hyperbola); give its "
+                             "size with --rim-radius")
+    ratio = prior.implied_ratio() if family == "hyperbolic" else None
     xi_prior = None
     if ratio is not None:
         xi_prior, _ = unified_from_hyperbolic(1.0, ratio, 1.0)
+    elif family == "paraboloid":
+        xi_prior = 1.0  # a paraboloid seen by a telecentric lens is the unified model at xi = 1
 
     views = [ViewResult(file=d.file, used=False, reason=d.reason or "board not found", method=d.method)
              if not d.found else ViewResult(file=d.file, used=True, method=d.method) for d in detections]
@@ -710,7 +799,7 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
     if len(keep) < options.min_views:
         return CalibResult(ok=False, message=f"only {len(keep)} view(s) with a detected board; at least "
                                              f"{options.min_views} are needed", views=views, board=board,
-                           image_size=image_size)
+                           image_size=image_size), None
 
     fixed: dict[str, str] = {}
     w, h = image_size
@@ -726,7 +815,8 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
     centre_names = ["axis_x", "axis_y"] if options.tilt else ["cx", "cy"]
     if xi_prior is not None:
         base = _Layout(names=["gamma"] + centre_names + tilt_names + dist_names, fixed={"xi": xi_prior})
-        fixed["xi"] = f"from the datasheet b/a = {ratio:.6g} (xi = {xi_prior:.6g})"
+        if family == "hyperbolic":
+            fixed["xi"] = f"from the datasheet b/a = {ratio:.6g} (xi = {xi_prior:.6g})"
         later = []
     else:
         base = _Layout(names=["xi", "gamma"] + centre_names + tilt_names)
@@ -735,7 +825,7 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
     inliers: dict[int, NDArray] = {}
     if init_model is not None:
         xi0, g0 = init_model.to_unified()
-        starts = [(xi0, g0, init_model.cx, init_model.cy)]
+        starts = [(xi_prior if xi_prior is not None else xi0, g0, init_model.cx, init_model.cy)]
     else:
         gamma0 = init_gamma_from_lines(corners, ids, board, c0)
         if gamma0 is None:  # fall back on the rim: the rim circle near the horizon
@@ -749,7 +839,7 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
     attempts = []
     prob = _problem(detections, board, keep, inliers)
     for xi0, g0, cx0, cy0 in starts:
-        fitter = _Fitter(prob, base, 1.0, options.jacobian)
+        fitter = _Fitter(prob, base, 1.0, options.jacobian, family)
         start = {"xi": xi0, "gamma": g0, "cx": cx0, "cy": cy0, "axis_x": cx0, "axis_y": cy0}
         x_i0 = np.array([start.get(n, 0.0) for n in base.names])
         poses0 = _initial_poses(fitter, x_i0, detections, board, keep)
@@ -765,7 +855,7 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
             break
     if best is None:
         return CalibResult(ok=False, message="could not initialise any board pose; " + "; ".join(attempts),
-                           views=views, board=board, image_size=image_size)
+                           views=views, board=board, image_size=image_size), None
     fitter, res = best
     x = res.x
 
@@ -775,23 +865,29 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
         return np.concatenate([[vals.get(n, 0.0) for n in new.names], x_prev[len(old.names):]])
 
     # ---- stage 2: distortion with xi held; stage 3: the lens offset at the metric scale -------
-    if later:
+    if later and family == "unified":  # the generic model: xi and distortion free together, as omnidir's
+        new = _Layout(names=base.names + later)
+        x = extend(x, fitter.layout, new)
+        fitter = _Fitter(prob, new, 1.0, options.jacobian, family)
+        x = fitter.solve(x, options.loss, options.f_scale_px).x
+    elif later:
         xi_held = float(x[base.index("xi")])
         new = _Layout(names=[n for n in base.names if n != "xi"] + later, fixed={"xi": xi_held})
         fixed["xi"] = (f"held at {xi_held:.6g}, the value of the distortion-free fit: lens distortion and xi are "
                        "degenerate together (SPEC §2); give the datasheet's b/a (--mirror-ratio, or two of "
                        "--mirror-a/-b/-e) to fix xi from the mirror instead")
         x = extend(x, fitter.layout, new)
-        fitter = _Fitter(prob, new, 1.0, options.jacobian)
+        fitter = _Fitter(prob, new, 1.0, options.jacobian, family)
         x = fitter.solve(x, options.loss, options.f_scale_px).x
     if options.offset:
-        b_scale = _scale_b(fitter.model(x[:fitter.n_i]), prior, circle)
+        b_scale = families.scale_of(fitter.model(x[:fitter.n_i]), prior, circle)
         if b_scale is None:
             return CalibResult(ok=False, message="the rim radius prior needs the mirror's rim circle in the images, "
-                                                 "which was not found", views=views, board=board, image_size=image_size)
+                                                 "which was not found", views=views, board=board,
+                               image_size=image_size), None
         new = _Layout(names=fitter.layout.names + list(OFFSET_NAMES), fixed=fitter.layout.fixed)
         x = extend(x, fitter.layout, new)
-        fitter = _Fitter(prob, new, b_scale, options.jacobian)
+        fitter = _Fitter(prob, new, b_scale, options.jacobian, family)
         x = fitter.solve(x, options.loss, options.f_scale_px).x
 
     rejected_views: dict[int, str] = {}
@@ -801,7 +897,7 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
         changed = False
         # residuals of every detected corner of every kept view at the current estimate
         full = _problem(detections, board, [k for k in keep if k not in rejected_views], {})
-        ffit = _Fitter(full, fitter.layout, fitter.b, options.jacobian)
+        ffit = _Fitter(full, fitter.layout, fitter.b, options.jacobian, family)
         x_full = np.concatenate([x[: fitter.n_i], _poses_for(fitter, x, full)])
         r_full = (ffit.project(x_full) - full.q)
         e = np.linalg.norm(r_full, axis=1)
@@ -836,9 +932,9 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
                 views[k] = ViewResult(file=detections[k].file, used=False, reason=why, method=detections[k].method)
             return CalibResult(ok=False, message=f"only {len(active)} view(s) left after rejecting outliers; at least "
                                                  f"{options.min_views} are needed", views=views, board=board,
-                               image_size=image_size)
+                               image_size=image_size), None
         new_prob = _problem(detections, board, active, inliers)
-        new_fit = _Fitter(new_prob, fitter.layout, fitter.b, options.jacobian)
+        new_fit = _Fitter(new_prob, fitter.layout, fitter.b, options.jacobian, family)
         x = np.concatenate([x[: fitter.n_i], _poses_for(fitter, x, new_prob)])
         prob, fitter = new_prob, new_fit
         last = _round == 2 or not changed
@@ -856,12 +952,8 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
     x_i = x[:n_i]
     M = fitter.to_canonical_jacobian(x_i)  # covariance of the model's parameters, not the optimiser's
     cov = M @ cov_full[:n_i, :n_i] @ M.T
-    rel_model = fitter.model(x_i)
-    b_final, scale_note = _final_scale(rel_model, prior, circle, fitter.b, options.offset)
-    rim_px = getattr(circle, "rim_radius_px", None) if circle is not None and getattr(circle, "ok", True) else None
-    hole_px = getattr(circle, "hole_radius_px", None) if circle is not None and getattr(circle, "ok", True) else None
-    model = _with_scale(rel_model, b_final, fitter.b, rim_px, hole_px)
-    sigma = _sigmas(fitter, x_i, cov, b_final)
+    model, scale_note, scale = families.final_model(fitter.model(x_i), prior, circle, fitter.b, options.offset)
+    sigma = families.sigmas(fitter, x_i, cov, scale, absolute=scale_note.startswith("absolute") or options.offset)
 
     poses = x[n_i:].reshape(-1, 6)
     for v, k in enumerate(prob.det_index):
@@ -883,39 +975,36 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
     if rms > options.max_rms_px:
         problems.append(f"rms {rms:.2f} px is above {options.max_rms_px:g} px: the fit did not converge "
                         f"(starts: {'; '.join(attempts)})")
-    if "xi" in fitter.layout.names:
+    unphysical = families.physical_problems(model)
+    if unphysical:
+        ok = False
+        problems += unphysical
+    elif "xi" in fitter.layout.names:
         xi = x_i[fitter.layout.index("xi")]
-        if xi > 1.0 - 1e-4:
+        lo, hi = XI_BOUNDS[family]
+        if xi < 2 * lo or xi > hi - 1e-4:
             ok = False
-            problems.append(f"xi = {xi:.6f} ran to its limit 1: these images are not those of a hyperbolic mirror "
-                            "seen by an undistorting pinhole at its focus (they look parabolic or distorted); try "
-                            "--distortion (and --tangential), or give the datasheet's b/a")
-        elif xi < 2e-3:
-            ok = False
-            problems.append(f"xi = {xi:.6f} ran to its bound: the views do not constrain the mirror's shape")
+            problems.append(f"xi = {xi:.6f} ran to its bound: the views do not constrain the model's shape")
     if not np.all(np.isfinite(np.diag(cov))):
         problems.append("the covariance is singular: some parameter is not determined by these views")
         ok = False
-    xi, gamma = model.to_unified()
     for n in TILT_NAMES:
         if n in fitter.layout.names and abs(fitter.value(x_i, n)) > 0.999 * MAX_TILT:
             ok = False
             problems.append(f"the lens tilt reached its bound ({math.degrees(MAX_TILT):.0f} degrees): that is no "
                             "small misalignment, the model is missing something else (distortion, or the mirror "
                             "is not hyperbolic); drop --tilt or add --distortion")
-    if "xi" in fixed and xi > 1.0 - 1e-4:
-        problems.append("note: xi reached its limit 1 (a parabolic mirror), so f and b/a are not meaningful "
-                        "physical values here, though the rays are")
     held = "; ".join(f"{k} {v}" for k, v in fixed.items())
-    message = (f"{'calibrated' if ok else 'FAILED'}: {len(prob.det_index)} of {len(detections)} views used, "
-               f"rms {rms:.3f} px; f = {model.f:.2f} ± {sigma.get('f', float('nan')):.2f} px, "
-               f"b/a = {model.b / model.a:.5f} ± {sigma.get('b_over_a', float('nan')):.5f} (xi = {xi:.5f}), "
-               f"c = ({model.cx:.2f}, {model.cy:.2f}) px; scale: {scale_note}"
+    numbers = "the fitted numbers are not shown: they describe no mirror" if unphysical else \
+        families.summary(model, sigma)
+    message = (f"{'calibrated' if ok else 'FAILED'}: {options.label}, {len(prob.det_index)} of {len(detections)} "
+               f"views used, rms {rms:.3f} px; {numbers}; scale: {scale_note}"
                + (f"; held fixed: {held}" if held else "") + (f"; {'; '.join(problems)}" if problems else "")
                + f"; {time.perf_counter() - t_start:.2f} s")
-    return CalibResult(ok=ok, message=message, model=model, sigma=sigma, rms_px=rms, views=views, board=board,
-                       image_size=image_size, fixed=fixed, scale=scale_note,
-                       param_names=tuple(fitter.canonical_names), covariance=cov)
+    result = CalibResult(ok=ok, message=message, model=model, sigma=sigma, rms_px=rms, views=views, board=board,
+                         image_size=image_size, fixed=fixed, scale=scale_note,
+                         param_names=tuple(fitter.canonical_names), covariance=cov)
+    return result, FitState(fitter, x, dict(inliers), detections, board, options)
 
 
 def _poses_for(fitter: _Fitter, x: NDArray, prob: _Problem) -> NDArray:
@@ -923,91 +1012,6 @@ def _poses_for(fitter: _Fitter, x: NDArray, prob: _Problem) -> NDArray:
     old = {k: v for v, k in enumerate(fitter.prob.det_index)}
     poses = x[fitter.n_i:].reshape(-1, 6)
     return np.concatenate([poses[old[k]] for k in prob.det_index])
-
-
-def _scale_b(model: HyperbolicCamera, prior: MirrorPrior, circle) -> float | None:
-    """b in metres for a model fitted with b relative, from the prior."""
-    if prior.b is not None:
-        return prior.b
-    if prior.a is not None:
-        return prior.a * model.b / model.a
-    if prior.e is not None:
-        return prior.e * model.b / model.e
-    if prior.rim_radius is not None:
-        r_px = getattr(circle, "rim_radius_px", None) if circle is not None else None
-        if not r_px:
-            return None
-        d = model.unproject_ideal([model.cx + r_px, model.cy])
-        lam = model.a**2 / (model.b - model.e * d[2])
-        r_rel = lam * math.hypot(d[0], d[1])
-        if not (np.isfinite(r_rel) and r_rel > 0):
-            return None
-        return prior.rim_radius / r_rel * model.b
-    return 1.0
-
-
-def _final_scale(model: HyperbolicCamera, prior: MirrorPrior, circle, b_fit: float, offset: bool):
-    if offset:
-        return b_fit, f"mirror b = {b_fit:.6g} m, from the datasheet ({prior.describe()})"
-    if not prior.has_scale:
-        return 1.0, "relative: a, b, e are given relative to b = 1 (no datasheet value was given)"
-    b = _scale_b(model, prior, circle)
-    if b is None:
-        return 1.0, "relative: the rim radius prior needs the rim circle, which was not found"
-    return b, f"absolute, from the datasheet ({prior.describe()})"
-
-
-def _with_scale(model: HyperbolicCamera, b: float, b_fit: float, rim_px, hole_px) -> HyperbolicCamera:
-    k = b / model.b
-    mis = list(model.misalignment)
-    mis[2:] = [v * k for v in mis[2:]] if not b_fit == b else mis[2:]
-    scaled = HyperbolicCamera(a=model.a * k, b=model.b * k, f=model.f, cx=model.cx, cy=model.cy,
-                              distortion=model.distortion, misalignment=tuple(mis))
-    rim = None
-    if rim_px:
-        d = scaled.unproject_ideal([scaled.cx + rim_px, scaled.cy])
-        if np.all(np.isfinite(d)):
-            lam = scaled.a**2 / (scaled.b - scaled.e * d[2])
-            rim = float(lam * math.hypot(d[0], d[1]))
-    return HyperbolicCamera(a=scaled.a, b=scaled.b, f=scaled.f, cx=scaled.cx, cy=scaled.cy,
-                            rim_radius=rim, hole_radius=float(hole_px) if hole_px else None,
-                            distortion=scaled.distortion, misalignment=scaled.misalignment)
-
-
-def _sigmas(fitter: _Fitter, x_opt: NDArray, cov: NDArray, b: float) -> dict[str, float]:
-    """1-sigma of every fitted intrinsic and of the derived f, b/a, a, b, e.
-
-    ``x_opt`` is the optimiser's intrinsic vector; ``cov`` the covariance of the model's parameters
-    (``fitter.canonical_names``)."""
-    names = fitter.canonical_names
-    params = fitter.params(x_opt)
-    xc = np.array([params[n] for n in names])
-    out = {n: float(sd) for n, sd in zip(names, np.sqrt(np.clip(np.diag(cov), 0, None)))}
-    out.pop("gamma", None)
-    kscale = fitter.dist_scale_of(params["xi"])  # xi is fixed whenever distortion is fitted
-    for j, n in enumerate(DIST_NAMES):
-        if n in out:
-            out[n] *= float(kscale[j])
-
-    def derived(xv):
-        v = lambda n: xv[names.index(n)] if n in names else params.get(n, 0.0)  # noqa: E731
-        a, bb, f = hyperbolic_from_unified(float(v("xi")), float(v("gamma")), b=b)
-        return np.array([f, bb / a, a, math.hypot(a, bb)])
-
-    base = derived(xc)
-    J = np.zeros((4, len(names)))
-    for j in range(len(names)):
-        h = 1e-7 * max(abs(xc[j]), 1e-3)
-        xp, xm = xc.copy(), xc.copy()
-        xp[j] += h
-        xm[j] -= h
-        try:
-            J[:, j] = (derived(xp) - derived(xm)) / (2 * h)
-        except ParameterError:  # xi within h of 1: a one-sided difference
-            J[:, j] = (base - derived(xm)) / h
-    sdd = np.sqrt(np.clip(np.diag(J @ cov @ J.T), 0, None))
-    out.update({"f": float(sdd[0]), "b_over_a": float(sdd[1]), "a": float(sdd[2]), "b": 0.0, "e": float(sdd[3])})
-    return out
 
 
 def check_free_set(free: set[str], prior: MirrorPrior = MirrorPrior()) -> None:

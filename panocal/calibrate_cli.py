@@ -1,13 +1,18 @@
-"""Calibrate a hyperbolic catadioptric camera from images of a board seen through its mirror.
+"""Calibrate a catadioptric camera from images of a board seen through its mirror.
 
     panocal calibrate --board checkerboard:COLSxROWS:SQUARE_M IMAGES... -o calib.json [--report DIR]
     panocal calibrate --board charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT IMAGES... -o calib.json
 
 COLS x ROWS count inner corners for checkerboards and squares for ChArUco; sizes in metres.
+Without model flags the model is chosen from the data (held-out views, see
+panocal.calibration.select): a hyperbolic mirror seen by a pinhole at its focus, a paraboloid seen by
+a telecentric lens, or the generic central (unified) model, each with the lens terms (tilt, radial
+and tangential distortion, the lens offset) that the data support; the file and the report say which
+were tried and why each was kept. --model and the term flags force a model instead.
 Images determine the mirror's shape (b/a) and the camera (f, cx, cy), not its size: give one
 datasheet value (--mirror-a, --mirror-b, --mirror-e or --rim-radius, metres) for absolute a, b, e;
-without one they are reported relative to b = 1. --mirror-ratio gives the datasheet's b/a, which is
-needed to fit lens distortion meaningfully (distortion and xi are degenerate together).
+without one they are reported relative to b = 1. --mirror-ratio gives the datasheet's b/a, which
+lets a hyperbolic model fit lens distortion with xi fixed (distortion and xi are degenerate together).
 
 IMAGES may be a recorded session's folder (``panocal capture``): every set's image of the camera
 ``--camera NAME`` (not needed when the session has one camera), which is then the calibration's
@@ -29,7 +34,7 @@ from pathlib import Path
 from rich.markup import escape
 
 from panocal.calibration.boards import parse_board
-from panocal.calibration.fit import FitOptions, MirrorPrior
+from panocal.calibration.fit import FAMILIES, FitOptions, MirrorPrior
 from panocal.errors import PanocalError
 from panocal.io import save_calibration
 from panocal.io.images import add_max_pixels_argument, parse_max_pixels
@@ -80,7 +85,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with a session folder as IMAGE: calibrate this camera from every set's image of it "
                              "(not needed for a session of one camera); also the default --camera-name")
     add_mirror_arguments(parser)
-    m = parser.add_argument_group("optional model terms")
+    m = parser.add_argument_group("model (default: chosen from the data; any of these forces a model)")
+    m.add_argument("--model", choices=("auto",) + FAMILIES, default="auto",
+                   help="the model family: hyperbolic mirror (a pinhole at its focus), paraboloid (a telecentric "
+                        "lens), or unified (a generic central camera, no mirror numbers); auto, the default, "
+                        "chooses the family and its terms from held-out views")
     m.add_argument("--distortion", action="store_true", help="fit radial lens distortion k1, k2")
     m.add_argument("--tangential", action="store_true", help="also fit tangential distortion p1, p2")
     m.add_argument("--tilt", action="store_true", help="fit the lens tilt against the mirror axis")
@@ -163,6 +172,16 @@ def _read_inputs(args: argparse.Namespace, max_pixels: int, warn) -> dict:
     return read_images(files, warn=warn, max_pixels=max_pixels) | images
 
 
+def fit_options(args: argparse.Namespace) -> FitOptions | None:
+    """The model the flags force, or None (choose it from the data) when none is given."""
+    terms = args.distortion or args.tangential or args.tilt or args.offset
+    if args.model == "auto" and not terms:
+        return None
+    return FitOptions(model="hyperbolic" if args.model == "auto" else args.model,
+                      distortion=args.distortion or args.tangential, tangential=args.tangential, tilt=args.tilt,
+                      offset=args.offset)
+
+
 def run(args: argparse.Namespace) -> int:
     from panocal.calibration.calibrate import calibrate_images
 
@@ -173,8 +192,7 @@ def run(args: argparse.Namespace) -> int:
     _check_outputs(args)
     prior = MirrorPrior(a=args.mirror_a, b=args.mirror_b, e=args.mirror_e, rim_radius=args.rim_radius,
                         b_over_a=args.mirror_ratio)
-    options = FitOptions(distortion=args.distortion or args.tangential, tangential=args.tangential, tilt=args.tilt,
-                         offset=args.offset)
+    options = fit_options(args)
     def warn(msg: str) -> None:
         console.print(f"[yellow]warning[/yellow] {escape(msg)}", soft_wrap=True, highlight=False)
 

@@ -12,6 +12,7 @@ import pytest
 from panocal.testing import SHARED
 from panocal.calibration.boards import Checkerboard
 from panocal.calibration.calibrate import CalibrationError, calibrate_images, read_images
+from panocal.calibration.select import select_model
 from panocal.calibration.fit import FitOptions, fit_calibration
 from panocal.calibration.result import Detection
 from panocal.io import load_calibration
@@ -116,12 +117,14 @@ def test_real_images_rms_no_worse_than_omnidir_on_the_same_corners():
     img = [d.corners_px.reshape(-1, 1, 2) for d in dets]
     rms_cv, *_ = cv2.omnidir.calibrate(obj, img, (1280, 960), None, None, None, 0,
                                        (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 300, 1e-10))
-    res = fit_calibration(dets, board, (1280, 960), options=FitOptions(distortion=True, tangential=True))
+    # forced to a hyperbola, the fit runs xi to 1 (f and b/a to infinity): it fails rather than print them
+    forced = fit_calibration(dets, board, (1280, 960), options=FitOptions(distortion=True, tangential=True))
+    assert not forced.ok and "describe no mirror" in forced.message and "b/a =" not in forced.message
+    res = select_model(dets, board, (1280, 960))
     assert res.ok, res.message
     # omnidir's rms is per corner coordinate pair too: sqrt(mean |r|^2)
     assert res.rms_px <= rms_cv, (res.rms_px, rms_cv)
-    # the mirror is nearly parabolic: xi is held at the distortion-free fit's value and says so
-    assert "xi" in res.fixed
+    assert res.model.name in ("paraboloid", "unified") and res.selection["chosen"].endswith("tangential")
 
 
 def test_poor_coverage_says_what_to_capture_next():

@@ -248,6 +248,22 @@ def test_analytic_jacobian_matches_finite_differences(names):
     assert_matches_central_differences(fit, x, fit.jacobian(x).toarray(), rtol=1e-5)
 
 
+@pytest.mark.parametrize("family,names", [
+    ("paraboloid", ["gamma", "cx", "cy", "k1", "k2", "p1", "p2"]),
+    ("unified", ["xi", "gamma", "cx", "cy", "k1", "k2", "p1", "p2"]),
+    ("unified", ["xi", "gamma", "cx", "cy"]),
+])
+def test_analytic_jacobian_of_the_paraboloid_and_unified_families_matches_finite_differences(family, names):
+    cam = default_camera()
+    dets, T = corners(cam, 3, np.random.default_rng(4), noise=0.0)
+    prob = _problem(dets, BOARD, [0, 1, 2], {})
+    fixed = {"xi": 1.0} if family == "paraboloid" else {}
+    fit = _Fitter(prob, _Layout(names=names, fixed=fixed), 1.0, family=family)
+    values = {"xi": 1.2, "gamma": 376.0, "cx": 640.0, "cy": 639.0, "k1": 0.03, "k2": -0.01, "p1": 0.001, "p2": -0.002}
+    x = np.concatenate([[values[n] for n in names], np.concatenate([rt_from_T(Ti) for Ti in T])])
+    assert_matches_central_differences(fit, x, fit.jacobian(x).toarray(), rtol=1e-5)
+
+
 def test_finite_difference_jacobian_reaches_the_same_solution():
     cam = default_camera(misalignment=(*np.radians([0.3, 0.2]), 0, 0, 0))
     dets, _ = corners(cam, 6, np.random.default_rng(8))

@@ -1,0 +1,352 @@
+"""Choose the camera model from the data: the default calibration when no model flags are given.
+
+A user does not know in advance whether the lens is tilted or distorting, or whether the mirror is a
+hyperboloid at all. :func:`select_model` fits the model families of :mod:`panocal.calibration.fit`
+(a hyperbolic mirror, a paraboloid with a telecentric lens, the generic central unified model) and,
+within each, the nested terms (lens tilt, radial distortion, tangential distortion, the lens offset
+where the datasheet gives the mirror's size), and keeps a term only where the data support it
+(docs/maths.md §7):
+
+1. **Held-out views** are the main criterion: the used views are split into ``folds`` groups; for
+   each, the model is refitted on the other views (warm-started from the full fit) and the left-out
+   views' poses are fitted with those intrinsics held, and the reprojection error of all their
+   corners is measured. Two models are compared on the corners both predicted, with each error capped
+   at :data:`CAP_PX` (an outlier corner counts, but no more than a bad one).
+2. A term is kept when it lowers the held-out RMS by more than :data:`MIN_GAIN`; when the held-out
+   RMS changes less than that, the Bayesian information criterion breaks the tie (lower by more than
+   :data:`BIC_MARGIN`).
+3. A term must be significant: one of its parameters at :data:`MIN_Z` sigmas or more.
+4. Families: a fit whose numbers describe no mirror (a hyperbola's xi run to 1) is never chosen;
+   the physical families (hyperbolic, paraboloid) are preferred unless the generic model predicts
+   the held-out views better by more than :data:`MIN_GAIN`.
+
+Every candidate tried, its evidence, and every decision are in ``CalibResult.selection``, which the
+result file and the report show.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import Callable
+
+import numpy as np
+
+from panocal.calibration.boards import Board
+from panocal.calibration.fit import (
+    DIST_NAMES, OFFSET_NAMES, TILT_NAMES, FitOptions, FitState, MirrorPrior, _Fitter, _Layout, _problem,
+    fit_calibration, fit_with_state,
+)
+from panocal.calibration.result import CalibResult, Detection
+
+__all__ = ["quick_model", "select_model", "held_out_errors", "CAP_PX", "MIN_GAIN", "MIN_Z", "BIC_MARGIN"]
+
+CAP_PX = 5.0        # px: a held-out corner's error counts up to this
+MIN_GAIN = 0.02     # a term must lower the held-out RMS by 2 % ...
+BIC_MARGIN = 10.0   # ... or, within that, the BIC by this much
+MIN_Z = 3.0         # and one of its parameters must be this many sigmas from zero
+FOLDS = 5
+PARABOLOID_XI = 0.95  # a hyperbolic fit with xi below this is no paraboloid: that family is not tried
+
+TERM_PARAMS = {"tilt": TILT_NAMES, "radial": DIST_NAMES[:2], "tangential": DIST_NAMES[2:], "offset": OFFSET_NAMES}
+
+
+def held_out_errors(state: FitState, folds: int = FOLDS, max_nfev: int = 10) -> dict[tuple[int, int], float]:
+    """The reprojection error of every corner of every used view when that view is held out.
+
+    Parameters
+    ----------
+    state : the full fit (:func:`panocal.calibration.fit.fit_with_state`).
+    folds : number of groups of views (view v is in group v mod folds).
+    max_nfev : iterations of each refit (they start from the full fit, which is close).
+
+    Returns
+    -------
+    ``(detection index, corner id) -> error (px)``; inf where the held-out model cannot project the
+    corner. Empty when there are fewer than 4 views.
+    """
+    fitter, x = state.fitter, state.x
+    views = list(fitter.prob.det_index)
+    n_v = len(views)
+    if n_v < 4:
+        return {}
+    k = min(folds, n_v)
+    poses = {det: x[fitter.n_i + 6 * v: fitter.n_i + 6 * v + 6] for v, det in enumerate(views)}
+    out: dict[tuple[int, int], float] = {}
+    for fold in range(k):
+        test = [d for v, d in enumerate(views) if v % k == fold]
+        train = [d for d in views if d not in test]
+        prob = _problem(state.detections, state.board, train, state.inliers)
+        fit_t = _Fitter(prob, fitter.layout, fitter.b, state.options.jacobian, fitter.family)
+        x0 = np.concatenate([x[:fitter.n_i]] + [poses[d] for d in train])
+        x_t = fit_t.solve(x0, "linear", 1.0, max_nfev=max_nfev).x
+        # the held-out views: their poses with the training fit's intrinsics held
+        held = _Layout(names=[], fixed=dict(fit_t.params(x_t[:fit_t.n_i])))
+        prob_h = _problem(state.detections, state.board, test, state.inliers)
+        fit_h = _Fitter(prob_h, held, fitter.b, state.options.jacobian, fitter.family)
+        x_h = fit_h.solve(np.concatenate([poses[d] for d in test]), "soft_l1", 1.0, max_nfev=max_nfev).x
+        # every corner of the held-out views, inliers of the full fit or not
+        every = _problem(state.detections, state.board, test, {})
+        fit_e = _Fitter(every, held, fitter.b, state.options.jacobian, fitter.family)
+        e = np.linalg.norm(fit_e.project(x_h) - every.q, axis=1)
+        for v, det in enumerate(test):
+            ids = state.detections[det].ids
+            ev = e[every.view == v]
+            out.update({(det, int(i)): (float(err) if np.isfinite(err) else math.inf) for i, err in zip(ids, ev)})
+    return out
+
+
+def _capped_rms(errors: dict, keys) -> float | None:
+    keys = list(keys)
+    if not keys:
+        return None
+    e = np.minimum(np.array([errors[k] for k in keys]), CAP_PX)
+    return float(np.sqrt(np.mean(e * e)))
+
+
+def _bic(result: CalibResult) -> float | None:
+    """The BIC of a fit on its inlier corners: n ln(RSS/n) + p ln(n), n = 2 x corners."""
+    used = result.used_views
+    r = np.concatenate([v.residuals_px[v.inliers].ravel() for v in used]) if used else np.zeros(0)
+    n = r.size
+    if n == 0:
+        return None
+    p = len(result.param_names) + 6 * len(used)
+    rss = float(np.sum(r * r))
+    return float(n * math.log(max(rss, 1e-300) / n) + p * math.log(n))
+
+
+def _finite(v):
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+class _Candidate:
+    """One fitted model: its result, state, held-out errors and its record for the selection table."""
+
+    def __init__(self, options: FitOptions, result: CalibResult, state: FitState | None, folds: int):
+        self.options, self.result, self.state = options, result, state
+        self.errors = held_out_errors(state, folds) if state is not None and result.model is not None else {}
+        self.cv = _capped_rms(self.errors, self.errors)
+        self.bic = _bic(result) if result.model is not None else None
+        self.unphysical = result.model is not None and not result.ok and "describe no mirror" in result.message
+        z = {}
+        for t in options.terms:
+            for n in TERM_PARAMS[t]:
+                sd = result.sigma.get(n)
+                val = _term_value(result.model, n)
+                if sd and val is not None and math.isfinite(sd) and sd > 0:
+                    z[n] = abs(val) / sd
+        self.z = z
+        self.note = ""
+
+    @property
+    def label(self) -> str:
+        return self.options.label
+
+    def significant(self, term: str) -> float:
+        """The largest |value|/sigma among the term's parameters (0 if unknown)."""
+        return max((self.z.get(n, 0.0) for n in TERM_PARAMS[term]), default=0.0)
+
+    def status(self) -> str:
+        if self.unphysical:
+            return "unphysical"
+        return "ok" if self.result.ok else "failed"
+
+    def record(self) -> dict:
+        return {"model": self.options.model, "terms": list(self.options.terms), "label": self.label,
+                "status": self.status(), "rms_px": _finite(self.result.rms_px), "cv_rms_px": _finite(self.cv),
+                "bic": _finite(self.bic), "n_params": len(self.result.param_names),
+                "significance": {n: round(float(v), 2) for n, v in self.z.items() if math.isfinite(v)},
+                "note": self.note or _first_problem(self.result)}
+
+
+def _term_value(model, name: str) -> float | None:
+    if model is None:
+        return None
+    if name in DIST_NAMES:
+        return float(model.distortion[DIST_NAMES.index(name)])
+    mis = getattr(model, "misalignment", None)
+    if mis is None:
+        return None
+    return float(mis[(TILT_NAMES + OFFSET_NAMES).index(name)])
+
+
+def _first_problem(result: CalibResult) -> str:
+    if result.ok:
+        return ""
+    parts = [p.strip() for p in result.message.split(";")]
+    bad = [p for p in parts if any(w in p for w in ("ran to", "did not converge", "singular", "bound", "only", "could not"))]
+    return (bad[0] if bad else parts[0])[:300]
+
+
+def _compare(parent: _Candidate, child: _Candidate) -> tuple[bool, str, float | None]:
+    """Whether ``child`` (the parent plus terms) is better, the reason, and the held-out gain."""
+    if child.result.model is None or child.status() != "ok":
+        return False, f"failed ({_first_problem(child.result) or child.status()})", None
+    common = parent.errors.keys() & child.errors.keys()
+    a, b = _capped_rms(parent.errors, common), _capped_rms(child.errors, common)
+    added = [t for t in child.options.terms if t not in parent.options.terms]
+    z = max((child.significant(t) for t in added), default=0.0)
+    zs = ", ".join(f"{n} at {child.z[n]:.1f} sigma" for t in added for n in TERM_PARAMS[t] if n in child.z)
+    if a is None or b is None:
+        return False, "too few views to hold any out", None
+    gain = (a - b) / a if a > 0 else 0.0
+    cv = f"held-out rms {a:.3f} -> {b:.3f} px ({-100 * gain:+.1f} %)"
+    dbic = (child.bic - parent.bic) if child.bic is not None and parent.bic is not None else None
+    bic = f", BIC {dbic:+.0f}" if dbic is not None else ""
+    if z < MIN_Z:
+        return False, f"not kept: not significant ({zs or 'no sigma'}); {cv}{bic}", gain
+    if gain > MIN_GAIN:
+        return True, f"kept: {cv}{bic}; {zs}", gain
+    if gain > -MIN_GAIN / 2 and dbic is not None and dbic < -BIC_MARGIN:
+        return True, f"kept: {cv} (within {100 * MIN_GAIN:.0f} %), BIC lower by {-dbic:.0f}; {zs}", gain
+    return False, f"not kept: {cv}{bic}: the held-out views do not support it", gain
+
+
+def _ladders(prior: MirrorPrior) -> list[tuple[str, tuple[str, ...], list[tuple[str, ...]]]]:
+    """Per family: its base terms and the terms that may be added, in the order they are tried."""
+    hyper_terms = [("tilt",), ("radial",), ("tangential",)] + ([("offset",)] if prior.has_scale else [])
+    out = [("hyperbolic", (), hyper_terms)]
+    if prior.implied_ratio() is None and not any(getattr(prior, n) is not None for n in ("a", "b", "e")):
+        out.append(("paraboloid", (), [("radial",), ("tangential",)]))
+    out.append(("unified", ("radial",), [("tangential",)]))
+    return out
+
+
+def _allowed(terms: set[str], add: str) -> bool:
+    if add in terms:
+        return False
+    if add == "tangential":
+        return "radial" in terms and "tilt" not in terms
+    if add == "tilt":
+        return "tangential" not in terms
+    return True
+
+
+def quick_model(detections: list[Detection], board: Board, image_size: tuple[int, int], *,
+                prior: MirrorPrior = MirrorPrior(), circle=None, settings: FitOptions = FitOptions(),
+                init_model=None) -> CalibResult:
+    """A model good enough to look for the boards that were missed (no selection, no held-out views):
+    the ideal hyperbolic one where it is physical, else the generic unified model with radial distortion."""
+    result = fit_calibration(detections, board, image_size, prior=prior, circle=circle, init_model=init_model,
+                             options=replace(settings, model="hyperbolic", distortion=False, tangential=False,
+                                             tilt=False, offset=False))
+    if result.ok:
+        return result
+    generic = fit_calibration(detections, board, image_size, circle=circle, init_model=init_model,
+                              options=replace(settings, model="unified", distortion=True, tangential=False,
+                                              tilt=False, offset=False))
+    return generic if generic.model is not None and (generic.ok or result.model is None) else result
+
+
+def select_model(detections: list[Detection], board: Board, image_size: tuple[int, int], *,
+                 prior: MirrorPrior = MirrorPrior(), circle=None, settings: FitOptions = FitOptions(),
+                 folds: int = FOLDS, init_model=None,
+                 progress: Callable[[str, int, int], None] | None = None) -> CalibResult:
+    """Fit the model families and their terms, and keep what the held-out views support.
+
+    Parameters
+    ----------
+    detections, board, image_size, prior, circle, init_model : as for
+        :func:`panocal.calibration.fit.fit_calibration`.
+    settings : robustness settings (loss, outlier thresholds, ...); its model and terms are ignored.
+    folds : groups of views for the held-out criterion.
+    progress : ``progress("select", done, total)``.
+
+    Returns
+    -------
+    The chosen model's :class:`CalibResult`, with ``selection`` recording every candidate and decision.
+    """
+    report = progress or (lambda stage, i, n: None)
+    base_settings = replace(settings, model="hyperbolic", distortion=False, tangential=False, tilt=False, offset=False)
+    tried: list[_Candidate] = []
+    reasons: list[str] = []
+    winners: list[_Candidate] = []
+    ladders = _ladders(prior)
+    budget = sum(1 + len(adds) for _, _, adds in ladders)
+    warm = init_model
+
+    def fit(options: FitOptions, start) -> _Candidate:
+        report("select", min(len(tried), budget - 1), budget)
+        result, state = fit_with_state(detections, board, image_size, prior=prior, options=options, circle=circle,
+                                       init_model=start)
+        cand = _Candidate(options, result, state, folds)
+        tried.append(cand)
+        return cand
+
+    radial_unsupported = False  # a physical model's held-out views refused radial distortion
+    for family, base_terms, adds in ladders:
+        if family == "paraboloid" and tried and tried[0].status() == "ok":
+            xi = tried[0].result.model.to_unified()[0]
+            if xi < PARABOLOID_XI:
+                reasons.append(f"paraboloid: not tried: the hyperbolic fit's xi = {xi:.3f} is far from a paraboloid's 1")
+                continue
+        if family == "unified" and winners and radial_unsupported:
+            reasons.append("unified: not tried: its simplest member has radial distortion, which the held-out views "
+                           f"did not support in the {winners[0].label} model")
+            continue
+        current = fit(base_settings.with_terms(family, base_terms), warm)
+        if current.result.model is None and len(tried) == 1:
+            # no model at all (too few views, no initial pose): no other family changes that
+            return replace(current.result, selection=_selection(tried, None, reasons, folds))
+        if current.status() != "ok":
+            why = current.record()["note"] or current.status()
+            reasons.append(f"{current.label}: {current.status()} ({why}); the {family} family is not used")
+            if current.unphysical:
+                current.note = why
+            continue
+        if family != "unified":
+            warm = current.result.model
+        grown = True
+        while grown:
+            grown = False
+            options = [a for a in adds if all(_allowed(set(current.options.terms), t) for t in a)]
+            children = [fit(base_settings.with_terms(family, current.options.terms + a), current.result.model)
+                        for a in options]
+            decided = [(c, *_compare(current, c)) for c in children]
+            for c, keep, why, _gain in decided:
+                c.note = why
+                if not keep and family != "unified" and "radial" in c.options.terms and c.status() == "ok" \
+                        and "radial" not in current.options.terms:
+                    radial_unsupported = True
+            good = [(c, gain) for c, keep, why, gain in decided if keep]
+            for c, keep, why, _gain in decided:
+                reasons.append(f"{family}: + {' + '.join(t for t in c.options.terms if t not in current.options.terms)}"
+                               f": {why}")
+            if good:
+                current = max(good, key=lambda cg: cg[1])[0]
+                grown = True
+        winners.append(current)
+    report("select", budget, budget)
+
+    if not winners:
+        failed = min((c for c in tried if c.result.model is not None), key=lambda c: c.result.rms_px or math.inf,
+                     default=tried[0])
+        selection = _selection(tried, None, reasons, folds)
+        return replace(failed.result, ok=False, selection=selection,
+                       message="FAILED: no model family fits these views: "
+                               + "; ".join(f"{c.label}: {c.record()['note'] or c.status()}" for c in tried[:6]))
+    chosen = winners[0]
+    for other in winners[1:]:
+        common = chosen.errors.keys() & other.errors.keys()
+        a, b = _capped_rms(chosen.errors, common), _capped_rms(other.errors, common)
+        if a is not None and b is not None and b < a * (1 - MIN_GAIN):
+            reasons.append(f"{other.label} predicts the held-out views better than {chosen.label} "
+                           f"({a:.3f} -> {b:.3f} px): chosen instead")
+            chosen = other
+        elif a is not None and b is not None:
+            reasons.append(f"{other.label}: held-out rms {b:.3f} px against {a:.3f} px of {chosen.label}: not "
+                           f"better by {100 * MIN_GAIN:.0f} %, the {chosen.options.model} model is kept")
+    selection = _selection(tried, chosen, reasons, folds)
+    return replace(chosen.result, selection=selection,
+                   message=f"{chosen.result.message}; model chosen from the data: {chosen.label} "
+                           f"(held-out rms {chosen.cv:.3f} px over {len(tried)} candidates)")
+
+
+def _selection(tried: list[_Candidate], chosen: _Candidate | None, reasons: list[str], folds: int) -> dict:
+    return {"criterion": f"reprojection error of held-out views ({folds}-fold over views, each corner's error "
+                         f"capped at {CAP_PX:g} px); a term is kept when it lowers it by more than "
+                         f"{100 * MIN_GAIN:.0f} % (or, within that, lowers the BIC by more than {BIC_MARGIN:g}) "
+                         f"and one of its parameters is at {MIN_Z:g} sigma or more",
+            "folds": folds, "candidates": [c.record() for c in tried],
+            "chosen": chosen.label if chosen is not None else None, "reasons": reasons}
