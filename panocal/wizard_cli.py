@@ -72,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from panocal.calibrate_cli import add_mirror_arguments
 
     add_mirror_arguments(parser, b_help="transverse semi-axis b (synthetic default: 0.0125)")
-    m = parser.add_argument_group("optional model terms")
+    m = parser.add_argument_group("model (default: chosen from the data; a flag forces a hyperbolic model)")
     m.add_argument("--distortion", action="store_true", help="fit radial lens distortion k1, k2")
     m.add_argument("--tilt", action="store_true", help="fit the lens tilt against the mirror axis")
 
@@ -93,7 +93,8 @@ def build_session(args: argparse.Namespace):
     criteria = Criteria(min_views=args.min_views)
     sizes = dict(a=args.mirror_a, b=args.mirror_b, e=args.mirror_e, rim_radius=args.rim_radius)
     given = any(v is not None for v in sizes.values())
-    options = FitOptions(distortion=args.distortion, tilt=args.tilt)
+    # no model flag: the model is chosen from the data, as by 'panocal calibrate'
+    options = FitOptions(distortion=args.distortion, tilt=args.tilt) if args.distortion or args.tilt else None
     layout = None
     if args.rig:
         from panocal.rigs.layout import load_layout

@@ -147,7 +147,8 @@ class WizardSession:
     fps : sets per second with a trigger.
     layout : the rig layout (:class:`~panocal.rigs.layout.RigLayout`) for the rig steps, or None.
     rules, criteria : auto-capture rules and what coverage is enough.
-    prior, options : the mirror's datasheet values and optional model terms for the fit.
+    prior, options : the mirror's datasheet values, and the model the fit is forced to (None: chosen
+        from the data, :func:`panocal.calibration.select.select_model`).
     synthetic : the :class:`~panocal.wizard.synthetic_board.SyntheticBoards` behind synthetic
         drivers (its walk follows the active camera), or None.
     max_skew_ms : the largest timestamp spread within a set of free-running cameras.
@@ -156,7 +157,7 @@ class WizardSession:
     def __init__(self, drivers: Mapping[str, Any], board: Board, out_dir: str | Path, *, trigger=None,
                  fps: float = 10.0, layout=None, rules: AutoCaptureRules = AutoCaptureRules(),
                  criteria: Criteria = Criteria(), prior: MirrorPrior = MirrorPrior(),
-                 options: FitOptions = FitOptions(), synthetic=None, max_skew_ms: float = 20.0):
+                 options: FitOptions | None = None, synthetic=None, max_skew_ms: float = 20.0):
         if not drivers:
             raise WizardError("wizard: no camera")
         for n in drivers:   # a name becomes a folder and file names under out_dir
