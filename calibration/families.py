@@ -15,7 +15,7 @@ unified      none: a generic central camera (xi, gamma)      (no mirror: nothing
 ============ =============================================== =======================================
 
 A hyperbolic fit whose xi ran to 1 describes no hyperbola (f and b/a go to infinity):
-:func:`physical_problems` says so, and the fit is not reported as a mirror (docs/maths.md §2).
+:func:`physical_problems` says so, and the fit is not reported as a mirror (docs/maths.md §2, §9).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ hyperboloid at all. :func:`select_model` fits the model families of :mod:`panoca
 (a hyperbolic mirror, a paraboloid with a telecentric lens, the generic central unified model) and,
 within each, the nested terms (lens tilt, radial distortion, tangential distortion, the lens offset
 where the datasheet gives the mirror's size), and keeps a term only where the data support it
-(docs/maths.md §7):
+(docs/maths.md §10):
 
 1. **Held-out views** are the main criterion: the used views are split into ``folds`` groups; for
    each, the model is refitted on the other views (warm-started from the full fit) and the left-out
