@@ -46,6 +46,13 @@ class HalfSplit:
     diff : the :class:`~panocal.calibration.compare.ProjectionDiff` of A against B, or None.
     median_px, p90_px, max_px : of the finite per-pixel differences, px (NaN when skipped).
     rotation_deg : the fitted rotation between the halves' frames, degrees (NaN when skipped).
+    near_px : how near a used corner a compared pixel must be to count as where the boards went, px.
+    near : (N,) bool over ``diff.q``: the compared pixels within ``near_px`` of a used corner.
+    median_near_px, p90_near_px : of the finite differences where the boards went, px (NaN if none).
+    sigma_near_px : the whole calibration's own projection uncertainty where the boards went: the median
+        1-sigma (px) of :func:`~panocal.calibration.uncertainty.projection_uncertainty` at infinity
+        (NaN without a covariance). Each half has about twice the variance of the whole, so two halves
+        that differ by noise alone differ by about ``expected_px = 2 sigma_near_px``.
     """
 
     reason: str | None
@@ -57,6 +64,16 @@ class HalfSplit:
     p90_px: float = math.nan
     max_px: float = math.nan
     rotation_deg: float = math.nan
+    near_px: float = math.nan
+    near: NDArray | None = None
+    median_near_px: float = math.nan
+    p90_near_px: float = math.nan
+    sigma_near_px: float = math.nan
+
+    @property
+    def expected_px(self) -> float:
+        """About how far two halves differ by the corners' noise alone, px (NaN when not known)."""
+        return 2.0 * self.sigma_near_px
 
 
 def _rim_px(model) -> float | None:
@@ -157,8 +174,41 @@ def half_split(result: CalibResult, *, prior=None, step: float | None = None) ->
         return HalfSplit(reason="the halves' models see no common part of the image", files=files, indices=idx,
                          results=(fits[0], fits[1]), diff=d)
     med, p90, mx = (float(v) for v in np.percentile(finite, [50, 90, 100]))
+    near_px = 2.0 * d.step
+    near = _near_corners(d.q, _corners(result, idx[0] + idx[1]), near_px)
+    near_d = d.diff_px[near & np.isfinite(d.diff_px)]
+    med_near, p90_near = (float(v) for v in np.percentile(near_d, [50, 90])) if near_d.size else (math.nan,) * 2
     return HalfSplit(reason=None, files=files, indices=idx, results=(fits[0], fits[1]), diff=d, median_px=med,
-                     p90_px=p90, max_px=mx, rotation_deg=float(d.rotation_deg))
+                     p90_px=p90, max_px=mx, rotation_deg=float(d.rotation_deg), near_px=near_px, near=near,
+                     median_near_px=med_near, p90_near_px=p90_near,
+                     sigma_near_px=_own_sigma(result, idx[0] + idx[1], near_px))
+
+
+def _own_sigma(result: CalibResult, indices: list[int], near_px: float) -> float:
+    """Median 1-sigma projection uncertainty (px, at infinity) of ``result`` within ``near_px`` of the
+    corners of the views ``indices``; NaN when the result has no covariance to propagate."""
+    from panocal.calibration.uncertainty import projection_uncertainty
+
+    from panocal.errors import PanocalError
+
+    try:
+        um = projection_uncertainty(result, None)
+    except PanocalError:
+        return math.nan
+    X, Y = np.meshgrid(um.xs, um.ys)
+    near = _near_corners(np.stack([X.ravel(), Y.ravel()], axis=-1), _corners(result, indices), near_px)
+    s = um.at(near.reshape(X.shape))
+    return float(np.median(s)) if s.size else math.nan
+
+
+def _near_corners(q: NDArray, corners: NDArray, radius: float) -> NDArray:
+    """(N,) bool: the pixels ``q`` (N, 2) within ``radius`` px of one of ``corners`` (M, 2)."""
+    from scipy.spatial import cKDTree
+
+    if not len(corners) or not len(q):
+        return np.zeros(len(q), dtype=bool)
+    dist, _ = cKDTree(corners).query(q, k=1, distance_upper_bound=radius)
+    return np.isfinite(dist)
 
 
 def _corners(result: CalibResult, indices: list[int]) -> NDArray:

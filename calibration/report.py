@@ -533,6 +533,19 @@ def _status(family: str, n: str, result: CalibResult, rel: bool) -> str:
     return "fitted" if n in ("xi", "b_over_a", "f", "cx", "cy") else ""
 
 
+def _covariance_sigma(result: CalibResult, name: str) -> float | None:
+    """1-sigma of a fitted parameter from the result's covariance, or None where it has none."""
+    names = tuple(result.param_names)
+    C = result.covariance
+    if C is None or name not in names:
+        return None
+    C = np.asarray(C, dtype=float)
+    if C.shape != (len(names), len(names)):
+        return None
+    var = float(C[names.index(name), names.index(name)])
+    return math.sqrt(var) if math.isfinite(var) and var >= 0 else None
+
+
 def parameter_rows(result: CalibResult) -> list[list[object]]:
     """The report's parameter table: [name, value, 1-sigma, unit, status, meaning] per parameter
     (what the HTML report and the wizard show), for the result's model family: a hyperbola's a, b, e,
@@ -556,6 +569,8 @@ def parameter_rows(result: CalibResult) -> list[list[object]]:
             continue  # an option that is off (no distortion, no hole, ...)
         unit, doc = doc_of.get(n, _PARAM_DOC.get(n, ("", "")))
         sd = result.sigma.get(n)
+        if sd is None and family == "paraboloid" and n == "gamma":  # fitted: its sigma went into h or magnification
+            sd = _covariance_sigma(result, n)
         sd_cell: object = "\N{EM DASH}" if sd is None else (float(sd) if math.isfinite(sd) else "n/a")
         rows.append([n, "\N{EM DASH}" if v is None else float(v), sd_cell, _unit(family, n, unit, rel),
                      _status(family, n, result, rel), doc])
@@ -716,7 +731,8 @@ def _selection(result: CalibResult) -> str:
         cells = [f"<td>{html.escape(label)}" + (" <b>(chosen)</b>" if is_chosen else "") + "</td>",
                  f'<td style="{_STATUS_STYLE.get(status, "")}">{html.escape(status)}</td>',
                  _num_cell(c.get("rms_px"), ".4g"), _num_cell(c.get("cv_rms_px"), ".4g"),
-                 _num_cell(c.get("bic"), ".1f"), n_cell, f"<td>{html.escape(_significance(c.get('significance')))}</td>",
+                 _num_cell(c.get("bic"), ".1f"), n_cell,
+                 f"<td>{html.escape(_significance(c.get('significance')))}</td>",
                  f"<td>{html.escape(str(c.get('note') or ''))}</td>"]
         attrs = ' class="chosen" style="background:#e3f3e6;font-weight:600"' if is_chosen else ""
         rows.append(f"<tr{attrs}>" + "".join(cells) + "</tr>")
@@ -780,14 +796,32 @@ def _halves_section(result: CalibResult, path: Path, prior=None) -> str | None:
                 "where the two disagree.</p>")
     png = plot_half_split(split, result, path)
     a, b = split.results
+    n_near = int((split.near & np.isfinite(split.diff.diff_px)).sum())
+    near = (f"median {split.median_near_px:.3g} px, 90 % {split.p90_near_px:.3g} px ({n_near} pixels)" if n_near
+            else "no compared pixel")
     rows = [["median difference", f"{split.median_px:.3g} px"], ["90th percentile", f"{split.p90_px:.3g} px"],
-            ["max", f"{split.max_px:.3g} px"], ["fitted rotation between the halves", f"{split.rotation_deg:.4f} deg"],
+            ["max", f"{split.max_px:.3g} px"],
+            [f"where the boards went (within {split.near_px:.0f} px of a used corner)", near],
+            ["fitted rotation between the halves", f"{split.rotation_deg:.4f} deg"],
             ["pixels compared", str(int(np.isfinite(split.diff.diff_px).sum()))],
             ["half A", f"{len(split.indices[0])} views, rms {a.rms_px:.3g} px"],
             ["half B", f"{len(split.indices[1])} views, rms {b.rms_px:.3g} px"]]
+    if math.isfinite(split.expected_px) and split.expected_px > 0 and n_near:
+        rows.insert(4, ["expected from the noise (2 \N{MULTIPLICATION SIGN} the calibration's own 1-sigma there)",
+                        f"{split.expected_px:.3g} px"])
     rms = result.rms_px if result.rms_px is not None and math.isfinite(result.rms_px) else None
     verdict = ""
-    if rms is not None:
+    if math.isfinite(split.expected_px) and split.expected_px > 0 and n_near:
+        ratio = split.median_near_px / split.expected_px
+        verdict = (f" The calibration's own projection uncertainty there (median 1-sigma {split.sigma_near_px:.3g} px, "
+                   "from its covariance) predicts that two halves of its views, each with about twice its variance, "
+                   f"differ by about {split.expected_px:.3g} px from the corners' noise alone; they differ by "
+                   f"{ratio:.2g} times that. ")
+        verdict += ("That is what the noise explains: either half alone gives the same camera." if ratio <= 2.0 else
+                    "That is more than the noise explains: the views disagree with each other beyond their noise "
+                    "(a model that does not describe the camera fully, or corners with systematic errors), so "
+                    "the calibration's own uncertainty understates its error.")
+    elif rms is not None:
         verdict = (f" For comparison, the calibration's rms reprojection error is {rms:.3g} px. Where the boards "
                    "went, a difference of the order of the corners' noise says that either half alone gives the same "
                    "camera; one many times larger says that the calibration depends on which views it got (too few "
@@ -798,7 +832,10 @@ def _halves_section(result: CalibResult, path: Path, prior=None) -> str | None:
                "the rotation R that best maps A's rays onto B's (a camera turned on its mount is no change of "
                "calibration), as panocal compare does for two files. Dots: each half's corners; where no board "
                "went the difference is extrapolation.")
-    return (f"<p>Two halves: median {split.median_px:.3g} px, 90 % {split.p90_px:.3g} px over the image.{verdict}</p>"
+    where = (f" (where the boards went: median {split.median_near_px:.3g} px, 90 % {split.p90_near_px:.3g} px)"
+             if n_near else "")
+    return (f"<p>Two halves: median {split.median_px:.3g} px, 90 % {split.p90_px:.3g} px over the image{where}."
+            f"{verdict}</p>"
             + table_html(["figure", "value"], rows)
             + f"<figure>{img_tag(png.name, 'difference in projection between the two halves', '860px')}"
               f"<figcaption>{html.escape(caption)}</figcaption></figure>"

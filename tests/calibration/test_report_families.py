@@ -48,7 +48,8 @@ def _views(truth_models, poses, noise_px, rng, board=BOARD):
 
 def _result(model, views, **kw):
     return CalibResult(ok=True, message=kw.pop("message", "calibrated"), model=model, rms_px=0.2, views=views,
-                       board=BOARD, image_size=SIZE, scale=kw.pop("scale", "absolute, from the datasheet (b = 0.0125 m)"),
+                       board=BOARD, image_size=SIZE,
+                       scale=kw.pop("scale", "absolute, from the datasheet (b = 0.0125 m)"),
                        **kw)
 
 
@@ -73,13 +74,17 @@ PARABOLOID = ParaboloidCamera(h=0.02, magnification=20000.0, cx=639.5, cy=640.0,
 
 
 def test_paraboloid_metric_shows_h_and_magnification_and_no_hyperbola(tmp_path):
-    res = _result(PARABOLOID, [], sigma={"gamma": 0.8, "cx": 0.1, "cy": 0.1},
-                  scale="absolute, from the datasheet (rim_radius = 0.028 m)")
+    # as the fitter gives them: gamma's sigma goes into h (the rim fixes h = R gamma / its image radius)
+    res = _result(PARABOLOID, [], sigma={"h": 4e-5, "magnification": 0.0, "cx": 0.1, "cy": 0.1},
+                  scale="absolute, from the datasheet (rim_radius = 0.028 m)", param_names=("gamma", "cx", "cy"),
+                  covariance=np.diag([0.64, 0.01, 0.01]))
     rows = _rows(res)
     assert not HYPERBOLA_ROWS & set(rows)
-    assert rows["h"][1] == pytest.approx(0.02) and rows["h"][3] == "m"
+    assert rows["h"][1] == pytest.approx(0.02) and rows["h"][3] == "m" and rows["h"][2] == pytest.approx(4e-5)
+    assert "datasheet" in rows["h"][4] and "fitted" not in rows["h"][4]
     assert rows["magnification"][1] == pytest.approx(20000.0) and rows["magnification"][3] == "px/m"
     assert rows["gamma"][1] == pytest.approx(400.0) and rows["gamma"][4] == "fitted"
+    assert rows["gamma"][2] == pytest.approx(0.8)  # from the covariance
     assert rows["xi"][1] == 1.0 and "paraboloid" in rows["xi"][4]
     assert rows["rim_radius"][3] == "m" and rows["rim_radius"][4] == "given (datasheet)"
     assert rows["rim_image_radius"][1] == pytest.approx(PARABOLOID.rim_image_radius)
@@ -163,7 +168,8 @@ def test_selection_table_lists_every_candidate_and_marks_the_chosen(tmp_path):
     first = html.unescape(re.sub(r"<[^>]+>", "", re.search(r"<td[^>]*>(.*?)</td>", chosen[0], re.S).group(1)))
     assert first == "hyperbolic + radial + tangential (chosen)"
     for c, (_, cells) in zip(SELECTION["candidates"], body):
-        tds = [html.unescape(re.sub(r"<[^>]+>", "", t)).strip() for t in re.findall(r"<td[^>]*>(.*?)</td>", cells, re.S)]
+        tds = [html.unescape(re.sub(r"<[^>]+>", "", t)).strip()
+               for t in re.findall(r"<td[^>]*>(.*?)</td>", cells, re.S)]
         assert tds[0].startswith(c["label"]) and tds[1] == c["status"]
         for value, cell in ((c["rms_px"], tds[2]), (c["cv_rms_px"], tds[3]), (c["bic"], tds[4])):
             if value is None:
@@ -210,6 +216,8 @@ def test_halves_of_one_camera_agree_and_of_two_cameras_do_not(tmp_path, poses):
                            [f"view_{i:02d}.png" for i in range(1, 16, 2)])
     # 8 views of 0.2 px noise each: the halves agree to about a pixel over the whole mirror image
     assert split.median_px < 1.0 and split.p90_px < 1.5 and split.p90_px >= split.median_px
+    # where the boards went the halves agree better than where they extrapolate
+    assert 0 < split.near.sum() < split.near.size and split.median_near_px < split.median_px
 
     other = HyperbolicCamera(a=cam.a, b=cam.b, f=cam.f * 1.03, cx=cam.cx + 4.0, cy=cam.cy, rim_radius=cam.rim_radius,
                              hole_radius=cam.hole_radius)
@@ -227,7 +235,31 @@ def test_halves_of_one_camera_agree_and_of_two_cameras_do_not(tmp_path, poses):
     img = cv2.imread(str(tmp_path / "rep" / "halves.png"))
     assert img is not None and img.std() > 10
     assert f"{bad.median_px:.3g} px" in sec and f"{bad.p90_px:.3g} px" in sec
+    assert f"where the boards went: median {bad.median_near_px:.3g} px" in sec
     assert "view_00.png" in sec and "view_01.png" in sec
+
+
+def test_halves_against_the_calibrations_own_uncertainty(tmp_path, poses):
+    """Fitted calibrations (with their covariance): halves of one camera differ by what the corners'
+    noise explains; when every other view comes from a camera with a 1 % longer focal length and the
+    principal point 1 px aside, the rms cannot tell (it stays at the noise), the halves can."""
+    from panocal.calibration.fit import fit_calibration
+    from panocal.calibration.halves import _detections
+
+    cam = default_camera()
+    other = HyperbolicCamera(a=cam.a, b=cam.b, f=cam.f * 1.01, cx=cam.cx + 1.0, cy=cam.cy,
+                             rim_radius=cam.rim_radius, hole_radius=cam.hole_radius)
+    noise = 0.3  # px per coordinate: an rms of 0.42 px
+    same = fit_calibration(_detections(_views([cam], poses, noise, np.random.default_rng(1))), BOARD, SIZE)
+    mixed = fit_calibration(_detections(_views([cam, other], poses, noise, np.random.default_rng(1))), BOARD, SIZE)
+    assert same.ok and mixed.ok and mixed.rms_px < 1.05 * math.sqrt(2) * noise
+    a, b = half_split(same), half_split(mixed)
+    assert 0.3 < a.sigma_near_px < 1.5 and b.sigma_near_px == pytest.approx(a.sigma_near_px, rel=0.2)
+    assert a.median_near_px < 2.0 * a.expected_px
+    assert b.median_near_px > 2.0 * b.expected_px
+
+    sec = _section(_page(mixed, tmp_path), "Two halves of the views")
+    assert f"about {b.expected_px:.3g} px" in sec and "more than the noise explains" in sec
 
 
 def test_halves_skipped_with_a_reason(tmp_path, poses):
