@@ -315,6 +315,8 @@ class _Fitter:
         # the tilt are nearly collinear, while the axis point and the tilt are not
         self.canonical_names = [{"axis_x": "cx", "axis_y": "cy"}.get(n, n) for n in layout.names]
         self._cache: tuple[bytes, dict] | None = None
+        self._projected: tuple[bytes, NDArray] | None = None
+        self._pattern: tuple[NDArray, NDArray] | None = None
 
     def params(self, x_i: NDArray) -> dict[str, float]:
         """The model's parameters (optimiser's distortion convention) from the optimiser's vector."""
@@ -381,16 +383,25 @@ class _Fitter:
             misalignment=tuple(v(n) for n in TILT_NAMES + OFFSET_NAMES), **limits)
 
     def project(self, x: NDArray) -> NDArray:
+        """(N, 2) pixels of the board points at the full vector ``x``; the last answer is kept, since
+        the solver asks for the residuals and then the Jacobian (which needs them) at the same x."""
+        key = np.asarray(x, dtype=float).tobytes()
+        if self._projected is not None and self._projected[0] == key:
+            return self._projected[1]
         x_i, poses = x[: self.n_i], x[self.n_i:].reshape(self.n_v, 6)
         model = self.model(x_i)
         R = Rotation.from_rotvec(poses[:, :3]).as_matrix()
         view = self.prob.view
         p = np.einsum("nij,nj->ni", R[view], self.prob.P) + poses[view, 3:]
         if model.central:
-            return model.project(p, check=False)
-        # non-central: start the reflection-point solver from the observed pixels, which are
-        # within the residual of the answer
-        return model.project(p, check=False, q_init=self.prob.q)
+            q = model.project(p, check=False)
+        else:
+            # non-central: start the reflection-point solver from the observed pixels, which are
+            # within the residual of the answer
+            q = model.project(p, check=False, q_init=self.prob.q)
+        q.setflags(write=False)
+        self._projected = (key, q)
+        return q
 
     def residuals(self, x: NDArray) -> NDArray:
         r = (self.project(x) - self.prob.q).ravel()
@@ -577,10 +588,12 @@ class _Fitter:
 
         n_i, view = self.n_i, self.prob.view
         N = len(view)
-        cols = np.concatenate([np.broadcast_to(np.arange(n_i), (N, n_i)),
-                               n_i + 6 * view[:, None] + np.arange(6)[None, :]], axis=1)  # (N, n_i + 6)
-        indptr = np.arange(2 * N + 1) * (n_i + 6)
-        return csr_matrix((data, np.repeat(cols, 2, axis=0).ravel(), indptr), shape=(2 * N, n_i + 6 * self.n_v))
+        if self._pattern is None:
+            cols = np.concatenate([np.broadcast_to(np.arange(n_i), (N, n_i)),
+                                   n_i + 6 * view[:, None] + np.arange(6)[None, :]], axis=1)  # (N, n_i + 6)
+            self._pattern = (np.repeat(cols, 2, axis=0).ravel(), np.arange(2 * N + 1) * (n_i + 6))
+        indices, indptr = self._pattern
+        return csr_matrix((data, indices, indptr), shape=(2 * N, n_i + 6 * self.n_v))
 
     def sparsity(self):
         """The Jacobian's pattern, for scipy's finite differences (``jac_sparsity``)."""
@@ -643,22 +656,21 @@ class _Fitter:
         rest. LSMR then needs a handful of inner iterations per trust-region step instead of
         dozens. J M keeps J's sparsity: a pose column still touches its own view only.
         """
-        J0 = J0.tocsc()
         n_i, n = self.n_i, self.n_i + 6 * self.n_v
-        Ji = J0[:, :n_i].toarray()
-        C = np.zeros((6 * self.n_v, n_i))
-        Wp = np.zeros((self.n_v, 6, 6))
-        S = Ji.T @ Ji
-        for v in range(self.n_v):
-            Jv_s = J0[:, n_i + 6 * v: n_i + 6 * v + 6]
-            r_v = np.unique(Jv_s.indices)
-            Jv = Jv_s.toarray()[r_v]
-            B = Jv.T @ Jv
-            B += 1e-9 * np.trace(B) / 6 * np.eye(6) + 1e-12 * np.eye(6)
-            A = Jv.T @ Ji[r_v]
-            C[6 * v: 6 * v + 6] = -np.linalg.solve(B, A)
-            Wp[v] = np.linalg.inv(np.linalg.cholesky(B)).T
-            S += A.T @ C[6 * v: 6 * v + 6]
+        # every row of J0 (CSR, made by _csr) holds the n_i intrinsic columns, then its view's 6 pose
+        # columns: the blocks come straight from its data
+        rows = J0.data.reshape(-1, n_i + 6)
+        Ji, Jp = rows[:, :n_i], rows[:, n_i:]
+        row_view = np.repeat(self.prob.view, 2)
+        B = np.zeros((self.n_v, 6, 6))
+        np.add.at(B, row_view, Jp[:, :, None] * Jp[:, None, :])
+        A = np.zeros((self.n_v, 6, n_i))
+        np.add.at(A, row_view, Jp[:, :, None] * Ji[:, None, :])
+        tr = np.trace(B, axis1=1, axis2=2)
+        B += (1e-9 * tr / 6)[:, None, None] * np.eye(6) + 1e-12 * np.eye(6)
+        C = -np.linalg.solve(B, A).reshape(6 * self.n_v, n_i)
+        Wp = np.swapaxes(np.linalg.inv(np.linalg.cholesky(B)), 1, 2)
+        S = Ji.T @ Ji + np.einsum("vki,vkj->ij", A, C.reshape(self.n_v, 6, n_i))
         bnd = np.isfinite(lo[:n_i]) | np.isfinite(hi[:n_i])
         u, bd = np.flatnonzero(~bnd), np.flatnonzero(bnd)
         Mi = np.eye(n_i)
@@ -710,11 +722,11 @@ def _initial_poses(fitter: _Fitter, x_i: NDArray, detections, board, keep) -> ND
 def lsq_covariance(jac, r: NDArray) -> NDArray:
     """(n, n) covariance of a least-squares estimate: s² (JᵀJ)⁻¹ with s² = |r|² / (m - n), from the
     Jacobian (m, n) (dense or sparse) and the residuals (m,) at the optimum; NaN where singular."""
-    J = jac.toarray() if hasattr(jac, "toarray") else np.asarray(jac)
-    m, n = J.shape
+    m, n = jac.shape
+    JtJ = (jac.T @ jac).toarray() if hasattr(jac, "toarray") else np.asarray(jac).T @ np.asarray(jac)
     s2 = float(np.sum(np.square(r)) / max(m - n, 1))
     try:
-        return s2 * np.linalg.inv(J.T @ J)
+        return s2 * np.linalg.inv(JtJ)
     except np.linalg.LinAlgError:
         return np.full((n, n), np.nan)
 

@@ -51,19 +51,31 @@ PARABOLOID_XI = 0.95  # a hyperbolic fit with xi below this is no paraboloid: th
 TERM_PARAMS = {"tilt": TILT_NAMES, "radial": DIST_NAMES[:2], "tangential": DIST_NAMES[2:], "offset": OFFSET_NAMES}
 
 
-def held_out_errors(state: FitState, folds: int = FOLDS, max_nfev: int = 10) -> dict[tuple[int, int], float]:
+def held_out_errors(state: FitState, folds: int = FOLDS, *, exact: bool = False,
+                    max_nfev: int = 10) -> dict[tuple[int, int], float]:
     """The reprojection error of every corner of every used view when that view is held out.
+
+    The views are split into ``folds`` groups (view v in group v mod folds). For each group, the model
+    is refitted without it, and each held-out view's pose is fitted with those intrinsics held; its
+    corners' errors are what the refit predicts. By default the refit is one Gauss-Newton step from the
+    full fit (docs/maths.md §10): at the full optimum the training problem's gradient is minus the
+    held-out views' share, so the intrinsics move by ``S_train⁻¹ J_c,heldᵀ r_held`` (``S_train`` the
+    training views' Schur complement on the intrinsics), and each held-out view's residuals, after its
+    pose absorbs what it can, are ``(I - P_pose) (r + J_c δc)``. ``exact=True`` refits with the solver
+    instead (``max_nfev`` iterations from the full fit); the two agree closely (the tests check).
 
     Parameters
     ----------
     state : the full fit (:func:`panocal.calibration.fit.fit_with_state`).
-    folds : number of groups of views (view v is in group v mod folds).
-    max_nfev : iterations of each refit (they start from the full fit, which is close).
+    folds : number of groups of views.
+    exact : refit with the solver rather than to first order.
+    max_nfev : iterations of each exact refit.
 
     Returns
     -------
-    ``(detection index, corner id) -> error (px)``; inf where the held-out model cannot project the
-    corner. Empty when there are fewer than 4 views.
+    ``(detection index, corner id) -> error (px)``, for every detected corner of the used views
+    (outliers of the full fit included); inf where the model cannot project the corner. Empty when
+    there are fewer than 4 views.
     """
     fitter, x = state.fitter, state.x
     views = list(fitter.prob.det_index)
@@ -71,6 +83,56 @@ def held_out_errors(state: FitState, folds: int = FOLDS, max_nfev: int = 10) -> 
     if n_v < 4:
         return {}
     k = min(folds, n_v)
+    if exact:
+        return _held_out_exact(state, k, max_nfev)
+    n_i = fitter.n_i
+    # every corner of the used views, at the full fit's intrinsics and poses
+    every = _problem(state.detections, state.board, views, {})
+    fit_e = _Fitter(every, fitter.layout, fitter.b, state.options.jacobian, fitter.family)
+    r = (fit_e.project(x) - every.q)  # (N, 2)
+    J = (fit_e.jacobian(x) if fit_e.central else fit_e.jacobian_noncentral(x)).data.reshape(len(r), 2, n_i + 6)
+    w = np.concatenate([state.inliers.get(d, np.ones(state.detections[d].n_corners, bool)) for d in views])
+    w = (w & np.isfinite(r).all(axis=1)).astype(float)
+    r = np.where(np.isfinite(r), r, 0.0)
+    Jc, Jp = J[:, :, :n_i], J[:, :, n_i:]
+    # per view: D = Jpᵀ W Jp, B = Jpᵀ W Jc, A = Jcᵀ W Jc, g = Jcᵀ W r
+    D = np.zeros((n_v, 6, 6))
+    B = np.zeros((n_v, 6, n_i))
+    A = np.zeros((n_v, n_i, n_i))
+    g = np.zeros((n_v, n_i))
+    np.add.at(D, every.view, np.einsum("n,nki,nkj->nij", w, Jp, Jp))
+    np.add.at(B, every.view, np.einsum("n,nki,nkj->nij", w, Jp, Jc))
+    np.add.at(A, every.view, np.einsum("n,nki,nkj->nij", w, Jc, Jc))
+    np.add.at(g, every.view, np.einsum("n,nki,nk->ni", w, Jc, r))
+    D += 1e-12 * np.trace(D, axis1=1, axis2=2)[:, None, None] * np.eye(6) + 1e-30 * np.eye(6)
+    DinvB = np.linalg.solve(D, B)
+    S_v = A - np.einsum("vki,vkj->vij", B, DinvB)  # each view's share of the Schur complement
+    S_all = S_v.sum(axis=0)
+    out: dict[tuple[int, int], float] = {}
+    for fold in range(k):
+        test = np.arange(n_v) % k == fold
+        S = S_all - S_v[test].sum(axis=0)
+        S = S + 1e-12 * max(np.trace(S), 1e-300) * np.eye(n_i)
+        try:
+            dc = np.linalg.solve(S, g[test].sum(axis=0))
+        except np.linalg.LinAlgError:
+            dc = np.full(n_i, np.nan)
+        for v in np.flatnonzero(test):
+            sel = every.view == v
+            rv = r[sel] + Jc[sel] @ dc  # (n, 2)
+            Jpv = Jp[sel]
+            dp = -np.linalg.solve(D[v], np.einsum("n,nki,nk->i", w[sel], Jpv, rv))
+            e = np.linalg.norm(rv + Jpv @ dp, axis=1)
+            det = views[v]
+            out.update({(det, int(i)): (float(err) if np.isfinite(err) else math.inf)
+                        for i, err in zip(state.detections[det].ids, e)})
+    return out
+
+
+def _held_out_exact(state: FitState, k: int, max_nfev: int) -> dict[tuple[int, int], float]:
+    """:func:`held_out_errors` by refitting with the solver."""
+    fitter, x = state.fitter, state.x
+    views = list(fitter.prob.det_index)
     poses = {det: x[fitter.n_i + 6 * v: fitter.n_i + 6 * v + 6] for v, det in enumerate(views)}
     out: dict[tuple[int, int], float] = {}
     for fold in range(k):
@@ -84,7 +146,7 @@ def held_out_errors(state: FitState, folds: int = FOLDS, max_nfev: int = 10) -> 
         held = _Layout(names=[], fixed=dict(fit_t.params(x_t[:fit_t.n_i])))
         prob_h = _problem(state.detections, state.board, test, state.inliers)
         fit_h = _Fitter(prob_h, held, fitter.b, state.options.jacobian, fitter.family)
-        x_h = fit_h.solve(np.concatenate([poses[d] for d in test]), "soft_l1", 1.0, max_nfev=max_nfev).x
+        x_h = fit_h.solve(np.concatenate([poses[d] for d in test]), "linear", 1.0, max_nfev=max_nfev).x
         # every corner of the held-out views, inliers of the full fit or not
         every = _problem(state.detections, state.board, test, {})
         fit_e = _Fitter(every, held, fitter.b, state.options.jacobian, fitter.family)
@@ -285,6 +347,12 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
             reasons.append("unified: not tried: its simplest member has radial distortion, which the held-out views "
                            f"did not support in the {winners[0].label} model")
             continue
+        if family == "unified" and winners:
+            # the generic model asks one question of the physical winner: does a free xi predict better?
+            # it starts from the winner's distortion terms (radial at least)
+            best = min(winners, key=lambda c: c.cv if c.cv is not None else math.inf)
+            base_terms = tuple(t for t in ("radial", "tangential") if t in best.options.terms) or ("radial",)
+            adds = [a for a in adds if a[0] not in base_terms]
         current = fit(base_settings.with_terms(family, base_terms), warm)
         if current.result.model is None and len(tried) == 1:
             # no model at all (too few views, no initial pose): no other family changes that

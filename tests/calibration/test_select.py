@@ -133,3 +133,17 @@ def test_options_name_the_family_and_terms_and_refuse_what_a_family_has_not():
     with pytest.raises(ParameterError, match="paraboloidal mirror has no a, b, e"):
         fit_calibration(corners(PARABOLOID, 4, 5), BOARD, SIZE, prior=MirrorPrior(b_over_a=0.8),
                         options=FitOptions(model="paraboloid"))
+
+
+@pytest.mark.parametrize("options", [FitOptions(), FitOptions(model="paraboloid"),
+                                     FitOptions(model="unified", distortion=True)])
+def test_first_order_held_out_errors_agree_with_refitting(options):
+    from panocal.calibration.fit import fit_with_state
+
+    cam = default_camera(misalignment=(0.006, -0.004, 0.0, 0.0, 0.0))  # no model here is exact
+    _, state = fit_with_state(corners(cam, 10, 6), BOARD, SIZE, options=options)
+    fast, exact = held_out_errors(state), held_out_errors(state, exact=True)
+    assert fast.keys() == exact.keys()
+    a, b = np.array([fast[k] for k in exact]), np.array([exact[k] for k in exact])
+    assert math.sqrt(np.mean(a * a)) == pytest.approx(math.sqrt(np.mean(b * b)), rel=0.03)
+    assert np.median(np.abs(a - b)) < 0.05 * np.median(b)
