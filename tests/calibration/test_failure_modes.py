@@ -134,3 +134,49 @@ def test_calibrate_command_without_model_flags_succeeds_on_rendered_paraboloid(t
     cal = load_calibration(tmp_path / "c.json")
     assert cal.rms_px < 1.0
     assert ray_error_mrad(cal.model, s.model, s.image_size) < 10.0
+
+
+def _check_targets(s, dets, auto, floor):
+    """Issue 15's targets for a default fit ``auto`` of detections ``dets`` of set ``s``."""
+    assert auto.ok, auto.message
+    assert auto.rms_px == pytest.approx(floor, rel=0.10), (auto.selection["chosen"], auto.rms_px, floor)
+    explicit = [fit_calibration(dets, s.board, s.image_size, prior=s.prior, options=FitOptions(**o))
+                for o in (s.explicit, *s.alternatives)]
+    e_best = min(ray_error_mrad(r.model, s.model, s.image_size) for r in explicit if r.ok)
+    e_auto = ray_error_mrad(auto.model, s.model, s.image_size)
+    assert e_auto <= 1.2 * e_best, (auto.selection["chosen"], e_auto, e_best)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 2, 3])
+@pytest.mark.parametrize("name", list(FAILURE_SETS))
+def test_default_targets_hold_for_other_seeds(name, seed):
+    s = make_set(name, seed=seed, n_views=N_VIEWS)
+    auto = select_model(s.detections, s.board, s.image_size, prior=s.prior)
+    _check_targets(s, s.detections, auto, s.true_rms_px)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["jpeg-lowcontrast-vignetting", "rim-cut", "wide-angle", "offset-focus"])
+def test_default_pipeline_reaches_the_targets_on_rendered_images(name):
+    """Detection included: the default calibrate_images on the rendered set, against the truth on
+    the corners it detected (the floor: the detected corners against the true model's pixels)."""
+    from panocal.calibration.calibrate import calibrate_images
+    from panocal.geometry.poses import transform
+
+    s = make_set(name, seed=SEED, n_views=12, width=640, height=640, render=True)
+    auto = calibrate_images(s.images, s.board, prior=s.prior)
+    assert auto.ok, auto.message
+    index = {d.file: k for k, d in enumerate(s.detections)}
+    used = [v for v in auto.views if v.used]
+    assert len(used) >= 9
+    dets, resid = [], []
+    for v in used:
+        k = index[v.file]
+        q_true = s.model.project(transform(s.poses[k], s.board.object_points()[v.ids]))
+        keep = v.inliers if len(v.inliers) == len(v.ids) else np.ones(len(v.ids), bool)
+        dets.append(Detection(file=v.file, found=True, corners_px=v.corners_px[keep], ids=v.ids[keep], method=v.method))
+        resid.append(v.corners_px[keep] - q_true[keep])
+    r = np.concatenate(resid)
+    floor = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+    _check_targets(s, dets, auto, floor)
