@@ -5,14 +5,15 @@
 1. read the images (an unreadable or corrupt file is skipped with a warning naming it);
 2. set identical images aside (a copy adds no information, but a fit would count it);
 3. find the mirror's rim and hole circles, and make a rough model from them;
-4. detect the board in every image, on the raw image and on perspective views unwarped with the
-   current model, and set near-duplicate views aside (:mod:`panocal.calibration.duplicates`, the
-   wizard's rule): one view of each board position is used, and the result says how many were
-   dropped;
+4. detect the board in every image (several at once, one per core), on the raw image and on
+   perspective views unwarped with the current model, and set near-duplicate views aside
+   (:mod:`panocal.calibration.duplicates`, the wizard's rule): one view of each board position is
+   used, and the result says how many were dropped;
 5. fit (:func:`panocal.calibration.fit.fit_calibration` with the model the options force, or the
    model chosen from the data, :func:`panocal.calibration.select.select_model`);
-6. re-detect the board where it was not found, with the fitted model, and refit while that finds
-   more views;
+6. re-detect the board where it was not found, with the fitted model (reusing what the first pass
+   learnt of each image: :class:`~panocal.calibration.detect.DetectionCache`), and refit while
+   that finds more views;
 7. check the coverage of the mirror image, and say what to capture next when it is poor.
 """
 
@@ -27,7 +28,7 @@ from numpy.typing import NDArray
 
 from panocal.calibration.boards import Board, Checkerboard
 from panocal.calibration.duplicates import duplicate_threshold_px, find_duplicates, identical_images
-from panocal.calibration.detect import detect_board, estimate_mirror_circle, rough_model
+from panocal.calibration.detect import DetectionCache, detect_all, detection_jobs, estimate_mirror_circle, rough_model
 from panocal.calibration.fit import FitOptions, MirrorPrior, fit_calibration
 from panocal.calibration.result import CalibResult, Detection
 from panocal.calibration.select import quick_model, select_model
@@ -42,19 +43,37 @@ class CalibrationError(PanocalError):
 
 
 def read_images(paths: Iterable[str | Path], warn: Callable[[str], None] = lambda m: None, *,
-                max_pixels: int = DEFAULT_MAX_PIXELS) -> dict[str, NDArray]:
+                max_pixels: int = DEFAULT_MAX_PIXELS, jobs: int | None = None) -> dict[str, NDArray]:
     """Read images by path, keeping their depth (grey or colour, 8 or 16 bit).
 
     Each image's size is checked from its header first (:func:`panocal.io.images.read_image`):
     one of more than ``max_pixels`` pixels is not decoded. Files that cannot be read are reported
-    through ``warn`` (one line naming the file) and skipped.
+    through ``warn`` (one line naming the file) and skipped. The files are decoded in ``jobs``
+    threads (default :func:`panocal.calibration.detect.detection_jobs`); the images and the
+    warnings come in the order of ``paths``.
     """
-    out = {}
-    for p in paths:
+    from concurrent.futures import ThreadPoolExecutor
+
+    paths = list(paths)
+
+    def one(p):
         try:
-            out[str(p)] = read_image(Path(p), max_pixels)
+            return read_image(Path(p), max_pixels), None
         except PanocalError as exc:
+            return None, exc
+
+    n_jobs = min(detection_jobs(jobs), max(1, len(paths)))
+    if n_jobs > 1:
+        with ThreadPoolExecutor(max_workers=n_jobs, thread_name_prefix="panocal-read") as pool:
+            got = list(pool.map(one, paths))
+    else:
+        got = [one(p) for p in paths]
+    out = {}
+    for p, (img, exc) in zip(paths, got):
+        if exc is not None:
             warn(f"skipped {exc}")
+        else:
+            out[str(p)] = img
     return out
 
 
@@ -62,7 +81,7 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
                      options: FitOptions | None = None, max_rounds: int = 3, min_coverage: float = 0.5,
                      progress: Callable[[str, int, int], None] | None = None,
                      warn: Callable[[str], None] = lambda m: None, drop_duplicates: bool = True,
-                     duplicate_px: float | None = None) -> CalibResult:
+                     duplicate_px: float | None = None, jobs: int | None = None) -> CalibResult:
     """Calibrate one camera from its board images.
 
     Parameters
@@ -80,6 +99,9 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
         views (mean corner distance at most ``duplicate_px``, default 2 % of the image's shorter
         side) are not used, each with a reason naming the view it repeats.
     duplicate_px : the near-duplicate threshold, px.
+    jobs : threads detecting the board in several images at once (default
+        :func:`panocal.calibration.detect.detection_jobs`: ``$PANOCAL_JOBS`` or every core); the
+        detections are the same for any number.
 
     Returns
     -------
@@ -112,14 +134,18 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
     # without the mirror's circle there is no rough model: detect on the raw images only, then
     # with the fitted model
     model = rough_model(circle, size) if circle.ok else None
-    detections: list[Detection] = []
-    for i, name in enumerate(names):
-        report("detect", i, len(names))
-        if name in same:
-            detections.append(Detection(file=name, found=False, reason=f"duplicate of {same[name]} (identical image)"))
-            continue
-        detections.append(detect_board(images[name], board, model=model, file=name, circle=circle))
-    report("detect", len(names), len(names))
+    # what the first pass learns about each image (grey image, saddle points, the raw-image
+    # detectors' results) is kept for the re-detection with the fitted model
+    caches = {n: DetectionCache() for n in distinct}
+    n_same = len(names) - len(distinct)  # identical images: nothing to detect, counted done first
+    for k in range(n_same + 1):
+        report("detect", k, len(names))
+    first = dict(zip(distinct, detect_all([images[n] for n in distinct], board, model=model, circle=circle,
+                                          files=distinct, jobs=jobs, caches=[caches[n] for n in distinct],
+                                          progress=lambda i, m: report("detect", n_same + i, len(names)))))
+    detections: list[Detection] = [
+        first[n] if n in first else Detection(file=n, found=False, reason=f"duplicate of {same[n]} (identical image)")
+        for n in names]
     n_corners = len(board.object_points()) if isinstance(board, Checkerboard) else None
     dup_px = duplicate_threshold_px(size, duplicate_px)
     dropped = set(same)
@@ -159,14 +185,15 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
         missing = missing_views()
         if not missing:
             break
+        report("re-detect", 0, len(missing))
+        again = detect_all([images[names[k]] for k in missing], board, model=result.model, circle=circle,
+                           files=[names[k] for k in missing], jobs=jobs, caches=[caches[names[k]] for k in missing],
+                           progress=lambda i, m: report("re-detect", i, m))
         gained = 0
-        for j, k in enumerate(missing):
-            report("re-detect", j, len(missing))
-            det = detect_board(images[names[k]], board, model=result.model, file=names[k], circle=circle)
+        for k, det in zip(missing, again):
             if det.found:
                 detections[k] = det
                 gained += 1
-        report("re-detect", len(missing), len(missing))
         if not gained:
             break
         drop_near_duplicates()

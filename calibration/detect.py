@@ -41,7 +41,10 @@ Pixels are ``(x, y)`` with (0, 0) at the centre of the top-left pixel (docs/conv
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -63,6 +66,8 @@ __all__ = [
     "rough_model",
     "detect_board",
     "detect_all",
+    "DetectionCache",
+    "detection_jobs",
     "find_candidate_views",
     "ViewCandidate",
 ]
@@ -107,6 +112,24 @@ def _grey(image: ArrayLike, name: str = "image") -> NDArray:
 def _u8(grey: NDArray) -> NDArray:
     """float [0, 1] -> uint8."""
     return np.clip(grey * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _grey8(image: ArrayLike, name: str = "image") -> tuple[NDArray, NDArray]:
+    """(grey, g8): :func:`_grey` of the image and its uint8 version, ``_u8(grey)``.
+
+    For a uint8 image the uint8 grey is the image itself (or OpenCV's grey conversion of it),
+    exactly what ``_u8(_grey(...))`` gives back, without the round trip through floats."""
+    img = np.asarray(image)
+    grey = _grey(img, name)
+    if img.dtype == np.uint8:
+        if img.ndim == 2:
+            g8 = img
+        elif img.shape[2] == 1:
+            g8 = img[..., 0]
+        else:
+            g8 = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        return grey, np.ascontiguousarray(g8)
+    return grey, _u8(grey)
 
 
 def _single_or_many(images) -> list:
@@ -626,6 +649,23 @@ def _saddle_refine(img: NDArray, q: NDArray, sigma: float, max_move: float = 1.5
 CORNER_REFINE = ("saddle", "subpix", "none")
 
 
+def _saddle_refine_corners(grey8: NDArray, q: NDArray, ids: NDArray, board: Board) -> tuple[NDArray, NDArray]:
+    """The ``"saddle"`` refinement of :func:`_refine_corners`: (refined corners (N, 2), (N,) bool
+    whether each was confirmed as a saddle point, at once or coarse to fine)."""
+    sp = _neighbour_spacing(q, ids, board)
+    sigma = float(np.clip(0.06 * np.median(sp), 0.9, 2.5))
+    out, ok = _saddle_refine(grey8, q, sigma, return_ok=True)
+    if not ok.all():  # started outside the small sigma's basin: coarse to fine
+        bad = np.flatnonzero(~ok)
+        coarse, ok_c = _saddle_refine(grey8, q[bad], 2.5 * sigma, max_move=0.25 * float(np.median(sp)),
+                                      return_ok=True)
+        fine, ok_f = _saddle_refine(grey8, coarse, sigma, return_ok=True)
+        good = ok_c & ok_f & (np.linalg.norm(fine - q[bad], axis=1) <= 0.25 * float(np.median(sp)))
+        out[bad[good]] = fine[good]
+        ok[bad[good]] = True
+    return out, ok
+
+
 def _refine_corners(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, method: str = "saddle") -> NDArray:
     """Refine corners (N, 2) in the mirror image itself.
 
@@ -635,18 +675,9 @@ def _refine_corners(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, meth
     """
     if method == "none" or len(q) < 2:
         return q
-    sp = _neighbour_spacing(q, ids, board)
     if method == "saddle":
-        sigma = float(np.clip(0.06 * np.median(sp), 0.9, 2.5))
-        out, ok = _saddle_refine(grey8, q, sigma, return_ok=True)
-        if not ok.all():  # started outside the small sigma's basin: coarse to fine
-            bad = np.flatnonzero(~ok)
-            coarse, ok_c = _saddle_refine(grey8, q[bad], 2.5 * sigma, max_move=0.25 * float(np.median(sp)),
-                                          return_ok=True)
-            fine, ok_f = _saddle_refine(grey8, coarse, sigma, return_ok=True)
-            good = ok_c & ok_f & (np.linalg.norm(fine - q[bad], axis=1) <= 0.25 * float(np.median(sp)))
-            out[bad[good]] = fine[good]
-        return out
+        return _saddle_refine_corners(grey8, q, ids, board)[0]
+    sp = _neighbour_spacing(q, ids, board)
     half = np.clip(np.floor(sp / 3.0), 2, 5).astype(int)
     h, w = grey8.shape
     inside = (q[:, 0] > half + 1) & (q[:, 0] < w - half - 2) & (q[:, 1] > half + 1) & (q[:, 1] < h - half - 2)
@@ -712,27 +743,58 @@ def _drop_unconfirmed(grey8: NDArray, det: Detection, board: CharucoBoard, min_c
 # detectors on one (raw or perspective) image
 # ---------------------------------------------------------------------------------------------
 def _find_checkerboard(img8: NDArray, board: Checkerboard, *, sb: bool = True, classic: bool = True,
-                       refine: bool = True):
+                       refine: bool = True, classic_first: bool = False):
     """(cols rows, 2) corners in OpenCV's order, or None. Tries the sector-based detector (accurate,
-    robust to blur), then the classic one with an adaptive threshold and a fast pre-check."""
+    robust to blur), then the classic one with an adaptive threshold and a fast pre-check
+    (``classic_first``: the other way round; in a perspective view the classic detector is 5 to 15
+    times faster and finds as many boards, and the corners are refined in the mirror image anyway)."""
     size = board.pattern_size
-    if sb:
-        cv2.setRNGSeed(0)  # the SB detector samples with OpenCV's global RNG: same image, same result
-        ok, c = cv2.findChessboardCornersSB(img8, size, cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
-        if ok and c is not None and len(c) == board.cols * board.rows:
-            return c.reshape(-1, 2).astype(np.float64), "sb"
-    if classic:
-        ok, c = cv2.findChessboardCorners(img8, size, cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-                                          | cv2.CALIB_CB_FAST_CHECK)
-        if ok and c is not None and len(c) == board.cols * board.rows:
-            c = c.reshape(-1, 2).astype(np.float64)
-            if refine:
-                grid = c.reshape(board.rows, board.cols, 2)
-                sp = min(np.linalg.norm(np.diff(grid, axis=0), axis=-1).min(),
-                         np.linalg.norm(np.diff(grid, axis=1), axis=-1).min())
-                c = _subpix(img8, c, int(np.clip(sp * 0.4, 2, 11)))
-            return c, "classic"
+    for which in (("classic", "sb") if classic_first else ("sb", "classic")):
+        if which == "sb" and sb:
+            cv2.setRNGSeed(0)  # the SB detector samples with OpenCV's global RNG: same image, same result
+            ok, c = cv2.findChessboardCornersSB(img8, size, cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
+            if ok and c is not None and len(c) == board.cols * board.rows:
+                return c.reshape(-1, 2).astype(np.float64), "sb"
+        if which == "classic" and classic:
+            ok, c = cv2.findChessboardCorners(img8, size, cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+                                              | cv2.CALIB_CB_FAST_CHECK)
+            if ok and c is not None and len(c) == board.cols * board.rows:
+                c = c.reshape(-1, 2).astype(np.float64)
+                if refine:
+                    c = _subpix(img8, c, _classic_window(c, board))
+                return c, "classic"
     return None, ""
+
+
+def _classic_window(c: NDArray, board: Checkerboard) -> int:
+    """``cornerSubPix`` half window (px) for the classic detector's corners (N, 2): 40 % of the
+    smallest grid step, 2..11 px."""
+    grid = c.reshape(board.rows, board.cols, 2)
+    sp = min(np.linalg.norm(np.diff(grid, axis=0), axis=-1).min(), np.linalg.norm(np.diff(grid, axis=1), axis=-1).min())
+    return int(np.clip(sp * 0.4, 2, 11))
+
+
+#: Shorter image side (px) from which :func:`detect_board` first looks for a checkerboard in the
+#: raw image at half resolution (the classic detector, a few tens of ms on a megapixel image).
+#: A board in a smaller image has squares too small at half size (on the 800 px synthetic set
+#: half the boards are lost), and there the perspective views are cheap anyway.
+RAW_HALF_MIN_SIDE = 900
+
+
+def _find_checkerboard_scaled(img8: NDArray, board: Checkerboard, scale: int, refine: bool = True):
+    """The classic detector on the image reduced ``scale`` times (area averaging): (cols rows, 2)
+    corners in full-resolution pixels and OpenCV's order, or None. With ``refine``, refined with
+    ``cornerSubPix`` at the reduced size, then at full resolution."""
+    h, w = img8.shape
+    small = cv2.resize(img8, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+    c, _ = _find_checkerboard(small, board, sb=False, refine=refine)
+    if c is None:
+        return None
+    # pixel centres: reduced pixel x averages full pixels scale x .. scale x + scale - 1
+    c = c * scale + (scale - 1) / 2.0
+    if refine:
+        c = _subpix(img8, c, _classic_window(c, board))
+    return c
 
 
 def _charuco_detector(board: CharucoBoard):
@@ -913,6 +975,11 @@ class ViewCandidate:
         width = int(min(max_width, 2 * f * math.tan(fov / 2)))
         return ViewCandidate(self.azimuth, self.elevation, fov, max(width, 64), self.n_points)
 
+    def scaled(self, factor: float) -> "ViewCandidate":
+        """The same view at ``factor`` times the resolution (the same field of view)."""
+        return ViewCandidate(self.azimuth, self.elevation, self.fov, max(64, int(round(self.width * factor))),
+                             self.n_points, self.dirs)
+
     def split(self, model, k: int = 2) -> list["ViewCandidate"]:
         """Views of ``k`` sub-clusters (k-means on the directions) of this candidate's points: a board
         whose saddle points chain into the clutter next to it gets a view of its own."""
@@ -1054,8 +1121,10 @@ def find_candidate_views(image, model, board: Board | None = None, *, max_views:
     return _candidates(grey, model, board, max_views)
 
 
-def _candidates(grey: NDArray, model, board, max_views: int) -> list[ViewCandidate]:
-    pts, _ = _saddle_points(grey)
+def _candidates(grey: NDArray | None, model, board, max_views: int, saddles: NDArray | None = None
+                ) -> list[ViewCandidate]:
+    """:func:`find_candidate_views` of the grey image, or of its saddle points (M, 2) px when given."""
+    pts = _saddle_points(grey)[0] if saddles is None else saddles
     if len(pts) == 0:
         return []
     d = model.unproject(pts)
@@ -1185,10 +1254,109 @@ def _ids_text(ids: list[int], n: int = 6) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
+# what one detection pass learns for the next
+# ---------------------------------------------------------------------------------------------
+class DetectionCache:
+    """What :func:`detect_board` learnt about one image that does not depend on the camera model.
+
+    The first detection pass (with the rough model of the mirror circle) and the re-detection
+    (with the fitted model) look at the same image; the uint8 grey image, its saddle points, what
+    the raw-image detectors found -- or that they found nothing -- and the board sizes visible in
+    it are the same both times, and are computed once. The perspective views depend on the model
+    and are made again. A cache belongs to one image (and is used by one thread at a time): given
+    another image it raises :class:`~panocal.errors.ParameterError`. Results are the same with and
+    without a cache.
+
+    Attributes
+    ----------
+    g8 : (H, W) uint8 grey image, or None before the first use.
+    hits : how many results were taken from the cache instead of computed.
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self.g8: NDArray | None = None
+        self._memo: dict = {}
+        self.hits = 0
+
+    @staticmethod
+    def _fingerprint(img: NDArray) -> tuple:
+        """Shape, type and a hash of every 7th row (a fraction of a ms on a megapixel image)."""
+        return img.shape, img.dtype.str, hashlib.blake2b(np.ascontiguousarray(img[::7]).data,
+                                                         digest_size=16).digest()
+
+    def prepare(self, img: NDArray, name: str = "image") -> tuple[NDArray, NDArray | None]:
+        """(g8, grey) of the image: grey (float32) only when it was computed now, else None."""
+        key = self._fingerprint(img)
+        if self._key is None:
+            grey, self.g8 = _grey8(img, name)
+            self._key = key
+            return self.g8, grey
+        if key != self._key:
+            raise ParameterError(f"detect: this DetectionCache holds another image ({self._key[0]} px, "
+                                 f"not the {img.shape} given); use one cache per image")
+        self.hits += 1
+        return self.g8, None
+
+    def memo(self, key, compute: Callable[[], object]):
+        """``compute()``, once per key; arrays come back as copies (callers change them in place)."""
+        if key in self._memo:
+            self.hits += 1
+        else:
+            self._memo[key] = compute()
+        return _copied(self._memo[key])
+
+
+def _copied(v):
+    if isinstance(v, np.ndarray):
+        return v.copy()
+    if isinstance(v, tuple):
+        return tuple(_copied(x) for x in v)
+    return v
+
+
+def detection_jobs(jobs: int | None = None) -> int:
+    """Threads for detecting the board in several images at once: ``jobs``, else
+    ``$PANOCAL_JOBS``, else every core this process may run on.
+
+    OpenCV's detectors and most of numpy release the GIL, so threads run them in parallel.
+
+    Raises
+    ------
+    ParameterError
+        For a ``jobs`` or ``$PANOCAL_JOBS`` that is not a whole number from 1 to 1024.
+    """
+    source = "jobs"
+    if jobs is None:
+        env = os.environ.get("PANOCAL_JOBS", "").strip()
+        if not env:
+            try:
+                return max(1, len(os.sched_getaffinity(0)))
+            except AttributeError:  # not on Linux
+                return max(1, os.cpu_count() or 1)
+        source, jobs = "$PANOCAL_JOBS", env
+    if isinstance(jobs, str):
+        n = int(jobs.strip()) if jobs.strip().isdigit() else 0
+    elif isinstance(jobs, (int, np.integer)) and not isinstance(jobs, bool):
+        n = int(jobs)
+    else:
+        n = 0
+    if not 1 <= n <= 1024:
+        where = "" if source.startswith("$") else "detect: "
+        raise ParameterError(f"{where}{source} must be a whole number of threads from 1 to 1024, got {jobs!r}")
+    return n
+
+
+# ---------------------------------------------------------------------------------------------
 # 3. detect_board
 # ---------------------------------------------------------------------------------------------
 def _charuco_min_corners(board: CharucoBoard) -> int:
     return min(6, (board.squares_x - 1) * (board.squares_y - 1))
+
+
+#: Width (px) from which a perspective view is searched at half its resolution by the classic
+#: checkerboard detector (:func:`_search_views`).
+CLASSIC_HALF_MIN_WIDTH = 400
 
 
 def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], *, corner_refine: str,
@@ -1196,6 +1364,11 @@ def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], 
                   raw_markers: tuple[NDArray, NDArray] | None = None):
     """Look for the board in the perspective views ``cands``. Returns (best detection, views tried);
     the first views are appended to ``shown`` (for the diagnostics).
+
+    Checkerboard: every view (and its retries) with the classic detector at half resolution first
+    (views narrower than :data:`CLASSIC_HALF_MIN_WIDTH` at full resolution), then, when none gave
+    the board, the views it failed in, in the same order, at full resolution with the sector-based
+    detector (accurate, robust to blur, and ten times slower).
 
     ChArUco: where the detector misses corners, the view's chessboard is looked for as a plain
     checkerboard (:func:`_find_charuco_chessboard`) and, found whole, oriented by the markers
@@ -1205,24 +1378,45 @@ def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], 
     min_corners = n_all if is_cb else _charuco_min_corners(board)
     h, w = g8.shape
     tried = 0
+    failed: list[ViewCandidate] = []  # checkerboard views the classic detector failed in
     # the best (most grid-like) candidates get a retry with a wider view and with sub-clusters
     queue = [(c, widen and c.n_points > 0 and i < 3) for i, c in enumerate(cands)]
     while queue:
         cand, can_widen = queue.pop(0)
         tried += 1
-        U = _view_unwarper(model, cand, (w, h))
-        view = U(g8)
-        if len(shown) < 3:
-            shown.append(view)
         if is_cb:
-            c, _ = _find_checkerboard(view, board, refine=corner_refine != "none")
+            # the classic detector first, at half the view's resolution (squares of ~14 px, which
+            # it finds as often as at 28 px, three times as fast, and the view costs a quarter);
+            # the sector-based one below, on the full views where it failed, once none gave the board
+            small = cand.scaled(0.5) if cand.width >= CLASSIC_HALF_MIN_WIDTH else cand
+            U = _view_unwarper(model, small, (w, h))
+            c, _ = _find_checkerboard(U(g8), board, refine=corner_refine != "none", sb=False)
+            failed.append(cand)
             if c is None:
                 if can_widen:  # the saddle cluster may have covered only part of the board,
                     # or chained into the clutter next to it
                     queue[0:0] = [(cand.widened(1.7, 1400), False)] + [(sc, False) for sc in cand.split(model)]
                 continue
             c, ids = _orient_checkerboard(c, board, parity=+1)
+            q = _pixel_from_view(U, c)
+            if not np.isfinite(q).all():
+                continue
+            # the classic detector puts a corner or two of a board with small squares several px off
+            # (4 of 14 boards in the half-size views of the 640x480 synthetic set): kept only if every
+            # corner is confirmed as a saddle point of the mirror image, else left to the
+            # sector-based detector
+            refined, ok = _saddle_refine_corners(g8, q, ids, board)
+            if not ok.all():
+                continue
+            failed.pop()
+            q = refined if corner_refine == "saddle" else _refine_corners(g8, q, ids, board, corner_refine)
+            best = Detection(file=file, found=True, corners_px=q, ids=ids, method="perspective")
+            break
         else:
+            U = _view_unwarper(model, cand, (w, h))
+            view = U(g8)
+            if len(shown) < 3:
+                shown.append(view)
             c, ids, vmarks = _find_charuco(view, board)
             if len(ids) < n_all:
                 cc = _find_charuco_chessboard(view, board, refine=corner_refine != "none")
@@ -1262,25 +1456,49 @@ def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], 
             best = det
         if is_cb or best.n_corners == n_all:
             break
+    if is_cb and best is None:
+        for cand in failed:
+            U = _view_unwarper(model, cand, (w, h))
+            view = U(g8)
+            if len(shown) < 3:
+                shown.append(view)
+            c, _ = _find_checkerboard(view, board, classic=False)
+            if c is None:
+                continue
+            c, ids = _orient_checkerboard(c, board, parity=+1)
+            q = _pixel_from_view(U, c)
+            if np.isfinite(q).all():
+                q = _refine_corners(g8, q, ids, board, corner_refine)
+                return Detection(file=file, found=True, corners_px=q, ids=ids, method="perspective"), tried
     return best, tried
 
 
 def detect_board(image, board: Board, *, model=None, file: str = "", circle: MirrorCircle | None = None,
                  refine: bool = True, max_views: int = 6, tiling: bool = True,
-                 corner_refine: str = "saddle") -> Detection:
+                 corner_refine: str = "saddle", cache: DetectionCache | None = None) -> Detection:
     """Find a calibration board in one mirror image.
 
-    The order is chosen for speed and robustness:
+    The order is chosen for speed and robustness, the cheap detectors first:
 
-    1. ChArUco only: the horizontally flipped raw image (cheap); if every corner is found, done.
+    1. ChArUco: the horizontally flipped raw image (cheap); if every corner is found, done.
+       Checkerboard, in an image whose shorter side is at least :data:`RAW_HALF_MIN_SIDE` px: the
+       raw image at half resolution (``findChessboardCorners`` with adaptive threshold and fast
+       check, a few tens of ms); its corners are kept if, seen through the model, they lie on a
+       plane's perspective image (:func:`_grid_irregularity`).
     2. Perspective views around candidate regions (clusters of saddle points), unwarped with
        ``model`` -- or with a :func:`rough_model` of ``circle``, or of the image's own
-       :func:`estimate_mirror_circle`. A view that fails is retried once with a wider field of view.
-    3. Checkerboard only: the raw image (``findChessboardCornersSB``, then ``findChessboardCorners``
-       with adaptive threshold and fast check; the latter can take seconds on a board it then fails
-       to order, which is why it comes after the views).
+       :func:`estimate_mirror_circle`; in each, the classic detector first, the sector-based one
+       where it fails. A view that fails is retried once with a wider field of view.
+    3. Checkerboard only: the raw image at full resolution (``findChessboardCornersSB``, then
+       ``findChessboardCorners``; the latter can take seconds on a board it then fails to order,
+       which is why it comes after the views).
     4. A fixed tiling of views around the mirror (``tiling=True``), when no region looked like a
        board (no grid-like cluster of saddle points).
+
+    With a ``cache`` (:class:`DetectionCache`, one per image) what does not depend on the model
+    -- the grey image, its saddle points, the raw-image detectors' results and the board sizes
+    seen -- is computed on the first call and reused by the next (the re-detection with a fitted
+    model); the result is the same.
 
     Corners found in a view are mapped back to mirror-image pixels and refined there (see the
     module docstring).
@@ -1302,6 +1520,7 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         ``"none"``. On the synthetic sets of ``bench/detect.py`` the detectors' corners mapped back
         have a median error of 0.05 px (checkerboard) and 0.13 px (ChArUco); ``"subpix"`` makes that
         0.10 and 0.17 px, ``"saddle"`` 0.045 and 0.05 px (p95 0.10 and 0.14 px).
+    cache : what an earlier call on the same image learnt (see above), filled by this call.
 
     Returns
     -------
@@ -1332,18 +1551,25 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         raise ParameterError(f"detect: board must be a Checkerboard or CharucoBoard, got {type(board).__name__}")
     if corner_refine not in CORNER_REFINE:
         raise ParameterError(f"detect: corner_refine must be one of {', '.join(CORNER_REFINE)}, got {corner_refine!r}")
-    grey = _grey(_load(image))
-    g8 = _u8(grey)
-    h, w = grey.shape
+    img = _load(image)
+    cache = DetectionCache() if cache is None else cache
+    g8, grey = cache.prepare(img)
+    h, w = g8.shape
     corner_refine = corner_refine if refine else "none"
     is_cb = isinstance(board, Checkerboard)
     n_all = board.object_points().shape[0]
     min_corners = n_all if is_cb else _charuco_min_corners(board)
 
+    def grey_() -> NDArray:
+        nonlocal grey
+        if grey is None:
+            grey = _grey(img)
+        return grey
+
     note = None
     if model is None:
         if circle is None:
-            circle = estimate_mirror_circle(grey)
+            circle = estimate_mirror_circle(grey_())
         if circle.ok:
             model = rough_model(circle, (w, h))
         else:
@@ -1357,22 +1583,33 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     best: Detection | None = None
     shown: list[NDArray] = []
     n_views = 0
-    # 1. ChArUco on the flipped raw image
+    # 1. ChArUco on the flipped raw image; a checkerboard in the raw image at half resolution
     raw_markers = None
     if not is_cb:
-        c, ids, raw_markers = _find_charuco(np.ascontiguousarray(g8[:, ::-1]), board)
-        if len(raw_markers[1]):
-            raw_markers[0][:, 0] = (w - 1) - raw_markers[0][:, 0]
+        c, ids, raw_markers = cache.memo(("charuco-flipped", board), lambda: _raw_charuco(g8, board))
         if len(ids):
-            c[:, 0] = (w - 1) - c[:, 0]
             best = finish(Detection(file=file, found=len(ids) >= min_corners, corners_px=c, ids=ids,
                                     method="raw-flipped"))
             if len(ids) == n_all:
                 return best
+    elif min(h, w) >= RAW_HALF_MIN_SIDE:
+        refined = corner_refine != "none"
+        c = cache.memo(("raw-classic", 2, board.pattern_size, refined),
+                       lambda: _find_checkerboard_scaled(g8, board, 2, refine=refined))
+        if c is not None:
+            # the classic detector puts a corner or two of a strongly warped board several px off
+            # (2 of 16 boards on the 1280 px synthetic set, 3 of 16 on the real images): kept only
+            # if every corner is confirmed as a saddle point, else the views are tried
+            c, ids = _orient_checkerboard(c, board, parity=-1)
+            q, ok = _saddle_refine_corners(g8, c, ids, board)
+            if ok.all() and not _grid_irregularity(model, c, ids, board) > MAX_IRREGULARITY:  # NaN: cannot be told
+                q = q if corner_refine == "saddle" else _refine_corners(g8, c, ids, board, corner_refine)
+                return Detection(file=file, found=True, corners_px=q, ids=ids, method="raw")
     # 2. perspective views around candidate regions
     cands: list[ViewCandidate] = []
     if model is not None:
-        cands = _candidates(grey, model, board, max_views)
+        saddles = cache.memo("saddles", lambda: _saddle_points(grey_())[0])
+        cands = _candidates(None, model, board, max_views, saddles=saddles)
         best, n = _search_views(g8, board, model, cands, corner_refine=corner_refine, widen=True, best=best,
                                 file=file, shown=shown, raw_markers=raw_markers)
         n_views += n
@@ -1380,13 +1617,17 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
             return best
     # 3. checkerboard in the raw image
     if is_cb:
-        c, _ = _find_checkerboard(g8, board, refine=corner_refine != "none")
+        refined = corner_refine != "none"
+        c = cache.memo(("raw-sb", board.pattern_size), lambda: _find_checkerboard(g8, board, classic=False)[0])
+        if c is None:
+            c = cache.memo(("raw-classic", 1, board.pattern_size, refined),
+                           lambda: _find_checkerboard(g8, board, sb=False, refine=refined)[0])
         if c is not None:
             c, ids = _orient_checkerboard(c, board, parity=-1)
             return finish(Detection(file=file, found=True, corners_px=c, ids=ids, method="raw"))
     elif not (best is not None and best.n_corners == n_all):
         # ChArUco: the raw image's chessboard, whole, when no view gave every corner
-        c = _find_charuco_chessboard(g8, board, classic=False)
+        c = cache.memo(("charuco-raw-chessboard", board), lambda: _find_charuco_chessboard(g8, board, classic=False))
         if c is not None:
             c, _ = _orient_checkerboard(c, _charuco_grid(board), parity=-1)
             fb = _charuco_fallback_detection(c, board, raw_markers, file=file, method="raw-chessboard",
@@ -1415,7 +1656,8 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         reason = f"no {what} {where}"
     seen = None
     if is_cb:
-        size = _seen_checkerboard_size([g8] + shown)
+        size = _larger_size(cache.memo("seen-size", lambda: _seen_checkerboard_size([g8])),
+                            _seen_checkerboard_size(shown))
         if size is not None and sorted(size) != sorted(board.pattern_size):
             # a turned board swaps its sides: name the sides in the order the given board has them
             size = tuple(sorted(size, reverse=board.cols >= board.rows))
@@ -1424,7 +1666,8 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     else:
         seen = _seen_markers([np.ascontiguousarray(g8[:, ::-1])] + shown, board)
         if seen is None:
-            size = _seen_checkerboard_size(shown or [g8])
+            size = _seen_checkerboard_size(shown) if shown else cache.memo("seen-size",
+                                                                            lambda: _seen_checkerboard_size([g8]))
             if size is not None:
                 size = tuple(sorted(size, reverse=True))
                 seen = (f"a {size[0]}x{size[1]} checkerboard (inner corners) without {board.dictionary} markers "
@@ -1438,15 +1681,41 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
                      reason="; ".join(parts))
 
 
+def _raw_charuco(g8: NDArray, board: CharucoBoard):
+    """ChArUco on the horizontally flipped raw image, mapped back: (corners (N, 2), ids (N,),
+    markers (centres (M, 2), ids (M,))), mirror-image px."""
+    w = g8.shape[1]
+    c, ids, markers = _find_charuco(np.ascontiguousarray(g8[:, ::-1]), board)
+    if len(markers[1]):
+        markers[0][:, 0] = (w - 1) - markers[0][:, 0]
+    if len(ids):
+        c[:, 0] = (w - 1) - c[:, 0]
+    return c, ids, markers
+
+
+def _larger_size(a: tuple[int, int] | None, b: tuple[int, int] | None) -> tuple[int, int] | None:
+    """The larger of two (cols, rows) board sizes (the first on a tie), as
+    :func:`_seen_checkerboard_size` of both images' lists would give."""
+    if a is None or (b is not None and b[0] * b[1] > a[0] * a[1]):
+        return b
+    return a
+
+
 # ---------------------------------------------------------------------------------------------
 # 4. detect_all
 # ---------------------------------------------------------------------------------------------
 def detect_all(images, board: Board, *, model=None, files: Sequence[str] | None = None,
-               progress: Callable[[int, int], None] | None = None, **kwargs) -> list[Detection]:
-    """:func:`detect_board` on every image of one camera.
+               progress: Callable[[int, int], None] | None = None, circle: MirrorCircle | None = None,
+               jobs: int | None = None, caches: Sequence[DetectionCache] | None = None,
+               **kwargs) -> list[Detection]:
+    """:func:`detect_board` on every image of one camera, several images at once.
 
-    Without a model, the mirror circle is estimated once from all the images (their median) and a
-    :func:`rough_model` of it is used for the perspective views.
+    Without a model, the mirror circle (``circle``, or estimated once from all the images: their
+    median) gives a :func:`rough_model` for the perspective views.
+
+    The images are detected in ``jobs`` threads (OpenCV's detectors and most of numpy release the
+    GIL); the detections are exactly those of one image after another, and come back in input
+    order. ``progress`` is called from the calling thread only, in input order.
 
     Parameters
     ----------
@@ -1455,7 +1724,12 @@ def detect_all(images, board: Board, *, model=None, files: Sequence[str] | None 
     board : the board.
     model : current camera model, or None.
     files : names for the results (default: the file names, or ``"0"``, ``"1"``, ...).
-    progress : called as ``progress(i, n)`` after each image (i = 1..n).
+    progress : called as ``progress(i, n)`` after each image (i = 1..n, in order).
+    circle : the mirror circle, when ``model`` is None (default: estimated from the images).
+    jobs : threads (default :func:`detection_jobs`: ``$PANOCAL_JOBS`` or every core); 1 detects
+        one image after another in the calling thread.
+    caches : one :class:`DetectionCache` per image, kept between passes over the same images
+        (e.g. the first detection and the re-detection with a fitted model).
     **kwargs : passed to :func:`detect_board`.
 
     Returns
@@ -1465,10 +1739,10 @@ def detect_all(images, board: Board, *, model=None, files: Sequence[str] | None 
     Raises
     ------
     ParameterError
-        For images of different sizes (from :func:`estimate_mirror_circle`) or a ``files`` list of
-        the wrong length.
+        For images of different sizes (from :func:`estimate_mirror_circle`), a ``files`` or
+        ``caches`` list of the wrong length, or a bad ``jobs``.
     PanocalError
-        For a file that cannot be read.
+        For a file that cannot be read (the first such file in input order).
     """
     imgs = _single_or_many(images)
     n = len(imgs)
@@ -1476,12 +1750,38 @@ def detect_all(images, board: Board, *, model=None, files: Sequence[str] | None 
         files = [str(im) if isinstance(im, (str, Path)) else str(i) for i, im in enumerate(imgs)]
     elif len(files) != n:
         raise ParameterError(f"detect_all: files must name the {n} images, got {len(files)} names")
-    circle = None
-    if model is None and n:
+    if caches is not None and len(caches) != n:
+        raise ParameterError(f"detect_all: caches must hold one DetectionCache per image ({n}), got {len(caches)}")
+    n_jobs = detection_jobs(jobs)
+    if model is None and circle is None and n:
         circle = estimate_mirror_circle(imgs)
-    out = []
-    for i, (im, name) in enumerate(zip(imgs, files)):
-        out.append(detect_board(_load(im), board, model=model, file=name, circle=circle, **kwargs))
-        if progress is not None:
-            progress(i + 1, n)
+
+    def one(i: int) -> Detection:
+        return detect_board(_load(imgs[i]), board, model=model, file=files[i], circle=circle,
+                            cache=None if caches is None else caches[i], **kwargs)
+
+    return _in_order(one, n, n_jobs, progress)
+
+
+def _in_order(fn: Callable[[int], Detection], n: int, jobs: int,
+              progress: Callable[[int, int], None] | None) -> list[Detection]:
+    """[fn(0), ..., fn(n-1)] computed in ``jobs`` threads; ``progress(i, n)`` called in the calling
+    thread as the results come in, in order. The first exception (in input order) is raised once the
+    work already running has stopped; work not yet started is cancelled."""
+    out: list[Detection] = []
+    if jobs <= 1 or n <= 1:
+        for i in range(n):
+            out.append(fn(i))
+            if progress is not None:
+                progress(i + 1, n)
+        return out
+    pool = ThreadPoolExecutor(max_workers=min(jobs, n), thread_name_prefix="panocal-detect")
+    try:
+        futures = [pool.submit(fn, i) for i in range(n)]
+        for i, fut in enumerate(futures):
+            out.append(fut.result())
+            if progress is not None:
+                progress(i + 1, n)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     return out
