@@ -4,6 +4,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -70,6 +71,31 @@ def test_cli_writes_calibration_report_and_exports_and_skips_corrupt_files(rende
     fs = cv2.FileStorage(str(tmp_path / "omnidir.yaml"), cv2.FILE_STORAGE_READ)
     assert fs.getNode("K").mat().shape == (3, 3)
     assert (tmp_path / "colmap" / "cameras.txt").exists()
+
+
+def test_model_flags_force_the_model_and_no_flags_record_the_choice(rendered, tmp_path):
+    cam, images = rendered
+    src = tmp_path / "imgs"
+    src.mkdir()
+    for name, img in list(images.items())[:8]:
+        cv2.imwrite(str(src / name), img)
+    exe = str(Path(sys.executable).parent / "panocal")
+    run = lambda *flags, out: subprocess.run([exe, "calibrate", "--board", "checkerboard:9x6:0.06", "imgs",  # noqa: E731
+                                              "-o", out, *flags], cwd=tmp_path, capture_output=True, text=True)
+    forced = run("--model", "unified", "--distortion", out="forced.json")
+    assert forced.returncode == 0, forced.stderr
+    d = json.loads((tmp_path / "forced.json").read_text())
+    assert d["model"] == "unified" and "model_selection" not in d.get("metadata", {})
+    assert not {"a", "b", "e", "h"} & set(d.get("mirror", {}))
+    auto = run(out="auto.json")
+    assert auto.returncode == 0, auto.stderr
+    d = json.loads((tmp_path / "auto.json").read_text())
+    sel = d["metadata"]["model_selection"]
+    assert d["model"] == "hyperbolic" and sel["chosen"] == "hyperbolic"
+    assert [c["label"] for c in sel["candidates"]][:3] == ["hyperbolic", "hyperbolic + tilt", "hyperbolic + radial"]
+    bad = run("--model", "paraboloid", "--tilt", out="bad.json")
+    assert bad.returncode == 1 and bad.stderr.count("\n") == 1 and "hyperbolic model" in bad.stderr
+    assert not (tmp_path / "bad.json").exists()
 
 
 def test_no_board_anywhere_lists_the_files():
