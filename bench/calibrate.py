@@ -331,12 +331,26 @@ def main():
     t_om = statistics.median(r[7] for r in rows if r[1] == "omnidir (xi, D free)")
     print(f"tilted lens: worst f error panocal {max(ours):.3f} % vs omnidir {max(theirs):.2f} %; "
           f"median time panocal {t_ours:.2f} s vs omnidir {t_om:.2f} s ({t_om / t_ours:.2f}x)")
+    # the classic sets: their explicit model is the "panocal" row (the true terms forced)
+    for r in rows:
+        if r[1] != "panocal auto":
+            continue
+        expl = next(x for x in rows if x[0] == r[0] and x[1] == "panocal")
+        auto = dict(model=chosen.get(r[0], "-"), ok=r[8], ray=r[6])
+        ratio = r[6] / expl[6] if r[8] and expl[8] and expl[6] > 0 else float("inf")
+        ratios.append((ratio, r[0], auto, None))
+    classic = [x for x in ratios if x[3] is None]
+    if classic:
+        worst_c = max(classic, key=lambda x: x[0])
+        print(f"classic sets: auto / explicit ray error at worst {worst_c[0]:.2f}x "
+              f"({worst_c[1]}: {worst_c[2]['model']})")
     head = "headline:"
     if ratios:
         worst = max(ratios, key=lambda x: x[0])
         n_fail = sum(not x[2]["ok"] for x in ratios)
         head += (f" auto's ray error at worst {worst[0]:.2f}x the best explicit model's ({worst[1]}: "
-                 f"{worst[2]['model']}), {len(ratios) - n_fail} of {len(ratios)} failure-mode fits succeeded;")
+                 f"{worst[2]['model']}) over {len(ratios)} sets and seeds, {len(ratios) - n_fail} of which "
+                 "auto fitted;")
     if real_auto is not None:
         head += (f" real images: auto rms {real_auto[1]:.3f} px ({real_auto[0].split(': ', 1)[1]}) vs omnidir "
                  f"{real_om[1]:.3f} px")
