@@ -194,7 +194,8 @@ def panocal_stages(files: list[str], board_spec: str) -> dict:
                 spent[stage] += time.perf_counter() - t
         setattr(cal, name, wrapper)
 
-    for name, stage in (("estimate_mirror_circle", "circle"), ("fit_calibration", "fit"), ("select_model", "fit")):
+    for name, stage in (("estimate_mirror_circle", "circle"), ("fit_calibration", "fit"), ("select_model", "fit"),
+                        ("quick_model", "fit")):
         if hasattr(cal, name):
             timed(name, stage)
     opened: dict[str, float] = {}

@@ -130,7 +130,7 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
     same = identical_images(images) if drop_duplicates else {}
     distinct = [n for n in names if n not in same]
 
-    circle = estimate_mirror_circle([images[n] for n in distinct])
+    circle = estimate_mirror_circle([images[n] for n in distinct], jobs=jobs)
     # without the mirror's circle there is no rough model: detect on the raw images only, then
     # with the fitted model
     model = rough_model(circle, size) if circle.ok else None

@@ -121,15 +121,17 @@ def _grey8(image: ArrayLike, name: str = "image") -> tuple[NDArray, NDArray]:
     exactly what ``_u8(_grey(...))`` gives back, without the round trip through floats."""
     img = np.asarray(image)
     grey = _grey(img, name)
-    if img.dtype == np.uint8:
-        if img.ndim == 2:
-            g8 = img
-        elif img.shape[2] == 1:
-            g8 = img[..., 0]
-        else:
-            g8 = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
-        return grey, np.ascontiguousarray(g8)
-    return grey, _u8(grey)
+    return grey, (_uint8_grey(img) if img.dtype == np.uint8 else _u8(grey))
+
+
+def _uint8_grey(img: NDArray) -> NDArray:
+    """(H, W) uint8 grey of a uint8 image (grey, or BGR(A) converted by OpenCV) that
+    :func:`_grey` accepts."""
+    if img.ndim == 2:
+        return np.ascontiguousarray(img)
+    if img.shape[2] == 1:
+        return np.ascontiguousarray(img[..., 0])
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
 
 
 def _single_or_many(images) -> list:
@@ -179,8 +181,8 @@ class MirrorCircle:
 
 
 def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triples: int = 200_000,
-                    tol: float = 2.0, n_best: int = 4,
-                    max_hypotheses: int = 1500) -> list[tuple[float, float, float, float]]:
+                    tol: float = 2.0, n_best: int = 4, max_hypotheses: int = 1500,
+                    jobs: int = 1) -> list[tuple[float, float, float, float]]:
     """Large circles supported by the image's edges: (cx, cy, r, support), best first.
 
     Random triples of Canny edge points propose circles (radius >= ``r_min``, centred in the middle
@@ -229,7 +231,8 @@ def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triple
         c, r = c[:max_hypotheses], r[:max_hypotheses]  # the triples are random already
     t = np.linspace(0.0, 2 * np.pi, 90, endpoint=False)
     scores = np.empty(len(r))
-    for k0 in range(0, len(r), 128):
+
+    def score(k0: int) -> None:  # hypotheses k0 .. k0 + 127 (each chunk writes its own slice)
         cc, rr = c[k0:k0 + 128], r[k0:k0 + 128]
         vx, vy = p[None, :, 0] - cc[:, 0:1], p[None, :, 1] - cc[:, 1:2]
         dist = np.hypot(vx, vy)
@@ -238,6 +241,9 @@ def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triple
         ox, oy = cc[:, 0:1] + rr[:, None] * np.cos(t), cc[:, 1:2] + rr[:, None] * np.sin(t)
         frac = ((ox >= 0) & (ox <= w - 1) & (oy >= 0) & (oy <= h - 1)).mean(axis=1)
         scores[k0:k0 + 128] = cnt / (density * 2 * np.pi * rr * np.maximum(frac, 0.25))
+
+    # numpy releases the GIL in these array loops: the chunks are scored in parallel
+    _in_order(score, range(0, len(r), 128), jobs)
     out: list[tuple[float, float, float, float]] = []
     for k in np.argsort(-scores):
         if all(math.hypot(c[k, 0] - o[0], c[k, 1] - o[1]) > 8 or abs(r[k] - o[2]) > 8 for o in out):
@@ -383,7 +389,23 @@ def _fit_circle(p: NDArray, iters: int = 6):
     return float(cx), float(cy), float(r), inl
 
 
-def estimate_mirror_circle(images, *, max_images: int = 9) -> MirrorCircle:
+def _median_grey(images: list[NDArray], greys: list[NDArray]) -> NDArray:
+    """Per-pixel median (H, W) float32 of the grey images ``greys`` (of ``images``): exactly
+    ``np.median(np.stack(greys), axis=0)``, from the uint8 grey images when all are uint8 (a
+    quarter of the memory to sort)."""
+    if not all(np.asarray(im).dtype == np.uint8 for im in images):
+        return np.median(np.stack(greys), axis=0).astype(np.float32)
+    stack = np.stack([_uint8_grey(np.asarray(im)) for im in images])
+    k = len(stack) // 2
+    if len(stack) % 2:
+        mid = np.partition(stack, k, axis=0)[k]
+        return mid.astype(np.float32) * np.float32(1.0 / 255.0)
+    part = np.partition(stack, (k - 1, k), axis=0)
+    lo, hi = (part[j].astype(np.float32) * np.float32(1.0 / 255.0) for j in (k - 1, k))
+    return (lo + hi) / np.float32(2.0)
+
+
+def estimate_mirror_circle(images, *, max_images: int = 9, jobs: int | None = None) -> MirrorCircle:
     """Find the mirror disc (its rim circle) and the central hole in images of one camera.
 
     The images are reduced to their per-pixel median (at most ``max_images`` of them, evenly
@@ -400,6 +422,8 @@ def estimate_mirror_circle(images, *, max_images: int = 9) -> MirrorCircle:
     ----------
     images : one (H, W[, C]) image, or a sequence of them (uint8, uint16 or float), or file names.
     max_images : most images used for the median.
+    jobs : threads for the grey conversions and the circle scoring (default
+        :func:`detection_jobs`); the result is the same for any number.
 
     Returns
     -------
@@ -420,12 +444,14 @@ def estimate_mirror_circle(images, *, max_images: int = 9) -> MirrorCircle:
         raise ParameterError("estimate_mirror_circle: give at least one image")
     if len(imgs) > max_images:
         imgs = [imgs[int(i)] for i in np.linspace(0, len(imgs) - 1, max_images).round()]
-    greys = [_grey(_load(im), "images[]") for im in imgs]
+    n_jobs = detection_jobs(jobs)
+    loaded = [_load(im) for im in imgs]
+    greys = _in_order(lambda im: _grey(im, "images[]"), loaded, n_jobs)
     shape = greys[0].shape
     if any(g.shape != shape for g in greys):
         raise ParameterError(f"estimate_mirror_circle: all images must have the same size, got "
                              f"{sorted({g.shape[::-1] for g in greys})}")
-    g = greys[0] if len(greys) == 1 else np.median(np.stack(greys), axis=0).astype(np.float32)
+    g = greys[0] if len(greys) == 1 else _median_grey(loaded, greys)
     h, w = shape
     nan = float("nan")
 
@@ -435,7 +461,7 @@ def estimate_mirror_circle(images, *, max_images: int = 9) -> MirrorCircle:
     if float(g.max() - g.min()) < 0.02:
         return fail("no mirror found: the image is blank (no contrast)")
     r_min = 0.2 * min(h, w)
-    hyps = _rim_hypotheses(g, r_min=r_min)
+    hyps = _rim_hypotheses(g, r_min=r_min, jobs=n_jobs)
     if not hyps:
         return fail(f"no mirror rim found: no circular edge of radius >= {r_min:.0f} px near the image centre")
     # refine each hypothesis on rays from its centre and keep the best supported one
@@ -1754,30 +1780,31 @@ def detect_all(images, board: Board, *, model=None, files: Sequence[str] | None 
         raise ParameterError(f"detect_all: caches must hold one DetectionCache per image ({n}), got {len(caches)}")
     n_jobs = detection_jobs(jobs)
     if model is None and circle is None and n:
-        circle = estimate_mirror_circle(imgs)
+        circle = estimate_mirror_circle(imgs, jobs=n_jobs)
 
     def one(i: int) -> Detection:
         return detect_board(_load(imgs[i]), board, model=model, file=files[i], circle=circle,
                             cache=None if caches is None else caches[i], **kwargs)
 
-    return _in_order(one, n, n_jobs, progress)
+    return _in_order(one, range(n), n_jobs, progress)
 
 
-def _in_order(fn: Callable[[int], Detection], n: int, jobs: int,
-              progress: Callable[[int, int], None] | None) -> list[Detection]:
-    """[fn(0), ..., fn(n-1)] computed in ``jobs`` threads; ``progress(i, n)`` called in the calling
-    thread as the results come in, in order. The first exception (in input order) is raised once the
-    work already running has stopped; work not yet started is cancelled."""
-    out: list[Detection] = []
+def _in_order(fn: Callable, items, jobs: int, progress: Callable[[int, int], None] | None = None) -> list:
+    """[fn(item) for item in items] computed in ``jobs`` threads; ``progress(i, n)`` called in the
+    calling thread as the results come in, in order. The first exception (in input order) is
+    raised once the work already running has stopped; work not yet started is cancelled."""
+    items = list(items)
+    n = len(items)
+    out: list = []
     if jobs <= 1 or n <= 1:
-        for i in range(n):
-            out.append(fn(i))
+        for i, item in enumerate(items):
+            out.append(fn(item))
             if progress is not None:
                 progress(i + 1, n)
         return out
     pool = ThreadPoolExecutor(max_workers=min(jobs, n), thread_name_prefix="panocal-detect")
     try:
-        futures = [pool.submit(fn, i) for i in range(n)]
+        futures = [pool.submit(fn, item) for item in items]
         for i, fut in enumerate(futures):
             out.append(fut.result())
             if progress is not None:

@@ -195,3 +195,15 @@ def test_classic_corners_in_half_size_views_are_confirmed():
         e = min((np.linalg.norm(d.corners_px - gt[ids], axis=1) for ids in (d.ids, len(gt) - 1 - d.ids)),
                 key=np.median)
         assert e.max() < 0.5 and np.median(e) < 0.1, (d.method, np.round(np.sort(e)[-4:], 2))
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_the_mirror_circle_is_the_same_in_parallel(mixed, n):
+    """The circle's grey images and rim scoring run in threads and the median is taken on the uint8
+    images: the same numbers as one thread and numpy's float median."""
+    _, images, _ = mixed
+    imgs = [cv2.cvtColor(im, cv2.COLOR_GRAY2BGR) for im in images[:n]]
+    one, two = (estimate_mirror_circle(imgs, jobs=j) for j in (1, 2))
+    assert one == two and one.ok
+    greys = [D._grey(im) for im in imgs]
+    assert np.array_equal(D._median_grey(imgs, greys), np.median(np.stack(greys), axis=0).astype(np.float32))
