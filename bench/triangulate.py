@@ -1,6 +1,6 @@
 """Benchmark: vectorised triangulation of four-camera observations against pycolmap, per point.
 
-On SPEC §7's setup (vertical square of 1 m sides, points 1.5-10 m out, Z in [-1.5, 1.5] m, 0.5 px
+On docs/maths.md §7's setup (vertical square of 1 m sides, points 1.5-10 m out, Z in [-1.5, 1.5] m, 0.5 px
 noise on 4000 px equirectangular panoramas) it times, in the same run:
 
   * ``pycolmap.triangulate_multi_view_point`` called once per point (as its users call it);

@@ -1,6 +1,6 @@
 """Board detection in catadioptric mirror images (``panocal.calibration.detect``).
 
-A mirror image is mirror-reversed (odd parity, SPEC §2) and strongly warped, so OpenCV's detectors
+A mirror image is mirror-reversed (odd parity, docs/maths.md §2) and strongly warped, so OpenCV's detectors
 find a checkerboard in only part of the views and ChArUco markers only on the flipped image.
 :func:`detect_board` therefore looks in
 
@@ -559,7 +559,7 @@ def rough_model(circle: MirrorCircle, image_size, xi: float = 0.9, *,
     hole = circle.hole_radius_px
     hole = float(hole) if hole is not None and math.isfinite(hole) and hole > 0 else None
     base = HyperbolicCamera.from_unified(xi, gamma, circle.cx, circle.cy, b=1.0)
-    # mirror radius (b = 1 units) of the point imaged at rho: lambda' rho (SPEC §1, eq. 12)
+    # mirror radius (b = 1 units) of the point imaged at rho: lambda' rho (docs/maths.md §1, eq. 12)
     N = math.hypot(rho, base.f)
     den = base.e * base.f - base.b * N
     if den <= 0:  # cannot happen for rim_elevation < asin(xi); kept as a guard

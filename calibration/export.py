@@ -5,7 +5,7 @@
 Every family converts to Mei's unified model through its ``opencv_params()``, the common path of
 every export here.
 
-Both targets use Mei's unified model (SPEC §2) in the *OpenCV frame*: a point goes in as
+Both targets use Mei's unified model (docs/maths.md §2) in the *OpenCV frame*: a point goes in as
 ``p_cv = S_cv_mirror @ p_mirror`` with ``S_cv_mirror = diag(1, 1, -1)``, a reflection (the OpenCV
 z axis points from the mirror focus towards the lens). Neither file can say so in its own terms, so
 the OpenCV file carries the matrix and a note, and this docstring is the COLMAP file's note.
@@ -20,7 +20,7 @@ the OpenCV file carries the matrix and a note, and this docstring is the COLMAP 
   principal point is panocal's plus 0.5 px (docs/conventions.md). EUCM has no lens distortion.
 
 Neither format knows the mirror's rim or the lens' hole: the unified model images directions up to
-elevation ``arcsin xi``, beyond what the mirror reflects (SPEC §2), so apply the model's visibility
+elevation ``arcsin xi``, beyond what the mirror reflects (docs/maths.md §2), so apply the model's visibility
 limits (``rim_image_radius``, ``hole_radius``) yourself. A misaligned (non-central) camera has no
 equivalent in either and is refused with :class:`~panocal.errors.ParameterError`.
 """

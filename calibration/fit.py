@@ -1,4 +1,4 @@
-"""Fit a hyperbolic catadioptric camera to board corners (SPEC §2).
+"""Fit a hyperbolic catadioptric camera to board corners (docs/maths.md §2).
 
 Images determine the mirror only through Mei's unified parameters: xi (equivalently the ratio
 b/a) and gamma = f sqrt(1 - xi²), plus the principal point. The optimiser therefore works in
@@ -9,7 +9,7 @@ mirror is reported relative to b = 1.
 Optional terms (:class:`FitOptions`): radial-tangential lens distortion (k1, k2, p1, p2), a lens
 tilt about its own centre (the camera stays central), and an offset of the lens from the second
 focus (non-central; projection then solves for the reflection point, and the offset needs the
-metric scale). Lens distortion and xi are degenerate together (SPEC §2): a fit with both free is
+metric scale). Lens distortion and xi are degenerate together (docs/maths.md §2): a fit with both free is
 refused; :func:`fit_calibration` holds xi at the datasheet's b/a when given, else at the value of
 the distortion-free fit, and says so.
 
@@ -69,7 +69,7 @@ class MirrorPrior:
     """Datasheet values of the mirror, metres (all optional).
 
     One of ``a``, ``b``, ``e`` or ``rim_radius`` fixes the absolute size. ``b_over_a`` (or two of a,
-    b, e) fixes the shape, i.e. xi, which is what lets lens distortion be fitted (SPEC §2).
+    b, e) fixes the shape, i.e. xi, which is what lets lens distortion be fitted (docs/maths.md §2).
     """
 
     a: float | None = None
@@ -419,7 +419,7 @@ class _Fitter:
         pinhole coordinates ``s m`` (``s = sqrt(1 - xi²)``) -> lens tilt (a homography) ->
         distortion -> ``q = c + (gamma / s) x``. The distortion columns are those of the optimiser's
         terms (see :meth:`dist_scale`); xi and distortion are never free together in the hyperbolic
-        model (SPEC §2). The paraboloid and the unified model distort the unified plane itself: the
+        model (docs/maths.md §2). The paraboloid and the unified model distort the unified plane itself: the
         same chain with s = 1 and no tilt.
         """
         n_i = self.n_i
@@ -821,7 +821,7 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
     ids = [detections[k].ids for k in keep]
 
     # stage 1 fits xi (unless the datasheet fixes it), gamma, c and the tilt; distortion joins it
-    # when xi is fixed by the datasheet, else comes in a second stage with xi held (SPEC §2)
+    # when xi is fixed by the datasheet, else comes in a second stage with xi held (docs/maths.md §2)
     dist_names = list(DIST_NAMES if options.tangential else DIST_NAMES[:2]) if options.distortion else []
     tilt_names = list(TILT_NAMES) if options.tilt else []
     centre_names = ["axis_x", "axis_y"] if options.tilt else ["cx", "cy"]
@@ -886,7 +886,7 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
         xi_held = float(x[base.index("xi")])
         new = _Layout(names=[n for n in base.names if n != "xi"] + later, fixed={"xi": xi_held})
         fixed["xi"] = (f"held at {xi_held:.6g}, the value of the distortion-free fit: lens distortion and xi are "
-                       "degenerate together (SPEC §2); give the datasheet's b/a (--mirror-ratio, or two of "
+                       "degenerate together (docs/maths.md §2); give the datasheet's b/a (--mirror-ratio, or two of "
                        "--mirror-a/-b/-e) to fix xi from the mirror instead")
         x = extend(x, fitter.layout, new)
         fitter = _Fitter(prob, new, 1.0, options.jacobian, family)
@@ -1027,7 +1027,7 @@ def _poses_for(fitter: _Fitter, x: NDArray, prob: _Problem) -> NDArray:
 
 
 def check_free_set(free: set[str], prior: MirrorPrior = MirrorPrior()) -> None:
-    """Refuse a set of free parameters that images cannot determine (SPEC §2).
+    """Refuse a set of free parameters that images cannot determine (docs/maths.md §2).
 
     Raises
     ------
@@ -1036,5 +1036,5 @@ def check_free_set(free: set[str], prior: MirrorPrior = MirrorPrior()) -> None:
     """
     if "xi" in free and (free & set(DIST_NAMES)) and prior.implied_ratio() is None:
         raise ParameterError("xi and lens distortion cannot both be free: they are degenerate together "
-                             "(SPEC §2: corr(xi, k1) = 1.000 for 20 boards). Fix xi from the datasheet's b/a, "
+                             "(docs/maths.md §2: corr(xi, k1) = 1.000 for 20 boards). Fix xi from the datasheet's b/a, "
                              "or fix the distortion at zero")

@@ -594,7 +594,7 @@ def _correlations(result: CalibResult) -> str:
     if strong:
         out += ('<p class="bad">Strongly correlated (|r| &gt; 0.95): ' + html.escape(", ".join(strong)) +
                 ": the views barely tell these apart. Views spread over the whole annulus help; with lens "
-                "distortion free, hold xi or the distortion fixed (SPEC §2).</p>")
+                "distortion free, hold xi or the distortion fixed (docs/maths.md §2).</p>")
     return out
 
 
@@ -647,7 +647,7 @@ def _parameters(result: CalibResult) -> str:
     family = _family(result.model)
     if family == "hyperbolic":
         out += (f"<p><b>Scale:</b> {note}. Images determine only the mirror's shape b/a (equivalently xi), "
-                "f, cx and cy; the absolute size of a, b and e comes from a datasheet value (SPEC §2).</p>")
+                "f, cx and cy; the absolute size of a, b and e comes from a datasheet value (docs/maths.md §2).</p>")
     elif family == "paraboloid":
         out += (f"<p><b>Scale:</b> {note}. A paraboloidal mirror seen by a telecentric lens is central with xi = 1: "
                 "images determine gamma = magnification \N{MULTIPLICATION SIGN} h, cx and cy, not h and the "

@@ -1,4 +1,4 @@
-"""Mirror image -> panorama: the paper's camera-model transformation (§4, SPEC §1 and §3), for every
+"""Mirror image -> panorama: the paper's camera-model transformation (§4, docs/maths.md §1 and §3), for every
 catadioptric family (hyperbolic, paraboloid, unified).
 
 An :class:`Unwarper` holds the remap table from one calibration to one output view and applies it
@@ -144,7 +144,7 @@ def pixel_from_direction(model: CameraModel, d: ArrayLike) -> NDArray:
     """Pixels (..., 2) of directions ``d`` (..., 3) in the model's frame: points at infinity.
 
     A direction is put far outside the mirror first. For a central model only the visibility
-    test "outside the mirror" (SPEC §1 (ii)) depends on the distance, and a model in relative units
+    test "outside the mirror" (docs/maths.md §1 (ii)) depends on the distance, and a model in relative units
     (b = 1) would see unit vectors as points inside its mirror; a non-central model images points,
     not directions.
     """

@@ -1,6 +1,6 @@
 """The rig check: are the camera axes parallel and the centres where the layout says?
 
-The paper's multi-view geometry (SPEC §4-§6) holds only for a rotation-free rig. The check takes
+The paper's multi-view geometry (docs/maths.md §4-§6) holds only for a rotation-free rig. The check takes
 every camera's measured pose (from a rig calibration) and the layout:
 
 1. The measured poses are put into the layout's frame by the rigid motion that best fits the

@@ -1,8 +1,8 @@
 """Rig feasibility: how far from a rig can it measure to a given accuracy? (the paper's "feasible region")
 
-Two maps on slices through the rig (SPEC §6-§7):
+Two maps on slices through the rig (docs/maths.md §6-§7):
 
-* **conditioning** sigma_3 / sigma_1 of the epipolar-plane system (unit-normal rows, SPEC §6): 0 on
+* **conditioning** sigma_3 / sigma_1 of the epipolar-plane system (unit-normal rows, docs/maths.md §6): 0 on
   the critical plane (every centre and the point coplanar), small far away;
 * **expected 3-D error** (m) of ray triangulation for panorama-pixel noise ``sigma_px``
   (:func:`panocal.geometry.uncertainty.triangulation_covariance`): ray triangulation has no
@@ -300,7 +300,7 @@ def evaluate_points(X: ArrayLike, C: ArrayLike, *, pano_scale: float, sigma_px: 
     C : (N, 3) camera centres, rig frame, m.
     pano_scale : px/rad; sigma_px : px (see :func:`triangulation_covariance`).
     elevation_range_deg : (lo, hi) degrees: a camera sees X only if X's elevation from it is in
-        [lo, hi]; None: every camera sees every point (SPEC §7). Points on a camera's axis are never
+        [lo, hi]; None: every camera sees every point (docs/maths.md §7). Points on a camera's axis are never
         seen by it.
     conditioning : False skips the epipolar planes (the conditioning is then NaN).
     pairs : the camera pairs of the plane system (default all).
@@ -428,7 +428,7 @@ def feasibility_maps(layout: RigLayout | str | os.PathLike, *, extent_m: float =
     pano_width : equirectangular panorama width, px (scale = width / 2 pi px/rad).
     sigma_px : noise on each panorama coordinate of each camera, px.
     elevation_range_deg : (lo, hi): a camera sees a point only if its elevation from the camera is
-        within [lo, hi] degrees; None (default, as SPEC §7): every camera sees every point.
+        within [lo, hi] degrees; None (default, as docs/maths.md §7): every camera sees every point.
     target_m : target RMS 3-D error of the range answer, m (default 1 cm).
     n_azimuths : azimuth bins of the range profiles.
 

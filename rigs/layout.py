@@ -21,7 +21,7 @@ A layout is a TOML file (``format = "panocal.rig-layout"``, ``version = 1``)::
     tilt_deg = 0.3                      # optional per-camera tolerances
     offset_mm = 2.0
 
-Every camera of a layout is rotation-free: its mirror axis is the rig's z axis (SPEC §0). The
+Every camera of a layout is rotation-free: its mirror axis is the rig's z axis (docs/maths.md §0). The
 rig frame's origin and azimuth are whatever the positions say. Nothing in the file is evaluated:
 a position entry is a number or the text ``[sign][factor*]name``, parsed, never ``eval``'d.
 

@@ -135,3 +135,12 @@ def test_the_checks_find_a_dangling_citation_and_a_dangling_link(tmp_path):
     assert len(bad) == 2 and "bad.py:1:" in bad[0] and "§7" in bad[0] and "bad.py:2:" in bad[1] and "§3" in bad[1]
     links = dangling_links(tmp_path)
     assert links == ["README.md: link to 'docs/architecture.md': no such file in the checkout"]
+
+
+def test_no_file_cites_the_reference_outside_the_repository():
+    """The corrected reference the code was first written against is not in the repository: every
+    citation goes to docs/maths.md, whose sections keep its numbers."""
+    files = tracked_python_files(ROOT) + document_files(ROOT) + sorted((ROOT / "rigs" / "layouts").glob("*.toml"))
+    cites = [f"{p.relative_to(ROOT)}:{i}" for p in files
+             for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1) if "SPEC" + " §" in line]
+    assert not cites, cites

@@ -1,15 +1,15 @@
-"""Epipolar planes of a rotation-free rig, their conditioning, and the rig's special sets (SPEC §4-§6).
+"""Epipolar planes of a rotation-free rig, their conditioning, and the rig's special sets (docs/maths.md §4-§6).
 
 For cameras i, j with centres ``C_i``, ``C_j`` (rig frame, m) and unit rays ``d_i``, ``d_j`` toward a
-point X (rig frame, unitless), the epipolar plane (SPEC §6) is::
+point X (rig frame, unitless), the epipolar plane (docs/maths.md §6) is::
 
     b = C_j - C_i,   n_ij = unit( unit(b x d_i) + unit(b x d_j) ),   row = [n_ij, -n_ij . C_i]
 
 It holds both centres exactly, even for noisy rays; for exact rays it holds X too. The planes of
 all pairs determine X (rank 3) unless X and *all* centres are coplanar (the critical-set theorem,
-SPEC §6): :func:`critical_plane`. :func:`plane_conditioning` measures how far from that the
+docs/maths.md §6): :func:`critical_plane`. :func:`plane_conditioning` measures how far from that the
 system is (sigma_3 / sigma_1 of the unit normals). :func:`orthogonality_circles` lists the curves
-on which three of the planes are mutually orthogonal (SPEC §5's general rule).
+on which three of the planes are mutually orthogonal (docs/maths.md §5's general rule).
 
 Everything is in the rig frame (m). The per-point functions broadcast over leading batch axes
 (``...``); :func:`critical_plane` and :func:`orthogonality_circles` describe the rig (N, 3) itself.
@@ -29,7 +29,7 @@ Examples
 True
 >>> round(float(plane_conditioning(planes.normals)), 3)
 0.167
->>> critical_plane(C).round(4).tolist()       # the plane t_y X = t_x Y of SPEC §4
+>>> critical_plane(C).round(4).tolist()       # the plane t_y X = t_x Y of docs/maths.md §4
 [0.7071, -0.7071, 0.0, 0.0]
 """
 
@@ -107,7 +107,7 @@ class EpipolarPlanes(NamedTuple):
 
 def epipolar_planes(C: ArrayLike, d: ArrayLike, pairs: Sequence[tuple[int, int]] | None = None, *,
                     degenerate_sin: float = DEGENERATE_SIN) -> EpipolarPlanes:
-    """The epipolar plane of every camera pair, built as in SPEC §6.
+    """The epipolar plane of every camera pair, built as in docs/maths.md §6.
 
     Parameters
     ----------
@@ -177,7 +177,7 @@ def exact_epipolar_normals(X: ArrayLike, C: ArrayLike, pairs: Sequence[tuple[int
                            degenerate_sin: float = DEGENERATE_SIN) -> NDArray:
     """The unit normals of the planes (X, C_i, C_j): what :func:`epipolar_planes` gives for exact rays.
 
-    For exact rays ``d_k = unit(X - C_k)`` both half-normals of SPEC §6 equal
+    For exact rays ``d_k = unit(X - C_k)`` both half-normals of docs/maths.md §6 equal
     ``unit(b x (X - C_i))``, which is linear in X before the normalisation; this computes it with one
     matrix product for all pairs, for maps over many points.
 
@@ -287,7 +287,7 @@ def _canonical_sign(n: NDArray, tol: float = 1e-12) -> NDArray:
 
 
 def critical_plane(C: ArrayLike, *, tol: float = 1e-9) -> NDArray | None:
-    """The critical set of the epipolar-plane system of a rig (SPEC §6's critical-set theorem).
+    """The critical set of the epipolar-plane system of a rig (docs/maths.md §6's critical-set theorem).
 
     For non-collinear centres, the planes of all pairs lose rank exactly where the point X and
     *all* centres are coplanar. So:
@@ -342,7 +342,7 @@ def critical_plane(C: ArrayLike, *, tol: float = 1e-9) -> NDArray | None:
 
 
 class OrthogonalityCircle(NamedTuple):
-    """A circle on which three epipolar planes are mutually orthogonal (SPEC §5's general rule).
+    """A circle on which three epipolar planes are mutually orthogonal (docs/maths.md §5's general rule).
 
     Attributes
     ----------
@@ -373,7 +373,7 @@ class OrthogonalityCircle(NamedTuple):
 
 def orthogonality_circles(C: ArrayLike, pairs: Sequence[tuple[int, int]] | None = None, *,
                           tol: float = 1e-9) -> list[OrthogonalityCircle]:
-    """Every circle of SPEC §5's general rule for a rig's baselines, deduplicated.
+    """Every circle of docs/maths.md §5's general rule for a rig's baselines, deduplicated.
 
     For baselines l1 || l2 (direction u, distinct lines) and a baseline l3 perpendicular to u, the
     planes (X, l1), (X, l2), (X, l3) are mutually orthogonal exactly on the circle in the plane Pi3

@@ -1,15 +1,15 @@
-"""Reconstruction from epipolar planes: the paper's method (with SPEC's corrections) and all planes.
+"""Reconstruction from epipolar planes: the paper's method (with the corrections of docs/maths.md §8) and all planes.
 
 Each pair of cameras that sees a point gives one plane through both centres and the point
-(:func:`panocal.geometry.epipolar.epipolar_planes`, SPEC §6). The point is where they meet:
+(:func:`panocal.geometry.epipolar.epipolar_planes`, docs/maths.md §6). The point is where they meet:
 
 * :func:`planes_best_triple`: the paper's reconstruction (eqs 24-33): of all triples of planes,
   the one whose unit normals are closest to mutually orthogonal (largest smallest-over-largest
-  eigenvalue of Ḡ = M̄M̄ᵀ, unit-normal rows: SPEC §4), solved exactly as X = -M̄⁻¹ m̄₄
+  eigenvalue of Ḡ = M̄M̄ᵀ, unit-normal rows: docs/maths.md §4), solved exactly as X = -M̄⁻¹ m̄₄
   (erratum 8); the four always-singular triples of a vertical square fall out by their ratio 0;
-* :func:`planes_least_squares`: every plane, point-plane least squares (SPEC §7's better variant).
+* :func:`planes_least_squares`: every plane, point-plane least squares (docs/maths.md §7's better variant).
 
-Both fail near the critical set (X coplanar with all centres, SPEC §6); :func:`plane_rank_ratio`
+Both fail near the critical set (X coplanar with all centres, docs/maths.md §6); :func:`plane_rank_ratio`
 reports the conditioning so that points there can be flagged. Ray triangulation
 (:mod:`panocal.geometry.triangulate`) is the recommended default; these are for users who want the
 paper's method and for consistency checks.

@@ -1,4 +1,4 @@
-"""Ray triangulation for rotation-free rigs, vectorised over points (SPEC §7's default).
+"""Ray triangulation for rotation-free rigs, vectorised over points (docs/maths.md §7's default).
 
 Every camera i of the rig has its centre ``C_i`` (rig frame, m) and observes a unit ray ``d_i``
 toward the point, or nothing (a visibility mask). Three estimators:
@@ -9,8 +9,8 @@ toward the point, or nothing (a visibility mask). Three estimators:
 * :func:`refine_gauss_newton`: maximum likelihood for equirectangular panorama pixels
   (u = s·azimuth, v = s·elevation, s px/rad, isotropic noise), Gauss-Newton from either.
 
-Ray triangulation needs two or more cameras, has no critical plane (SPEC §6), and matches the ML
-estimate (SPEC §7). Batch axes come first: ``d`` is (..., N, 3) for N cameras.
+Ray triangulation needs two or more cameras, has no critical plane (docs/maths.md §6), and matches the ML
+estimate (docs/maths.md §7). Batch axes come first: ``d`` is (..., N, 3) for N cameras.
 """
 
 from __future__ import annotations
@@ -198,7 +198,7 @@ def refine_gauss_newton(X0: ArrayLike, C: ArrayLike, d: ArrayLike, pano_scale: f
     pano_scale : px per rad (panorama width / 2 pi).
     visible : (..., N) which observations exist (default: the finite ones).
     iters : Gauss-Newton steps. From the midpoint one reaches the optimum to well below the noise:
-        on SPEC §7's setup (0.5 px, 1.5-10 m) the point is then a median 0.4 µm (max 43 µm) from
+        on docs/maths.md §7's setup (0.5 px, 1.5-10 m) the point is then a median 0.4 µm (max 43 µm) from
         the converged optimum, against a median error of 12 mm; each further step divides that
         distance by about 10^4.
 
@@ -305,7 +305,7 @@ class TriangulationResult(NamedTuple):
     rms_px : (...,) RMS residual over the cameras that see the point, px.
     n_views : (...,) number of cameras that see the point.
     method : the method used.
-    conditioning : (...,) σ3/σ1 of the unit normals of the point's epipolar planes (SPEC §4, §6):
+    conditioning : (...,) σ3/σ1 of the unit normals of the point's epipolar planes (docs/maths.md §4, §6):
         what the epipolar-plane methods would have to work with (0 on the critical set).
     near_critical : (...,) bool, ``conditioning`` below :data:`NEAR_CRITICAL`: the point is on or
         near the plane of all the centres, where the plane methods fail (rays do not).

@@ -1,7 +1,7 @@
 """How well a rig of panorama cameras fixes a point: the covariance of ray triangulation.
 
-Each camera i (centre ``C_i``, rotation-free, SPEC §0) measures the point X in its equirectangular
-panorama (SPEC §3) as ``u = s * azimuth``, ``v = s * elevation`` of ``X - C_i``, with
+Each camera i (centre ``C_i``, rotation-free, docs/maths.md §0) measures the point X in its equirectangular
+panorama (docs/maths.md §3) as ``u = s * azimuth``, ``v = s * elevation`` of ``X - C_i``, with
 ``s = pano_scale = width / (2 pi)`` px/rad and independent isotropic noise ``sigma_px`` on both
 coordinates. The maximum-likelihood (Gauss-Newton on panorama pixels) triangulation then has,
 to first order, the covariance::
@@ -14,7 +14,7 @@ where ``J_i`` is the 2 x 3 Jacobian of (azimuth, elevation) of ``X - C_i`` with 
     d elevation / dX = (-z x / rho, -z y / rho, rho) / r^2      ((x, y, z) = X - C_i, rho^2 = x^2 + y^2,
                                                                  r^2 = rho^2 + z^2)
 
-Ray triangulation has no critical plane (SPEC §6): Sigma is finite wherever two cameras see X from
+Ray triangulation has no critical plane (docs/maths.md §6): Sigma is finite wherever two cameras see X from
 different places, and only X on the line of those two cameras leaves depth unobservable.
 
 Examples
@@ -39,7 +39,7 @@ __all__ = ["pano_scale_from_width", "angle_jacobian", "triangulation_information
            "expected_error"]
 
 #: A point closer than this (m) to a camera's axis has no defined azimuth in that camera (the zenith
-#: and nadir are never imaged, SPEC §6): the camera does not count.
+#: and nadir are never imaged, docs/maths.md §6): the camera does not count.
 AXIS_EPS_M = 1e-9
 
 

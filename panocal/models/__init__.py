@@ -6,7 +6,7 @@ name           class                                paper
 line           :class:`LineCamera`                  eq. (1)
 line_motion    :class:`LineMotionCamera`            eq. (2)
 panorama       :class:`PanoramaCamera`              eqs. (3)-(4), equirectangular or cylindrical
-hyperbolic     :class:`HyperbolicCamera`            eqs. (5)-(14), SPEC §1-§2
+hyperbolic     :class:`HyperbolicCamera`            eqs. (5)-(14), docs/maths.md §1-§2
 paraboloid     :class:`ParaboloidCamera`            paraboloidal mirror, telecentric lens (Mei, xi = 1)
 unified        :class:`UnifiedCamera`               Mei's unified model with distortion (cv2.omnidir)
 ============== =================================== ==========================================

@@ -1,4 +1,4 @@
-"""Hyperbolic catadioptric camera: a pinhole looking into a hyperboloidal mirror (SPEC §1, §2).
+"""Hyperbolic catadioptric camera: a pinhole looking into a hyperboloidal mirror (docs/maths.md §1, §2).
 
 Frame (the *mirror frame* M): origin at the mirror focus F, +z along the mirror axis pointing away
 from the lens; the lens centre is C = (0, 0, -2e). The mirror is the upper sheet of
@@ -8,7 +8,7 @@ from the lens; the lens centre is C = (0, 0, -2e). The mirror is the upper sheet
 a the conjugate and b the transverse semi-axis. Image axes are parallel to the frame's x and y axes;
 pixel (0, 0) is the centre of the top-left pixel. Only the ratio b/a (equivalently xi) and f, cx,
 cy are observable from images; a, b, e carry whatever length unit the user gives them (metres when
-a datasheet value is known, see SPEC §2).
+a datasheet value is known, see docs/maths.md §2).
 
 The maths lives in pure functions of a flat parameter vector ``(a, b, f, cx, cy)`` so an optimiser
 can pass its state straight in; :class:`HyperbolicCamera` wraps them.
@@ -47,7 +47,7 @@ __all__ = [
 
 #: The reflection that maps mirror-frame points to OpenCV-omnidir / COLMAP camera points,
 #: ``p_cv = S_cv_mirror @ p_mirror`` (and rays back with the same matrix). It is not a rotation:
-#: the mirror image has the opposite parity of a perspective image (SPEC §2).
+#: the mirror image has the opposite parity of a perspective image (docs/maths.md §2).
 S_cv_mirror = np.diag([1.0, 1.0, -1.0])
 
 
@@ -124,7 +124,7 @@ def hyperbolic_project_jacobians(p_mirror: ArrayLike, params: ArrayLike):
 
 
 def hyperbolic_visible(p_mirror: ArrayLike, params: ArrayLike, rim_radius=None, hole_radius=None) -> NDArray:
-    """The four visibility conditions of SPEC §1, (...,) bool.
+    """The four visibility conditions of docs/maths.md §1, (...,) bool.
 
     (i) the ray F->X meets the mirror (bR - eZ > 0); (ii) X is outside the mirror (lambda < 1);
     (iii) the mirror point is within the rim radius; (iv) the pixel is outside the hole radius (px).
@@ -189,7 +189,7 @@ def unified_from_hyperbolic(a, b, f):
 def hyperbolic_from_unified(xi, gamma, *, a=None, b=None, e=None):
     """(a, b, f) from (xi, gamma) given one metric mirror dimension (a, b or e; default b = 1).
 
-    SPEC §2: eps = (1 + sqrt(1 - xi²))/xi, b/a = 1/sqrt(eps² - 1), f = gamma/sqrt(1 - xi²).
+    docs/maths.md §2: eps = (1 + sqrt(1 - xi²))/xi, b/a = 1/sqrt(eps² - 1), f = gamma/sqrt(1 - xi²).
     """
     if not 0.0 < xi < 1.0:
         raise ParameterError(f"hyperbolic: xi must be in (0, 1) for a hyperbolic mirror, got {xi}")
@@ -457,7 +457,7 @@ class HyperbolicCamera(CameraModel):
         -------
         (..., 2) pixels, NaN where the point is not visible: the ray from F misses the mirror,
         the point lies inside the mirror, the mirror point is beyond the rim, or the pixel falls in
-        the hole (SPEC §1).
+        the hole (docs/maths.md §1).
         """
         p = check_shape(p_mirror, "...,3", "p_mirror")
         if self.is_ideal:

@@ -5,10 +5,10 @@ Frame: centre at the origin, axis +z (the rig's vertical). Directions are given 
 
 Eq. (3) puts a point on the cylinder of radius f, ``x_p = f X / sqrt(X² + Y²)`` (a 3-vector);
 eq. (4) unrolls it with ``atan2`` into ``(f_s phi, f_s eta)``, which is **equirectangular**: the
-cylinder radius cancels (SPEC §3). A true cylindrical panorama has ``v ∝ tan(eta)`` instead; both
+cylinder radius cancels (docs/maths.md §3). A true cylindrical panorama has ``v ∝ tan(eta)`` instead; both
 are offered.
 
-Pixel layout (SPEC §3): column u grows with azimuth, ``phi = -pi`` at the left edge; row v grows
+Pixel layout (docs/maths.md §3): column u grows with azimuth, ``phi = -pi`` at the left edge; row v grows
 downwards, the top edge at elevation ``eta_top``:
 
     equirect:     u = f_s (phi + pi) - 1/2,   v = f_s (eta_top - eta) - 1/2
@@ -105,7 +105,7 @@ class PanoramaCamera(CameraModel):
     def full_turn(cls, width: int, eta_top: float, eta_bottom: float, projection: str = "equirect") -> "PanoramaCamera":
         """A 360-degree panorama ``width`` px wide covering elevations eta_bottom..eta_top (rad).
 
-        f_s = width / (2 pi); the height is floor of the elevation span in pixels (SPEC §3).
+        f_s = width / (2 pi); the height is floor of the elevation span in pixels (docs/maths.md §3).
         """
         f_s = width / (2.0 * math.pi)
         if projection == "cylindrical":

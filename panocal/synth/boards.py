@@ -15,7 +15,7 @@ Mirror frame (``mirror``)
     Poses are ``T_mirror_board`` (4, 4): ``p_mirror = transform(T_mirror_board, p_board)``.
 
 Parity
-    A mirror image has odd parity (SPEC §2): the print appears mirror-reversed. OpenCV's ArUco and
+    A mirror image has odd parity (docs/maths.md §2): the print appears mirror-reversed. OpenCV's ArUco and
     ChArUco detectors therefore find markers only on the horizontally flipped image
     ``image[:, ::-1]``, whose pixel x maps back to ``width - 1 - x``. Checkerboards have no
     handedness, so ``cv2.findChessboardCorners`` works on either.
@@ -178,7 +178,7 @@ def board_shader(board: Board, T_mirror_board: ArrayLike,
 def board_points_px(model, p_board: ArrayLike, T_mirror_board: ArrayLike, width: int, height: int) -> NDArray:
     """Pixels of points on the printed face of a board, NaN where they cannot be seen.
 
-    A point is seen when ``model.project`` finds it (SPEC §1 visibility: mirror, rim, hole), the
+    A point is seen when ``model.project`` finds it (docs/maths.md §1 visibility: mirror, rim, hole), the
     pixel lies in the image (0 <= x <= width-1, 0 <= y <= height-1), and the printed face looks
     towards the reflection point the point is seen from (F for a central model, the origin of
     ``model.rays`` otherwise); a board seen edge-on or from behind shows no points.

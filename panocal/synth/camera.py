@@ -13,7 +13,7 @@ DEFAULT_SIZE = (1280, 1280)
 def default_camera(width: int = DEFAULT_SIZE[0], height: int = DEFAULT_SIZE[1], **overrides) -> HyperbolicCamera:
     """A realistic hyperbolic camera filling a ``width`` x ``height`` image.
 
-    The mirror is the SPEC's test mirror (b/a = 0.833, xi = 0.908) at a 7 cm diameter
+    The mirror is the test mirror of docs/maths.md §1 (b/a = 0.833, xi = 0.908) at a 7 cm diameter
     (a = 15 mm, b = 12.5 mm, rim radius 35 mm): it sees from 19.2 degrees above the horizon down to
     64 degrees below it, where the lens' own reflection (the hole) starts. The focal length
     scales with the image so that the rim circle fills 96 % of the shorter side.

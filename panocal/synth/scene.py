@@ -1,7 +1,7 @@
 """A textured 3-D room, rigs of catadioptric cameras in it, and the ground truth they observe.
 
 Everything here lives in the world frame W, which is also the rig frame: metres, z up, the rig
-centre at the origin (SPEC §0). The pieces are
+centre at the origin (docs/maths.md §0). The pieces are
 
 * :class:`Scene` -- a room (an axis-aligned box seen from inside: floor, ceiling and four walls)
   with axis-aligned boxes and pillars standing in it. Every face carries a procedural colour
@@ -716,7 +716,7 @@ class SyntheticRig:
 
     @classmethod
     def vertical_square(cls, tx: float = 0.3, ty: float = 0.3, tz: float = 0.3, model=None, R=None) -> "SyntheticRig":
-        """The paper's four cameras (SPEC §4): Ca=(tx,ty,tz), Cb=(tx,ty,-tz), Cc=(-tx,-ty,tz), Cd=(-tx,-ty,-tz), m.
+        """The paper's four cameras (docs/maths.md §4): Ca=(tx,ty,tz), Cb=(tx,ty,-tz), Cc=(-tx,-ty,tz), Cd=(-tx,-ty,-tz), m.
 
         The default rig. ``model`` and ``R`` as in :meth:`from_centres`.
         """
@@ -725,13 +725,13 @@ class SyntheticRig:
 
     @classmethod
     def horizontal_square(cls, tx: float = 0.3, ty: float = 0.3, model=None, R=None) -> "SyntheticRig":
-        """Four cameras in the plane z = 0 (SPEC §5): Ca=(tx,ty,0), Cb=(-tx,ty,0), Cc=(-tx,-ty,0), Cd=(tx,-ty,0), m."""
+        """Four cameras in the plane z = 0 (docs/maths.md §5): Ca=(tx,ty,0), Cb=(-tx,ty,0), Cc=(-tx,-ty,0), Cd=(tx,-ty,0), m."""
         C = [(tx, ty, 0.0), (-tx, ty, 0.0), (-tx, -ty, 0.0), (tx, -ty, 0.0)]
         return cls.from_centres(("a", "b", "c", "d"), C, model, R)
 
     @classmethod
     def box(cls, tx: float = 0.3, ty: float = 0.3, tz: float = 0.3, model=None, R=None) -> "SyntheticRig":
-        """Eight cameras at the corners of a box (SPEC §5, §6), m.
+        """Eight cameras at the corners of a box (docs/maths.md §5, §6), m.
 
         a..d form the horizontal square at z = +tz (in :meth:`horizontal_square` order), e..h the
         same square below at z = -tz.
@@ -775,7 +775,7 @@ class Observations:
     q : (C, N, 2) pixels (model.project of the point in the camera's mirror frame); NaN where not seen.
     v_rig : (C, N, 3) unit rays from each camera centre F_i towards the point, rig frame; NaN where not seen.
     v_cam : (C, N, 3) the same rays in each camera's mirror frame; NaN where not seen.
-    in_view : (C, N) bool, the model can see the point (SPEC §1 visibility), ignoring the scene.
+    in_view : (C, N) bool, the model can see the point (docs/maths.md §1 visibility), ignoring the scene.
     occluded : (C, N) bool, the scene hides the point from the camera centre.
     """
 

@@ -162,7 +162,7 @@ def synthetic_result(seed=7, n=14, noise_px=0.2) -> CalibResult:
         ok=True, message=f"Fitted xi, f, cx, cy to {n} views at {noise_px} px. Lens distortion held at zero.",
         model=model, sigma={"xi": 3e-4, "b_over_a": 1.5e-3, "f": 0.9, "cx": 0.07, "cy": 0.08},
         rms_px=float(np.sqrt(np.mean(np.sum(all_res**2, axis=1)))), views=views, board=board, image_size=SIZE,
-        fixed={"k1": "distortion held at zero (SPEC §2: xi, f and k1 are not separable)"},
+        fixed={"k1": "distortion held at zero (docs/maths.md §2: xi, f and k1 are not separable)"},
         scale="mirror b = 0.0125 m (datasheet)", param_names=names, covariance=corr * np.outer(sd, sd))
 
 

@@ -1,4 +1,4 @@
-"""Epipolar planes, their conditioning, the critical plane and the orthogonality circles (SPEC §4-§6)."""
+"""Epipolar planes, their conditioning, the critical plane and the orthogonality circles (docs/maths.md §4-§6)."""
 
 import itertools
 
@@ -33,7 +33,7 @@ def test_exact_planes_pass_through_the_point_and_both_centres(name, n_planes, rn
     res = np.einsum("mpk,mk->mp", planes.rows, np.c_[X, np.ones(len(X))])
     assert np.abs(res).max() < 1e-12
     assert np.allclose(np.linalg.norm(planes.normals, axis=-1), 1.0, atol=1e-14)
-    # noisy rays: the plane still holds both centres exactly (SPEC §6), but no longer X
+    # noisy rays: the plane still holds both centres exactly (docs/maths.md §6), but no longer X
     d = rays(X, C) + 0.01 * rng.standard_normal((500, len(C), 3))
     noisy = epipolar_planes(C, d)
     i, j = np.array(noisy.pairs).T
@@ -69,7 +69,7 @@ def test_degenerate_rows_are_nan_and_masked():
     assert planes.valid[0].sum() == 27                 # only that one plane is undefined
     dead = [q for q, p in enumerate(planes.pairs) if 3 in p]
     assert not planes.valid[2, dead].any() and planes.valid[2].sum() == 28 - 7
-    # the remaining planes are still exact, and the system still has rank 3 (SPEC §6: box, baselines)
+    # the remaining planes are still exact, and the system still has rank 3 (docs/maths.md §6: box, baselines)
     ok = planes.valid[0]
     assert np.abs(planes.rows[0, ok] @ np.append(X[0], 1.0)).max() < 1e-12
     assert plane_conditioning(planes.normals)[0] > 0.05
@@ -103,7 +103,7 @@ def test_conditioning_is_the_singular_value_ratio(rng):
 
 
 def test_conditioning_vanishes_exactly_on_the_critical_planes(vsquare, rng):
-    # vertical square: Pi0, t_y X = t_x Y, holds all four centres (SPEC §4, §6)
+    # vertical square: Pi0, t_y X = t_x Y, holds all four centres (docs/maths.md §4, §6)
     s, z = rng.uniform(-8, 8, 400), rng.uniform(-5, 5, 400)
     on = np.c_[TX * s, TY * s, z]
     assert plane_conditioning(epipolar_planes(vsquare, rays(on, vsquare)).normals).max() < 1e-6
@@ -123,7 +123,7 @@ def test_conditioning_vanishes_exactly_on_the_critical_planes(vsquare, rng):
 
 
 def test_box_has_no_critical_point(rng):
-    """SPEC §6: rank 3 everywhere, min sigma3/sigma1 ~ 0.03 out to 10 m (it falls off like 1/distance)."""
+    """docs/maths.md §6: rank 3 everywhere, min sigma3/sigma1 ~ 0.03 out to 10 m (it falls off like 1/distance)."""
     C = load_layout("box").centres
     X = rng.uniform(-10, 10, (60000, 3))
     X = X[np.linalg.norm(X, axis=1) <= 10]
@@ -156,7 +156,7 @@ def test_critical_plane(vsquare, rng):
     assert critical_plane(load_layout("box").centres) is None
     tetra = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.3, 0.5]])
     assert critical_plane(tetra) is None
-    # five random coplanar cameras: critical exactly on their plane (SPEC §6)
+    # five random coplanar cameras: critical exactly on their plane (docs/maths.md §6)
     a, b = unit(rng.standard_normal(3)), unit(rng.standard_normal(3))
     c0 = rng.standard_normal(3)
     C5 = c0 + rng.uniform(-1, 1, (5, 1)) * a + rng.uniform(-1, 1, (5, 1)) * b
@@ -217,9 +217,9 @@ def test_horizontal_square_circles_are_spec_38_41():
 @pytest.mark.parametrize("name, dims, count", [
     ("vertical-square", {"tx": TX, "ty": TY, "tz": TZ}, 4),
     ("horizontal-square", None, 4),
-    ("box", {"tx": 0.5, "ty": 0.4, "tz": 0.3}, 54),           # SPEC §5: 54 for a (0.5, 0.4, 0.3) box
+    ("box", {"tx": 0.5, "ty": 0.4, "tz": 0.3}, 54),           # docs/maths.md §5: 54 for a (0.5, 0.4, 0.3) box
     # A cube has 30 edge circles and 18 face-diagonal ones: 3 per diagonal direction, one of them
-    # (radius t, centred on the rig centre) per direction. SPEC §5 counts 45; its 3 missing circles are
+    # (radius t, centred on the rig centre) per direction. docs/maths.md §5 counts 45; its 3 missing circles are
     # the central ones whose normals (0, 1, 1) and (0, 1, -1) differ only in sign pattern. All 48 are
     # genuine loci: the |cos| check below covers every one of them.
     ("box", None, 48),

@@ -1,4 +1,4 @@
-"""Triangulation: exact rays close exactly; noisy rays reproduce SPEC §7's figures."""
+"""Triangulation: exact rays close exactly; noisy rays reproduce docs/maths.md §7's figures."""
 
 import numpy as np
 import pytest
@@ -8,7 +8,7 @@ from panocal.geometry.planes import planes_best_triple, planes_least_squares
 from panocal.geometry.triangulate import (azimuth_elevation, pano_residuals, refine_gauss_newton, triangulate,
                                           triangulate_dlt, triangulate_midpoint)
 
-T = 0.5 / np.sqrt(2)  # SPEC §7: rigs of 1 m sides
+T = 0.5 / np.sqrt(2)  # docs/maths.md §7: rigs of 1 m sides
 RIGS = {"V4": np.array([[T, T, .5], [T, T, -.5], [-T, -T, .5], [-T, -T, -.5]]),
         "H4": np.array([[.5, .5, 0], [-.5, .5, 0], [-.5, -.5, 0], [.5, -.5, 0]]),
         "B8": np.array([[x, y, z] for z in (.5, -.5) for x, y in ((.5, .5), (-.5, .5), (-.5, -.5), (.5, -.5))])}
@@ -44,7 +44,7 @@ def test_exact_rays_give_the_point(rig):
 
 def test_ray_triangulation_has_no_critical_plane():
     """On Π0 (t_y X = t_x Y, which holds the vertical square's centres) the planes coincide;
-    rays still meet exactly (SPEC §6)."""
+    rays still meet exactly (docs/maths.md §6)."""
     C = RIGS["V4"]
     s = np.linspace(-8, 8, 50)
     X = np.stack([s, s, np.linspace(-1, 1, 50)], -1)  # on Π0
@@ -88,7 +88,7 @@ def test_gauss_newton_reaches_the_panorama_pixel_optimum():
     assert np.sum(pano_residuals(X1, C, ae, S) ** 2) < np.sum(pano_residuals(Xm, C, ae, S) ** 2)
 
 
-# SPEC §7: median / p95 3-D error (mm), 1500 points x 10 draws, 0.5 px on a 4000 px panorama
+# docs/maths.md §7: median / p95 3-D error (mm), 1500 points x 10 draws, 0.5 px on a 4000 px panorama
 SPEC7 = {("V4", "triple"): (15.4, 99), ("H4", "triple"): (45.3, 918), ("B8", "triple"): (9.9, 60.0),
          ("V4", "planes"): (12.9, 84), ("H4", "planes"): (38.8, 801), ("B8", "planes"): (7.5, 43.6),
          ("V4", "midpoint"): (11.6, 71), ("H4", "midpoint"): (14.4, 85), ("B8", "midpoint"): (7.2, 42.3),

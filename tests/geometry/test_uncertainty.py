@@ -1,4 +1,4 @@
-"""Ray-triangulation covariance from equirectangular panorama noise (SPEC §3, §7)."""
+"""Ray-triangulation covariance from equirectangular panorama noise (docs/maths.md §3, §7)."""
 
 import numpy as np
 import pytest
@@ -34,7 +34,7 @@ def gauss_newton(u, v, C, s, X0, iters=10):
 
 
 def midpoint(u, v, C, s):
-    """Linear least-squares ray midpoint (SPEC §7's recommended start): (M, 3)."""
+    """Linear least-squares ray midpoint (docs/maths.md §7's recommended start): (M, 3)."""
     phi, eta = u / s, v / s
     d = np.stack([np.cos(eta) * np.cos(phi), np.cos(eta) * np.sin(phi), np.sin(eta)], axis=-1)   # (M, N, 3)
     P = np.eye(3) - d[..., :, None] * d[..., None, :]
@@ -111,7 +111,7 @@ def test_visibility_and_degenerate_cases():
     assert 0.05 < expected_error(triangulation_covariance([0.9, 0.9, 0.35], pair, S, SIGMA)) < np.inf
     # on a camera's own axis (zenith, nadir: never imaged) that camera does not count
     assert np.isinf(expected_error(triangulation_covariance([0.3, 0.3, 2.0], C[:2], S, SIGMA)))
-    # no critical plane for ray triangulation (SPEC §6): on Pi0 of the vertical square the error is
+    # no critical plane for ray triangulation (docs/maths.md §6): on Pi0 of the vertical square the error is
     # what it is just beside it
     on_pi0 = np.array([[1.5, 1.5, 0.4], [-2.0, -2.0, -1.0], [4.0, 4.0, 0.0]])
     beside = on_pi0 + 0.05 * np.array([1.0, -1.0, 0.0]) / np.sqrt(2)

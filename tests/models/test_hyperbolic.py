@@ -77,7 +77,7 @@ def test_unproject_project_round_trips(rng):
 
 
 def test_closed_form_unified_lift_agrees(rng):
-    # SPEC §1: the unified-model lift gives the same ray
+    # docs/maths.md §1: the unified-model lift gives the same ray
     _, q = visible_points(CAM, rng)
     xi, gamma = CAM.to_unified()
     m = (q - [CAM.cx, CAM.cy]) / gamma

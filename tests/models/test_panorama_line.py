@@ -1,4 +1,4 @@
-"""The paper's line, line-motion and panorama cameras (eqs. 1-4, SPEC §3)."""
+"""The paper's line, line-motion and panorama cameras (eqs. 1-4, docs/maths.md §3)."""
 
 import math
 
@@ -63,7 +63,7 @@ def test_cylindrical_differs_from_equirect_by_tan():
     v_cy = cy.project(d)[1]
     assert v_eq == pytest.approx(f_s * (0.6 - eta) - 0.5)
     assert v_cy == pytest.approx(f_s * (math.tan(0.6) - math.tan(eta)) - 0.5)
-    # SPEC §3 quotes "9.6 px at 20 degrees on a 4000 px panorama"; f_s (tan - id) gives 9.49 px
+    # docs/maths.md §3 quotes "9.6 px at 20 degrees on a 4000 px panorama"; f_s (tan - id) gives 9.49 px
     assert (f_s * math.tan(eta) - f_s * eta) == pytest.approx(9.49, abs=0.01)
 
 

@@ -43,7 +43,7 @@ def test_default_box_analysis(box_default):
     assert r.step_m == pytest.approx(0.05) and r.critical is None and len(r.circles) == 48
     assert [rp.label for rp in r.ranges] == ["z=-0.300 m", "z=+0.000 m", "z=+0.300 m"]
     assert r.ranges[0].azimuth_rad.shape == (360,)
-    # no critical point (SPEC §6): ~0.03 at 10 m, less only toward the map's corners (14 m)
+    # no critical point (docs/maths.md §6): ~0.03 at 10 m, less only toward the map's corners (14 m)
     assert 0.02 < r.min_conditioning < 0.03
     assert np.linalg.norm(r.min_conditioning_at[:2]) > 13
     for s in r.slices:
@@ -102,7 +102,7 @@ def test_critical_planes_show_on_the_maps(vsquare, hsquare):
     dist = np.abs(P[..., 0] - P[..., 1]) / math.sqrt(2)
     near_rig = np.linalg.norm(P[..., :2], axis=-1) < 3.0
     assert h.conditioning[(dist > 0.3) & near_rig].min() > 0.01
-    # ... while ray triangulation does not care (SPEC §6): the error on x = y equals its neighbours'
+    # ... while ray triangulation does not care (docs/maths.md §6): the error on x = y equals its neighbours'
     e = h.error_m
     k = np.arange(1, len(e) - 1)
     far = np.abs(h.u[k]) > 1.0                                # away from the cameras on the diagonal

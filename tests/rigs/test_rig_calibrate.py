@@ -108,7 +108,7 @@ def test_intrinsics_refined_with_the_rig(v4):
     assert refined.ok, refined.message
     print(f"f error: held {models['c'].f - true_f:.3f} px, refined {refined.models['c'].f - true_f:.3f} px "
           f"± {refined.sigma_intrinsics['c']['f']:.3f}; rms {fixed.rms_px:.3f} -> {refined.rms_px:.3f} px")
-    # f and b/a are strongly correlated (SPEC §2): f comes back within its own uncertainty
+    # f and b/a are strongly correlated (docs/maths.md §2): f comes back within its own uncertainty
     assert abs(refined.models["c"].f - true_f) < 0.5 * abs(models["c"].f - true_f)
     assert abs(refined.models["c"].f - true_f) < 4 * refined.sigma_intrinsics["c"]["f"]
     assert abs(refined.models["c"].cx - rig.models[2].cx) < 0.3
