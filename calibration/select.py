@@ -43,7 +43,7 @@ __all__ = ["quick_model", "select_model", "held_out_errors", "CAP_PX", "MIN_GAIN
 
 CAP_PX = 5.0        # px: a held-out corner's error counts up to this
 MIN_GAIN = 0.02     # a term must lower the held-out RMS by 2 % ...
-BIC_MARGIN = 10.0   # ... or, within that, the BIC by this much
+BIC_MARGIN = 2.0    # ... or, within that, the BIC by this much ("positive evidence")
 MIN_Z = 3.0         # and one of its parameters must be this many sigmas from zero
 FOLDS = 5
 PARABOLOID_XI = 0.95  # a hyperbolic fit with xi below this is no paraboloid: that family is not tried
@@ -265,6 +265,34 @@ def _compare(parent: _Candidate, child: _Candidate) -> tuple[bool, str, float | 
     return False, f"not kept: {cv}{bic}: the held-out views do not support it", gain
 
 
+def _prefer(chosen: _Candidate, other: _Candidate) -> tuple[bool, str]:
+    """Whether the later family's winner ``other`` replaces ``chosen``, and why.
+
+    As for a term: the held-out views decide, the BIC breaks a tie. The generic unified model nests the
+    physical one it is compared with (its xi is free where theirs is 1, or held), so its xi must also
+    differ from theirs by :data:`MIN_Z` sigmas: the data must contradict the mirror."""
+    common = chosen.errors.keys() & other.errors.keys()
+    a, b = _capped_rms(chosen.errors, common), _capped_rms(other.errors, common)
+    if a is None or b is None:
+        return False, f"too few views to hold any out; the {chosen.options.model} model is kept"
+    gain = (a - b) / a if a > 0 else 0.0
+    dbic = other.bic - chosen.bic if other.bic is not None and chosen.bic is not None else None
+    cv = f"held-out rms {b:.3f} px against {a:.3f} px of {chosen.label} ({-100 * gain:+.1f} %)" + (
+        f", BIC {dbic:+.0f}" if dbic is not None else "")
+    if other.options.model == "unified" and chosen.result.model is not None:
+        xi_c = chosen.result.model.to_unified()[0]
+        xi_u, sd = other.result.model.xi, other.result.sigma.get("xi", math.nan)
+        z = abs(xi_u - xi_c) / sd if sd and math.isfinite(sd) and sd > 0 else 0.0
+        cv += f"; its xi = {xi_u:.4f} ± {sd:.4f}, {z:.1f} sigma from the {chosen.options.model}'s {xi_c:.4f}"
+        if z < MIN_Z:
+            return False, f"not chosen: {cv}: the data do not contradict the {chosen.options.model} mirror"
+    if gain > MIN_GAIN:
+        return True, f"chosen instead: {cv}"
+    if gain > -MIN_GAIN / 2 and dbic is not None and dbic < -BIC_MARGIN:
+        return True, f"chosen instead: {cv} (within {100 * MIN_GAIN:.0f} %, the BIC decides)"
+    return False, f"not chosen: {cv}: not better, the {chosen.options.model} model is kept"
+
+
 def _ladders(prior: MirrorPrior) -> list[tuple[str, tuple[str, ...], list[tuple[str, ...]]]]:
     """Per family: its base terms and the terms that may be added, in the order they are tried."""
     hyper_terms = [("tilt",), ("radial",), ("tangential",)] + ([("offset",)] if prior.has_scale else [])
@@ -396,15 +424,10 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
                                + "; ".join(f"{c.label}: {c.record()['note'] or c.status()}" for c in tried[:6]))
     chosen = winners[0]
     for other in winners[1:]:
-        common = chosen.errors.keys() & other.errors.keys()
-        a, b = _capped_rms(chosen.errors, common), _capped_rms(other.errors, common)
-        if a is not None and b is not None and b < a * (1 - MIN_GAIN):
-            reasons.append(f"{other.label} predicts the held-out views better than {chosen.label} "
-                           f"({a:.3f} -> {b:.3f} px): chosen instead")
+        better, why = _prefer(chosen, other)
+        reasons.append(f"{other.label}: {why}")
+        if better:
             chosen = other
-        elif a is not None and b is not None:
-            reasons.append(f"{other.label}: held-out rms {b:.3f} px against {a:.3f} px of {chosen.label}: not "
-                           f"better by {100 * MIN_GAIN:.0f} %, the {chosen.options.model} model is kept")
     selection = _selection(tried, chosen, reasons, folds)
     return replace(chosen.result, selection=selection,
                    message=f"{chosen.result.message}; model chosen from the data: {chosen.label} "

@@ -147,3 +147,22 @@ def test_first_order_held_out_errors_agree_with_refitting(options):
     a, b = np.array([fast[k] for k in exact]), np.array([exact[k] for k in exact])
     assert math.sqrt(np.mean(a * a)) == pytest.approx(math.sqrt(np.mean(b * b)), rel=0.03)
     assert np.median(np.abs(a - b)) < 0.05 * np.median(b)
+
+
+def test_the_generic_model_is_chosen_only_where_the_data_contradict_the_mirror():
+    # a distorting telecentric lens on a paraboloid: the unified model, whose xi is free, finds xi near 1
+    cam = dataclasses.replace(PARABOLOID, distortion=(-0.04, 0.01, 0.02, -0.004))
+    res = select_model(corners(cam, 14, 7), BOARD, SIZE)
+    assert res.ok, res.message
+    assert chosen(res) == ("paraboloid", {"radial", "tangential"})
+    why = next(r for r in res.selection["reasons"] if r.startswith("unified"))
+    assert "do not contradict the paraboloid" in why, why
+    # a hyperbola seen through a strongly distorting lens, with precise corners: the unified model's xi
+    # is several sigmas from a paraboloid's 1, and it predicts no worse: no mirror is claimed
+    wide = default_camera(distortion=(-0.3, 0.04, 0.002, -0.002))
+    res = select_model(corners(wide, 14, 8, noise=0.05), BOARD, SIZE)
+    assert res.ok, res.message
+    assert res.model.name == "unified", res.selection["reasons"]
+    why = next(r for r in res.selection["reasons"] if r.startswith("unified"))
+    assert "chosen instead" in why and "sigma from the paraboloid" in why
+    assert "b/a" not in res.message and "h =" not in res.message
