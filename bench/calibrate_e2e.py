@@ -21,9 +21,12 @@ Sets: the real images of ``../shared/data/opencv_omnidir_catadioptric`` (18 imag
 lens at 1024x1024 when :class:`panocal.models.ParaboloidCamera` is there), cached in ``--cache``.
 
 Printed per set: the boards found (panocal against OpenCV; the views each fit used in brackets),
-the time per stage, the totals and their ratio (panocal over OpenCV, subprocess wall time; the
-in-process ratio as well). The last line is the headline: the worst ratio over the sets, and
-whether panocal found at least as many boards as OpenCV on every set.
+the time per stage (wall, s), the in-process total and its CPU time (which another load on the
+machine does not inflate), the command's wall time, and the ratios panocal over OpenCV: the
+commands' wall times (the target), in process, CPU, and from images to corners (panocal's read,
+circle, detect and re-detect against OpenCV's read and detect). The last line is the headline: the
+worst command ratio over the sets, the worst images-to-corners ratio, and whether panocal found
+at least as many boards as OpenCV on every set.
 
     python bench/calibrate_e2e.py [--sets real h1280 h800 h640x480 para1024] [--repeat 1]
                                   [--cache DIR] [--jobs N]
@@ -60,7 +63,7 @@ def opencv_pipeline(files: list[str], cols: int, rows: int, square: float, out: 
     import cv2
     import numpy as np
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     imgs = [cv2.imread(f, cv2.IMREAD_GRAYSCALE) for f in files]
     imgs = [g for g in imgs if g is not None]
     t1 = time.perf_counter()
@@ -93,7 +96,8 @@ def opencv_pipeline(files: list[str], cols: int, rows: int, square: float, out: 
         except cv2.error:
             rms = float("nan")
     t3 = time.perf_counter()
-    return {"read": t1 - t0, "detect": t2 - t1, "fit": t3 - t2, "total": t3 - t0, "found": len(pts),
+    return {"read": t1 - t0, "detect": t2 - t1, "fit": t3 - t2, "total": t3 - t0, "cpu": time.process_time() - c0,
+            "found": len(pts),
             "found_sb": n_sb, "used": used, "rms": float(rms), "n": len(imgs)}
 
 
@@ -211,7 +215,7 @@ def panocal_stages(files: list[str], board_spec: str) -> dict:
             spent[stage] += now - opened.pop(stage)
 
     try:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         images = cal.read_images(files)
         t1 = time.perf_counter()
         res = cal.calibrate_images(images, board, progress=progress)
@@ -222,6 +226,7 @@ def panocal_stages(files: list[str], board_spec: str) -> dict:
     spent["read"] = t1 - t0
     spent["other"] = max(0.0, (t2 - t1) - sum(spent[s] for s in ("circle", "detect", "re-detect", "fit")))
     spent["total"] = t2 - t0
+    spent["cpu"] = time.process_time() - c0
     found = sum(1 for v in res.views if v.method)  # a board found (also a near-duplicate view of it)
     return spent | {"found": found, "used": sum(v.used for v in res.views), "ok": bool(res.ok),
                     "rms": float(res.rms_px) if res.rms_px is not None else float("nan"),
@@ -315,21 +320,26 @@ def main(argv=None) -> int:
                   f"(fit used {pc['used']}{', ' + pc['chosen'] if pc['chosen'] else ''}, "
                   f"{'ok' if pc['ok'] else 'FAILED'}, rms {pc['rms']:.3f} px), OpenCV {cv['found']} "
                   f"({cv['found_sb']} by the SB detector; omnidir used {cv['used']}, rms {cv['rms']:.3f} px)")
-            keys = STAGES + ("total",)
+            keys = STAGES + ("total", "cpu")
             print(f"  {'':<22}" + "".join(f"{k:>10}" for k in keys) + f"{'command':>10}")
             print(_fmt_row("panocal", pc, keys) + f"{pcc['wall']:>10.2f}"
                   + (f"   exit {pcc['rc']}: {pcc['error']}" if pcc["rc"] else ""))
             print(_fmt_row("OpenCV", cv, keys) + f"{cvc['wall']:>10.2f}")
             r["ratio"] = pcc["wall"] / cvc["wall"]
             r["ratio_in"] = pc["total"] / cv["total"]
-            print(f"  ratio panocal/OpenCV: command {r['ratio']:.2f}, in process {r['ratio_in']:.2f}")
+            r["ratio_mine"] = sum(pc[k] for k in ("read", "circle", "detect", "re-detect")) / (cv["read"] + cv["detect"])
+            print(f"  ratio panocal/OpenCV: command {r['ratio']:.2f}, in process {r['ratio_in']:.2f} "
+                  f"(CPU {pc['cpu'] / cv['cpu']:.2f}); images to corners (read, circle, detect, re-detect against "
+                  f"read, detect) {r['ratio_mine']:.2f}")
     if not results:
         print("no sets")
         return 1
     worst = max(results, key=lambda k: results[k]["ratio"])
     as_many = all(r["pc"]["found"] >= r["cv"]["found"] for r in results.values())
-    print(f"\nheadline: worst end-to-end ratio panocal/OpenCV {results[worst]['ratio']:.2f} ({worst}; target <= 1.5); "
-          f"panocal found at least as many boards as OpenCV on every set: {'yes' if as_many else 'NO'}")
+    worst_det = max(results, key=lambda k: results[k]["ratio_mine"])
+    print(f"\nheadline: worst end-to-end ratio panocal/OpenCV {results[worst]['ratio']:.2f} ({worst}; target <= 1.5), "
+          f"images to corners {results[worst_det]['ratio_mine']:.2f} ({worst_det}); panocal found at least as many "
+          f"boards as OpenCV on every set: {'yes' if as_many else 'NO'}")
     return 0
 
 
