@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+import tomli_w
 from numpy.typing import NDArray
 
 from panocal.errors import RigLayoutError
@@ -194,27 +195,20 @@ class RigLayout:
         return out
 
     def to_toml(self) -> str:
-        """The layout as TOML text that :func:`layout_from_toml` reads back."""
-        d = self.to_dict()
-        lines = [f"format = {_toml(d['format'])}", f"version = {d['version']}", f"name = {_toml(d['name'])}"]
-        if "description" in d:
-            lines.append(f"description = {_toml(d['description'])}")
-        for table in ("dimensions", "tolerances"):
-            if table in d:
-                lines += ["", f"[{table}]"] + [f"{k} = {_toml(v)}" for k, v in d[table].items()]
-        for c in d["cameras"]:
-            lines += ["", "[[cameras]]"] + [f"{k} = {_toml(v)}" for k, v in c.items()]
-        return "\n".join(lines) + "\n"
+        """The layout as TOML text that :func:`layout_from_toml` reads back (written by tomli-w, which
+        escapes what a string needs: newlines, quotes, backslashes, control characters)."""
+        return tomli_w.dumps(_plain(self.to_dict()))
 
 
-def _toml(v) -> str:
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, bool):
-        return "true" if v else "false"
+def _plain(v):
+    """The document with numpy scalars as Python numbers (what tomli-w writes)."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    return repr(float(v)) if isinstance(v, float) else str(v)
+        return [_plain(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
 
 
 # ---------------------------------------------------------------------------------------------
