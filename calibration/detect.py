@@ -230,22 +230,37 @@ def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triple
     if len(r) > max_hypotheses:
         c, r = c[:max_hypotheses], r[:max_hypotheses]  # the triples are random already
     t = np.linspace(0.0, 2 * np.pi, 90, endpoint=False)
-    scores = np.empty(len(r))
 
-    def score(k0: int) -> None:  # hypotheses k0 .. k0 + 127 (each chunk writes its own slice)
-        cc, rr = c[k0:k0 + 128], r[k0:k0 + 128]
-        vx, vy = p[None, :, 0] - cc[:, 0:1], p[None, :, 1] - cc[:, 1:2]
-        dist = np.hypot(vx, vy)
-        # the gradient test only for the few point-circle pairs within tol (same arithmetic)
-        i, j = np.nonzero(np.abs(dist - rr[:, None]) < tol)
-        aligned = np.abs(vx[i, j] * n[j, 0] + vy[i, j] * n[j, 1]) > 0.97 * dist[i, j]
-        cnt = np.bincount(i[aligned], minlength=len(cc))
-        ox, oy = cc[:, 0:1] + rr[:, None] * np.cos(t), cc[:, 1:2] + rr[:, None] * np.sin(t)
-        frac = ((ox >= 0) & (ox <= w - 1) & (oy >= 0) & (oy <= h - 1)).mean(axis=1)
-        scores[k0:k0 + 128] = cnt / (density * 2 * np.pi * rr * np.maximum(frac, 0.25))
+    def scored(k: NDArray, pts: NDArray, nrm: NDArray) -> NDArray:
+        """Scores of the hypotheses ``k`` on the edge points ``pts`` (normals ``nrm``), in chunks of
+        128 scored in parallel (numpy releases the GIL in these array loops)."""
+        out = np.empty(len(k))
+        dens = density * len(pts) / len(p)
 
-    # numpy releases the GIL in these array loops: the chunks are scored in parallel
-    _in_order(score, range(0, len(r), 128), jobs)
+        def chunk(k0: int) -> None:  # each chunk writes its own slice
+            cc, rr = c[k[k0:k0 + 128]], r[k[k0:k0 + 128]]
+            vx, vy = pts[None, :, 0] - cc[:, 0:1], pts[None, :, 1] - cc[:, 1:2]
+            dist = np.hypot(vx, vy)
+            # the gradient test only for the few point-circle pairs within tol
+            i, j = np.nonzero(np.abs(dist - rr[:, None]) < tol)
+            aligned = np.abs(vx[i, j] * nrm[j, 0] + vy[i, j] * nrm[j, 1]) > 0.97 * dist[i, j]
+            cnt = np.bincount(i[aligned], minlength=len(cc))
+            ox, oy = cc[:, 0:1] + rr[:, None] * np.cos(t), cc[:, 1:2] + rr[:, None] * np.sin(t)
+            frac = ((ox >= 0) & (ox <= w - 1) & (oy >= 0) & (oy <= h - 1)).mean(axis=1)
+            out[k0:k0 + 128] = cnt / (dens * 2 * np.pi * rr * np.maximum(frac, 0.25))
+
+        _in_order(chunk, range(0, len(k), 128), jobs)
+        return out
+
+    every = np.arange(len(r))
+    if len(r) > 4 * RIM_RESCORED and len(p) > 4 * 1000:
+        # on every 4th edge point first; the best RIM_RESCORED hypotheses again on all of them
+        coarse = scored(every, p[::4], n[::4])
+        best = np.sort(np.argsort(-coarse, kind="stable")[:RIM_RESCORED])
+        scores = np.full(len(r), -np.inf)
+        scores[best] = scored(best, p, n)
+    else:
+        scores = scored(every, p, n)
     out: list[tuple[float, float, float, float]] = []
     for k in np.argsort(-scores):
         if all(math.hypot(c[k, 0] - o[0], c[k, 1] - o[1]) > 8 or abs(r[k] - o[2]) > 8 for o in out):
@@ -253,6 +268,10 @@ def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triple
         if len(out) == n_best:
             break
     return out
+
+
+#: Rim hypotheses scored on all the edge points, the best of a first scoring on a quarter of them.
+RIM_RESCORED = 200
 
 
 def _masked_median(a: NDArray, valid: NDArray, min_count: int) -> NDArray:
