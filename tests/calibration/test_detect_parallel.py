@@ -207,3 +207,19 @@ def test_the_mirror_circle_is_the_same_in_parallel(mixed, n):
     assert one == two and one.ok
     greys = [D._grey(im) for im in imgs]
     assert np.array_equal(D._median_grey(imgs, greys), np.median(np.stack(greys), axis=0).astype(np.float32))
+
+
+def test_rim_scoring_in_two_stages_finds_the_same_circle(large, monkeypatch):
+    """The rim hypotheses are scored on a quarter of the edge points first, the best again on all:
+    the same circle as scoring every hypothesis on every point."""
+    cam, _, views = large
+    imgs = [v.image for v in views]
+    calls = []
+    real = D._in_order
+    monkeypatch.setattr(D, "_in_order", lambda fn, items, *a, **k: calls.append(len(list(items))) or
+                        real(fn, items, *a, **k))
+    quick = estimate_mirror_circle(imgs, jobs=1)
+    assert len(calls) >= 3  # the grey images, then two scorings: the rescoring was used
+    monkeypatch.setattr(D, "RIM_RESCORED", 10**6)  # every hypothesis on every point
+    assert estimate_mirror_circle(imgs, jobs=1) == quick
+    assert abs(quick.cx - cam.cx) < 1 and abs(quick.rim_radius_px - cam.rim_image_radius) < 1
