@@ -52,3 +52,53 @@ def test_layout_with_numbers_and_expressions_round_trips(tmp_path):
                        {"name": "b.c", "position": [0.1, -0.2, "d"], "offset_mm": 0.5}]}
     lay = layout_from_dict(doc, "test")
     assert _same_layout(layout_from_toml(lay.to_toml(), "round-trip"), lay)
+
+
+# =============================================================================================
+# PLY: point clouds through plyfile
+# =============================================================================================
+def _cloud(n=5, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(n, 3)), rng.integers(0, 256, (n, 3)), rng.uniform(1e-3, 1e-2, n), rng.integers(0, 9, n)
+
+
+def test_ply_keeps_todays_layout_and_other_readers_read_it(tmp_path):
+    from plyfile import PlyData
+
+    from panocal.reconstruct.export import PLY_DTYPE, read_ply, write_ply
+
+    X, col, sig, views = _cloud()
+    p = write_ply(tmp_path / "p.ply", X, col, sig, views)
+    data = p.read_bytes()
+    head, body = data.split(b"end_header\n", 1)
+    lines = head.decode("ascii").splitlines()
+    assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
+    assert lines[2].startswith("comment panocal point cloud, rig frame, metres")
+    assert lines[3:] == ["element vertex 5", "property double x", "property double y", "property double z",
+                         "property uchar red", "property uchar green", "property uchar blue", "property float sigma",
+                         "property uchar views"]
+    assert len(body) == 5 * PLY_DTYPE.itemsize
+    v = PlyData.read(str(p))["vertex"].data
+    assert np.array_equal(np.stack([v["x"], v["y"], v["z"]], 1), X)
+    r = read_ply(p)
+    assert r.dtype == PLY_DTYPE and np.array_equal(r["red"], col[:, 0]) and np.array_equal(r["views"], views)
+
+
+def test_ply_resaved_by_another_tool_reads_back(tmp_path):
+    """A cloud another tool saved again (ASCII, single-precision coordinates, extra comments) keeps
+    its points: the old reader took any PLY not byte-for-byte like ours as truncated or not a PLY."""
+    from plyfile import PlyData, PlyElement
+
+    from panocal.reconstruct.export import read_ply, write_ply
+
+    X, col, sig, views = _cloud(4)
+    p = write_ply(tmp_path / "p.ply", X, col, sig, views)
+    v = PlyData.read(str(p))["vertex"].data
+    f4 = np.dtype([(n, "<f4" if n in "xyz" else v.dtype[n]) for n in v.dtype.names])
+    for text in (True, False):
+        out = tmp_path / f"resaved-{text}.ply"
+        PlyData([PlyElement.describe(v.astype(f4), "vertex")], text=text, byte_order="<",
+                comments=["saved by MeshLab"]).write(str(out))
+        r = read_ply(out)
+        assert np.allclose(np.stack([r["x"], r["y"], r["z"]], 1), X, atol=1e-6)
+        assert np.array_equal(r["views"], views) and np.allclose(r["sigma"], sig)

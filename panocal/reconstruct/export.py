@@ -2,14 +2,17 @@
 
 :func:`write_ply` writes a binary little-endian PLY (readable by MeshLab, CloudCompare, Open3D,
 COLMAP's ``import_PLY``) with colour and each point's expected 3-D error; :func:`read_ply` reads it
-back (only this layout: it is the format's own header that says so, nothing is evaluated).
+back. Both go through `plyfile <https://github.com/dranjan/python-plyfile>`_, which parses the
+format's header and body (nothing is evaluated).
 """
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
+from plyfile import PlyData, PlyElement, PlyElementParseError, PlyHeaderParseError
 from numpy.typing import ArrayLike, NDArray
 
 from panocal.errors import PanocalError, check_shape
@@ -19,7 +22,7 @@ __all__ = ["write_ply", "read_ply", "PLY_DTYPE"]
 
 PLY_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
                       ("sigma", "<f4"), ("views", "u1")])
-_TYPES = {"<f8": "double", "|u1": "uchar", "<f4": "float"}
+_COMMENT = "panocal point cloud, rig frame, metres; sigma = expected 3-D error (1-sigma, m)"
 
 
 def write_ply(path, X: ArrayLike, colour: ArrayLike, sigma_m: ArrayLike, n_views: ArrayLike | None = None) -> Path:
@@ -35,30 +38,49 @@ def write_ply(path, X: ArrayLike, colour: ArrayLike, sigma_m: ArrayLike, n_views
     rec["red"], rec["green"], rec["blue"] = np.clip(col, 0, 255).astype(np.uint8).T
     rec["sigma"] = np.where(np.isfinite(sig), sig, np.inf)
     rec["views"] = np.clip(views, 0, 255)
-    props = "".join(f"property {_TYPES[PLY_DTYPE[n].str]} {n}\n" for n in PLY_DTYPE.names)
-    header = (f"ply\nformat binary_little_endian 1.0\ncomment panocal point cloud, rig frame, metres; sigma = "
-              f"expected 3-D error (1-sigma, m)\nelement vertex {len(X)}\n{props}end_header\n")
-    return atomic_write_bytes(path, header.encode("ascii") + rec.tobytes())
+    ply = PlyData([PlyElement.describe(rec, "vertex")], text=False, byte_order="<", comments=[_COMMENT])
+    buf = io.BytesIO()
+    ply.write(buf)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def read_ply(path) -> NDArray:
-    """Read a PLY written by :func:`write_ply`: a structured array with :data:`PLY_DTYPE`'s fields."""
+    """Read a point cloud: a structured array (P,) with :data:`PLY_DTYPE`'s fields.
+
+    Any PLY whose ``vertex`` element has exactly these properties (in any numeric type, binary or
+    ASCII, as another tool may save it again) is read; plyfile parses it, nothing is evaluated.
+    """
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as f:
+            if not f.read(3) == b"ply":
+                raise PanocalError(f"{path}: not a PLY file")
+            f.seek(0)
+            try:  # a binary body is memory-mapped (its size checked against the header's counts first)
+                ply = PlyData.read(f, mmap="c")
+                v = ply["vertex"].data.copy() if "vertex" in ply else None
+            except PlyHeaderParseError as exc:
+                raise PanocalError(f"{path}: not a PLY file ({_one_line(exc)})") from None
+            except PlyElementParseError as exc:
+                if "end-of-file" in str(exc):
+                    raise PanocalError(f"{path}: truncated: the file ends before its {_count(exc)} points") from None
+                raise PanocalError(f"{path}: not a panocal point cloud ({_one_line(exc)})") from None
+            except (ValueError, TypeError, UnicodeDecodeError, MemoryError, OverflowError) as exc:
+                raise PanocalError(f"{path}: not a PLY file ({_one_line(exc)})") from None
     except OSError as exc:
         raise PanocalError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    end = data.find(b"end_header\n")
-    if not data.startswith(b"ply\n") or end < 0:
-        raise PanocalError(f"{path}: not a PLY file")
-    head = data[:end].decode("ascii", "replace").splitlines()
-    if "format binary_little_endian 1.0" not in head:
-        raise PanocalError(f"{path}: not a binary little-endian PLY")
-    n = next((int(h.split()[2]) for h in head if h.startswith("element vertex")), None)
-    props = [h.split()[2] for h in head if h.startswith("property")]
-    if n is None or props != list(PLY_DTYPE.names):
+    if v is None:
+        raise PanocalError(f"{path}: not a panocal point cloud (no vertex element)")
+    props = list(v.dtype.names or ())
+    if props != list(PLY_DTYPE.names) or any(v.dtype[n].kind not in "fiub" for n in props):
         raise PanocalError(f"{path}: not a panocal point cloud (properties {props})")
-    body = data[end + len(b"end_header\n"):]
-    if len(body) != n * PLY_DTYPE.itemsize:
-        raise PanocalError(f"{path}: truncated: {len(body)} bytes for {n} points of {PLY_DTYPE.itemsize}")
-    return np.frombuffer(body, PLY_DTYPE).copy()
+    return v.astype(PLY_DTYPE)
+
+
+def _one_line(exc: Exception) -> str:
+    return " ".join(str(exc).split())[:200]
+
+
+def _count(exc: PlyElementParseError) -> str:
+    n = getattr(getattr(exc, "element", None), "count", None)
+    return str(n) if n is not None else "header's"
