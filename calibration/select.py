@@ -410,7 +410,17 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
                 reasons.append(f"{family}: + {' + '.join(t for t in c.options.terms if t not in current.options.terms)}"
                                f": {why}")
             if good:
-                current = max(good, key=lambda cg: cg[1])[0]
+                best = max(good, key=lambda cg: cg[1])[0]
+                # a lens tilt and tangential distortion are nearly the same image change (a decentred
+                # lens is a small tilt): where both predict alike, the physical one is kept
+                tilt = [c for c, _ in good if "tilt" in c.options.terms and "tilt" not in current.options.terms]
+                if tilt and best is not tilt[0] and tilt[0].cv is not None and best.cv is not None \
+                        and tilt[0].cv <= best.cv * (1 + MIN_GAIN):
+                    reasons.append(f"{family}: the lens tilt and {' + '.join(best.options.terms)} predict the held-out "
+                                   f"views alike ({tilt[0].cv:.3f} and {best.cv:.3f} px): the tilt, a physical defect "
+                                   "of the mount, is kept")
+                    best = tilt[0]
+                current = best
                 grown = True
         winners.append(current)
     report("select", budget, budget)

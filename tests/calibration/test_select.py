@@ -166,3 +166,16 @@ def test_the_generic_model_is_chosen_only_where_the_data_contradict_the_mirror()
     why = next(r for r in res.selection["reasons"] if r.startswith("unified"))
     assert "chosen instead" in why and "sigma from the paraboloid" in why
     assert "b/a" not in res.message and "h =" not in res.message
+
+
+def test_a_tilted_distorting_lens_keeps_the_tilt_rather_than_the_tangential_terms_that_mimic_it():
+    # tangential distortion and a lens tilt change the image alike: the physical one is kept, and the
+    # principal point and the rays come out as with the true model forced
+    cam = default_camera(misalignment=(*np.radians([0.5, -0.21]), 0.0, 0.0, 0.0), distortion=(0.02, 0.0, 0.0, 0.0))
+    prior = MirrorPrior(b_over_a=cam.b / cam.a)
+    dets = corners(cam, 20, 9)
+    res = select_model(dets, BOARD, SIZE, prior=prior)
+    assert res.ok, res.message
+    assert chosen(res) == ("hyperbolic", {"tilt", "radial"}), res.selection["reasons"]
+    best = fit_calibration(dets, BOARD, SIZE, prior=prior, options=FitOptions(tilt=True, distortion=True))
+    assert ray_error_mrad(res.model, cam) <= 1.2 * ray_error_mrad(best.model, cam)
