@@ -223,3 +223,33 @@ def test_rim_scoring_in_two_stages_finds_the_same_circle(large, monkeypatch):
     monkeypatch.setattr(D, "RIM_RESCORED", 10**6)  # every hypothesis on every point
     assert estimate_mirror_circle(imgs, jobs=1) == quick
     assert abs(quick.cx - cam.cx) < 1 and abs(quick.rim_radius_px - cam.rim_image_radius) < 1
+
+
+def test_the_redetection_reuses_what_the_first_pass_learnt(mixed, monkeypatch):
+    """With a poor rough model (the mirror's centre taken 60 px off) the first pass misses boards;
+    the re-detection with the fitted model finds them, from each image's cache of the first pass."""
+    import panocal.calibration.calibrate as cal
+    from dataclasses import replace
+
+    _, images, names = mixed
+    real_rough = cal.rough_model
+    monkeypatch.setattr(cal, "rough_model", lambda c, size, **k: real_rough(
+        replace(c, cx=c.cx + 60.0), size, **k))
+    reused = []
+    real_memo = DetectionCache.memo
+
+    def memo(self, key, compute):
+        before = self.hits
+        out = real_memo(self, key, compute)
+        if self.hits > before:
+            reused.append(key)
+        return out
+
+    monkeypatch.setattr(DetectionCache, "memo", memo)
+    calls = []
+    res = calibrate_images(dict(zip(names[:5], images[:5])), BOARD, options=FitOptions(), min_coverage=0.0,
+                           progress=lambda s, i, n: calls.append((s, i, n)))
+    redetect = [(i, n) for s, i, n in calls if s == "re-detect"]
+    assert redetect and redetect[0][0] == 0 and redetect[-1][0] == redetect[-1][1] > 0, calls
+    assert res.ok and all(v.used for v in res.views), res.message
+    assert "saddles" in reused  # the saddle points of the first pass, not computed again
