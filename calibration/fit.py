@@ -835,6 +835,11 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
         later = dist_names
 
     inliers: dict[int, NDArray] = {}
+    # a previous model's distortion starts the distortion terms (on the unified plane, as the optimiser
+    # sees them); a fit that starts near its answer takes a few steps instead of dozens
+    warm = dict(zip(DIST_NAMES, _unified_distortion(init_model))) if init_model is not None else {}
+    if family == "unified" and later and any(warm.values()):
+        base, later = _Layout(names=base.names + later), []  # xi and distortion together from the start
     if init_model is not None:
         xi0, g0 = init_model.to_unified()
         starts = [(xi_prior if xi_prior is not None else xi0, g0, init_model.cx, init_model.cy)]
@@ -852,7 +857,7 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
     prob = _problem(detections, board, keep, inliers)
     for xi0, g0, cx0, cy0 in starts:
         fitter = _Fitter(prob, base, 1.0, options.jacobian, family)
-        start = {"xi": xi0, "gamma": g0, "cx": cx0, "cy": cy0, "axis_x": cx0, "axis_y": cy0}
+        start = {**warm, "xi": xi0, "gamma": g0, "cx": cx0, "cy": cy0, "axis_x": cx0, "axis_y": cy0}
         x_i0 = np.array([start.get(n, 0.0) for n in base.names])
         poses0 = _initial_poses(fitter, x_i0, detections, board, keep)
         if poses0 is None:
@@ -872,7 +877,7 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
     x = res.x
 
     def extend(x_prev: NDArray, old: _Layout, new: _Layout) -> NDArray:
-        vals = {n: x_prev[old.index(n)] for n in old.names}
+        vals = {**warm, **{n: x_prev[old.index(n)] for n in old.names}}
         vals.update(old.fixed)
         return np.concatenate([[vals.get(n, 0.0) for n in new.names], x_prev[len(old.names):]])
 
@@ -1017,6 +1022,15 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
                          image_size=image_size, fixed=fixed, scale=scale_note,
                          param_names=tuple(fitter.canonical_names), covariance=cov)
     return result, FitState(fitter, x, dict(inliers), detections, board, options)
+
+
+def _unified_distortion(model: CameraModel | None) -> tuple[float, float, float, float]:
+    """(k1, k2, p1, p2) of ``model`` on the unified plane (cv2.omnidir's convention, the optimiser's)."""
+    k = tuple(float(v) for v in getattr(model, "distortion", (0.0,) * 4))
+    if isinstance(model, HyperbolicCamera) and any(k):
+        s = math.sqrt(max(1.0 - model.to_unified()[0] ** 2, 0.0))  # pinhole plane -> unified plane
+        k = (k[0] * s**2, k[1] * s**4, k[2] * s, k[3] * s)
+    return k
 
 
 def _poses_for(fitter: _Fitter, x: NDArray, prob: _Problem) -> NDArray:

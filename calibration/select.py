@@ -423,6 +423,8 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
                 current = best
                 grown = True
         winners.append(current)
+        if family != "unified":
+            warm = current.result.model  # the next family starts where this one ended
     report("select", budget, budget)
 
     if not winners:
