@@ -190,7 +190,7 @@ def write_compare_report(d: ProjectionDiff, out_dir, name_a: str, name_b: str) -
     """Write ``diff.png`` (the heat map) and ``index.html`` (figures and map) to ``out_dir``
     atomically; returns (png, html)."""
     from panocal.io.atomic import atomic_write_text
-    from panocal.report import figure_tag, html_page, table_html
+    from panocal.report import render
 
     out = Path(out_dir)
     png = heatmap_png(d, out / "diff.png", title=f"{name_a} vs {name_b}")
@@ -198,10 +198,5 @@ def write_compare_report(d: ProjectionDiff, out_dir, name_a: str, name_b: str) -
     rows = [["median", f"{s['median_px']:.4f}"], ["95th percentile", f"{s['p95_px']:.4f}"],
             ["max", f"{s['max_px']:.4f}"], ["fitted rotation (deg)", f"{s['rotation_deg']:.4f}"],
             ["samples", str(s["n"])], ["samples the second does not see", str(s["n_unseen"])]]
-    import html as _html
-
-    sections = [("Calibrations", f"<p>A: {_html.escape(name_a)}<br>B: {_html.escape(name_b)}</p>"),
-                ("Difference (px) after the best-fitting rotation", table_html(["figure", "value"], rows)),
-                ("Map", figure_tag("diff.png", "|project_B(R ray_A(q)) - q| over A's valid image area (px)"))]
-    page = html_page("panocal compare", sections)
+    page = render("compare.html.j2", title="panocal compare", name_a=name_a, name_b=name_b, rows=rows)
     return png, atomic_write_text(out / "index.html", page)

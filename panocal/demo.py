@@ -160,7 +160,8 @@ def _overlay(src: str, q: np.ndarray, size: int, name: str) -> str:
                    for x, y in q if np.isfinite(x))
     return (f'<figure class="overlay"><div class="stack">{img_tag(src)}'
             f'<svg viewBox="0 0 {size} {size}" class="dots">{dots}</svg></div>'
-            f"<figcaption>camera {name}: red circles mark where the room's {int(np.isfinite(q[:, 0]).sum())} "
+            f"<figcaption>camera {html.escape(name)}: red circles mark where the room's "
+            f"{int(np.isfinite(q[:, 0]).sum())} "
             f"ground-truth points (<code>ground_truth.json</code>) appear in its image</figcaption></figure>")
 
 
@@ -315,8 +316,8 @@ def run(args: argparse.Namespace) -> int:
          f"<p>Each camera calibrated from {args.views} views of a {html.escape(BOARD)} board through its mirror "
          f"(<code>boards/</code>; the same as <code>panocal calibrate --board {BOARD} boards/a -o a.json</code>). "
          f"f, b/a and c with their 1-sigma, against the truth; the rig calibration (step 2) refines f, c and b/a "
-         f"with every board the rig saw. <a href='calibration-report/{rig.names[0]}/index.html'>Camera "
-         f"{rig.names[0]}'s calibration report</a>.</p>"
+         f"with every board the rig saw. <a href='calibration-report/{html.escape(rig.names[0])}/index.html'>Camera "
+         f"{html.escape(rig.names[0])}'s calibration report</a>.</p>"
          + table_html(["camera", "f (px)", "f after rig step", "true f", "b/a", "true b/a", "c (px)", "true c",
                        "rms (px)"], _calibration_rows(rig, cams, rig_res))),
         ("2. Rig calibration",
@@ -326,23 +327,24 @@ def run(args: argparse.Namespace) -> int:
          + table_html(["camera", "centre (m)", "layout (m)", "error against truth (mm)", "1-sigma (mm)"],
                       _rig_rows(layout, rig, rig_res))),
         ("3. Rig check", f"<p>{html.escape(check.summary())} "
-                         f"<a href='{_href(check_page, out)}'>Report</a>.</p>"),
+                         f"<a href='{html.escape(_href(check_page, out))}'>Report</a>.</p>"),
         ("4. Capture",
          f"<p>{len(reader)} synchronised sets recorded from the synthetic cameras (with sensor noise) into "
          f"<code>session/</code>: MCAP segments readable by Foxglove and a manifest, with the layout and the "
          f"calibrations inside; max skew {cap_stats.max_skew_ns / 1e6:.2f} ms, "
-         f"{cap_stats.dropped} dropped frames. <code>panocal session info {out / 'session'}</code> lists it.</p>"),
+         f"{cap_stats.dropped} dropped frames. <code>panocal session info {html.escape(str(out / 'session'))}</code> "
+         "lists it.</p>"),
         ("5. Reprocessing",
          f"<p>Every set unwarped to derotated panoramas, checked and reconstructed ({html.escape(run0.executor)}); "
          f"{sum(r.points for r in results)} points in all, median error per set "
          + ", ".join(f"{1e3 * m:.1f}" for m in medians) + " mm against the true surfaces"
          + (f"; {len(bad)} set(s) failed" if bad else "")
-         + (f". <a href='{report_rel}'>Session report</a>" if report_rel else "") + ".</p>"
+         + (f". <a href='{html.escape(report_rel)}'>Session report</a>" if report_rel else "") + ".</p>"
          + figure_tag("reconstruction.png", "Set 0's points from above and from the side, coloured by their "
                                             "error against the true surfaces (log scale; the triangles are "
                                             "the cameras, named, with the height the top view hides)")
          + "".join(f"<figure>{img_tag(_href(p, out), width='100%')}<figcaption>panorama of camera "
-                   f"{p.stem}</figcaption></figure>" for p in panos)),
+                   f"{html.escape(p.stem)}</figcaption></figure>" for p in panos)),
     ]
     total = time.perf_counter() - t_start
     timing_text = ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())

@@ -1,6 +1,8 @@
-"""Small helpers for the HTML pages panocal writes (demo, calibration and rig reports).
+"""The HTML pages panocal writes (demo, calibration, compare, rig, feasibility and reprocess reports).
 
-Pages are static, self-contained HTML referring to images by relative path; nothing is fetched
+Pages are Jinja2 templates in ``panocal/templates`` extending one base template (``base.html.j2``:
+the head, the shared CSS, the header and the footer), so every page looks the same; autoescape is
+on. They are static, self-contained HTML referring to images by relative path; nothing is fetched
 from the network.
 """
 
@@ -8,36 +10,49 @@ from __future__ import annotations
 
 import html
 
-__all__ = ["html_page", "img_tag", "figure_tag", "table_html", "camera_markers", "error_norm"]
+from jinja2 import Environment, PackageLoader, StrictUndefined
+from markupsafe import Markup
 
-_CSS = """
-body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1400px; color: #222; padding: 0 1em; }
-h1 { font-weight: 600; } h2 { border-bottom: 1px solid #ddd; padding-bottom: .2em; margin-top: 1.6em; }
-figure { display: inline-block; margin: .4em; vertical-align: top; }
-figure.overlay { width: 45%; }
-figcaption { text-align: center; color: #555; font-size: .9em; }
-.stack { position: relative; } .stack img { width: 100%; display: block; }
-.stack svg.dots { position: absolute; left: 0; top: 0; width: 100%; height: 100%; }
-.dots circle { fill: none; stroke: #ff3b30; stroke-width: 1.5; }
-figure.plot img { max-width: 100%; height: auto; }
-img { max-width: 100%; }
-.scroll { max-width: 100%; overflow-x: auto; }
-table { border-collapse: collapse; margin: .5em 0; } td, th { border: 1px solid #ccc; padding: .25em .6em; }
-th { background: #f4f4f4; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
-.bad { color: #b00020; font-weight: 600; } .ok { color: #0a7d28; }
-footer { margin-top: 2em; color: #777; font-size: .85em; }
-"""
+__all__ = ["html_page", "img_tag", "figure_tag", "table_html", "camera_markers", "error_norm", "render", "Markup"]
+
+
+def _escape(v) -> Markup:
+    """Every value a template prints: Markup as it is, anything else escaped as :func:`html.escape`
+    does (quotes too), so a name with ``<script>`` in it shows as text."""
+    if hasattr(v, "__html__"):
+        return Markup(v.__html__())
+    return Markup(html.escape(str(v)))
+
+
+def _num(v) -> str:
+    return f"{v:.6g}" if isinstance(v, float) else str(v)
+
+
+#: The pages' templates (``panocal/templates``): ``base.html.j2`` holds the head, the shared CSS, the
+#: header and the footer that every page extends. Autoescape is on (and every value goes through
+#: :func:`_escape`); nothing is fetched from the network.
+ENV = Environment(loader=PackageLoader("panocal", "templates"), autoescape=True, undefined=StrictUndefined,
+                  finalize=_escape, keep_trailing_newline=True)
+ENV.filters["num"] = _num
+ENV.tests["pynumber"] = lambda v: isinstance(v, (int, float))
+_MACROS = ENV.get_template("macros.html.j2").module
+
+
+def render(template: str, **context) -> str:
+    """The page ``template`` (a file of ``panocal/templates`` that extends ``base.html.j2``) filled
+    with ``context`` (``title`` and ``footer`` are the base's)."""
+    context.setdefault("footer", "")
+    return ENV.get_template(template).render(**context) + "\n"
 
 
 def img_tag(src: str, alt: str = "", width: str | None = None) -> str:
-    w = f' style="width:{html.escape(width)}"' if width else ""
-    return f'<img src="{html.escape(src)}" alt="{html.escape(alt or src)}"{w}>'
+    """An ``<img>``; every attribute escaped."""
+    return str(_MACROS.img(src, alt, width))
 
 
 def figure_tag(src: str, caption: str, alt: str = "", width: str | None = None) -> str:
     """An image with its caption (a ``<figure>`` with a ``<figcaption>``); the caption is escaped."""
-    return (f'<figure class="plot">{img_tag(src, alt or caption, width)}'
-            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+    return str(_MACROS.figure(src, caption, alt, width))
 
 
 def camera_markers(ax, centres, names, dims: tuple[int, int] = (0, 1), *, colour: str = "red",
@@ -87,30 +102,15 @@ def error_norm(err_mm, lo_q: float = 1.0, hi_q: float = 99.0):
 
 
 def table_html(header: list[str], rows: list[list[object]]) -> str:
-    """A table; numbers are right-aligned, strings are escaped."""
-    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
-    body = []
-    for row in rows:
-        cells = []
-        for v in row:
-            if isinstance(v, (int, float)):
-                cells.append(f'<td class="num">{v:.6g}</td>' if isinstance(v, float) else f'<td class="num">{v}</td>')
-            else:
-                cells.append(f"<td>{html.escape(str(v))}</td>")
-        body.append("<tr>" + "".join(cells) + "</tr>")
-    return f"<div class=\"scroll\"><table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>"
+    """A table; numbers are right-aligned, strings are escaped (Markup cells are kept)."""
+    return str(_MACROS.table(header, rows))
 
 
 def html_page(title: str, sections: list[tuple[str, str]], footer: str = "") -> str:
-    """A page with a title and (heading, html body) sections. Bodies are trusted HTML built by panocal."""
-    parts = [f"<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>"
-             f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>"]
-    for heading, body in sections:
-        parts.append(f"<section><h2>{html.escape(heading)}</h2>{body}</section>")
-    if footer:
-        parts.append(f"<footer>{html.escape(footer)}</footer>")
-    parts.append("</body></html>\n")
-    return "".join(parts)
+    """A page (``sections.html.j2``, extending the base template) with a title and (heading, html body)
+    sections. Bodies are trusted HTML built by panocal (its values escaped where they were built)."""
+    return render("sections.html.j2", title=title, footer=footer,
+                  sections=[(heading, Markup(body)) for heading, body in sections])
 
 
 def agg_figure(w_in: float, h_in: float, *, constrained: bool = True):

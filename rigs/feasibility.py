@@ -29,7 +29,6 @@ Examples
 
 from __future__ import annotations
 
-import html
 import io
 import json
 import math
@@ -767,36 +766,31 @@ def _cell(x):
 
 def _index_html(result: FeasibilityResult, pngs: list[tuple[str, SliceMap]], summary: dict) -> str:
     from panocal import __version__
-    from panocal.report import html_page, img_tag, table_html
+    from panocal.report import render
 
     cap = " (capped: the error stays below the target out to the map's edge)" if summary["range_capped"] else ""
     vis = ("all cameras see every point" if result.elevation_range_deg is None
            else "a camera sees elevations %g..%g deg" % result.elevation_range_deg)
-    head = (f"<p>Target RMS 3-D error <b>{1e3 * result.target_m:g} mm</b>; panorama width "
-            f"{result.pano_width_px:g} px ({result.pano_scale:.1f} px/rad), noise {result.sigma_px:g} px on each "
-            f"coordinate; visibility: {html.escape(vis)}.</p>"
-            f"<p>Guaranteed range (every azimuth, every horizontal slice): "
-            f"<b>{_fmt_m(summary['guaranteed_range_m'])} m</b>{html.escape(cap)}; "
-            f"median {_fmt_m(summary['median_range_m'])} m. Minimum plane conditioning \u03c3\u2083/\u03c3\u2081: "
-            f"{summary['min_conditioning']:.3g}. Critical plane: "
-            f"{html.escape(_critical_text(result.critical))}. Orthogonality circles: {len(result.circles)}.</p>")
     rows = []
     for s in summary["slices"]:
         rows.append([s["label"], _cell(s.get("guaranteed_range_m")), _cell(s.get("median_range_m")),
                      _cell(s.get("min_outer_range_m")), s["min_conditioning"], s["median_conditioning"],
                      s["fraction_within_target"]])
-    table = table_html(["slice", "guaranteed range (m)", "median range (m)", "min outer range (m)",
-                        "min \u03c3\u2083/\u03c3\u2081", "median \u03c3\u2083/\u03c3\u2081",
-                        f"fraction of map \u2264 {1e3 * result.target_m:g} mm"], rows)
+    header = ["slice", "guaranteed range (m)", "median range (m)", "min outer range (m)",
+              "min \u03c3\u2083/\u03c3\u2081", "median \u03c3\u2083/\u03c3\u2081",
+              f"fraction of map \u2264 {1e3 * result.target_m:g} mm"]
     what = (": left, how well the epipolar planes through a point are conditioned (\u03c3\u2083/\u03c3\u2081, "
             "0 where the epipolar-plane method fails); right, the expected 3-D error of a point triangulated "
             "from its rays (log colours; the white line is the target error). Where the rig is small on the "
             "map, the row below zooms on it. The legend under the maps names every line and marker.")
-    figs = "".join(f"<figure>{img_tag(name, sl.label, '100%')}<figcaption>{html.escape(sl.label + what)}"
-                   "</figcaption></figure>" for name, sl in pngs)
-    return html_page(f"Rig feasibility: {result.layout_name}",
-                     [("Summary", head + table), ("Maps", figs)],
-                     footer=f"panocal {__version__}; numbers in feasibility.npz and summary.json")
+    return render("feasibility.html.j2", title=f"Rig feasibility: {result.layout_name}",
+                  target_mm=f"{1e3 * result.target_m:g}", width_px=f"{result.pano_width_px:g}",
+                  scale=f"{result.pano_scale:.1f}", sigma_px=f"{result.sigma_px:g}", visibility=vis,
+                  guaranteed=_fmt_m(summary["guaranteed_range_m"]), cap=cap, median=_fmt_m(summary["median_range_m"]),
+                  conditioning=f"{summary['min_conditioning']:.3g}", critical=_critical_text(result.critical),
+                  circles=len(result.circles), header=header, rows=rows, what=what,
+                  maps=[(name, sl.label) for name, sl in pngs],
+                  footer=f"panocal {__version__}; numbers in feasibility.npz and summary.json")
 
 
 def _critical_text(crit: NDArray | None) -> str:

@@ -2,12 +2,11 @@
 
 :func:`write_check_report` writes ``rig.png`` (top and side views of the layout's places and the
 measured centres, with each camera's offset drawn magnified and its axis tilt as a needle) and
-``index.html`` (the plot and the check's table).
+``index.html`` (the plot and the check's table; the template ``rig_check.html.j2``).
 """
 
 from __future__ import annotations
 
-import html
 import io
 import json
 import math
@@ -16,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
-from panocal.report import agg_figure, figure_tag, html_page, table_html
+from panocal.report import agg_figure, render
 from panocal.rigs.check import RigCheck
 
 __all__ = ["write_check_report"]
@@ -86,16 +85,11 @@ def write_check_report(check: RigCheck, out_dir) -> Path:
         rows.append([c.name, c.status, round(c.tilt_deg, 4) if math.isfinite(c.tilt_deg) else "-", c.tilt_tol_deg,
                      round(c.offset_norm_mm, 3) if math.isfinite(c.offset_norm_mm) else "-", c.offset_tol_mm,
                      c.note])
-    table = table_html(["camera", "status", "tilt (deg)", "tolerance (deg)", "offset (mm)", "tolerance (mm)", "note"],
-                       rows)
-    page = html_page(f"rig check: {check.layout.name}", [
-        ("verdict", f"<p>{html.escape(check.summary())}</p>" + "".join(f"<p>{html.escape(n)}</p>" for n in check.notes)),
-        ("cameras", table),
-        ("where they are", figure_tag(
-            "rig.png", "+: each camera's place in the layout; dot: its calibrated centre, the offset magnified "
-                       "as the titles say; dashed circle: the offset tolerance, magnified alike; line from the dot: "
-                       "the camera's axis (side view, its lean magnified 10 times) or the way it leans (top view, "
-                       "a tolerance's worth drawn a tenth of the rig). Colours: green ok, amber tilted, red "
-                       "refused or displaced, grey missing.")),
-    ], footer=f"layout: {check.layout.source}")
+    page = render("rig_check.html.j2", title=f"rig check: {check.layout.name}", check=check, rows=rows,
+                  caption="+: each camera's place in the layout; dot: its calibrated centre, the offset magnified "
+                          "as the titles say; dashed circle: the offset tolerance, magnified alike; line from the dot: "
+                          "the camera's axis (side view, its lean magnified 10 times) or the way it leans (top view, "
+                          "a tolerance's worth drawn a tenth of the rig). Colours: green ok, amber tilted, red "
+                          "refused or displaced, grey missing.",
+                  footer=f"layout: {check.layout.source}")
     return atomic_write_text(out / "index.html", page)

@@ -102,3 +102,82 @@ def test_ply_resaved_by_another_tool_reads_back(tmp_path):
         r = read_ply(out)
         assert np.allclose(np.stack([r["x"], r["y"], r["z"]], 1), X, atol=1e-6)
         assert np.array_equal(r["views"], views) and np.allclose(r["sigma"], sig)
+
+
+# =============================================================================================
+# HTML: one base template, autoescape on
+# =============================================================================================
+TEMPLATES = REPO / "panocal" / "templates"
+PAGE_MODULES = ["panocal/report.py", "panocal/reprocess/report.py", "calibration/report.py", "calibration/compare.py",
+                "rigs/report.py", "rigs/feasibility.py", "panocal/demo.py"]
+HOSTILE = '<script>alert("x")</script>'
+
+
+def _no_raw_script(page: str) -> None:
+    assert "<script" not in page and "&lt;script&gt;" in page
+
+
+def test_every_page_extends_the_one_base_template():
+    pages = [p for p in TEMPLATES.glob("*.html.j2") if p.name not in ("base.html.j2", "macros.html.j2")]
+    assert len(pages) >= 5
+    for p in pages:
+        assert '{% extends "base.html.j2" %}' in p.read_text(), p.name
+    for mod in PAGE_MODULES:  # no page writes its own head, CSS or body any more
+        text = (REPO / mod).read_text().lower()
+        for tag in ("<!doctype", "<html", "<head", "<style", "<body"):
+            assert tag not in text, f"{mod} writes {tag}"
+    import panocal
+
+    assert (Path(panocal.__file__).parent / "templates" / "base.html.j2").is_file()  # shipped in the package
+
+
+def _same_frame(page: str, title: str) -> None:
+    """The base template's frame: head with the shared CSS, header with the title, footer."""
+    assert page.startswith("<!doctype html>") and page.rstrip().endswith("</body></html>")
+    assert 'header class="page"' in page and "figcaption { text-align: center" in page
+    assert re.search(r"<title>(.*?)</title>", page).group(1) == title
+
+
+def test_rig_check_page_escapes_a_hostile_layout_file_name(tmp_path):
+    from panocal.io import Calibration
+    from panocal.rigs.check import check_rig_calibrations
+    from panocal.rigs.report import write_check_report
+    from panocal.synth.camera import default_camera
+
+    lay = load_layout("vertical-square")
+    rig = lay.to_synthetic(default_camera(240, 240))
+    cals = {n: Calibration(m, camera_name=n, image_size=(240, 240), T_rig_cam=T, rig={"layout": lay.name})
+            for n, m, T in zip(rig.names, rig.models, rig.T_rig_cam)}
+    from dataclasses import replace
+
+    check = check_rig_calibrations(replace(lay, source=f"rigs/{HOSTILE}.toml"), cals)
+    page = write_check_report(check, tmp_path / "check").read_text()
+    _no_raw_script(page)
+    _same_frame(page, "rig check: vertical-square")
+    assert "passed" in page and "rig.png" in page
+
+
+def test_compare_page_escapes_hostile_calibration_names(tmp_path):
+    from panocal.calibration.compare import ProjectionDiff, write_compare_report
+
+    q = np.stack(np.meshgrid(np.arange(4.0), np.arange(4.0)), -1).reshape(-1, 2) * 8
+    d = ProjectionDiff(q=q, diff_px=np.linspace(0.01, 0.2, 16), R=np.eye(3), rotation_deg=0.5, step=8.0,
+                       image_size=(32, 32))
+    _, page = write_compare_report(d, tmp_path, HOSTILE + ".json", "b.json")
+    page = page.read_text()
+    _no_raw_script(page)
+    _same_frame(page, "panocal compare")
+
+
+def test_calibration_report_shows_a_script_file_name_as_text(tmp_path):
+    from panocal.calibration.report import write_report
+    from panocal.calibration.result import CalibResult, ViewResult
+
+    v = ViewResult(file=HOSTILE + ".png", used=False, rms_px=None, corners_px=np.zeros((0, 2)), ids=np.zeros(0, int),
+                   reason="board not found")
+    page = write_report(CalibResult(ok=False, message=f"nothing from {HOSTILE}", views=[v], image_size=(64, 64)),
+                        tmp_path / "rep").read_text()
+    _no_raw_script(page)
+    assert page.count("&lt;script&gt;") >= 2
+    _same_frame(page, re.search(r"<title>(.*?)</title>", page).group(1))
+

@@ -7,17 +7,19 @@ one, median 1-sigma, rig check, time, problem), a plot of the points per set
 
 from __future__ import annotations
 
-import html
 from pathlib import Path
 
 import numpy as np
 
-from panocal.report import agg_figure, figure_tag, html_page, table_html
+from panocal.report import agg_figure, render
 
 __all__ = ["write_session_report", "MAX_PLOT_POINTS"]
 
 #: the top view draws at most this many points (an even subsample of every set's)
 MAX_PLOT_POINTS = 200_000
+
+
+_STATUS_CLASS = {"failed": "bad", "done": "ok"}
 
 
 def _mm(v) -> str:
@@ -124,38 +126,19 @@ def write_session_report(run) -> Path:
              ["median 1-sigma mm", "rig check", "time s", "problem"]
     rows = []
     for r in results:
-        row = [r.index, r.status, r.points] + ([_mm(r.median_error_m)] if gt else [])
+        status = {"text": r.status, "class": _STATUS_CLASS[r.status]} if r.status in _STATUS_CLASS else r.status
+        row = [r.index, status, r.points] + ([_mm(r.median_error_m)] if gt else [])
         row += [_mm(r.median_sigma_m), r.rig_check or "-", round(float(r.seconds), 2), r.message or ""]
         rows.append(row)
-    table = table_html(header, rows)
-    # colour the status cells
-    table = table.replace("<td>failed</td>", '<td class="bad">failed</td>').replace("<td>done</td>",
-                                                                                   '<td class="ok">done</td>')
     n = {s: run.count(s) for s in ("done", "skipped", "failed")}
     pts = [r.points for r in results if r.status != "failed"]
     errs = [r.median_error_m for r in results if r.median_error_m is not None]
-    check = p.rig_check
-    head = (f"<p>Session <code>{html.escape(str(p.path))}</code> (id {html.escape(p.session_id)}, "
-            f"{len(results)} sets, cameras {html.escape(', '.join(p.manifest.get('cameras') or []))}, "
-            f"recorded {html.escape(str(p.manifest.get('created')))}, status "
-            f"{html.escape(str(p.manifest.get('status')))}), layout {html.escape(p.layout_name)}.</p>"
-            f"<p>{n['done']} set(s) processed, {n['skipped']} already done (skipped), "
-            f"<span class=\"{'bad' if n['failed'] else 'ok'}\">{n['failed']} failed</span>; "
-            f"{sum(pts)} points in all"
-            + (f", median {int(np.median(pts))} per set" if pts else "")
-            + (f"; median error against the ground truth {1e3 * float(np.median(errs)):.1f} mm" if errs else "")
-            + f". Run on {html.escape(run.executor)} in {run.seconds:.1f} s.</p>"
-            f"<p class=\"{'ok' if check.ok else 'bad'}\">{html.escape(check.summary())}</p>")
-    cal_rows = [[cam, p.calibration_sources.get(cam, "")] for cam in sorted(p.calibrations)]
-    sections = [
-        ("Summary", head),
-        ("Points", figure_tag("points_per_set.png", "Points reconstructed in each set (a failed set: a hatched "
-                                                    "red bar, it has none)")
-         + figure_tag("cloud_top.png", "The points of every set from above, in their image colours; the "
-                                       "triangles are the cameras (named, with the height the top view hides)")),
-        ("Sets", table),
-        ("Calibrations", table_html(["camera", "file"], cal_rows)),
-    ]
-    page = html_page(f"reprocess: {p.name}", sections,
-                     footer=f"started {run.started}, finished {run.finished}; outputs in sets/<index>/")
+    page = render("reprocess.html.j2", title=f"reprocess: {p.name}", path=str(p.path), session_id=p.session_id,
+                  n_sets=len(results), cameras=p.manifest.get("cameras") or [], created=str(p.manifest.get("created")),
+                  status=str(p.manifest.get("status")), layout=p.layout_name, n=n, points=sum(pts),
+                  median_points=int(np.median(pts)) if pts else None,
+                  median_error_mm=f"{1e3 * float(np.median(errs)):.1f}" if errs else None,
+                  executor=run.executor, seconds=f"{run.seconds:.1f}", check=p.rig_check, header=header, rows=rows,
+                  calibrations=[[cam, p.calibration_sources.get(cam, "")] for cam in sorted(p.calibrations)],
+                  footer=f"started {run.started}, finished {run.finished}; outputs in sets/<index>/")
     return atomic_write_text(out / "report.html", page)
