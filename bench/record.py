@@ -42,8 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from panocal.capture.base import CaptureSet, Frame
-from panocal.capture.session import SessionWriter, _start_writeback as _writeback
+from panocal.session import CaptureSet, Frame, SessionWriter
+from panocal.session.files import _start_writeback as _writeback
 
 CAMERAS = ("cam0", "cam1", "cam2", "cam3")
 H, W = 3000, 4000

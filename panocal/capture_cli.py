@@ -190,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
     from panocal.capture.base import CameraSettings
     from panocal.capture.preflight import live_warnings, preflight
     from panocal.capture.rig import RigCapture
-    from panocal.capture.session import DiskFullError, SessionWriter
+    from panocal.session import DiskFullError, SessionWriter
     from panocal.rigs.layout import load_layout
 
     console = Console(stderr=True)

@@ -353,7 +353,7 @@ class Catalog:
 
     def add_session(self, path: str | os.PathLike) -> AddReport:
         """Add a session folder and the calibrations it was captured with (its ``calib/`` copies)."""
-        from panocal.capture.session import SessionReader
+        from panocal.session import SessionReader
         from panocal.reprocess.runner import session_id
 
         root = Path(path).absolute()

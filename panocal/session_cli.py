@@ -62,7 +62,8 @@ def _print(console: Console, text: str) -> None:
 def _run_info(args) -> int:
     """What the manifest says: cameras, sets, duration, rate, dropped frames, skew, size, status
     (``--json``: the same as a JSON object)."""
-    from panocal.capture.session import SessionReader, _size
+    from panocal.session import SessionReader
+    from panocal.session.verify import _size
 
     r = SessionReader(args.session)
     m = r.manifest
@@ -140,7 +141,7 @@ def _info_dict(r) -> dict:
 
 
 def _run_verify(args) -> int:
-    from panocal.capture.session import verify_session
+    from panocal.session import verify_session
     from panocal.progress import stage_progress
 
     err = Console(stderr=True)
@@ -156,7 +157,7 @@ def _run_verify(args) -> int:
 
 
 def _run_repair(args) -> int:
-    from panocal.capture.session import repair_session
+    from panocal.session import repair_session
     from panocal.progress import stage_progress
 
     err = Console(stderr=True)
@@ -175,7 +176,7 @@ def _run_repair(args) -> int:
 
 
 def _run_export(args) -> int:
-    from panocal.capture.session import export_session
+    from panocal.session import export_session
     from panocal.progress import stage_progress
 
     err = Console(stderr=True)
@@ -185,7 +186,7 @@ def _run_export(args) -> int:
     for s in rep.skipped:
         _print(out, f"skipped: {s}")
     _print(out, f"exported {rep.images} image(s) of {rep.sets} set(s) to {rep.outdir} (timestamps.csv beside them)")
-    from panocal.capture.session import MANIFEST, SessionError
+    from panocal.session import MANIFEST, SessionError
 
     skipped = (f"{len(rep.skipped)} image(s) skipped (damaged or missing; listed above), the others are exported"
                if rep.skipped else "")

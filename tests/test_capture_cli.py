@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from panocal import capture_cli
-from panocal.capture.session import DiskFullError, SessionReader, SessionWriter
+from panocal.session import DiskFullError, SessionReader, SessionWriter
 from panocal.capture.synthetic import Faults, synthetic_rig
 from panocal.cli import main
 

@@ -18,7 +18,7 @@ def run_cli(*args):
 
 def test_demo_runs_the_whole_story(tmp_path):
     """Calibration, rig calibration and check, a captured session, reprocessing, and the page."""
-    from panocal.capture.session import SessionReader, verify_session
+    from panocal.session import SessionReader, verify_session
     from panocal.reconstruct.export import read_ply
     from panocal.rigs.layout import load_layout
     from panocal.synth.camera import default_camera

@@ -184,8 +184,7 @@ def test_line_progress_prints_every_few_seconds_and_at_the_end():
 
 
 def test_piped_tables_are_not_wrapped_or_cut(tmp_path):
-    from panocal.capture.base import CaptureSet, Frame
-    from panocal.capture.session import SessionWriter
+    from panocal.session import CaptureSet, Frame, SessionWriter
 
     name = "a-session-folder-with-a-long-name-that-would-not-fit-in-eighty-columns-" + "x" * 40
     cams = ("left", "right")

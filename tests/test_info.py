@@ -165,8 +165,7 @@ def test_report_says_relative_for_the_rim_radius_and_never_given_when_it_was_not
 
 
 def test_session_info_json(tmp_path):
-    from panocal.capture.base import CaptureSet, Frame
-    from panocal.capture.session import SessionWriter
+    from panocal.session import CaptureSet, Frame, SessionWriter
 
     cams = ("left", "right")
     w = SessionWriter(tmp_path / "s", cameras=cams, segment_sets=2)

@@ -97,7 +97,7 @@ def test_demo_capture_stage_is_complete_with_a_slow_renderer(tmp_path, monkeypat
     """The demo's capture step (``capture_session``) with every frame's noise 1.2 s slower than the
     rig's grab timeout of 1 s: every recorded set has all four cameras."""
     import panocal.capture.synthetic as synth
-    from panocal.capture.session import SessionReader
+    from panocal.session import SessionReader
     from panocal.demo import capture_session
     from panocal.rigs.layout import load_layout
 

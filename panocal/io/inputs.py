@@ -2,7 +2,7 @@
 ``unwarp`` take as input.
 
 A *session* (``panocal capture``, a folder holding ``manifest.json`` and ``segments/*.mcap``) is
-read directly with :class:`panocal.capture.session.SessionReader` (which checks every name it
+read directly with :class:`panocal.session.SessionReader` (which checks every name it
 reads and every image's crc32), so a recording needs no export first:
 
 * one set of a rig (``reconstruct``): :func:`session_set_images`, the set chosen by its number
@@ -61,9 +61,9 @@ def refuse_segment(path: str | os.PathLike, flags: str = "") -> None:
 
 
 def open_session(path: str | os.PathLike):
-    """A :class:`~panocal.capture.session.SessionReader` of ``path``; InputError (one line) when it is
+    """A :class:`~panocal.session.SessionReader` of ``path``; InputError (one line) when it is
     not a session folder, SessionError when its manifest is damaged."""
-    from panocal.capture.session import SessionReader
+    from panocal.session import SessionReader
 
     p = Path(path)
     if not p.exists():
@@ -75,7 +75,7 @@ def open_session(path: str | os.PathLike):
 
 
 def _ranges(xs: Sequence[int]) -> str:
-    from panocal.capture.session import number_ranges
+    from panocal.session import number_ranges
 
     return number_ranges(xs) or "none"
 
@@ -142,7 +142,7 @@ def session_camera_frames(path: str | os.PathLike, camera: str | None, *, max_pi
         raise
 
     def frames():
-        from panocal.capture.session import SessionError
+        from panocal.session import SessionError
 
         with reader as r:
             for i in range(len(r)):

@@ -215,7 +215,7 @@ _SCENES: dict[int, Any] = {}
 
 def _reader(session: str):
     """A SessionReader per session per thread (reopened when the manifest changes)."""
-    from panocal.capture.session import SessionReader
+    from panocal.session import SessionReader
 
     if not hasattr(_LOCAL, "readers"):
         _LOCAL.readers = {}

@@ -1,7 +1,7 @@
 """Plan and run the reprocessing of recorded sessions: the gates, the jobs, the records.
 
 :func:`plan_session` checks a session before any work (every checksum through
-:func:`panocal.capture.session.verify_session`, a calibration for its cameras, a rig layout, the rig
+:func:`panocal.session.verify_session`, a calibration for its cameras, a rig layout, the rig
 check) and makes one :class:`~panocal.reprocess.jobs.SetJob` per set. :func:`reprocess` plans every
 session first (so a bad one stops the run before anything is computed), runs all their jobs on one
 executor, then writes per session::
@@ -181,10 +181,10 @@ def plan_session(path: str | os.PathLike, out_root: str | os.PathLike, *,
     ------
     PanocalError
         One line naming the session and the problem: no such folder, a problem
-        :func:`~panocal.capture.session.verify_session` found, no calibration or layout, or a failed
+        :func:`~panocal.session.verify_session` found, no calibration or layout, or a failed
         rig check (unless ``force``, which gives ``warn`` the check's summary instead).
     """
-    from panocal.capture.session import SessionError, SessionReader, verify_session
+    from panocal.session import SessionError, SessionReader, verify_session
     from panocal.io.calibfile import load_calibrations_by_camera
 
     root = Path(path).absolute()

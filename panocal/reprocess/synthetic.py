@@ -38,8 +38,7 @@ def synthetic_session(path: str | os.PathLike, *, layout: str = "vertical-square
     -------
     Path : the session folder.
     """
-    from panocal.capture.base import CaptureSet
-    from panocal.capture.session import SessionWriter
+    from panocal.session import CaptureSet, SessionWriter
     from panocal.capture.synthetic import synthetic_rig
     from panocal.io import Calibration, save_calibration
     from panocal.rigs.layout import load_layout

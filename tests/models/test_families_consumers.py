@@ -306,7 +306,7 @@ def test_calibrations_of_one_camera_in_two_families_compare():
 def test_ros_camera_info_of_every_family_images_like_the_model(rng, family):
     """A session's CameraInfo (Mei model, fy = -gamma in the right-handed camera frame (x, -y, -z))
     is written for every family, not only the hyperbolic one."""
-    import panocal.capture.session as S
+    import panocal.session as S
 
     model = dataclasses.replace(FAMILIES[family], distortion=(0.012, -0.002, 4e-4, -2.5e-4))
     info = S.camera_info(model, *SIZE)

@@ -16,7 +16,7 @@ BOARD = "checkerboard:9x6:0.06"
 @pytest.fixture(scope="module")
 def take(tmp_path_factory):
     """A 2-set synthetic session of the vertical-square rig (rig.toml and calib/*.json in it) and its export."""
-    from panocal.capture.session import export_session
+    from panocal.session import export_session
     from panocal.reprocess.synthetic import synthetic_session
 
     root = tmp_path_factory.mktemp("take")
@@ -81,8 +81,7 @@ def test_unwarp_reads_every_set_of_a_session_camera_like_its_exported_files(take
 def board_take(tmp_path_factory):
     """A session of two cameras: a sees a board in 10 sets, b sees nothing."""
     from panocal.calibration.boards import Checkerboard
-    from panocal.capture.base import CaptureSet, Frame
-    from panocal.capture.session import SessionWriter
+    from panocal.session import CaptureSet, Frame, SessionWriter
     from panocal.synth.boards import render_board_set
     from panocal.synth.camera import default_camera
 

@@ -192,8 +192,8 @@ def test_the_writers_crc32_is_zlibs_bit_for_bit_and_several_times_faster(tmp_pat
 
     import numpy as np
 
-    import panocal.capture.session as S
-    from panocal.capture.base import CaptureSet, Frame
+    import panocal.session as S
+    from panocal.session import CaptureSet, Frame
 
     rng = np.random.default_rng(1)
     for n in (0, 1, 7, 4096, 65537, 1 << 20):
@@ -219,8 +219,8 @@ def test_the_writers_crc32_is_zlibs_bit_for_bit_and_several_times_faster(tmp_pat
 
     # the writer computes every image's crc32 with it, and stores zlib's value
     calls = []
-    real = S._crc32
-    monkeypatch.setattr(S, "_crc32", lambda data, value=0: calls.append(memoryview(data).nbytes) or real(data, value))
+    real = S.format._crc32
+    monkeypatch.setattr(S.format, "_crc32", lambda data, value=0: calls.append(memoryview(data).nbytes) or real(data, value))
     cams = ("c0", "c1")
     imgs = [rng.integers(0, 256, (1200, 1000), dtype=np.uint8) for _ in cams]  # above the pool's 1 MiB
     with S.SessionWriter(tmp_path / "s", cameras=cams) as w:
@@ -245,8 +245,8 @@ def test_the_manifest_is_written_while_the_segment_is_flushed_and_never_lists_a_
 
     import numpy as np
 
-    import panocal.capture.session as S
-    from panocal.capture.base import CaptureSet, Frame
+    import panocal.session as S
+    from panocal.session import CaptureSet, Frame
 
     cams = ("c0", "c1")
     img = np.arange(64 * 80, dtype=np.uint16).reshape(64, 80)
@@ -257,7 +257,7 @@ def test_the_manifest_is_written_while_the_segment_is_flushed_and_never_lists_a_
     w = S.SessionWriter(tmp_path / "s", cameras=cams)
     w.write_set(a_set(0))
     events = []
-    real_fsync, real_write = os.fsync, S.atomic_write_bytes
+    real_fsync, real_write = os.fsync, S.writer.atomic_write_bytes
     fail = threading.Event()
 
     def fsync(fd):
@@ -275,8 +275,8 @@ def test_the_manifest_is_written_while_the_segment_is_flushed_and_never_lists_a_
         events.append(f"write {Path(path).name}")
         return real_write(path, data, **kw)
 
-    monkeypatch.setattr(S.os, "fsync", fsync)
-    monkeypatch.setattr(S, "atomic_write_bytes", write)
+    monkeypatch.setattr(S.writer.os, "fsync", fsync)
+    monkeypatch.setattr(S.writer, "atomic_write_bytes", write)
     w.write_set(a_set(1))
     assert events.index("write .manifest.json.next") < events.index("segment fsync ends"), events
     assert [s["index"] for s in S.SessionReader(tmp_path / "s").manifest["sets"]] == [0, 1]

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import panocal.capture.session as S
-from panocal.capture.base import CaptureSet, Frame
-from panocal.capture.session import SessionError, SessionReader, SessionWriter, repair_session, verify_session
+import panocal.session as S
+from panocal.session import (CaptureSet, Frame, SessionError, SessionReader, SessionWriter, repair_session,
+                             verify_session)
 
 from panocal.testing import assert_one_line, run_panocal
 CAMS = ("a", "b")
@@ -255,7 +255,7 @@ def test_repair_verifies_before_swapping_and_keeps_the_original(tmp_path, monkey
             rep.problems.append("simulated: the new segment does not verify")
         return rep
 
-    monkeypatch.setattr(S, "verify_session", fail_on_new)
+    monkeypatch.setattr(S.repair, "verify_session", fail_on_new)
     with pytest.raises(SessionError, match="does not verify"):
         repair_session(s)
     monkeypatch.undo()

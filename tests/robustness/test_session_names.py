@@ -13,9 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import panocal.capture.session as S
-from panocal.capture.base import CaptureSet, Frame
-from panocal.capture.session import SessionError, SessionReader, SessionWriter, verify_session
+import panocal.session as S
+from panocal.session import CaptureSet, Frame, SessionError, SessionReader, SessionWriter, verify_session
 
 from panocal.testing import assert_one_line, run_panocal
 
@@ -44,7 +43,7 @@ def run_cli(args, cwd, env=None):
 def test_segment_with_traversing_camera_name(tmp_path, monkeypatch, bad):
     """A session written by a writer that did not check (here: its check switched off) names a camera
     ``bad`` in the manifest, the segment's description, its topics and set records."""
-    monkeypatch.setattr(S, "_CAMERA_NAME", re.compile(r".*"))
+    monkeypatch.setattr(S.writer, "_CAMERA_NAME", re.compile(r".*"))
     inside = tmp_path / "deep" / "er"
     inside.mkdir(parents=True)
     s = record(inside / "s", cams=("a", bad))

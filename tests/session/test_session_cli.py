@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 import panocal.cli
-from panocal.capture.base import CaptureSet, Frame
-from panocal.capture.session import SessionWriter
+from panocal.session import CaptureSet, Frame, SessionWriter
 from panocal.cli import main
 
 

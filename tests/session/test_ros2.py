@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import panocal.capture.session as S
-from panocal.capture.base import CaptureSet, Frame, monotonic_ns
-from panocal.capture.session import SessionReader, SessionWriter, repair_session, verify_session
+import panocal.session as S
 from panocal.io.calibfile import Calibration, save_calibration
 from panocal.models import HyperbolicCamera
+from panocal.session import (CaptureSet, Frame, SessionReader, SessionWriter, monotonic_ns, repair_session,
+                             verify_session)
 
 CAMS = ("a", "b", "c")
 SHAPE = (48, 64)  # (H, W) px

@@ -1,4 +1,4 @@
-"""Recorded sessions (panocal.capture.session): round trips, MCAP interoperability, crash safety,
+"""Recorded sessions (panocal.session): round trips, MCAP interoperability, crash safety,
 full disks, damage detection, repair and export."""
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import panocal.capture.session as S
-from panocal.capture.base import CaptureSet, DeviceLost, Frame
-from panocal.capture.session import (
-    DiskFullError, SessionError, SessionReader, SessionWriter, decode_image, encode_image, export_session,
-    repair_session, verify_session,
+import panocal.session as S
+from panocal.capture.base import DeviceLost
+from panocal.session import (
+    CaptureSet, DiskFullError, Frame, SessionError, SessionReader, SessionWriter, decode_image, encode_image,
+    export_session, repair_session, verify_session,
 )
 
 CAMS = ("a", "b", "c")
@@ -189,7 +189,7 @@ def test_mcap_reader_lists_topics_and_decodes(tmp_path, rig_files):
             cam = channel.topic.split("/")[1]
             want = sets[msg.sequence].frames[cam]
             img = decode_image(msg.data)
-            assert img.frame_id == cam and img.stamp_ns == msg.publish_time  # wall clock: tests/test_session_ros2.py
+            assert img.frame_id == cam and img.stamp_ns == msg.publish_time  # wall clock: tests/session/test_ros2.py
             assert img.stamp_ns - msg.log_time == want.timestamp_ns - sets[msg.sequence].timestamp_ns
             np.testing.assert_array_equal(img.to_array(), want.image)
             assert img.encoding == {"a": "mono8", "b": "bgr8", "c": "mono16"}[cam]
@@ -250,8 +250,7 @@ def test_crc32_combine(rng):
 CHILD = textwrap.dedent("""
     import sys
     import numpy as np
-    from panocal.capture.base import CaptureSet, Frame
-    from panocal.capture.session import SessionWriter
+    from panocal.session import CaptureSet, Frame, SessionWriter
 
     path, compression = sys.argv[1], sys.argv[2]
     cams = ("a", "b")
@@ -335,7 +334,7 @@ def test_sigkill_loses_at_most_the_set_being_written(tmp_path, seed, compression
 def abandon(w: SessionWriter) -> None:
     """Stop a writer the way a crash would: no footer, no final manifest, its lock released."""
     w._seg.close_fd()
-    S._unlock_session(w._lock)
+    S.files._unlock_session(w._lock)
     w._closed = True
 
 
@@ -471,7 +470,7 @@ def test_disk_full_while_writing_the_manifest(tmp_path, monkeypatch):
     def full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(S, "atomic_write_bytes", full)
+    monkeypatch.setattr("panocal.session.writer.atomic_write_bytes", full)
     with pytest.raises(DiskFullError):
         w.write_set(make_set(1))
     assert (path / "segments" / "000000.mcap").stat().st_size == size  # the set was cut off again
