@@ -28,7 +28,6 @@ import urllib.parse
 from pathlib import Path
 
 import numpy as np
-from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
 from panocal.io import Calibration, save_calibration
 from panocal.io.atomic import atomic_write_text
@@ -241,10 +240,9 @@ def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     rig_sets = 12
 
-    columns = (TextColumn("{task.description:<34}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    from panocal.progress import progress_bar
+    from panocal.progress import bar_columns, progress_bar
 
-    with progress_bar(console, *columns) as progress:
+    with progress_bar(console, *bar_columns("{task.description:<34}")) as progress:
         def stage(name, total):
             task = progress.add_task(name, total=total)
             return lambda: progress.advance(task)

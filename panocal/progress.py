@@ -40,11 +40,13 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                           TimeRemainingColumn)
 
 from panocal.terminal import Console  # the CLI's consoles: emoji codes off
 
-__all__ = ["stage_progress", "progress_bar", "LineProgress", "Bars", "LINE_INTERVAL_S", "line_interval_s"]
+__all__ = ["stage_progress", "progress_bar", "bar_columns", "LineProgress", "Bars", "LINE_INTERVAL_S",
+           "line_interval_s"]
 
 #: seconds between two plain progress lines of one task (when not on a terminal; $PANOCAL_PROGRESS_S)
 LINE_INTERVAL_S = 5.0
@@ -145,8 +147,18 @@ def _n(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else f"{x:.1f}"
 
 
+def bar_columns(label: str = "{task.description:<10}", *, remaining: bool = False, field: str | None = None) -> tuple:
+    """The columns of every panocal bar: ``label`` (a rich format of the task), the bar, done/total,
+    the time elapsed (or, with ``remaining``, the time left) and, with ``field``, that task field."""
+    cols = (TextColumn(label), BarColumn(), MofNCompleteColumn(),
+            TimeRemainingColumn() if remaining else TimeElapsedColumn())
+    return cols + ((TextColumn("{task.fields[%s]}" % field),) if field else ())
+
+
 def progress_bar(console: Console, *columns, transient: bool = False) -> Bars | LineProgress:
-    """Bars (rich ``columns``) on a terminal, else plain lines; see the module docstring."""
+    """Bars (rich ``columns``, :func:`bar_columns` if none) on a terminal, else plain lines; see the
+    module docstring."""
+    columns = columns or bar_columns()
     if console.is_terminal:
         return Bars(*columns, console=console, transient=transient)
     return LineProgress(console)
@@ -157,8 +169,7 @@ def stage_progress(console: Console) -> Iterator[tuple[Bars | LineProgress, Call
     """A transient bar display (or plain lines, :func:`progress_bar`) and a ``progress(stage, done,
     total)`` callback that opens a task per stage the first time it is named, as the library's long
     functions call it. Print other lines through ``bar.console``."""
-    columns = (TextColumn("{task.description:<10}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with progress_bar(console, *columns, transient=True) as bar:
+    with progress_bar(console, *bar_columns(), transient=True) as bar:
         tasks: dict[str, int] = {}
 
         def progress(stage: str, done: int, total: int) -> None:

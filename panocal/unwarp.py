@@ -33,7 +33,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from panocal.errors import PanocalError
 from panocal.terminal import Console  # emoji codes off: paths print verbatim
@@ -227,11 +226,9 @@ def run(args: argparse.Namespace) -> int:
         raise PanocalError(f"-o {out_dir}: cannot create the output folder ({exc.strerror or exc})") from None
     failed: list[str] = []
     done = 0
-    columns = (TextColumn("unwarp"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-               TextColumn("{task.fields[name]}"))
-    from panocal.progress import progress_bar
+    from panocal.progress import bar_columns, progress_bar
 
-    with progress_bar(console, *columns) as progress:
+    with progress_bar(console, *bar_columns("unwarp", remaining=True, field="name")) as progress:
         task = progress.add_task("unwarp", total=total, name="")
         for name, path, dst, load in items:
             progress.update(task, name=escape(name))

@@ -181,3 +181,30 @@ def test_calibration_report_shows_a_script_file_name_as_text(tmp_path):
     assert page.count("&lt;script&gt;") >= 2
     _same_frame(page, re.search(r"<title>(.*?)</title>", page).group(1))
 
+
+# =============================================================================================
+# progress: one setup
+# =============================================================================================
+def test_every_progress_display_comes_from_panocal_progress():
+    """rich's Progress and its columns are set up in panocal/progress.py alone; commands ask it."""
+    own = REPO / "panocal" / "progress.py"
+    offenders = []
+    for folder in ("panocal", "capture", "calibration", "rigs", "bench"):
+        for p in (REPO / folder).rglob("*.py"):
+            if p == own or ".venv" in p.parts:
+                continue
+            text = p.read_text()
+            if re.search(r"\brich\.progress\b|\bProgress\(|\b(BarColumn|TextColumn|MofNCompleteColumn)\(", text):
+                offenders.append(str(p.relative_to(REPO)))
+    assert offenders == []
+
+
+def test_progress_columns_of_the_one_setup():
+    from rich.progress import BarColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from panocal.progress import bar_columns
+
+    cols = bar_columns()
+    assert isinstance(cols[1], BarColumn) and isinstance(cols[-1], TimeElapsedColumn)
+    cols = bar_columns("unwarp", remaining=True, field="name")
+    assert isinstance(cols[3], TimeRemainingColumn) and cols[-1].text_format == "{task.fields[name]}"
