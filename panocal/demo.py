@@ -131,7 +131,7 @@ def capture_session(layout, calib_paths, out: Path, *, size: int, seed: int, set
     The cameras are triggered by a simulated trigger (one frame per pulse, rendered on demand), so
     every set is complete however loaded the machine is; an incomplete one raises PanocalError."""
     from panocal.capture.rig import RigCapture
-    from panocal.capture.session import SessionWriter
+    from panocal.session import SessionWriter
     from panocal.capture.synthetic import SyntheticTrigger, synthetic_rig
     from panocal.errors import PanocalError
 
@@ -212,7 +212,7 @@ def _rig_rows(layout, rig, rig_res) -> list[list[object]]:
 
 def run(args: argparse.Namespace) -> int:
     from panocal.calibration.boards import parse_board
-    from panocal.capture.session import SessionReader
+    from panocal.session import SessionReader
     from panocal.reconstruct.evaluate import ray_surface_error
     from panocal.reconstruct.export import read_ply
     from panocal.reprocess import ReprocessOptions, reprocess
