@@ -45,6 +45,8 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from panocal.errors import PanocalError
+from panocal.session import SessionReader, session_id
+from panocal.session.outputs import RECORD
 
 __all__ = ["Catalog", "CatalogError", "AddReport", "default_db_path", "SCHEMA_VERSION", "KINDS"]
 
@@ -353,9 +355,6 @@ class Catalog:
 
     def add_session(self, path: str | os.PathLike) -> AddReport:
         """Add a session folder and the calibrations it was captured with (its ``calib/`` copies)."""
-        from panocal.session import SessionReader
-        from panocal.reprocess.runner import session_id
-
         root = Path(path).absolute()
         r = SessionReader(root)
         try:
@@ -409,8 +408,6 @@ class Catalog:
         """Add a reprocess output (``OUT/<session>/`` with its reprocess.json), its session (from
         the session folder if it is still there, else from the record) and the calibrations it was
         processed with."""
-        from panocal.reprocess.runner import RECORD
-
         root = Path(path).absolute()
         try:
             raw = (root / RECORD).read_bytes()

@@ -20,7 +20,6 @@ same OUT is refused with one line naming the folder and the holder's pid.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import socket
@@ -30,14 +29,16 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from panocal.catalog import Catalog
 from panocal.errors import PanocalError, RigCheckError
 from panocal.reprocess.executors import Executor, make_executor
 from panocal.reprocess.jobs import ReprocessOptions, SetJob, SetResult, check_rig_texts, run_set, sha256_text
+from panocal.session import SessionError, SessionReader, session_id, verify_session
+from panocal.session.outputs import RECORD
 
-__all__ = ["SessionPlan", "SessionRun", "plan_session", "reprocess", "session_id", "ground_truth_of", "RECORD",
-           "LOCK", "output_lock", "OutputLockedError"]
+__all__ = ["SessionPlan", "SessionRun", "plan_session", "reprocess", "ground_truth_of", "LOCK", "output_lock",
+           "OutputLockedError"]
 
-RECORD = "reprocess.json"
 LOCK = ".panocal-reprocess.lock"
 
 
@@ -92,18 +93,6 @@ def output_lock(out_root: str | os.PathLike):
                 os.ftruncate(fd, 0)
     finally:
         os.close(fd)  # releases the lock
-
-
-def session_id(manifest: dict) -> str:
-    """The session's id: the manifest's ``uuid``/``id`` if it has one, else a hash of its creation
-    time and cameras (the same for every copy of the session)."""
-    for k in ("uuid", "id", "session_id"):
-        if isinstance(manifest.get(k), str) and manifest[k]:
-            return manifest[k]
-    clock = manifest.get("clock") or {}
-    doc = json.dumps([manifest.get("created"), clock.get("unix_ns"), clock.get("monotonic_ns"),
-                      list(manifest.get("cameras") or [])], separators=(",", ":"))
-    return hashlib.sha256(doc.encode()).hexdigest()[:16]
 
 
 def ground_truth_of(manifest: dict) -> dict | None:
@@ -184,7 +173,6 @@ def plan_session(path: str | os.PathLike, out_root: str | os.PathLike, *,
         :func:`~panocal.session.verify_session` found, no calibration or layout, or a failed
         rig check (unless ``force``, which gives ``warn`` the check's summary instead).
     """
-    from panocal.session import SessionError, SessionReader, verify_session
     from panocal.io.calibfile import load_calibrations_by_camera
 
     root = Path(path).absolute()
@@ -343,8 +331,6 @@ def _run_plans(plans: list[SessionPlan], out_root: Path, *, executor, workers, o
             run.report = write_session_report(run)
         runs.append(run)
     if catalog is not None:
-        from panocal.catalog import Catalog
-
         with Catalog(catalog) as cat:
             for run in runs:
                 cat.add_session(run.plan.path)

@@ -1,5 +1,7 @@
 """The session format is a package of its own: reading, writing, verifying, repairing and exporting
-a session imports no capture driver (``panocal.capture``) (issue 16, item 2)."""
+a session imports no capture driver (``panocal.capture``), and the catalogue and the reprocess
+runner share the session's id and the output record's name through it instead of importing each
+other (issue 16, items 2 and 4)."""
 
 from __future__ import annotations
 
@@ -74,3 +76,13 @@ def test_the_session_sources_name_no_capture_module():
     bad = {p.name: sorted(m for m in _imports(p) if m.startswith("panocal.capture"))
            for p in sorted((PKG / "session").glob("*.py"))}
     assert {k: v for k, v in bad.items() if v} == {}
+
+
+def test_catalog_and_reprocess_do_not_import_each_other_both_ways():
+    """The catalogue reads sessions and outputs through the session package; only the reprocess
+    runner (an app that registers its runs) imports the catalogue, never the other way round."""
+    catalog = _imports(PKG / "catalog.py")
+    assert sorted(m for m in catalog if m.startswith("panocal.reprocess")) == []
+    assert {"panocal.session"} <= catalog
+    runner = _imports(PKG / "reprocess" / "runner.py")
+    assert "panocal.catalog" in runner and "panocal.session" in runner
