@@ -225,3 +225,18 @@ def test_piped_capture_shows_its_status_as_plain_lines(tmp_path):
     assert len(lines) >= 2, res.stdout + res.stderr
     assert "\x1b[" not in res.stdout + res.stderr                      # no control codes
     assert lines[-1].startswith("capture: sets 6 ") and "a " in lines[-1] and "d " in lines[-1]
+
+
+def test_a_command_imports_its_own_module_and_not_every_other_commands():
+    """``panocal <command>`` builds that command's parser alone; ``panocal --help`` lists them all."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from panocal import cli; "
+            "sys.argv = ['panocal', 'info', '--help']\n"
+            "try:\n    cli.main()\nexcept SystemExit:\n    pass\n"
+            "print(sorted(m for m in cli.COMMANDS.values() if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "['panocal.info']"
+    listed = subprocess.run([sys.executable, "-m", "panocal.cli", "--help"], capture_output=True, text=True).stdout
+    assert all(name in listed for name in ("calibrate", "wizard", "catalog", "reprocess"))
