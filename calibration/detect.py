@@ -1411,7 +1411,7 @@ CLASSIC_HALF_MIN_WIDTH = 400
 
 def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], *, corner_refine: str,
                   widen: bool, best: Detection | None, file: str, shown: list[NDArray],
-                  raw_markers: tuple[NDArray, NDArray] | None = None):
+                  raw_markers: tuple[NDArray, NDArray] | None = None, whole_grid: bool = True):
     """Look for the board in the perspective views ``cands``. Returns (best detection, views tried);
     the first views are appended to ``shown`` (for the diagnostics).
 
@@ -1468,7 +1468,9 @@ def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], 
             if len(shown) < 3:
                 shown.append(view)
             c, ids, vmarks = _find_charuco(view, board)
-            if len(ids) < n_all:
+            # the board's whole chessboard, unless what the view shows of it already reaches the rim
+            cut = len(ids) >= 3 and _reaches_rim(_pixel_from_view(U, c), model)
+            if len(ids) < n_all and whole_grid and not cut:
                 cc = _find_charuco_chessboard(view, board, refine=corner_refine != "none")
                 if cc is not None:
                     cc, _ = _orient_checkerboard(cc, _charuco_grid(board), parity=+1)
@@ -1655,13 +1657,16 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
             if ok.all() and not _grid_irregularity(model, c, ids, board) > MAX_IRREGULARITY:  # NaN: cannot be told
                 q = q if corner_refine == "saddle" else _refine_corners(g8, c, ids, board, corner_refine)
                 return Detection(file=file, found=True, corners_px=q, ids=ids, method="raw")
+    # a ChArUco board whose corners reach the mirror's rim is cut by it: its whole chessboard is not in
+    # the image, and the search for it (findChessboardCornersSB, seconds per view) cannot succeed
+    rim_cut = not is_cb and best is not None and _reaches_rim(best.corners_px, model)
     # 2. perspective views around candidate regions
     cands: list[ViewCandidate] = []
     if model is not None:
         saddles = cache.memo("saddles", lambda: _saddle_points(grey_())[0])
         cands = _candidates(None, model, board, max_views, saddles=saddles)
         best, n = _search_views(g8, board, model, cands, corner_refine=corner_refine, widen=True, best=best,
-                                file=file, shown=shown, raw_markers=raw_markers)
+                                file=file, shown=shown, raw_markers=raw_markers, whole_grid=not rim_cut)
         n_views += n
         if best is not None and best.found and (is_cb or best.n_corners == n_all):
             return best
@@ -1675,7 +1680,7 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         if c is not None:
             c, ids = _orient_checkerboard(c, board, parity=-1)
             return finish(Detection(file=file, found=True, corners_px=c, ids=ids, method="raw"))
-    elif not (best is not None and best.n_corners == n_all):
+    elif not (best is not None and best.n_corners == n_all) and not rim_cut:
         # ChArUco: the raw image's chessboard, whole, when no view gave every corner
         c = cache.memo(("charuco-raw-chessboard", board), lambda: _find_charuco_chessboard(g8, board, classic=False))
         if c is not None:
@@ -1729,6 +1734,22 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     return Detection(file=file, found=False, corners_px=np.zeros((0, 2)) if empty else best.corners_px,
                      ids=np.zeros(0, int) if empty else best.ids, method="" if empty else best.method,
                      reason="; ".join(parts))
+
+
+def _reaches_rim(q: NDArray, model) -> bool:
+    """Whether corners ``q`` (N, 2, mirror-image px) come within 3 corner spacings of the model's rim
+    circle: a ChArUco board there runs on beyond the rim (its corners next to the rim are not found,
+    since their markers are cut, and the mirror squeezes the squares there)."""
+    r_rim = getattr(model, "rim_image_radius", None) if model is not None else None
+    try:
+        r_rim = float(r_rim) if r_rim is not None else None
+    except (TypeError, ValueError):
+        r_rim = None
+    if r_rim is None or not np.isfinite(r_rim) or len(q) < 3:
+        return False
+    spacing = float(np.median(cKDTree(q).query(q, k=2)[0][:, 1]))
+    r = np.hypot(q[:, 0] - model.cx, q[:, 1] - model.cy)
+    return bool(r.max() > r_rim - 3.0 * spacing)
 
 
 def _raw_charuco(g8: NDArray, board: CharucoBoard):

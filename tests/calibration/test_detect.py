@@ -424,3 +424,25 @@ def test_grid_irregularity_tells_a_board_from_a_scrambled_grid(charuco_set):
         swapped[[0, 7]] = swapped[[7, 0]]  # two corners exchanged
         assert _grid_irregularity(cam, q, swapped, CHARUCO) > MAX_IRREGULARITY
     assert np.isnan(_grid_irregularity(None, q, ids, CHARUCO))
+
+
+def test_a_charuco_board_cut_by_the_rim_is_not_searched_for_whole(monkeypatch):
+    """Its whole chessboard is not in the image: the search for it (seconds of findChessboardCornersSB
+    per view) cannot succeed, so it is skipped, and the corners that are there are kept."""
+    from panocal.calibration import detect
+    from panocal.synth.failure_sets import make_set
+
+    s = make_set("rim-cut", seed=1, n_views=6, width=640, height=640, render=True)
+    images = list(s.images.values())
+    circle = detect.estimate_mirror_circle(images)
+    model = detect.rough_model(circle, s.image_size)
+    calls = []
+    real = detect._find_charuco_chessboard
+    monkeypatch.setattr(detect, "_find_charuco_chessboard", lambda *a, **k: calls.append(1) or real(*a, **k))
+    det = detect.detect_board(images[0], s.board, model=model, circle=circle)  # a board half beyond the rim
+    assert det.found and det.n_corners >= 12
+    assert detect._reaches_rim(det.corners_px, model)
+    assert calls == []
+    whole = detect.detect_board(images[3], s.board, model=model, circle=circle)  # a whole board
+    assert whole.found and whole.n_corners == len(s.board.object_points())
+    assert not detect._reaches_rim(whole.corners_px, model)
