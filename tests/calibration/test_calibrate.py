@@ -47,12 +47,17 @@ def test_rendered_images_give_the_camera_back(rendered):
     assert res.model.rim_image_radius == pytest.approx(cam.rim_image_radius, abs=4)
 
 
+def write_images(images, folder, n):
+    """The first ``n`` images as PNG files in ``folder`` (created)."""
+    folder.mkdir()
+    for name, img in list(images.items())[:n]:
+        cv2.imwrite(str(folder / name), img)
+    return folder
+
+
 def test_cli_writes_calibration_report_and_exports_and_skips_corrupt_files(rendered, tmp_path):
     cam, images = rendered
-    src = tmp_path / "imgs"
-    src.mkdir()
-    for name, img in list(images.items())[:10]:
-        cv2.imwrite(str(src / name), img)
+    src = write_images(images, tmp_path / "imgs", 10)
     (src / "corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     out = tmp_path / "calib.json"
     res = subprocess.run([sys.executable, "-m", "panocal.cli", "calibrate", "--board", "checkerboard:9x6:0.06",
@@ -75,10 +80,7 @@ def test_cli_writes_calibration_report_and_exports_and_skips_corrupt_files(rende
 
 def test_model_flags_force_the_model_and_no_flags_record_the_choice(rendered, tmp_path):
     cam, images = rendered
-    src = tmp_path / "imgs"
-    src.mkdir()
-    for name, img in list(images.items())[:8]:
-        cv2.imwrite(str(src / name), img)
+    write_images(images, tmp_path / "imgs", 8)
     exe = str(Path(sys.executable).parent / "panocal")
     run = lambda *flags, out: subprocess.run([exe, "calibrate", "--board", "checkerboard:9x6:0.06", "imgs",  # noqa: E731
                                               "-o", out, *flags], cwd=tmp_path, capture_output=True, text=True)
