@@ -362,7 +362,7 @@ def test_charuco_chessboard_corners_are_its_object_points():
 @pytest.fixture(scope="module")
 def charuco_640():
     out = []
-    for seed in (0, 1):
+    for seed in (0,):  # one set of views: the fallback's cases are in it, and each costs seconds
         cam, views = _render(640, CHARUCO, seed)
         rough = rough_model(estimate_mirror_circle([v.image for v in views]), (640, 640))
         out += [(v, detect_board(v.image, CHARUCO, model=rough)) for v in views]
