@@ -3,7 +3,7 @@
 Input: the calibrated camera models (one per camera, each in its mirror frame) and synchronised
 captures, each a mapping camera name -> board :class:`~panocal.calibration.result.Detection`.
 
-1. Every detection gives the board's pose in that camera (:func:`~panocal.calibration.fit.pose_from_rays`).
+1. Every detection gives the board's pose in that camera (:func:`~panocal.calibration.start.pose_from_rays`).
 2. Cameras are chained through the sets they share: the graph's edges are the cameras seeing the
    same board at once, relative poses are averaged over the shared sets, and a maximum spanning
    tree (most shared sets first) from the reference camera places every connected camera. Cameras
@@ -37,7 +37,8 @@ from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
 from panocal.calibration.boards import Board, Checkerboard
-from panocal.calibration.fit import lsq_covariance, pose_from_rays
+from panocal.calibration.fit import lsq_covariance
+from panocal.calibration.start import pose_from_rays
 from panocal.calibration.result import Detection
 from panocal.errors import ParameterError
 from panocal.geometry.poses import T_from_R_t, T_from_rt, invert_T, transform

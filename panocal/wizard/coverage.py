@@ -10,7 +10,7 @@ Coverage of the mirror image
 
 Coverage of board tilt
     Each view's board pose is solved from its corners through the current model
-    (:func:`~panocal.calibration.fit.pose_from_rays`); its *tilt* is the angle between the board's
+    (:func:`~panocal.calibration.start.pose_from_rays`); its *tilt* is the angle between the board's
     normal and the ray to its centre, and the tilt's *direction* says which edge of the board is
     farther from the camera (top, right, bottom, left, as seen from the camera with the mirror's
     +z up). Tilt bins: facing (< ``tilt_edges_deg[0]``), then one bin per direction for each band
@@ -215,7 +215,7 @@ def board_tilt(model, board, corners_px: ArrayLike, ids: ArrayLike) -> tuple[flo
     >>> round(tilt), round(direction) % 360 in (0, 180)
     (20, True)
     """
-    from panocal.calibration.fit import pose_from_rays
+    from panocal.calibration.start import pose_from_rays
     from panocal.geometry.poses import T_from_rt
 
     q = check_shape(corners_px, "N,2", "corners_px")

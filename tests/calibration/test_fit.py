@@ -14,10 +14,9 @@ from panocal.calibration.fit import (
     _problem,
     check_free_set,
     fit_calibration,
-    init_gamma_from_lines,
-    pose_from_rays,
 )
 from panocal.calibration.result import Detection
+from panocal.calibration.start import init_gamma_from_lines, pose_from_rays
 from panocal.errors import ParameterError
 from panocal.geometry import T_from_rt, rt_from_T
 from panocal.synth.boards import board_points_px, random_board_poses
