@@ -56,7 +56,7 @@ from scipy.spatial import cKDTree
 
 from panocal.calibration.boards import Board, CharucoBoard, Checkerboard
 from panocal.calibration.result import Detection
-from panocal.errors import PanocalError, ParameterError
+from panocal.errors import ParameterError
 from panocal.models import HyperbolicCamera
 from panocal.panorama import PanoramaSpec, PerspectiveView, Unwarper, pixel_from_direction
 
@@ -1469,7 +1469,7 @@ def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], 
                 shown.append(view)
             c, ids, vmarks = _find_charuco(view, board)
             # the board's whole chessboard, unless what the view shows of it already reaches the rim
-            cut = len(ids) >= 3 and _reaches_rim(_pixel_from_view(U, c), model)
+            cut = len(ids) >= 3 and _reaches_rim(_pixel_from_view(U, c), ids, board, model)
             if len(ids) < n_all and whole_grid and not cut:
                 cc = _find_charuco_chessboard(view, board, refine=corner_refine != "none")
                 if cc is not None:
@@ -1659,7 +1659,7 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
                 return Detection(file=file, found=True, corners_px=q, ids=ids, method="raw")
     # a ChArUco board whose corners reach the mirror's rim is cut by it: its whole chessboard is not in
     # the image, and the search for it (findChessboardCornersSB, seconds per view) cannot succeed
-    rim_cut = not is_cb and best is not None and _reaches_rim(best.corners_px, model)
+    rim_cut = not is_cb and best is not None and _reaches_rim(best.corners_px, best.ids, board, model)
     # 2. perspective views around candidate regions
     cands: list[ViewCandidate] = []
     if model is not None:
@@ -1736,18 +1736,14 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
                      reason="; ".join(parts))
 
 
-def _reaches_rim(q: NDArray, model) -> bool:
-    """Whether corners ``q`` (N, 2, mirror-image px) come within 3 corner spacings of the model's rim
-    circle: a ChArUco board there runs on beyond the rim (its corners next to the rim are not found,
-    since their markers are cut, and the mirror squeezes the squares there)."""
-    r_rim = getattr(model, "rim_image_radius", None) if model is not None else None
-    try:
-        r_rim = float(r_rim) if r_rim is not None else None
-    except (TypeError, ValueError):
-        r_rim = None
+def _reaches_rim(q: NDArray, ids: NDArray, board: Board, model) -> bool:
+    """Whether corners ``q`` (N, 2, mirror-image px) of board ``ids`` come within 3 corner spacings of
+    the model's rim circle: a ChArUco board there runs on beyond the rim (its corners next to the rim
+    are not found, since their markers are cut, and the mirror squeezes the squares there)."""
+    r_rim = getattr(model, "rim_image_radius", None)
     if r_rim is None or not np.isfinite(r_rim) or len(q) < 3:
         return False
-    spacing = float(np.median(cKDTree(q).query(q, k=2)[0][:, 1]))
+    spacing = float(np.median(_neighbour_spacing(q, ids, board)))
     r = np.hypot(q[:, 0] - model.cx, q[:, 1] - model.cy)
     return bool(r.max() > r_rim - 3.0 * spacing)
 

@@ -441,8 +441,8 @@ def test_a_charuco_board_cut_by_the_rim_is_not_searched_for_whole(monkeypatch):
     monkeypatch.setattr(detect, "_find_charuco_chessboard", lambda *a, **k: calls.append(1) or real(*a, **k))
     det = detect.detect_board(images[0], s.board, model=model, circle=circle)  # a board half beyond the rim
     assert det.found and det.n_corners >= 12
-    assert detect._reaches_rim(det.corners_px, model)
+    assert detect._reaches_rim(det.corners_px, det.ids, s.board, model)
     assert calls == []
     whole = detect.detect_board(images[3], s.board, model=model, circle=circle)  # a whole board
     assert whole.found and whole.n_corners == len(s.board.object_points())
-    assert not detect._reaches_rim(whole.corners_px, model)
+    assert not detect._reaches_rim(whole.corners_px, whole.ids, s.board, model)
