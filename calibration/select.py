@@ -32,6 +32,7 @@ from typing import Callable
 
 import numpy as np
 
+from panocal.calibration import families
 from panocal.calibration.boards import Board
 from panocal.calibration.fit import (
     DIST_NAMES, OFFSET_NAMES, TILT_NAMES, FitOptions, FitState, MirrorPrior, _Fitter, _Layout, _problem,
@@ -190,7 +191,7 @@ class _Candidate:
         self.errors = held_out_errors(state, folds) if state is not None and result.model is not None else {}
         self.cv = _capped_rms(self.errors, self.errors)
         self.bic = _bic(result) if result.model is not None else None
-        self.unphysical = result.model is not None and not result.ok and "describe no mirror" in result.message
+        self.unphysical = result.model is not None and bool(families.physical_problems(result.model))
         z = {}
         for t in options.terms:
             for n in TERM_PARAMS[t]:
