@@ -11,6 +11,11 @@ from panocal.testing import FIXTURES, SHARED  # noqa: F401  (the test data)
 # progress lines to the output a test reads (one-line errors). Tests of the progress lines set
 # their own interval.
 os.environ.setdefault("PANOCAL_PROGRESS_S", "3600")
+# A terminal's width ($COLUMNS, which pytest-xdist's workers and many shells export) would make the
+# commands the tests run wrap their piped output at that width; the tests read it as a user's pipe
+# or log file gets it (no width asked for). Tests of a width set their own.
+os.environ.pop("COLUMNS", None)
+os.environ.pop("LINES", None)
 
 
 @pytest.fixture
@@ -46,3 +51,12 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip_hw)
         if "slow" in item.keywords and in_ci:
             item.add_marker(skip_slow)
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto`` (the default, pyproject's addopts) runs the tests in one worker process per core
+    (pytest-xdist), except a run of the hardware tests (``--hardware`` or ``-m hardware``): their
+    prompts ask the person at the rig on this terminal, which a worker process does not have."""
+    if config.getoption("--hardware") or "hardware" in (config.getoption("markexpr") or ""):
+        return 0
+    return None
