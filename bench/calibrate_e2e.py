@@ -233,10 +233,19 @@ def panocal_stages(files: list[str], board_spec: str) -> dict:
                     "chosen": (res.selection or {}).get("chosen", "") if getattr(res, "selection", None) else ""}
 
 
+def _user_env() -> dict:
+    """This process's environment as a user's shell has it: Python caches the modules' bytecode
+    (a ``PYTHONDONTWRITEBYTECODE`` set here, as on some CI machines, would make every command
+    compile its modules again; the first of ``--repeat`` runs writes the cache)."""
+    env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
+
+
 def panocal_command(files: list[str], board_spec: str, out: Path, jobs: int | None) -> dict:
     """``panocal calibrate`` as a subprocess: wall time (s), exit code, the error line."""
     exe = Path(sys.executable).parent / "panocal"
-    env = dict(os.environ)
+    env = _user_env()
     if jobs:
         env["PANOCAL_JOBS"] = str(jobs)
     t = time.perf_counter()
@@ -252,7 +261,8 @@ def opencv_command(files: list[str], board: tuple[int, int, float], out: Path) -
     cols, rows, square = board
     t = time.perf_counter()
     r = subprocess.run([sys.executable, __file__, "--opencv-pipeline", "--pattern", f"{cols}x{rows}",
-                        "--square", str(square), "-o", str(out), *files], capture_output=True, text=True)
+                        "--square", str(square), "-o", str(out), *files], capture_output=True, text=True,
+                       env=_user_env())
     wall = time.perf_counter() - t
     if r.returncode != 0:
         raise RuntimeError(f"OpenCV pipeline failed: {r.stderr.strip()[-300:]}")

@@ -23,7 +23,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Iterable
 
-import numpy as np
 from numpy.typing import NDArray
 
 from panocal.calibration.boards import Board, Checkerboard

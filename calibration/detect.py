@@ -52,9 +52,9 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from panocal.calibration.boards import Board, CharucoBoard, Checkerboard
+from panocal.calibration.neighbours import components, kmeans, nearest, pairs_within
 from panocal.calibration.result import Detection
 from panocal.errors import ParameterError
 from panocal.models import HyperbolicCamera
@@ -209,22 +209,32 @@ def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triple
     n = np.stack([gx[ok] / m[ok], gy[ok] / m[ok]], axis=-1)
     density = len(p) / n_total
     rng = np.random.default_rng(0)
-    i, j, k = rng.integers(0, len(p), size=(3, n_triples))
-    a, b, cc = p[i], p[j], p[k]
-    den = 2 * (a[:, 0] * (b[:, 1] - cc[:, 1]) + b[:, 0] * (cc[:, 1] - a[:, 1]) + cc[:, 0] * (a[:, 1] - b[:, 1]))
-    ok = np.abs(den) > 1e-6
-    a, b, cc, den, i, j, k = a[ok], b[ok], cc[ok], den[ok], i[ok], j[ok], k[ok]
-    na, nb, nc = (np.sum(v * v, axis=1) for v in (a, b, cc))
-    ux = (na * (b[:, 1] - cc[:, 1]) + nb * (cc[:, 1] - a[:, 1]) + nc * (a[:, 1] - b[:, 1])) / den
-    uy = (na * (cc[:, 0] - b[:, 0]) + nb * (a[:, 0] - cc[:, 0]) + nc * (b[:, 0] - a[:, 0])) / den
-    c = np.stack([ux, uy], axis=-1)
-    r = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
-    # a catadioptric mirror is centred in the image, give or take a quarter of its shorter side
-    good = (r >= r_min) & (np.hypot(ux - (w - 1) / 2, uy - (h - 1) / 2) <= 0.25 * min(h, w))
-    for idx, pt in ((i, a), (j, b), (k, cc)):  # the edges' normals must point at the centre
-        v = pt - c
-        good &= np.abs(v[:, 0] * n[idx, 0] + v[:, 1] * n[idx, 1]) > 0.97 * np.hypot(v[:, 0], v[:, 1])
-    c, r = c[good], r[good]
+    i_all, j_all, k_all = rng.integers(0, len(p), size=(3, n_triples))
+    cs, rs, found = [], [], 0
+    # the triples in order, a block at a time, until max_hypotheses circles pass: the same first
+    # max_hypotheses as testing all of them at once, without the work on the rest
+    for b0 in range(0, n_triples, 25_000):
+        i, j, k = i_all[b0:b0 + 25_000], j_all[b0:b0 + 25_000], k_all[b0:b0 + 25_000]
+        a, b, cc = p[i], p[j], p[k]
+        den = 2 * (a[:, 0] * (b[:, 1] - cc[:, 1]) + b[:, 0] * (cc[:, 1] - a[:, 1]) + cc[:, 0] * (a[:, 1] - b[:, 1]))
+        ok = np.abs(den) > 1e-6
+        a, b, cc, den, i, j, k = a[ok], b[ok], cc[ok], den[ok], i[ok], j[ok], k[ok]
+        na, nb, nc = (np.sum(v * v, axis=1) for v in (a, b, cc))
+        ux = (na * (b[:, 1] - cc[:, 1]) + nb * (cc[:, 1] - a[:, 1]) + nc * (a[:, 1] - b[:, 1])) / den
+        uy = (na * (cc[:, 0] - b[:, 0]) + nb * (a[:, 0] - cc[:, 0]) + nc * (b[:, 0] - a[:, 0])) / den
+        c = np.stack([ux, uy], axis=-1)
+        r = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
+        # a catadioptric mirror is centred in the image, give or take a quarter of its shorter side
+        good = (r >= r_min) & (np.hypot(ux - (w - 1) / 2, uy - (h - 1) / 2) <= 0.25 * min(h, w))
+        for idx, pt in ((i, a), (j, b), (k, cc)):  # the edges' normals must point at the centre
+            v = pt - c
+            good &= np.abs(v[:, 0] * n[idx, 0] + v[:, 1] * n[idx, 1]) > 0.97 * np.hypot(v[:, 0], v[:, 1])
+        cs.append(c[good])
+        rs.append(r[good])
+        found += int(good.sum())
+        if found >= max_hypotheses:
+            break
+    c, r = np.concatenate(cs), np.concatenate(rs)
     if not len(r):
         return []
     if len(r) > max_hypotheses:
@@ -240,10 +250,12 @@ def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triple
         def chunk(k0: int) -> None:  # each chunk writes its own slice
             cc, rr = c[k[k0:k0 + 128]], r[k[k0:k0 + 128]]
             vx, vy = pts[None, :, 0] - cc[:, 0:1], pts[None, :, 1] - cc[:, 1:2]
-            dist = np.hypot(vx, vy)
-            # the gradient test only for the few point-circle pairs within tol
-            i, j = np.nonzero(np.abs(dist - rr[:, None]) < tol)
-            aligned = np.abs(vx[i, j] * nrm[j, 0] + vy[i, j] * nrm[j, 1]) > 0.97 * dist[i, j]
+            d2 = vx * vx + vy * vy
+            # |dist - r| < tol on squares (r >= r_min > tol), and the gradient test only for the
+            # few point-circle pairs that pass
+            i, j = np.nonzero((d2 > ((rr - tol) ** 2)[:, None]) & (d2 < ((rr + tol) ** 2)[:, None]))
+            vi, vj = vx[i, j], vy[i, j]
+            aligned = np.abs(vi * nrm[j, 0] + vj * nrm[j, 1]) > 0.97 * np.sqrt(d2[i, j])
             cnt = np.bincount(i[aligned], minlength=len(cc))
             ox, oy = cc[:, 0:1] + rr[:, None] * np.cos(t), cc[:, 1:2] + rr[:, None] * np.sin(t)
             frac = ((ox >= 0) & (ox <= w - 1) & (oy >= 0) & (oy <= h - 1)).mean(axis=1)
@@ -625,8 +637,7 @@ def _neighbour_spacing(q: NDArray, ids: NDArray, board: Board) -> NDArray:
     if len(ids) < 2:
         return np.full(len(ids), 10.0)
     obj = board.object_points()[ids, :2]
-    tree = cKDTree(obj)
-    dd, jj = tree.query(obj, k=min(5, len(obj)))
+    dd, jj = nearest(obj, min(5, len(obj)))
     near = np.abs(dd[:, 1:] - board.square) < 0.25 * board.square
     dist = np.linalg.norm(q[jj[:, 1:]] - q[:, None], axis=-1)
     dist = np.where(near, dist, np.inf)
@@ -1035,9 +1046,7 @@ class ViewCandidate:
         whose saddle points chain into the clutter next to it gets a view of its own."""
         if self.dirs is None or len(self.dirs) < 4 * k:
             return []
-        from scipy.cluster.vq import kmeans2
-
-        _, lab = kmeans2(self.dirs, k, minit="++", seed=np.random.default_rng(0))
+        _, lab = kmeans(self.dirs, k, seed=0)
         out = []
         for j in range(k):
             sub = self.dirs[lab == j]
@@ -1075,11 +1084,9 @@ def _clusters(p: NDArray, min_points: int, same_scale: bool = False) -> list[NDA
     factor of two, so that a board's grid does not merge with the dense clutter next to it."""
     if len(p) < max(min_points, 4):
         return []
-    tree = cKDTree(p)
-    k = min(4, len(p))
-    dd, _ = tree.query(p, k=k)
+    dd, _ = nearest(p, min(4, len(p)))
     nn = dd[:, -1]  # distance to the 3rd neighbour: one grid step inside a grid
-    pairs = tree.query_pairs(r=float(np.percentile(nn, 90)) * 1.6 + 1e-9, output_type="ndarray")
+    pairs = pairs_within(p, float(np.percentile(nn, 90)) * 1.6 + 1e-9)
     if len(pairs) == 0:
         return []
     dist = np.linalg.norm(p[pairs[:, 0]] - p[pairs[:, 1]], axis=1)
@@ -1088,12 +1095,7 @@ def _clusters(p: NDArray, min_points: int, same_scale: bool = False) -> list[NDA
     if same_scale:
         keep &= hi <= 2.0 * lo
     pairs = pairs[keep]
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    n = len(p)
-    adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, labels = connected_components(adj, directed=False)
+    labels = components(len(p), pairs)
     counts = np.bincount(labels)
     order = np.argsort(-counts)
     return [np.flatnonzero(labels == lab) for lab in order if counts[lab] >= min_points]
@@ -1137,7 +1139,7 @@ def _view_for_directions(model, d: NDArray, n_points: int, *, square_px: float =
         return None
     t = v[:, :2] / v[:, 2:3]
     t_max = float(np.abs(t).max())
-    step = float(np.median(cKDTree(t).query(t, k=2)[0][:, 1])) if len(t) >= 2 else 0.02
+    step = float(np.median(nearest(t, 2)[0][:, 1])) if len(t) >= 2 else 0.02
     t_half = margin * t_max + pad_steps * step
     t_half = float(np.clip(t_half, math.tan(math.radians(6)), math.tan(math.radians(70))))
     res = _local_resolution(model, axis)
@@ -1205,7 +1207,7 @@ def _grid_points(p: NDArray) -> NDArray:
     same distance -- as every corner of a grid has, except the grid's own four corners."""
     if len(p) < 5:
         return np.zeros(len(p), bool)
-    _, nb = cKDTree(p).query(p, k=5)
+    _, nb = nearest(p, 5)
     v = p[nb[:, 1:]] - p[:, None]  # (M, 4, 2)
     ln = np.linalg.norm(v, axis=-1)
     s = v[:, :, None, :] + v[:, None, :, :]  # (M, 4, 4, 2): zero for an opposite pair

@@ -18,9 +18,10 @@ The procedure:
 1. initialisation without a user guess: the principal point from the mirror's rim circle (or the
    image centre); gamma from the board's lines with Mei's line-image method at xi = 1; each board's
    pose from a homography between the board plane and the lifted rays;
-2. ``scipy.optimize.least_squares`` on reprojection error with a sparse Jacobian
-   (``jac_sparsity``: the intrinsics touch every residual, a pose only its own view's) and a robust
-   loss; a multi-start over xi when the first start fails;
+2. Levenberg-Marquardt (:mod:`panocal.calibration.lm`) on the reprojection error with the analytic
+   Jacobian (the intrinsics touch every residual, a pose only its own view's: each step goes
+   through the Schur complement on the intrinsics) and a robust loss; a multi-start over xi when
+   the first start fails;
 3. rejection of outlier corners and of views whose error is far above the others, each with a
    reason, then a final fit without the robust loss on what remains;
 4. 1-sigma uncertainties from the covariance ``s² (JᵀJ)⁻¹`` at the solution, propagated to the
@@ -38,16 +39,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
-from scipy.sparse import csr_matrix, diags
-from scipy.spatial.transform import Rotation
 
-from panocal.calibration import families
+from panocal.calibration import families, lm
 from panocal.calibration.boards import Board
+from panocal.calibration.lm import BlockJacobian
 from panocal.calibration.result import CalibResult, Detection, ViewResult
 from panocal.calibration.start import init_gamma_from_lines, pose_from_rays
 from panocal.errors import ParameterError
-from panocal.geometry import T_from_rt
+from panocal.geometry import R_from_rotvec, T_from_rt
 from panocal.models import (
     CameraModel, HyperbolicCamera, ParaboloidCamera, UnifiedCamera, unified_from_hyperbolic,
 )
@@ -312,7 +311,7 @@ class _Fitter:
             return self._projected[1]
         x_i, poses = x[: self.n_i], x[self.n_i:].reshape(self.n_v, 6)
         model = self.model(x_i)
-        R = Rotation.from_rotvec(poses[:, :3]).as_matrix()
+        R = R_from_rotvec(poses[:, :3])
         view = self.prob.view
         p = np.einsum("nij,nj->ni", R[view], self.prob.P) + poses[view, 3:]
         if model.central:
@@ -351,8 +350,7 @@ class _Fitter:
         s = math.sqrt(1.0 - xi * xi) if self.pinhole else 1.0
         f = gamma / s
         view = self.prob.view
-        rot = Rotation.from_rotvec(poses[:, :3])
-        R = rot.as_matrix()
+        R = R_from_rotvec(poses[:, :3])
         RP = np.einsum("nij,nj->ni", R[view], self.prob.P)
         p = RP + poses[view, 3:]
         N = len(p)
@@ -444,7 +442,7 @@ class _Fitter:
         """
         n_i = self.n_i
         x_i, poses = x[:n_i], x[n_i:].reshape(self.n_v, 6)
-        R = Rotation.from_rotvec(poses[:, :3]).as_matrix()
+        R = R_from_rotvec(poses[:, :3])
         view = self.prob.view
         RP = np.einsum("nij,nj->ni", R[view], self.prob.P)
         p = RP + poses[view, 3:]
@@ -504,22 +502,24 @@ class _Fitter:
         Jp[bad] = 0.0
         return self._csr(np.nan_to_num(np.concatenate([Ji, Jp], axis=2).ravel()))
 
-    def _csr(self, data: NDArray):
-        """A (2N, n) CSR matrix with the Jacobian's pattern: every row holds the n_i intrinsic
-        columns, then its view's 6 pose columns (already in increasing column order)."""
-
-        n_i, view = self.n_i, self.prob.view
-        N = len(view)
-        if self._pattern is None:
-            cols = np.concatenate([np.broadcast_to(np.arange(n_i), (N, n_i)),
-                                   n_i + 6 * view[:, None] + np.arange(6)[None, :]], axis=1)  # (N, n_i + 6)
-            self._pattern = (np.repeat(cols, 2, axis=0).ravel(), np.arange(2 * N + 1) * (n_i + 6))
-        indices, indptr = self._pattern
-        return csr_matrix((data, indices, indptr), shape=(2 * N, n_i + 6 * self.n_v))
+    def _csr(self, data: NDArray) -> BlockJacobian:
+        """The (2N, n) Jacobian from its rows' values ``data`` (2N (n_i + 6),): every row holds the
+        n_i intrinsic columns, then its view's 6 pose columns."""
+        view = self.prob.view
+        return BlockJacobian(np.asarray(data, dtype=float).reshape(2 * len(view), self.n_i + 6), np.repeat(view, 2),
+                             n_i=self.n_i, n_blocks=self.n_v, b=6)
 
     def sparsity(self):
-        """The Jacobian's pattern, for scipy's finite differences (``jac_sparsity``)."""
-        return self._csr(np.ones(2 * len(self.prob.view) * (self.n_i + 6), dtype=np.int8))
+        """The Jacobian's pattern as a scipy sparse matrix, for scipy's finite differences
+        (``jac_sparsity``)."""
+        n_i, view = self.n_i, self.prob.view
+        N = len(view)
+        cols = np.concatenate([np.broadcast_to(np.arange(n_i), (N, n_i)),
+                               n_i + 6 * view[:, None] + np.arange(6)[None, :]], axis=1)  # (N, n_i + 6)
+        indices, indptr = np.repeat(cols, 2, axis=0).ravel(), np.arange(2 * N + 1) * (n_i + 6)
+        from scipy.sparse import csr_matrix
+
+        return csr_matrix((np.ones(len(indices), dtype=np.int8), indices, indptr), shape=(2 * N, n_i + 6 * self.n_v))
 
     def bounds(self):
         lo = np.full(self.n_i + 6 * self.n_v, -np.inf)
@@ -536,83 +536,25 @@ class _Fitter:
         return lo, hi
 
     def solve(self, x0: NDArray, loss: str, f_scale: float, max_nfev: int | None = None):
+        """Minimise the reprojection error (robust ``loss`` of scale ``f_scale`` px) from ``x0``
+        within :meth:`bounds`: :func:`panocal.calibration.lm.solve` on the analytic Jacobian (a
+        step through the Schur complement on the intrinsics), or, for the finite-difference mode
+        (``FitOptions(jacobian="numeric")``, for cross-checking), scipy's ``least_squares`` with the
+        Jacobian's sparsity pattern."""
         lo, hi = self.bounds()
         x0 = np.clip(x0, lo + 1e-12, hi - 1e-12)
-        # the analytic sparse Jacobian for central models; for a non-central one (or on request)
-        # finite differences grouped by the sparsity pattern (jac_sparsity: the intrinsics touch
-        # every residual, a pose only its own view's). A tight LSMR tolerance makes each
-        # trust-region step exact enough to converge in a few steps.
         if self.jac_mode != "analytic":
+            from scipy.optimize import least_squares
+
             return least_squares(self.residuals, x0, bounds=(lo, hi), loss=loss, f_scale=f_scale, x_scale="jac",
                                  method="trf", tr_solver="lsmr", tr_options={"atol": 1e-10, "btol": 1e-10},
                                  max_nfev=max_nfev, jac_sparsity=self.sparsity())
         jac = self.jacobian if self.central else self.jacobian_noncentral
-        J0 = jac(x0)
-        W = self._preconditioner(J0, lo, hi)
-        # unit columns: the bounded coordinates are only rescaled, so their bounds stay box bounds
-        s = 1.0 / np.maximum(np.sqrt(np.asarray((J0 @ W).power(2).sum(axis=0))).ravel(), 1e-300)
-        W = W @ diags(s)
-        y_lo, y_hi = (lo - x0) / s, (hi - x0) / s
-        # J W is nearly orthonormal, so one scale suits every coordinate: the residual's norm lets
-        # the first trust-region step be the whole Gauss-Newton step (scipy's default radius of 1
-        # would allow 1 px of change, doubled step by step)
-        r0 = np.linalg.norm(self.residuals(x0))
-        to_x = lambda y: x0 + W @ y  # noqa: E731
-        res = least_squares(lambda y: self.residuals(to_x(y)), np.zeros_like(x0), jac=lambda y: jac(to_x(y)) @ W,
-                            bounds=(y_lo, y_hi), loss=loss, f_scale=f_scale, x_scale=max(r0, 1.0), method="trf",
-                            tr_solver="lsmr", tr_options={"atol": 1e-10, "btol": 1e-10}, max_nfev=max_nfev)
-        res.x = to_x(res.x)
-        res.jac = jac(res.x)  # in the optimiser's own coordinates, for the covariance
-        return res
+        # a robust solve only finds the outliers for the plain least squares that follows: its
+        # slow reweighting tail (cost changes of 1e-7 per step) is not worth following
+        ftol = 1e-8 if loss == "linear" else 1e-6
+        return lm.solve(self.residuals, jac, x0, lo, hi, loss=loss, f_scale=f_scale, max_nfev=max_nfev, ftol=ftol)
 
-    def _preconditioner(self, J0, lo: NDArray, hi: NDArray):
-        """The change of variables x = x0 + M y that makes the Jacobian nearly orthonormal.
-
-        Gram-Schmidt by blocks on the columns of J0 (the Schur complement of bundle adjustment,
-        as a change of variables): each board pose is whitened by the inverse Cholesky factor of
-        its 6x6 block of J^T J (rotation and translation of a board are strongly correlated);
-        the intrinsics move every pose by its least-squares response -(J_p^T J_p)^-1 J_p^T J_i, so
-        their columns become orthogonal to the poses'; the unbounded intrinsics are whitened by
-        the Schur complement; the bounded ones (xi, gamma, the tilt) keep their own coordinate
-        (a unit row of M) so that their box bounds stay box bounds, and are made orthogonal to the
-        rest. LSMR then needs a handful of inner iterations per trust-region step instead of
-        dozens. J M keeps J's sparsity: a pose column still touches its own view only.
-        """
-        n_i, n = self.n_i, self.n_i + 6 * self.n_v
-        # every row of J0 (CSR, made by _csr) holds the n_i intrinsic columns, then its view's 6 pose
-        # columns: the blocks come straight from its data
-        rows = J0.data.reshape(-1, n_i + 6)
-        Ji, Jp = rows[:, :n_i], rows[:, n_i:]
-        row_view = np.repeat(self.prob.view, 2)
-        B = np.zeros((self.n_v, 6, 6))
-        np.add.at(B, row_view, Jp[:, :, None] * Jp[:, None, :])
-        A = np.zeros((self.n_v, 6, n_i))
-        np.add.at(A, row_view, Jp[:, :, None] * Ji[:, None, :])
-        tr = np.trace(B, axis1=1, axis2=2)
-        B += (1e-9 * tr / 6)[:, None, None] * np.eye(6) + 1e-12 * np.eye(6)
-        C = -np.linalg.solve(B, A).reshape(6 * self.n_v, n_i)
-        Wp = np.swapaxes(np.linalg.inv(np.linalg.cholesky(B)), 1, 2)
-        S = Ji.T @ Ji + np.einsum("vki,vkj->ij", A, C.reshape(self.n_v, 6, n_i))
-        bnd = np.isfinite(lo[:n_i]) | np.isfinite(hi[:n_i])
-        u, bd = np.flatnonzero(~bnd), np.flatnonzero(bnd)
-        Mi = np.eye(n_i)
-        if u.size:
-            Suu = S[np.ix_(u, u)] + 1e-12 * np.trace(S[np.ix_(u, u)]) * np.eye(u.size)
-            try:
-                Mi[np.ix_(u, u)] = np.linalg.inv(np.linalg.cholesky(Suu)).T
-                Mi[np.ix_(u, bd)] = -np.linalg.solve(Suu, S[np.ix_(u, bd)])
-            except np.linalg.LinAlgError:  # singular (an undetermined parameter): no whitening
-                pass
-        Ci = C @ Mi
-        rr = [np.repeat(np.arange(n_i), n_i), np.repeat(np.arange(n_i, n), n_i)]
-        cc = [np.tile(np.arange(n_i), n_i), np.tile(np.arange(n_i), 6 * self.n_v)]
-        vv = [Mi.ravel(), Ci.ravel()]
-        base = n_i + 6 * np.arange(self.n_v)[:, None, None]           # the 6x6 blocks of W_p
-        shape = (self.n_v, 6, 6)
-        rr.append(np.broadcast_to(base + np.arange(6)[None, :, None], shape).ravel())
-        cc.append(np.broadcast_to(base + np.arange(6)[None, None, :], shape).ravel())
-        vv.append(Wp.ravel())
-        return csr_matrix((np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))), shape=(n, n))
 
 def _problem(detections: list[Detection], board: Board, keep: list[int], inliers: dict[int, NDArray]) -> _Problem:
     P_all = board.object_points()
@@ -645,7 +587,12 @@ def lsq_covariance(jac, r: NDArray) -> NDArray:
     """(n, n) covariance of a least-squares estimate: s² (JᵀJ)⁻¹ with s² = |r|² / (m - n), from the
     Jacobian (m, n) (dense or sparse) and the residuals (m,) at the optimum; NaN where singular."""
     m, n = jac.shape
-    JtJ = (jac.T @ jac).toarray() if hasattr(jac, "toarray") else np.asarray(jac).T @ np.asarray(jac)
+    if isinstance(jac, BlockJacobian):
+        JtJ = jac.T @ jac
+    elif hasattr(jac, "toarray"):  # scipy sparse
+        JtJ = (jac.T @ jac).toarray()
+    else:
+        JtJ = np.asarray(jac).T @ np.asarray(jac)
     s2 = float(np.sum(np.square(r)) / max(m - n, 1))
     try:
         return s2 * np.linalg.inv(JtJ)

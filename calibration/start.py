@@ -12,9 +12,9 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from panocal.calibration.boards import Board, Checkerboard
+from panocal.geometry import rotvec_from_R
 
 __all__ = ["init_gamma_from_lines", "pose_from_rays"]
 
@@ -95,4 +95,4 @@ def pose_from_rays(P_board: NDArray, d: NDArray) -> NDArray | None:
         R = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
     if not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
         return None
-    return np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])
+    return np.concatenate([rotvec_from_R(R), t])

@@ -3,17 +3,77 @@
 ``T_a_b`` is a (4, 4) homogeneous matrix mapping points from frame b into frame a:
 ``p_a = transform(T_a_b, p_b)``, and ``T_a_c = T_a_b @ T_b_c``. ``rt_a_b`` is the same pose as a (6,)
 vector (Rodrigues rotation vector in rad, then translation in m), the form optimisers use.
+
+The rotation vector <-> matrix conversions are numpy's own (:func:`R_from_rotvec`,
+:func:`rotvec_from_R`), not scipy's ``Rotation``: importing ``scipy.spatial`` takes 0.3 s, a fifth
+of ``panocal calibrate``'s start (docs/maths.md §0 has the conventions).
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 from panocal.errors import check_shape
 
-__all__ = ["T_from_R_t", "T_from_rt", "invert_T", "rot_x", "rot_y", "rot_z", "rotate", "rt_from_T", "transform"]
+__all__ = ["R_from_rotvec", "T_from_R_t", "T_from_rt", "invert_T", "rot_x", "rot_y", "rot_z", "rotate",
+           "rotvec_from_R", "rt_from_T", "transform"]
+
+
+def R_from_rotvec(w: ArrayLike) -> NDArray:
+    """(..., 3, 3) rotation matrices from rotation vectors ``w`` (..., 3), rad (Rodrigues' formula:
+    the axis w/|w|, the angle |w|, counter-clockwise; series near 0)."""
+    w = np.asarray(w, dtype=float)
+    th2 = np.sum(w * w, axis=-1)
+    th = np.sqrt(th2)
+    small = th < 1e-4
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = np.where(small, 1.0 - th2 / 6.0 + th2 * th2 / 120.0, np.sin(th) / th)
+        b = np.where(small, 0.5 - th2 / 24.0 + th2 * th2 / 720.0, (1.0 - np.cos(th)) / th2)
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def rotvec_from_R(R: ArrayLike) -> NDArray:
+    """(..., 3) rotation vectors (rad, angle in [0, pi]) of rotation matrices ``R`` (..., 3, 3).
+
+    Through the unit quaternion, computed from the largest of the diagonal and the trace
+    (Shepperd's method): accurate near pi too. A matrix that is not exactly orthonormal gives the
+    vector of its nearest rotation (in the Frobenius norm, through its SVD)."""
+    R = np.asarray(R, dtype=float)
+    U, _, Vt = np.linalg.svd(R.reshape(-1, 3, 3))
+    U[:, :, 2] *= np.sign(np.linalg.det(U @ Vt))[:, None]
+    r = U @ Vt
+    n = len(r)
+    diag = np.stack([r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]], axis=1)
+    trace = diag.sum(axis=1)
+    choice = np.argmax(np.concatenate([diag, trace[:, None]], axis=1), axis=1)
+    q = np.empty((n, 4))                                   # (x, y, z, w)
+    rows = np.arange(n)
+    m = choice == 3
+    q[m, 0] = r[m, 2, 1] - r[m, 1, 2]
+    q[m, 1] = r[m, 0, 2] - r[m, 2, 0]
+    q[m, 2] = r[m, 1, 0] - r[m, 0, 1]
+    q[m, 3] = 1.0 + trace[m]
+    i = choice[~m]
+    j, k = (i + 1) % 3, (i + 2) % 3
+    rr = rows[~m]
+    qm = np.empty((len(rr), 4))
+    qm[np.arange(len(rr)), i] = 1.0 - trace[~m] + 2.0 * r[rr, i, i]
+    qm[np.arange(len(rr)), j] = r[rr, j, i] + r[rr, i, j]
+    qm[np.arange(len(rr)), k] = r[rr, k, i] + r[rr, i, k]
+    qm[:, 3] = r[rr, k, j] - r[rr, j, k]
+    q[~m] = qm
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q = np.where(q[:, 3:4] < 0, -q, q)                    # w >= 0: the angle in [0, pi]
+    v, qw = q[:, :3], q[:, 3]
+    s = np.linalg.norm(v, axis=1)
+    angle = 2.0 * np.arctan2(s, qw)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(s > 1e-12, angle / s, 2.0 / np.maximum(qw, 1e-300))  # 2 v / w near 0
+    return (v * scale[:, None]).reshape(R.shape[:-2] + (3,))
 
 
 def T_from_R_t(R: ArrayLike, t: ArrayLike) -> NDArray:
@@ -31,14 +91,14 @@ def T_from_R_t(R: ArrayLike, t: ArrayLike) -> NDArray:
 def T_from_rt(rt: ArrayLike) -> NDArray:
     """(..., 4, 4) from (..., 6) [rotation vector (rad), translation (m)]."""
     rt = check_shape(rt, "...,6", "rt")
-    R = Rotation.from_rotvec(rt[..., :3].reshape(-1, 3)).as_matrix().reshape(rt.shape[:-1] + (3, 3))
+    R = R_from_rotvec(rt[..., :3])
     return T_from_R_t(R, rt[..., 3:])
 
 
 def rt_from_T(T: ArrayLike) -> NDArray:
     """(..., 6) [rotation vector (rad), translation (m)] from (..., 4, 4)."""
     T = check_shape(T, "...,4,4", "T")
-    r = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_rotvec().reshape(T.shape[:-2] + (3,))
+    r = rotvec_from_R(T[..., :3, :3])
     return np.concatenate([r, T[..., :3, 3]], axis=-1)
 
 
