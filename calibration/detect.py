@@ -265,9 +265,10 @@ def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triple
         return out
 
     every = np.arange(len(r))
-    if len(r) > 4 * RIM_RESCORED and len(p) > 4 * 1000:
-        # on every 4th edge point first; the best RIM_RESCORED hypotheses again on all of them
-        coarse = scored(every, p[::4], n[::4])
+    step = len(p) // RIM_COARSE_EDGES
+    if len(r) > 2 * RIM_RESCORED and step >= 2:
+        # on about RIM_COARSE_EDGES edge points first; the best RIM_RESCORED hypotheses again on all
+        coarse = scored(every, p[::step], n[::step])
         best = np.sort(np.argsort(-coarse, kind="stable")[:RIM_RESCORED])
         scores = np.full(len(r), -np.inf)
         scores[best] = scored(best, p, n)
@@ -282,8 +283,10 @@ def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triple
     return out
 
 
-#: Rim hypotheses scored on all the edge points, the best of a first scoring on a quarter of them.
+#: Rim hypotheses scored on all the edge points, the best of a first scoring on about
+#: RIM_COARSE_EDGES of them (evenly spaced in the image's edge order).
 RIM_RESCORED = 200
+RIM_COARSE_EDGES = 750
 
 
 def _masked_median(a: NDArray, valid: NDArray, min_count: int) -> NDArray:
