@@ -787,8 +787,7 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
         x_full = np.concatenate([x[: fitter.n_i], _poses_for(fitter, x, full)])
         r_full = (ffit.project(x_full) - full.q)
         e = np.linalg.norm(r_full, axis=1)
-        sigma = 1.4826 * np.median(np.abs(r_full[np.isfinite(r_full)])) if np.isfinite(r_full).any() else 1.0
-        thresh = options.outlier_px or max(1.0, 5.0 * sigma)
+        thresh = lm.outlier_threshold(r_full, options.outlier_px)
         for v, k in enumerate(full.det_index):
             sel = full.view == v
             ok_k = np.isfinite(e[sel]) & (e[sel] <= thresh)

@@ -41,7 +41,7 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["LOSSES", "BlockJacobian", "Solution", "solve"]
+__all__ = ["LOSSES", "BlockJacobian", "Solution", "difference_jacobian", "outlier_threshold", "solve"]
 
 
 def _rho(loss: str, z: NDArray) -> tuple[NDArray, NDArray, NDArray]:
@@ -100,18 +100,21 @@ class BlockJacobian:
         (n_blocks, b, b)."""
         D = self.data if w is None else self.data * np.sqrt(w)[:, None]
         n_i, b = self.n_i, self.b
+        D_i, D_p = D[:, :n_i], D[:, n_i:]
+        A_ii = D_i.T @ D_i
         if self.n_blocks == 0:
-            return D[:, :n_i].T @ D[:, :n_i], np.zeros((0, n_i, b)), np.zeros((0, b, b))
-        outer = np.zeros((self.n_blocks, D.shape[1], D.shape[1]))
+            return A_ii, np.zeros((0, n_i, b)), np.zeros((0, b, b))
+        A_ip = np.zeros((self.n_blocks, n_i, b))
+        A_pp = np.zeros((self.n_blocks, b, b))
         if len(D):
             order = np.argsort(self.block, kind="stable")
             blk = self.block[order]
             starts = np.flatnonzero(np.r_[True, blk[1:] != blk[:-1]])
-            Ds = D[order]
-            per = np.add.reduceat(Ds[:, :, None] * Ds[:, None, :], starts, axis=0)
-            outer[blk[starts]] = per
-        A_ii = outer[:, :n_i, :n_i].sum(axis=0)
-        return A_ii, outer[:, :n_i, n_i:], outer[:, n_i:, n_i:]
+            Di, Dp = D_i[order], D_p[order]
+            # per block: sums of the rows' outer products, (M, n_i, b) and (M, b, b) at most
+            A_ip[blk[starts]] = np.add.reduceat(Di[:, :, None] * Dp[:, None, :], starts, axis=0)
+            A_pp[blk[starts]] = np.add.reduceat(Dp[:, :, None] * Dp[:, None, :], starts, axis=0)
+        return A_ii, A_ip, A_pp
 
     def rmatvec(self, r: NDArray) -> tuple[NDArray, NDArray]:
         """Jᵀ r for (M,) ``r``: the global part (n_i,) and the blocks' (n_blocks, b)."""
@@ -291,3 +294,60 @@ def solve(fun: Callable[[NDArray], NDArray], jac: Callable[[NDArray], BlockJacob
                 break
     return Solution(x=x, fun=r, jac=J, cost=cost, success=status > 0, status=status, nfev=nfev, njev=njev,
                     message=message)
+
+
+def difference_jacobian(fun: Callable[[NDArray], NDArray], x: NDArray, r0: NDArray, *, n_i: int, n_blocks: int, b: int,
+                        row_block: NDArray, row_owner: NDArray, owner_columns: NDArray,
+                        step: NDArray | float = 1e-6) -> BlockJacobian:
+    """The :class:`BlockJacobian` of ``fun`` at ``x`` by forward differences, a few evaluations for
+    any number of blocks and owners.
+
+    The structure it relies on (the rig problem's): the unknowns are n_i global ones, then
+    ``n_blocks`` blocks of ``b``; residual row k depends on its block ``row_block[k]`` and, of the
+    global unknowns, only on those of its owner ``row_owner[k]`` (a camera), listed in row
+    ``owner_columns[row_owner[k]]`` (-1 pads). So one evaluation moves the j-th unknown of every
+    block at once (their rows are disjoint), and one the j-th global unknown of every owner at once:
+    ``b + owner_columns.shape[1]`` evaluations in all.
+
+    Parameters
+    ----------
+    fun : x (n,) -> residuals (M,).
+    x, r0 : (n,) the point and ``fun(x)`` (M,).
+    row_block, row_owner : (M,) int.
+    owner_columns : (n_owners, c) int, each owner's global columns (-1: none).
+    step : the difference step, a scalar or (n,) per unknown.
+    """
+    x = np.asarray(x, dtype=float)
+    h = np.broadcast_to(np.asarray(step, dtype=float), x.shape)
+    M = len(r0)
+    data = np.zeros((M, n_i + b))
+    base = n_i + b * np.arange(n_blocks)
+    for j in range(b):                          # the j-th unknown of every block
+        cols = base + j
+        xp = x.copy()
+        xp[cols] += h[cols]
+        data[:, n_i + j] = (fun(xp) - r0) / h[cols][row_block]
+    for j in range(owner_columns.shape[1]):     # the j-th global unknown of every owner
+        cols = owner_columns[:, j]
+        live = cols >= 0
+        if not live.any():
+            continue
+        xp = x.copy()
+        xp[cols[live]] += h[cols[live]]
+        d = fun(xp) - r0
+        col_of_row = cols[row_owner]
+        ok = col_of_row >= 0
+        data[np.flatnonzero(ok), col_of_row[ok]] = d[ok] / h[col_of_row[ok]]
+    return BlockJacobian(data, np.asarray(row_block), n_i=n_i, n_blocks=n_blocks, b=b)
+
+
+def outlier_threshold(r: NDArray, outlier_px: float | None = None) -> float:
+    """The residual (px) above which a corner is an outlier, after a robust round: ``outlier_px``
+    when given, else max(1 px, 5 robust sigmas), sigma = 1.4826 median |r| over the finite
+    residual components ``r`` (any shape, px). The single-camera fit and the rig fit use it alike."""
+    if outlier_px:
+        return float(outlier_px)
+    r = np.asarray(r, dtype=float)
+    fin = r[np.isfinite(r)]
+    sigma = 1.4826 * float(np.median(np.abs(fin))) if fin.size else 1.0
+    return max(1.0, 5.0 * sigma)

@@ -11,10 +11,13 @@ captures, each a mapping camera name -> board :class:`~panocal.calibration.resul
 3. Every camera pose (``T_rig_cam``, the reference camera's fixed), every board pose and,
    optionally, every camera's intrinsics (those its family names in ``rig_intrinsics``: a
    hyperbolic camera's f, cx, cy and b/a; a paraboloid's magnification, cx, cy; a unified
-   camera's gamma, cx, cy) are refined jointly by ``least_squares`` on the
-   reprojection error (a robust loss, then the outlier corners out, then plain least squares),
-   with the Jacobian's sparsity given: a camera's parameters touch only its own corners, a
-   board's only its own set's.
+   camera's gamma, cx, cy) are refined jointly by the calibration's Levenberg-Marquardt
+   (:func:`panocal.calibration.lm.solve`) on the reprojection error: a robust loss, then the
+   outlier corners out (:func:`panocal.calibration.lm.outlier_threshold`, as the single-camera fit),
+   then plain least squares. A camera's parameters touch only its own corners and a board's only its
+   own set's, so the Jacobian is a :class:`~panocal.calibration.lm.BlockJacobian` (the cameras'
+   parameters global, a block per set) taken by differences in a few evaluations
+   (:func:`panocal.calibration.lm.difference_jacobian`).
 4. The 1-sigma uncertainty of every camera's rotation (deg, about the rig axes) and centre (mm),
    from the covariance, relative to the reference camera (the gauge).
 
@@ -32,16 +35,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
-from scipy.spatial.transform import Rotation
 
+from panocal.calibration import lm
 from panocal.calibration.boards import Board, Checkerboard
 from panocal.calibration.fit import lsq_covariance
 from panocal.calibration.start import pose_from_rays
 from panocal.calibration.result import Detection
 from panocal.errors import ParameterError
-from panocal.geometry.poses import T_from_R_t, T_from_rt, invert_T, transform
+from panocal.geometry.poses import R_from_rotvec, T_from_R_t, T_from_rt, invert_T, transform
 
 __all__ = ["RigCalibResult", "calibrate_rig", "INTRINSICS", "rig_intrinsics"]
 
@@ -237,7 +238,8 @@ def _chain(names, single, reference, captures, board) -> tuple[dict[str, NDArray
 # ---------------------------------------------------------------------------------------------
 class _Problem:
     """Parameters: per non-reference camera (rotvec delta on its initial rotation, centre delta),
-    per set the same for the board, then per camera the intrinsics' deltas (optional)."""
+    then per camera the intrinsics' deltas (optional): the global unknowns; then per set the
+    board's (rotvec delta, centre delta): a block of 6 per set."""
 
     def __init__(self, names, models, captures, board, T0_cam: dict, T0_board: dict, reference, intrinsics: bool,
                  inliers: dict | None = None):
@@ -271,9 +273,18 @@ class _Problem:
         self.n_set_par = 6 * len(self.sets)
         # each camera's refined intrinsics (its family's), and where they start in x
         self.int_names = [rig_intrinsics(models[n]) if intrinsics else () for n in self.names]
-        self.int_offset = list(self.n_cam_par + self.n_set_par
+        self.int_offset = list(self.n_cam_par
                                + np.concatenate([[0], np.cumsum([len(t) for t in self.int_names])]).astype(int))
-        self.n = int(self.int_offset[-1])
+        self.n_glob = int(self.int_offset[-1])
+        self.n = self.n_glob + self.n_set_par
+        # each camera's global columns (its pose, then its intrinsics; -1 pads), for the Jacobian
+        own = []
+        for i, n in enumerate(self.names):
+            cols = list(range(6 * self.free_cams.index(n), 6 * self.free_cams.index(n) + 6)) if n != reference else []
+            own.append(cols + list(range(self.int_offset[i], self.int_offset[i + 1])))
+        width = max((len(c) for c in own), default=0)
+        self.owner_columns = np.array([c + [-1] * (width - len(c)) for c in own], dtype=int).reshape(len(own), width)
+        self._last: tuple[bytes, NDArray] | None = None
         self.scale_int = [self._int_scale(models[n], self.int_names[i]) for i, n in enumerate(self.names)]
 
     @staticmethod
@@ -287,13 +298,13 @@ class _Problem:
             T = np.array(self.T0_cam[n])
             if n != self.reference:
                 k = 6 * self.free_cams.index(n)
-                T[:3, :3] = Rotation.from_rotvec(x[k:k + 3]).as_matrix() @ T[:3, :3]
+                T[:3, :3] = R_from_rotvec(x[k:k + 3]) @ T[:3, :3]
                 T[:3, 3] = T[:3, 3] + x[k + 3:k + 6]
             T_cam.append(T)
-        xs = x[self.n_cam_par:self.n_cam_par + self.n_set_par].reshape(-1, 6)
+        xs = x[self.n_glob:self.n_glob + self.n_set_par].reshape(-1, 6)
         R0 = np.array([self.T0_board[s][:3, :3] for s in self.sets])
         t0 = np.array([self.T0_board[s][:3, 3] for s in self.sets])
-        Rb = Rotation.from_rotvec(xs[:, :3]).as_matrix() @ R0
+        Rb = R_from_rotvec(xs[:, :3]) @ R0
         return np.array(T_cam), T_from_R_t(Rb, t0 + xs[:, 3:])
 
     def model_of(self, x, i: int):
@@ -322,32 +333,23 @@ class _Problem:
         return out
 
     def residuals(self, x) -> NDArray:
+        key = np.asarray(x, dtype=float).tobytes()
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
         r = self.project(x) - self.q
-        return np.where(np.isfinite(r), r, 1e3).ravel()
+        r = np.where(np.isfinite(r), r, 1e3).ravel()
+        self._last = (key, r)
+        return r
 
-    def sparsity(self):
-        A = lil_matrix((2 * len(self.q), self.n), dtype=np.int8)
-        rows = np.arange(len(self.q))
-        for i, n in enumerate(self.names):
-            sel = rows[self.cam == i]
-            cols = []
-            if n != self.reference:
-                k = 6 * self.free_cams.index(n)
-                cols += list(range(k, k + 6))
-            cols += list(range(self.int_offset[i], self.int_offset[i + 1]))
-            for c in cols:
-                A[2 * sel, c] = 1
-                A[2 * sel + 1, c] = 1
-        for j in range(len(self.sets)):
-            sel = rows[self.set == j]
-            for c in range(self.n_cam_par + 6 * j, self.n_cam_par + 6 * j + 6):
-                A[2 * sel, c] = 1
-                A[2 * sel + 1, c] = 1
-        return A.tocsr()
+    def jacobian(self, x) -> lm.BlockJacobian:
+        """The residuals' Jacobian by forward differences (scipy's step: sqrt(eps) max(1, |x|))."""
+        return lm.difference_jacobian(self.residuals, x, self.residuals(x), n_i=self.n_glob,
+                                      n_blocks=len(self.sets), b=6, row_block=np.repeat(self.set, 2),
+                                      row_owner=np.repeat(self.cam, 2), owner_columns=self.owner_columns,
+                                      step=1.49e-8 * np.maximum(1.0, np.abs(x)))
 
     def solve(self, x0, loss: str):
-        return least_squares(self.residuals, x0, jac_sparsity=self.sparsity(), loss=loss, f_scale=1.0,
-                             method="trf", x_scale="jac", tr_solver="lsmr", tr_options={"atol": 1e-10, "btol": 1e-10})
+        return lm.solve(self.residuals, self.jacobian, x0, loss=loss, f_scale=1.0)
 
 
 def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, Detection]], board: Board, *,
@@ -427,8 +429,7 @@ def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, 
     # outliers out, then plain least squares
     r = (prob.project(x) - prob.q)
     e = np.linalg.norm(r, axis=1)
-    sigma = 1.4826 * np.median(np.abs(r[np.isfinite(r)])) if np.isfinite(r).any() else 1.0
-    thresh = outlier_px or max(1.0, 5.0 * sigma)
+    thresh = lm.outlier_threshold(r, outlier_px)
     inliers, rejected = {}, []
     start = 0
     for (s, name) in prob.keys:
@@ -440,9 +441,9 @@ def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, 
         inliers[(s, name)] = ok
     if rejected:  # the problem again without them, from the robust round's poses
         T_c, T_b = prob.pose_dicts(x)
-        x_int = x[prob.n_cam_par + prob.n_set_par:]
+        x_int = x[prob.n_cam_par:prob.n_glob]
         prob = _Problem(names, models, captures, board, T_c, T_b, reference, refine_intrinsics, inliers)
-        x = np.concatenate([np.zeros(prob.n_cam_par + prob.n_set_par), x_int])
+        x = np.concatenate([np.zeros(prob.n_cam_par), x_int, np.zeros(prob.n_set_par)])
     res = prob.solve(x, "linear")
     x = res.x
     r = prob.residuals(x)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
+from panocal.calibration import lm
 from panocal.calibration.lm import BlockJacobian, solve
 
 
@@ -112,3 +113,36 @@ def test_unknown_loss_is_named(rng):
     prob = _Similarity(rng)
     with pytest.raises(ValueError, match="unknown loss 'l3'"):
         solve(prob.residuals, prob.jacobian, prob.x_true, loss="l3")
+
+
+def test_difference_jacobian_of_owners_and_blocks_is_the_full_one(rng):
+    """The rig's structure: 3 cameras (globals: 2 each, the first camera 1) and 5 sets (blocks of 2);
+    a residual depends on its camera's globals and its set's block."""
+    n_cam, n_set, m = 3, 5, 7
+    owner_columns = np.array([[0, -1], [1, 2], [3, 4]])
+    n_i = 5
+    cam = rng.integers(0, n_cam, n_set * m)
+    blk = np.repeat(np.arange(n_set), m)
+    a = rng.normal(size=(len(cam), 2))
+
+    def fun(x):
+        g = x[:n_i]
+        gl = np.stack([g[np.maximum(owner_columns[c], 0)] * (owner_columns[c] >= 0) for c in cam])
+        bl = x[n_i:].reshape(n_set, 2)[blk]
+        return np.sin(gl[:, 0] * bl[:, 0] + a[:, 0]) + gl[:, 1] ** 2 * bl[:, 1] + np.exp(0.1 * bl[:, 0]) * a[:, 1]
+
+    x = rng.normal(size=n_i + 2 * n_set)
+    r0 = fun(x)
+    J = lm.difference_jacobian(fun, x, r0, n_i=n_i, n_blocks=n_set, b=2, row_block=blk, row_owner=cam,
+                               owner_columns=owner_columns, step=1e-7).toarray()
+    full = np.stack([(fun(x + 1e-7 * e) - r0) / 1e-7 for e in np.eye(len(x))], axis=1)
+    assert np.allclose(J, full, atol=1e-12)
+
+
+def test_outlier_threshold_is_five_robust_sigmas_or_one_pixel(rng):
+    r = rng.normal(0, 0.5, (20000, 2))
+    assert lm.outlier_threshold(r) == pytest.approx(2.5, rel=0.03)        # 5 sigma of 0.5 px
+    assert lm.outlier_threshold(rng.normal(0, 0.05, 1000)) == 1.0          # the 1 px floor
+    assert lm.outlier_threshold(r, 3.0) == 3.0                             # given
+    r[:100] = np.nan
+    assert np.isfinite(lm.outlier_threshold(r))
