@@ -651,19 +651,7 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
     """:func:`fit_calibration`, and the :class:`FitState` it ended in (None when it failed early)."""
     t_start = time.perf_counter()
     family = options.model
-    if options.tangential and options.tilt:
-        raise ParameterError("tangential distortion and the lens tilt cannot both be free: they are nearly "
-                             "degenerate together (and with the principal point); fit the tilt, or tangential "
-                             "distortion, not both")
-    if options.tangential and not options.distortion:
-        raise ParameterError("tangential distortion is fitted with the radial terms: set distortion as well")
-    if options.offset and not prior.has_scale:
-        raise ParameterError("fitting the lens offset needs the mirror's size: give one of --mirror-a, "
-                             "--mirror-b, --mirror-e or --rim-radius (metres)")
-    if family == "paraboloid" and (prior.implied_ratio() is not None or any(
-            getattr(prior, n) is not None for n in ("a", "b", "e"))):
-        raise ParameterError("a paraboloidal mirror has no a, b, e or b/a (those describe a hyperbola); give its "
-                             "size with --rim-radius")
+    _check_options(options, prior)
     ratio = prior.implied_ratio() if family == "hyperbolic" else None
     xi_prior = None
     if ratio is not None:
@@ -776,6 +764,79 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
         fitter = _Fitter(prob, new, b_scale, options.jacobian, family)
         x = fitter.solve(x, options.loss, options.f_scale_px).x
 
+    rounds = _outlier_rounds(detections, board, image_size, options, family, views, keep, fitter, x, inliers)
+    if isinstance(rounds, CalibResult):
+        return rounds, None
+    prob, fitter, x, res, rejected_views, corner_notes = rounds
+
+    # ---- the result -----------------------------------------------------------------------
+    r = fitter.residuals(x).reshape(-1, 2)
+    rms = _rms(r)
+    cov_full = lsq_covariance(res.jac, r)
+    n_i = fitter.n_i
+    x_i = x[:n_i]
+    M = fitter.to_canonical_jacobian(x_i)  # covariance of the model's parameters, not the optimiser's
+    cov = M @ cov_full[:n_i, :n_i] @ M.T
+    model, scale_note, scale = families.final_model(fitter.model(x_i), prior, circle, fitter.b, options.offset)
+    sigma = families.sigmas(fitter, x_i, cov, scale, absolute=scale_note.startswith("absolute") or options.offset)
+
+    poses = x[n_i:].reshape(-1, 6)
+    for v, k in enumerate(prob.det_index):
+        det = detections[k]
+        sel = prob.view == v
+        resid = np.full((det.n_corners, 2), np.nan)
+        resid[inliers.get(k, np.ones(det.n_corners, bool))] = -r[sel]
+        T = T_from_rt(poses[v])
+        views[k] = ViewResult(file=det.file, used=True, rms_px=_rms(r[sel]), reason=corner_notes.get(k),
+                              T_mirror_board=T, corners_px=det.corners_px, ids=det.ids, residuals_px=resid,
+                              inliers=inliers.get(k, np.ones(det.n_corners, bool)), method=det.method)
+    for k, why in rejected_views.items():
+        det = detections[k]
+        views[k] = ViewResult(file=det.file, used=False, reason=why, corners_px=det.corners_px, ids=det.ids,
+                              method=det.method)
+
+    ok, problems, unphysical = _problems(fitter, x_i, model, cov, rms, options, family, attempts)
+    held = "; ".join(f"{k} {v}" for k, v in fixed.items())
+    numbers = "the fitted numbers are not shown: they describe no mirror" if unphysical else \
+        families.summary(model, sigma)
+    message = (f"{'calibrated' if ok else 'FAILED'}: {options.label}, {len(prob.det_index)} of {len(detections)} "
+               f"views used, rms {rms:.3f} px; {numbers}; scale: {scale_note}"
+               + (f"; held fixed: {held}" if held else "") + (f"; {'; '.join(problems)}" if problems else "")
+               + f"; {time.perf_counter() - t_start:.2f} s")
+    result = CalibResult(ok=ok, message=message, model=model, sigma=sigma, rms_px=rms, views=views, board=board,
+                         image_size=image_size, fixed=fixed, scale=scale_note,
+                         param_names=tuple(fitter.canonical_names), covariance=cov)
+    return result, FitState(fitter, x, dict(inliers), detections, board, options)
+
+
+def _check_options(options: FitOptions, prior: MirrorPrior) -> None:
+    """Refuse the combinations of terms and datasheet values no fit can use (ParameterError)."""
+    family = options.model
+    if options.tangential and options.tilt:
+        raise ParameterError("tangential distortion and the lens tilt cannot both be free: they are nearly "
+                             "degenerate together (and with the principal point); fit the tilt, or tangential "
+                             "distortion, not both")
+    if options.tangential and not options.distortion:
+        raise ParameterError("tangential distortion is fitted with the radial terms: set distortion as well")
+    if options.offset and not prior.has_scale:
+        raise ParameterError("fitting the lens offset needs the mirror's size: give one of --mirror-a, "
+                             "--mirror-b, --mirror-e or --rim-radius (metres)")
+    if family == "paraboloid" and (prior.implied_ratio() is not None or any(
+            getattr(prior, n) is not None for n in ("a", "b", "e"))):
+        raise ParameterError("a paraboloidal mirror has no a, b, e or b/a (those describe a hyperbola); give its "
+                             "size with --rim-radius")
+
+
+def _outlier_rounds(detections, board: Board, image_size, options: FitOptions, family: str, views: list,
+                    keep: list[int], fitter: _Fitter, x: NDArray, inliers: dict[int, NDArray]):
+    """Up to three rounds of: every kept view's corners against the current estimate, the corners
+    above :func:`lm.outlier_threshold` and the views with too many of them (or an rms far above the
+    median) out, then plain least squares on the rest (the robust loss has found the outliers).
+
+    Updates ``inliers`` (detection index -> (n_corners,) bool) and ``views`` (the rejected ones) in
+    place. Returns ``(prob, fitter, x, res, rejected_views, corner_notes)``, or a failed
+    :class:`CalibResult` when fewer than ``options.min_views`` views are left.
+    """
     rejected_views: dict[int, str] = {}
     corner_notes: dict[int, str] = {}
     for _round in range(3):
@@ -817,7 +878,7 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
                 views[k] = ViewResult(file=detections[k].file, used=False, reason=why, method=detections[k].method)
             return CalibResult(ok=False, message=f"only {len(active)} view(s) left after rejecting outliers; at least "
                                                  f"{options.min_views} are needed", views=views, board=board,
-                               image_size=image_size), None
+                               image_size=image_size)
         new_prob = _problem(detections, board, active, inliers)
         new_fit = _Fitter(new_prob, fitter.layout, fitter.b, options.jacobian, family)
         x = np.concatenate([x[: fitter.n_i], _poses_for(fitter, x, new_prob)])
@@ -828,33 +889,14 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
         x = res.x
         if last:
             break
+    return prob, fitter, x, res, rejected_views, corner_notes
 
-    # ---- the result -----------------------------------------------------------------------
-    r = fitter.residuals(x).reshape(-1, 2)
-    rms = _rms(r)
-    cov_full = lsq_covariance(res.jac, r)
-    n_i = fitter.n_i
-    x_i = x[:n_i]
-    M = fitter.to_canonical_jacobian(x_i)  # covariance of the model's parameters, not the optimiser's
-    cov = M @ cov_full[:n_i, :n_i] @ M.T
-    model, scale_note, scale = families.final_model(fitter.model(x_i), prior, circle, fitter.b, options.offset)
-    sigma = families.sigmas(fitter, x_i, cov, scale, absolute=scale_note.startswith("absolute") or options.offset)
 
-    poses = x[n_i:].reshape(-1, 6)
-    for v, k in enumerate(prob.det_index):
-        det = detections[k]
-        sel = prob.view == v
-        resid = np.full((det.n_corners, 2), np.nan)
-        resid[inliers.get(k, np.ones(det.n_corners, bool))] = -r[sel]
-        T = T_from_rt(poses[v])
-        views[k] = ViewResult(file=det.file, used=True, rms_px=_rms(r[sel]), reason=corner_notes.get(k),
-                              T_mirror_board=T, corners_px=det.corners_px, ids=det.ids, residuals_px=resid,
-                              inliers=inliers.get(k, np.ones(det.n_corners, bool)), method=det.method)
-    for k, why in rejected_views.items():
-        det = detections[k]
-        views[k] = ViewResult(file=det.file, used=False, reason=why, corners_px=det.corners_px, ids=det.ids,
-                              method=det.method)
-
+def _problems(fitter: _Fitter, x_i: NDArray, model, cov: NDArray, rms: float, options: FitOptions, family: str,
+              attempts: list[str]) -> tuple[bool, list[str], list[str]]:
+    """Whether a finished fit is a calibration, why not, and its family's physical problems: the rms
+    above the limit, numbers that describe no mirror, xi at a bound, a singular covariance, the tilt
+    at its bound."""
     ok = bool(rms <= options.max_rms_px and np.all(np.isfinite(x_i)))
     problems = []
     if rms > options.max_rms_px:
@@ -879,17 +921,7 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
             problems.append(f"the lens tilt reached its bound ({math.degrees(MAX_TILT):.0f} degrees): that is no "
                             "small misalignment, the model is missing something else (distortion, or the mirror "
                             "is not hyperbolic); drop --tilt or add --distortion")
-    held = "; ".join(f"{k} {v}" for k, v in fixed.items())
-    numbers = "the fitted numbers are not shown: they describe no mirror" if unphysical else \
-        families.summary(model, sigma)
-    message = (f"{'calibrated' if ok else 'FAILED'}: {options.label}, {len(prob.det_index)} of {len(detections)} "
-               f"views used, rms {rms:.3f} px; {numbers}; scale: {scale_note}"
-               + (f"; held fixed: {held}" if held else "") + (f"; {'; '.join(problems)}" if problems else "")
-               + f"; {time.perf_counter() - t_start:.2f} s")
-    result = CalibResult(ok=ok, message=message, model=model, sigma=sigma, rms_px=rms, views=views, board=board,
-                         image_size=image_size, fixed=fixed, scale=scale_note,
-                         param_names=tuple(fitter.canonical_names), covariance=cov)
-    return result, FitState(fitter, x, dict(inliers), detections, board, options)
+    return ok, problems, unphysical
 
 
 def _unified_distortion(model: CameraModel | None) -> tuple[float, float, float, float]:
