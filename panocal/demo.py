@@ -1,25 +1,10 @@
-"""Run the whole story on built-in synthetic data, and write an HTML page of the results.
-
-    panocal demo [--out DIR] [--seed N] [--size PX] [--sets N] [--executor inline|process|dask]
-
-The paper's rig (four hyperbolic cameras on a vertical square) in a textured synthetic room, taken
-through every step a crew and a researcher would take with real hardware:
-
-1. calibrate each camera from views of a checkerboard through its mirror (images in ``boards/``);
-2. calibrate the rig from boards seen by several cameras at once (``rig-boards/``), writing one
-   calibration file per camera with its pose in the rig (``calib/``);
-3. check the rig against its layout (``rig-check/``);
-4. capture a session of synchronised sets from the synthetic cameras (``session/``, the same
-   format ``panocal capture`` records from real ones);
-5. reprocess the session: panoramas, rig check and a point cloud per set (``reprocessed/``), measured
-   against the true surfaces of the room;
-
-and ``index.html`` shows all of it. Takes about a minute on 2 cores.
+"""The demo: the whole story (calibrate the cameras and the rig, check it, capture a session,
+reprocess it) on built-in synthetic data, and an HTML page of the results; :func:`run_demo`. The
+command is ``panocal demo`` (:mod:`panocal.cli.demo`, whose help tells the steps).
 """
 
 from __future__ import annotations
 
-import argparse
 import html
 import json
 import os
@@ -38,15 +23,6 @@ from panocal.terminal import shown as escape
 
 LAYOUT = "vertical-square"
 BOARD = "checkerboard:9x6:0.05"
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("-o", "--out", "--output", default="panocal-demo", help="output folder (default: ./panocal-demo)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic world")
-    parser.add_argument("--size", type=int, default=640, help="mirror image size in px (square)")
-    parser.add_argument("--sets", type=int, default=3, help="synchronised sets to capture")
-    parser.add_argument("--views", type=int, default=12, help="board views per camera for its calibration")
-    parser.add_argument("--executor", default="process", help="reprocessing executor (inline, process, dask)")
 
 
 def _href(path: Path, root: Path) -> str:
@@ -210,7 +186,12 @@ def _rig_rows(layout, rig, rig_res) -> list[list[object]]:
     return rows
 
 
-def run(args: argparse.Namespace) -> int:
+def run_demo(out, *, seed: int = 0, size: int = 640, sets: int = 3, views: int = 12,
+             executor: str = "process") -> int:
+    """Run the demo into the folder ``out`` (see :mod:`panocal.cli.demo`, ``panocal demo``): ``seed`` of the
+    synthetic world, ``size`` of the mirror images (px, square), ``sets`` synchronised sets to capture,
+    ``views`` board views per camera, ``executor`` of the reprocessing; 0 when every step passed,
+    PanocalError (one line) otherwise."""
     from panocal.calibration.boards import parse_board
     from panocal.session import SessionReader
     from panocal.reconstruct.evaluate import ray_surface_error
@@ -224,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
     from panocal.errors import PanocalError
 
     console = Console()
-    out = Path(args.out)
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     for sub in ("session", "reprocessed"):  # a demo run replaces the previous run's
         p = out / sub
@@ -235,9 +216,9 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     layout = load_layout(LAYOUT)
-    rig = layout.to_synthetic(default_camera(args.size, args.size))
+    rig = layout.to_synthetic(default_camera(size, size))
     board = parse_board(BOARD)
-    rng = np.random.default_rng(args.seed)
+    rng = np.random.default_rng(seed)
     rig_sets = 12
 
     from panocal.progress import bar_columns, progress_bar
@@ -248,7 +229,7 @@ def run(args: argparse.Namespace) -> int:
             return lambda: progress.advance(task)
 
         t0 = time.perf_counter()
-        cams = calibrate_cameras(rig, board, out, views=args.views, rng=rng,
+        cams = calibrate_cameras(rig, board, out, views=views, rng=rng,
                                  advance=stage("1 calibrate each camera", len(rig)))
         timings["calibrate cameras"] = time.perf_counter() - t0
         failed = [n for n, r in cams.items() if not r.ok]
@@ -268,15 +249,15 @@ def run(args: argparse.Namespace) -> int:
 
         advance = stage("4 capture a session", 1)
         t0 = time.perf_counter()
-        world, cap_stats = capture_session(layout, calib_paths, out / "session", size=args.size, seed=args.seed,
-                                           sets=args.sets)
+        world, cap_stats = capture_session(layout, calib_paths, out / "session", size=size, seed=seed,
+                                           sets=sets)
         timings["capture"] = time.perf_counter() - t0
         advance()
 
         t0 = time.perf_counter()
-        advance = stage("5 reprocess the session", args.sets)
-        runs = reprocess([out / "session"], out / "reprocessed", executor=args.executor,
-                         workers=min(2, args.sets), options=ReprocessOptions(), on_result=lambda r: advance())
+        advance = stage("5 reprocess the session", sets)
+        runs = reprocess([out / "session"], out / "reprocessed", executor=executor,
+                         workers=min(2, sets), options=ReprocessOptions(), on_result=lambda r: advance())
         timings["reprocess"] = time.perf_counter() - t0
     run0 = runs[0]
     results = sorted(run0.results, key=lambda r: r.index)
@@ -305,13 +286,13 @@ def run(args: argparse.Namespace) -> int:
     sections = [
         ("The rig", f"<p>The paper's four cameras on a vertical square, centres (±0.3, ±0.3, ±0.3) m, "
                     f"parallel axes. Mirror a = {model.a * 1e3:.1f} mm, b = {model.b * 1e3:.1f} mm "
-                    f"(b/a = {model.b / model.a:.3f}), f = {model.f:.1f} px, {args.size}×{args.size} px images, "
+                    f"(b/a = {model.b / model.a:.3f}), f = {model.f:.1f} px, {size}×{size} px images, "
                     f"in a textured synthetic room with ground truth. The red circles on each camera's "
                     f"mirror image mark where the room's ground-truth points (<code>ground_truth.json</code>) "
                     f"appear in it.</p>"
-                    + "".join(_overlay(f"images/{n}.png", obs.pixels(n), args.size, n) for n in rig.names)),
+                    + "".join(_overlay(f"images/{n}.png", obs.pixels(n), size, n) for n in rig.names)),
         ("1. Camera calibration",
-         f"<p>Each camera calibrated from {args.views} views of a {html.escape(BOARD)} board through its mirror "
+         f"<p>Each camera calibrated from {views} views of a {html.escape(BOARD)} board through its mirror "
          f"(<code>boards/</code>; the same as <code>panocal calibrate --board {BOARD} boards/a -o a.json</code>). "
          f"f, b/a and c with their 1-sigma, against the truth; the rig calibration (step 2) refines f, c and b/a "
          f"with every board the rig saw. <a href='calibration-report/{html.escape(rig.names[0])}/index.html'>Camera "
@@ -346,7 +327,7 @@ def run(args: argparse.Namespace) -> int:
     ]
     total = time.perf_counter() - t_start
     timing_text = ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())
-    page = html_page("panocal demo", sections, footer=f"seed {args.seed}; {timing_text}; total {total:.1f} s")
+    page = html_page("panocal demo", sections, footer=f"seed {seed}; {timing_text}; total {total:.1f} s")
     index = atomic_write_text(out / "index.html", page)
     worst_f = max(abs(rig_res.models[n].f / rig.models[i].f - 1) for i, n in enumerate(rig.names))
     worst_c = max(1e3 * np.linalg.norm(rig_res.T_rig_cam[i][:3, 3] - rig.T_rig_cam[i][:3, 3])

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from panocal.errors import RigCheckError, RigLayoutError
 from panocal.geometry.poses import T_from_R_t
-from panocal.rigs.layout import RigLayout
+from panocal.rigs.layout import RigLayout, Tolerances
 
 __all__ = ["CameraCheck", "RigCheck", "align_to_layout", "axis_tilt_deg", "check_rig", "check_rig_files", "checked_rig",
            "fit_layout_frame", "STATUSES"]
@@ -278,6 +278,24 @@ def axis_tilt_deg(T: NDArray) -> float:
     (atan2: exact near 0)."""
     z = T[:3, 2]
     return math.degrees(math.atan2(float(np.hypot(z[0], z[1])), float(z[2])))
+
+
+def derotation(calib, source: str = "calibration") -> NDArray | None:
+    """(3, 3) ``R_rig_cam`` to unwarp a camera's images with: the rotation of its calibration's rig
+    pose (``calib.T_rig_cam``, written by ``panocal rig calibrate``), or None when it has none.
+
+    Raises RigCheckError (one line naming ``source``) when the camera's axis is tilted beyond the
+    derotation bound (``Tolerances().max_derotation_deg``)."""
+    if calib.T_rig_cam is None:
+        return None
+    R = np.asarray(calib.T_rig_cam, float)[:3, :3]
+    tilt = axis_tilt_deg(R)
+    bound = Tolerances().max_derotation_deg
+    if tilt > bound:
+        raise RigCheckError(f"{source}: the camera's axis is tilted {tilt:.2f} degrees in its rig, beyond the "
+                            f"{bound:g} degrees the unwarp derotates; re-level it and re-run panocal rig calibrate, "
+                            "or pass --no-derotate")
+    return R
 
 
 def _misfit(layout, T_rig_cam, T_align) -> dict[str, float]:

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from panocal import capture_cli
+from panocal.cli import capture as capture_cli
 from panocal.session import DiskFullError, SessionReader, SessionWriter
 from panocal.capture.synthetic import Faults, synthetic_rig
 from panocal.cli import main

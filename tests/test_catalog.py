@@ -164,7 +164,7 @@ def test_calibration_lines_say_their_scale_and_a_version_1_catalogue_gains_it(it
     assert main(["catalog", "which-calibration", str(items["session"]), "--db", str(db)]) == 0
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("  ")]
     assert len(lines) == 4 and all(ln.endswith("; lengths in m)") for ln in lines), lines
-    from panocal.catalog_cli import _calib_line
+    from panocal.cli.catalog import _calib_line
 
     row = {"camera": "a", "sha256": "0" * 64, "path": "a.json", "created": None, "model": "hyperbolic",
            "params": {"a": 0.7, "b": 1.0}, "scale": "relative"}

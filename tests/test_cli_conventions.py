@@ -237,6 +237,6 @@ def test_a_command_imports_its_own_module_and_not_every_other_commands():
             "try:\n    cli.main()\nexcept SystemExit:\n    pass\n"
             "print(sorted(m for m in cli.COMMANDS.values() if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip().splitlines()[-1] == "['panocal.info']"
+    assert out.strip().splitlines()[-1] == "['panocal.cli.info']"
     listed = subprocess.run([sys.executable, "-m", "panocal.cli", "--help"], capture_output=True, text=True).stdout
     assert all(name in listed for name in ("calibrate", "wizard", "catalog", "reprocess"))

@@ -249,7 +249,7 @@ def test_exit_lists_the_rig_files_that_rig_check_accepts_and_the_rig_has_a_plot(
         server.stop()
         session.close()
     # what the wizard prints at exit: the rig's files, not a.json / b.json
-    from panocal.wizard_cli import print_outputs
+    from panocal.cli.wizard import print_outputs
 
     buf = io.StringIO()
     print_outputs(Console(file=buf, width=400), session, str(tmp_path / "pair.toml"))

@@ -36,7 +36,8 @@ from numpy.typing import NDArray
 from panocal.errors import PanocalError
 
 __all__ = ["DEFAULT_MAX_PIXELS", "ImageError", "ImageTooLargeError", "image_size_from_header", "check_image_size",
-           "read_image", "decode_image", "write_image", "parse_max_pixels", "add_max_pixels_argument"]
+           "read_image", "decode_image", "write_image", "parse_max_pixels", "add_max_pixels_argument", "IMAGE_SUFFIXES",
+           "collect_inputs"]
 
 #: the largest image (width x height, pixels) read unless ``--max-pixels`` says otherwise: 100
 #: megapixels, over any mirror camera's sensor, and at most 800 MB decoded (16-bit RGBA)
@@ -364,6 +365,22 @@ def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) ->
                                  f"{w}x{h} px image can)")
             data = np.frombuffer(raw, dtype=np.uint8)
     return decode_image(data, p)
+
+
+#: the suffixes of the files a folder given as input contributes (:func:`collect_inputs`)
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp", ".exr"}
+
+
+def collect_inputs(inputs: list[str]) -> list[Path]:
+    """Expand folders into their image files (by :data:`IMAGE_SUFFIXES`, sorted); keep files as given."""
+    files: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            files.extend(sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES))
+        else:
+            files.append(p)
+    return files
 
 
 def _read_at_most(f: BinaryIO, limit: int, regular: bool) -> bytes | None:

@@ -5,7 +5,7 @@
 * :mod:`panocal.reprocess.runner`: the gates (verify, calibrations, layout, rig check), the run, the records;
 * :mod:`panocal.reprocess.report`: the per-session HTML report.
 
-The command is ``panocal reprocess`` (:mod:`panocal.reprocess_cli`).
+The command is ``panocal reprocess`` (:mod:`panocal.cli.reprocess`).
 """
 
 from panocal.reprocess.executors import (DaskExecutor, Executor, ExecutorError, InlineExecutor, ProcessExecutor,

@@ -16,7 +16,7 @@ from panocal.cli import main
 @pytest.fixture(autouse=True)
 def only_session_command(monkeypatch):
     """The real entry point, with only this command registered (others may be work in progress)."""
-    monkeypatch.setattr(panocal.cli, "COMMANDS", {"session": "panocal.session_cli"})
+    monkeypatch.setattr(panocal.cli, "COMMANDS", {"session": "panocal.cli.session"})
 
 
 def _session(path, n=4, close=True):

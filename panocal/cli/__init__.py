@@ -17,21 +17,21 @@ import traceback
 
 from panocal.errors import PanocalError
 
-#: subcommand -> module holding ``add_arguments(parser)`` and ``run(args) -> int``; the module's
-#: docstring is the command's help text.
+#: subcommand -> module holding ``add_arguments(parser)`` and ``run(args) -> int`` (one module per
+#: command in this package); the module's docstring is the command's help text.
 COMMANDS = {
-    "demo": "panocal.demo",
-    "info": "panocal.info",
-    "compare": "panocal.compare_cli",
-    "unwarp": "panocal.unwarp",
-    "calibrate": "panocal.calibrate_cli",
-    "rig": "panocal.rig_cli",
-    "reconstruct": "panocal.reconstruct_cli",
-    "session": "panocal.session_cli",
-    "capture": "panocal.capture_cli",
-    "wizard": "panocal.wizard_cli",
-    "reprocess": "panocal.reprocess_cli",
-    "catalog": "panocal.catalog_cli",
+    "demo": "panocal.cli.demo",
+    "info": "panocal.cli.info",
+    "compare": "panocal.cli.compare",
+    "unwarp": "panocal.cli.unwarp",
+    "calibrate": "panocal.cli.calibrate",
+    "rig": "panocal.cli.rig",
+    "reconstruct": "panocal.cli.reconstruct",
+    "session": "panocal.cli.session",
+    "capture": "panocal.cli.capture",
+    "wizard": "panocal.cli.wizard",
+    "reprocess": "panocal.cli.reprocess",
+    "catalog": "panocal.cli.catalog",
 }
 
 
@@ -237,6 +237,3 @@ def _run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 3
 
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -69,7 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a.add_argument("--duplicate-px", type=float, help="mean corner distance below which a view is a near duplicate "
                                                       "(default 2 %% of the image's shorter side)")
     a.add_argument("--min-views", type=int, default=12, help="views needed to calibrate (default 12)")
-    from panocal.calibrate_cli import add_mirror_arguments
+    from panocal.cli._common import add_mirror_arguments
 
     add_mirror_arguments(parser, b_help="transverse semi-axis b (synthetic default: 0.0125)")
     m = parser.add_argument_group("model (default: chosen from the data; a flag forces a hyperbolic model)")

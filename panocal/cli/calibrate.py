@@ -34,22 +34,13 @@ from pathlib import Path
 from rich.markup import escape
 
 from panocal.calibration.boards import parse_board
+from panocal.cli._common import add_mirror_arguments
 from panocal.calibration.fit import FAMILIES, FitOptions, MirrorPrior
 from panocal.errors import PanocalError
 from panocal.io import save_calibration
 from panocal.io.images import add_max_pixels_argument, parse_max_pixels
 from panocal.progress import stage_progress
 from panocal.terminal import Console
-
-
-def add_mirror_arguments(parser: argparse.ArgumentParser, b_help: str = "transverse semi-axis b") -> None:
-    """The mirror's datasheet options (shared by ``calibrate`` and ``wizard``)."""
-    g = parser.add_argument_group("mirror datasheet (metres; one fixes the size)")
-    g.add_argument("--mirror-a", type=float, help="conjugate semi-axis a")
-    g.add_argument("--mirror-b", type=float, help=b_help)
-    g.add_argument("--mirror-e", type=float, help="half the focal distance, e = sqrt(a² + b²)")
-    g.add_argument("--rim-radius", type=float, help="radius of the mirror's rim")
-    g.add_argument("--mirror-ratio", type=float, help="the mirror's b/a (fixes its shape, i.e. xi)")
 
 
 #: the largest mirror size (a, b, e, rim radius) and b/a the datasheet options accept
@@ -147,7 +138,7 @@ def _read_inputs(args: argparse.Namespace, max_pixels: int, warn) -> dict:
     camera when it is not given."""
     from panocal.calibration.calibrate import read_images
     from panocal.io.inputs import is_session, refuse_segment, session_camera_images
-    from panocal.unwarp import collect_inputs
+    from panocal.io.images import collect_inputs
 
     files, images, cams = [], {}, set()
     for item in args.images:

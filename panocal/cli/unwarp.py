@@ -31,18 +31,13 @@ import os
 from pathlib import Path
 
 import cv2
-import numpy as np
 from rich.markup import escape
 
 from panocal.errors import PanocalError
 from panocal.terminal import Console  # emoji codes off: paths print verbatim
 from panocal.io import load_calibration
-from panocal.io.images import DEFAULT_MAX_PIXELS, add_max_pixels_argument, parse_max_pixels
-from panocal.io.images import read_image as _read_image
-from panocal.io.images import write_image  # noqa: F401  (re-exported: unwarp's writer)
+from panocal.io.images import add_max_pixels_argument, collect_inputs, parse_max_pixels, read_image, write_image
 from panocal.panorama import PROJECTION_NAMES, PanoramaSpec, get_unwarper
-
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp", ".exr"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -124,44 +119,6 @@ def plan_outputs(files: list[Path], out_dir: Path, tag: str) -> list[tuple[Path,
     return plan
 
 
-def derotation(calib, source: str = "calibration") -> np.ndarray | None:
-    """(3, 3) ``R_rig_cam`` to unwarp with: the rotation of the calibration's rig pose, or None.
-
-    Raises PanocalError when the camera's axis is tilted beyond the derotation bound."""
-    from panocal.rigs.check import axis_tilt_deg
-    from panocal.rigs.layout import Tolerances
-
-    if calib.T_rig_cam is None:
-        return None
-    R = np.asarray(calib.T_rig_cam, float)[:3, :3]
-    tilt = axis_tilt_deg(R)
-    bound = Tolerances().max_derotation_deg
-    if tilt > bound:
-        raise PanocalError(f"{source}: the camera's axis is tilted {tilt:.2f} degrees in its rig, beyond the "
-                           f"{bound:g} degrees the unwarp derotates; re-level it and re-run panocal rig calibrate, "
-                           "or pass --no-derotate")
-    return R
-
-
-def collect_inputs(inputs: list[str]) -> list[Path]:
-    """Expand folders into their image files (sorted); keep files as given."""
-    files: list[Path] = []
-    for item in inputs:
-        p = Path(item)
-        if p.is_dir():
-            files.extend(sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES))
-        else:
-            files.append(p)
-    return files
-
-
-def read_image(path: Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
-    """Read an image with its depth and channels, or raise PanocalError naming the file: the
-    shared reader :func:`panocal.io.images.read_image` (header checked against ``max_pixels``
-    before decoding)."""
-    return _read_image(path, max_pixels)
-
-
 def _session_items(session: str, args: argparse.Namespace, calib, out_dir: Path, max_pixels: int, console,
                    skipped: list[str]):
     """The unwarp items of a session folder: every set's image of one camera (``--camera``, else the
@@ -197,6 +154,8 @@ def run(args: argparse.Namespace) -> int:
     for item in args.inputs:
         refuse_segment(item, "--camera NAME")
     calib = load_calibration(args.calib)
+    from panocal.rigs.check import derotation
+
     R = None if args.no_derotate else derotation(calib, args.calib)
     spec = PanoramaSpec(projection=args.projection, width=args.width, height=args.height,
                         azimuth=math.radians(args.azimuth_deg), elevation=math.radians(args.elevation_deg),

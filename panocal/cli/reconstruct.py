@@ -56,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _images_by_camera(inputs, names) -> dict[str, Path]:
     from panocal.io.inputs import refuse_segment
-    from panocal.unwarp import collect_inputs
+    from panocal.io.images import collect_inputs
 
     out = {}
     for f in collect_inputs(inputs):
@@ -101,7 +101,7 @@ def _session_defaults(args: argparse.Namespace) -> None:
 def _load_images(args: argparse.Namespace, names: list[str], max_pixels: int) -> tuple[dict, str]:
     """camera -> image (BGR, as read) for the cameras of ``names`` that have one, and where they came from."""
     from panocal.io.inputs import exported_set_files, is_export_layout, session_set_images
-    from panocal.unwarp import read_image
+    from panocal.io.images import read_image
 
     if args.session is not None:
         index, images = session_set_images(args.session, args.set_index, names, max_pixels=max_pixels)

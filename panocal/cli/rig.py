@@ -120,7 +120,7 @@ def _run_check(args) -> int:
 
 def _sets_by_camera(root: Path, names) -> dict[str, dict[str, Path]]:
     """camera -> {set name (file stem) -> image path}."""
-    from panocal.unwarp import collect_inputs
+    from panocal.io.images import collect_inputs
 
     if not root.is_dir():
         raise PanocalError(f"{root}: not a folder (expected one subfolder of images per camera)")
@@ -144,7 +144,7 @@ def _run_calibrate(args) -> int:
     from panocal.rigs.check import check_rig_calibrations
     from panocal.rigs.layout import load_layout
     from panocal.io.images import parse_max_pixels
-    from panocal.unwarp import read_image
+    from panocal.io.images import read_image
 
     console = Console(stderr=True)
     max_pixels = parse_max_pixels(args.max_pixels)
