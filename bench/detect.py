@@ -34,8 +34,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from panocal.calibration.boards import CharucoBoard, Checkerboard
-from panocal.calibration.detect import (_grey, _u8, _view_unwarper, detect_all, detect_board, estimate_mirror_circle,
-                                       find_candidate_views, rough_model)
+from panocal.calibration.detect import detect_all, detect_board, estimate_mirror_circle, find_candidate_views, rough_model
+from panocal.calibration.detect_base import _grey, _u8
+from panocal.calibration.views import _view_unwarper
 from panocal.synth.boards import render_board_set
 from panocal.synth.camera import default_camera
 

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
+from panocal.calibration import circle as C
 from panocal.calibration import detect as D
 from panocal.calibration.boards import Checkerboard
 from panocal.calibration.calibrate import calibrate_images
@@ -100,7 +101,7 @@ def test_the_cache_changes_no_result_and_saves_the_raw_image_work(mixed, monkeyp
     without = [detect_board(images[k], BOARD, model=cam, **quick) for k in missing]
     for name, fn in (("findChessboardCornersSB", real_sb), ("findChessboardCornersSBWithMeta", real_meta),
                      ("findChessboardCorners", real_classic)):
-        monkeypatch.setattr(D.cv2, name, counted(fn))
+        monkeypatch.setattr(cv2, name, counted(fn))
     again = [detect_board(images[k], BOARD, model=cam, cache=caches[k], **quick) for k in missing]
     _same(without, again)
     assert raw_calls == []  # the raw-image detectors and the board-size diagnosis ran in the first pass only
@@ -129,7 +130,7 @@ def test_the_sector_based_detector_runs_only_where_the_classic_one_fails(mixed, 
         calls.append(1)
         return real(*a, **k)
 
-    monkeypatch.setattr(D.cv2, "findChessboardCornersSB", counted)
+    monkeypatch.setattr(cv2, "findChessboardCornersSB", counted)
     dets = detect_all(images[:5], BOARD, model=cam, jobs=1)
     assert all(d.found and d.method == "perspective" for d in dets), [d.reason for d in dets]
     assert len(calls) <= 1, len(calls)  # one of the five boards is the classic detector's miss
@@ -206,7 +207,7 @@ def test_the_mirror_circle_is_the_same_in_parallel(mixed, n):
     one, two = (estimate_mirror_circle(imgs, jobs=j) for j in (1, 2))
     assert one == two and one.ok
     greys = [D._grey(im) for im in imgs]
-    assert np.array_equal(D._median_grey(imgs, greys), np.median(np.stack(greys), axis=0).astype(np.float32))
+    assert np.array_equal(C._median_grey(imgs, greys), np.median(np.stack(greys), axis=0).astype(np.float32))
 
 
 def test_rim_scoring_in_two_stages_finds_the_same_circle(large, monkeypatch):
@@ -215,12 +216,12 @@ def test_rim_scoring_in_two_stages_finds_the_same_circle(large, monkeypatch):
     cam, _, views = large
     imgs = [v.image for v in views]
     calls = []
-    real = D._in_order
-    monkeypatch.setattr(D, "_in_order", lambda fn, items, *a, **k: calls.append(len(list(items))) or
+    real = C._in_order
+    monkeypatch.setattr(C, "_in_order", lambda fn, items, *a, **k: calls.append(len(list(items))) or
                         real(fn, items, *a, **k))
     quick = estimate_mirror_circle(imgs, jobs=1)
     assert len(calls) >= 3  # the grey images, then two scorings: the rescoring was used
-    monkeypatch.setattr(D, "RIM_RESCORED", 10**6)  # every hypothesis on every point
+    monkeypatch.setattr(C, "RIM_RESCORED", 10**6)  # every hypothesis on every point
     assert estimate_mirror_circle(imgs, jobs=1) == quick
     assert abs(quick.cx - cam.cx) < 1 and abs(quick.rim_radius_px - cam.rim_image_radius) < 1
 
