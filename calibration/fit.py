@@ -50,6 +50,7 @@ from panocal.geometry import R_from_rotvec, T_from_rt
 from panocal.models import (
     CameraModel, HyperbolicCamera, ParaboloidCamera, UnifiedCamera, unified_from_hyperbolic,
 )
+from panocal.models.chain import THETA, chain_project
 
 __all__ = ["FitOptions", "MirrorPrior", "fit_calibration"]
 
@@ -247,13 +248,10 @@ class _Fitter:
         v = dict(self.layout.fixed)
         v.update({n: float(x) for n, x in zip(self.layout.names, x_i)})
         if "axis_x" in v:
-            from panocal.models.hyperbolic import _distort, _rot_xy
-
-            s = math.sqrt(1.0 - v["xi"] ** 2)
-            f = v["gamma"] / s
-            w = _rot_xy(v.get("tilt_x", 0.0), v.get("tilt_y", 0.0)).T @ np.array([0.0, 0.0, 1.0])
+            # the image of the mirror axis (a point on it, through the model's chain with c = 0)
             k = np.array([v.get(n, 0.0) for n in DIST_NAMES]) * self.dist_scale_of(v["xi"])
-            shift = f * _distort(w[:2] / w[2], k)
+            shift = chain_project(np.array([[0.0, 0.0, -1.0]]), [v["xi"], v["gamma"], 0.0, 0.0, *k,
+                                  v.get("tilt_x", 0.0), v.get("tilt_y", 0.0)], pinhole=True)[0][0]
             v["cx"], v["cy"] = v.pop("axis_x") - shift[0], v.pop("axis_y") - shift[1]
         self._cache = (key, v)
         return v
@@ -334,101 +332,34 @@ class _Fitter:
         return not any(n in self.layout.names or self.layout.fixed.get(n) for n in OFFSET_NAMES)
 
     def jacobian(self, x: NDArray):
-        """The sparse (2N, n) Jacobian of :meth:`residuals`, analytic, for a central model.
+        """The (2N, n) Jacobian of :meth:`residuals` (a :class:`BlockJacobian`), analytic, for a
+        central model.
 
-        The chain: board point -> ``p = R(w) P + t`` -> unified ``m = p_xy / (xi |p| - p_z)`` ->
-        pinhole coordinates ``s m`` (``s = sqrt(1 - xi²)``) -> lens tilt (a homography) ->
-        distortion -> ``q = c + (gamma / s) x``. The distortion columns are those of the optimiser's
-        terms (see :meth:`dist_scale`); xi and distortion are never free together in the hyperbolic
-        model (docs/maths.md §2). The paraboloid and the unified model distort the unified plane itself: the
-        same chain with s = 1 and no tilt.
+        The projection and its derivatives come from the models' own chain
+        (:func:`panocal.models.chain.chain_project`: board point -> ``p = R(w) P + t`` -> unified
+        plane -> pinhole plane -> lens tilt -> distortion -> pixel); here they are mapped to the
+        optimiser's parameters: its distortion terms are scaled (see :meth:`dist_scale`), and with
+        the tilt free it moves the axis point instead of c (:meth:`to_canonical_jacobian`). xi and
+        distortion are never free together in the hyperbolic model (docs/maths.md §2).
         """
         n_i = self.n_i
         x_i, poses = x[:n_i], x[n_i:].reshape(self.n_v, 6)
         v = lambda n: self.value(x_i, n)  # noqa: E731
-        xi, gamma = v("xi"), v("gamma")
-        s = math.sqrt(1.0 - xi * xi) if self.pinhole else 1.0
-        f = gamma / s
         view = self.prob.view
         R = R_from_rotvec(poses[:, :3])
         RP = np.einsum("nij,nj->ni", R[view], self.prob.P)
-        p = RP + poses[view, 3:]
-        N = len(p)
-        Rn = np.linalg.norm(p, axis=1)
-        D = xi * Rn - p[:, 2]
-        m = p[:, :2] / D[:, None]
-        dD_dp = xi * p / Rn[:, None]
-        dD_dp[:, 2] -= 1.0
-        dm_dp = np.zeros((N, 2, 3))
-        dm_dp[:, 0, 0] = dm_dp[:, 1, 1] = 1.0 / D
-        dm_dp -= (m / D[:, None])[:, :, None] * dD_dp[:, None, :]
-        dm_dxi = -m * (Rn / D)[:, None]
-        x0 = s * m
-        dx0_dxi = s * dm_dxi - (xi / s) * m if self.pinhole else dm_dxi
-        # tilt
-        rx, ry = v("tilt_x"), v("tilt_y")
-        tilted = bool(rx or ry) or "tilt_x" in self.layout.names
-        if tilted:
-            from panocal.models.hyperbolic import _rot_xy
-
-            Rt = _rot_xy(rx, ry).T
-            vv = np.column_stack([x0, np.ones(N)]) @ Rt.T
-            x1 = vv[:, :2] / vv[:, 2:]
-            # d x1 / d vv = [I, -x1] / vz ; d vv / d x0 = Rt[:, :2]
-            Jv = np.zeros((N, 2, 3))
-            Jv[:, 0, 0] = Jv[:, 1, 1] = 1.0 / vv[:, 2]
-            Jv[:, :, 2] = -x1 / vv[:, 2:]
-            J1 = Jv @ Rt[:, :2]
-            cx_, sx_ = math.cos(rx), math.sin(rx)
-            cy_, sy_ = math.cos(ry), math.sin(ry)
-            Rx = np.array([[1, 0, 0], [0, cx_, -sx_], [0, sx_, cx_]])
-            Ry = np.array([[cy_, 0, sy_], [0, 1, 0], [-sy_, 0, cy_]])
-            dRx = np.array([[0, 0, 0], [0, -sx_, -cx_], [0, cx_, -sx_]])
-            dRy = np.array([[-sy_, 0, cy_], [0, 0, 0], [-cy_, 0, -sy_]])
-            v0 = np.column_stack([x0, np.ones(N)])
-            dx1_drx = np.einsum("nij,nj->ni", Jv, v0 @ (Ry.T @ dRx.T).T)
-            dx1_dry = np.einsum("nij,nj->ni", Jv, v0 @ (dRy.T @ Rx.T).T)
-        else:
-            x1 = x0
-            J1 = np.broadcast_to(np.eye(2), (N, 2, 2))
-        # distortion (the model's coefficients; the optimiser's are scaled, see dist_scale)
+        # the model's own chain (panocal.models.chain), with the model's distortion coefficients
         kscale = self.dist_scale(x_i)
-        k1, k2, p1, p2 = np.array([v(n) for n in DIST_NAMES]) * kscale
-        X, Y = x1[:, 0], x1[:, 1]
-        r2 = X * X + Y * Y
-        rad = 1 + k1 * r2 + k2 * r2 * r2
-        xd = np.column_stack([X * rad + 2 * p1 * X * Y + p2 * (r2 + 2 * X * X),
-                              Y * rad + p1 * (r2 + 2 * Y * Y) + 2 * p2 * X * Y])
-        drad = k1 + 2 * k2 * r2  # d rad / d r2
-        Jd = np.empty((N, 2, 2))
-        Jd[:, 0, 0] = rad + 2 * X * X * drad + 2 * p1 * Y + 6 * p2 * X
-        Jd[:, 0, 1] = 2 * X * Y * drad + 2 * p1 * X + 2 * p2 * Y
-        Jd[:, 1, 0] = 2 * X * Y * drad + 2 * p1 * X + 2 * p2 * Y
-        Jd[:, 1, 1] = rad + 2 * Y * Y * drad + 6 * p1 * Y + 2 * p2 * X
-        dxd_dk = np.stack([np.column_stack([X * r2, Y * r2]), np.column_stack([X * r2 * r2, Y * r2 * r2]),
-                           np.column_stack([2 * X * Y, r2 + 2 * Y * Y]), np.column_stack([r2 + 2 * X * X, 2 * X * Y])],
-                          axis=2)  # (N, 2, 4)
-        JdJ1 = Jd @ J1  # (N, 2, 2): d xd / d x0
-        # intrinsic columns, for the model's parameters first (mapped to the optimiser's below)
-        Ji = np.zeros((N, 2, n_i))
-        names = self.canonical_names
-        if "xi" in names:
-            df_dxi = gamma * xi / s**3 if self.pinhole else 0.0
-            Ji[:, :, names.index("xi")] = xd * df_dxi + f * np.einsum("nij,nj->ni", JdJ1, dx0_dxi)
-        if "gamma" in names:
-            Ji[:, :, names.index("gamma")] = xd / s
-        for j, n in enumerate(("cx", "cy")):
-            if n in names:
-                Ji[:, j, names.index(n)] = 1.0
-        for j, n in enumerate(DIST_NAMES):
-            if n in names:
-                Ji[:, :, names.index(n)] = f * dxd_dk[:, :, j] * kscale[j]
-        if tilted:
-            for n, d1 in (("tilt_x", dx1_drx), ("tilt_y", dx1_dry)):
-                if n in names:
-                    Ji[:, :, names.index(n)] = f * np.einsum("nij,nj->ni", Jd, d1)
+        theta = [v("xi"), v("gamma"), v("cx"), v("cy"), *(np.array([v(n) for n in DIST_NAMES]) * kscale),
+                 v("tilt_x"), v("tilt_y")]
+        _, dq_dp, dq_dtheta = chain_project(RP + poses[view, 3:], theta, pinhole=self.pinhole)
+        # the intrinsic columns for the model's parameters, then mapped to the optimiser's: its
+        # distortion terms are scaled (dist_scale), and the tilt moves the axis point (canonical)
+        scale = dict(zip(DIST_NAMES, kscale))
+        Ji = np.zeros(dq_dp.shape[:2] + (len(self.canonical_names),))  # none: the intrinsics held
+        for j, n in enumerate(self.canonical_names):
+            Ji[:, :, j] = dq_dtheta[:, :, THETA.index(n)] * scale.get(n, 1.0)
         Ji = Ji @ self.to_canonical_jacobian(x_i)
-        dq_dp = f * s * np.einsum("nij,njk->nik", JdJ1, dm_dp)
         return self._assemble(x, Ji, dq_dp, RP)
 
     def jacobian_noncentral(self, x: NDArray):
@@ -517,7 +448,7 @@ class _Fitter:
         cols = np.concatenate([np.broadcast_to(np.arange(n_i), (N, n_i)),
                                n_i + 6 * view[:, None] + np.arange(6)[None, :]], axis=1)  # (N, n_i + 6)
         indices, indptr = np.repeat(cols, 2, axis=0).ravel(), np.arange(2 * N + 1) * (n_i + 6)
-        from scipy.sparse import csr_matrix
+        from scipy.sparse import csr_matrix  # heavy: scipy, only for the numeric cross-check
 
         return csr_matrix((np.ones(len(indices), dtype=np.int8), indices, indptr), shape=(2 * N, n_i + 6 * self.n_v))
 
@@ -544,7 +475,7 @@ class _Fitter:
         lo, hi = self.bounds()
         x0 = np.clip(x0, lo + 1e-12, hi - 1e-12)
         if self.jac_mode != "analytic":
-            from scipy.optimize import least_squares
+            from scipy.optimize import least_squares  # heavy: scipy, only for the numeric cross-check
 
             return least_squares(self.residuals, x0, bounds=(lo, hi), loss=loss, f_scale=f_scale, x_scale="jac",
                                  method="trf", tr_solver="lsmr", tr_options={"atol": 1e-10, "btol": 1e-10},

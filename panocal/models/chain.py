@@ -1,0 +1,145 @@
+"""The central models' projection with its gradients, in one place (docs/maths.md §11).
+
+Every central model of the registry projects through the same chain, in the unified
+parameters the calibration fits (docs/maths.md §9):
+
+    p (mirror frame) -> m = p_xy / (xi |p| - p_z)                    (the unified plane)
+      -> x0 = s m       (s = sqrt(1 - xi²) on a hyperbolic mirror's pinhole plane, else 1)
+      -> x1 = proj(R_xy(tilt)ᵀ (x0, 1))                              (a tilted lens; hyperbolic only)
+      -> xd = distort(x1; k1, k2, p1, p2)                            (radial and tangential)
+      -> q = c + (gamma / s) xd
+
+:func:`chain_project` evaluates it with the analytic derivatives with respect to the point and to
+the flat parameter vector :data:`THETA` = (xi, gamma, cx, cy, k1, k2, p1, p2, tilt_x, tilt_y);
+:func:`chain_parameters` gives a model's vector. The calibration's solver
+(:meth:`panocal.calibration.fit._Fitter.jacobian`) takes its Jacobian from here, and the tests
+check the chain against each model's own ``project`` and against finite differences
+(``tests/models/test_chain.py``).
+
+>>> from panocal.models import HyperbolicCamera
+>>> cam = HyperbolicCamera(a=0.015, b=0.0125, f=900.0, cx=639.5, cy=639.5)
+>>> p = np.array([[0.3, -0.2, -0.1]])
+>>> theta, pinhole = chain_parameters(cam)
+>>> q, dq_dp, dq_dtheta = chain_project(p, theta, pinhole=pinhole)
+>>> bool(np.allclose(q, cam.project(p)))
+True
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from panocal.errors import ParameterError
+
+__all__ = ["THETA", "chain_parameters", "chain_project"]
+
+#: the chain's flat parameter vector
+THETA = ("xi", "gamma", "cx", "cy", "k1", "k2", "p1", "p2", "tilt_x", "tilt_y")
+
+
+def _rot_xy(rx: float, ry: float) -> NDArray:
+    """R_x(rx) R_y(ry): the lens tilt (rad), as :class:`~panocal.models.HyperbolicCamera`'s."""
+    cx_, sx_, cy_, sy_ = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry)
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cx_, -sx_], [0.0, sx_, cx_]])
+    Ry = np.array([[cy_, 0.0, sy_], [0.0, 1.0, 0.0], [-sy_, 0.0, cy_]])
+    return Rx @ Ry
+
+
+def chain_parameters(model) -> tuple[NDArray, bool]:
+    """``(theta, pinhole)`` of a central registered model: its :data:`THETA` vector (10,) and
+    whether its distortion lives on the pinhole plane (a hyperbolic mirror's) rather than on the
+    unified plane (the paraboloid's and the unified model's). A model with a lens offset is not
+    central and has no chain (ParameterError)."""
+    if not getattr(model, "central", True):
+        raise ParameterError(f"{getattr(model, 'name', type(model).__name__)}: a non-central model (lens offset) "
+                             "has no unified projection chain")
+    xi, gamma = model.to_unified()
+    k = tuple(float(v) for v in getattr(model, "distortion", (0.0, 0.0, 0.0, 0.0)))
+    tilt = tuple(float(v) for v in getattr(model, "misalignment", (0.0, 0.0))[:2])
+    pinhole = type(model).__name__ == "HyperbolicCamera"
+    return np.array([xi, gamma, model.cx, model.cy, *k, *tilt], dtype=float), pinhole
+
+
+def chain_project(p: ArrayLike, theta: ArrayLike, *, pinhole: bool) -> tuple[NDArray, NDArray, NDArray]:
+    """The chain's pixels and gradients.
+
+    Parameters
+    ----------
+    p : (N, 3) points in the mirror frame (any length unit).
+    theta : (10,) :data:`THETA` (xi; gamma, cx, cy in px; the distortion coefficients of the plane
+        the model distorts; the tilt in rad).
+    pinhole : distortion and tilt on the pinhole plane (s = sqrt(1 - xi²)); else s = 1 and no tilt.
+
+    Returns
+    -------
+    q : (N, 2) px; dq_dp : (N, 2, 3) px per unit length; dq_dtheta : (N, 2, 10) in THETA's order.
+    """
+    p = np.asarray(p, dtype=float)
+    xi, gamma, cx, cy, k1, k2, p1, p2, rx, ry = (float(v) for v in theta)
+    s = math.sqrt(1.0 - xi * xi) if pinhole else 1.0
+    f = gamma / s
+    N = len(p)
+    Rn = np.linalg.norm(p, axis=1)
+    D = xi * Rn - p[:, 2]
+    m = p[:, :2] / D[:, None]
+    dD_dp = xi * p / Rn[:, None]
+    dD_dp[:, 2] -= 1.0
+    dm_dp = np.zeros((N, 2, 3))
+    dm_dp[:, 0, 0] = dm_dp[:, 1, 1] = 1.0 / D
+    dm_dp -= (m / D[:, None])[:, :, None] * dD_dp[:, None, :]
+    dm_dxi = -m * (Rn / D)[:, None]
+    x0 = s * m
+    dx0_dxi = s * dm_dxi - (xi / s) * m if pinhole else dm_dxi
+    dx1_drx = dx1_dry = np.zeros((N, 2))
+    if pinhole:  # the tilt's homography (the identity at tilt 0, with its derivatives there)
+        Rt = _rot_xy(rx, ry).T
+        vv = np.column_stack([x0, np.ones(N)]) @ Rt.T
+        x1 = vv[:, :2] / vv[:, 2:]
+        # d x1 / d vv = [I, -x1] / vz ; d vv / d x0 = Rt[:, :2]
+        Jv = np.zeros((N, 2, 3))
+        Jv[:, 0, 0] = Jv[:, 1, 1] = 1.0 / vv[:, 2]
+        Jv[:, :, 2] = -x1 / vv[:, 2:]
+        J1 = Jv @ Rt[:, :2]
+        cx_, sx_ = math.cos(rx), math.sin(rx)
+        cy_, sy_ = math.cos(ry), math.sin(ry)
+        Rx = np.array([[1, 0, 0], [0, cx_, -sx_], [0, sx_, cx_]])
+        Ry = np.array([[cy_, 0, sy_], [0, 1, 0], [-sy_, 0, cy_]])
+        dRx = np.array([[0, 0, 0], [0, -sx_, -cx_], [0, cx_, -sx_]])
+        dRy = np.array([[-sy_, 0, cy_], [0, 0, 0], [-cy_, 0, -sy_]])
+        v0 = np.column_stack([x0, np.ones(N)])
+        dx1_drx = np.einsum("nij,nj->ni", Jv, v0 @ (Ry.T @ dRx.T).T)
+        dx1_dry = np.einsum("nij,nj->ni", Jv, v0 @ (dRy.T @ Rx.T).T)
+    else:
+        x1 = x0
+        J1 = np.broadcast_to(np.eye(2), (N, 2, 2))
+    X, Y = x1[:, 0], x1[:, 1]
+    r2 = X * X + Y * Y
+    rad = 1 + k1 * r2 + k2 * r2 * r2
+    xd = np.column_stack([X * rad + 2 * p1 * X * Y + p2 * (r2 + 2 * X * X),
+                          Y * rad + p1 * (r2 + 2 * Y * Y) + 2 * p2 * X * Y])
+    drad = k1 + 2 * k2 * r2  # d rad / d r2
+    Jd = np.empty((N, 2, 2))
+    Jd[:, 0, 0] = rad + 2 * X * X * drad + 2 * p1 * Y + 6 * p2 * X
+    Jd[:, 0, 1] = 2 * X * Y * drad + 2 * p1 * X + 2 * p2 * Y
+    Jd[:, 1, 0] = 2 * X * Y * drad + 2 * p1 * X + 2 * p2 * Y
+    Jd[:, 1, 1] = rad + 2 * Y * Y * drad + 6 * p1 * Y + 2 * p2 * X
+    dxd_dk = np.stack([np.column_stack([X * r2, Y * r2]), np.column_stack([X * r2 * r2, Y * r2 * r2]),
+                       np.column_stack([2 * X * Y, r2 + 2 * Y * Y]), np.column_stack([r2 + 2 * X * X, 2 * X * Y])],
+                      axis=2)  # (N, 2, 4)
+    JdJ1 = Jd @ J1  # (N, 2, 2): d xd / d x0
+    q = np.column_stack([cx + f * xd[:, 0], cy + f * xd[:, 1]])
+    dq_dtheta = np.zeros((N, 2, len(THETA)))
+    df_dxi = gamma * xi / s**3 if pinhole else 0.0
+    dq_dtheta[:, :, 0] = xd * df_dxi + f * np.einsum("nij,nj->ni", JdJ1, dx0_dxi)
+    dq_dtheta[:, :, 1] = xd / s
+    dq_dtheta[:, 0, 2] = 1.0
+    dq_dtheta[:, 1, 3] = 1.0
+    dq_dtheta[:, :, 4:8] = f * dxd_dk
+    if pinhole:
+        dq_dtheta[:, :, 8] = f * np.einsum("nij,nj->ni", Jd, dx1_drx)
+        dq_dtheta[:, :, 9] = f * np.einsum("nij,nj->ni", Jd, dx1_dry)
+    dq_dp = f * s * np.einsum("nij,njk->nik", JdJ1, dm_dp)
+    return q, dq_dp, dq_dtheta
