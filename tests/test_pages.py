@@ -41,7 +41,9 @@ def figures(monkeypatch):
     import importlib
 
     mods = [importlib.import_module(m) for m in ("panocal.report", "panocal.demo", "panocal.reprocess.report",
-                                                 "panocal.rigs.report")]
+                                                 "panocal.rigs.report", "panocal.rigs.feasibility",
+                                                 "panocal.calibration.halves", "panocal.calibration.uncertainty",
+                                                 "panocal.calibration.compare")]
     for mod in mods:
         monkeypatch.setattr(mod, "agg_figure", catching)   # the modules that imported it by name, too
     return made
@@ -219,9 +221,10 @@ def test_rig_check_and_feasibility_pages_fit_and_caption_their_images(vsquare, b
     from panocal.rigs.feasibility import write_feasibility
     from panocal.rigs.report import write_check_report
     from panocal.synth.camera import default_camera
+    from panocal.synth.scene import SyntheticRig
 
     lay = load_layout("vertical-square")
-    rig = lay.to_synthetic(default_camera(SIZE, SIZE))
+    rig = SyntheticRig.from_layout(lay, default_camera(SIZE, SIZE))
     cals = {n: Calibration(m, camera_name=n, image_size=(SIZE, SIZE), T_rig_cam=T, rig={"layout": lay.name})
             for n, m, T in zip(rig.names, rig.models, rig.T_rig_cam)}
     check_page = write_check_report(check_rig_calibrations(lay, cals), tmp_path / "check")
@@ -267,7 +270,7 @@ def test_wizard_rig_page_at_800px_lists_every_view_and_shows_the_rig(tmp_path, b
     from panocal.rigs.report import write_check_report
 
     session = _rig_session(tmp_path)
-    # the rig step's outputs, as _rig_job leaves them (its fit is tested in tests/test_wizard_rig.py)
+    # the rig step's outputs, as _rig_job leaves them (its fit is tested in tests/wizard/test_wizard_rig.py)
     rig_dir = tmp_path / "rig" / "rig"
     truth = session.synthetic.rig
     placed = {n: Calibration(session.cameras[n].calibration.model, camera_name=n, image_size=(SIZE, SIZE),
@@ -315,7 +318,7 @@ def test_whole_rig_flow_through_the_page(tmp_path, browser):
     """Both cameras of a pair calibrated through the page with auto-capture switched on once: it goes
     on for camera b by itself; a chosen view is deleted from the list; the result plots are large;
     the rig steps run, the rig plot and the rig's files show. (Each step is also tested on its own,
-    faster, in tests/test_wizard_rig.py and above.)"""
+    faster, in tests/wizard/test_wizard_rig.py and above.)"""
     from panocal.wizard.coverage import Criteria
     from panocal.wizard.server import WizardServer
     from panocal.wizard.session import synthetic_session

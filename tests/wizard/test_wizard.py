@@ -22,6 +22,7 @@ from panocal.io import Calibration, load_calibration
 from panocal.rigs.layout import layout_from_toml
 from panocal.synth.boards import board_points_px, random_board_poses
 from panocal.synth.camera import default_camera
+from panocal.synth.scene import SyntheticRig
 from panocal.wizard import draw
 from panocal.wizard.coverage import (AutoCaptureRules, CaptureCoverage, Criteria, PolarGrid, SteadyTracker,
                                      ViewCoverage, board_tilt, corner_distance, tilt_bin)
@@ -140,7 +141,7 @@ def test_synthetic_person_holds_moves_settles_and_revisits():
 
 def test_synthetic_rig_shows_one_board_to_every_camera():
     layout = layout_from_toml(PAIR)
-    rig = layout.to_synthetic(default_camera(SIZE, SIZE))
+    rig = SyntheticRig.from_layout(layout, default_camera(SIZE, SIZE))
     boards = SyntheticBoards(rig, BOARD, size=(SIZE, SIZE), n_poses=4, n_shared=6, seed=1)
     shared = [p for p in boards.order["a"] if p >= 8]
     assert shared and all(p in boards.order["b"] for p in shared if p in boards.order["a"])

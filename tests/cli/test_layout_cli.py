@@ -6,7 +6,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 #: source folder -> package it is installed as (pyproject's package-dir)
 LIBRARY = {"panocal": "panocal", "calibration": "panocal.calibration", "rigs": "panocal.rigs",
            "capture": "panocal.capture"}

@@ -22,6 +22,7 @@ def test_demo_runs_the_whole_story(tmp_path):
     from panocal.reconstruct.export import read_ply
     from panocal.rigs.layout import load_layout
     from panocal.synth.camera import default_camera
+    from panocal.synth.scene import SyntheticRig
 
     out = tmp_path / "demo"
     res = run_cli("demo", "--out", str(out), "--sets", "2", "--executor", "inline")
@@ -31,7 +32,7 @@ def test_demo_runs_the_whole_story(tmp_path):
     for section in ("1. Camera calibration", "2. Rig calibration", "3. Rig check", "4. Capture", "5. Reprocessing"):
         assert section in page
     # the calibrations came from the board images, not from the truth: close to it, not equal
-    rig = load_layout("vertical-square").to_synthetic(default_camera(640, 640))
+    rig = SyntheticRig.from_layout(load_layout("vertical-square"), default_camera(640, 640))
     for i, name in enumerate("abcd"):
         cal = load_calibration(out / "calib" / f"{name}.json")
         assert cal.camera_name == name and 0 < abs(cal.model.f / rig.models[i].f - 1) < 0.01

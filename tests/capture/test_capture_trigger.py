@@ -20,7 +20,7 @@ from panocal.capture.trigger import (  # noqa: E402
 )
 from panocal.errors import ParameterError  # noqa: E402
 
-CAPTURE = Path(__file__).resolve().parents[1] / "capture"
+CAPTURE = Path(__file__).resolve().parents[2] / "capture"
 TIMEOUT_S = 0.2
 BACKOFF_S = 0.05
 ATTEMPTS = 4
