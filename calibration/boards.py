@@ -174,7 +174,7 @@ class Checkerboard(_Board):
 
 @functools.lru_cache(maxsize=16)
 def _charuco_cv(squares_x: int, squares_y: int, square: float, marker: float, dictionary: str):
-    import cv2
+    import cv2  # heavy: OpenCV, only when an image is handled here
 
     d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
     return cv2.aruco.CharucoBoard((squares_x, squares_y), square, marker, d)
@@ -223,7 +223,7 @@ class CharucoBoard(_Board):
     margin: float | None = None
 
     def __post_init__(self):
-        import cv2
+        import cv2  # heavy: OpenCV, only when an image is handled here
 
         _check_count("CharucoBoard", "squares_x", self.squares_x)
         _check_count("CharucoBoard", "squares_y", self.squares_y)

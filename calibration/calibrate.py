@@ -19,6 +19,7 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Iterable
@@ -26,6 +27,7 @@ from typing import Callable, Iterable
 from numpy.typing import NDArray
 
 from panocal.calibration.boards import Board, Checkerboard
+from panocal.calibration.coverage import coverage
 from panocal.calibration.duplicates import duplicate_threshold_px, find_duplicates, identical_images
 from panocal.calibration.detect import DetectionCache, detect_all, detection_jobs, estimate_mirror_circle, rough_model
 from panocal.calibration.fit import FitOptions, MirrorPrior, fit_calibration
@@ -51,7 +53,6 @@ def read_images(paths: Iterable[str | Path], warn: Callable[[str], None] = lambd
     threads (default :func:`panocal.calibration.detect.detection_jobs`); the images and the
     warnings come in the order of ``paths``.
     """
-    from concurrent.futures import ThreadPoolExecutor
 
     paths = list(paths)
 
@@ -209,7 +210,6 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
 
 
 def _check_coverage(result: CalibResult, min_coverage: float) -> CalibResult:
-    from panocal.calibration.coverage import coverage
 
     cov = coverage(result)
     if cov.fraction < min_coverage:

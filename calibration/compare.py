@@ -20,6 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.errors import PanocalError
+from panocal.io.atomic import atomic_write_bytes, atomic_write_text
+from panocal.models import CATADIOPTRIC_MODELS
+from panocal.report import agg_figure, render
 
 __all__ = ["CompareError", "ProjectionDiff", "projection_difference", "compare_calibrations",
            "write_compare_report"]
@@ -96,7 +99,7 @@ def projection_difference(A, B, image_size: tuple[int, int], step: float | None 
     -------
     ProjectionDiff
     """
-    from scipy.optimize import least_squares
+    from scipy.optimize import least_squares  # heavy: scipy, only on this path (panocal calibrate imports none)
     from scipy.spatial.transform import Rotation
 
     q, ray_a, step = sample_pixels(A, image_size, step)
@@ -138,7 +141,6 @@ def compare_calibrations(path_a, cal_a, path_b, cal_b, step: float | None = None
     (read from ``path_a``, ``path_b``, named in errors): same model (or two catadioptric families:
     the comparison is of projections, and a calibration may have chosen another family for the same
     camera), same image size."""
-    from panocal.models import CATADIOPTRIC_MODELS
 
     both_catadioptric = {cal_a.model.name, cal_b.model.name} <= set(CATADIOPTRIC_MODELS)
     if cal_a.model.name != cal_b.model.name and not both_catadioptric:
@@ -159,8 +161,6 @@ def compare_calibrations(path_a, cal_a, path_b, cal_b, step: float | None = None
 
 def heatmap_png(d: ProjectionDiff, path, title: str = "") -> Path:
     """Write the difference map (px) over the image as a PNG (atomically); returns the path."""
-    from panocal.io.atomic import atomic_write_bytes
-    from panocal.report import agg_figure
 
     w, h = d.image_size
     nx = int(math.ceil(w / d.step))
@@ -189,8 +189,6 @@ def heatmap_png(d: ProjectionDiff, path, title: str = "") -> Path:
 def write_compare_report(d: ProjectionDiff, out_dir, name_a: str, name_b: str) -> tuple[Path, Path]:
     """Write ``diff.png`` (the heat map) and ``index.html`` (figures and map) to ``out_dir``
     atomically; returns (png, html)."""
-    from panocal.io.atomic import atomic_write_text
-    from panocal.report import render
 
     out = Path(out_dir)
     png = heatmap_png(d, out / "diff.png", title=f"{name_a} vs {name_b}")

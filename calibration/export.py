@@ -123,7 +123,7 @@ def export_opencv(model: CameraModel, path: str | os.PathLike, image_size: tuple
     >>> round(float(d["xi"][0, 0]), 4), d["image_size"]
     (0.9082, (1280, 1280))
     """
-    import cv2
+    import cv2  # heavy: OpenCV, only for its FileStorage format
 
     model = _check_model("export_opencv", model)
     w, h = _check_size("export_opencv", image_size)
@@ -177,7 +177,7 @@ def read_opencv(path: str | os.PathLike) -> dict[str, Any]:
     CalibrationFileError
         With the file name, if it cannot be read or lacks K, xi or D.
     """
-    import cv2
+    import cv2  # heavy: OpenCV, only for its FileStorage format
 
     path = Path(path)
     if not path.is_file():
@@ -263,7 +263,7 @@ def export_colmap(model: CameraModel, out_dir: str | os.PathLike, image_size: tu
     >>> paths[0].name, read_colmap(paths[0].parent).model_name
     ('cameras.txt', 'EUCM')
     """
-    import pycolmap
+    import pycolmap  # optional: pycolmap, only for COLMAP
 
     model = _check_model("export_colmap", model)
     if not model.is_ideal:
@@ -311,7 +311,7 @@ def read_colmap(path: str | os.PathLike, camera_id: int | None = None):
         With the folder name, if it holds no COLMAP model, no such camera, or several cameras and
         no ``camera_id``.
     """
-    import pycolmap
+    import pycolmap  # optional: pycolmap, only for COLMAP
 
     path = Path(path)
     folder = path.parent if path.is_file() else path

@@ -25,7 +25,14 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+from panocal.calibration.compare import projection_difference
+from panocal.calibration.detect import MirrorCircle
+from panocal.calibration.fit import FitOptions, MirrorPrior, fit_calibration
 from panocal.calibration.result import CalibResult, Detection, ViewResult
+from panocal.calibration.uncertainty import projection_uncertainty
+from panocal.errors import PanocalError
+from panocal.io.atomic import atomic_write_bytes
+from panocal.report import agg_figure
 
 __all__ = ["MIN_VIEWS", "HalfSplit", "half_split", "plot_half_split"]
 
@@ -78,7 +85,6 @@ class HalfSplit:
 
 def _rim_px(model) -> float | None:
     """The image radius of the model's rim, px; None without a rim or where the model cannot image it."""
-    from panocal.errors import PanocalError
 
     try:
         return float(model.rim_image_radius) if model.rim_radius is not None else None
@@ -88,7 +94,6 @@ def _rim_px(model) -> float | None:
 
 def _circle_of(model):
     """The model's rim and hole circle as the fitter takes it (its principal point and image radii)."""
-    from panocal.calibration.detect import MirrorCircle
 
     rim = _rim_px(model)
     hole = float(model.hole_radius) if model.hole_radius else None
@@ -99,7 +104,6 @@ def _prior_of(result: CalibResult):
     """The datasheet values that make a refit the calibration's: the mirror's size at an absolute scale
     (the hyperbola's b; it changes no projection of a central model, and a lens offset needs it) and
     its shape b/a when the datasheet fixed xi."""
-    from panocal.calibration.fit import MirrorPrior
 
     m = result.model
     if getattr(m, "name", "") != "hyperbolic":
@@ -131,10 +135,6 @@ def half_split(result: CalibResult, *, prior=None, step: float | None = None) ->
     -------
     HalfSplit; its ``reason`` says why when the comparison could not be made.
     """
-    from panocal.calibration.compare import projection_difference
-    from panocal.calibration.fit import FitOptions, fit_calibration
-
-    from panocal.errors import PanocalError
 
     if result.model is None:
         return HalfSplit(reason="no fitted model to split")
@@ -187,9 +187,6 @@ def half_split(result: CalibResult, *, prior=None, step: float | None = None) ->
 def _own_sigma(result: CalibResult, indices: list[int], near_px: float) -> float:
     """Median 1-sigma projection uncertainty (px, at infinity) of ``result`` within ``near_px`` of the
     corners of the views ``indices``; NaN when the result has no covariance to propagate."""
-    from panocal.calibration.uncertainty import projection_uncertainty
-
-    from panocal.errors import PanocalError
 
     try:
         um = projection_uncertainty(result, None)
@@ -203,7 +200,7 @@ def _own_sigma(result: CalibResult, indices: list[int], near_px: float) -> float
 
 def _near_corners(q: NDArray, corners: NDArray, radius: float) -> NDArray:
     """(N,) bool: the pixels ``q`` (N, 2) within ``radius`` px of one of ``corners`` (M, 2)."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # heavy: scipy, only on this path (panocal calibrate imports none)
 
     if not len(corners) or not len(q):
         return np.zeros(len(q), dtype=bool)
@@ -221,10 +218,7 @@ def _corners(result: CalibResult, indices: list[int]) -> NDArray:
 def plot_half_split(split: HalfSplit, result: CalibResult, path) -> Path:
     """Write the map of the halves' difference (px) over the image, with each half's corners and the
     mirror's rim, as a PNG (atomically); returns the path. ``split`` must have a ``diff``."""
-    from matplotlib.patches import Circle
-
-    from panocal.io.atomic import atomic_write_bytes
-    from panocal.report import agg_figure
+    from matplotlib.patches import Circle  # heavy: matplotlib, only when a plot is drawn
 
     d = split.diff
     w, h = d.image_size

@@ -42,13 +42,15 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from panocal import __version__
 from panocal.calibration.result import CalibResult, ViewResult
 from panocal.calibration.coverage import (  # noqa: F401  (re-exported: the report's coverage)
     Coverage, coverage, coverage_from_points, image_direction,
 )
 from panocal.calibration.coverage import used_corners as _used_corners
 from panocal.calibration.coverage import view_arrays as _view_arrays
-from panocal.calibration.halves import HalfSplit, half_split  # noqa: F401  (re-exported: the report's halves)
+from panocal.calibration.halves import HalfSplit, MIN_VIEWS, half_split, plot_half_split
+from panocal.calibration.uncertainty import coverage_warning, plot_uncertainty
 from panocal.errors import ParameterError
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
 from panocal.io.calibfile import RELATIVE_UNIT
@@ -93,7 +95,7 @@ def _draw_circles(ax, result: CalibResult) -> None:
     m = result.model
     if m is None:
         return
-    from matplotlib.patches import Circle
+    from matplotlib.patches import Circle  # heavy: matplotlib, only when a plot is drawn
 
     r_rim = _rim_image_radius(m)
     if r_rim:
@@ -249,7 +251,7 @@ def _plot_view_rms(result: CalibResult, path: Path) -> Path | None:
 
 
 def _plot_coverage(result: CalibResult, cov: Coverage, path: Path, used_only: bool) -> Path:
-    from matplotlib import colormaps
+    from matplotlib import colormaps  # heavy: matplotlib, only when a plot is drawn
 
     fig = agg_figure(7.6, 7.6)
     ax = fig.add_subplot(1, 1, 1, projection="polar")
@@ -301,7 +303,7 @@ def _plot_coverage(result: CalibResult, cov: Coverage, path: Path, used_only: bo
 
 
 def _to_uint8_bgr(img: NDArray) -> NDArray:
-    import cv2
+    import cv2  # heavy: OpenCV, only when an image is handled here
 
     a = np.asarray(img)
     if a.dtype == np.uint8:
@@ -321,7 +323,7 @@ def _to_uint8_bgr(img: NDArray) -> NDArray:
 
 def _thumbnail(img: NDArray, v: ViewResult, path: Path, side: int = 300) -> Path:
     """The whole view (left, with the crop outlined) and a crop around the board with its corners (right)."""
-    import cv2
+    import cv2  # heavy: OpenCV, only when an image is handled here
 
     bgr = _to_uint8_bgr(img)
     h, w = bgr.shape[:2]
@@ -754,7 +756,6 @@ def _selection(result: CalibResult) -> str:
 def _uncertainty_section(result: CalibResult, path: Path) -> str | None:
     """The projection-uncertainty heat maps (:mod:`panocal.calibration.uncertainty`) with their
     caption and, where the boards never went, the warning; None without a model or covariance."""
-    from panocal.calibration.uncertainty import coverage_warning, plot_uncertainty
 
     if result.model is None or result.image_size is None:
         return None
@@ -785,7 +786,6 @@ def _views_list(result: CalibResult, indices: list[int]) -> str:
 def _halves_section(result: CalibResult, path: Path, prior=None) -> str | None:
     """The two halves of the used views, each refitted, and the map of their difference
     (:mod:`panocal.calibration.halves`); None without a model (nothing to split)."""
-    from panocal.calibration.halves import MIN_VIEWS, half_split, plot_half_split
 
     if result.model is None:
         return None
@@ -926,8 +926,6 @@ def write_report(result: CalibResult, out_dir: str | os.PathLike, *, images: Map
             sections.append(("Detected corners", "<p>Each view whole (the yellow box marks the crop) and cropped "
                              "around its corners. Green: inlier corners; red: outliers; orange: corners of views "
                              "that were not used.</p>" + "".join(figs)))
-
-    from panocal import __version__
 
     page = html_page(title, sections, footer=f"panocal {__version__}")
     return atomic_write_text(out / "index.html", page)

@@ -16,7 +16,9 @@ point of a ray to one pixel, so the maps at a distance and at infinity coincide;
 
 from __future__ import annotations
 
+import io as _io
 import math
+from pathlib import Path
 import warnings
 from dataclasses import dataclass
 
@@ -26,6 +28,9 @@ from panocal.calibration.coverage import coverage
 from panocal.calibration.result import CalibResult
 
 from panocal.errors import ParameterError
+from panocal.io.atomic import atomic_write_bytes
+from panocal.models import HyperbolicCamera, UnifiedCamera
+from panocal.report import agg_figure
 
 DIST_NAMES = ("k1", "k2", "p1", "p2")
 MIS_NAMES = ("tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z")
@@ -68,7 +73,6 @@ def model_from_parameters(result: CalibResult, values: dict[str, float]):
     size staying the result's b; any other (central, distortion on the unified plane) as the
     :class:`~panocal.models.UnifiedCamera` that projects exactly as it does, so that xi too may be
     perturbed (a paraboloid's xi = 1 is no free parameter of its own)."""
-    from panocal.models import HyperbolicCamera, UnifiedCamera
 
     xi = values["xi"]
     k = np.array([values[n] for n in DIST_NAMES])
@@ -350,11 +354,6 @@ def plot_uncertainty(result: CalibResult, path, distances=(1.0, None)) -> tuple[
 
 
 def _plot_uncertainty(result: CalibResult, path, distances):
-    import io as _io
-    from pathlib import Path
-
-    from panocal.io.atomic import atomic_write_bytes
-    from panocal.report import agg_figure
 
     maps = [projection_uncertainty(result, d) for d in distances]
     if not any(np.isfinite(u.sigma_px).any() for u in maps):

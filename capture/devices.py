@@ -39,15 +39,15 @@ def parse_devices(items: Sequence[str], names: Sequence[str], *, driver: str, ba
 def make_drivers(driver: str, devices: Mapping[str, str]) -> dict:
     """Camera name -> a (closed) driver of kind ``driver`` on each camera's device."""
     if driver == "oak":
-        from panocal.capture.oak import OAKDriver
+        from panocal.capture.oak import OAKDriver  # optional: depthai, only for OAK cameras
 
         return {n: OAKDriver(d, name=n) for n, d in devices.items()}
     if driver == "uvc":
-        from panocal.capture.uvc import UVCDriver
+        from panocal.capture.uvc import UVCDriver  # heavy: OpenCV's capture, only for UVC cameras
 
         return {n: UVCDriver(d, name=n) for n, d in devices.items()}
     if driver == "raw":
-        from panocal.capture.raw import RawDriver
+        from panocal.capture.raw import RawDriver  # optional: rawpy, only for raw cameras
 
         return {n: RawDriver.watch(d, name=n) for n, d in devices.items()}
     raise PanocalError(f"--driver {driver!r}: unknown (drivers: {', '.join(REAL_DRIVERS)})")

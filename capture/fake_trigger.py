@@ -35,6 +35,7 @@ import string
 import tempfile
 import threading
 import time
+import tty
 from collections import Counter
 from dataclasses import dataclass
 from typing import Callable
@@ -78,7 +79,6 @@ class _Link:
 
     def __init__(self):
         self.master, self.slave = os.openpty()
-        import tty
         tty.setraw(self.slave)                 # no echo, no line editing before the client configures it
         os.set_blocking(self.master, False)
         self.device = os.ttyname(self.slave)

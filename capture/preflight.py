@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 from panocal.capture.base import CaptureError, Driver, TriggerController, monotonic_ns
+from panocal.errors import PanocalError
+from panocal.rigs.check import check_rig_files
 
 __all__ = ["Check", "PreflightReport", "preflight", "live_warnings", "DISK_MARGIN"]
 
@@ -120,9 +122,6 @@ def preflight(drivers: Mapping[str, Driver], out_dir: str | Path, *, trigger: Tr
         except CaptureError as exc:
             rep.add("trigger", "fail", str(exc))
     if layout is not None and calibrations:
-        from panocal.errors import PanocalError
-        from panocal.rigs.check import check_rig_files
-
         try:
             chk = check_rig_files(layout, list(calibrations), accept_derotation=True)
             bad = [c for c in chk.cameras if c.status not in ("ok", "tilted")]

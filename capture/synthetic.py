@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 from panocal.capture.base import (CameraSettings, CaptureTimeout, DeviceLost, DeviceNotFound, Driver, Frame,
                                   SettingError, TriggerController, TriggerStatus, as_image,
                                   monotonic_ns)
+from panocal.rigs.layout import RigLayout, load_layout
 
 __all__ = ["Faults", "SyntheticDriver", "SyntheticTrigger", "synthetic_rig", "REFERENCE_EXPOSURE_US", "REFERENCE_ISO"]
 
@@ -298,14 +299,14 @@ def synthetic_rig(layout, *, size: int = 640, seed: int = 0, fps: float = 10.0,
     (drivers, world): camera name -> driver, in the layout's order; and the world (scene, rig,
     images and ground truth), so that results can be checked against it.
     """
-    from panocal.rigs.layout import RigLayout, load_layout
+    # the synthetic world on demand: a real capture never pays for the ray tracer (scipy, the renderer)
     from panocal.synth.camera import default_camera
-    from panocal.synth.scene import make_world
+    from panocal.synth.scene import SyntheticRig, make_world
 
     if not isinstance(layout, RigLayout):
         layout = load_layout(layout)
     if world is None:
-        world = make_world(seed=seed, rig=layout.to_synthetic(default_camera(size, size)), n_points=300,
+        world = make_world(seed=seed, rig=SyntheticRig.from_layout(layout, default_camera(size, size)), n_points=300,
                            size=(size, size), channels=channels)
     faults = dict(faults or {})
     drivers = {}

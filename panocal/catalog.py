@@ -45,6 +45,8 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from panocal.errors import PanocalError
+from panocal.io.calibfile import calibration_from_dict
+from panocal.rigs.layout import layout_from_toml
 from panocal.session import SessionReader, session_id
 from panocal.session.outputs import RECORD
 
@@ -370,8 +372,6 @@ class Catalog:
             try:
                 text = r.rig_layout
                 if text is not None:
-                    from panocal.rigs.layout import layout_from_toml
-
                     layout = layout_from_toml(text, str(root / "rig.toml")).name
             except PanocalError:
                 layout = None
@@ -456,8 +456,6 @@ class Catalog:
         return rep
 
     def _calibration(self, path: Path, data: bytes, rep: AddReport, camera: str | None = None) -> str:
-        from panocal.io.calibfile import calibration_from_dict
-
         try:
             doc = json.loads(data)
             cal = calibration_from_dict(doc, source=str(path))

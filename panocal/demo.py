@@ -8,16 +8,38 @@ from __future__ import annotations
 import html
 import json
 import os
+import shutil
 import time
 import urllib.parse
 from pathlib import Path
 
 import numpy as np
 
+from panocal.calibration.boards import parse_board
+from panocal.calibration.calibrate import calibrate_images
+from panocal.calibration.detect import detect_board
+from panocal.calibration.report import write_report
+from panocal.capture.rig import RigCapture
+from panocal.capture.synthetic import SyntheticTrigger, synthetic_rig
+from panocal.errors import PanocalError
 from panocal.io import Calibration, save_calibration
 from panocal.io.atomic import atomic_write_text
 from panocal.io.images import write_image
-from panocal.report import agg_figure, figure_tag, html_page, img_tag, table_html
+from panocal.progress import bar_columns, progress_bar
+from panocal.reconstruct.evaluate import ray_surface_error
+from panocal.reconstruct.export import read_ply
+from panocal.report import agg_figure, camera_markers, error_norm, figure_tag, html_page, img_tag, table_html
+from panocal.reprocess import ReprocessOptions, reprocess
+from panocal.rigs.calibrate import calibrate_rig
+from panocal.rigs.check import check_rig_files
+from panocal.rigs.layout import load_layout
+from panocal.rigs.report import write_check_report
+from panocal.session import SessionReader, SessionWriter
+from panocal.synth.boards import render_board_set
+from panocal.synth.camera import default_camera
+from panocal.synth.render import ImageEffects
+from panocal.synth.rigboards import random_rig_board_poses, render_rig_board_sets
+from panocal.synth.scene import SyntheticRig
 from panocal.terminal import Console  # emoji codes off: paths print verbatim
 from panocal.terminal import shown as escape
 
@@ -43,9 +65,6 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 # ---- 1 and 2: calibration ------------------------------------------------------------------------
 def calibrate_cameras(rig, board, out: Path, *, views: int, rng, advance) -> dict:
     """Render ``views`` board views per camera, calibrate each camera from them; camera -> CalibResult."""
-    from panocal.calibration.calibrate import calibrate_images
-    from panocal.synth.boards import render_board_set
-    from panocal.synth.render import ImageEffects
 
     results = {}
     for c, name in enumerate(rig.names):
@@ -59,8 +78,6 @@ def calibrate_cameras(rig, board, out: Path, *, views: int, rng, advance) -> dic
             _write_png(out / "boards" / name / f"{k:02d}.png", v.image)
         results[name] = calibrate_images(images, board)
         if name == rig.names[0]:
-            from panocal.calibration.report import write_report
-
             write_report(results[name], out / "calibration-report" / name, images=images,
                          title=f"Calibration of camera {name}")
         advance()
@@ -70,10 +87,6 @@ def calibrate_cameras(rig, board, out: Path, *, views: int, rng, advance) -> dic
 def calibrate_rig_from_boards(rig, layout, board, cams: dict, out: Path, *, sets: int, rng, advance):
     """Render boards seen by several cameras at once, place every camera in the rig; write
     ``calib/<camera>.json``. Returns (RigCalibResult, calibration paths, detections used)."""
-    from panocal.calibration.detect import detect_board
-    from panocal.rigs.calibrate import calibrate_rig
-    from panocal.synth.render import ImageEffects
-    from panocal.synth.rigboards import random_rig_board_poses, render_rig_board_sets
 
     T, seen = random_rig_board_poses(rig, board, sets, rng=rng, min_cameras=2)
     rendered = render_rig_board_sets(rig, board, T, rng=rng, effects=ImageEffects(dtype="uint8"), only=seen)
@@ -106,10 +119,6 @@ def capture_session(layout, calib_paths, out: Path, *, size: int, seed: int, set
 
     The cameras are triggered by a simulated trigger (one frame per pulse, rendered on demand), so
     every set is complete however loaded the machine is; an incomplete one raises PanocalError."""
-    from panocal.capture.rig import RigCapture
-    from panocal.session import SessionWriter
-    from panocal.capture.synthetic import SyntheticTrigger, synthetic_rig
-    from panocal.errors import PanocalError
 
     drivers, world = synthetic_rig(layout, size=size, seed=seed, fps=20, noise=1.5)
     calibs = {Path(p).stem: p for p in calib_paths}
@@ -143,7 +152,6 @@ def _overlay(src: str, q: np.ndarray, size: int, name: str) -> str:
 def _plot_cloud(X, centres, err, path: Path, names=None) -> None:
     """Top (x-y) and side (x-z) views of the points X (N, 3) (rig frame, m), coloured by their error
     err (N,) (m) on a log scale spanning the errors' 1-99 % range, with every camera named."""
-    from panocal.report import camera_markers, error_norm
 
     names = list(names) if names is not None else [str(i) for i in range(len(centres))]
     err_mm = np.clip(np.asarray(err, float), 1e-7, None) * 1e3
@@ -192,17 +200,6 @@ def run_demo(out, *, seed: int = 0, size: int = 640, sets: int = 3, views: int =
     synthetic world, ``size`` of the mirror images (px, square), ``sets`` synchronised sets to capture,
     ``views`` board views per camera, ``executor`` of the reprocessing; 0 when every step passed,
     PanocalError (one line) otherwise."""
-    from panocal.calibration.boards import parse_board
-    from panocal.session import SessionReader
-    from panocal.reconstruct.evaluate import ray_surface_error
-    from panocal.reconstruct.export import read_ply
-    from panocal.reprocess import ReprocessOptions, reprocess
-    from panocal.rigs.check import check_rig_files
-    from panocal.rigs.layout import load_layout
-    from panocal.rigs.report import write_check_report
-    from panocal.synth.camera import default_camera
-
-    from panocal.errors import PanocalError
 
     console = Console()
     out = Path(out)
@@ -210,18 +207,14 @@ def run_demo(out, *, seed: int = 0, size: int = 640, sets: int = 3, views: int =
     for sub in ("session", "reprocessed"):  # a demo run replaces the previous run's
         p = out / sub
         if p.exists():
-            import shutil
-
             shutil.rmtree(p)
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     layout = load_layout(LAYOUT)
-    rig = layout.to_synthetic(default_camera(size, size))
+    rig = SyntheticRig.from_layout(layout, default_camera(size, size))
     board = parse_board(BOARD)
     rng = np.random.default_rng(seed)
     rig_sets = 12
-
-    from panocal.progress import bar_columns, progress_bar
 
     with progress_bar(console, *bar_columns("{task.description:<34}")) as progress:
         def stage(name, total):

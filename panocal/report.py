@@ -9,6 +9,7 @@ from the network.
 from __future__ import annotations
 
 import html
+import numpy as np
 
 from jinja2 import Environment, PackageLoader, StrictUndefined
 from markupsafe import Markup
@@ -60,7 +61,6 @@ def camera_markers(ax, centres, names, dims: tuple[int, int] = (0, 1), *, colour
     """Draw camera centres (N, 3) (m) on ``ax``, projected on the coordinates ``dims`` (0 x, 1 y, 2 z),
     each named; centres that fall on one spot (e.g. one camera above another in a top view) share
     one marker and a label listing them all with the coordinate the view hides, so none is lost."""
-    import numpy as np
 
     C = np.asarray(centres, float).reshape(-1, 3)
     if not len(C):
@@ -89,8 +89,7 @@ def camera_markers(ax, centres, names, dims: tuple[int, int] = (0, 1), *, colour
 def error_norm(err_mm, lo_q: float = 1.0, hi_q: float = 99.0):
     """A log colour scale spanning the ``lo_q``-``hi_q`` percentiles of the positive finite errors
     ``err_mm`` (so that the colours use their whole range and few points saturate)."""
-    import numpy as np
-    from matplotlib.colors import LogNorm
+    from matplotlib.colors import LogNorm  # heavy: matplotlib, only when a plot is drawn
 
     e = np.asarray(err_mm, float)
     e = e[np.isfinite(e) & (e > 0)]
@@ -115,7 +114,7 @@ def html_page(title: str, sections: list[tuple[str, str]], footer: str = "") -> 
 
 def agg_figure(w_in: float, h_in: float, *, constrained: bool = True):
     """A matplotlib Figure on the Agg canvas (no pyplot, no display, no global backend switch)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # heavy: matplotlib, only when a plot is drawn
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(w_in, h_in), dpi=100, layout="constrained" if constrained else None)

@@ -43,6 +43,7 @@ from panocal.calibration.start import pose_from_rays
 from panocal.calibration.result import Detection
 from panocal.errors import ParameterError
 from panocal.geometry.poses import R_from_rotvec, T_from_R_t, T_from_rt, invert_T, transform
+from panocal.rigs.check import fit_layout_frame
 
 __all__ = ["RigCalibResult", "calibrate_rig", "INTRINSICS", "rig_intrinsics"]
 
@@ -478,8 +479,6 @@ def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, 
         T_rig_board[s] = T_board[j]
     rms = float(np.sqrt(np.mean(np.sum(rr**2, axis=1))))
     if layout is not None:
-        from panocal.rigs.check import fit_layout_frame
-
         placed = [nme for nme in names if nme in T_ref_cam]
         T_layout_ref, _ = fit_layout_frame(layout, {nme: T_rig_cam[names.index(nme)] for nme in placed})
         T_rig_cam = np.where(np.isfinite(T_rig_cam), T_layout_ref @ T_rig_cam, np.nan)

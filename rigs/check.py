@@ -31,7 +31,9 @@ from numpy.typing import NDArray
 
 from panocal.errors import RigCheckError, RigLayoutError
 from panocal.geometry.poses import T_from_R_t
-from panocal.rigs.layout import RigLayout, Tolerances
+from panocal.io import load_calibration
+from panocal.io.limits import MAX_LENGTH_M
+from panocal.rigs.layout import RigLayout, Tolerances, load_layout
 
 __all__ = ["CameraCheck", "RigCheck", "align_to_layout", "axis_tilt_deg", "check_rig", "check_rig_files", "checked_rig",
            "fit_layout_frame", "STATUSES"]
@@ -380,7 +382,6 @@ def check_rig(layout: RigLayout, T_rig_cam: Mapping[str, NDArray], *, sigmas: Ma
 def _checked_pose(name: str, T) -> NDArray:
     """``T`` as a (4, 4) float array, or :class:`RigCheckError` unless it is finite with its centre
     within :data:`~panocal.io.limits.MAX_LENGTH_M` of the origin."""
-    from panocal.io.limits import MAX_LENGTH_M
 
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.all(np.abs(T[:3, 3]) <= MAX_LENGTH_M):
@@ -429,7 +430,6 @@ def _same_layout(layout: RigLayout, calibrations: Mapping[str, object]) -> None:
 
 def check_rig_files(layout: RigLayout, calib_paths: Sequence, *, accept_derotation: bool = False) -> RigCheck:
     """:func:`check_rig` on calibration files (each with ``camera_name`` and ``T_rig_cam``)."""
-    from panocal.io import load_calibration
 
     calibs, sources = {}, {}
     for p in calib_paths:
@@ -454,7 +454,6 @@ def checked_rig(layout, calib_paths: Sequence, *, force: bool = False, accept_de
         When the check fails and ``force`` is not set; with ``force``, ``warn`` gets the summary
         and the check is returned.
     """
-    from panocal.rigs.layout import load_layout
 
     if not isinstance(layout, RigLayout):
         layout = load_layout(layout)

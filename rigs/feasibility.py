@@ -41,11 +41,13 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from panocal import __version__
 from panocal.errors import ParameterError
 from panocal.geometry.epipolar import (OrthogonalityCircle, all_pairs, critical_plane, exact_plane_conditioning,
                                        orthogonality_circles)
 from panocal.geometry.uncertainty import AXIS_EPS_M, expected_error, pano_scale_from_width, triangulation_covariance
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
+from panocal.report import agg_figure, render
 from panocal.rigs.layout import RigLayout, load_layout
 
 __all__ = ["SliceMap", "RangeProfile", "FeasibilityResult", "feasibility_maps", "write_feasibility",
@@ -632,7 +634,7 @@ def _slice_figure(result: FeasibilityResult, sl: SliceMap, rng: RangeProfile | N
     """The figure of one slice: the conditioning and the expected-error maps side by side; when the rig
     is small on them, a second row zooms on the rig (own axes, never an inset over the map). The
     legend and the notes sit below the maps, never on them. Returns the matplotlib Figure."""
-    from matplotlib import colors
+    from matplotlib import colors  # heavy: matplotlib, only when a plot is drawn
 
     scale = float(np.ptp(result.centres, axis=0).max()) or 1.0
     h = result.step_m / 2
@@ -661,8 +663,6 @@ def _slice_figure(result: FeasibilityResult, sl: SliceMap, rng: RangeProfile | N
         kv = np.flatnonzero(np.abs(pv - c0[1]) <= w)
         zl = (pu[ku[0]] - h, pu[ku[-1]] + h, pv[kv[0]] - h, pv[kv[-1]] + h)
 
-    from panocal.report import agg_figure
-
     fig = agg_figure(13.0, 12.0 if zoom else 6.6)
     axs = fig.subplots(2 if zoom else 1, 2, squeeze=False)
     for k, (data, kw) in enumerate(layers):
@@ -672,7 +672,7 @@ def _slice_figure(result: FeasibilityResult, sl: SliceMap, rng: RangeProfile | N
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, label=label)
         if k == 1 and contour:
             ax.contour(pu, pv, errc, levels=[result.target_m], colors="w", linewidths=1.2)
-            from matplotlib import patheffects
+            from matplotlib import patheffects  # heavy: matplotlib, only when a plot is drawn
 
             ax.plot([], [], "w-", lw=1.5, label=f"error = {1e3 * result.target_m:g} mm",  # outlined: shows in the legend
                     path_effects=[patheffects.Stroke(linewidth=3.2, foreground="k"), patheffects.Normal()])
@@ -719,7 +719,7 @@ def _plot_slice(result: FeasibilityResult, sl: SliceMap, rng: RangeProfile | Non
 
 
 def _cmap(name: str):
-    from matplotlib import colormaps
+    from matplotlib import colormaps  # heavy: matplotlib, only when a plot is drawn
 
     return colormaps[name].copy()
 
@@ -765,8 +765,6 @@ def _cell(x):
 
 
 def _index_html(result: FeasibilityResult, pngs: list[tuple[str, SliceMap]], summary: dict) -> str:
-    from panocal import __version__
-    from panocal.report import render
 
     cap = " (capped: the error stays below the target out to the map's edge)" if summary["range_capped"] else ""
     vis = ("all cameras see every point" if result.elevation_range_deg is None

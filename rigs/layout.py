@@ -167,12 +167,6 @@ class RigLayout:
         """A copy with some dimensions changed (m); positions are re-evaluated and re-checked."""
         return layout_from_dict(self.to_dict() | {"dimensions": self.dimensions | dims}, self.source)
 
-    def to_synthetic(self, model=None):
-        """The layout as a :class:`panocal.synth.SyntheticRig` (identity rotations)."""
-        from panocal.synth.scene import SyntheticRig
-
-        return SyntheticRig.from_centres(self.names, self.centres, model)
-
     def to_dict(self) -> dict[str, Any]:
         """The layout as the file's document (positions as written)."""
         t = self.tolerances

@@ -69,7 +69,7 @@ def _plot(check: RigCheck) -> bytes:
 
 
 def _circle(xy, r, colour):
-    from matplotlib.patches import Circle
+    from matplotlib.patches import Circle  # heavy: matplotlib, only when a plot is drawn
 
     return Circle(xy, r, fill=False, ls="--", lw=0.8, color=colour, alpha=0.7)
 

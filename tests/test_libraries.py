@@ -143,9 +143,10 @@ def test_rig_check_page_escapes_a_hostile_layout_file_name(tmp_path):
     from panocal.rigs.check import check_rig_calibrations
     from panocal.rigs.report import write_check_report
     from panocal.synth.camera import default_camera
+    from panocal.synth.scene import SyntheticRig
 
     lay = load_layout("vertical-square")
-    rig = lay.to_synthetic(default_camera(240, 240))
+    rig = SyntheticRig.from_layout(lay, default_camera(240, 240))
     cals = {n: Calibration(m, camera_name=n, image_size=(240, 240), T_rig_cam=T, rig={"layout": lay.name})
             for n, m, T in zip(rig.names, rig.models, rig.T_rig_cam)}
     from dataclasses import replace

@@ -137,7 +137,7 @@ def _read_inputs(args: argparse.Namespace, max_pixels: int, warn) -> dict:
     (``.mcap``) is refused with a hint to pass its folder. Sets ``args.camera_name`` to the session's
     camera when it is not given."""
     from panocal.calibration.calibrate import read_images
-    from panocal.io.inputs import is_session, refuse_segment, session_camera_images
+    from panocal.session.inputs import is_session, refuse_segment, session_camera_images
     from panocal.io.images import collect_inputs
 
     files, images, cams = [], {}, set()

@@ -55,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _images_by_camera(inputs, names) -> dict[str, Path]:
-    from panocal.io.inputs import refuse_segment
+    from panocal.session.inputs import refuse_segment
     from panocal.io.images import collect_inputs
 
     out = {}
@@ -71,7 +71,7 @@ def _images_by_camera(inputs, names) -> dict[str, Path]:
 def _session_defaults(args: argparse.Namespace) -> None:
     """``--session`` (or one positional session folder): the session's rig layout and calibration
     files stand in for ``--rig`` and ``--calib`` when those are not given."""
-    from panocal.io.inputs import InputError, is_session, open_session
+    from panocal.session.inputs import InputError, is_session, open_session
 
     if args.session is None and len(args.images) == 1 and is_session(args.images[0]):
         args.session, args.images = args.images[0], []
@@ -100,7 +100,7 @@ def _session_defaults(args: argparse.Namespace) -> None:
 
 def _load_images(args: argparse.Namespace, names: list[str], max_pixels: int) -> tuple[dict, str]:
     """camera -> image (BGR, as read) for the cameras of ``names`` that have one, and where they came from."""
-    from panocal.io.inputs import exported_set_files, is_export_layout, session_set_images
+    from panocal.session.inputs import exported_set_files, is_export_layout, session_set_images
     from panocal.io.images import read_image
 
     if args.session is not None:

@@ -125,7 +125,7 @@ def _session_items(session: str, args: argparse.Namespace, calib, out_dir: Path,
     calibration's camera when the session has it, else the session's only camera), written as
     ``OUTDIR/<camera>/<set:06d>_<projection>.png``; and their number (the sets that hold it). An
     image the session cannot give (damage) is printed and added to ``skipped``."""
-    from panocal.io.inputs import open_session, session_camera_frames
+    from panocal.session.inputs import open_session, session_camera_frames
     from panocal.io.names import output_path
 
     camera = args.camera
@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     max_pixels = parse_max_pixels(args.max_pixels)
     check_arguments(args, max_pixels)
-    from panocal.io.inputs import is_session, refuse_segment
+    from panocal.session.inputs import is_session, refuse_segment
 
     for item in args.inputs:
         refuse_segment(item, "--camera NAME")

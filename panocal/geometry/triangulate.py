@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from panocal.errors import ParameterError, check_shape
+from panocal.geometry.epipolar import exact_plane_conditioning
 
 __all__ = ["TriangulationResult", "triangulate_midpoint", "triangulate_dlt", "refine_gauss_newton", "triangulate",
            "pano_residuals", "azimuth_elevation"]
@@ -345,7 +346,6 @@ def triangulate(C: ArrayLike, d: ArrayLike, *, pano_scale: float, visible: Array
     n = vis.sum(axis=-1)
     with np.errstate(invalid="ignore"):
         rms = np.sqrt(np.nansum(np.sum(r**2, axis=-1), axis=-1) / np.where(n > 0, n, np.nan))
-    from panocal.geometry.epipolar import exact_plane_conditioning
 
     cond = exact_plane_conditioning(np.where(np.isfinite(X), X, 0.0), C, visible=vis)
     cond = np.where(np.isfinite(X).all(axis=-1), cond, np.nan)

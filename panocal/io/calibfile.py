@@ -229,7 +229,6 @@ def load_calibrations_by_camera(paths, cameras, of: str) -> dict[str, tuple[Path
     """Camera name -> (file, calibration) for calibration files of ``cameras``, matched by the
     files' ``camera_name`` (else their stem). ``of`` names what the cameras belong to, for the
     error a file of another camera gets, e.g. ``"the layout box"``."""
-    from panocal.errors import PanocalError
 
     out = {}
     for p in paths:

@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.errors import PanocalError
+from panocal.io.atomic import atomic_write_bytes
 
 __all__ = ["DEFAULT_MAX_PIXELS", "ImageError", "ImageTooLargeError", "image_size_from_header", "check_image_size",
            "read_image", "decode_image", "write_image", "parse_max_pixels", "add_max_pixels_argument", "IMAGE_SUFFIXES",
@@ -313,7 +314,7 @@ def decode_image(data: NDArray, source) -> NDArray:
     (H, W) or (H, W, C) in OpenCV's channel order (BGR[A]), uint8, uint16 or float32.
 
     Call it only on bytes whose header passed :func:`check_image_size`."""
-    import cv2
+    import cv2  # heavy: OpenCV, only when an image is handled here
 
     try:
         img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
@@ -439,9 +440,7 @@ def write_image(path: str | os.PathLike, img: NDArray, *, fsync: bool = False) -
     img : (H, W) or (H, W, C) ndarray
         The image, in OpenCV's channel order (BGR), any depth OpenCV writes.
     """
-    import cv2
-
-    from panocal.io.atomic import atomic_write_bytes
+    import cv2  # heavy: OpenCV, only when an image is handled here
 
     path = Path(path)
     if img.dtype in (np.float32, np.float64):

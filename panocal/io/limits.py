@@ -21,6 +21,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 __all__ = ["MAX_LENGTH_M", "MAX_PIXELS", "MAX_IMAGE_SIDE", "MAX_INT_DIGITS", "NumberError",
            "check_number", "check_int", "short", "load_json_text", "read_limited", "DocumentError"]
 
@@ -91,18 +93,10 @@ def check_int(value: Any, *, low: int, high: int, unit: str = "") -> int:
 
 
 def _is_np_number(v) -> bool:
-    try:
-        import numpy as np
-    except ImportError:  # pragma: no cover
-        return False
     return isinstance(v, (np.integer, np.floating))
 
 
 def _is_np_integer(v) -> bool:
-    try:
-        import numpy as np
-    except ImportError:  # pragma: no cover
-        return False
     return isinstance(v, np.integer)
 
 

@@ -407,7 +407,7 @@ class HyperbolicCamera(CameraModel):
         COLMAP puts pixel (0, 0) at the top-left *corner*, so its principal point is (cx + 0.5, cy + 0.5).
         Distortion and misalignment have no EUCM equivalent and raise :class:`ParameterError`.
         """
-        import pycolmap
+        import pycolmap  # optional: pycolmap, only for COLMAP
 
         if not self.is_ideal:
             raise ParameterError("hyperbolic: only the ideal model (no distortion, no misalignment) maps to EUCM")

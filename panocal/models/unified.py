@@ -240,7 +240,7 @@ class UnifiedPlaneCamera:
         principal point is (cx + 0.5, cy + 0.5) (its pixel (0, 0) is the top-left corner). Lens
         distortion has no EUCM equivalent and raises :class:`ParameterError`.
         """
-        import pycolmap
+        import pycolmap  # optional: pycolmap, only for COLMAP
 
         if not self.is_ideal:
             raise ParameterError(f"{self.name}: only the ideal model (no distortion) maps to EUCM")

@@ -38,7 +38,11 @@ import numpy as np
 import pycolmap
 from numpy.typing import NDArray
 
+from panocal.io.images import write_image
+from panocal.io.names import output_path
+from panocal.panorama import PanoramaSpec, get_unwarper
 from panocal.reconstruct.pipeline import PointCloud
+from panocal.rigs.layout import Tolerances
 
 __all__ = ["to_pycolmap", "R_COLMAP_RIG", "sphere_size", "sphere_rays", "sphere_panorama", "reprojection_errors",
            "write_model"]
@@ -74,8 +78,6 @@ def sphere_panorama(image: NDArray, model, R_rig_cam: NDArray | None, width: int
     derotation) is unwarped, with panocal's cached unwarper: COLMAP's pixel (i, r) is the panorama
     pixel (W - 1 - i, r - r0) of a panorama whose top edge is r0 rows below the zenith (COLMAP's
     longitude is minus panocal's azimuth, and both put pixel centres half a pixel in)."""
-    from panocal.panorama import PanoramaSpec, get_unwarper
-    from panocal.rigs.layout import Tolerances
 
     W, H = sphere_size(width)
     f_s = W / (2 * math.pi)
@@ -167,8 +169,6 @@ def write_model(out: str | Path, cloud: PointCloud, images: Mapping[str, NDArray
 
     ``images``, ``models`` and ``T_rig_cam`` (4, 4) are the reconstruction's inputs, by camera
     name. Every file is written atomically. Returns the model folder and the panoramas by camera."""
-    from panocal.io.images import write_image
-    from panocal.io.names import output_path
 
     out = Path(out)
     panos = {}

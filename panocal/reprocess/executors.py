@@ -37,7 +37,9 @@ last of its clients (the parent and the workers) has gone.
 from __future__ import annotations
 
 import abc
+import ctypes
 import logging
+import multiprocessing
 import os
 import re
 import signal
@@ -47,6 +49,8 @@ import time
 import uuid
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from panocal.errors import PanocalError
@@ -73,7 +77,7 @@ def worker_setup() -> None:
         return
     _SET_UP = True
     try:
-        import cv2
+        import cv2  # heavy: OpenCV, only when an image is handled here
 
         cv2.setNumThreads(1)
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
@@ -91,8 +95,6 @@ def die_with_parent(parent_pid: int) -> None:
     longer ``parent_pid`` (re-parented to init or a subreaper), every :data:`WATCHDOG_PERIOD_S`."""
     if sys.platform.startswith("linux"):
         try:
-            import ctypes
-
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
         except (OSError, AttributeError):
@@ -174,18 +176,12 @@ class ProcessExecutor(Executor):
         self.restarts = 0  # pools recreated after a worker died
 
     def _new_pool(self):
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         # spawn: the parent runs threads (progress bar, OpenCV), which fork would copy mid-flight
         # the workers die with this process (die_with_parent), wherever it is killed
         return ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_pool_init, initargs=(os.getpid(),))
 
     def run(self, fn, items):
-        from concurrent.futures import FIRST_COMPLETED, wait
-        from concurrent.futures.process import BrokenProcessPool
-
         pending = deque(enumerate(items))
         attempts: dict[int, int] = {}
         running: dict[Any, tuple[int, Any]] = {}
@@ -250,7 +246,7 @@ class DaskExecutor(Executor):
             import distributed  # noqa: F401
         except ImportError:
             raise ExecutorError("the dask executor needs dask and distributed: pip install 'dask[distributed]'") from None
-        from distributed import Client, LocalCluster
+        from distributed import Client, LocalCluster  # optional: Dask's distributed, only for the dask executor
 
         self.retries = int(retries)
         self.address = address
@@ -287,7 +283,7 @@ class DaskExecutor(Executor):
         return self.client.run(os.getpid)
 
     def run(self, fn, items):
-        from distributed import as_completed
+        from distributed import as_completed  # optional: Dask's distributed, only for the dask executor
 
         items = list(items)
         tag = uuid.uuid4().hex[:8]

@@ -37,6 +37,15 @@ from typing import Any, Mapping
 import numpy as np
 
 from panocal.errors import PanocalError
+from panocal.io.atomic import atomic_write_bytes, atomic_write_text
+from panocal.io.calibfile import calibration_from_dict
+from panocal.reconstruct.evaluate import surface_error
+from panocal.reconstruct.export import write_ply
+from panocal.reconstruct.matching import MatchOptions
+from panocal.reconstruct.pipeline import reconstruct_set, require_points, views_shortfall
+from panocal.rigs.check import check_rig_calibrations
+from panocal.rigs.layout import layout_from_toml
+from panocal.session import SessionReader
 
 __all__ = ["JOB_VERSION", "ReprocessOptions", "SetJob", "SetResult", "run_set", "set_dir", "inputs_digest",
            "sha256_file", "sha256_text", "DONE", "SUMMARY", "POINTS"]
@@ -215,7 +224,6 @@ _SCENES: dict[int, Any] = {}
 
 def _reader(session: str):
     """A SessionReader per session per thread (reopened when the manifest changes)."""
-    from panocal.session import SessionReader
 
     if not hasattr(_LOCAL, "readers"):
         _LOCAL.readers = {}
@@ -239,7 +247,7 @@ def _reader(session: str):
 
 def _scene(seed: int):
     if seed not in _SCENES:
-        from panocal.synth.scene import Scene
+        from panocal.synth.scene import Scene  # the synthetic world (scipy, the ray tracer), only for a synthetic run
 
         _SCENES.clear()
         _SCENES[seed] = Scene.default(int(seed))
@@ -286,9 +294,6 @@ def check_rig_texts(layout_text: str, calibrations: Mapping[str, str], *, accept
     against a layout text.
 
     Returns (layout, {camera: Calibration}, RigCheck)."""
-    from panocal.io.calibfile import calibration_from_dict
-    from panocal.rigs.check import check_rig_calibrations
-    from panocal.rigs.layout import layout_from_toml
 
     layout = layout_from_toml(layout_text, source)
     calibs = {}
@@ -302,7 +307,7 @@ def check_rig_texts(layout_text: str, calibrations: Mapping[str, str], *, accept
 
 
 def _encode_png(img: np.ndarray) -> bytes:
-    import cv2
+    import cv2  # heavy: OpenCV, only when an image is handled here
 
     ok, buf = cv2.imencode(".png", img)
     if not ok:
@@ -325,7 +330,6 @@ def run_set(job: SetJob) -> SetResult:
 
 
 def _run(job: SetJob, d: Path, t0: float) -> SetResult:
-    from panocal.io.atomic import atomic_write_bytes, atomic_write_text
 
     r = _reader(job.session)
     cs = r.read_set(job.position)
@@ -342,10 +346,6 @@ def _run(job: SetJob, d: Path, t0: float) -> SetResult:
         os.kill(os.getpid(), signal.SIGKILL)  # a worker dying mid-set (tests)
     (d / DONE).unlink(missing_ok=True)  # from here on the set is not done until done.json is back
 
-    from panocal.reconstruct.export import write_ply
-    from panocal.reconstruct.matching import MatchOptions
-    from panocal.reconstruct.pipeline import reconstruct_set
-
     opts = job.options
     layout, calibs, check = check_rig_texts(job.rig_layout, dict(job.calibrations),
                                             accept_derotation=opts.accept_derotation)
@@ -353,7 +353,6 @@ def _run(job: SetJob, d: Path, t0: float) -> SetResult:
     if len(names) < 2:
         raise PanocalError(f"needs images of two or more calibrated cameras, has "
                            f"{', '.join(names) or 'none'} (missing: {', '.join(cs.missing) or 'none'})")
-    from panocal.reconstruct.pipeline import require_points, views_shortfall
 
     short = views_shortfall(names, int(opts.min_views))
     if short:  # a set that cannot give a point is a failed set with its reason, not an empty cloud
@@ -368,8 +367,6 @@ def _run(job: SetJob, d: Path, t0: float) -> SetResult:
 
     median_error = None
     if job.ground_truth and job.ground_truth.get("synthetic_seed") is not None and len(pc):
-        from panocal.reconstruct.evaluate import surface_error
-
         ts = time.perf_counter()
         median_error = float(np.median(surface_error(_scene(int(job.ground_truth["synthetic_seed"])), pc)))
         timings["evaluate"] = round(time.perf_counter() - ts, 4)

@@ -11,7 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from panocal.report import agg_figure, render
+from panocal.io.atomic import atomic_write_text
+from panocal.reconstruct.export import read_ply
+from panocal.report import agg_figure, camera_markers, render
+from panocal.reprocess.jobs import POINTS, set_dir
+from panocal.rigs.layout import layout_from_toml
 
 __all__ = ["write_session_report", "MAX_PLOT_POINTS"]
 
@@ -29,7 +33,7 @@ def _mm(v) -> str:
 def _plot_points_per_set(results, path: Path) -> None:
     """Bars of the points of each set; a failed set (no points) gets a hatched red bar the height of
     the axes, labelled "failed", so that it shows."""
-    from matplotlib.patches import Patch
+    from matplotlib.patches import Patch  # heavy: matplotlib, only when a plot is drawn
     from matplotlib.ticker import MaxNLocator
 
     fig = agg_figure(8, 3.4)
@@ -58,9 +62,6 @@ def _plot_points_per_set(results, path: Path) -> None:
 
 
 def _merged_cloud(out: Path, results) -> tuple[np.ndarray, np.ndarray]:
-    from panocal.reconstruct.export import read_ply
-
-    from panocal.reprocess.jobs import POINTS, set_dir
 
     Xs, cols = [], []
     for r in results:
@@ -85,7 +86,6 @@ def _plot_top_view(X: np.ndarray, col: np.ndarray, centres: np.ndarray, path: Pa
                    names=None) -> None:
     """Top view of the points X (N, 3) (rig frame, m) in their colours col (N, 3) uint8, with the
     cameras' centres (M, 3) named (cameras one above the other share a marker and a label)."""
-    from panocal.report import camera_markers
 
     fig = agg_figure(7, 6)
     ax = fig.subplots()
@@ -103,8 +103,6 @@ def _plot_top_view(X: np.ndarray, col: np.ndarray, centres: np.ndarray, path: Pa
 
 def write_session_report(run) -> Path:
     """Write ``report.html`` and its two plots for a :class:`~panocal.reprocess.runner.SessionRun`."""
-    from panocal.io.atomic import atomic_write_text
-    from panocal.rigs.layout import layout_from_toml
 
     p = run.plan
     out = p.out

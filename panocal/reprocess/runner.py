@@ -31,8 +31,12 @@ from typing import Any
 
 from panocal.catalog import Catalog
 from panocal.errors import PanocalError, RigCheckError
+from panocal.io.atomic import atomic_write_text
+from panocal.io.calibfile import load_calibrations_by_camera
 from panocal.reprocess.executors import Executor, make_executor
 from panocal.reprocess.jobs import ReprocessOptions, SetJob, SetResult, check_rig_texts, run_set, sha256_text
+from panocal.reprocess.report import write_session_report
+from panocal.rigs.layout import layout_file, load_layout
 from panocal.session import SessionError, SessionReader, session_id, verify_session
 from panocal.session.outputs import RECORD
 
@@ -61,7 +65,7 @@ def output_lock(out_root: str | os.PathLike):
     PanocalError : the folder or the lock file cannot be created.
     """
     try:
-        import fcntl
+        import fcntl  # POSIX only
     except ImportError:  # pragma: no cover - not POSIX
         yield
         return
@@ -152,7 +156,6 @@ def _utc(t: float | None = None) -> str:
 
 def _layout_text(rig: str) -> tuple[str, str]:
     """(TOML text, source) of a layout file or built-in layout name."""
-    from panocal.rigs.layout import layout_file, load_layout
 
     p = layout_file(rig)
     load_layout(p)  # the one-line error for a bad file
@@ -173,7 +176,6 @@ def plan_session(path: str | os.PathLike, out_root: str | os.PathLike, *,
         :func:`~panocal.session.verify_session` found, no calibration or layout, or a failed
         rig check (unless ``force``, which gives ``warn`` the check's summary instead).
     """
-    from panocal.io.calibfile import load_calibrations_by_camera
 
     root = Path(path).absolute()
     if not root.is_dir():
@@ -221,7 +223,6 @@ def plan_session(path: str | os.PathLike, out_root: str | os.PathLike, *,
 
 
 def _write_record(run: SessionRun, options: ReprocessOptions) -> Path:
-    from panocal.io.atomic import atomic_write_text
 
     p = run.plan
     for cam, text in p.calibrations.items():
@@ -326,8 +327,6 @@ def _run_plans(plans: list[SessionPlan], out_root: Path, *, executor, workers, o
                          started=started, finished=finished, seconds=seconds)
         _write_record(run, options)
         if report:
-            from panocal.reprocess.report import write_session_report
-
             run.report = write_session_report(run)
         runs.append(run)
     if catalog is not None:

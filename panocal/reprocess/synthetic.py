@@ -13,6 +13,10 @@ import os
 import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from panocal.capture.synthetic import synthetic_rig
+from panocal.io import Calibration, save_calibration
+from panocal.rigs.layout import load_layout
+from panocal.session import CaptureSet, SessionWriter
 
 __all__ = ["synthetic_session"]
 
@@ -38,10 +42,6 @@ def synthetic_session(path: str | os.PathLike, *, layout: str = "vertical-square
     -------
     Path : the session folder.
     """
-    from panocal.session import CaptureSet, SessionWriter
-    from panocal.capture.synthetic import synthetic_rig
-    from panocal.io import Calibration, save_calibration
-    from panocal.rigs.layout import load_layout
 
     lay = load_layout(layout)
     drivers, world = synthetic_rig(lay, size=size, seed=seed, noise=noise, world=world)

@@ -13,6 +13,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.errors import PanocalError
+from panocal.io.calibfile import calibration_from_dict
+from panocal.io.limits import load_json_text
 from panocal.session.format import _F_CAM_MIRROR, UNIFIED_DISTORTION_MODEL
 
 #: ROS image encoding -> (dtype, channels)
@@ -283,7 +285,7 @@ def rig_transform(T_rig_cam) -> tuple[list[float], list[float]]:
     >>> rig_transform(np.eye(4))
     ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
     """
-    from scipy.spatial.transform import Rotation
+    from scipy.spatial.transform import Rotation  # heavy: scipy, only on this path (panocal calibrate imports none)
 
     T = np.asarray(T_rig_cam, dtype=float)
     R = T[:3, :3] @ _F_CAM_MIRROR
@@ -330,8 +332,6 @@ def _ros_calibration(data: bytes, source: str) -> tuple[dict | None, list | None
     """(camera_info fields without the image size, T_rig_cam) of a calibration file's bytes; None
     for what it does not give (or when it is not a panocal calibration: the session keeps the file
     anyway)."""
-    from panocal.io.calibfile import calibration_from_dict
-    from panocal.io.limits import load_json_text
 
     try:
         cal = calibration_from_dict(load_json_text(data.decode("utf-8")), source)

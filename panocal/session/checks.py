@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from panocal.io.names import UnsafeNameError, check_name
 
 _I64 = (1 << 63) - 1
 _MAX_CHUNK = 1 << 31  # the largest chunk (uncompressed) a reader accepts: an image of 2 GiB
@@ -30,7 +31,6 @@ def _int(v, what: str, lo: int = 0, hi: int = _I64) -> int:
 
 
 def _name(v, what: str) -> str:
-    from panocal.io.names import UnsafeNameError, check_name
 
     try:
         return check_name(v, what)

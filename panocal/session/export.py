@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from panocal.io.atomic import atomic_write_bytes
+from panocal.io.names import output_path
 from panocal.session.format import _DISK_FULL, MANIFEST, Progress, SessionError
 from panocal.session.manifest import _parse_manifest
 from panocal.session.reader import SessionReader
@@ -45,9 +46,7 @@ def export_session(path: str | os.PathLike, outdir: str | os.PathLike, *, progre
     does not hold, is skipped and named in ``skipped``; with an unusable manifest, the sets are
     found in the segments (``manifest_problem`` says why). The session is only read, so read-only
     media do. Output paths are built from the manifest's checked camera names and never leave ``outdir``."""
-    import cv2
-
-    from panocal.io.names import output_path
+    import cv2  # heavy: OpenCV, only when an image is handled here
 
     out = Path(outdir)
     if out.exists() and not out.is_dir():

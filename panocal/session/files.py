@@ -63,7 +63,7 @@ def _lock_session(path: Path) -> int | None:
     when another process holds it. Released when the fd is closed or the process dies. Where
     ``flock`` does not exist, -1 (no locking)."""
     try:
-        import fcntl
+        import fcntl  # POSIX only
     except ImportError:
         return -1
     fd = os.open(path, os.O_RDONLY)

@@ -283,7 +283,7 @@ def _jsonable(v):
 def _compressor(kind: str):
     """A function (pieces, total) -> list of compressed pieces for one chunk."""
     if kind == "zstd":
-        import zstandard
+        import zstandard  # optional: only for a zstd-compressed chunk
 
         cctx = zstandard.ZstdCompressor(level=1)
 
@@ -295,7 +295,7 @@ def _compressor(kind: str):
 
         return zstd
     if kind == "lz4":
-        import lz4.frame
+        import lz4.frame  # optional: only for an lz4-compressed chunk
 
         def lz4f(pieces, total):
             c = lz4.frame.LZ4FrameCompressor()
@@ -311,11 +311,11 @@ def _decompress(kind: str, data: bytes, size: int) -> bytes:
     if kind == "":
         return data
     if kind == "zstd":
-        import zstandard
+        import zstandard  # optional: only for a zstd-compressed chunk
 
         return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
     if kind == "lz4":
-        import lz4.frame
+        import lz4.frame  # optional: only for an lz4-compressed chunk
 
         return lz4.frame.decompress(data)
     raise ValueError(f"unknown chunk compression {kind!r}")

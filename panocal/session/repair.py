@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 from panocal.io.atomic import atomic_write_bytes
+from panocal.io.names import output_path
 from panocal.session.checks import _json
 from panocal.session.files import _fsync_dir, _lock_session, _unlock_session
 from panocal.session.format import (
@@ -92,7 +93,6 @@ def _restore_interrupted_repair(root: Path) -> None:
 
 
 def _journal_path(root: Path, rel) -> Path | None:
-    from panocal.io.names import output_path
 
     return None if rel is None else output_path(root, str(rel))
 

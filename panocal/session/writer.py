@@ -3,6 +3,7 @@ the manifest replaced atomically after every set (:class:`SessionWriter`)."""
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 import copy
 import errno
 import json
@@ -34,8 +35,10 @@ from mcap.records import (
     SummaryOffset,
 )
 
+from panocal import __version__
 from panocal.errors import PanocalError
 from panocal.io.atomic import atomic_write_bytes
+from panocal.rigs.layout import builtin_layouts, layout_file
 from panocal.session.cdr import (
     _byte_view,
     _image_layout,
@@ -609,8 +612,6 @@ class SessionWriter:
 
     def _crc_pool(self):
         if self._pool is None:
-            from concurrent.futures import ThreadPoolExecutor
-
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="panocal-session-crc")
         return self._pool
 
@@ -643,8 +644,6 @@ class SessionWriter:
             "metadata": json.dumps(self._metadata)})
 
     def _open_segment(self, number: int) -> None:
-        from panocal import __version__
-
         seg = _Segment(self._path / SEGMENTS / f"{number:06d}.mcap", number, self._compression)
         schemas = [Schema(id=1, name="sensor_msgs/msg/Image", encoding="ros2msg", data=IMAGE_SCHEMA.encode()),
                    Schema(id=2, name="std_msgs/msg/String", encoding="ros2msg", data=STRING_SCHEMA.encode())]
@@ -821,7 +820,6 @@ class SessionWriter:
 
 
 def _read_rig_layout(session: Path, rig_layout) -> bytes:
-    from panocal.rigs.layout import builtin_layouts, layout_file
 
     p = layout_file(rig_layout)
     if not p.is_file():

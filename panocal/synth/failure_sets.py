@@ -44,6 +44,7 @@ from panocal.calibration.boards import INK_ALBEDO, PAPER_ALBEDO, Board, CharucoB
 from panocal.calibration.fit import MirrorPrior
 from panocal.calibration.result import Detection
 from panocal.errors import ParameterError
+from panocal.models.paraboloid import ParaboloidCamera
 from panocal.synth.boards import (
     BoardView,
     board_points_px,
@@ -220,7 +221,6 @@ def _paraboloid(width, height, rng):
     """A paraboloidal mirror (h = 20 mm) seen through a telecentric lens; the rim (28.6 mm) at
     20 degrees above the horizon fills 96 % of the shorter image side, the lens' own reflection
     (the hole) covers the central 12 %."""
-    from panocal.models.paraboloid import ParaboloidCamera
 
     s = _scale(width, height)
     h = 0.02

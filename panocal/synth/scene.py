@@ -686,6 +686,13 @@ class SyntheticRig:
 
     # ---- constructors -------------------------------------------------------------------------
     @classmethod
+    def from_layout(cls, layout, model=None) -> "SyntheticRig":
+        """The cameras of a :class:`~panocal.rigs.layout.RigLayout` at its centres, identity rotations;
+        ``model`` as in :meth:`from_centres`. (The rig layout, a file format, knows nothing of the
+        synthetic world: the world reads the layout.)"""
+        return cls.from_centres(layout.names, layout.centres, model)
+
+    @classmethod
     def from_centres(cls, names: Sequence[str], centres: ArrayLike, model=None, R=None) -> "SyntheticRig":
         """A rig of cameras at ``centres`` (N, 3), m, in the rig frame.
 

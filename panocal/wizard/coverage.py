@@ -47,7 +47,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from panocal.calibration.duplicates import corner_distance, duplicate_threshold_px
 from panocal.calibration.coverage import coverage_from_points, image_direction
+from panocal.calibration.start import pose_from_rays
 from panocal.errors import ParameterError, check_shape
+from panocal.geometry.poses import T_from_rt
 
 __all__ = [
     "TILT_EDGES_DEG", "TILT_DIRECTIONS", "AutoCaptureRules", "Criteria", "PolarGrid", "ViewCoverage",
@@ -215,8 +217,6 @@ def board_tilt(model, board, corners_px: ArrayLike, ids: ArrayLike) -> tuple[flo
     >>> round(tilt), round(direction) % 360 in (0, 180)
     (20, True)
     """
-    from panocal.calibration.start import pose_from_rays
-    from panocal.geometry.poses import T_from_rt
 
     q = check_shape(corners_px, "N,2", "corners_px")
     ids = np.asarray(ids, dtype=int).reshape(-1)

@@ -48,10 +48,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.calibration.boards import Board, Checkerboard
+from panocal.calibration.calibrate import calibrate_images
+from panocal.calibration.detect import detect_board, estimate_mirror_circle, rough_model
 from panocal.calibration.fit import FitOptions, MirrorPrior
+from panocal.calibration.report import parameter_rows, write_report
+from panocal.capture.base import CameraSettings, CaptureError
+from panocal.capture.rig import RigCapture
 from panocal.errors import PanocalError
+from panocal.io import save_calibration
 from panocal.io.images import write_image
 from panocal.io.names import check_name, output_path
+from panocal.rigs.calibrate import calibrate_rig
+from panocal.rigs.check import check_rig_calibrations
+from panocal.rigs.layout import RigLayout, load_layout
+from panocal.rigs.report import write_check_report
+from panocal.wizard import draw
 from panocal.wizard.coverage import AutoCaptureRules, CaptureCoverage, Criteria, PolarGrid, SteadyTracker, \
     ViewCoverage, corner_distance
 
@@ -209,7 +220,6 @@ class WizardSession:
     # =========================================================================================
     def start(self) -> "WizardSession":
         """Open the cameras and start the capture and detection threads."""
-        from panocal.capture.rig import RigCapture
 
         if self._started:
             return self
@@ -303,7 +313,6 @@ class WizardSession:
 
         The camera's current model only shapes the perspective views the detector searches; the
         corners are found and refined in the mirror image, so a rough model costs no accuracy."""
-        from panocal.calibration.detect import detect_board
 
         key = (owner, v.number, camera)
         det = self._rig_dets.get(key)
@@ -328,7 +337,6 @@ class WizardSession:
 
     def _setup_camera(self, st: CameraState, image: NDArray) -> None:
         """First frame of a camera: its size, mirror circle, rough model and coverage grid."""
-        from panocal.calibration.detect import estimate_mirror_circle, rough_model
 
         h, w = image.shape[:2]
         st.image_size = (int(w), int(h))
@@ -344,9 +352,6 @@ class WizardSession:
         st.coverage = CaptureCoverage(grid, self.criteria, self.rules)
 
     def _process(self, s) -> None:
-        from panocal.calibration.detect import detect_board
-        from panocal.wizard import draw
-
         name = self.active
         frame = s.frames.get(name)
         if frame is None:
@@ -513,7 +518,6 @@ class WizardSession:
         focus (the driver's unit) through its driver's :meth:`~panocal.capture.base.Driver.configure`;
         None leaves a control as it is. The driver checks the ranges; a refused value is a
         :class:`WizardError` naming the camera and the control."""
-        from panocal.capture.base import CameraSettings, CaptureError
 
         name = camera or self.active
         if name not in self.cameras:
@@ -590,9 +594,6 @@ class WizardSession:
             return self.message
 
     def _calibrate_job(self, st: CameraState, images: dict, progress) -> str:
-        from panocal.calibration.calibrate import calibrate_images
-        from panocal.calibration.report import write_report
-
         result = calibrate_images(images, self.board, prior=self.prior, options=self.options,
                                   duplicate_px=self.rules.duplicate_px,  # the rule the views were kept by
                                   progress=lambda stage, i, n: progress(f"{stage} {i}/{n}"))
@@ -612,7 +613,6 @@ class WizardSession:
     def save(self) -> str:
         """Save the active camera's calibration to ``out_dir/<camera>.json``; in a rig, move on to the
         next camera and, with two or more saved, run the rig steps."""
-        from panocal.io import save_calibration
 
         with self._lock:
             self._require_idle("save")
@@ -675,11 +675,6 @@ class WizardSession:
 
     # ---- the rig ----------------------------------------------------------------------------
     def _rig_job(self, progress) -> str:
-        from panocal.io import save_calibration
-        from panocal.rigs.calibrate import calibrate_rig
-        from panocal.rigs.check import check_rig_calibrations
-        from panocal.rigs.report import write_check_report
-
         with self._lock:
             saved = [n for n in self.names if self.cameras[n].calibration is not None]
             models = {n: self.cameras[n].calibration.model for n in saved}
@@ -734,8 +729,6 @@ class WizardSession:
         return self._live.get(camera or self.active)
 
     def coverage_png(self, camera: str | None = None) -> bytes | None:
-        from panocal.wizard import draw
-
         with self._lock:
             st = self.cameras.get(camera or self.active)
             if st is None:
@@ -758,8 +751,6 @@ class WizardSession:
         return p if p.is_file() else None
 
     def _result_json(self, st: CameraState) -> dict | None:
-        from panocal.calibration.report import parameter_rows
-
         r = st.result
         if r is None:
             return None
@@ -843,16 +834,16 @@ def synthetic_session(out_dir: str | Path, *, layout=None, board: Board | None =
     The session's ``synthetic`` attribute holds the boards, whose :meth:`truth` gives each camera's
     true model.
     """
+    # the synthetic world (scipy, the ray tracer), only for a synthetic session
     from panocal.synth.camera import default_camera
+    from panocal.synth.scene import SyntheticRig
     from panocal.wizard.synthetic_board import SyntheticBoards, Walk, single_camera_rig, synthetic_drivers
 
     model = default_camera(size, size)
     if layout is not None:
-        from panocal.rigs.layout import RigLayout, load_layout
-
         if not isinstance(layout, RigLayout):
             layout = load_layout(layout)
-        rig = layout.to_synthetic(model)
+        rig = SyntheticRig.from_layout(layout, model)
     else:
         rig = single_camera_rig(model, check_name(camera_name, "camera name", "wizard"))
     board = board or Checkerboard(7, 5, 0.05)

@@ -28,7 +28,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.capture.base import TriggerController, TriggerStatus, monotonic_ns
+from panocal.capture.synthetic import SyntheticDriver
 from panocal.geometry.poses import invert_T
+from panocal.synth.boards import board_points_px, environment, random_board_poses, render_board_view
+from panocal.synth.render import render_mirror_image
+from panocal.synth.rigboards import random_rig_board_poses
+from panocal.synth.scene import SyntheticRig
+from panocal.wizard.coverage import PolarGrid
 
 __all__ = ["Walk", "SyntheticBoards", "PulseTrigger", "synthetic_drivers", "single_camera_rig"]
 
@@ -82,8 +88,6 @@ class SyntheticBoards:
     def __init__(self, rig, board, *, size: tuple[int, int] = (480, 480), n_poses: int = 30, n_shared: int = 16,
                  walk: Walk = Walk(), seed: int = 0, distance: tuple[float, float] = (0.3, 0.8),
                  tilt_deg: tuple[float, float] = (0.0, 50.0)):
-        from panocal.synth.boards import environment, random_board_poses
-
         self.rig = rig
         self.board = board
         self.size = (int(size[0]), int(size[1]))
@@ -102,8 +106,6 @@ class SyntheticBoards:
             poses.extend(rig.T_rig_cam[c] @ T for T in T_mb)
         shared: dict[str, list[int]] = {n: [] for n in self.names}
         if len(self.names) > 1 and n_shared > 0:
-            from panocal.synth.rigboards import random_rig_board_poses
-
             T_s, seen = random_rig_board_poses(rig, board, n_shared, rng=rng, image_size=self.size)
             for T, s in zip(T_s, seen):
                 for c in np.flatnonzero(s):
@@ -123,8 +125,6 @@ class SyntheticBoards:
         """Indices of ``n`` of the poses ``T_mb``, taken in turn from the inner, middle and outer
         rings of the mirror image (by the ring its outermost corners reach), as a person would show
         the board high and low."""
-        from panocal.synth.boards import board_points_px
-        from panocal.wizard.coverage import PolarGrid
 
         g = PolarGrid.from_model(model, self.size)
         q = board_points_px(model, self.board.object_points(), T_mb, *self.size)
@@ -185,9 +185,6 @@ class SyntheticBoards:
 
     # ---- images -------------------------------------------------------------------------------
     def _render(self, name: str, pose: int | None) -> NDArray:
-        from panocal.synth.boards import board_points_px, render_board_view
-        from panocal.synth.render import render_mirror_image
-
         c = self.names.index(name)
         model = self.rig.models[c]
         w, h = self.size
@@ -274,7 +271,6 @@ class PulseTrigger(TriggerController):
 def synthetic_drivers(boards: SyntheticBoards, fps: float = 10.0) -> tuple[dict, PulseTrigger]:
     """One :class:`~panocal.capture.synthetic.SyntheticDriver` per camera of ``boards``, and the
     trigger that fires them together."""
-    from panocal.capture.synthetic import SyntheticDriver
 
     drivers = {n: SyntheticDriver(n, boards.source(n), fps=fps, seed=i) for i, n in enumerate(boards.names)}
     return drivers, PulseTrigger(drivers.values())
@@ -282,7 +278,6 @@ def synthetic_drivers(boards: SyntheticBoards, fps: float = 10.0) -> tuple[dict,
 
 def single_camera_rig(model, name: str = "cam"):
     """A :class:`~panocal.synth.scene.SyntheticRig` of one camera at the origin."""
-    from panocal.synth.scene import SyntheticRig
 
     return SyntheticRig.from_centres([name], [[0.0, 0.0, 0.0]], model)
 

@@ -55,7 +55,7 @@ def test_dimensions_override_and_toml_round_trip(tmp_path):
     pair = load_layout(p)
     assert pair.centres.tolist() == [[0, 0, 0.25], [0, 0, -0.25]]
     assert [c.tilt_deg for c in pair.cameras] == [0.4, 0.4] and [c.offset_mm for c in pair.cameras] == [5.0, 2.0]
-    assert load_layout(tmp_path / "pair.toml").to_synthetic().names == ("top", "bottom")
+    assert SyntheticRig.from_layout(load_layout(tmp_path / "pair.toml")).names == ("top", "bottom")
 
 
 def _edit(old, new):

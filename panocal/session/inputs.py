@@ -1,5 +1,7 @@
-"""Images from files, folders or a recorded session: what ``reconstruct``, ``calibrate`` and
-``unwarp`` take as input.
+"""Images from a recorded session or its export: what ``reconstruct``, ``calibrate`` and
+``unwarp`` take as input when they are given a session (image files are
+:mod:`panocal.io.images`'). It reads sessions, so it lives in the session package (it was
+``panocal.io.inputs``, a utility below every layer that imported the session package upwards).
 
 A *session* (``panocal capture``, a folder holding ``manifest.json`` and ``segments/*.mcap``) is
 read directly with :class:`panocal.session.SessionReader` (which checks every name it
@@ -29,6 +31,9 @@ from numpy.typing import NDArray
 from panocal.errors import PanocalError
 from panocal.io.images import DEFAULT_MAX_PIXELS
 from panocal.io.names import check_name
+from panocal.session.format import SessionError
+from panocal.session.reader import SessionReader
+from panocal.session.verify import number_ranges
 
 __all__ = ["InputError", "is_session", "refuse_segment", "open_session", "set_position", "session_set_images",
            "session_camera_images", "session_camera_frames", "choose_camera",
@@ -63,8 +68,6 @@ def refuse_segment(path: str | os.PathLike, flags: str = "") -> None:
 def open_session(path: str | os.PathLike):
     """A :class:`~panocal.session.SessionReader` of ``path``; InputError (one line) when it is
     not a session folder, SessionError when its manifest is damaged."""
-    from panocal.session import SessionReader
-
     p = Path(path)
     if not p.exists():
         raise InputError(f"{p}: no such session folder")
@@ -75,8 +78,6 @@ def open_session(path: str | os.PathLike):
 
 
 def _ranges(xs: Sequence[int]) -> str:
-    from panocal.session import number_ranges
-
     return number_ranges(xs) or "none"
 
 
@@ -142,8 +143,6 @@ def session_camera_frames(path: str | os.PathLike, camera: str | None, *, max_pi
         raise
 
     def frames():
-        from panocal.session import SessionError
-
         with reader as r:
             for i in range(len(r)):
                 index = int(r.set_info(i)["index"])
