@@ -1,13 +1,11 @@
 """The calibration wizard: coverage, steadiness and near duplicates; the synthetic person; the HTTP
 API end to end (auto-capture until coverage suffices, calibrate, save); the rig step; the CLI."""
 
-import json
 import math
 import os
 import signal
 import subprocess
 import sys
-import time
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -30,6 +28,7 @@ from panocal.wizard.server import WizardServer
 from panocal.wizard.session import KeptView, WizardError, synthetic_session
 from panocal.wizard.synthetic_board import SyntheticBoards, Walk, single_camera_rig
 from panocal.testing import PAIR_LAYOUT as PAIR  # two cameras 0.5 m apart
+from wizard_client import serving, get as _get, post as _post, state as _state, wait as _wait
 
 SIZE = 480
 BOARD = Checkerboard(7, 5, 0.05)
@@ -173,55 +172,21 @@ def test_live_view_and_coverage_plot_use_the_overlay_colours():
 # =============================================================================================
 # the HTTP API end to end
 # =============================================================================================
-def _split(url):
-    """The base URL and the token of a wizard's page URL (``http://127.0.0.1:PORT/?token=...``)."""
-    u = urllib.parse.urlsplit(url)
-    return f"{u.scheme}://{u.netloc}/", urllib.parse.parse_qs(u.query).get("token", [""])[0]
 
 
-def _get(url, path):
-    base, token = _split(url)
-    query = f"?token={token}" if path.lstrip("/") == "" else ""
-    req = urllib.request.Request(base + path.lstrip("/") + query, headers={"X-Panocal-Token": token})
-    with urllib.request.urlopen(req, timeout=10) as r:
-        return r.status, r.headers.get("Content-Type"), r.read()
 
 
-def _state(url):
-    return json.loads(_get(url, "api/state")[2])
 
 
-def _post(url, path, body=None, raw=None):
-    data = raw if raw is not None else json.dumps(body or {}).encode()
-    base, token = _split(url)
-    req = urllib.request.Request(base + path.lstrip("/"), data=data, method="POST",
-                                 headers={"Content-Type": "application/json", "X-Panocal-Token": token})
-    try:
-        with urllib.request.urlopen(req, timeout=10) as r:
-            return r.status, json.loads(r.read())
-    except urllib.error.HTTPError as e:
-        return e.code, json.loads(e.read())
 
 
-def _wait(url, pred, timeout_s, what):
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        s = _state(url)
-        if pred(s):
-            return s
-        time.sleep(0.2)
-    raise AssertionError(f"timed out waiting for {what}; last state: {json.dumps(s)[:1500]}")
 
 
 @pytest.fixture
 def wizard(tmp_path):
     session = synthetic_session(tmp_path / "out", size=SIZE, fps=20, walk=FAST, seed=0)
-    server = WizardServer(session, "127.0.0.1", 0)
-    session.start()
-    server.start()
-    yield session, server, server.page_url
-    server.stop()
-    session.close()
+    with serving(session) as server:
+        yield session, server, server.page_url
 
 
 def test_api_auto_capture_calibrate_save(wizard, tmp_path):

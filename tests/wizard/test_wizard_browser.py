@@ -22,9 +22,9 @@ if not CHROMIUM:
 
 from panocal.io import load_calibration  # noqa: E402
 from panocal.wizard import draw  # noqa: E402
-from panocal.wizard.server import WizardServer  # noqa: E402
 from panocal.wizard.session import synthetic_session  # noqa: E402
 from panocal.wizard.synthetic_board import Walk  # noqa: E402
+from wizard_client import serving  # noqa: E402
 
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
@@ -48,12 +48,8 @@ def _shot(element, path) -> np.ndarray:
 @pytest.fixture
 def wizard(tmp_path):
     session = synthetic_session(tmp_path / "out", size=SIZE, fps=20, walk=Walk(hold=8, settle=2, move=0), seed=0)
-    server = WizardServer(session, "127.0.0.1", 0)
-    session.start()
-    server.start()
-    yield session, server.page_url
-    server.stop()
-    session.close()
+    with serving(session) as server:
+        yield session, server.page_url
 
 
 @pytest.fixture

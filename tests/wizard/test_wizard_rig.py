@@ -6,7 +6,6 @@ passes, and the rig has a plot. The page itself (800 px wide, the view list, plo
 rig flow in Chromium) is tested in ``tests/test_pages.py``."""
 
 import io
-import json
 import subprocess
 import sys
 import time
@@ -27,47 +26,20 @@ from panocal.wizard.server import WizardServer
 from panocal.wizard.session import KeptView, WizardError, synthetic_session
 from panocal.wizard.synthetic_board import Walk
 from panocal.testing import PAIR_LAYOUT as PAIR  # two cameras 0.5 m apart
+from wizard_client import serving, get as _get, post as _post, state as _state, wait as _wait
 
 SIZE = 480
 FAST = Walk(hold=8, settle=2, move=0)
 
 
-def _split(url):
-    u = urllib.parse.urlsplit(url)
-    return f"{u.scheme}://{u.netloc}/", urllib.parse.parse_qs(u.query).get("token", [""])[0]
 
 
-def _get(url, path):
-    base, token = _split(url)
-    req = urllib.request.Request(base + path.lstrip("/"), headers={"X-Panocal-Token": token})
-    with urllib.request.urlopen(req, timeout=10) as r:
-        return r.status, r.headers.get("Content-Type"), r.read()
 
 
-def _state(url):
-    return json.loads(_get(url, "api/state")[2])
 
 
-def _post(url, path, body=None):
-    base, token = _split(url)
-    req = urllib.request.Request(base + path.lstrip("/"), data=json.dumps(body or {}).encode(), method="POST",
-                                 headers={"Content-Type": "application/json", "X-Panocal-Token": token})
-    try:
-        with urllib.request.urlopen(req, timeout=10) as r:
-            return r.status, json.loads(r.read())
-    except urllib.error.HTTPError as e:
-        return e.code, json.loads(e.read())
 
 
-def _wait(url, pred, timeout_s, what):
-    t_end = time.monotonic() + timeout_s
-    s = None
-    while time.monotonic() < t_end:
-        s = _state(url)
-        if pred(s):
-            return s
-        time.sleep(0.2)
-    raise AssertionError(f"timed out waiting for {what}; last state: {json.dumps(s)[:1500]}")
 
 
 def _fake_set(boards, pose, k):
@@ -153,12 +125,8 @@ def test_detection_text_is_the_active_cameras_latest_frame(tmp_path):
 @pytest.fixture
 def wizard(tmp_path):
     session = synthetic_session(tmp_path / "out", size=SIZE, fps=20, walk=FAST, seed=0)
-    server = WizardServer(session, "127.0.0.1", 0)
-    session.start()
-    server.start()
-    yield session, server.page_url
-    server.stop()
-    session.close()
+    with serving(session) as server:
+        yield session, server.page_url
 
 
 def test_delete_a_chosen_view_and_set_the_camera_controls(wizard, tmp_path):
