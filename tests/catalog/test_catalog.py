@@ -2,35 +2,25 @@
 captured and processed with, and the one-line errors of a bad database path."""
 
 import json
-import os
 import sqlite3
 
 import pytest
 
 from panocal.catalog import Catalog, CatalogError, default_db_path
 from panocal.cli import main
-from panocal.io import load_calibration, save_calibration
-from panocal.reprocess import ReprocessOptions, reprocess
+from panocal.io import load_calibration
 from panocal.reprocess.synthetic import synthetic_session
+
+from catalog_world import catalog_items
 
 
 @pytest.fixture(scope="module")
 def items(tmp_path_factory):
     """A session (2 sets, 200 px), a recalibration of its camera b, and an output processed with it."""
     root = tmp_path_factory.mktemp("catalog")
-    old = os.environ.get("PANOCAL_CACHE")
-    os.environ["PANOCAL_CACHE"] = str(root / "cache")
-    session = synthetic_session(root / "take7", sets=2, size=200, seed=3)
-    cal = load_calibration(session / "calib" / "b.json")
-    cal.metadata = {"created": "2031-02-03T10:00:00Z", "note": "recalibrated after transport"}
-    recal = save_calibration(root / "b-recal.json", cal)
-    reprocess([session], root / "out", executor="inline", options=ReprocessOptions(panoramas=False),
-              calib_files=[recal], report=False)
-    yield {"root": root, "session": session, "recal": recal, "output": root / "out" / "take7"}
-    if old is None:
-        os.environ.pop("PANOCAL_CACHE", None)
-    else:
-        os.environ["PANOCAL_CACHE"] = old
+    meta = {"created": "2031-02-03T10:00:00Z", "note": "recalibrated after transport"}
+    for session, recal, output in catalog_items(root, 200, meta):
+        yield {"root": root, "session": session, "recal": recal, "output": output}
 
 
 def _counts(db):

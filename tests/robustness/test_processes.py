@@ -58,14 +58,9 @@ def _wait(cond, timeout: float, step: float = 0.05):
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     root = tmp_path_factory.mktemp("procs")
-    old = os.environ.get("PANOCAL_CACHE")
-    os.environ["PANOCAL_CACHE"] = str(root / "cache")
-    s = synthetic_session(root / "take3", sets=6, size=160, seed=1)
-    yield s
-    if old is None:
-        os.environ.pop("PANOCAL_CACHE", None)
-    else:
-        os.environ["PANOCAL_CACHE"] = old
+    with pytest.MonkeyPatch.context() as mp:  # the panorama cache in root while the session is used
+        mp.setenv("PANOCAL_CACHE", str(root / "cache"))
+        yield synthetic_session(root / "take3", sets=6, size=160, seed=1)
 
 
 def _start(session, out, cwd):

@@ -3,7 +3,6 @@ once (a fresh database each round, so they also race to create it) never fail, a
 holds each item once."""
 
 import multiprocessing
-import os
 import sqlite3
 import subprocess
 import sys
@@ -12,9 +11,8 @@ from pathlib import Path
 import pytest
 
 from panocal.catalog import SCHEMA_VERSION, Catalog
-from panocal.io import load_calibration, save_calibration
-from panocal.reprocess import ReprocessOptions, reprocess
-from panocal.reprocess.synthetic import synthetic_session
+
+from catalog_world import catalog_items
 
 PANOCAL = str(Path(sys.executable).parent / "panocal")
 EXPECTED = {"sessions": 1, "calibrations": 5, "outputs": 1, "session_calibrations": 8}
@@ -24,19 +22,8 @@ EXPECTED = {"sessions": 1, "calibrations": 5, "outputs": 1, "session_calibration
 def items(tmp_path_factory):
     """A session (2 sets, 160 px), a recalibration of its camera b, and an output processed with it."""
     root = tmp_path_factory.mktemp("catalog_conc")
-    old = os.environ.get("PANOCAL_CACHE")
-    os.environ["PANOCAL_CACHE"] = str(root / "cache")
-    session = synthetic_session(root / "take7", sets=2, size=160, seed=3)
-    cal = load_calibration(session / "calib" / "b.json")
-    cal.metadata = {"created": "2031-02-03T10:00:00Z"}
-    recal = save_calibration(root / "b-recal.json", cal)
-    reprocess([session], root / "out", executor="inline", options=ReprocessOptions(panoramas=False),
-              calib_files=[recal], report=False)
-    yield [str(session), str(recal), str(root / "out" / "take7")]
-    if old is None:
-        os.environ.pop("PANOCAL_CACHE", None)
-    else:
-        os.environ["PANOCAL_CACHE"] = old
+    for session, recal, output in catalog_items(root, 160, {"created": "2031-02-03T10:00:00Z"}):
+        yield [str(session), str(recal), str(output)]
 
 
 def _counts(db):
@@ -60,19 +47,27 @@ def _adder(dbs, paths, barrier, per, out):
     out.put(errors)
 
 
-def test_four_processes_adding_the_same_items_at_once_never_fail(items, tmp_path):
-    """Before the fix: 'UNIQUE constraint failed: sessions.id' and 'not a panocal catalogue' (a
-    reader between the creator's statements) in some of these rounds."""
+def _race(n: int, job) -> list[str]:
+    """Run ``n`` spawned processes at once, each ``target(*args)`` with ``(target, args) =
+    job(barrier, queue)`` (a barrier of ``n``, a queue each puts its list of errors on): every error."""
     ctx = multiprocessing.get_context("spawn")
-    rounds, procs, per = 20, 4, 2
-    dbs = [str(tmp_path / f"cat{k}.sqlite") for k in range(rounds)]  # fresh each round: they race to create it
-    q, barrier = ctx.Queue(), ctx.Barrier(procs)
-    ps = [ctx.Process(target=_adder, args=(dbs, items, barrier, per, q)) for _ in range(procs)]
+    q, barrier = ctx.Queue(), ctx.Barrier(n)
+    target, args = job(barrier, q)
+    ps = [ctx.Process(target=target, args=args) for _ in range(n)]
     for p in ps:
         p.start()
     failures = [e for _ in ps for e in q.get(timeout=300)]
     for p in ps:
         p.join(30)
+    return failures
+
+
+def test_four_processes_adding_the_same_items_at_once_never_fail(items, tmp_path):
+    """Before the fix: 'UNIQUE constraint failed: sessions.id' and 'not a panocal catalogue' (a
+    reader between the creator's statements) in some of these rounds."""
+    rounds, procs, per = 20, 4, 2
+    dbs = [str(tmp_path / f"cat{k}.sqlite") for k in range(rounds)]  # fresh each round: they race to create it
+    failures = _race(procs, lambda barrier, q: (_adder, (dbs, items, barrier, per, q)))
     assert failures == [], f"{len(failures)} of {rounds * procs * per} adds failed: {failures[:3]}"
     for db in dbs:
         assert _counts(db) == EXPECTED, db
@@ -109,15 +104,8 @@ def _opener(dbs, barrier, out):
 def test_four_processes_creating_one_catalogue_at_once_never_fail(tmp_path):
     """The race to create a catalogue (switch it to WAL, create the schema): before the fix about 3
     in 100 opens failed with 'not a panocal catalogue (database is locked)' or '... (tables: ...)'."""
-    ctx = multiprocessing.get_context("spawn")
     dbs = [str(tmp_path / f"c{k}.sqlite") for k in range(100)]
-    q, barrier = ctx.Queue(), ctx.Barrier(4)
-    ps = [ctx.Process(target=_opener, args=(dbs, barrier, q)) for _ in range(4)]
-    for p in ps:
-        p.start()
-    failures = [e for _ in ps for e in q.get(timeout=300)]
-    for p in ps:
-        p.join(30)
+    failures = _race(4, lambda barrier, q: (_opener, (dbs, barrier, q)))
     assert failures == [], f"{len(failures)} of {4 * len(dbs)} opens failed: {failures[:3]}"
     for db in dbs[::10]:
         with sqlite3.connect(db) as c:
