@@ -238,7 +238,6 @@ class _Fitter:
         self.canonical_names = [{"axis_x": "cx", "axis_y": "cy"}.get(n, n) for n in layout.names]
         self._cache: tuple[bytes, dict] | None = None
         self._projected: tuple[bytes, NDArray] | None = None
-        self._pattern: tuple[NDArray, NDArray] | None = None
 
     def params(self, x_i: NDArray) -> dict[str, float]:
         """The model's parameters (optimiser's distortion convention) from the optimiser's vector."""
