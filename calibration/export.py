@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 
 from panocal.errors import CalibrationFileError, ParameterError
 from panocal.io.atomic import atomic_write_text
-from panocal.models import CameraModel, HyperbolicCamera
+from panocal.models import CameraModel
 from panocal.models.hyperbolic import S_cv_mirror
 
 __all__ = ["OPENCV_FRAME_NOTE", "P_ocam_mirror", "export_colmap", "export_kalibr", "export_ocamcalib", "export_opencv",
@@ -117,6 +117,7 @@ def export_opencv(model: CameraModel, path: str | os.PathLike, image_size: tuple
     Examples
     --------
     >>> import tempfile, pathlib
+    >>> from panocal.models import HyperbolicCamera
     >>> cam = HyperbolicCamera(a=0.015, b=0.0125, f=900.0, cx=639.5, cy=639.5)
     >>> p = export_opencv(cam, pathlib.Path(tempfile.mkdtemp()) / "cam.yaml", (1280, 1280))
     >>> d = read_opencv(p)
@@ -258,6 +259,7 @@ def export_colmap(model: CameraModel, out_dir: str | os.PathLike, image_size: tu
     Examples
     --------
     >>> import tempfile
+    >>> from panocal.models import HyperbolicCamera
     >>> cam = HyperbolicCamera(a=0.015, b=0.0125, f=900.0, cx=639.5, cy=639.5)
     >>> paths = export_colmap(cam, tempfile.mkdtemp(), (1280, 1280))
     >>> paths[0].name, read_colmap(paths[0].parent).model_name

@@ -334,24 +334,21 @@ class _Fitter:
         """The (2N, n) Jacobian of :meth:`residuals` (a :class:`BlockJacobian`), analytic, for a
         central model.
 
-        The projection and its derivatives come from the models' own chain
-        (:func:`panocal.models.chain.chain_project`: board point -> ``p = R(w) P + t`` -> unified
-        plane -> pinhole plane -> lens tilt -> distortion -> pixel); here they are mapped to the
-        optimiser's parameters: its distortion terms are scaled (see :meth:`dist_scale`), and with
-        the tilt free it moves the axis point instead of c (:meth:`to_canonical_jacobian`). xi and
-        distortion are never free together in the hyperbolic model (docs/maths.md §2).
+        The projection and its derivatives are the model's own
+        (:meth:`~panocal.models.chain.ChainProjection.project_with_gradients`, on its flat vector
+        THETA: board point -> ``p = R(w) P + t`` -> unified plane -> pinhole plane -> lens tilt ->
+        distortion -> pixel); here they are mapped to the optimiser's parameters: its distortion
+        terms are scaled (see :meth:`dist_scale`), and with the tilt free it moves the axis point
+        instead of c (:meth:`to_canonical_jacobian`). xi and distortion are never free together in
+        the hyperbolic model (docs/maths.md §2).
         """
         n_i = self.n_i
         x_i, poses = x[:n_i], x[n_i:].reshape(self.n_v, 6)
-        v = lambda n: self.value(x_i, n)  # noqa: E731
         view = self.prob.view
         R = R_from_rotvec(poses[:, :3])
         RP = np.einsum("nij,nj->ni", R[view], self.prob.P)
-        # the model's own chain (panocal.models.chain), with the model's distortion coefficients
         kscale = self.dist_scale(x_i)
-        theta = [v("xi"), v("gamma"), v("cx"), v("cy"), *(np.array([v(n) for n in DIST_NAMES]) * kscale),
-                 v("tilt_x"), v("tilt_y")]
-        _, dq_dp, dq_dtheta = chain_project(RP + poses[view, 3:], theta, pinhole=self.pinhole)
+        _, dq_dp, dq_dtheta = self.model(x_i).project_with_gradients(RP + poses[view, 3:], check=False)
         # the intrinsic columns for the model's parameters, then mapped to the optimiser's: its
         # distortion terms are scaled (dist_scale), and the tilt moves the axis point (canonical)
         scale = dict(zip(DIST_NAMES, kscale))
@@ -513,23 +510,6 @@ def _initial_poses(fitter: _Fitter, x_i: NDArray, detections, board, keep) -> ND
     return np.concatenate(poses)
 
 
-def lsq_covariance(jac, r: NDArray) -> NDArray:
-    """(n, n) covariance of a least-squares estimate: s² (JᵀJ)⁻¹ with s² = |r|² / (m - n), from the
-    Jacobian (m, n) (dense or sparse) and the residuals (m,) at the optimum; NaN where singular."""
-    m, n = jac.shape
-    if isinstance(jac, BlockJacobian):
-        JtJ = jac.T @ jac
-    elif hasattr(jac, "toarray"):  # scipy sparse
-        JtJ = (jac.T @ jac).toarray()
-    else:
-        JtJ = np.asarray(jac).T @ np.asarray(jac)
-    s2 = float(np.sum(np.square(r)) / max(m - n, 1))
-    try:
-        return s2 * np.linalg.inv(JtJ)
-    except np.linalg.LinAlgError:
-        return np.full((n, n), np.nan)
-
-
 def _rms(r: NDArray) -> float:
     return float(np.sqrt(np.mean(np.sum(r.reshape(-1, 2) ** 2, axis=1)))) if r.size else float("nan")
 
@@ -578,37 +558,76 @@ def fit_calibration(detections: list[Detection], board: Board, image_size: tuple
 def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[int, int], *,
                    prior: MirrorPrior = MirrorPrior(), options: FitOptions = FitOptions(), circle=None,
                    init_model: CameraModel | None = None) -> tuple[CalibResult, FitState | None]:
-    """:func:`fit_calibration`, and the :class:`FitState` it ended in (None when it failed early)."""
-    t_start = time.perf_counter()
-    family = options.model
-    _check_options(options, prior)
-    ratio = prior.implied_ratio() if family == "hyperbolic" else None
-    xi_prior = None
-    if ratio is not None:
-        xi_prior, _ = unified_from_hyperbolic(1.0, ratio, 1.0)
-    elif family == "paraboloid":
-        xi_prior = 1.0  # a paraboloid seen by a telecentric lens is the unified model at xi = 1
+    """:func:`fit_calibration`, and the :class:`FitState` it ended in (None when it failed early).
 
+    The steps of docs/maths.md §11: the usable views; the stages' layouts and the starts; the robust
+    stages (multi-start); :func:`lm.fit_rounds` (outliers out, plain least squares, covariance);
+    the result with its checks.
+    """
+    t_start = time.perf_counter()
+    _check_options(options, prior)
+    views, keep = _usable_views(detections)
+    failed = lambda message: (CalibResult(ok=False, message=message, views=views, board=board,  # noqa: E731
+                                          image_size=image_size), None)
+    if len(keep) < options.min_views:
+        return failed(f"only {len(keep)} view(s) with a detected board; at least {options.min_views} are needed")
+    plan = _plan(options, prior, init_model)
+    starts = _starts(detections, board, image_size, keep, options, plan, circle, init_model)
+    staged = _robust_stages(detections, board, keep, options, prior, circle, plan, starts)
+    if isinstance(staged, str):
+        return failed(staged)
+    fitter, x, attempts = staged
+    inliers: dict[int, NDArray] = {}
+    rounds = _ViewRounds(fitter, detections, board, keep, inliers, options)
+    try:
+        out = lm.fit_rounds(rounds, x, outlier_px=options.outlier_px, robust=False)
+    except _TooFewViews as e:
+        for k, why in rounds.rejected.items():
+            views[k] = ViewResult(file=detections[k].file, used=False, reason=why, method=detections[k].method)
+        return failed(f"only {e.n_views} view(s) left after rejecting outliers; at least {options.min_views} are "
+                      "needed")
+    fitter, x = out.problem.fitter, out.x
+    result = _result(detections, board, image_size, prior, options, circle, views, plan.fixed, attempts, rounds, out,
+                     time.perf_counter() - t_start)
+    return result, FitState(fitter, x, dict(inliers), detections, board, options)
+
+
+def _usable_views(detections: list[Detection]) -> tuple[list[ViewResult], list[int]]:
+    """Every image's :class:`ViewResult` so far (why a board was not used) and the indices of the
+    detections with a board of at least 6 corners."""
     views = [ViewResult(file=d.file, used=False, reason=d.reason or "board not found", method=d.method)
              if not d.found else ViewResult(file=d.file, used=True, method=d.method) for d in detections]
     keep = [k for k, d in enumerate(detections) if d.found and d.n_corners >= 6]
     for k, d in enumerate(detections):
         if d.found and d.n_corners < 6:
             views[k] = ViewResult(file=d.file, used=False, reason=f"only {d.n_corners} corners", method=d.method)
-    if len(keep) < options.min_views:
-        return CalibResult(ok=False, message=f"only {len(keep)} view(s) with a detected board; at least "
-                                             f"{options.min_views} are needed", views=views, board=board,
-                           image_size=image_size), None
+    return views, keep
 
+
+@dataclass
+class _Plan:
+    """What the stages free: ``base`` (stage 1's layout), ``later`` (the distortion terms of stage
+    2), ``xi_prior`` (xi fixed by the datasheet or the family), ``fixed`` (name -> why it was held,
+    for the message), ``warm`` (a previous model's distortion, on the unified plane)."""
+
+    base: _Layout
+    later: list[str]
+    xi_prior: float | None
+    fixed: dict[str, str]
+    warm: dict[str, float]
+
+
+def _plan(options: FitOptions, prior: MirrorPrior, init_model: CameraModel | None) -> _Plan:
+    """Stage 1 fits xi (unless the datasheet fixes it), gamma, c and the tilt; distortion joins it
+    when xi is fixed by the datasheet, else comes in a second stage with xi held (docs/maths.md §2)."""
+    family = options.model
+    ratio = prior.implied_ratio() if family == "hyperbolic" else None
+    xi_prior = None
+    if ratio is not None:
+        xi_prior, _ = unified_from_hyperbolic(1.0, ratio, 1.0)
+    elif family == "paraboloid":
+        xi_prior = 1.0  # a paraboloid seen by a telecentric lens is the unified model at xi = 1
     fixed: dict[str, str] = {}
-    w, h = image_size
-    c0 = np.array([circle.cx, circle.cy]) if circle is not None and getattr(circle, "ok", True) else \
-        np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    corners = [detections[k].corners_px for k in keep]
-    ids = [detections[k].ids for k in keep]
-
-    # stage 1 fits xi (unless the datasheet fixes it), gamma, c and the tilt; distortion joins it
-    # when xi is fixed by the datasheet, else comes in a second stage with xi held (docs/maths.md §2)
     dist_names = list(DIST_NAMES if options.tangential else DIST_NAMES[:2]) if options.distortion else []
     tilt_names = list(TILT_NAMES) if options.tilt else []
     centre_names = ["axis_x", "axis_y"] if options.tilt else ["cx", "cy"]
@@ -620,31 +639,46 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
     else:
         base = _Layout(names=["xi", "gamma"] + centre_names + tilt_names)
         later = dist_names
-
-    inliers: dict[int, NDArray] = {}
     # a previous model's distortion starts the distortion terms (on the unified plane, as the optimiser
     # sees them); a fit that starts near its answer takes a few steps instead of dozens
     warm = dict(zip(DIST_NAMES, _unified_distortion(init_model))) if init_model is not None else {}
     if family == "unified" and later and any(warm.values()):
         base, later = _Layout(names=base.names + later), []  # xi and distortion together from the start
+    return _Plan(base, later, xi_prior, fixed, warm)
+
+
+def _starts(detections, board: Board, image_size, keep: list[int], options: FitOptions, plan: _Plan, circle,
+            init_model: CameraModel | None) -> list[tuple[float, float, float, float]]:
+    """The starts ``(xi, gamma, cx, cy)`` of stage 1: the previous model, else c from the rim circle
+    (or the image centre), gamma from the board's lines (or the rim), and each of the options' xi."""
     if init_model is not None:
         xi0, g0 = init_model.to_unified()
-        starts = [(xi_prior if xi_prior is not None else xi0, g0, init_model.cx, init_model.cy)]
-    else:
-        gamma0 = init_gamma_from_lines(corners, ids, board, c0)
-        if gamma0 is None:  # fall back on the rim: the rim circle near the horizon
-            r = getattr(circle, "rim_radius_px", None) or 0.45 * min(w, h)
-            gamma0 = float(r)
-        xis = (xi_prior,) if xi_prior is not None else options.xi_starts
-        starts = [(xi, gamma0, c0[0], c0[1]) for xi in xis]
+        return [(plan.xi_prior if plan.xi_prior is not None else xi0, g0, init_model.cx, init_model.cy)]
+    w, h = image_size
+    c0 = np.array([circle.cx, circle.cy]) if circle is not None and getattr(circle, "ok", True) else \
+        np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    gamma0 = init_gamma_from_lines([detections[k].corners_px for k in keep], [detections[k].ids for k in keep],
+                                   board, c0)
+    if gamma0 is None:  # fall back on the rim: the rim circle near the horizon
+        r = getattr(circle, "rim_radius_px", None) or 0.45 * min(w, h)
+        gamma0 = float(r)
+    xis = (plan.xi_prior,) if plan.xi_prior is not None else options.xi_starts
+    return [(xi, gamma0, c0[0], c0[1]) for xi in xis]
 
-    # ---- stage 1, multi-start -----------------------------------------------------------------
+
+def _robust_stages(detections, board: Board, keep: list[int], options: FitOptions, prior: MirrorPrior, circle,
+                   plan: _Plan, starts) -> tuple[_Fitter, NDArray, list[str]] | str:
+    """The robust rounds: stage 1 from each start until one converges (the lowest cost wins), then
+    stage 2 (distortion; xi held for a hyperbola, free with it for the unified model) and stage 3
+    (the lens offset, at the metric scale). Returns ``(fitter, x, attempts)``, or why it failed."""
+    family = options.model
     best = None
     attempts = []
-    prob = _problem(detections, board, keep, inliers)
+    prob = _problem(detections, board, keep, {})
+    base = plan.base
     for xi0, g0, cx0, cy0 in starts:
         fitter = _Fitter(prob, base, 1.0, options.jacobian, family)
-        start = {**warm, "xi": xi0, "gamma": g0, "cx": cx0, "cy": cy0, "axis_x": cx0, "axis_y": cy0}
+        start = {**plan.warm, "xi": xi0, "gamma": g0, "cx": cx0, "cy": cy0, "axis_x": cx0, "axis_y": cy0}
         x_i0 = np.array([start.get(n, 0.0) for n in base.names])
         poses0 = _initial_poses(fitter, x_i0, detections, board, keep)
         if poses0 is None:
@@ -658,17 +692,16 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
         if res.success and rms <= options.max_rms_px:
             break
     if best is None:
-        return CalibResult(ok=False, message="could not initialise any board pose; " + "; ".join(attempts),
-                           views=views, board=board, image_size=image_size), None
+        return "could not initialise any board pose; " + "; ".join(attempts)
     fitter, res = best
     x = res.x
 
     def extend(x_prev: NDArray, old: _Layout, new: _Layout) -> NDArray:
-        vals = {**warm, **{n: x_prev[old.index(n)] for n in old.names}}
+        vals = {**plan.warm, **{n: x_prev[old.index(n)] for n in old.names}}
         vals.update(old.fixed)
         return np.concatenate([[vals.get(n, 0.0) for n in new.names], x_prev[len(old.names):]])
 
-    # ---- stage 2: distortion with xi held; stage 3: the lens offset at the metric scale -------
+    later = plan.later
     if later and family == "unified":  # the generic model: xi and distortion free together, as omnidir's
         new = _Layout(names=base.names + later)
         x = extend(x, fitter.layout, new)
@@ -677,66 +710,138 @@ def fit_with_state(detections: list[Detection], board: Board, image_size: tuple[
     elif later:
         xi_held = float(x[base.index("xi")])
         new = _Layout(names=[n for n in base.names if n != "xi"] + later, fixed={"xi": xi_held})
-        fixed["xi"] = (f"held at {xi_held:.6g}, the value of the distortion-free fit: lens distortion and xi are "
-                       "degenerate together (docs/maths.md §2); give the datasheet's b/a (--mirror-ratio, or two of "
-                       "--mirror-a/-b/-e) to fix xi from the mirror instead")
+        plan.fixed["xi"] = (f"held at {xi_held:.6g}, the value of the distortion-free fit: lens distortion and xi are "
+                            "degenerate together (docs/maths.md §2); give the datasheet's b/a (--mirror-ratio, or two "
+                            "of --mirror-a/-b/-e) to fix xi from the mirror instead")
         x = extend(x, fitter.layout, new)
         fitter = _Fitter(prob, new, 1.0, options.jacobian, family)
         x = fitter.solve(x, options.loss, options.f_scale_px).x
     if options.offset:
         b_scale = families.scale_of(fitter.model(x[:fitter.n_i]), prior, circle)
         if b_scale is None:
-            return CalibResult(ok=False, message="the rim radius prior needs the mirror's rim circle in the images, "
-                                                 "which was not found", views=views, board=board,
-                               image_size=image_size), None
+            return "the rim radius prior needs the mirror's rim circle in the images, which was not found"
         new = _Layout(names=fitter.layout.names + list(OFFSET_NAMES), fixed=fitter.layout.fixed)
         x = extend(x, fitter.layout, new)
         fitter = _Fitter(prob, new, b_scale, options.jacobian, family)
         x = fitter.solve(x, options.loss, options.f_scale_px).x
+    return fitter, x, attempts
 
-    rounds = _outlier_rounds(detections, board, image_size, options, family, views, keep, fitter, x, inliers)
-    if isinstance(rounds, CalibResult):
-        return rounds, None
-    prob, fitter, x, res, rejected_views, corner_notes = rounds
 
-    # ---- the result -----------------------------------------------------------------------
-    r = fitter.residuals(x).reshape(-1, 2)
+class _TooFewViews(Exception):
+    def __init__(self, n_views: int):
+        super().__init__(n_views)
+        self.n_views = n_views
+
+
+class _ViewRounds:
+    """The single-camera fit as :func:`lm.fit_rounds` drives it: the fitter of the views in use; at
+    each round every detected corner of every kept view is judged again, and a view is dropped when
+    under 60 % of its corners are inliers or its rms is far above the median's.
+
+    ``inliers`` (detection index -> (n_corners,) bool) is updated in place; ``rejected`` (detection
+    index -> why the view was dropped) and ``notes`` (-> the corners rejected) collect the reasons.
+    Raises :class:`_TooFewViews` when fewer than ``options.min_views`` views are left.
+    """
+
+    def __init__(self, fitter: _Fitter, detections, board: Board, keep: list[int], inliers: dict[int, NDArray],
+                 options: FitOptions):
+        self.fitter, self.detections, self.board, self.keep = fitter, detections, board, keep
+        self.inliers, self.options = inliers, options
+        self.rejected: dict[int, str] = {}
+        self.notes: dict[int, str] = {}
+        self._all: tuple[_Problem, NDArray] | None = None
+
+    def solve(self, x0: NDArray, loss: str) -> lm.Solution:
+        return self.fitter.solve(x0, loss, self.options.f_scale_px)
+
+    def residuals(self, x: NDArray) -> NDArray:
+        return self.fitter.residuals(x)
+
+    def all_residuals(self, x: NDArray) -> NDArray:
+        """(N, 2) px: every detected corner of every view not rejected, at the estimate ``x``."""
+        fitter = self.fitter
+        full = _problem(self.detections, self.board, [k for k in self.keep if k not in self.rejected], {})
+        ffit = _Fitter(full, fitter.layout, fitter.b, self.options.jacobian, fitter.family)
+        r = ffit.project(np.concatenate([x[:fitter.n_i], _poses_for(fitter, x, full)])) - full.q
+        self._all = (full, r)
+        return r
+
+    def restricted(self, x: NDArray, inlier: NDArray, threshold: float):
+        full, r_all = self._all
+        changed = False
+        for v, k in enumerate(full.det_index):
+            ok_k = inlier[full.view == v]
+            if not np.array_equal(ok_k, self.inliers.get(k, np.ones(len(ok_k), bool))):
+                changed = True
+            self.inliers[k] = ok_k
+            n_bad = int((~ok_k).sum())
+            if n_bad:
+                self.notes[k] = f"{n_bad} corner(s) rejected (residual > {threshold:.2f} px)"
+            else:
+                self.notes.pop(k, None)
+        view_r = {k: r_all[full.view == v] for v, k in enumerate(full.det_index)}
+        view_rms = {k: _rms(view_r[k][self.inliers[k]]) for k in view_r if self.inliers[k].any()}
+        med = float(np.median(list(view_rms.values()))) if view_rms else 0.0
+        for k in view_r:
+            frac = self.inliers[k].mean()
+            if frac < 0.6:
+                self.rejected[k] = f"{int((~self.inliers[k]).sum())} of {len(self.inliers[k])} corners are outliers"
+                changed = True
+            elif view_rms.get(k, 0.0) > max(1.0, self.options.view_rms_factor * med):
+                self.rejected[k] = (f"view rms {view_rms[k]:.2f} px is {view_rms[k] / med:.1f} times the "
+                                    f"median ({med:.2f} px)")
+                changed = True
+        active = [k for k in self.keep if k not in self.rejected]
+        if len(active) < self.options.min_views:
+            raise _TooFewViews(len(active))
+        prob = _problem(self.detections, self.board, active, self.inliers)
+        fitter = _Fitter(prob, self.fitter.layout, self.fitter.b, self.options.jacobian, self.fitter.family)
+        x = np.concatenate([x[: fitter.n_i], _poses_for(self.fitter, x, prob)])
+        self.fitter = fitter
+        return self, x, changed
+
+
+def _result(detections, board: Board, image_size, prior: MirrorPrior, options: FitOptions, circle, views: list,
+            fixed: dict[str, str], attempts: list[str], rounds: _ViewRounds, out: lm.Rounds,
+            seconds: float) -> CalibResult:
+    """The finished fit as a :class:`CalibResult`: the model at its scale, the covariance of the
+    model's parameters, every view's residuals or why it was dropped, the checks and the message."""
+    fitter, x = rounds.fitter, out.x
+    prob = fitter.prob
+    r = out.residuals.reshape(-1, 2)
     rms = _rms(r)
-    cov_full = lsq_covariance(res.jac, r)
     n_i = fitter.n_i
     x_i = x[:n_i]
     M = fitter.to_canonical_jacobian(x_i)  # covariance of the model's parameters, not the optimiser's
-    cov = M @ cov_full[:n_i, :n_i] @ M.T
+    cov = M @ out.covariance[:n_i, :n_i] @ M.T
     model, scale_note, scale = families.final_model(fitter.model(x_i), prior, circle, fitter.b, options.offset)
     sigma = families.sigmas(fitter, x_i, cov, scale, absolute=scale_note.startswith("absolute") or options.offset)
-
+    inliers = rounds.inliers
     poses = x[n_i:].reshape(-1, 6)
     for v, k in enumerate(prob.det_index):
         det = detections[k]
         sel = prob.view == v
         resid = np.full((det.n_corners, 2), np.nan)
         resid[inliers.get(k, np.ones(det.n_corners, bool))] = -r[sel]
-        T = T_from_rt(poses[v])
-        views[k] = ViewResult(file=det.file, used=True, rms_px=_rms(r[sel]), reason=corner_notes.get(k),
-                              T_mirror_board=T, corners_px=det.corners_px, ids=det.ids, residuals_px=resid,
-                              inliers=inliers.get(k, np.ones(det.n_corners, bool)), method=det.method)
-    for k, why in rejected_views.items():
+        views[k] = ViewResult(file=det.file, used=True, rms_px=_rms(r[sel]), reason=rounds.notes.get(k),
+                              T_mirror_board=T_from_rt(poses[v]), corners_px=det.corners_px, ids=det.ids,
+                              residuals_px=resid, inliers=inliers.get(k, np.ones(det.n_corners, bool)),
+                              method=det.method)
+    for k, why in rounds.rejected.items():
         det = detections[k]
         views[k] = ViewResult(file=det.file, used=False, reason=why, corners_px=det.corners_px, ids=det.ids,
                               method=det.method)
-
-    ok, problems, unphysical = _problems(fitter, x_i, model, cov, rms, options, family, attempts)
+    ok, problems, unphysical = _problems(fitter, x_i, model, cov, rms, options, options.model, attempts)
     held = "; ".join(f"{k} {v}" for k, v in fixed.items())
     numbers = "the fitted numbers are not shown: they describe no mirror" if unphysical else \
         families.summary(model, sigma)
     message = (f"{'calibrated' if ok else 'FAILED'}: {options.label}, {len(prob.det_index)} of {len(detections)} "
                f"views used, rms {rms:.3f} px; {numbers}; scale: {scale_note}"
                + (f"; held fixed: {held}" if held else "") + (f"; {'; '.join(problems)}" if problems else "")
-               + f"; {time.perf_counter() - t_start:.2f} s")
-    result = CalibResult(ok=ok, message=message, model=model, sigma=sigma, rms_px=rms, views=views, board=board,
-                         image_size=image_size, fixed=fixed, scale=scale_note,
-                         param_names=tuple(fitter.canonical_names), covariance=cov)
-    return result, FitState(fitter, x, dict(inliers), detections, board, options)
+               + f"; {seconds:.2f} s")
+    return CalibResult(ok=ok, message=message, model=model, sigma=sigma, rms_px=rms, views=views, board=board,
+                       image_size=image_size, fixed=fixed, scale=scale_note, param_names=tuple(fitter.canonical_names),
+                       covariance=cov)
 
 
 def _check_options(options: FitOptions, prior: MirrorPrior) -> None:
@@ -755,71 +860,6 @@ def _check_options(options: FitOptions, prior: MirrorPrior) -> None:
             getattr(prior, n) is not None for n in ("a", "b", "e"))):
         raise ParameterError("a paraboloidal mirror has no a, b, e or b/a (those describe a hyperbola); give its "
                              "size with --rim-radius")
-
-
-def _outlier_rounds(detections, board: Board, image_size, options: FitOptions, family: str, views: list,
-                    keep: list[int], fitter: _Fitter, x: NDArray, inliers: dict[int, NDArray]):
-    """Up to three rounds of: every kept view's corners against the current estimate, the corners
-    above :func:`lm.outlier_threshold` and the views with too many of them (or an rms far above the
-    median) out, then plain least squares on the rest (the robust loss has found the outliers).
-
-    Updates ``inliers`` (detection index -> (n_corners,) bool) and ``views`` (the rejected ones) in
-    place. Returns ``(prob, fitter, x, res, rejected_views, corner_notes)``, or a failed
-    :class:`CalibResult` when fewer than ``options.min_views`` views are left.
-    """
-    rejected_views: dict[int, str] = {}
-    corner_notes: dict[int, str] = {}
-    for _round in range(3):
-        q_hat_all = {}
-        changed = False
-        # residuals of every detected corner of every kept view at the current estimate
-        full = _problem(detections, board, [k for k in keep if k not in rejected_views], {})
-        ffit = _Fitter(full, fitter.layout, fitter.b, options.jacobian, family)
-        x_full = np.concatenate([x[: fitter.n_i], _poses_for(fitter, x, full)])
-        r_full = (ffit.project(x_full) - full.q)
-        e = np.linalg.norm(r_full, axis=1)
-        thresh = lm.outlier_threshold(r_full, options.outlier_px)
-        for v, k in enumerate(full.det_index):
-            sel = full.view == v
-            ok_k = np.isfinite(e[sel]) & (e[sel] <= thresh)
-            q_hat_all[k] = r_full[sel]
-            if not np.array_equal(ok_k, inliers.get(k, np.ones(len(ok_k), bool))):
-                changed = True
-            inliers[k] = ok_k
-            n_bad = int((~ok_k).sum())
-            if n_bad:
-                corner_notes[k] = f"{n_bad} corner(s) rejected (residual > {thresh:.2f} px)"
-            else:
-                corner_notes.pop(k, None)
-        view_rms = {k: _rms(q_hat_all[k][inliers[k]]) for k in q_hat_all if inliers[k].any()}
-        med = float(np.median(list(view_rms.values()))) if view_rms else 0.0
-        for k in list(q_hat_all):
-            frac = inliers[k].mean()
-            if frac < 0.6:
-                rejected_views[k] = f"{int((~inliers[k]).sum())} of {len(inliers[k])} corners are outliers"
-                changed = True
-            elif view_rms.get(k, 0.0) > max(1.0, options.view_rms_factor * med):
-                rejected_views[k] = (f"view rms {view_rms[k]:.2f} px is {view_rms[k] / med:.1f} times the "
-                                     f"median ({med:.2f} px)")
-                changed = True
-        active = [k for k in keep if k not in rejected_views]
-        if len(active) < options.min_views:
-            for k, why in rejected_views.items():
-                views[k] = ViewResult(file=detections[k].file, used=False, reason=why, method=detections[k].method)
-            return CalibResult(ok=False, message=f"only {len(active)} view(s) left after rejecting outliers; at least "
-                                                 f"{options.min_views} are needed", views=views, board=board,
-                               image_size=image_size)
-        new_prob = _problem(detections, board, active, inliers)
-        new_fit = _Fitter(new_prob, fitter.layout, fitter.b, options.jacobian, family)
-        x = np.concatenate([x[: fitter.n_i], _poses_for(fitter, x, new_prob)])
-        prob, fitter = new_prob, new_fit
-        last = _round == 2 or not changed
-        # the outliers are out: plain least squares from here on (the robust loss found them)
-        res = fitter.solve(x, "linear", options.f_scale_px)
-        x = res.x
-        if last:
-            break
-    return prob, fitter, x, res, rejected_views, corner_notes
 
 
 def _problems(fitter: _Fitter, x_i: NDArray, model, cov: NDArray, rms: float, options: FitOptions, family: str,

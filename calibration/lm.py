@@ -36,12 +36,13 @@ points out of the box is held for the step (an active set), and the step is cut 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["LOSSES", "BlockJacobian", "Solution", "difference_jacobian", "outlier_threshold", "solve"]
+__all__ = ["LOSSES", "BlockJacobian", "Rounds", "RoundsProblem", "Solution", "difference_jacobian", "fit_rounds",
+           "lsq_covariance", "outlier_threshold", "solve"]
 
 
 def _rho(loss: str, z: NDArray) -> tuple[NDArray, NDArray, NDArray]:
@@ -351,3 +352,86 @@ def outlier_threshold(r: NDArray, outlier_px: float | None = None) -> float:
     fin = r[np.isfinite(r)]
     sigma = 1.4826 * float(np.median(np.abs(fin))) if fin.size else 1.0
     return max(1.0, 5.0 * sigma)
+
+
+def lsq_covariance(jac, r: NDArray) -> NDArray:
+    """(n, n) covariance of a least-squares estimate: s² (JᵀJ)⁻¹ with s² = |r|² / (m - n), from the
+    Jacobian (m, n) (a :class:`BlockJacobian`, a scipy sparse matrix or a dense array) and the
+    residuals (m,) at the optimum; NaN where singular (docs/maths.md §11)."""
+    m, n = jac.shape
+    if isinstance(jac, BlockJacobian):
+        JtJ = jac.T @ jac
+    elif hasattr(jac, "toarray"):  # scipy sparse
+        JtJ = (jac.T @ jac).toarray()
+    else:
+        JtJ = np.asarray(jac).T @ np.asarray(jac)
+    s2 = float(np.sum(np.square(r)) / max(m - n, 1))
+    try:
+        return s2 * np.linalg.inv(JtJ)
+    except np.linalg.LinAlgError:
+        return np.full((n, n), np.nan)
+
+
+class RoundsProblem(Protocol):
+    """A bundle problem as :func:`fit_rounds` drives it (the single-camera fit's views, the rig's sets).
+
+    ``solve(x0, loss)`` minimises from ``x0`` with the robust ``loss`` (or ``"linear"``) and returns
+    a :class:`Solution`; ``residuals(x)`` are its (2M,) residuals (px) of the observations in use;
+    ``all_residuals(x)`` (N, 2) those of every observation it could use, also the ones left out
+    (NaN where not projected), so that a corner can come back; ``restricted(x, inlier, threshold)``
+    the problem on the observations ``inlier`` (N,) bool marks (and whatever else the problem drops
+    with them: a view with too few left), with ``x`` carried over to it and whether anything
+    changed: ``(problem, x, changed)``.
+    """
+
+    def solve(self, x0: NDArray, loss: str) -> Solution: ...
+
+    def residuals(self, x: NDArray) -> NDArray: ...
+
+    def all_residuals(self, x: NDArray) -> NDArray: ...
+
+    def restricted(self, x: NDArray, inlier: NDArray, threshold: float) -> tuple[Any, NDArray, bool]: ...
+
+
+@dataclass
+class Rounds:
+    """The answer of :func:`fit_rounds`: the last ``problem`` and its solution ``x`` (``solution``
+    holds its Jacobian), the outlier ``threshold`` (px) of the last round, the ``rounds`` taken, the
+    final ``residuals`` (2M,) px and their ``covariance`` (n, n) ``s² (JᵀJ)⁻¹``."""
+
+    problem: Any
+    x: NDArray
+    solution: Solution
+    threshold: float
+    rounds: int
+    residuals: NDArray
+    covariance: NDArray
+
+
+def fit_rounds(problem: RoundsProblem, x0: NDArray, *, loss: str = "soft_l1", outlier_px: float | None = None,
+               max_rounds: int = 3, robust: bool = True) -> Rounds:
+    """The calibration's one solve loop, for the single-camera fit and the rig fit alike
+    (docs/maths.md §11).
+
+    1. A robust round from ``x0`` (``loss``; skipped with ``robust=False``, when ``x0`` is already the
+       answer of the caller's own robust round, as the single-camera fit's staged multi-start).
+    2. Up to ``max_rounds`` times: every observation against the current estimate, those above
+       :func:`outlier_threshold` (``outlier_px``, else max(1 px, 5 robust sigmas)) out
+       (``problem.restricted``), then plain least squares on the rest; until nothing changes.
+    3. The covariance at the final plain solution (:func:`lsq_covariance`).
+    """
+    x = problem.solve(x0, loss).x if robust else np.asarray(x0, dtype=float)
+    for k in range(max(1, int(max_rounds))):
+        r_all = problem.all_residuals(x)
+        threshold = outlier_threshold(r_all, outlier_px)
+        e = np.linalg.norm(r_all, axis=-1)
+        with np.errstate(invalid="ignore"):
+            inlier = np.isfinite(e) & (e <= threshold)
+        problem, x, changed = problem.restricted(x, inlier, threshold)
+        # the outliers are out: plain least squares from here on (the robust loss found them)
+        solution = problem.solve(x, "linear")
+        x = solution.x
+        if not changed:
+            break
+    r = problem.residuals(x)
+    return Rounds(problem, x, solution, threshold, k + 1, r, lsq_covariance(solution.jac, r))

@@ -12,9 +12,9 @@ captures, each a mapping camera name -> board :class:`~panocal.calibration.resul
    optionally, every camera's intrinsics (those its family names in ``rig_intrinsics``: a
    hyperbolic camera's f, cx, cy and b/a; a paraboloid's magnification, cx, cy; a unified
    camera's gamma, cx, cy) are refined jointly by the calibration's Levenberg-Marquardt
-   (:func:`panocal.calibration.lm.solve`) on the reprojection error: a robust loss, then the
-   outlier corners out (:func:`panocal.calibration.lm.outlier_threshold`, as the single-camera fit),
-   then plain least squares. A camera's parameters touch only its own corners and a board's only its
+   (:func:`panocal.calibration.lm.solve`) on the reprojection error, in the single-camera fit's own
+   solve loop (:func:`panocal.calibration.lm.fit_rounds`): a robust loss, then the outlier corners
+   out, then plain least squares, until nothing changes, and the covariance. A camera's parameters touch only its own corners and a board's only its
    own set's, so the Jacobian is a :class:`~panocal.calibration.lm.BlockJacobian` (the cameras'
    parameters global, a block per set) taken by differences in a few evaluations
    (:func:`panocal.calibration.lm.difference_jacobian`).
@@ -38,7 +38,6 @@ from numpy.typing import NDArray
 
 from panocal.calibration import lm
 from panocal.calibration.boards import Board, Checkerboard
-from panocal.calibration.fit import lsq_covariance
 from panocal.calibration.start import pose_from_rays
 from panocal.calibration.result import Detection
 from panocal.errors import ParameterError
@@ -243,7 +242,11 @@ class _Problem:
     board's (rotvec delta, centre delta): a block of 6 per set."""
 
     def __init__(self, names, models, captures, board, T0_cam: dict, T0_board: dict, reference, intrinsics: bool,
-                 inliers: dict | None = None):
+                 inliers: dict | None = None, x_int: NDArray | None = None):
+        self._args = (names, models, captures, board, reference, intrinsics)
+        self.inliers = inliers
+        #: notes on the sets' outlier corners (set by :meth:`restricted`)
+        self.rejected: list[str] = []
         self.names = [n for n in names if n in T0_cam]
         self.models = models
         self.reference = reference
@@ -287,6 +290,10 @@ class _Problem:
         self.owner_columns = np.array([c + [-1] * (width - len(c)) for c in own], dtype=int).reshape(len(own), width)
         self._last: tuple[bytes, NDArray] | None = None
         self.scale_int = [self._int_scale(models[n], self.int_names[i]) for i, n in enumerate(self.names)]
+        #: the start: the poses at T0 (zero deltas) and the intrinsics' deltas ``x_int`` (zero by default)
+        self.x0 = np.zeros(self.n)
+        if x_int is not None:
+            self.x0[self.n_cam_par:self.n_glob] = x_int
 
     @staticmethod
     def _int_scale(model, names) -> NDArray:
@@ -351,6 +358,35 @@ class _Problem:
 
     def solve(self, x0, loss: str):
         return lm.solve(self.residuals, self.jacobian, x0, loss=loss, f_scale=1.0)
+
+    # ---- the rounds of lm.fit_rounds: every corner judged again, the problem rebuilt on the inliers ----
+    def _again(self, x, inliers: dict | None) -> "_Problem":
+        """This problem at the estimate ``x`` (its poses as the new start, its intrinsics' deltas
+        kept), on the corners ``inliers`` ((set, camera) -> (n_corners,) bool; None: all)."""
+        names, models, captures, board, reference, intrinsics = self._args
+        T_c, T_b = self.pose_dicts(x)
+        return _Problem(names, models, captures, board, T_c, T_b, reference, intrinsics, inliers,
+                        x_int=x[self.n_cam_par:self.n_glob])
+
+    def all_residuals(self, x) -> NDArray:
+        """(N, 2) px: every detected corner of every set (also those left out) at ``x``."""
+        self._all = self._again(x, None)
+        return self._all.project(self._all.x0) - self._all.q
+
+    def restricted(self, x, inlier: NDArray, threshold: float):
+        full = self._all
+        inliers, start = {}, 0
+        for (s, name) in full.keys:
+            n_k = int(((full.set == full.sets.index(s)) & (full.cam == full.names.index(name))).sum())
+            inliers[(s, name)] = inlier[start:start + n_k]
+            start += n_k
+        before = self.inliers or {}
+        changed = any(not np.array_equal(ok, before.get(key, np.ones(len(ok), bool))) for key, ok in inliers.items())
+        self.rejected = [f"set {s} camera {name}: {int((~ok).sum())} corner(s) above {threshold:.2f} px"
+                         for (s, name), ok in inliers.items() if not ok.all()]
+        prob = self._again(x, inliers)
+        prob.rejected = self.rejected
+        return prob, prob.x0, changed
 
 
 def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, Detection]], board: Board, *,
@@ -424,31 +460,10 @@ def calibrate_rig(models: Mapping[str, object], captures: Sequence[Mapping[str, 
         if best is not None:
             T0_board[s] = T_ref_cam[best[1]] @ single[(s, best[1])]
     prob = _Problem(names, models, captures, board, T_ref_cam, T0_board, reference, refine_intrinsics)
-    x = np.zeros(prob.n)
-    res = prob.solve(x, "soft_l1")
-    x = res.x
-    # outliers out, then plain least squares
-    r = (prob.project(x) - prob.q)
-    e = np.linalg.norm(r, axis=1)
-    thresh = lm.outlier_threshold(r, outlier_px)
-    inliers, rejected = {}, []
-    start = 0
-    for (s, name) in prob.keys:
-        n_k = int(((prob.set == prob.sets.index(s)) & (prob.cam == prob.names.index(name))).sum())
-        ok = np.isfinite(e[start:start + n_k]) & (e[start:start + n_k] <= thresh)
-        start += n_k
-        if not ok.all():
-            rejected.append(f"set {s} camera {name}: {int((~ok).sum())} corner(s) above {thresh:.2f} px")
-        inliers[(s, name)] = ok
-    if rejected:  # the problem again without them, from the robust round's poses
-        T_c, T_b = prob.pose_dicts(x)
-        x_int = x[prob.n_cam_par:prob.n_glob]
-        prob = _Problem(names, models, captures, board, T_c, T_b, reference, refine_intrinsics, inliers)
-        x = np.concatenate([np.zeros(prob.n_cam_par), x_int, np.zeros(prob.n_set_par)])
-    res = prob.solve(x, "linear")
-    x = res.x
-    r = prob.residuals(x)
-    cov = lsq_covariance(res.jac, r)
+    # the calibration's one solve loop: robust round, outliers out, plain rounds, covariance
+    out = lm.fit_rounds(prob, prob.x0, loss="soft_l1", outlier_px=outlier_px)
+    prob, x, res, r, cov = out.problem, out.x, out.solution, out.residuals, out.covariance
+    rejected = prob.rejected
     T_cam, T_board = prob._poses(x)
     T_rig_cam = nan_T.copy()
     sig_rot, sig_pos = nan3.copy(), nan3.copy()

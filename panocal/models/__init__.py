@@ -27,7 +27,6 @@ from panocal.models.hyperbolic import (
     S_cv_mirror,
     hyperbolic_from_unified,
     hyperbolic_project,
-    hyperbolic_project_jacobians,
     hyperbolic_unproject,
     unified_from_hyperbolic,
 )
@@ -40,14 +39,12 @@ from panocal.models.panorama import (
 from panocal.models.paraboloid import (
     ParaboloidCamera,
     paraboloid_project,
-    paraboloid_project_jacobians,
     paraboloid_unproject,
 )
 from panocal.models.unified import (
     UnifiedCamera,
     unified_lift,
     unified_project,
-    unified_project_jacobians,
     unified_unproject,
 )
 
@@ -67,16 +64,13 @@ __all__ = [
     "get_model",
     "hyperbolic_from_unified",
     "hyperbolic_project",
-    "hyperbolic_project_jacobians",
     "hyperbolic_unproject",
     "paraboloid_project",
-    "paraboloid_project_jacobians",
     "paraboloid_unproject",
     "param",
     "unified_from_hyperbolic",
     "unified_lift",
     "unified_project",
-    "unified_project_jacobians",
     "unified_unproject",
 ]
 

@@ -11,10 +11,13 @@ parameters the calibration fits (docs/maths.md §9):
 
 :func:`chain_project` evaluates it with the analytic derivatives with respect to the point and to
 the flat parameter vector :data:`THETA` = (xi, gamma, cx, cy, k1, k2, p1, p2, tilt_x, tilt_y);
-:func:`chain_parameters` gives a model's vector. The calibration's solver
-(:meth:`panocal.calibration.fit._Fitter.jacobian`) takes its Jacobian from here, and the tests
-check the chain against each model's own ``project`` and against finite differences
-(``tests/models/test_chain.py``).
+:func:`chain_parameters` gives a model's vector. Every central catadioptric model
+(:class:`~panocal.models.HyperbolicCamera`, :class:`~panocal.models.ParaboloidCamera`,
+:class:`~panocal.models.UnifiedCamera`) has it through :class:`ChainProjection`: ``model.theta``, its
+inverse ``model.with_theta(theta)``, and ``model.project_with_gradients(p)`` (pixels, d q / d p and
+d q / d theta, as mrcal's ``project(..., get_gradients=True)``), which the calibration's solver calls
+(:meth:`panocal.calibration.fit._Fitter.jacobian`). The tests check the chain against each model's
+own ``project`` and against finite differences (``tests/models/test_chain.py``).
 
 >>> from panocal.models import HyperbolicCamera
 >>> cam = HyperbolicCamera(a=0.015, b=0.0125, f=900.0, cx=639.5, cy=639.5)
@@ -23,18 +26,22 @@ check the chain against each model's own ``project`` and against finite differen
 >>> q, dq_dp, dq_dtheta = chain_project(p, theta, pinhole=pinhole)
 >>> bool(np.allclose(q, cam.project(p)))
 True
+>>> q2, _, J = cam.project_with_gradients(p)
+>>> bool(np.allclose(q2, q)), J.shape
+(True, (1, 2, 10))
 """
 
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from panocal.errors import ParameterError
+from panocal.errors import ParameterError, check_shape
 
-__all__ = ["THETA", "chain_parameters", "chain_project"]
+__all__ = ["THETA", "ChainProjection", "chain_parameters", "chain_project"]
 
 #: the chain's flat parameter vector
 THETA = ("xi", "gamma", "cx", "cy", "k1", "k2", "p1", "p2", "tilt_x", "tilt_y")
@@ -59,7 +66,7 @@ def chain_parameters(model) -> tuple[NDArray, bool]:
     xi, gamma = model.to_unified()
     k = tuple(float(v) for v in getattr(model, "distortion", (0.0, 0.0, 0.0, 0.0)))
     tilt = tuple(float(v) for v in getattr(model, "misalignment", (0.0, 0.0))[:2])
-    pinhole = type(model).__name__ == "HyperbolicCamera"
+    pinhole = bool(getattr(type(model), "chain_pinhole", False))
     return np.array([xi, gamma, model.cx, model.cy, *k, *tilt], dtype=float), pinhole
 
 
@@ -143,3 +150,59 @@ def chain_project(p: ArrayLike, theta: ArrayLike, *, pinhole: bool) -> tuple[NDA
         dq_dtheta[:, :, 9] = f * np.einsum("nij,nj->ni", Jd, dx1_dry)
     dq_dp = f * s * np.einsum("nij,njk->nik", JdJ1, dm_dp)
     return q, dq_dp, dq_dtheta
+
+
+class ChainProjection:
+    """Mixin of the central catadioptric models: the chain on the model's flat vector :data:`THETA`.
+
+    A family sets :attr:`chain_pinhole` (its distortion and tilt on the pinhole plane, as a
+    hyperbolic mirror's) and implements ``_with_theta(xi, gamma, cx, cy, k, tilt)``.
+    """
+
+    #: whether the family distorts (and tilts) on the pinhole plane rather than the unified plane
+    chain_pinhole: ClassVar[bool] = False
+
+    @property
+    def theta(self) -> NDArray:
+        """(10,) the model's :data:`THETA` vector (ParameterError for a non-central model)."""
+        return chain_parameters(self)[0]
+
+    def with_theta(self, theta: ArrayLike):
+        """The model with its :data:`THETA` vector replaced by ``theta`` (10,), its size (b, h) and
+        image limits kept."""
+        t = np.asarray(theta, dtype=float)
+        if t.shape != (len(THETA),) or not np.all(np.isfinite(t)):
+            raise ParameterError(f"{self.name}: theta must be ({len(THETA)},) finite [{', '.join(THETA)}], got "
+                                 f"{t.shape if t.shape != (len(THETA),) else t.tolist()}")
+        if not self.chain_pinhole and np.any(t[8:] != 0.0):
+            raise ParameterError(f"{self.name}: the model has no lens tilt, got tilt_x, tilt_y = {t[8:].tolist()}")
+        return self._with_theta(float(t[0]), float(t[1]), float(t[2]), float(t[3]), tuple(float(v) for v in t[4:8]),
+                                (float(t[8]), float(t[9])))
+
+    def _with_theta(self, xi: float, gamma: float, cx: float, cy: float, k: tuple, tilt: tuple):
+        raise NotImplementedError
+
+    def project_with_gradients(self, p_mirror: ArrayLike, check: bool = True) -> tuple[NDArray, NDArray, NDArray]:
+        """The model's pixels with their gradients (distortion and tilt included).
+
+        Parameters
+        ----------
+        p_mirror : (..., 3) points in the mirror frame (the model's length unit).
+        check : NaN pixels where the model sees nothing (as :meth:`project`); else the chain's
+            values everywhere (the solver's choice, as ``project(..., check=False)``).
+
+        Returns
+        -------
+        q : (..., 2) px; dq_dp : (..., 2, 3) px per unit length; dq_dtheta : (..., 2, 10) d q / d
+        :attr:`theta`, in :data:`THETA`'s order.
+        """
+        p = check_shape(p_mirror, "...,3", "p_mirror")
+        theta, pinhole = chain_parameters(self)
+        flat = p.reshape(-1, 3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q, dq_dp, dq_dtheta = chain_project(flat, theta, pinhole=pinhole)
+        if check:
+            ok = np.isfinite(self.project(flat)[:, 0])
+            q = np.where(ok[:, None], q, np.nan)
+        lead = p.shape[:-1]
+        return q.reshape(lead + (2,)), dq_dp.reshape(lead + (2, 3)), dq_dtheta.reshape(lead + (2, len(THETA)))

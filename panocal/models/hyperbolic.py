@@ -25,6 +25,7 @@ Beyond the ideal central model, :class:`HyperbolicCamera` optionally carries
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import ClassVar
@@ -34,12 +35,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from panocal.errors import ParameterError, check_shape
 from panocal.models.base import CameraModel, param
+from panocal.models.chain import ChainProjection, _rot_xy
 
 __all__ = [
     "HyperbolicCamera",
     "S_cv_mirror",
     "hyperbolic_project",
-    "hyperbolic_project_jacobians",
     "hyperbolic_unproject",
     "unified_from_hyperbolic",
     "hyperbolic_from_unified",
@@ -78,49 +79,6 @@ def hyperbolic_project(p_mirror: ArrayLike, params: ArrayLike) -> NDArray:
     D = 2.0 * b * e * R - (e * e + b * b) * p[..., 2]
     s = f * a * a / D
     return np.stack([cx + s * p[..., 0], cy + s * p[..., 1]], axis=-1)
-
-
-def hyperbolic_project_jacobians(p_mirror: ArrayLike, params: ArrayLike):
-    """Projection with its analytic Jacobians.
-
-    Returns
-    -------
-    q : (..., 2) pixels.
-    J_p : (..., 2, 3) d q / d p_mirror, px per unit length.
-    J_params : (..., 2, 5) d q / d (a, b, f, cx, cy).
-    """
-    p = np.asarray(p_mirror, dtype=float)
-    a, b, f, cx, cy = _split(params)
-    X, Y, Z = p[..., 0], p[..., 1], p[..., 2]
-    e = np.sqrt(a * a + b * b)
-    R = np.linalg.norm(p, axis=-1)
-    c2 = e * e + b * b
-    D = 2.0 * b * e * R - c2 * Z
-    num = f * a * a
-    q = np.stack([cx + num * X / D, cy + num * Y / D], axis=-1)
-
-    # d D / d p
-    dD_dp = (2.0 * b * e / R)[..., None] * p
-    dD_dp[..., 2] -= c2
-    XY = p[..., :2]
-    J_p = np.zeros(p.shape[:-1] + (2, 3))
-    J_p[..., 0, 0] = num / D
-    J_p[..., 1, 1] = num / D
-    J_p -= (num / D**2)[..., None, None] * XY[..., :, None] * dD_dp[..., None, :]
-
-    # d D / d a, d b  (e depends on both)
-    de_da, de_db = a / e, b / e
-    dD_da = 2.0 * b * R * de_da - 2.0 * e * de_da * Z
-    dD_db = 2.0 * e * R + 2.0 * b * R * de_db - (2.0 * e * de_db + 2.0 * b) * Z
-    shape = np.broadcast(X, a).shape
-    J = np.zeros(shape + (2, 5))
-    for k, w in enumerate((X, Y)):
-        J[..., k, 0] = f * w * (2.0 * a * D - a * a * dD_da) / D**2
-        J[..., k, 1] = -num * w * dD_db / D**2
-        J[..., k, 2] = a * a * w / D
-    J[..., 0, 3] = 1.0
-    J[..., 1, 4] = 1.0
-    return q, J_p, J
 
 
 def hyperbolic_visible(p_mirror: ArrayLike, params: ArrayLike, rim_radius=None, hole_radius=None) -> NDArray:
@@ -245,19 +203,11 @@ def _undistort(xd: NDArray, k: NDArray, iters: int = 20) -> NDArray:
     return xn
 
 
-def _rot_xy(rx: float, ry: float) -> NDArray:
-    cx_, sx = math.cos(rx), math.sin(rx)
-    cy_, sy = math.cos(ry), math.sin(ry)
-    Rx = np.array([[1, 0, 0], [0, cx_, -sx], [0, sx, cx_]])
-    Ry = np.array([[cy_, 0, sy], [0, 1, 0], [-sy, 0, cy_]])
-    return Rx @ Ry
-
-
 # ---------------------------------------------------------------------------------------------
 # the model class
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class HyperbolicCamera(CameraModel):
+class HyperbolicCamera(ChainProjection, CameraModel):
     """A pinhole at the second focus of a hyperboloidal mirror.
 
     Parameters
@@ -382,6 +332,15 @@ class HyperbolicCamera(CameraModel):
         """Build from Mei's (xi, gamma); one of a, b, e fixes the mirror's size (default b = 1)."""
         a_, b_, f = hyperbolic_from_unified(xi, gamma, a=a, b=b, e=e)
         return cls(a=a_, b=b_, f=f, cx=cx, cy=cy, **options)
+
+    #: the distortion and the tilt act on the pinhole's normalised plane (docs/maths.md §11)
+    chain_pinhole: ClassVar[bool] = True
+
+    def _with_theta(self, xi, gamma, cx, cy, k, tilt) -> "HyperbolicCamera":
+        """:meth:`~panocal.models.chain.ChainProjection.with_theta`: b (the size) and the offset kept."""
+        a, b, f = hyperbolic_from_unified(xi, gamma, b=self.b)
+        return dataclasses.replace(self, a=a, b=b, f=f, cx=cx, cy=cy, distortion=k,
+                                   misalignment=(*tilt, *self.misalignment[2:]))
 
     def opencv_params(self) -> dict:
         """cv2.omnidir parameters: ``K`` (3,3), ``xi`` (1,1), ``D`` (1,4), and ``S_cv_mirror``.
@@ -595,16 +554,3 @@ class HyperbolicCamera(CameraModel):
         ok = np.isfinite(dist) & (dist <= 1e-9 * np.linalg.norm(v, axis=-1)) & front
         return np.where(ok[..., None], q, np.nan) if check else q
 
-    def project_with_jacobians(self, p_mirror: ArrayLike):
-        """Ideal projection with analytic Jacobians.
-
-        Returns
-        -------
-        q : (..., 2) pixels, NaN where invisible.
-        J_p : (..., 2, 3) d q / d p_mirror.
-        J_params : (..., 2, 5) d q / d (a, b, f, cx, cy).
-        """
-        p = check_shape(p_mirror, "...,3", "p_mirror")
-        q, J_p, J = hyperbolic_project_jacobians(p, self.params)
-        ok = hyperbolic_visible(p, self.params, self.rim_radius, self.hole_radius)
-        return np.where(ok[..., None], q, np.nan), J_p, J

@@ -22,6 +22,7 @@ The maths lives in pure functions of the flat parameter vector ``(h, magnificati
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import ClassVar
@@ -35,13 +36,12 @@ from panocal.models.unified import (
     UnifiedPlaneCamera,
     _check_common,
     unified_lift,
-    unified_project_jacobians,
+    unified_project,
 )
 
 __all__ = [
     "ParaboloidCamera",
     "paraboloid_project",
-    "paraboloid_project_jacobians",
     "paraboloid_unproject",
     "paraboloid_visible",
 ]
@@ -63,26 +63,8 @@ def paraboloid_project(p_mirror: ArrayLike, params: ArrayLike) -> NDArray:
     -------
     (..., 2) pixels; meaningful where :func:`paraboloid_visible` holds.
     """
-    return paraboloid_project_jacobians(p_mirror, params)[0]
-
-
-def paraboloid_project_jacobians(p_mirror: ArrayLike, params: ArrayLike):
-    """Projection with its analytic Jacobians.
-
-    Returns
-    -------
-    q : (..., 2) pixels.
-    J_p : (..., 2, 3) d q / d p_mirror, px per unit length.
-    J_params : (..., 2, 4) d q / d (h, magnification, cx, cy).
-    """
     h, mag, cx, cy = _split(params)
-    gamma = mag * h
-    q, J_p, Ju = unified_project_jacobians(p_mirror, np.stack([np.ones_like(gamma), gamma, cx, cy], axis=-1))
-    J = np.array(Ju, copy=True)
-    # d q / d gamma = u; gamma = mag * h
-    J[..., :, 0] = Ju[..., :, 1] * mag[..., None]
-    J[..., :, 1] = Ju[..., :, 1] * h[..., None]
-    return q, J_p, J
+    return unified_project(p_mirror, np.stack(np.broadcast_arrays(1.0, mag * h, cx, cy), axis=-1))
 
 
 def paraboloid_visible(p_mirror: ArrayLike, params: ArrayLike, rim_radius=None, hole_radius=None) -> NDArray:
@@ -182,8 +164,11 @@ class ParaboloidCamera(UnifiedPlaneCamera, CameraModel):
                 ok &= self.h * np.linalg.norm(d[..., :2], axis=-1) <= self.rim_radius * (1.0 - d[..., 2])
         return ok
 
-    def _project_jac(self, p: NDArray):
-        return paraboloid_project_jacobians(p, self.params)
+    def _with_theta(self, xi, gamma, cx, cy, k, tilt) -> ParaboloidCamera:
+        """:meth:`~panocal.models.chain.ChainProjection.with_theta` (xi must be 1; h, the size, kept)."""
+        if xi != 1.0:
+            raise ParameterError(f"paraboloid: theta's xi must be 1 (a paraboloid), got {xi}")
+        return dataclasses.replace(self, magnification=gamma / self.h, cx=cx, cy=cy, distortion=k)
 
     # ---- derived quantities -----------------------------------------------------------------
     @property

@@ -23,6 +23,7 @@ OpenCV and COLMAP conversions follow.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import ClassVar
@@ -32,6 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from panocal.errors import ParameterError, check_shape
 from panocal.models.base import CameraModel, param
+from panocal.models.chain import ChainProjection
 from panocal.models.hyperbolic import S_cv_mirror, _distort, _undistort
 
 __all__ = [
@@ -39,7 +41,6 @@ __all__ = [
     "UnifiedPlaneCamera",
     "unified_lift",
     "unified_project",
-    "unified_project_jacobians",
     "unified_unproject",
     "unified_visible",
 ]
@@ -77,38 +78,6 @@ def unified_project(p_mirror: ArrayLike, params: ArrayLike) -> NDArray:
     with np.errstate(divide="ignore", invalid="ignore"):
         s = gamma / D
         return np.stack([cx + s * p[..., 0], cy + s * p[..., 1]], axis=-1)
-
-
-def unified_project_jacobians(p_mirror: ArrayLike, params: ArrayLike):
-    """Ideal unified projection with its analytic Jacobians.
-
-    Returns
-    -------
-    q : (..., 2) pixels.
-    J_p : (..., 2, 3) d q / d p_mirror, px per unit length.
-    J_params : (..., 2, 4) d q / d (xi, gamma, cx, cy).
-    """
-    p = np.asarray(p_mirror, dtype=float)
-    xi, gamma, cx, cy = _split(params)
-    R = np.linalg.norm(p, axis=-1)
-    D = xi * R - p[..., 2]
-    XY = p[..., :2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = XY / D[..., None]  # the unified-plane point
-        dD_dp = (xi / R)[..., None] * p
-        dD_dp[..., 2] -= 1.0
-        g_D = gamma / D
-        q = np.stack([cx + gamma * u[..., 0], cy + gamma * u[..., 1]], axis=-1)
-        J_p = np.zeros(p.shape[:-1] + (2, 3))
-        J_p[..., 0, 0] = g_D
-        J_p[..., 1, 1] = g_D
-        J_p -= g_D[..., None, None] * u[..., :, None] * dD_dp[..., None, :]
-        J = np.zeros(np.broadcast(R, xi).shape + (2, 4))
-        J[..., :, 0] = -(g_D * R)[..., None] * u
-    J[..., :, 1] = u
-    J[..., 0, 2] = 1.0
-    J[..., 1, 3] = 1.0
-    return q, J_p, J
 
 
 def unified_visible(p_mirror: ArrayLike, params: ArrayLike) -> NDArray:
@@ -165,13 +134,14 @@ def unified_unproject(q: ArrayLike, params: ArrayLike, rim_radius=None, hole_rad
 # ---------------------------------------------------------------------------------------------
 # what every model with distortion on the unified plane shares
 # ---------------------------------------------------------------------------------------------
-class UnifiedPlaneCamera:
+class UnifiedPlaneCamera(ChainProjection):
     """Mixin of the central models whose lens distortion acts on the unified plane (cv2.omnidir's convention).
 
     A family provides ``to_unified() -> (xi, gamma)``, fields ``cx, cy, hole_radius, distortion``
     and the hooks :meth:`_mirror_visible` (the family's own physics: the field of view, a point
     inside the mirror, a metric rim), :meth:`_ray_ok` (the same on rays) and ``_rim_px`` (an image
-    radius of the rim, or None), plus ``_project_jac(p)`` (ideal projection with Jacobians).
+    radius of the rim, or None), plus ``_with_theta`` (:class:`~panocal.models.chain.ChainProjection`:
+    the projection with its gradients on the flat vector THETA, which the calibration's solver calls).
     """
 
     central: ClassVar[bool] = True
@@ -347,19 +317,6 @@ class UnifiedPlaneCamera:
         d = self.unproject(q)
         return np.where(np.isnan(d), np.nan, 0.0), d
 
-    def project_with_jacobians(self, p_mirror: ArrayLike):
-        """Ideal projection with analytic Jacobians.
-
-        Returns
-        -------
-        q : (..., 2) pixels, NaN where invisible.
-        J_p : (..., 2, 3) d q / d p_mirror.
-        J_params : (..., 2, P) d q / d :attr:`params` (in the order of :meth:`param_names`).
-        """
-        p = check_shape(p_mirror, "...,3", "p_mirror")
-        q, J_p, J = self._project_jac(p)
-        ok = self._mirror_visible(p) & self._pixel_ok(q)
-        return np.where(ok[..., None], q, np.nan), J_p, J
 
 
 def _check_common(model) -> None:
@@ -440,8 +397,9 @@ class UnifiedCamera(UnifiedPlaneCamera, CameraModel):
         """Inverse of :meth:`to_pycolmap` (requires beta = 1 and fx = fy)."""
         return cls.from_unified(*cls._unified_from_pycolmap("unified", camera), **options)
 
-    def _project_jac(self, p: NDArray):
-        return unified_project_jacobians(p, self.params)
+    def _with_theta(self, xi, gamma, cx, cy, k, tilt) -> UnifiedCamera:
+        """:meth:`~panocal.models.chain.ChainProjection.with_theta`."""
+        return dataclasses.replace(self, xi=xi, gamma=gamma, cx=cx, cy=cy, distortion=k)
 
     @property
     def rim_elevation(self) -> float:

@@ -146,3 +146,79 @@ def test_outlier_threshold_is_five_robust_sigmas_or_one_pixel(rng):
     assert lm.outlier_threshold(r, 3.0) == 3.0                             # given
     r[:100] = np.nan
     assert np.isfinite(lm.outlier_threshold(r))
+
+
+class _SimilarityRounds:
+    """:class:`_Similarity` as :func:`lm.fit_rounds` drives it: the observations ``keep`` in use."""
+
+    def __init__(self, sim, keep):
+        self.sim, self.keep = sim, keep
+        self.rows = np.flatnonzero(keep)
+
+    def residuals(self, x):
+        return (self.sim.project(x) - self.sim.q)[self.rows].ravel()
+
+    def jacobian(self, x):
+        J = self.sim.jacobian(x)
+        sel = np.repeat(self.rows * 2, 2) + np.tile([0, 1], len(self.rows))
+        return BlockJacobian(J.data[sel], J.block[sel], n_i=2, n_blocks=self.sim.n_v, b=2)
+
+    def solve(self, x0, loss):
+        return solve(self.residuals, self.jacobian, x0, loss=loss, f_scale=1.0)
+
+    def all_residuals(self, x):
+        return self.sim.project(x) - self.sim.q
+
+    def restricted(self, x, inlier, threshold):
+        return _SimilarityRounds(self.sim, inlier), x, not np.array_equal(inlier, self.keep)
+
+
+def test_fit_rounds_drops_the_outliers_and_ends_with_the_plain_fit_of_the_rest(rng):
+    """The one solve loop (robust round, outliers out, plain rounds, covariance): its answer is the
+    plain least squares of exactly the observations within 5 robust sigmas, with s² (JᵀJ)⁻¹."""
+    sim = _Similarity(rng, noise=0.3)
+    bad = rng.choice(len(sim.q), 12, replace=False)
+    sim.q[bad] += rng.choice([-8.0, 8.0], (12, 2))
+    x0 = sim.x_true + np.concatenate([[-0.4, 0.3], rng.normal(0, 0.5, 2 * sim.n_v)])
+    out = lm.fit_rounds(_SimilarityRounds(sim, np.ones(len(sim.q), bool)), x0)
+    keep = out.problem.keep
+    e = np.linalg.norm(sim.project(out.x) - sim.q, axis=1)
+    assert np.array_equal(keep, e <= out.threshold)                  # the last round's rule, at its answer
+    assert np.array_equal(np.flatnonzero(~keep), np.sort(bad)) and out.threshold == pytest.approx(1.5, rel=0.15)
+    plain = least_squares(lambda x: (sim.project(x) - sim.q)[keep].ravel(), out.x, method="lm", xtol=1e-15)
+    assert np.allclose(out.x, plain.x, atol=1e-9)
+    J = sim.dense(out.x).reshape(len(sim.q), 2, -1)[keep].reshape(-1, len(out.x))
+    s2 = np.sum(plain.fun**2) / (J.shape[0] - J.shape[1])
+    cov = s2 * np.linalg.inv(J.T @ J)
+    assert np.allclose(out.covariance, cov, rtol=1e-6, atol=1e-9 * np.abs(cov).max())
+    assert np.allclose(out.x[:2], sim.x_true[:2], atol=0.05) and 1 <= out.rounds <= 3
+
+
+def test_the_single_camera_fit_and_the_rig_fit_share_the_solve_loop(monkeypatch, rng):
+    """Both fits run lm.fit_rounds (and no outlier loop of their own)."""
+    import dataclasses
+
+    from panocal.calibration.fit import FitOptions, fit_calibration
+    from panocal.calibration.boards import Checkerboard
+    from panocal.rigs.calibrate import calibrate_rig
+    from panocal.synth.failure_sets import make_set
+    from panocal.synth.rigboards import random_rig_board_poses, rig_board_captures
+    from panocal.synth.scene import SyntheticRig
+
+    calls = []
+    real = lm.fit_rounds
+    monkeypatch.setattr(lm, "fit_rounds", lambda problem, *a, **k: calls.append(type(problem).__name__) or
+                        real(problem, *a, **k))
+    s = make_set("ideal", seed=0, n_views=8, width=640, height=640)
+    dets = list(s.detections)
+    bad = dets[1].corners_px.copy()
+    bad[:2] += 6.0  # two gross corners: the loop finds them
+    dets[1] = dataclasses.replace(dets[1], corners_px=bad)
+    res = fit_calibration(dets, s.board, s.image_size, prior=s.prior, options=FitOptions(**s.explicit))
+    assert res.ok and "2 corner(s) rejected" in (res.views[1].reason or "")
+    board = Checkerboard(9, 6, 0.04)
+    rig = SyntheticRig.vertical_square()
+    T, _ = random_rig_board_poses(rig, board, 12, rng=np.random.default_rng(0))
+    caps = rig_board_captures(rig, board, T, noise_px=0.2, rng=np.random.default_rng(1))
+    assert calibrate_rig(dict(zip(rig.names, rig.models)), caps, board).ok
+    assert calls == ["_ViewRounds", "_Problem"]

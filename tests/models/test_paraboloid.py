@@ -142,24 +142,6 @@ def test_unified_round_trip_and_scale_invariance(rng):
         assert np.abs(scaled.project_ideal(p, check=False) - q).max() < 1e-9
 
 
-def test_jacobians_match_finite_differences(rng):
-    p, _ = visible_points(CAM, rng, 400)
-    q, J_p, J = CAM.project_with_jacobians(p)
-    assert np.isfinite(q).all() and J.shape == (len(p), 2, 4)
-    for k in range(3):
-        e = np.zeros(3)
-        e[k] = 1e-6
-        fd = (CAM.project_ideal(p + e, check=False) - CAM.project_ideal(p - e, check=False)) / 2e-6
-        assert np.abs(fd - J_p[:, :, k]).max() < 1e-5 * np.abs(J_p).max()
-    x = CAM.params
-    for k in range(4):
-        e = np.zeros(4)
-        e[k] = 1e-7 * max(abs(x[k]), 1e-3)
-        fd = (CAM.with_params(x + e).project_ideal(p, check=False)
-              - CAM.with_params(x - e).project_ideal(p, check=False)) / (2 * e[k])
-        assert np.abs(fd - J[:, :, k]).max() < 1e-6 * max(np.abs(J[:, :, k]).max(), 1.0)
-
-
 def test_batches_dicts_and_bad_input(rng):
     p, _ = visible_points(DIST, rng, 400)
     pb = p[:24].reshape(2, 3, 4, 3)

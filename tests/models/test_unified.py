@@ -116,27 +116,6 @@ def test_field_of_view_rim_hole_and_lift_domain():
         assert np.isnan(ideal.project([math.cos(eta + de_seen[1]), 0.0, math.sin(eta + de_seen[1])])).all()
 
 
-@pytest.mark.parametrize("xi", [0.4, 1.0, 1.7])
-def test_jacobians_match_finite_differences(rng, xi):
-    cam = cam_of(xi)
-    p, _ = visible_points(cam, rng, 400)
-    q, J_p, J = cam.project_with_jacobians(p)
-    assert np.isfinite(q).all()
-    assert J.shape == (len(p), 2, 4)
-    for k in range(3):
-        e = np.zeros(3)
-        e[k] = 1e-6
-        fd = (cam.project_ideal(p + e, check=False) - cam.project_ideal(p - e, check=False)) / 2e-6
-        assert np.abs(fd - J_p[:, :, k]).max() < 1e-5 * np.abs(J_p).max()
-    x = cam.params
-    for k in range(4):
-        e = np.zeros(4)
-        e[k] = 1e-7 * max(abs(x[k]), 1e-3)
-        fd = (cam.with_params(x + e).project_ideal(p, check=False)
-              - cam.with_params(x - e).project_ideal(p, check=False)) / (2 * e[k])
-        assert np.abs(fd - J[:, :, k]).max() < 1e-6 * max(np.abs(J[:, :, k]).max(), 1.0)
-
-
 def test_dicts_batches_and_bad_input(rng):
     cam = cam_of(1.3, DIST, rim_radius=600.0, hole_radius=40.0)
     d = cam.to_dict()
