@@ -68,7 +68,7 @@ def pytest_xdist_auto_num_workers(config):
 def bus(monkeypatch):
     """The fake USB bus with two OAKs, ID_A and ID_B, seen by depthai's device discovery."""
     dai = pytest.importorskip("depthai")
-    from oak_fakes import ID_A, ID_B, FakeBus, FakeDevice  # tests/capture/oak_fakes.py, beside its users
+    from tests.capture.oak_fakes import ID_A, ID_B, FakeBus, FakeDevice  # beside its users
 
     b = FakeBus([FakeDevice(ID_A, "1.1"), FakeDevice(ID_B, "1.2")])
     monkeypatch.setattr(dai.Device, "getAllConnectedDevices", staticmethod(b.list))
@@ -80,7 +80,7 @@ def bus(monkeypatch):
 @pytest.fixture
 def make(bus):
     """``make(device_id=ID_A, **options)``: an OAKDriver on the fake bus, closed after the test."""
-    from oak_fakes import ID_A, FakeSource
+    from tests.capture.oak_fakes import ID_A, FakeSource
 
     from panocal.capture.oak import OAKDriver
 

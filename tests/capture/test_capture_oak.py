@@ -10,7 +10,7 @@ import pytest
 
 dai = pytest.importorskip("depthai")
 
-from oak_fakes import ID_A, ID_B, Command, FakeDevice, controls_with  # noqa: E402
+from tests.capture.oak_fakes import ID_A, ID_B, Command, FakeDevice, controls_with  # noqa: E402
 from panocal.capture.base import CameraSettings, CaptureTimeout, DeviceNotFound, SettingError, monotonic_ns  # noqa: E402
 from panocal.capture.oak import OAKDriver, ns_from_timedelta  # noqa: E402
 

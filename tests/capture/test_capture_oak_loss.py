@@ -10,7 +10,7 @@ import pytest
 
 dai = pytest.importorskip("depthai")
 
-from oak_fakes import ID_A, ID_B, Command, controls_with, grab_until_lost, settle  # noqa: E402
+from tests.capture.oak_fakes import ID_A, ID_B, Command, controls_with, grab_until_lost, settle  # noqa: E402
 from panocal.capture.base import CameraSettings, CaptureError, CaptureTimeout, DeviceLost, DeviceNotFound, SettingError  # noqa: E402
 from panocal.capture.oak import DeviceSource, OAKDriver, SourceRequest, ns_from_timedelta  # noqa: E402
 

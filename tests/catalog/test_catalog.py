@@ -11,7 +11,7 @@ from panocal.cli import main
 from panocal.io import load_calibration
 from panocal.reprocess.synthetic import synthetic_session
 
-from catalog_world import catalog_items
+from tests.catalog.catalog_world import catalog_items
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import pytest
 
 from panocal.catalog import SCHEMA_VERSION, Catalog
 
-from catalog_world import catalog_items
+from tests.catalog.catalog_world import catalog_items
 
 PANOCAL = str(Path(sys.executable).parent / "panocal")
 EXPECTED = {"sessions": 1, "calibrations": 5, "outputs": 1, "session_calibrations": 8}

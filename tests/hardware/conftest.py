@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-import hw_checks
+from tests.hardware import hw_checks
 
 
 def _found(config, key: str, find) -> list[str]:

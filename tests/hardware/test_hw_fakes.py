@@ -8,7 +8,7 @@ exercised here, and shown to catch what they are meant to catch.
 import numpy as np
 import pytest
 
-import hw_checks
+from tests.hardware import hw_checks
 from panocal.capture.base import CameraSettings
 from panocal.capture.synthetic import Faults, SyntheticDriver
 

@@ -5,7 +5,7 @@
 
 import pytest
 
-import hw_checks
+from tests.hardware import hw_checks
 from panocal.capture.base import CameraSettings, SettingError
 
 pytestmark = pytest.mark.hardware

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-import hw_checks
+from tests.hardware import hw_checks
 
 ROOT = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent

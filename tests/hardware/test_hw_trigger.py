@@ -14,7 +14,7 @@ import os
 import numpy as np
 import pytest
 
-import hw_checks
+from tests.hardware import hw_checks
 from panocal.capture.base import CameraSettings
 from panocal.capture.trigger import SerialTrigger
 

@@ -11,7 +11,7 @@ import math
 import cv2
 import pytest
 
-import hw_checks
+from tests.hardware import hw_checks
 from panocal.capture.base import CameraSettings, SettingError
 
 pytestmark = pytest.mark.hardware

@@ -28,7 +28,7 @@ from panocal.wizard.server import WizardServer
 from panocal.wizard.session import KeptView, WizardError, synthetic_session
 from panocal.wizard.synthetic_board import SyntheticBoards, Walk, single_camera_rig
 from panocal.testing import PAIR_LAYOUT as PAIR  # two cameras 0.5 m apart
-from wizard_client import serving, get as _get, post as _post, state as _state, wait as _wait
+from tests.wizard.wizard_client import serving, get as _get, post as _post, state as _state, wait as _wait
 
 SIZE = 480
 BOARD = Checkerboard(7, 5, 0.05)

@@ -24,7 +24,7 @@ from panocal.io import load_calibration  # noqa: E402
 from panocal.wizard import draw  # noqa: E402
 from panocal.wizard.session import synthetic_session  # noqa: E402
 from panocal.wizard.synthetic_board import Walk  # noqa: E402
-from wizard_client import serving  # noqa: E402
+from tests.wizard.wizard_client import serving  # noqa: E402
 
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]

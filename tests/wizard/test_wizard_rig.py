@@ -26,7 +26,7 @@ from panocal.wizard.server import WizardServer
 from panocal.wizard.session import KeptView, WizardError, synthetic_session
 from panocal.wizard.synthetic_board import Walk
 from panocal.testing import PAIR_LAYOUT as PAIR  # two cameras 0.5 m apart
-from wizard_client import serving, get as _get, post as _post, state as _state, wait as _wait
+from tests.wizard.wizard_client import serving, get as _get, post as _post, state as _state, wait as _wait
 
 SIZE = 480
 FAST = Walk(hold=8, settle=2, move=0)
