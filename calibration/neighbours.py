@@ -84,10 +84,7 @@ def nearest(p: ArrayLike, k: int) -> tuple[NDArray, NDArray]:
     for rows, cand, d2 in grid.chunks():
         d2[np.arange(len(rows)), np.argmax(cand == rows[:, None], axis=1)] = 0.0  # itself, exactly 0
         m = min(k, d2.shape[1])
-        part = np.argpartition(d2, m - 1, axis=1)[:, :m]
-        dk = np.take_along_axis(d2, part, axis=1)
-        order = np.argsort(dk, axis=1, kind="stable")
-        dk, part = np.take_along_axis(dk, order, axis=1), np.take_along_axis(part, order, axis=1)
+        dk, part = _smallest(d2, m)
         # exact where the k-th candidate is nearer than the cell side (every nearer point is a candidate)
         ok = (m == k) & (dk[:, -1] < grid.h * grid.h) if m == k else np.zeros(len(rows), bool)
         if m == k:
@@ -100,12 +97,19 @@ def nearest(p: ArrayLike, k: int) -> tuple[NDArray, NDArray]:
         rows = rest[i0:i0 + step]
         d2 = np.sum((p[None, :, :] - p[rows, None, :]) ** 2, axis=-1)
         d2[np.arange(len(rows)), rows] = 0.0
-        part = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < n else np.broadcast_to(np.arange(n), d2.shape)
-        dk = np.take_along_axis(d2, part, axis=1)
-        order = np.argsort(dk, axis=1, kind="stable")
-        dist[rows] = np.sqrt(np.take_along_axis(dk, order, axis=1))
-        idx[rows] = np.take_along_axis(part, order, axis=1)
+        dk, idx[rows] = _smallest(d2, k)
+        dist[rows] = np.sqrt(dk)
     return dist, idx
+
+
+def _smallest(d2: NDArray, m: int) -> tuple[NDArray, NDArray]:
+    """The ``m`` smallest values of each row of ``d2`` (R, C), ascending,
+    and their columns: ((R, m), (R, m) int)."""
+    part = np.argpartition(d2, m - 1, axis=1)[:, :m] if m < d2.shape[1] else \
+        np.broadcast_to(np.arange(d2.shape[1]), d2.shape)
+    dk = np.take_along_axis(d2, part, axis=1)
+    order = np.argsort(dk, axis=1, kind="stable")
+    return np.take_along_axis(dk, order, axis=1), np.take_along_axis(part, order, axis=1)
 
 
 def pairs_within(p: ArrayLike, r: float) -> NDArray:

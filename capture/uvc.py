@@ -54,8 +54,7 @@ from pathlib import Path
 import cv2
 
 from panocal.capture.base import (
-    CameraSettings, CaptureTimeout, DeviceLost, DeviceNotFound, Driver, EndOfStream, Frame, SettingError, as_image,
-    monotonic_ns,
+    CameraSettings, DeviceLost, DeviceNotFound, Driver, EndOfStream, Frame, SettingError, as_image, monotonic_ns,
 )
 from panocal.errors import ParameterError
 

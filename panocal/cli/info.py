@@ -128,7 +128,7 @@ def _print(console: Console, info: dict) -> None:
     console.print(table)
     if rig is not None:
         where = ", ".join(f"{k} {shown(rig[k])}" for k in ("layout", "reference") if rig.get(k))
-        console.print(f"rig pose: mirror frame -> rig frame" + (f" ({where})" if where else ""), soft_wrap=True,
+        console.print("rig pose: mirror frame -> rig frame" + (f" ({where})" if where else ""), soft_wrap=True,
                       highlight=False)
 
 

@@ -108,7 +108,6 @@ def triangulation_information(X: ArrayLike, C: ArrayLike, pano_scale: float, sig
     v, seen = _prepare(X, C, visible)
     x, y, z = v[..., 0], v[..., 1], v[..., 2]                                   # (..., N) m
     rho2 = x * x + y * y
-    rho = np.sqrt(rho2)
     r2 = rho2 + z * z
     with np.errstate(invalid="ignore", divide="ignore"):
         wa = np.where(seen, 1.0 / np.where(seen, rho2 * rho2, 1.0), 0.0)
