@@ -1,0 +1,218 @@
+"""The mapper's bundle adjustment: every set's rig pose and every landmark, the rig held fixed.
+
+The problem is put to pycolmap as COLMAP itself models a camera rig (as
+:mod:`panocal.reconstruct.colmap` does for one set): one rig whose sensors are the rig's cameras
+(their offsets from the reference camera's centre fixed: ``refine_sensor_from_rig=False``), one
+frame per set posed by ``rig_from_world``, one equirectangular camera per rig camera (its
+intrinsics fixed) and one image per (set, camera) whose keypoints are the observations' rays on
+that camera's panorama, so that residuals are panorama pixels. The landmarks seen by two or more
+sets go into the adjustment; a landmark of one set only follows its set's pose. Ceres minimises
+the robust (Cauchy) reprojection error; the first registered set's pose is held, which fixes the
+gauge (the rig's baselines fix the scale).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from panocal.geometry.poses import invert_T, transform
+from panocal.reconstruct.colmap import R_COLMAP_RIG, sphere_size
+
+__all__ = ["adjust", "landmark_residuals_px"]
+
+
+def _rigid(T: NDArray):
+    """A (4, 4) pose as a ``pycolmap.Rigid3d``."""
+    import pycolmap  # heavy: pycolmap, only for mapping
+
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(T[:3, :3], float)), np.asarray(T[:3, 3], float))
+
+
+def _matrix(rigid) -> NDArray:
+    T = np.eye(4)
+    T[:3, :4] = np.asarray(rigid.matrix())
+    return T
+
+
+def _colmap_from_rig(C0: NDArray) -> NDArray:
+    """(4, 4) the reference camera's COLMAP frame from the rig frame: x_c = R (x - C0)."""
+    T = np.eye(4)
+    T[:3, :3] = R_COLMAP_RIG
+    T[:3, 3] = -R_COLMAP_RIG @ np.asarray(C0, float)
+    return T
+
+
+def landmark_residuals_px(X_world: NDArray, T_world_rig: NDArray, set_of: NDArray, cam_of: NDArray, ray: NDArray,
+                          centres: NDArray, pano_width: int) -> NDArray:
+    """(O,) angle between each observation's ray and its landmark, in panorama px (rad x W / 2 pi).
+
+    X_world : (O, 3) the observation's landmark, world frame, m; T_world_rig : (S, 4, 4);
+    set_of, cam_of : (O,) int; ray : (O, 3) unit rays, rig frame; centres : (N, 3) m, rig frame."""
+    T_rig_world = invert_T(T_world_rig)[set_of]
+    v = np.einsum("oij,oj->oi", T_rig_world[:, :3, :3], X_world) + T_rig_world[:, :3, 3] - centres[cam_of]
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    ang = np.arctan2(np.linalg.norm(np.cross(v, ray), axis=1), np.sum(v * ray, axis=1))
+    return ang * pano_width / (2 * math.pi)
+
+
+def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offsets: NDArray, options, *, fix: int = 0):
+    """Adjust the registered sets' poses and the landmarks.
+
+    Parameters
+    ----------
+    sets : the :class:`~panocal.reconstruct.mapping.SetPoints`, in session order.
+    T_world_rig : (S, 4, 4) the chained poses (NaN where not registered).
+    registered : (S,) bool.
+    label, offsets : the landmark of every (set, point) (flat, the points of set s at
+        ``offsets[s]:offsets[s + 1]``).
+    options : the :class:`~panocal.reconstruct.mapping.MapOptions` (``bundle``, ``loss_px``).
+    fix : the set whose pose is held (the gauge); the first registered one if it is not.
+
+    Returns
+    -------
+    dict: ``T_world_rig`` (S, 4, 4) adjusted (NaN where not registered); the landmarks' ``X``
+    (L, 3) world frame, m, ``colour`` (L, 3) uint8, ``n_sets``, ``n_obs`` (L,), ``rms_px`` (L,)
+    panorama px, ``sigma_m`` (L,) m; ``landmark_of`` (flat like ``label``: each (set, point)'s
+    landmark, -1 if dropped), the ``reconstruction`` (pycolmap, or None) and ``stats``.
+    """
+    import pycolmap  # heavy: pycolmap, only for mapping
+
+    S = len(sets)
+    T = np.array(T_world_rig, float)
+    if not registered[fix]:
+        fix = int(np.flatnonzero(registered)[0])
+    set_of_pt = np.repeat(np.arange(S), np.diff(offsets))
+    L = int(label.max()) + 1 if len(label) else 0
+    ok_pt = registered[set_of_pt]
+    # every landmark's start: the 1/sigma² weighted mean of its points moved by their sets' poses
+    X_all = np.concatenate([s.X for s in sets]) if S else np.zeros((0, 3))
+    sig_all = np.concatenate([np.maximum(s.sigma_m, options.floor_m) for s in sets])
+    Xw = np.full_like(X_all, np.nan)
+    for s in np.flatnonzero(registered):
+        Xw[offsets[s]:offsets[s + 1]] = transform(T[s], sets[s].X)
+    w = np.where(ok_pt, 1.0 / sig_all**2, 0.0)
+    wsum = np.bincount(label, weights=w, minlength=L)
+    X_lm = np.stack([np.bincount(label, weights=w * np.nan_to_num(Xw[:, k]), minlength=L) for k in range(3)], axis=1)
+    seen = wsum > 0
+    X_lm[seen] /= wsum[seen, None]
+    X_lm[~seen] = np.nan
+    n_sets = np.bincount(label[ok_pt], minlength=L)
+    # the observations, flat: landmark, set, camera, ray
+    obs_lm = np.concatenate([label[offsets[s] + sp.obs_point] for s, sp in enumerate(sets)])
+    obs_set = np.concatenate([np.full(len(sp.obs_point), s) for s, sp in enumerate(sets)])
+    obs_cam = np.concatenate([sp.obs_cam for sp in sets])
+    obs_ray = np.concatenate([sp.obs_ray for sp in sets])
+    use = registered[obs_set]
+    obs_lm, obs_set, obs_cam, obs_ray = obs_lm[use], obs_set[use], obs_cam[use], obs_ray[use]
+    n_obs = np.bincount(obs_lm, minlength=L)
+    centres, W = sets[0].centres, sets[0].pano_width
+    rec = None
+    if options.bundle and (n_sets >= 2).any():
+        rec, frame_of, point_of = _reconstruction(T, registered, X_lm, n_sets >= 2, obs_lm, obs_set, obs_cam, obs_ray,
+                                                  centres, W)
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+        ba.refine_sensor_from_rig = False
+        ba.refine_rig_from_world = True
+        ba.refine_points3D = True
+        ba.print_summary = False
+        ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        ba.ceres.loss_function_scale = float(options.loss_px)
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in rec.reg_image_ids():
+            config.add_image(image_id)
+        config.set_constant_rig_from_world_pose(frame_of[fix])
+        pycolmap.create_default_bundle_adjuster(ba, config, rec).solve()
+        C_inv = invert_T(_colmap_from_rig(centres[0]))
+        for s, fid in frame_of.items():
+            # rig_from_world = colmap_from_rig @ T_rig_world  ->  T_world_rig = (C^-1 rig_from_world)^-1
+            T[s] = invert_T(C_inv @ _matrix(rec.frame(fid).rig_from_world))
+        for lm, pid in point_of.items():
+            X_lm[lm] = np.asarray(rec.point3D(pid).xyz, float)
+    # the landmarks of one set follow their set's (adjusted) pose
+    single = np.flatnonzero(n_sets == 1)
+    if len(single):
+        first = np.full(L, -1)
+        first[label[::-1]] = np.arange(len(label))[::-1]
+        idx = first[single]
+        s_idx = set_of_pt[idx]
+        X_lm[single] = np.einsum("lij,lj->li", T[s_idx, :3, :3], X_all[idx]) + T[s_idx, :3, 3]
+    T[~registered] = np.nan
+    res = landmark_residuals_px(X_lm[obs_lm], T, obs_set, obs_cam, obs_ray, centres, W)
+    rms = np.sqrt(np.bincount(obs_lm, weights=res**2, minlength=L) / np.maximum(n_obs, 1))
+    col_all = np.concatenate([sp.colour for sp in sets]).astype(float)
+    colour = np.stack([np.bincount(label, weights=col_all[:, k], minlength=L) for k in range(3)], axis=1)
+    colour = np.clip(colour / np.maximum(np.bincount(label, minlength=L), 1)[:, None], 0, 255).astype(np.uint8)
+    # each landmark's 1-sigma from the pixel noise alone: its sets' estimates combined (1/s² = sum 1/s_i²)
+    sigma = 1.0 / np.sqrt(np.maximum(wsum, 1e-300))
+    keep = seen
+    remap = np.cumsum(keep) - 1
+    stats = {"observations": int(len(obs_lm)), "adjusted_landmarks": int((n_sets >= 2).sum()),
+             "median_residual_px": float(np.median(res)) if len(res) else float("nan")}
+    return {"T_world_rig": T, "X": X_lm[keep], "colour": colour[keep], "n_sets": n_sets[keep], "n_obs": n_obs[keep],
+            "rms_px": rms[keep], "sigma_m": sigma[keep], "landmark_of": np.where(keep[label], remap[label], -1),
+            "reconstruction": rec, "stats": stats}
+
+
+def _reconstruction(T, registered, X_lm, in_ba, obs_lm, obs_set, obs_cam, obs_ray, centres, W):
+    """The pycolmap model of the adjustment: ``(rec, frame_of set, point_of landmark)``."""
+    import pycolmap  # heavy: pycolmap, only for mapping
+
+    rec = pycolmap.Reconstruction()
+    Wp, Hp = sphere_size(W)
+    N = len(centres)
+    cams = []
+    for k in range(N):
+        cam = pycolmap.Camera.create_from_model_name(k + 1, "EQUIRECTANGULAR", 1.0, Wp, Hp)
+        rec.add_camera(cam)
+        cams.append(cam)
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(cams[0].sensor_id)
+    for k in range(1, N):  # x_ck = x_c0 + R (C_0 - C_k): the sensors differ by their centres
+        rig.add_sensor(cams[k].sensor_id, pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)),
+                                                           R_COLMAP_RIG @ (centres[0] - centres[k])))
+    rec.add_rig(rig)
+    C = _colmap_from_rig(centres[0])
+    frame_of = {}
+    sel = in_ba[obs_lm]
+    o_lm, o_set, o_cam, o_ray = obs_lm[sel], obs_set[sel], obs_cam[sel], obs_ray[sel]
+    # the 2-D points of every (set, camera) image, and each observation's index among them
+    key = o_set * N + o_cam
+    order = np.argsort(key, kind="stable")
+    point2d = np.empty(len(key), int)
+    image_id = {}
+    next_image = 1
+    for s in np.flatnonzero(registered):
+        fid = len(frame_of) + 1
+        frame = pycolmap.Frame(frame_id=fid, rig_id=1)
+        for k in range(N):
+            frame.add_data_id(pycolmap.data_t(cams[k].sensor_id, next_image + k))
+        frame.rig_from_world = _rigid(C @ invert_T(T[s]))
+        rec.add_frame(frame)
+        for k in range(N):
+            rows = order[key[order] == s * N + k]
+            xy = np.asarray(cams[k].img_from_cam((R_COLMAP_RIG @ o_ray[rows].T).T), float).reshape(-1, 2) \
+                if len(rows) else np.zeros((0, 2))
+            point2d[rows] = np.arange(len(rows))
+            img = pycolmap.Image(name=f"{int(s):06d}/{k}.png", keypoints=xy, camera_id=k + 1, image_id=next_image + k)
+            img.frame_id = fid
+            rec.add_image(img)
+            image_id[(int(s), k)] = next_image + k
+        rec.register_frame(fid)
+        frame_of[int(s)] = fid
+        next_image += N
+    point_of = {}
+    by_lm = np.argsort(o_lm, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(o_lm[by_lm]) != 0]) if len(by_lm) else np.zeros(0, int)
+    ends = np.r_[starts[1:], len(by_lm)]
+    for a, b in zip(starts, ends):
+        rows = by_lm[a:b]
+        lm = int(o_lm[rows[0]])
+        track = pycolmap.Track()
+        for r in rows:
+            track.add_element(image_id[(int(o_set[r]), int(o_cam[r]))], int(point2d[r]))
+        point_of[lm] = rec.add_point3D(np.asarray(X_lm[lm], float), track, np.zeros(3, np.uint8))
+    return rec, frame_of, point_of
