@@ -34,8 +34,8 @@ from typing import Callable, Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from panocal.capture.base import (CameraSettings, CaptureTimeout, DeviceLost, DeviceNotFound, Driver, Frame,
-                                  SettingError, TriggerController, TriggerStatus, as_image,
+from panocal.capture.base import (CameraSettings, CaptureTimeout, DeviceLost, DeviceNotFound, Driver, EndOfStream,
+                                  Frame, SettingError, TriggerController, TriggerStatus, as_image,
                                   monotonic_ns)
 from panocal.rigs.layout import RigLayout, load_layout
 
@@ -278,7 +278,7 @@ class SyntheticTrigger(TriggerController):
 
 def synthetic_rig(layout, *, size: int = 640, seed: int = 0, fps: float = 10.0,
                   faults: Mapping[str, Faults] | None = None, channels: int = 3,
-                  world=None, noise: float = 0.0) -> tuple[dict[str, SyntheticDriver], object]:
+                  world=None, noise: float = 0.0, motion=None) -> tuple[dict[str, SyntheticDriver], object]:
     """One synthetic driver per camera of ``layout``, all seeing one ray-traced scene.
 
     Parameters
@@ -293,11 +293,16 @@ def synthetic_rig(layout, *, size: int = 640, seed: int = 0, fps: float = 10.0,
     noise : standard deviation of the sensor noise added to every frame (its own draw per frame,
         seeded by the camera and the frame's sequence number), grey levels; 0 hands out the
         rendered image itself.
+    motion : a :class:`panocal.synth.motion.MovingWorld` whose rig walks: frame ``seq`` of every
+        camera is its image of set ``seq`` (rendered for all cameras at the set's pose on the first
+        camera's request, cached for the others); past the last set the source ends
+        (:class:`~panocal.capture.base.EndOfStream`). Its rig must have the layout's cameras;
+        ``size``, ``seed``, ``channels`` and ``world`` are then the moving world's.
 
     Returns
     -------
     (drivers, world): camera name -> driver, in the layout's order; and the world (scene, rig,
-    images and ground truth), so that results can be checked against it.
+    images and ground truth, or the moving world), so that results can be checked against it.
     """
     # the synthetic world on demand: a real capture never pays for the ray tracer (scipy, the renderer)
     from panocal.synth.camera import default_camera
@@ -305,6 +310,8 @@ def synthetic_rig(layout, *, size: int = 640, seed: int = 0, fps: float = 10.0,
 
     if not isinstance(layout, RigLayout):
         layout = load_layout(layout)
+    if motion is not None:
+        return _moving_rig(layout, motion, fps=fps, faults=faults, noise=noise, seed=seed), motion
     if world is None:
         world = make_world(seed=seed, rig=SyntheticRig.from_layout(layout, default_camera(size, size)), n_points=300,
                            size=(size, size), channels=channels)
@@ -328,5 +335,40 @@ def _noisy(img: NDArray, sigma: float, key: tuple[int, int]) -> Callable[[int], 
         rng = np.random.default_rng((*key, seq))
         out = img + rng.normal(0.0, sigma, img.shape).astype(np.float32)
         return np.clip(np.rint(out), 0, top).astype(img.dtype)
+
+    return source
+
+
+def _moving_rig(layout: RigLayout, motion, *, fps: float, faults: Mapping[str, Faults] | None, noise: float,
+                seed: int) -> dict[str, SyntheticDriver]:
+    """The drivers of :func:`synthetic_rig` for a moving world: frame ``seq`` is set ``seq``."""
+    if tuple(motion.rig.names) != tuple(layout.names):
+        raise SettingError(f"synthetic rig: the moving world's cameras ({', '.join(motion.rig.names)}) are not "
+                           f"the layout's ({', '.join(layout.names)})")
+    faults = dict(faults or {})
+    n_sets = len(motion)
+    drivers = {}
+    for i, name in enumerate(layout.names):
+
+        def image(seq: int, name=name) -> NDArray:
+            if seq >= n_sets:
+                raise EndOfStream(f"{name}: the synthetic path has {n_sets} sets, all taken")
+            img = motion.images(seq)[name]
+            if img.ndim == 3:
+                img = np.ascontiguousarray(img[..., ::-1])  # the renderer's RGB to the drivers' BGR
+            img.flags.writeable = False
+            return img
+
+        source = image if not noise else _noisy_source(image, noise, (seed, i))
+        drivers[name] = SyntheticDriver(name, source, fps=fps, faults=faults.get(name), seed=seed + i)
+    return drivers
+
+
+def _noisy_source(image: Callable[[int], NDArray], sigma: float, key: tuple[int, int]) -> Callable[[int], NDArray]:
+    """A source handing out ``image(seq)`` with Gaussian noise of ``sigma`` grey levels, drawn per frame
+    (as :func:`_noisy`, whose image does not change)."""
+
+    def source(seq: int) -> NDArray:
+        return _noisy(image(seq), sigma, key)(seq)
 
     return source

@@ -106,7 +106,9 @@ class SetJob:
     calibrations : ((camera, calibration JSON text), ...), sorted by camera.
     rig_layout : the layout's TOML text.
     options : the processing options.
-    ground_truth : what the session says its scene is (``{"synthetic_seed": N}``), or None.
+    ground_truth : what the session says its scene is (``{"synthetic_seed": N}``), or None; for a
+        set of a moving session also its scene, path and the set's true pose (``"T_world_rig"``:
+        4 x 4 list, rig frame -> world, m), at which its cloud is measured.
     redo : recompute even when ``done.json`` matches.
     crash_marker : fault injection for tests: when set and the file does not exist, the job
         creates it and kills its own worker process (not part of the checksum).
@@ -219,7 +221,7 @@ def result_digest(outputs: Mapping[str, str]) -> str:
 # ---- per-process caches ------------------------------------------------------------------------
 
 _LOCAL = threading.local()  # a Dask worker may run jobs in several threads
-_SCENES: dict[int, Any] = {}
+_SCENES: dict[Any, Any] = {}
 
 
 def _reader(session: str):
@@ -252,6 +254,18 @@ def _scene(seed: int):
         _SCENES.clear()
         _SCENES[seed] = Scene.default(int(seed))
     return _SCENES[seed]
+
+
+def _moving_scene(seed: int, spec: Mapping[str, Any]):
+    """The scene of a moving synthetic session (:func:`panocal.synth.motion.scene_of`), cached like
+    :func:`_scene`."""
+    key = (int(seed), json.dumps(dict(spec), sort_keys=True))
+    if key not in _SCENES:
+        from panocal.synth.motion import scene_of  # the synthetic world, only for a synthetic run
+
+        _SCENES.clear()
+        _SCENES[key] = scene_of(dict(spec), int(seed))
+    return _SCENES[key]
 
 
 def _worker_name() -> str:
@@ -368,7 +382,13 @@ def _run(job: SetJob, d: Path, t0: float) -> SetResult:
     median_error = None
     if job.ground_truth and job.ground_truth.get("synthetic_seed") is not None and len(pc):
         ts = time.perf_counter()
-        median_error = float(np.median(surface_error(_scene(int(job.ground_truth["synthetic_seed"])), pc)))
+        gt = job.ground_truth
+        if gt.get("T_world_rig") is not None:  # a moving rig: the set's cloud measured at its true pose
+            err = surface_error(_moving_scene(int(gt["synthetic_seed"]), gt["scene"]), pc,
+                                np.asarray(gt["T_world_rig"], dtype=float))
+        else:
+            err = surface_error(_scene(int(gt["synthetic_seed"])), pc)
+        median_error = float(np.median(err))
         timings["evaluate"] = round(time.perf_counter() - ts, 4)
 
     ts = time.perf_counter()

@@ -39,6 +39,7 @@ from panocal.reprocess.report import write_session_report
 from panocal.rigs.layout import layout_file, load_layout
 from panocal.session import SessionError, SessionReader, session_id, verify_session
 from panocal.session.outputs import RECORD
+from panocal.session.truth import moving_truth, true_rig_poses
 
 __all__ = ["SessionPlan", "SessionRun", "plan_session", "reprocess", "ground_truth_of", "LOCK", "output_lock",
            "OutputLockedError"]
@@ -99,10 +100,16 @@ def output_lock(out_root: str | os.PathLike):
         os.close(fd)  # releases the lock
 
 
-def ground_truth_of(manifest: dict) -> dict | None:
+def ground_truth_of(manifest: dict, source: str = "manifest.json") -> dict | None:
     """What the session says its scene is: ``metadata.ground_truth`` (``{"synthetic_seed": N}``), or
-    the seed of a session recorded with the synthetic driver."""
+    the seed of a session recorded with the synthetic driver. A moving synthetic session's adds its
+    scene and path (``{"synthetic_seed": N, "scene": {...}, "motion": "loop"}``); its sets' true poses
+    are :func:`panocal.session.truth.true_rig_poses`'s (checked there: a malformed truth raises
+    :class:`~panocal.session.truth.GroundTruthError` naming ``source``)."""
     meta = manifest.get("metadata") or {}
+    moving = moving_truth(manifest, source)
+    if moving is not None:
+        return {"synthetic_seed": moving["synthetic_seed"], "scene": moving["scene"], "motion": moving["motion"]}
     gt = meta.get("ground_truth")
     if isinstance(gt, dict) and isinstance(gt.get("synthetic_seed"), int):
         return {"synthetic_seed": int(gt["synthetic_seed"])}
@@ -208,12 +215,22 @@ def plan_session(path: str | os.PathLike, out_root: str | os.PathLike, *,
             if not force:
                 raise RigCheckError(f"{root.name}: {check.summary()} (--force reprocesses anyway)")
             warn(f"{root.name}: {check.summary()} -- going on (--force)")
-        gt = ground_truth_of(r.manifest)
+        gt = ground_truth_of(r.manifest, str(root / "manifest.json"))
+        poses = true_rig_poses(r.manifest, str(root / "manifest.json")) or {}
         out = Path(out_root).absolute() / root.name
         texts = tuple(sorted(calibs.items()))
-        jobs = [SetJob(session=str(root), position=i, index=int(r.set_info(i)["index"]), out=str(out),
-                       calibrations=texts, rig_layout=layout_text, options=options, ground_truth=gt, redo=redo)
-                for i in range(len(r))]
+
+        def set_truth(index: int) -> dict | None:
+            """The session's truth, with the set's true pose for a moving session (a set without one
+            has no truth to be measured against)."""
+            if gt is None or "motion" not in gt:
+                return gt
+            return {**gt, "T_world_rig": poses[index].tolist()} if index in poses else None
+
+        indices = [int(r.set_info(i)["index"]) for i in range(len(r))]
+        jobs = [SetJob(session=str(root), position=i, index=k, out=str(out), calibrations=texts,
+                       rig_layout=layout_text, options=options, ground_truth=set_truth(k), redo=redo)
+                for i, k in enumerate(indices)]
         return SessionPlan(path=root, name=root.name, session_id=session_id(r.manifest), out=out, manifest=r.manifest,
                            calibrations=calibs, calibration_sources=sources, layout_text=layout_text,
                            layout_name=layout.name, layout_source=layout_source, rig_check=check, ground_truth=gt,
