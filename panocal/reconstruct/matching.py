@@ -4,7 +4,11 @@ parallel-axis epipolar constraint, made consistent across all cameras, pruned by
 1. Every camera's image is unwarped to an equirectangular panorama in the rig frame (derotated
    by the rig check's ``R_rig_cam``), all with the same width, so that a vertical pair sees a
    point in the same column.
-2. SIFT features (OpenCV) on each panorama; each keypoint becomes a ray in the rig frame.
+2. SIFT features (OpenCV) on each panorama, resized (area average) to ``detect_scale`` of its width
+   first: OpenCV's SIFT doubles its input, so its first octave costs 3/4 of the pyramid; on the
+   panorama at 0.7 x its width SIFT does about half the work and, on the synthetic rig scene, keeps
+   the fraction of correct points and their error (``bench/reconstruct.py``). Keypoints are given
+   back in full-panorama pixels; each becomes a ray in the rig frame.
 3. For every camera pair, candidates must lie on each other's epipolar plane (the plane through
    both centres and the ray; for a vertical pair, the same azimuth) within ``epi_tol_px`` and
    their rays must meet in front of both cameras; among them, mutual nearest neighbours in
@@ -27,9 +31,11 @@ from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from panocal.errors import ParameterError
 from panocal.geometry.triangulate import triangulate
 
-__all__ = ["Features", "Tracks", "MatchOptions", "panorama_features", "match_pair", "build_tracks"]
+__all__ = ["Features", "Tracks", "MatchOptions", "panorama_features", "match_pair", "build_tracks",
+           "point_descriptors"]
 
 
 @dataclass(frozen=True)
@@ -39,6 +45,9 @@ class MatchOptions:
     Attributes
     ----------
     n_features : SIFT features per panorama (0: all).
+    detect_scale : SIFT runs on the panorama resized to this fraction of its width and height, in
+        (0, 1]; 1 is the full panorama (the path before issue 17, about twice the work). The
+        keypoints, rays and the tolerances below stay in full-panorama pixels.
     ratio : Lowe's ratio test threshold.
     epi_tol_px : largest distance of a match from its epipolar plane, panorama px.
     max_residual_px : largest triangulation residual of an observation, panorama px.
@@ -54,6 +63,12 @@ class MatchOptions:
     max_residual_px: float = 1.0
     min_depth_m: float = 0.2
     min_views: int = 3
+    detect_scale: float = 0.7
+
+    def __post_init__(self):
+        v = self.detect_scale
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v <= 1):
+            raise ParameterError(f"match options: detect_scale must be a number in (0, 1], got {v!r}")
 
 
 @dataclass(eq=False)
@@ -105,21 +120,37 @@ class Tracks:
         return int(self.kp.shape[0])
 
 
-def panorama_features(pano: NDArray, unwarper, n_features: int = 4000, valid: NDArray | None = None) -> Features:
-    """SIFT keypoints of a panorama (H, W[, 3]) and their rig-frame rays (through ``unwarper.ray_from_pano``)."""
+def panorama_features(pano: NDArray, unwarper, n_features: int = 4000, valid: NDArray | None = None,
+                      detect_scale: float = 1.0) -> Features:
+    """SIFT keypoints of a panorama (H, W[, 3]) and their rig-frame rays (through ``unwarper.ray_from_pano``).
+
+    ``detect_scale`` in (0, 1]: SIFT runs on the panorama resized to round(W s) x round(H s) px by
+    area averaging (no aliasing), and the keypoints are mapped back to full-panorama pixels
+    (x = (x_s + 0.5) W / W_s - 0.5, pixel centres at integers, as OpenCV's keypoints); the colours
+    are sampled on the full panorama. 1 runs SIFT on the panorama itself, bit for bit the old path.
+    Thread-safe: each call has its own detector (OpenCV releases the GIL while it runs).
+    """
     grey = pano if pano.ndim == 2 else cv2.cvtColor(pano, cv2.COLOR_BGR2GRAY)
     if grey.dtype != np.uint8:
         grey = cv2.normalize(grey, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
     mask = None if valid is None else (valid.astype(np.uint8) * 255)
     if mask is not None:
         mask = cv2.erode(mask, np.ones((9, 9), np.uint8))  # nothing on the rim, hole or housing edge
+    h, w = grey.shape
+    ws, hs = max(1, int(round(w * detect_scale))), max(1, int(round(h * detect_scale)))
+    small = (ws, hs) != (w, h)
+    if small:
+        grey = cv2.resize(grey, (ws, hs), interpolation=cv2.INTER_AREA)
+        if mask is not None:
+            mask = cv2.resize(mask, (ws, hs), interpolation=cv2.INTER_NEAREST)
     sift = cv2.SIFT_create(nfeatures=n_features)
     kps, desc = sift.detectAndCompute(grey, mask)
     if desc is None or not kps:
         return Features(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros((0, 128), np.float32), np.zeros((0, 3), np.uint8))
     xy = np.array([k.pt for k in kps], float)
+    if small:
+        xy = (xy + 0.5) * np.array([w / ws, h / hs]) - 0.5
     rays = unwarper.ray_from_pano(xy)
-    h, w = grey.shape
     ix = np.clip(np.round(xy[:, 0]).astype(int), 0, w - 1)
     iy = np.clip(np.round(xy[:, 1]).astype(int), 0, h - 1)
     col = pano[iy, ix] if pano.ndim == 3 else np.repeat(pano[iy, ix][:, None], 3, axis=1)
@@ -224,7 +255,8 @@ def build_tracks(features: list[Features], C: NDArray, pano_scale: float,
             n_pair[f"{i}-{j}"] = int(len(m))
             if len(m):
                 edges.append(np.stack([m[:, 0] + offs[i], m[:, 1] + offs[j]], axis=1))
-    stats = {"features": [int(len(f.xy)) for f in features], "pair_matches": n_pair}
+    stats = {"features": [int(len(f.xy)) for f in features], "pair_matches": n_pair,
+             "detect_scale": float(opt.detect_scale)}
     empty = Tracks(np.zeros((0, n_cam), int), np.zeros((0, 3)), np.zeros(0), np.zeros(0, int),
                    np.zeros((0, n_cam, 2)), np.zeros((0, 3), np.uint8), stats)
     if not edges:
@@ -292,3 +324,21 @@ def build_tracks(features: list[Features], C: NDArray, pano_scale: float,
     stats["near_critical"] = int(res.near_critical[ok].sum())
     return Tracks(kp, res.X[ok], res.rms_px[ok], res.n_views[ok], res.residuals_px[ok], colour, stats,
                   res.conditioning[ok], res.near_critical[ok])
+
+
+def point_descriptors(tracks: Tracks, features: list[Features]) -> NDArray:
+    """(T, 128) float32 unit descriptor of every track: the mean of its observations' descriptors,
+    each L2-normalised first, normalised again.
+
+    The mean of unit vectors is the direction closest (in summed squared distance) to all of them,
+    so a new observation of the point (another set, another camera) is expected nearest to it; it
+    averages the pixel noise of the observations, where the observation nearest the mean keeps it.
+    Units: none (unit vectors, the same metric as SIFT's L2 distance up to a scale)."""
+    T, N = tracks.kp.shape
+    acc = np.zeros((T, 128), np.float64)
+    for c in range(N):
+        sel = np.flatnonzero(tracks.kp[:, c] >= 0)
+        if len(sel):
+            d = np.asarray(features[c].desc[tracks.kp[sel, c]], np.float64)
+            acc[sel] += d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return (acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-12)).astype(np.float32)

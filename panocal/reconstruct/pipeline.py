@@ -4,14 +4,22 @@
 its rig pose), finds and matches features (:mod:`panocal.reconstruct.matching`), triangulates the
 tracks by rays refined on panorama pixels, and gives every point its expected 3-D error from the
 ray-triangulation covariance (:func:`panocal.geometry.uncertainty.triangulation_covariance`).
+
+The features are computed once per image, the cameras in parallel threads (OpenCV releases the GIL
+in its remap and SIFT), and kept on the cloud: each point's descriptor
+(:attr:`PointCloud.descriptors`) and observations (:meth:`PointCloud.observations`) are what the
+session mapper matches across sets, without detecting again.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,10 +27,13 @@ from numpy.typing import NDArray
 from panocal.errors import PanocalError, ParameterError
 from panocal.geometry.uncertainty import expected_error, triangulation_covariance
 from panocal.panorama import PanoramaSpec, default_width, get_unwarper
-from panocal.reconstruct.matching import MatchOptions, Tracks, build_tracks, panorama_features
+from panocal.reconstruct.matching import MatchOptions, Tracks, build_tracks, panorama_features, point_descriptors
 
-__all__ = ["PointCloud", "reconstruct_set", "EmptyReconstructionError", "views_shortfall", "empty_reason",
-           "require_points"]
+__all__ = ["PointCloud", "Observations", "reconstruct_set", "EmptyReconstructionError", "views_shortfall",
+           "empty_reason", "require_points"]
+
+#: the most feature threads :func:`reconstruct_set` accepts (far above any rig's camera count)
+MAX_THREADS = 256
 
 
 class EmptyReconstructionError(PanocalError):
@@ -69,6 +80,28 @@ def require_points(cloud: "PointCloud", min_views: int) -> "PointCloud":
     return cloud
 
 
+class Observations(NamedTuple):
+    """Every observation of every point of a :class:`PointCloud`, O of them, ordered by camera and
+    then by point.
+
+    Attributes
+    ----------
+    point : (O,) int index of the point (row of ``PointCloud.X``).
+    camera : (O,) int index of the camera (in ``PointCloud.names`` order).
+    keypoint : (O,) int index of the keypoint in ``PointCloud.features[camera]`` (its descriptor is
+        ``features[camera].desc[keypoint]``, (128,) float32 SIFT).
+    ray : (O, 3) float unit ray of the keypoint in the rig frame (from the camera's centre
+        ``PointCloud.centres[camera]``).
+    xy : (O, 2) float keypoint position on the camera's panorama, px (``pano_width`` wide).
+    """
+
+    point: NDArray
+    camera: NDArray
+    keypoint: NDArray
+    ray: NDArray
+    xy: NDArray
+
+
 @dataclass(eq=False)
 class PointCloud:
     """A reconstructed set.
@@ -84,7 +117,13 @@ class PointCloud:
     tracks : the correspondences (keypoint indices per camera).
     centres : (N, 3) camera centres, rig frame, m.
     pano_width : panorama width, px; ``pano_scale`` = width / (2 pi).
-    timings_s : seconds per stage.
+    timings_s : seconds per stage (wall time; the cameras of a stage run in parallel threads).
+    panoramas : camera name -> panorama (only with ``keep_panoramas``).
+    features : per camera (rig order), its :class:`~panocal.reconstruct.matching.Features` (keypoints
+        in panorama px, unit rays in the rig frame, (K, 128) float32 SIFT descriptors), computed once.
+    descriptors : (P, 128) float32 unit descriptor of each point: the mean of its observations'
+        L2-normalised descriptors, normalised (:func:`~panocal.reconstruct.matching.point_descriptors`:
+        it averages the observations' noise, and a new view of the point is expected nearest to it).
     """
 
     names: tuple[str, ...]
@@ -99,6 +138,28 @@ class PointCloud:
     timings_s: dict = field(default_factory=dict)
     panoramas: dict = field(default_factory=dict, repr=False)
     features: list = field(default_factory=list, repr=False)
+    descriptors: NDArray | None = field(default=None, repr=False)
+
+    def __post_init__(self):
+        if self.descriptors is None and self.features:
+            self.descriptors = point_descriptors(self.tracks, self.features)
+
+    def observations(self) -> Observations:
+        """All observations of the points (:class:`Observations`: point, camera, keypoint, ray, xy)."""
+        kp = self.tracks.kp
+        pt, cam, key, ray, xy = [], [], [], [], []
+        for c in range(kp.shape[1]):
+            sel = np.flatnonzero(kp[:, c] >= 0)
+            pt.append(sel)
+            cam.append(np.full(len(sel), c))
+            key.append(kp[sel, c])
+            ray.append(np.asarray(self.features[c].rays, float).reshape(-1, 3)[kp[sel, c]])
+            xy.append(np.asarray(self.features[c].xy, float).reshape(-1, 2)[kp[sel, c]])
+        if not pt:
+            z = np.zeros(0, int)
+            return Observations(z, z, z, np.zeros((0, 3)), np.zeros((0, 2)))
+        return Observations(np.concatenate(pt), np.concatenate(cam), np.concatenate(key), np.concatenate(ray),
+                            np.concatenate(xy))
 
     @property
     def pano_scale(self) -> float:
@@ -110,7 +171,8 @@ class PointCloud:
 
 def reconstruct_set(images: Mapping[str, NDArray], models: Mapping[str, object], T_rig_cam: Mapping[str, NDArray], *,
                     width: int | None = None, options: MatchOptions = MatchOptions(), sigma_px: float = 0.5,
-                    progress: Callable[[str, int, int], None] | None = None, keep_panoramas: bool = False) -> PointCloud:
+                    progress: Callable[[str, int, int], None] | None = None, keep_panoramas: bool = False,
+                    threads: int | None = None) -> PointCloud:
     """Reconstruct one synchronised set.
 
     Parameters
@@ -121,8 +183,14 @@ def reconstruct_set(images: Mapping[str, NDArray], models: Mapping[str, object],
     width : panorama width, px (default: the largest camera's rim circumference).
     options : matching settings.
     sigma_px : panorama-pixel noise assumed for the per-point uncertainty.
-    progress : ``progress(stage, done, total)``.
+    progress : ``progress(stage, done, total)``, called from the calling thread, cameras in order.
+    keep_panoramas : keep every camera's panorama on the cloud (``PointCloud.panoramas``).
+    threads : cameras unwarped and detected at once, 1 to 256 (None: one per camera, at most the
+        CPUs this process may use). The result does not depend on it.
     """
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
+                                or not 1 <= threads <= MAX_THREADS):
+        raise ParameterError(f"reconstruct: threads must be an integer from 1 to {MAX_THREADS}, got {threads!r}")
     names = tuple(n for n in T_rig_cam if n in images)
     missing = [n for n in T_rig_cam if n not in images]
     if len(names) < 2:
@@ -131,22 +199,30 @@ def reconstruct_set(images: Mapping[str, NDArray], models: Mapping[str, object],
     t = {}
     t0 = time.perf_counter()
     W = int(width or max(default_width(models[n]) for n in names))
-    panos, feats = {}, []
     C = np.array([np.asarray(T_rig_cam[n])[:3, 3] for n in names])
-    for k, n in enumerate(names):
-        img = images[n]
-        R = np.asarray(T_rig_cam[n])[:3, :3]
+    if threads is None:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        threads = max(1, min(len(names), cpus))
+
+    def detect(k):
+        return panorama_features(panos[k], U[k], options.n_features, valid=U[k].mask,
+                                 detect_scale=options.detect_scale)
+
+    ts = time.perf_counter()
+    # the tables from the caches (or built) in this thread: the caches are not shared between threads
+    U = [get_unwarper(models[n], PanoramaSpec(width=W, R_rig_cam=np.asarray(T_rig_cam[n])[:3, :3]),
+                      (images[n].shape[1], images[n].shape[0])) for n in names]
+    with ThreadPoolExecutor(max_workers=threads) as pool:  # map: results in camera order
+        panos = list(pool.map(lambda k: U[k](images[names[k]]), range(len(names))))
+        t["unwarp"] = time.perf_counter() - ts
         ts = time.perf_counter()
-        U = get_unwarper(models[n], PanoramaSpec(width=W, R_rig_cam=R), (img.shape[1], img.shape[0]))
-        pano = U(img)
-        t["unwarp"] = t.get("unwarp", 0.0) + time.perf_counter() - ts
-        ts = time.perf_counter()
-        feats.append(panorama_features(pano, U, options.n_features, valid=U.mask))
-        t["features"] = t.get("features", 0.0) + time.perf_counter() - ts
-        if keep_panoramas:
-            panos[n] = pano
-        if progress:
-            progress("features", k + 1, len(names))
+        feats = []
+        for k, f in enumerate(pool.map(detect, range(len(names)))):
+            feats.append(f)
+            if progress:
+                progress("features", k + 1, len(names))
+        t["features"] = time.perf_counter() - ts
+    panos = dict(zip(names, panos)) if keep_panoramas else {}
     ts = time.perf_counter()
     s = W / (2 * math.pi)
     tracks = build_tracks(feats, C, s, options)
@@ -156,6 +232,9 @@ def reconstruct_set(images: Mapping[str, NDArray], models: Mapping[str, object],
     cov = triangulation_covariance(tracks.X, C, s, sigma_px, visible=vis)
     sigma = expected_error(cov)
     t["uncertainty"] = time.perf_counter() - ts
+    ts = time.perf_counter()
+    desc = point_descriptors(tracks, feats)
+    t["descriptors"] = time.perf_counter() - ts
     t["total"] = time.perf_counter() - t0
     return PointCloud(names, tracks.X, tracks.colour, sigma, tracks.rms_px, tracks.n_views, tracks, C, W, t,
-                      panos, feats)
+                      panos, feats, desc)
