@@ -1,6 +1,7 @@
 """Capture synchronised sets from a rig into a recorded session.
 
     panocal capture --rig vertical-square --driver synthetic --sets 20 -o take1
+    panocal capture --rig vertical-square --driver synthetic --motion loop --sets 30 --size 384 -o walk1
     panocal capture --rig box --driver oak --device a=18443010C1B5F5F500 ... --trigger /dev/ttyACM0 --duration 60 -o take2
     panocal capture --rig vertical-square --driver uvc --device a=/dev/video0 ... --sets 100 -o take3
     panocal capture --rig vertical-square --driver raw --device a=/mnt/cam_a ... -o take4
@@ -9,7 +10,9 @@ Every camera of the rig layout needs a device (``--device NAME=ID``; not for the
 an OAK device id, a UVC index or /dev/video path, or the folder a tethered RAW camera writes into.
 With ``--trigger PORT`` the sets are hardware-triggered through the serial trigger controller
 (``--trigger fake`` starts a pseudo-terminal fake wired to synthetic cameras); otherwise frames are
-grouped by timestamp within ``--max-skew-ms``.
+grouped by timestamp within ``--max-skew-ms``. With ``--motion loop|corridor`` the synthetic rig
+walks a path of ``--sets`` poses (:mod:`panocal.synth.motion`), one simulated trigger pulse per set,
+and the session's metadata records every set's true pose (``ground_truth.T_world_rig``).
 
 A status line shows sets, rate, drops, incomplete sets, skew and disk left. Ctrl-C stops cleanly:
 the session is closed with what was captured. A camera that is lost and does not come back ends
@@ -61,12 +64,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--focus", type=int, help="manual focus (lens position)")
     p.add_argument("--size", type=int, default=640, help="synthetic driver: image size, px")
     p.add_argument("--seed", type=int, default=0, help="synthetic driver: scene seed")
+    p.add_argument("--motion", choices=("loop", "corridor"),
+                   help="synthetic driver: the rig walks (a loop through the room, or out and back along a "
+                        "corridor), one set per pose of a --sets long path; the session records every set's "
+                        "true pose")
     p.add_argument("--force", action="store_true", help="record even if the preflight fails")
     p.add_argument("--preflight-only", action="store_true", help="run the preflight and stop")
 
 
-def make_drivers(layout, args, console: Console | None = None):
-    """The rig's drivers for ``args.driver``: camera name -> Driver."""
+def make_drivers(layout, args, console: Console | None = None, motion=None):
+    """The rig's drivers for ``args.driver``: camera name -> Driver (``motion``: the moving world of
+    ``--motion``, whose sets the synthetic cameras render one by one)."""
     from panocal.capture.devices import make_drivers as real_drivers, parse_devices
 
     if args.driver != "synthetic":
@@ -74,10 +82,39 @@ def make_drivers(layout, args, console: Console | None = None):
     from panocal.capture.synthetic import synthetic_rig
 
     parse_devices(args.device, layout.names, driver=args.driver, required=False)  # the cameras need none
+    if motion is not None:
+        return synthetic_rig(layout, seed=args.seed, fps=args.fps, motion=motion)[0]
     if console is not None:
         console.print(f"rendering the synthetic scene for {len(layout)} cameras at {args.size} px ...")
     drivers, _ = synthetic_rig(layout, size=args.size, seed=args.seed, fps=args.fps)
     return drivers
+
+
+#: most sets a --motion path may have
+MAX_MOTION_SETS = 100_000
+
+
+def _moving_world(layout, args, console: Console):
+    """The moving world of ``--motion`` (checked against the other arguments first), or None."""
+    if args.motion is None:
+        return None
+    if args.driver != "synthetic":
+        raise PanocalError(f"--motion: only the synthetic driver moves through a synthetic scene, not --driver "
+                           f"{args.driver}")
+    if args.trigger is not None:
+        raise PanocalError("--motion: a moving synthetic rig is triggered by its own simulated trigger; drop --trigger")
+    if args.sets is None:
+        raise PanocalError("--motion: give the path's length in sets with --sets N (not --duration)")
+    if not 2 <= args.sets <= MAX_MOTION_SETS:
+        raise PanocalError(f"--sets: a --motion path has 2 to {MAX_MOTION_SETS} sets, got {args.sets}")
+    if not 32 <= args.size <= 4096:
+        raise PanocalError(f"--size: the synthetic images are 32 to 4096 px, got {args.size}")
+    from panocal.synth.motion import make_moving_world  # the synthetic world on demand
+
+    console.print(f"planning a {args.motion} path of {args.sets} sets; each set is rendered at its pose "
+                  f"({len(layout)} cameras at {args.size} px)")
+    return make_moving_world(args.motion, n_sets=args.sets, size=(args.size, args.size), seed=args.seed,
+                             layout=layout)
 
 
 def _calibrations(paths, layout) -> dict[str, Path]:
@@ -200,8 +237,13 @@ def run(args: argparse.Namespace) -> int:
     calibrations = _calibrations(args.calib, layout)
     if args.output.exists() and any(args.output.iterdir()) and not args.preflight_only:
         raise PanocalError(f"{args.output}: exists and is not empty; choose a new session folder")
-    drivers = make_drivers(layout, args, console)
+    motion = _moving_world(layout, args, console)
+    drivers = make_drivers(layout, args, console) if motion is None else make_drivers(layout, args, console, motion)
     trig = _Trigger(args.trigger, drivers)
+    if motion is not None:  # one pulse per set, so set k is the frame of pose k of every camera
+        from panocal.capture.synthetic import SyntheticTrigger
+
+        trig.trigger = SyntheticTrigger(drivers)
     settings = CameraSettings(exposure_us=args.exposure_us, gain=args.gain, focus=args.focus)
     planned = args.sets if args.sets is not None else (int(args.duration * args.fps) if args.duration else 10)
 
@@ -211,9 +253,11 @@ def run(args: argparse.Namespace) -> int:
         trig.close()
 
     try:
-        rep = preflight(drivers, args.output, trigger=trig.trigger, layout=layout,
+        # a moving rig's preflight takes no frame: frame k of every camera is set k's pose
+        rep = preflight(drivers, args.output, trigger=trig.trigger if motion is None else None, layout=layout,
                         calibrations=list(calibrations.values()), planned_sets=planned,
-                        expected_fps=None if args.trigger else args.fps, frames=0 if args.driver == "raw" else 3)
+                        expected_fps=None if args.trigger else args.fps,
+                        frames=0 if args.driver == "raw" or motion is not None else 3)
         if settings != CameraSettings():
             for d in drivers.values():
                 d.configure(settings)
@@ -233,6 +277,8 @@ def run(args: argparse.Namespace) -> int:
                            metadata={"driver": args.driver, "rig": layout.name, "trigger": args.trigger or "",
                                      "fps": args.fps, "max_skew_ms": args.max_skew_ms,
                                      **({"seed": args.seed, "size": args.size} if args.driver == "synthetic" else {}),
+                                     **({"motion": args.motion, "ground_truth": motion.ground_truth()}
+                                        if motion is not None else {}),
                                      "preflight": [c.__dict__ for c in rep.checks]})
     status, reason = "complete", ""
     rig = RigCapture(drivers, trigger=trig.trigger, max_skew_ns=int(args.max_skew_ms * 1e6),
@@ -261,6 +307,10 @@ def run(args: argparse.Namespace) -> int:
         with shown_live as live:
             last = 0.0
             for s in rig.sets(n=n, duration_s=args.duration):
+                if motion is not None and any(f.sequence != s.index for f in s.frames.values()):
+                    raise PanocalError(f"--motion: set {s.index} holds frames of other poses (sequences "
+                                       f"{sorted(f.sequence for f in s.frames.values())}); its recorded truth "
+                                       f"would be wrong, so the take stops here")
                 writer.write_set(s)
                 if time.monotonic() - last > STATUS_EVERY_S:
                     live.update(view())
