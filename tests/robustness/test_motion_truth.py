@@ -134,3 +134,17 @@ def test_reprocess_of_a_session_with_a_damaged_truth_is_one_line(recorded, tmp_p
     assert "internal error" not in p.stderr and "Traceback" not in p.stderr
     assert f"{bad / 'manifest.json'}: metadata.ground_truth.T_world_rig['1']: the rotation" in lines[0]
     assert not (tmp_path / "out" / "walk" / "sets").exists()  # nothing computed
+
+
+def test_the_truth_survives_a_lost_manifest(recorded, tmp_path):
+    """The truth is in every segment's session description too: repair rebuilds it."""
+    from panocal.session import repair_session
+
+    lost = tmp_path / "walk"
+    shutil.copytree(recorded["path"], lost)
+    (lost / "manifest.json").unlink()
+    repair_session(lost)
+    poses = true_rig_poses(SessionReader(lost).manifest)
+    assert sorted(poses) == [0, 1, 2]
+    for k, T in poses.items():
+        np.testing.assert_array_equal(T, recorded["world"].T_world_rig[k])
