@@ -169,7 +169,8 @@ def bench_size(size: int, repeat: int, quick: bool) -> dict:
     cold = reconstruct_set(world.images, models, poses)
     rows = {}
     for label, (opt, threads) in _pipeline_variants(quick).items():
-        rows[label] = _best(lambda: reconstruct_set(world.images, models, poses, options=opt, threads=threads), repeat)
+        rows[label] = _best(lambda o=opt, k=threads: reconstruct_set(world.images, models, poses, options=o, threads=k),
+                            repeat)
     custom = _Custom(world, W)
     extra = {"raw mirror images, rays by the model": _raw_mirror(custom),
              "full panorama, 2 layers per octave": _two_layers(custom),
@@ -177,7 +178,7 @@ def bench_size(size: int, repeat: int, quick: bool) -> dict:
     if size <= 640 and not quick:
         extra["pycolmap SIFT, first octave -1"] = _pycolmap_sift(custom, -1)
     for label, fn in extra.items():
-        rows[label] = _best(lambda: custom.run(fn), 1 if "pycolmap" in label else repeat)
+        rows[label] = _best(lambda f=fn: custom.run(f), 1 if "pycolmap" in label else repeat)
     base = rows[BEFORE][0].timings_s["total"]
     print(f"panoramas {W} px wide; cold tables: total {cold.timings_s['total']:.2f} s, unwarp {cold.timings_s['unwarp']:.2f} s; "
           f"the fastest of {repeat} runs each (pycolmap: 1); CPU cores {os.cpu_count()}")

@@ -137,7 +137,7 @@ def panorama_features(pano: NDArray, unwarper, n_features: int = 4000, valid: ND
     if mask is not None:
         mask = cv2.erode(mask, np.ones((9, 9), np.uint8))  # nothing on the rim, hole or housing edge
     h, w = grey.shape
-    ws, hs = max(1, int(round(w * detect_scale))), max(1, int(round(h * detect_scale)))
+    ws, hs = max(1, round(w * detect_scale)), max(1, round(h * detect_scale))
     small = (ws, hs) != (w, h)
     if small:
         grey = cv2.resize(grey, (ws, hs), interpolation=cv2.INTER_AREA)
