@@ -475,6 +475,17 @@ class MovingWorld:
         (rays ``v_rig`` in the world frame)."""
         return observe(self.scene, self.rig_at(s), points_world)
 
+    def truth_points(self, s: int, n_points: int = 300, *, min_views: int = 2) -> NDArray:
+        """(n, 3) ground-truth points (texture corners) seen by at least ``min_views`` cameras of the rig
+        at set ``s``, world frame, m; at most ``n_points``, drawn with a seed of ``(seed, s)``."""
+        rng = np.random.default_rng([self.seed, 2, self._check(s)])
+        order = rng.permutation(self.scene.feature_uv.shape[0])
+        cand = self.scene.surface_point(self.scene.feature_surface[order], self.scene.feature_uv[order])
+        near = np.linalg.norm(cand - self.T_world_rig[s, :3, 3], axis=1) < 15.0  # a corridor is long
+        cand = cand[near]
+        seen = self.observe(s, cand).n_views >= min_views
+        return cand[seen][:n_points]
+
     def to_rig(self, s: int, points_world: NDArray) -> NDArray:
         """World points (N, 3) in the rig frame of set ``s``, m."""
         return transform(invert_T(self.T_world_rig[self._check(s)]), points_world)
@@ -513,6 +524,10 @@ def make_moving_world(kind: str = "loop", n_sets: int = 30, size: tuple[int, int
     MovingWorld
     """
     w, h = (int(size), int(size)) if np.isscalar(size) else (int(size[0]), int(size[1]))
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise ParameterError(f"moving world: image size must be 16 to 8192 px a side, got {w} x {h}")
+    if supersample not in (1, 2, 3, 4):
+        raise ParameterError(f"moving world: supersample must be 1 to 4, got {supersample!r}")
     if rig is None:
         model = default_camera(w, h)
         rig = SyntheticRig.from_layout(layout, model) if layout is not None else SyntheticRig.vertical_square(model=model)

@@ -167,6 +167,11 @@ def test_a_sets_images_show_the_scene_from_the_sets_pose(moving, room):
     v = obs.v_rig[0][obs.visible[0]]
     Xc = (X[obs.visible[0]] - T_wc[:3, 3])
     np.testing.assert_allclose(v, Xc / np.linalg.norm(Xc, axis=1, keepdims=True), atol=1e-12)
+    # the set's ground-truth points are seen by two or more of its cameras, and lie on the surfaces
+    P = moving.truth_points(s, 100)
+    assert len(P) == 100 and np.all(moving.observe(s, P).n_views >= 2)
+    planes = np.concatenate([room.box_lo, room.box_hi])  # every face lies in one of these planes
+    assert np.all(np.min(np.abs(P[:, None, :] - planes[None]), axis=(1, 2)) < 1e-9)
     # to_rig inverts the pose
     np.testing.assert_allclose(moving.to_rig(s, X[:5]),
                                (invert_T(moving.T_world_rig[s]) @ np.c_[X[:5], np.ones(5)].T).T[:, :3])
