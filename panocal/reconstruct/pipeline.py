@@ -188,9 +188,10 @@ def reconstruct_set(images: Mapping[str, NDArray], models: Mapping[str, object],
     threads : cameras unwarped and detected at once, 1 to 256 (None: one per camera, at most the
         CPUs this process may use). The result does not depend on it.
     """
-    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
-                                or not 1 <= threads <= MAX_THREADS):
-        raise ParameterError(f"reconstruct: threads must be an integer from 1 to {MAX_THREADS}, got {threads!r}")
+    if threads is not None:
+        if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or not 1 <= threads <= MAX_THREADS:
+            raise ParameterError(f"reconstruct: threads must be an integer from 1 to {MAX_THREADS}, got {threads!r}")
+        threads = int(threads)
     names = tuple(n for n in T_rig_cam if n in images)
     missing = [n for n in T_rig_cam if n not in images]
     if len(names) < 2:
