@@ -31,6 +31,7 @@ COMMANDS = {
     "capture": "panocal.cli.capture",
     "wizard": "panocal.cli.wizard",
     "reprocess": "panocal.cli.reprocess",
+    "map": "panocal.cli.map",
     "catalog": "panocal.cli.catalog",
 }
 

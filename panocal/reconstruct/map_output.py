@@ -125,7 +125,7 @@ def _plot(path: Path, result, truth_err: dict | None, T_true: NDArray | None) ->
     X = result.X
     if len(X):
         sel = np.random.default_rng(0).permutation(len(X))[:20000]
-        ax.scatter(X[sel, 0], X[sel, 1], s=0.6, c=result.colour[sel] / 255.0, linewidths=0)
+        ax.scatter(X[sel, 0], X[sel, 1], s=2.0, c=result.colour[sel] / 255.0, linewidths=0)
     c = result.T_world_rig[:, :3, 3]
     ax.plot(c[:, 0], c[:, 1], "-o", color="tab:blue", ms=2.5, lw=1.2, label="mapped path")
     if T_true is not None and truth_err and "R_true_est" in truth_err:

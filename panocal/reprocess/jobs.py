@@ -6,6 +6,7 @@ it, the calibration and layout texts, the options) and writes only into the set'
     OUT/<session>/sets/<index:06d>/
         panoramas/<camera>.png   the set's equirectangular panoramas, derotated into the rig frame
         points.ply               the reconstructed points (rig frame, m; colour, 1-sigma, views)
+        map_points.npz           the points as the session mapper reads them (descriptors, rays)
         summary.json             counts, rig-check status, errors against ground truth, timings
         done.json                the sha256 of the inputs and of every output; written last
 
@@ -41,6 +42,7 @@ from panocal.io.atomic import atomic_write_bytes, atomic_write_text
 from panocal.io.calibfile import calibration_from_dict
 from panocal.reconstruct.evaluate import surface_error
 from panocal.reconstruct.export import write_ply
+from panocal.reconstruct.mapping import save_set_points, set_points
 from panocal.reconstruct.matching import MatchOptions
 from panocal.reconstruct.pipeline import reconstruct_set, require_points, views_shortfall
 from panocal.rigs.check import check_rig_calibrations
@@ -48,13 +50,14 @@ from panocal.rigs.layout import layout_from_toml
 from panocal.session import SessionReader
 
 __all__ = ["JOB_VERSION", "ReprocessOptions", "SetJob", "SetResult", "run_set", "set_dir", "inputs_digest",
-           "sha256_file", "sha256_text", "DONE", "SUMMARY", "POINTS"]
+           "sha256_file", "sha256_text", "DONE", "SUMMARY", "POINTS", "MAP_POINTS"]
 
 #: bump when a change in the job changes its outputs, so finished sets are recomputed
-JOB_VERSION = 1
+JOB_VERSION = 2  # 2: map_points.npz
 DONE = "done.json"
 SUMMARY = "summary.json"
 POINTS = "points.ply"
+MAP_POINTS = "map_points.npz"
 PANORAMAS = "panoramas"
 
 
@@ -400,6 +403,8 @@ def _run(job: SetJob, d: Path, t0: float) -> SetResult:
             outputs[f"{PANORAMAS}/{n}.png"] = sha256_text(data)
     write_ply(d / POINTS, pc.X, pc.colour, pc.sigma_m, pc.n_views)
     outputs[POINTS] = sha256_file(d / POINTS)
+    save_set_points(d / MAP_POINTS, set_points(pc, job.index, float(cs.timestamp_ns) * 1e-9))
+    outputs[MAP_POINTS] = sha256_file(d / MAP_POINTS)
     timings["write"] = round(time.perf_counter() - ts, 4)
     timings["job"] = round(time.perf_counter() - t0, 4)
     median_sigma = float(np.median(pc.sigma_m)) if len(pc) else None
