@@ -39,7 +39,8 @@ from panocal.capture.base import (CameraSettings, CaptureTimeout, DeviceLost, De
                                   monotonic_ns)
 from panocal.rigs.layout import RigLayout, load_layout
 
-__all__ = ["Faults", "SyntheticDriver", "SyntheticTrigger", "synthetic_rig", "REFERENCE_EXPOSURE_US", "REFERENCE_ISO"]
+__all__ = ["Faults", "SyntheticDriver", "SyntheticTrigger", "synthetic_rig", "exact_calibrations", "REFERENCE_EXPOSURE_US",
+           "REFERENCE_ISO"]
 
 #: the exposure and gain at which a source's image is handed out unchanged
 REFERENCE_EXPOSURE_US = 10_000
@@ -372,3 +373,17 @@ def _noisy_source(image: Callable[[int], NDArray], sigma: float, key: tuple[int,
         return _noisy(image(seq), sigma, key)(seq)
 
     return source
+
+
+def exact_calibrations(rig, layout_name: str, size: int, folder, *,
+                       source: str = "panocal synthetic session (exact)") -> dict:
+    """Write each camera's exact calibration (its true model and ``T_rig_cam``) of a synthetic rig
+    (:class:`panocal.synth.scene.SyntheticRig`) as ``folder/<camera>.json``; camera -> file (Path)."""
+    from pathlib import Path
+
+    from panocal.io import Calibration, save_calibration
+
+    return {name: save_calibration(Path(folder) / f"{name}.json", Calibration(
+                model=model, camera_name=name, image_size=(size, size), T_rig_cam=T,
+                rig={"layout": layout_name}, metadata={"source": source}))
+            for name, model, T in zip(rig.names, rig.models, rig.T_rig_cam)}

@@ -224,10 +224,6 @@ def print_preflight(console: Console, rep) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from panocal.capture.base import CameraSettings
-    from panocal.capture.preflight import live_warnings, preflight
-    from panocal.capture.rig import RigCapture
-    from panocal.session import DiskFullError, SessionWriter
     from panocal.rigs.layout import load_layout
 
     console = Console(stderr=True)
@@ -238,6 +234,29 @@ def run(args: argparse.Namespace) -> int:
     if args.output.exists() and any(args.output.iterdir()) and not args.preflight_only:
         raise PanocalError(f"{args.output}: exists and is not empty; choose a new session folder")
     motion = _moving_world(layout, args, console)
+    calib_dir = None
+    if motion is not None and not calibrations:  # the synthetic cameras' exact calibrations: a take to map
+        import tempfile
+
+        from panocal.capture.synthetic import exact_calibrations
+
+        calib_dir = tempfile.TemporaryDirectory(prefix="panocal-motion-calib-")
+        calibrations = exact_calibrations(motion.rig, layout.name, args.size, calib_dir.name,
+                                          source="panocal capture --motion (exact)")
+    try:
+        return _take(args, console, layout, calibrations, motion)
+    finally:
+        if calib_dir is not None:
+            calib_dir.cleanup()
+
+
+def _take(args: argparse.Namespace, console: Console, layout, calibrations: dict, motion) -> int:
+    """The take of :func:`run` once its arguments are checked."""
+    from panocal.capture.base import CameraSettings
+    from panocal.capture.preflight import live_warnings, preflight
+    from panocal.capture.rig import RigCapture
+    from panocal.session import DiskFullError, SessionWriter
+
     drivers = make_drivers(layout, args, console) if motion is None else make_drivers(layout, args, console, motion)
     trig = _Trigger(args.trigger, drivers)
     if motion is not None:  # one pulse per set, so set k is the frame of pose k of every camera

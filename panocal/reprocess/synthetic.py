@@ -17,9 +17,8 @@ import os
 import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from panocal.capture.synthetic import synthetic_rig
+from panocal.capture.synthetic import exact_calibrations, synthetic_rig
 from panocal.errors import ParameterError
-from panocal.io import Calibration, save_calibration
 from panocal.rigs.layout import load_layout
 from panocal.session import CaptureSet, SessionWriter
 from panocal.synth.motion import make_moving_world
@@ -72,11 +71,7 @@ def synthetic_session(path: str | os.PathLike, *, layout: str = "vertical-square
         truth = world.ground_truth()
     rig = world.rig
     with tempfile.TemporaryDirectory() as tmp:
-        calibs = {}
-        for name, model, T in zip(rig.names, rig.models, rig.T_rig_cam):
-            calibs[name] = save_calibration(Path(tmp) / f"{name}.json", Calibration(
-                model=model, camera_name=name, image_size=(size, size), T_rig_cam=T,
-                rig={"layout": lay.name}, metadata={"source": "panocal synthetic session (exact)"}))
+        calibs = exact_calibrations(rig, lay.name, size, tmp)
         with SessionWriter(path, cameras=lay.names, rig_layout=layout, calibrations=calibs,
                            metadata={"driver": "synthetic", "rig": lay.name, "seed": int(seed),
                                      "ground_truth": truth}) as w:

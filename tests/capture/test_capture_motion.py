@@ -57,3 +57,19 @@ def test_motion_with_a_real_driver_is_one_line_from_the_console_script(tmp_path)
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("panocal: --motion: only the synthetic driver"), p.stderr
     assert "internal error" not in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_moving_take_carries_its_cameras_exact_calibrations(tmp_path, capsys):
+    """So that the take can be reprocessed and mapped as it is (a 2-set corridor at 64 px)."""
+    from panocal.io import load_calibration
+
+    assert main(["capture", "--rig", "vertical-square", "--driver", "synthetic", "--motion", "corridor",
+                 "--sets", "2", "--size", "64", "-o", str(tmp_path / "walk")]) == 0
+    assert "rig check" in capsys.readouterr().err
+    r = SessionReader(tmp_path / "walk")
+    assert sorted(r.calibrations) == ["a", "b", "c", "d"]
+    world = make_moving_world("corridor", n_sets=2, size=(64, 64), seed=0, layout=load_layout("vertical-square"))
+    for i, name in enumerate(world.rig.names):
+        cal = load_calibration(tmp_path / "walk" / "calib" / f"{name}.json")
+        np.testing.assert_array_equal(cal.T_rig_cam, world.rig.T_rig_cam[i])
+        assert cal.image_size == (64, 64) and cal.model == world.rig.models[i]
