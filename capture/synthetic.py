@@ -29,6 +29,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Mapping
 
 import numpy as np
@@ -37,6 +38,7 @@ from numpy.typing import NDArray
 from panocal.capture.base import (CameraSettings, CaptureTimeout, DeviceLost, DeviceNotFound, Driver, EndOfStream,
                                   Frame, SettingError, TriggerController, TriggerStatus, as_image,
                                   monotonic_ns)
+from panocal.io import Calibration, save_calibration
 from panocal.rigs.layout import RigLayout, load_layout
 
 __all__ = ["Faults", "SyntheticDriver", "SyntheticTrigger", "synthetic_rig", "exact_calibrations", "REFERENCE_EXPOSURE_US",
@@ -376,13 +378,9 @@ def _noisy_source(image: Callable[[int], NDArray], sigma: float, key: tuple[int,
 
 
 def exact_calibrations(rig, layout_name: str, size: int, folder, *,
-                       source: str = "panocal synthetic session (exact)") -> dict:
+                       source: str = "panocal synthetic session (exact)") -> dict[str, Path]:
     """Write each camera's exact calibration (its true model and ``T_rig_cam``) of a synthetic rig
     (:class:`panocal.synth.scene.SyntheticRig`) as ``folder/<camera>.json``; camera -> file (Path)."""
-    from pathlib import Path
-
-    from panocal.io import Calibration, save_calibration
-
     return {name: save_calibration(Path(folder) / f"{name}.json", Calibration(
                 model=model, camera_name=name, image_size=(size, size), T_rig_cam=T,
                 rig={"layout": layout_name}, metadata={"source": source}))
