@@ -131,7 +131,8 @@ def _map(runs, args: argparse.Namespace, console, out) -> list[str]:
     from panocal.reconstruct.mapping import MapOptions, MappingError
     from panocal.reprocess.session_map import map_session
 
-    options = MapOptions(bundle=not args.no_bundle, loop_radius_m=args.loop_radius, window=args.window)
+    options = MapOptions(bundle=not args.no_bundle, loop_radius_m=args.loop_radius, window=args.window,
+                         noise_px=args.noise_px)
     failed = []
     for run in runs:
         try:

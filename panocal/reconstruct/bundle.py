@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from panocal.geometry.poses import invert_T, transform
 from panocal.reconstruct.colmap import R_COLMAP_RIG, sphere_size
+from panocal.reconstruct.map_uncertainty import landmark_covariances
 
 __all__ = ["adjust", "landmark_residuals_px"]
 
@@ -58,7 +59,8 @@ def landmark_residuals_px(X_world: NDArray, T_world_rig: NDArray, set_of: NDArra
     return ang * pano_width / (2 * math.pi)
 
 
-def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offsets: NDArray, options, *, fix: int = 0):
+def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offsets: NDArray, options, *, fix: int = 0,
+           priors=None):
     """Adjust the registered sets' poses and the landmarks.
 
     Parameters
@@ -70,13 +72,20 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
         ``offsets[s]:offsets[s + 1]``).
     options : the :class:`~panocal.reconstruct.mapping.MapOptions` (``bundle``, ``loss_px``).
     fix : the set whose pose is held (the gauge); the first registered one if it is not.
+    priors : camera name -> :class:`~panocal.reconstruct.map_uncertainty.CameraPrior` (its calibration's
+        and rig pose's 1-sigmas, for the landmarks' covariance), or None (pixel noise and poses only).
+
+    Two rounds, as the calibration's solve loop: a robust one (Cauchy, ``options.loss_px``), then the
+    observations farther than max(1 px, 4 sigma) from their landmark out (sigma from the median
+    residual) and plain least squares on the rest, where the covariance holds.
 
     Returns
     -------
     dict: ``T_world_rig`` (S, 4, 4) adjusted (NaN where not registered); the landmarks' ``X``
     (L, 3) world frame, m, ``colour`` (L, 3) uint8, ``n_sets``, ``n_obs`` (L,), ``rms_px`` (L,)
-    panorama px, ``sigma_m`` (L,) m; ``landmark_of`` (flat like ``label``: each (set, point)'s
-    landmark, -1 if dropped), the ``reconstruction`` (pycolmap, or None) and ``stats``.
+    panorama px, ``cov`` (L, 3, 3) m² and ``sigma_m`` (L,) m (sqrt of its trace; :mod:`map_uncertainty`),
+    ``landmark_of`` (flat like ``label``: each (set, point)'s landmark, -1 if dropped), ``names``
+    and ``centres`` (N, 3) of the cameras, the ``reconstruction`` (pycolmap, or None) and ``stats``.
     """
     import pycolmap  # heavy: pycolmap, only for mapping
 
@@ -103,16 +112,17 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
     # the observations, flat: landmark, set, camera, ray
     obs_lm = np.concatenate([label[offsets[s] + sp.obs_point] for s, sp in enumerate(sets)])
     obs_set = np.concatenate([np.full(len(sp.obs_point), s) for s, sp in enumerate(sets)])
-    obs_cam = np.concatenate([sp.obs_cam for sp in sets])
+    names, centres, cam_maps = _cameras(sets)
+    obs_cam = np.concatenate([cam_maps[s][sp.obs_cam] for s, sp in enumerate(sets)])
     obs_ray = np.concatenate([sp.obs_ray for sp in sets])
     use = registered[obs_set]
     obs_lm, obs_set, obs_cam, obs_ray = obs_lm[use], obs_set[use], obs_cam[use], obs_ray[use]
-    n_obs = np.bincount(obs_lm, minlength=L)
-    centres, W = sets[0].centres, sets[0].pano_width
+    W = sets[0].pano_width
     rec = None
+    inlier = np.ones(len(obs_lm), bool)
     if options.bundle and (n_sets >= 2).any():
-        rec, frame_of, point_of = _reconstruction(T, registered, X_lm, n_sets >= 2, obs_lm, obs_set, obs_cam, obs_ray,
-                                                  centres, W)
+        rec, frame_of, point_of, obs_key = _reconstruction(T, registered, X_lm, n_sets >= 2, obs_lm, obs_set, obs_cam,
+                                                           obs_ray, centres, W)
         ba = pycolmap.BundleAdjustmentOptions()
         ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
         ba.refine_sensor_from_rig = False
@@ -126,12 +136,19 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
             config.add_image(image_id)
         config.set_constant_rig_from_world_pose(frame_of[fix])
         pycolmap.create_default_bundle_adjuster(ba, config, rec).solve()
-        C_inv = invert_T(_colmap_from_rig(centres[0]))
-        for s, fid in frame_of.items():
-            # rig_from_world = colmap_from_rig @ T_rig_world  ->  T_world_rig = (C^-1 rig_from_world)^-1
-            T[s] = invert_T(C_inv @ _matrix(rec.frame(fid).rig_from_world))
-        for lm, pid in point_of.items():
-            X_lm[lm] = np.asarray(rec.point3D(pid).xyz, float)
+        _read_back(rec, T, X_lm, frame_of, point_of, centres)
+        # outliers out (their landmark keeps its other observations), then plain least squares
+        res = landmark_residuals_px(X_lm[obs_lm], T, obs_set, obs_cam, obs_ray, centres, W)
+        in_ba = obs_key[:, 0] >= 0
+        thresh = max(1.0, 4.0 * float(np.median(res[in_ba])) / 1.1774) if in_ba.any() else 1.0
+        for o in np.flatnonzero(in_ba & (res > thresh)):
+            pid = point_of.get(int(obs_lm[o]))
+            if pid is not None and rec.exists_point3D(pid) and rec.point3D(pid).track.length() > 2:
+                rec.delete_observation(int(obs_key[o, 0]), int(obs_key[o, 1]))
+                inlier[o] = False
+        ba.ceres.loss_function_type = pycolmap.LossFunctionType.TRIVIAL
+        pycolmap.create_default_bundle_adjuster(ba, config, rec).solve()
+        _read_back(rec, T, X_lm, frame_of, point_of, centres)
     # the landmarks of one set follow their set's (adjusted) pose
     single = np.flatnonzero(n_sets == 1)
     if len(single):
@@ -142,23 +159,69 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
         X_lm[single] = np.einsum("lij,lj->li", T[s_idx, :3, :3], X_all[idx]) + T[s_idx, :3, 3]
     T[~registered] = np.nan
     res = landmark_residuals_px(X_lm[obs_lm], T, obs_set, obs_cam, obs_ray, centres, W)
-    rms = np.sqrt(np.bincount(obs_lm, weights=res**2, minlength=L) / np.maximum(n_obs, 1))
+    n_obs = np.bincount(obs_lm[inlier], minlength=L)
+    rms = np.sqrt(np.bincount(obs_lm[inlier], weights=res[inlier] ** 2, minlength=L) / np.maximum(n_obs, 1))
+    # the covariance (map_uncertainty) at the plain solution, the pixel noise from its residuals
+    adjusted = (n_sets >= 2) if rec is not None else np.zeros(L, bool)
+    n_par = 3 * int(seen.sum()) + 6 * max(int(registered.sum()) - 1, 0)
+    sigma_res = float(np.sqrt(np.sum(res[inlier] ** 2) / max(2 * int(inlier.sum()) - n_par, 1)))
+    sigma_px = float(options.noise_px) if options.noise_px is not None else sigma_res
+    cam_priors = [priors.get(n) for n in names] if priors else None
+    good = inlier & seen[obs_lm]
+    cov = np.full((L, 3, 3), np.nan)
+    if seen.any():
+        idx = np.flatnonzero(seen)
+        remap_seen = np.full(L, -1)
+        remap_seen[idx] = np.arange(len(idx))
+        cov[idx] = landmark_covariances(X_lm[idx], T, remap_seen[obs_lm[good]], obs_set[good], obs_cam[good],
+                                        obs_ray[good], centres, W, sigma_px, adjusted=adjusted[idx], fix=fix,
+                                        priors=cam_priors)
     col_all = np.concatenate([sp.colour for sp in sets]).astype(float)
     colour = np.stack([np.bincount(label, weights=col_all[:, k], minlength=L) for k in range(3)], axis=1)
     colour = np.clip(colour / np.maximum(np.bincount(label, minlength=L), 1)[:, None], 0, 255).astype(np.uint8)
-    # each landmark's 1-sigma from the pixel noise alone: its sets' estimates combined (1/s² = sum 1/s_i²)
-    sigma = 1.0 / np.sqrt(np.maximum(wsum, 1e-300))
+    sigma = np.sqrt(np.trace(cov, axis1=1, axis2=2))
     keep = seen
     remap = np.cumsum(keep) - 1
-    stats = {"observations": int(len(obs_lm)), "adjusted_landmarks": int((n_sets >= 2).sum()),
-             "median_residual_px": float(np.median(res)) if len(res) else float("nan")}
+    stats = {"observations": int(len(obs_lm)), "outlier_observations": int((~inlier).sum()),
+             "adjusted_landmarks": int((n_sets >= 2).sum()), "sigma_px": sigma_px, "residual_sigma_px": sigma_res,
+             "median_residual_px": float(np.median(res[inlier])) if inlier.any() else float("nan"),
+             "uncertainty": "pixel noise, set poses" + (", calibrations and rig poses" if cam_priors else "")}
     return {"T_world_rig": T, "X": X_lm[keep], "colour": colour[keep], "n_sets": n_sets[keep], "n_obs": n_obs[keep],
-            "rms_px": rms[keep], "sigma_m": sigma[keep], "landmark_of": np.where(keep[label], remap[label], -1),
+            "rms_px": rms[keep], "cov": cov[keep], "sigma_m": sigma[keep],
+            "landmark_of": np.where(keep[label], remap[label], -1), "names": names, "centres": centres,
             "reconstruction": rec, "stats": stats}
 
 
+def _cameras(sets) -> tuple[list[str], NDArray, list[NDArray]]:
+    """The cameras of every set, by name, in first-seen order: ``(names, centres (N, 3), per set its
+    cameras' global indices)`` (a set may lack a camera)."""
+    names, centres, maps = [], [], []
+    for sp in sets:
+        own = list(getattr(sp, "names", None) or [str(k) for k in range(len(sp.centres))])
+        idx = []
+        for k, n in enumerate(own):
+            if n not in names:
+                names.append(n)
+                centres.append(sp.centres[k])
+            idx.append(names.index(n))
+        maps.append(np.array(idx, int))
+    return names, np.array(centres, float).reshape(-1, 3), maps
+
+
+def _read_back(rec, T: NDArray, X_lm: NDArray, frame_of: dict, point_of: dict, centres: NDArray) -> None:
+    """The adjusted poses and points from the pycolmap model into ``T`` and ``X_lm`` (in place)."""
+    C_inv = invert_T(_colmap_from_rig(centres[0]))
+    for s, fid in frame_of.items():
+        # rig_from_world = colmap_from_rig @ T_rig_world  ->  T_world_rig = (C^-1 rig_from_world)^-1
+        T[s] = invert_T(C_inv @ _matrix(rec.frame(fid).rig_from_world))
+    for lm, pid in point_of.items():
+        if rec.exists_point3D(pid):
+            X_lm[lm] = np.asarray(rec.point3D(pid).xyz, float)
+
+
 def _reconstruction(T, registered, X_lm, in_ba, obs_lm, obs_set, obs_cam, obs_ray, centres, W):
-    """The pycolmap model of the adjustment: ``(rec, frame_of set, point_of landmark)``."""
+    """The pycolmap model of the adjustment: ``(rec, frame_of set, point_of landmark, obs_key)``, where
+    ``obs_key`` (O, 2) is each observation's (image id, 2-D point index), -1 for one not in it."""
     import pycolmap  # heavy: pycolmap, only for mapping
 
     rec = pycolmap.Reconstruction()
@@ -215,4 +278,8 @@ def _reconstruction(T, registered, X_lm, in_ba, obs_lm, obs_set, obs_cam, obs_ra
         for r in rows:
             track.add_element(image_id[(int(o_set[r]), int(o_cam[r]))], int(point2d[r]))
         point_of[lm] = rec.add_point3D(np.asarray(X_lm[lm], float), track, np.zeros(3, np.uint8))
-    return rec, frame_of, point_of
+    obs_key = np.full((len(obs_lm), 2), -1, int)
+    rows = np.flatnonzero(sel)
+    obs_key[rows, 0] = [image_id[(int(s), int(c))] for s, c in zip(o_set, o_cam)]
+    obs_key[rows, 1] = point2d
+    return rec, frame_of, point_of, obs_key

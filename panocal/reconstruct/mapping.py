@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 from panocal.errors import PanocalError, ParameterError
 from panocal.geometry.poses import transform
 from panocal.io.atomic import atomic_write_bytes
+from panocal.io.names import UnsafeNameError, check_name
 from panocal.reconstruct.bundle import adjust
 
 __all__ = ["MapOptions", "SetPoints", "PairRegistration", "MapResult", "MappingError", "set_points",
@@ -61,6 +62,10 @@ class MapOptions:
     floor_m : smallest 1-sigma (m) of a point in a registration (the descriptor match's own noise).
     bundle : run the final bundle adjustment (else the chained and loop-averaged poses).
     loss_px : scale of the bundle adjustment's robust loss (Cauchy), panorama px.
+    noise_px : the observations' noise (panorama px, 1-sigma per direction) for the points'
+        uncertainty; None estimates it from the adjustment's residuals (which also hold whatever the
+        calibrations get wrong: give the detector's noise when the calibrations' own uncertainty is
+        propagated, as ``panocal map`` does with ``--noise-px``).
     """
 
     ratio: float = 0.8
@@ -71,10 +76,13 @@ class MapOptions:
     floor_m: float = 0.01
     bundle: bool = True
     loss_px: float = 1.0
+    noise_px: float | None = None
 
     def __post_init__(self):
-        for name in ("ratio", "loop_radius_m", "floor_m", "loss_px"):
+        for name in ("ratio", "loop_radius_m", "floor_m", "loss_px", "noise_px"):
             v = getattr(self, name)
+            if v is None and name == "noise_px":
+                continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ParameterError(f"map: {name} must be a positive number, got {v!r}")
         if not 0 < self.ratio <= 1:
@@ -101,6 +109,8 @@ class SetPoints:
     centres : (N, 3) the rig's camera centres, rig frame, m.
     pano_width : the panoramas' width, px (their pixels measure the residuals).
     time_s : the set's time, s (its first frame's), or NaN.
+    names : the cameras' names, in the order of ``centres`` (``obs_cam`` indexes them): a set may
+        lack a camera, and the mapper matches cameras across sets by name.
     """
 
     set_id: int
@@ -114,6 +124,7 @@ class SetPoints:
     centres: NDArray
     pano_width: int
     time_s: float = float("nan")
+    names: tuple = ()
 
     def __len__(self) -> int:
         return int(len(self.X))
@@ -146,7 +157,7 @@ def set_points(cloud, set_id: int, time_s: float = float("nan")) -> SetPoints:
     return SetPoints(int(set_id), np.asarray(cloud.X, float), np.asarray(cloud.sigma_m, float),
                      np.asarray(desc, np.float32), np.asarray(cloud.colour, np.uint8), np.concatenate(obs_p),
                      np.concatenate(obs_c), np.concatenate(obs_r), np.asarray(cloud.centres, float),
-                     int(cloud.pano_width), float(time_s))
+                     int(cloud.pano_width), float(time_s), tuple(cloud.names))
 
 
 def match_descriptors(da: NDArray, db: NDArray, ratio: float = 0.8) -> tuple[NDArray, NDArray]:
@@ -250,8 +261,9 @@ class MapResult:
     registered : (S,) bool.
     X : (L, 3) landmarks, world frame, m; colour (L, 3) uint8; n_sets (L,) sets that see each;
         n_obs (L,) observations; rms_px (L,) its panorama residual after the adjustment.
-    sigma_m : (L,) each landmark's 1-sigma (m) from the pixel noise: its sets' triangulation sigmas
-        combined (1/sigma² = sum 1/sigma_i², each at least ``MapOptions.floor_m``).
+    cov : (L, 3, 3) each landmark's covariance, world frame, m² (:mod:`panocal.reconstruct.map_uncertainty`:
+        the pixel noise through the whole adjustment, the sets' poses and, with priors, the cameras'
+        calibrations and rig poses); sigma_m : (L,) sqrt of its trace, m.
     pairs : the kept registrations (sequential and loop closures).
     loops : the loop closures among them, as (a, b) set ids.
     reconstruction : the bundle-adjusted ``pycolmap.Reconstruction`` (one rig, a frame per set).
@@ -273,6 +285,7 @@ class MapResult:
     loops: list[tuple[int, int]]
     reconstruction: object = None
     timings_s: dict = field(default_factory=dict)
+    cov: NDArray | None = None
     stats: dict = field(default_factory=dict)
     landmark_of: NDArray | None = None
     offsets: NDArray | None = None
@@ -363,9 +376,11 @@ def _landmarks(sets, pairs) -> tuple[NDArray, NDArray]:
     return label, offsets
 
 
-def build_map(sets: Sequence[SetPoints], options: MapOptions = MapOptions(), *,
+def build_map(sets: Sequence[SetPoints], options: MapOptions = MapOptions(), *, priors=None,
               progress: Callable[[str, int, int], None] | None = None) -> MapResult:
-    """Map a moving rig's reconstructed sets (in session order) into one model; see the module."""
+    """Map a moving rig's reconstructed sets (in session order) into one model; see the module.
+    ``priors``: camera name -> :class:`~panocal.reconstruct.map_uncertainty.CameraPrior`, so that the
+    points' uncertainty includes the calibrations' and the rig poses' (else pixel noise and poses)."""
     if len(sets) < 2:
         raise MappingError(f"map: {len(sets)} set(s) with points; a map needs two or more")
     t = {}
@@ -379,19 +394,19 @@ def build_map(sets: Sequence[SetPoints], options: MapOptions = MapOptions(), *,
     all_pairs = pairs + loops
     registered = np.isfinite(T[:, 0, 0])
     label, offsets = _landmarks(sets, all_pairs)
-    a = adjust(sets, T, registered, label, offsets, options, fix=0)
+    a = adjust(sets, T, registered, label, offsets, options, fix=0, priors=priors)
     t["bundle"] = time.perf_counter() - ts
     t["total"] = time.perf_counter() - t0
     result = MapResult(np.array([s.set_id for s in sets]), a["T_world_rig"], registered.copy(), a["X"], a["colour"],
                        a["n_sets"], a["n_obs"], a["rms_px"], a["sigma_m"], all_pairs, [(p.a, p.b) for p in loops],
-                       a["reconstruction"], t, dict(a["stats"]), a["landmark_of"], offsets)
+                       a["reconstruction"], t, a["cov"], dict(a["stats"]), a["landmark_of"], offsets)
     result.stats.update({"sets": len(sets), "registered": int(registered.sum()), "sequential": len(pairs),
                          "loop_closures": len(loops), "landmarks": len(result)})
     return result
 
 
 # ---- a set's points on disk (the per-set job writes them, the map stage reads them) ----------
-_NPZ_FIELDS = ("X", "sigma_m", "desc", "colour", "obs_point", "obs_cam", "obs_ray", "centres", "meta")
+_NPZ_FIELDS = ("X", "sigma_m", "desc", "colour", "obs_point", "obs_cam", "obs_ray", "centres", "meta", "names")
 #: the largest set the reader accepts (points, observations): far above any real set
 MAX_SET_POINTS = 2_000_000
 
@@ -401,7 +416,8 @@ def save_set_points(path, sp: SetPoints) -> None:
     buf = io.BytesIO()
     np.savez(buf, X=sp.X, sigma_m=sp.sigma_m, desc=sp.desc, colour=sp.colour, obs_point=sp.obs_point,
              obs_cam=sp.obs_cam, obs_ray=sp.obs_ray, centres=sp.centres,
-             meta=np.array([sp.set_id, sp.pano_width, sp.time_s], float))
+             meta=np.array([sp.set_id, sp.pano_width, sp.time_s], float),
+             names=np.array([str(n) for n in (sp.names or [str(k) for k in range(len(sp.centres))])], dtype=str))
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -419,7 +435,8 @@ def load_set_points(path) -> SetPoints:
     P, O = len(a["X"]), len(a["obs_point"])
     shapes_ok = (a["X"].shape == (P, 3) and a["sigma_m"].shape == (P,) and a["desc"].shape == (P, 128)
                  and a["colour"].shape == (P, 3) and a["obs_cam"].shape == (O,) and a["obs_ray"].shape == (O, 3)
-                 and a["centres"].ndim == 2 and a["centres"].shape[1] == 3 and a["meta"].shape == (3,))
+                 and a["centres"].ndim == 2 and a["centres"].shape[1] == 3 and a["meta"].shape == (3,)
+                 and a["names"].shape == (len(a["centres"]),) and a["names"].dtype.kind == "U")
     if not shapes_ok or P > MAX_SET_POINTS or O > 8 * MAX_SET_POINTS:
         raise MappingError(f"{path}: inconsistent map points (shapes {[a[k].shape for k in _NPZ_FIELDS]})")
     floats = [a[k] for k in ("X", "sigma_m", "desc", "obs_ray", "centres")] + [a["meta"][:2]]
@@ -428,9 +445,13 @@ def load_set_points(path) -> SetPoints:
     if O and (a["obs_point"].min() < 0 or a["obs_point"].max() >= P or a["obs_cam"].min() < 0
               or a["obs_cam"].max() >= len(a["centres"])):
         raise MappingError(f"{path}: map points whose observations name points or cameras that do not exist")
+    try:
+        names = tuple(check_name(str(n), "camera", str(path)) for n in a["names"])
+    except UnsafeNameError as e:
+        raise MappingError(str(e)) from None
     set_id, width, t = a["meta"]
     if not (set_id >= 0 and set_id == int(set_id) and 16 <= width <= 1_000_000 and width == int(width)):
         raise MappingError(f"{path}: map points with a bad set number or panorama width ({set_id}, {width})")
     return SetPoints(int(set_id), a["X"].astype(float), a["sigma_m"].astype(float), a["desc"].astype(np.float32),
                      a["colour"].astype(np.uint8), a["obs_point"].astype(int), a["obs_cam"].astype(int),
-                     a["obs_ray"].astype(float), a["centres"].astype(float), int(width), float(t))
+                     a["obs_ray"].astype(float), a["centres"].astype(float), int(width), float(t), names)

@@ -11,14 +11,17 @@ closure, one bundle adjustment, on this machine) and writes ``OUT/<session>/map/
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from panocal.io.calibfile import calibration_from_dict
 from panocal.io.names import output_path
 from panocal.reconstruct.map_output import write_map
+from panocal.reconstruct.map_uncertainty import camera_prior
 from panocal.reconstruct.mapping import MapOptions, MappingError, build_map, load_set_points
 from panocal.reprocess.jobs import MAP_POINTS, set_dir
 from panocal.session.truth import true_rig_poses
@@ -46,7 +49,11 @@ def map_session(run, options: MapOptions = MapOptions(), *,
     if len(sets) < 2:
         raise MappingError(f"{plan.path}: {len(sets)} set(s) reconstructed of {len(run.results)}; a map needs two "
                            "or more")
-    result = build_map(sets, options, progress=progress)
+    priors = {}
+    for name, text in plan.calibrations.items():
+        src = plan.calibration_sources.get(name, f"{name}.json")
+        priors[name] = camera_prior(calibration_from_dict(json.loads(text), source=src))
+    result = build_map(sets, options, priors=priors, progress=progress)
     truth = true_rig_poses(plan.manifest, str(Path(plan.path) / "manifest.json"))
     T_true = None
     if truth:
