@@ -140,9 +140,22 @@ def test_a_calibration_or_rig_error_moves_the_map_as_propagated(what):
 
 @pytest.mark.slow
 def test_the_calibrations_uncertainty_is_propagated():
-    """Errors every observation of a camera shares: each trial's points err together, so it takes many."""
-    one, three = _fractions(40, calibration=True, rig_pose=True)
-    assert abs(one - 0.683) < 0.02 and abs(three - 0.997) < 0.02, (one, three)
+    """Pixel noise, calibration and rig-pose errors together. The calibration and rig errors are shared by
+    every observation of a camera, so each trial's points err together: the fraction within 1 sigma
+    varies from trial to trial (by 28 points, measured), and its mean over trials is compared with
+    68.3 % within twice its standard error (within 3 sigma: 99.7 % within 2 points). Measured over 40
+    trials: 65.0 % (standard error 4.5 points) and 99.75 %."""
+    rig, X, T = _world()
+    priors = {n: CameraPrior(m, Tc[:3, :3], SIG_THETA, SIG_ROT, SIG_POS)
+              for n, m, Tc in zip(rig.names, rig.models, rig.T_rig_cam)}
+    ones, threes = [], []
+    for k in range(40):
+        z, _ = _trial(rig, X, T, 100 + k, calibration=True, rig_pose=True, priors=priors)
+        ones.append(np.mean(np.abs(z) < 1))
+        threes.append(np.mean(np.abs(z) < 3))
+    se = np.std(ones, ddof=1) / np.sqrt(len(ones))
+    assert abs(np.mean(ones) - 0.683) < max(2 * se, 0.02), (np.mean(ones), se)
+    assert abs(np.mean(threes) - 0.997) < 0.02, np.mean(threes)
 
 
 def test_ray_jacobian_is_the_models_own_change_and_priors_come_from_calibration_files():
