@@ -130,6 +130,7 @@ CASES: dict[str, dict] = {
     "session export": {"values": {"OUT": ["exported"]}, "keep": ("-o",), "exists": ["exported"]},
     "session repair": {"values": {"SESSION": ["session-copy"]}, "copy": (f"{DEMO}/session", "session-copy")},
     "reprocess": {"values": {"OUT": ["reprocessed"]}, "exists": ["reprocessed/session/report.html"]},
+    "map": {"values": {"OUT": ["mapped"]}, "exists": ["mapped/session/map/report.html", "mapped/session/map/trajectory.tum"]},
     "catalog add": {"values": {"...": [f"{DEMO}/session", f"{DEMO}/calib/a.json", f"{DEMO}/reprocessed"]}},
     "catalog list": {"values": {"...": []}, "after": "catalog add"},
     "catalog show": {"values": {"...": [f"{DEMO}/session"]}, "after": "catalog add"},
