@@ -2,8 +2,8 @@
 
 For each ``--sets`` count (default 30 and 200) a synthetic session of the vertical-square rig
 walking through a scene is recorded (:func:`panocal.reprocess.synthetic.synthetic_session`, the
-true rig pose of every set in its manifest; ``--kind``: ``loop`` round the textured room for the
-first count, ``corridor`` out and back along a long corridor for the second, by default), then
+true rig pose of every set in its manifest; ``--kind``: ``corridor``, out and back along a long
+corridor, by default, or ``loop`` round the textured room, one per count), then
 mapped by both tools, one after the other in the same run, each in a fresh process (so its peak
 memory is its own):
 
@@ -27,15 +27,17 @@ Against the truth (:func:`panocal.reconstruct.map_output.trajectory_error`): reg
 absolute trajectory error after a rigid alignment (mm and % of the path length; also after a
 similarity alignment for pycolmap, whose scale comes only from the fixed rig baselines), scale
 error of the similarity alignment, and the map's median point error against the true surfaces
-(:func:`panocal.reconstruct.evaluate.ray_surface_error` from the nearest true camera centre):
-panocal's points moved into the scene by the first set's true pose (the map's world frame is its
-first set's rig frame), pycolmap's by the similarity that aligns its path to the truth.
+(:func:`panocal.reconstruct.evaluate.ray_surface_error` from the nearest true camera centre), each
+map's points moved into the scene by the transform that aligns its path to the truth (rigid for
+panocal, similarity for pycolmap); panocal's also by the first set's true pose alone (the map's
+world frame is its first set's rig frame), which adds the path's drift. The growth from the
+smallest to the largest session of one walk: per-set stage, mapping stage, mapping peak memory.
 
 Then the mapping stage's scale curve (``--curve``, default 30 60 100 200): the mapping stage alone
 (:func:`panocal.reconstruct.mapping.build_map`) on the first N sets of the largest session, each in a
 fresh process: wall time, peak memory, landmarks and observations.
 
-    python bench/map.py [--sets 30 200] [--kind loop corridor] [--size 256] [--workers 2]
+    python bench/map.py [--sets 30 200] [--kind corridor] [--size 256] [--workers 2]
                         [--curve 30 60 100 200] [--overlap 5] [--no-colmap] [--keep]
 
 The last line is the headline: the largest session's figures for both tools and the speed ratio.
@@ -45,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -301,14 +304,14 @@ def _colmap_job(spec_path: str) -> dict:
 # ---------------------------------------------------------------------------------------------
 # the main process
 # ---------------------------------------------------------------------------------------------
-def _similarity(p: np.ndarray, q: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """(s, R, t) minimising |q - (s R p + t)|² over point pairs (M, 3) (Umeyama)."""
+def _similarity(p: np.ndarray, q: np.ndarray, scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R, t) minimising |q - (s R p + t)|² over point pairs (M, 3) (Umeyama; s = 1 without ``scale``)."""
     mp, mq = p.mean(0), q.mean(0)
     A, B = p - mp, q - mq
     U, D, Vt = np.linalg.svd(B.T @ A / len(p))
     S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
     R = U @ S @ Vt
-    s = float(np.trace(np.diag(D) @ S) / np.mean(np.sum(A * A, 1)))
+    s = float(np.trace(np.diag(D) @ S) / np.mean(np.sum(A * A, 1))) if scale else 1.0
     return s, R, mq - s * R @ mp
 
 
@@ -325,6 +328,21 @@ def _point_error(scene, X_world: np.ndarray, centres: np.ndarray, n_max: int = 2
     errs = [ray_surface_error(scene, X[i:i + 2000], centres) for i in range(0, len(X), 2000)]
     e = np.concatenate(errs)
     return float(np.median(e[np.isfinite(e)])) if np.isfinite(e).any() else float("nan")
+
+
+def _aligned_point_error(scene, X: np.ndarray, tum: Path, errors_m, set_indices, T_true: np.ndarray,
+                         centres: np.ndarray) -> float:
+    """:func:`_point_error` of panocal's map points (its world frame) moved into the scene by the rigid
+    transform that aligns its trajectory (``tum``: a pose per set compared, in set order; the sets
+    compared are where ``errors_m`` is finite) to the truth: the treatment pycolmap's points get."""
+    from panocal.reconstruct.map_output import read_tum
+
+    _, T_map = read_tum(tum)
+    reg = np.isfinite(np.asarray(errors_m, float))
+    if T_map.shape[0] != reg.sum() or reg.sum() < 3:
+        return float("nan")
+    _, R, t = _similarity(T_map[:, :3, 3], T_true[np.asarray(set_indices)[reg], :3, 3], scale=False)
+    return _point_error(scene, X @ R.T + t, centres)
 
 
 def _prepare_panoramas(session: Path, world, width: int, root: Path) -> tuple[int, int, float]:
@@ -383,7 +401,9 @@ def _run_size(n: int, kind: str, args, tmp: Path) -> dict:
         first = int(pc["set_indices"][0])
         ply = read_ply(Path(sm["folder"]) / "map.ply")
         X = np.stack([ply["x"], ply["y"], ply["z"]], axis=1)
-        pc["point_err_m"] = _point_error(world.scene, transform(T_true[first], X), centres)
+        pc["point_err_first_m"] = _point_error(world.scene, transform(T_true[first], X), centres)
+        pc["point_err_m"] = _aligned_point_error(world.scene, X, Path(sm["folder"]) / "trajectory.tum",
+                                                 tr.get("errors_m", []), pc["set_indices"], T_true, centres)
         pc["registered"], pc["ate_m"], pc["ate_rel"] = sm["registered"], tr.get("ate_rms_m"), tr.get("ate_rel")
         pc["scale_err"], pc["total_s"] = tr.get("scale_error"), pc["t_sets"] + pc["t_map"]
         print(f"[{n} sets] panocal: {pc['registered']} registered, {pc['t_sets']:.0f} + {pc['t_map']:.0f} s",
@@ -433,8 +453,8 @@ def _run_size(n: int, kind: str, args, tmp: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sets", type=int, nargs="+", default=[30, 200])
-    ap.add_argument("--kind", nargs="+", default=["loop", "corridor"], choices=["loop", "corridor"],
-                    help="the walk of each --sets count (the last one repeats)")
+    ap.add_argument("--kind", nargs="+", default=["corridor"], choices=["loop", "corridor"],
+                    help="the walk of each --sets count, in order (the last one repeats; default corridor)")
     ap.add_argument("--size", type=int, default=256, help="image size, px (default 256)")
     ap.add_argument("--supersample", type=int, default=1, help="renderer samples per pixel side (default 1)")
     ap.add_argument("--seed", type=int, default=0)
@@ -465,6 +485,7 @@ def main() -> None:
                           text=True, check=False).stdout.strip()
     tmp = Path(tempfile.mkdtemp(prefix="panocal-bench-map-"))
     t_all = time.perf_counter()
+    load0 = os.getloadavg()[0]
     results = []
     try:
         for i, n in enumerate(args.sets):
@@ -479,14 +500,21 @@ def main() -> None:
                     c = _sub("curve", big["panocal"]["session_out"], n)
                     curve.append(c)
                     print(f"[curve] {n} sets: {c.get('seconds', float('nan')):.1f} s", file=sys.stderr, flush=True)
+        if args.keep:
+            (tmp / "results.json").write_text(json.dumps({"results": results, "curve": curve}, indent=1))
     finally:
         if args.keep:
             print(f"kept {tmp}", file=sys.stderr)
         else:
             shutil.rmtree(tmp, ignore_errors=True)
 
+    load1 = os.getloadavg()[0]
     print(f"bench/map.py at {head}: {args.size} px images (supersample {args.supersample}), {args.workers} workers, "
-          f"pycolmap sequential matcher overlap {args.overlap}, loop detection off; {time.perf_counter() - t_all:.0f} s")
+          f"pycolmap sequential matcher overlap {args.overlap} (SIFT first octave {args.first_octave}), loop detection "
+          f"off; {time.perf_counter() - t_all:.0f} s; load average {load0:.1f} at the start, {load1:.1f} at the end")
+    print("ATE after a rigid alignment; points: median distance to the true surfaces after the trajectory's alignment "
+          "(rigid for panocal, similarity for pycolmap); time: panocal's per-set + mapping stages, pycolmap's "
+          "extraction + matching + mapping")
     print()
     hdr = (f"{'sets':>5s} {'walk':9s} {'path m':>7s} {'tool':24s} {'reg':>7s} {'ATE mm':>8s} {'ATE %':>7s} "
            f"{'scale %':>8s} {'pts mm':>7s} {'time s':>8s} {'peak MB':>8s}")
@@ -514,25 +542,29 @@ def main() -> None:
         n = r["sets"]
         if "error" not in pc:
             sm = pc["summary"]
-            print(f"{n} sets, panocal: per-set stage {pc['t_sets']:.1f} s ({pc['per_set_s']:.2f} s a set on one worker, "
+            print(f"{n} sets {r['kind']}, panocal: per-set stage {pc['t_sets']:.1f} s ({pc['per_set_s']:.2f} s a set on one worker, "
                   f"median; {pc['points_per_set']:.0f} points a set; tree peak {pc['sets_tree_mb']:.0f} MB, a worker "
                   f"{pc['sets_worker_mb']:.0f} MB), mapping stage {pc['t_map']:.1f} s "
                   f"({', '.join(f'{k} {v:.1f}' for k, v in sm['timings_s'].items())}; peak {pc['map_peak_mb']:.0f} MB, "
-                  f"{pc['map_base_mb']:.0f} MB before it); {sm['landmarks']} landmarks, {sm['loops']} loop closure(s)"
+                  f"{pc['map_base_mb']:.0f} MB before it); {sm['landmarks']} landmarks, {sm['loops']} loop closure(s); "
+                  f"points {_fmt(pc.get('point_err_first_m'), '.1f', 1e3)} mm moved by the first set's true pose "
+                  f"instead of the trajectory's alignment"
                   + (f"; failed sets: {pc['failed'][:3]}" if pc["failed"] else ""))
         if cm is not None and "error" not in cm:
             ts = ", ".join(f"{k} {v:.1f}" for k, v in cm["t"].items() if k != "total")
-            print(f"{n} sets, pycolmap: {ts} s; {cm['images']} images, {cm['frames']} frames, {cm['rigs']} rig(s); "
+            print(f"{n} sets {r['kind']}, pycolmap: {ts} s; {cm['images']} images, {cm['frames']} frames, {cm['rigs']} rig(s); "
                   f"{cm['pairs']} image pairs matched, {cm['verified_pairs']} verified; "
                   f"ATE after a similarity {_fmt(cm.get('ate_sim_m'), '.1f', 1e3)} mm; {'; '.join(cm['notes'])}; "
                   f"panoramas {cm['W']} x {cm['H']} prepared in {cm['t_prep']:.1f} s (not counted)")
         elif cm is not None:
-            print(f"{n} sets, pycolmap: {cm['error']}")
+            print(f"{n} sets {r['kind']}, pycolmap: {cm['error']}")
     ok = [r for r in results if "error" not in r.get("panocal", {"error": 1})]
-    if len(ok) >= 2:
-        a, b = ok[0], ok[-1]
+    big_ok = max(ok, key=lambda r: r["sets"], default=None)
+    same = [r for r in ok if big_ok is not None and r["kind"] == big_ok["kind"] and r["sets"] < big_ok["sets"]]
+    if same:
+        a, b = min(same, key=lambda r: r["sets"]), big_ok
         pa, pb = a["panocal"], b["panocal"]
-        print(f"growth {a['sets']} -> {b['sets']} sets ({b['sets'] / a['sets']:.1f}x): per-set stage "
+        print(f"growth {a['sets']} -> {b['sets']} sets of the {b['kind']} ({b['sets'] / a['sets']:.1f}x): per-set stage "
               f"{pb['t_sets'] / pa['t_sets']:.2f}x, mapping stage {pb['t_map'] / pa['t_map']:.2f}x, mapping peak "
               f"memory {pb['map_peak_mb'] / pa['map_peak_mb']:.2f}x ({pa['map_peak_mb']:.0f} -> {pb['map_peak_mb']:.0f} MB; "
               f"above the process's {pa['map_base_mb']:.0f} MB before it: {pa['map_peak_mb'] - pa['map_base_mb']:.0f} -> "
@@ -552,7 +584,7 @@ def main() -> None:
     if not ok:
         print("map: panocal failed on every session")
         return
-    b = ok[-1]
+    b = big_ok
     pb, cb = b["panocal"], b.get("colmap")
     line = (f"map: {b['sets']} sets ({b['kind']}, {b['path_m']:.0f} m): panocal {100 * pb['registered'] / b['sets']:.0f}% "
             f"registered, ATE {_fmt(pb['ate_rel'], '.3f', 100)}% of path ({_fmt(pb['ate_m'], '.0f', 1e3)} mm), scale "
