@@ -74,13 +74,13 @@ def test_frames_queued_before_external_settings_do_not_count(bus, make):
         cam.set_trigger_mode("external")
         settle(cam, dev, Command.EXTERNAL_TRIGGER)
         dev.pulse(2)  # two triggered frames wait in the host queue, with the old exposure
-        deadline = time.monotonic() + 2
+        deadline = time.monotonic() + 10  # generous: on 2 loaded cores the fake's frames can take seconds
         while cam._frames.getSize() < 2 and time.monotonic() < deadline:
             time.sleep(0.005)
         cam.configure(CameraSettings(exposure_us=6_000, gain=300))
         controls_with(dev, Command.AE_MANUAL)
         dev.pulse(3)  # the third new frame shows the new exposure
-        metas = [cam.grab().metadata for _ in range(5)]
+        metas = [cam.grab(timeout_s=10).metadata for _ in range(5)]
     assert [m["exposure_us"] for m in metas] == [8_000, 8_000, 8_000, 8_000, 6_000]
 
 

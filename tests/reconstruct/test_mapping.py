@@ -38,7 +38,7 @@ def loop():
     sets = []
     for s in range(S):
         moved = dataclasses.replace(rig, T_rig_cam=T_true[s] @ rig.T_rig_cam)
-        images = render_rig(world.scene, moved, rng=np.random.default_rng(s), width=SIZE, height=SIZE)
+        images = render_rig(world.scene, moved, rng=np.random.default_rng(s), width=SIZE, height=SIZE, supersample=1)
         sets.append(set_points(reconstruct_set(images, models, poses), s))
     return world, T_true, sets, build_map(sets)
 
