@@ -140,18 +140,24 @@ def _panocal_job(session: str, out: str, workers: int) -> dict:
     failed = [f"set {r.index}: {r.message}" for r in run.results if r.status == "failed"]
     per_set = [r.seconds for r in run.results if r.status == "done"]
     peak.reset()
-    base = _rss()
-    t1 = time.perf_counter()
-    summary = map_session(run)
-    t_map = time.perf_counter() - t1
-    peak.sample()
-    peak.stop()
+    summary, t_map, map_peak_b, base = _measured(peak, lambda: map_session(run))
     return {"t_sets": t_sets, "t_map": t_map, "per_set_s": float(np.median(per_set)) if per_set else None,
             "failed": failed, "sets_tree_mb": sets_tree / 2**20, "sets_worker_mb": sets_child / 2**20,
-            "map_peak_mb": peak.self_b / 2**20, "map_base_mb": base / 2**20, "session_out": str(run.plan.out),
+            "map_peak_mb": map_peak_b / 2**20, "map_base_mb": base / 2**20, "session_out": str(run.plan.out),
             "set_indices": [r.index for r in run.results if r.status in ("done", "skipped")],
             "points_per_set": float(np.median([r.points for r in run.results if r.status == "done"] or [0])),
             "summary": {k: v for k, v in summary.items() if k != "truth"}, "truth": summary.get("truth")}
+
+
+def _measured(peak: "_Peak", fn):
+    """``(fn(), seconds, this process's peak RSS bytes, its RSS before)``; ``peak`` is stopped after."""
+    base = _rss()
+    t = time.perf_counter()
+    out = fn()
+    dt = time.perf_counter() - t
+    peak.sample()
+    peak.stop()
+    return out, dt, peak.self_b, base
 
 
 def _curve_job(session_out: str, n: int) -> dict:
@@ -162,14 +168,8 @@ def _curve_job(session_out: str, n: int) -> dict:
     idx = sorted(int(p.name) for p in (Path(session_out) / "sets").iterdir() if p.name.isdigit()
                  and (p / MAP_POINTS).exists())[:n]
     sets = [load_set_points(set_dir(session_out, i) / MAP_POINTS) for i in idx]
-    peak = _Peak()
-    base = _rss()
-    t = time.perf_counter()
-    result = build_map(sets)
-    dt = time.perf_counter() - t
-    peak.sample()
-    peak.stop()
-    return {"sets": len(sets), "seconds": dt, "peak_mb": peak.self_b / 2**20, "base_mb": base / 2**20,
+    result, dt, peak_b, base = _measured(_Peak(), lambda: build_map(sets))
+    return {"sets": len(sets), "seconds": dt, "peak_mb": peak_b / 2**20, "base_mb": base / 2**20,
             "registered": int(result.registered.sum()), "landmarks": len(result),
             "observations": int(np.sum(result.n_obs)), "set_points": int(sum(len(s) for s in sets)),
             "timings_s": {k: float(v) for k, v in result.timings_s.items()}}
