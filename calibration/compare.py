@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.errors import PanocalError
+from panocal.geometry.poses import kabsch_rotation
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
 from panocal.models import CATADIOPTRIC_MODELS
 from panocal.report import agg_figure, render
@@ -62,14 +63,6 @@ class ProjectionDiff:
                 "n_unseen": int(self.diff_px.size - d.size)}
 
 
-def _kabsch(u: NDArray, v: NDArray) -> NDArray:
-    """(3, 3) rotation R minimising sum |R u_i - v_i|² for unit rays u, v (N, 3)."""
-    H = u.T @ v
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
-    return Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-
-
 def sample_pixels(model, image_size: tuple[int, int], step: float | None = None) -> tuple[NDArray, NDArray, float]:
     """Pixels (N, 2) on a regular grid over the image where ``model`` sees something, their unit
     rays (N, 3) in the model's frame, and the grid step (px; default about 1/60 of the larger side)."""
@@ -110,7 +103,7 @@ def projection_difference(A, B, image_size: tuple[int, int], step: float | None 
     both = np.all(np.isfinite(ray_b), axis=-1)
     if both.sum() < 3:
         raise CompareError("the two calibrations see no common part of the image")
-    R0 = _kabsch(ray_a[both], ray_b[both])
+    R0 = kabsch_rotation(ray_a[both].T @ ray_b[both])
 
     # points far along the rays (at infinity, as mrcal compares): a unit ray's point of a calibration at a
     # relative scale (b = 1) lies inside its mirror, which B would not see

@@ -47,6 +47,7 @@ from panocal.calibration.result import CalibResult, Detection, ViewResult
 from panocal.calibration.start import init_gamma_from_lines, pose_from_rays
 from panocal.errors import ParameterError
 from panocal.geometry import R_from_rotvec, T_from_rt
+from panocal.geometry.poses import skew
 from panocal.models import (
     CameraModel, HyperbolicCamera, ParaboloidCamera, UnifiedCamera, unified_from_hyperbolic,
 )
@@ -393,10 +394,7 @@ class _Fitter:
         vr = p - o
         dist = np.linalg.norm(vr, axis=1)
         v = vr / dist[:, None]
-        D = np.zeros((len(q), 3, 3))
-        D[:, 0, 1], D[:, 0, 2], D[:, 1, 2] = -d[:, 2], d[:, 1], -d[:, 0]
-        D[:, 1, 0], D[:, 2, 0], D[:, 2, 1] = d[:, 2], -d[:, 1], d[:, 0]
-        Gp = D @ ((np.eye(3) - v[:, :, None] * v[:, None, :]) / dist[:, None, None])
+        Gp = skew(d) @ ((np.eye(3) - v[:, :, None] * v[:, None, :]) / dist[:, None, None])
         with np.errstate(invalid="ignore", divide="ignore"):
             pinv = np.linalg.solve(np.swapaxes(Gq, 1, 2) @ Gq + 1e-30 * np.eye(2), np.swapaxes(Gq, 1, 2))  # (N,2,3)
         return self._assemble(x, -pinv @ Gt, -pinv @ Gp, RP)
@@ -406,21 +404,15 @@ class _Fitter:
         n_i = self.n_i
         poses = x[n_i:].reshape(self.n_v, 6)
         view = self.prob.view
-        N = len(view)
         # pose columns: dq/dp dp/dw with dp/dw = -[R P]x J_l(w), and dq/dp for dp/dt = I
         w = poses[:, :3]
         th = np.linalg.norm(w, axis=1)
-        K = np.zeros((self.n_v, 3, 3))
-        K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-        K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+        K = skew(w)
         with np.errstate(divide="ignore", invalid="ignore"):
             c1 = np.where(th > 1e-8, (1 - np.cos(th)) / th**2, 0.5)
             c2 = np.where(th > 1e-8, (th - np.sin(th)) / th**3, 1.0 / 6.0)
         Jl = np.eye(3) + c1[:, None, None] * K + c2[:, None, None] * (K @ K)
-        S = np.zeros((N, 3, 3))
-        S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -RP[:, 2], RP[:, 1], -RP[:, 0]
-        S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = RP[:, 2], -RP[:, 1], RP[:, 0]
-        dp_dw = -S @ Jl[view]
+        dp_dw = -skew(RP) @ Jl[view]
         Jp = np.concatenate([dq_dp @ dp_dw, dq_dp], axis=2)  # (N, 2, 6)
         # a residual replaced by a constant (NaN projection) has no gradient
         bad = ~np.isfinite(self.project(x)).all(axis=1) | ~np.isfinite(Ji).all(axis=(1, 2))

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.errors import RigCheckError, RigLayoutError
-from panocal.geometry.poses import T_from_R_t
+from panocal.geometry.poses import T_from_R_t, kabsch_rotation
 from panocal.io import load_calibration
 from panocal.io.limits import MAX_LENGTH_M
 from panocal.rigs.layout import RigLayout, Tolerances, load_layout
@@ -208,9 +208,7 @@ def _weighted_alignment(C_cal: NDArray, z_cal: NDArray, C_lay: NDArray, w_pos: N
     l_bar = wp @ C_lay
     H = ((C_cal - c_bar) * w_pos[:, None]).T @ (C_lay - l_bar)
     H += (z_cal * w_ax[:, None]).T @ np.tile([0.0, 0.0, 1.0], (len(z_cal), 1))
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
-    R = Vt.T @ D @ U.T
+    R = kabsch_rotation(H)
     return T_from_R_t(R, l_bar - R @ c_bar)
 
 

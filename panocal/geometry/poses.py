@@ -16,8 +16,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from panocal.errors import check_shape
 
-__all__ = ["R_from_rotvec", "T_from_R_t", "T_from_rt", "invert_T", "rot_x", "rot_y", "rot_z", "rotate",
-           "rotvec_from_R", "rt_from_T", "transform"]
+__all__ = ["R_from_rotvec", "T_from_R_t", "T_from_rt", "invert_T", "kabsch_rotation", "rot_x", "rot_y", "rot_z",
+           "rotate", "rotvec_from_R", "rt_from_T", "skew", "transform"]
 
 
 def R_from_rotvec(w: ArrayLike) -> NDArray:
@@ -30,10 +30,21 @@ def R_from_rotvec(w: ArrayLike) -> NDArray:
     with np.errstate(divide="ignore", invalid="ignore"):
         a = np.where(small, 1.0 - th2 / 6.0 + th2 * th2 / 120.0, np.sin(th) / th)
         b = np.where(small, 0.5 - th2 / 24.0 + th2 * th2 / 720.0, (1.0 - np.cos(th)) / th2)
-    K = np.zeros(w.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    K = skew(w)
     return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def skew(v: ArrayLike) -> NDArray:
+    """(..., 3, 3) the cross-product matrices [v]x of vectors ``v`` (..., 3): ``skew(v) @ u = v x u``.
+
+    >>> skew([1.0, 2.0, 3.0]) @ np.array([0.0, 0.0, 1.0])
+    array([ 2., -1.,  0.])
+    """
+    v = np.asarray(v, dtype=float)
+    K = np.zeros(v.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return K
 
 
 def rotvec_from_R(R: ArrayLike) -> NDArray:
@@ -107,6 +118,18 @@ def invert_T(T: ArrayLike) -> NDArray:
     T = check_shape(T, "...,4,4", "T")
     Rt = np.swapaxes(T[..., :3, :3], -1, -2)
     return T_from_R_t(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
+
+
+def kabsch_rotation(H: ArrayLike) -> NDArray:
+    """(3, 3) the rotation R minimising sum_i w_i |R u_i - v_i|², from ``H = sum_i w_i u_i v_iᵀ`` (3, 3)
+    (Kabsch: R = V diag(1, 1, d) Uᵀ for H = U S Vᵀ, d = sign det(V Uᵀ), never a reflection).
+
+    >>> bool(np.allclose(kabsch_rotation(np.eye(3)), np.eye(3)))
+    True
+    """
+    U, _, Vt = np.linalg.svd(check_shape(H, "3,3", "H"))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
+    return Vt.T @ D @ U.T
 
 
 def transform(T_a_b: ArrayLike, p_b: ArrayLike) -> NDArray:

@@ -19,30 +19,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.geometry.poses import invert_T, transform
-from panocal.reconstruct.colmap import R_COLMAP_RIG, sphere_size
+from panocal.reconstruct.colmap import R_COLMAP_RIG, add_rig_cameras, colmap_from_rig, rigid3d
 from panocal.reconstruct.map_uncertainty import landmark_covariances
 
 __all__ = ["adjust", "landmark_residuals_px"]
 
 
-def _rigid(T: NDArray):
-    """A (4, 4) pose as a ``pycolmap.Rigid3d``."""
-    import pycolmap  # heavy: pycolmap, only for mapping
-
-    return pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(T[:3, :3], float)), np.asarray(T[:3, 3], float))
-
-
 def _matrix(rigid) -> NDArray:
     T = np.eye(4)
     T[:3, :4] = np.asarray(rigid.matrix())
-    return T
-
-
-def _colmap_from_rig(C0: NDArray) -> NDArray:
-    """(4, 4) the reference camera's COLMAP frame from the rig frame: x_c = R (x - C0)."""
-    T = np.eye(4)
-    T[:3, :3] = R_COLMAP_RIG
-    T[:3, 3] = -R_COLMAP_RIG @ np.asarray(C0, float)
     return T
 
 
@@ -197,7 +182,7 @@ def _cameras(sets) -> tuple[list[str], NDArray, list[NDArray]]:
     cameras' global indices)`` (a set may lack a camera)."""
     names, centres, maps = [], [], []
     for sp in sets:
-        own = list(getattr(sp, "names", None) or [str(k) for k in range(len(sp.centres))])
+        own = list(sp.names) or [str(k) for k in range(len(sp.centres))]
         idx = []
         for k, n in enumerate(own):
             if n not in names:
@@ -210,7 +195,7 @@ def _cameras(sets) -> tuple[list[str], NDArray, list[NDArray]]:
 
 def _read_back(rec, T: NDArray, X_lm: NDArray, frame_of: dict, point_of: dict, centres: NDArray) -> None:
     """The adjusted poses and points from the pycolmap model into ``T`` and ``X_lm`` (in place)."""
-    C_inv = invert_T(_colmap_from_rig(centres[0]))
+    C_inv = invert_T(colmap_from_rig(centres[0]))
     for s, fid in frame_of.items():
         # rig_from_world = colmap_from_rig @ T_rig_world  ->  T_world_rig = (C^-1 rig_from_world)^-1
         T[s] = invert_T(C_inv @ _matrix(rec.frame(fid).rig_from_world))
@@ -225,20 +210,9 @@ def _reconstruction(T, registered, X_lm, in_ba, obs_lm, obs_set, obs_cam, obs_ra
     import pycolmap  # heavy: pycolmap, only for mapping
 
     rec = pycolmap.Reconstruction()
-    Wp, Hp = sphere_size(W)
     N = len(centres)
-    cams = []
-    for k in range(N):
-        cam = pycolmap.Camera.create_from_model_name(k + 1, "EQUIRECTANGULAR", 1.0, Wp, Hp)
-        rec.add_camera(cam)
-        cams.append(cam)
-    rig = pycolmap.Rig(rig_id=1)
-    rig.add_ref_sensor(cams[0].sensor_id)
-    for k in range(1, N):  # x_ck = x_c0 + R (C_0 - C_k): the sensors differ by their centres
-        rig.add_sensor(cams[k].sensor_id, pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)),
-                                                           R_COLMAP_RIG @ (centres[0] - centres[k])))
-    rec.add_rig(rig)
-    C = _colmap_from_rig(centres[0])
+    cams = add_rig_cameras(rec, centres, W)
+    C = colmap_from_rig(centres[0])
     frame_of = {}
     sel = in_ba[obs_lm]
     o_lm, o_set, o_cam, o_ray = obs_lm[sel], obs_set[sel], obs_cam[sel], obs_ray[sel]
@@ -253,7 +227,7 @@ def _reconstruction(T, registered, X_lm, in_ba, obs_lm, obs_set, obs_cam, obs_ra
         frame = pycolmap.Frame(frame_id=fid, rig_id=1)
         for k in range(N):
             frame.add_data_id(pycolmap.data_t(cams[k].sensor_id, next_image + k))
-        frame.rig_from_world = _rigid(C @ invert_T(T[s]))
+        frame.rig_from_world = rigid3d(C @ invert_T(T[s]))
         rec.add_frame(frame)
         for k in range(N):
             rows = order[key[order] == s * N + k]

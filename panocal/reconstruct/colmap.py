@@ -45,7 +45,7 @@ from panocal.reconstruct.pipeline import PointCloud
 from panocal.rigs.layout import Tolerances
 
 __all__ = ["to_pycolmap", "R_COLMAP_RIG", "sphere_size", "sphere_rays", "sphere_panorama", "reprojection_errors",
-           "write_model"]
+           "write_model", "add_rig_cameras", "colmap_from_rig", "rigid3d"]
 
 #: Rotation from the rig frame to every camera's COLMAP frame.
 R_COLMAP_RIG = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
@@ -95,9 +95,37 @@ def sphere_panorama(image: NDArray, model, R_rig_cam: NDArray | None, width: int
     return out
 
 
-def _cam_from_world(C: NDArray) -> "pycolmap.Rigid3d":
-    """x_c = R (X - C): a camera centred on C (3,) m, rig frame, axes R_COLMAP_RIG."""
-    return pycolmap.Rigid3d(pycolmap.Rotation3d(R_COLMAP_RIG), -R_COLMAP_RIG @ np.asarray(C, float))
+def colmap_from_rig(C: NDArray) -> NDArray:
+    """(4, 4) x_c = R (X - C): the frame of a camera centred on C (3,) m, rig frame, axes R_COLMAP_RIG."""
+    T = np.eye(4)
+    T[:3, :3] = R_COLMAP_RIG
+    T[:3, 3] = -R_COLMAP_RIG @ np.asarray(C, float)
+    return T
+
+
+def rigid3d(T: NDArray) -> "pycolmap.Rigid3d":
+    """A (4, 4) pose as a ``pycolmap.Rigid3d``."""
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(T[:3, :3], float)), np.asarray(T[:3, 3], float))
+
+
+def add_rig_cameras(rec: "pycolmap.Reconstruction", centres: NDArray, pano_width: int) -> list:
+    """Add to ``rec`` one equirectangular camera per rig camera (W x W/2, :func:`sphere_size`;
+    camera ids 1..N) and one rig (id 1) of them, the first the reference sensor, each other offset by
+    its centre (``centres`` (N, 3), rig frame, m: the panoramas are derotated); returns the cameras."""
+    W, H = sphere_size(pano_width)
+    C = np.asarray(centres, float)
+    cams = []
+    for k in range(len(C)):
+        cam = pycolmap.Camera.create_from_model_name(k + 1, "EQUIRECTANGULAR", 1.0, W, H)
+        rec.add_camera(cam)
+        cams.append(cam)
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(cams[0].sensor_id)
+    for k in range(1, len(cams)):  # x_ck = x_c0 + R (C_0 - C_k): the sensors differ by their centres
+        rig.add_sensor(cams[k].sensor_id, pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)),
+                                                           R_COLMAP_RIG @ (C[0] - C[k])))
+    rec.add_rig(rig)
+    return cams
 
 
 def to_pycolmap(cloud: PointCloud) -> "pycolmap.Reconstruction":
@@ -105,23 +133,12 @@ def to_pycolmap(cloud: PointCloud) -> "pycolmap.Reconstruction":
     one frame, one equirectangular camera and image per camera (W x W/2, :func:`sphere_size`),
     the points with their tracks, colours and reprojection errors (px)."""
     rec = pycolmap.Reconstruction()
-    W, H = sphere_size(cloud.pano_width)
-    cams = []
-    for k in range(len(cloud.names)):
-        cam = pycolmap.Camera.create_from_model_name(k + 1, "EQUIRECTANGULAR", 1.0, W, H)
-        rec.add_camera(cam)
-        cams.append(cam)
     C = np.asarray(cloud.centres, float)
-    rig = pycolmap.Rig(rig_id=1)
-    rig.add_ref_sensor(cams[0].sensor_id)
-    for k in range(1, len(cams)):  # x_ck = x_c0 + R (C_0 - C_k): the sensors differ by their centres
-        rig.add_sensor(cams[k].sensor_id, pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)),
-                                                           R_COLMAP_RIG @ (C[0] - C[k])))
-    rec.add_rig(rig)
+    cams = add_rig_cameras(rec, C, cloud.pano_width)
     frame = pycolmap.Frame(frame_id=1, rig_id=1)
     for k, cam in enumerate(cams):
         frame.add_data_id(pycolmap.data_t(cam.sensor_id, k + 1))
-    frame.rig_from_world = _cam_from_world(C[0])
+    frame.rig_from_world = rigid3d(colmap_from_rig(C[0]))
     rec.add_frame(frame)
     image_points, observations = [], []
     for k, name in enumerate(cloud.names):

@@ -31,6 +31,7 @@ from panocal.geometry.poses import rotvec_from_R
 from panocal.io.atomic import atomic_write_text
 from panocal.io.names import output_path
 from panocal.reconstruct.export import write_ply
+from panocal.reconstruct.mapping import rigid_fit
 from panocal.report import agg_figure, figure_tag, html_page, table_html
 
 __all__ = ["write_tum", "read_tum", "trajectory_error", "write_map"]
@@ -81,17 +82,6 @@ def read_tum(path) -> tuple[NDArray, NDArray]:
     return np.array(times), np.array(poses).reshape(-1, 4, 4)
 
 
-def _umeyama(src: NDArray, dst: NDArray, scale: bool) -> tuple[float, NDArray, NDArray]:
-    """``(s, R, t)`` minimising |dst - (s R src + t)|² over (M, 3) point pairs."""
-    ms, md = src.mean(axis=0), dst.mean(axis=0)
-    A, B = src - ms, dst - md
-    U, D, Vt = np.linalg.svd(B.T @ A / len(src))
-    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    R = U @ S @ Vt
-    s = float(np.trace(np.diag(D) @ S) / np.mean(np.sum(A * A, axis=1))) if scale else 1.0
-    return s, R, md - s * R @ ms
-
-
 def trajectory_error(T_est: NDArray, T_true: NDArray) -> dict:
     """The error of a path (S, 4, 4) against the truth (S, 4, 4), over the sets finite in both.
 
@@ -104,9 +94,12 @@ def trajectory_error(T_est: NDArray, T_true: NDArray) -> dict:
     if ok.sum() < 3:
         return out
     p, q = T_est[ok, :3, 3], T_true[ok, :3, 3]
-    _, R, t = _umeyama(p, q, scale=False)
+    T = rigid_fit(p, q)  # the best rigid alignment q = R p + t (Umeyama without scale)
+    R, t = T[:3, :3], T[:3, 3]
     e = np.linalg.norm(p @ R.T + t - q, axis=1)
-    s, _, _ = _umeyama(p, q, scale=True)
+    # the best similarity alignment shares R; its scale is s = sum b . R a / sum |a|² about the means
+    A, B = p - p.mean(axis=0), q - q.mean(axis=0)
+    s = float(np.sum(B * (A @ R.T)) / np.sum(A * A))
     dR = np.einsum("sji,sjk->sik", T_true[ok, :3, :3], R @ T_est[ok, :3, :3])
     ang = np.degrees(np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)))
     path = float(np.sum(np.linalg.norm(np.diff(T_true[ok, :3, 3], axis=0), axis=1)))

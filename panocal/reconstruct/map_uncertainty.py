@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from panocal.geometry.poses import skew
 from panocal.models.chain import THETA
 
 __all__ = ["CameraPrior", "camera_prior", "ray_jacobian", "landmark_covariances"]
@@ -110,13 +111,6 @@ def _basis(r: NDArray) -> NDArray:
     return np.stack([b1, b2], axis=2)
 
 
-def _skew(v: NDArray) -> NDArray:
-    K = np.zeros(v.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return K
-
-
 def landmark_covariances(X: NDArray, T_world_rig: NDArray, obs_lm: NDArray, obs_set: NDArray, obs_cam: NDArray,
                          obs_ray: NDArray, centres: NDArray, pano_width: int, sigma_px: float, *,
                          adjusted: NDArray, fix: int, priors=None) -> NDArray:
@@ -143,7 +137,7 @@ def landmark_covariances(X: NDArray, T_world_rig: NDArray, obs_lm: NDArray, obs_
     P = (np.eye(3) - u[:, :, None] * u[:, None, :]) / dist[:, None, None]
     BtP = s_px * np.einsum("oai,oij->oaj", np.swapaxes(B, 1, 2), P)  # (O, 2, 3): de/dX_rig
     J_X = np.einsum("oaj,okj->oak", BtP, R_s)                  # de/dX = BtP R_s^T ... (R_s^T)_jk = R_s[k, j]
-    J_T = np.concatenate([BtP @ _skew(X_rig), -BtP], axis=2)   # (O, 2, 6): right perturbation of T_world_rig
+    J_T = np.concatenate([BtP @ skew(X_rig), -BtP], axis=2)   # (O, 2, 6): right perturbation of T_world_rig
     sets = np.unique(obs_set)
     free = [s for s in sets if s != fix]
     col = {s: i for i, s in enumerate(free)}
@@ -175,11 +169,11 @@ def landmark_covariances(X: NDArray, T_world_rig: NDArray, obs_lm: NDArray, obs_
     pl_o, ps_o, M_o, ph_o = pl[order], ps[order], M[order], ph[order]
     starts = np.flatnonzero(np.r_[True, np.diff(pl_o) != 0]) if len(pl_o) else np.zeros(0, int)
     ends = np.r_[starts[1:], len(pl_o)]
-    for a, b in zip(starts, ends):                              # S -= sum_L H_TL H_LL^-1 H_LT
-        cols = np.concatenate([np.arange(6 * col[s], 6 * col[s] + 6) for s in ps_o[a:b]])
-        Ml = M_o[a:b].reshape(-1, 3)
-        Hl = ph_o[a:b].reshape(-1, 3)
-        S[np.ix_(cols, cols)] -= Ml @ Hl.T
+    # per adjusted landmark: its poses' columns and its stacked H_TL H_LL^-1 (6k, 3)
+    groups = [(int(pl_o[a]), np.concatenate([np.arange(6 * col[s], 6 * col[s] + 6) for s in ps_o[a:b]]),
+               M_o[a:b].reshape(-1, 3)) for a, b in zip(starts, ends)]
+    for (_, cols, Ml), a, b in zip(groups, starts, ends):       # S -= sum_L H_TL H_LL^-1 H_LT
+        S[np.ix_(cols, cols)] -= Ml @ ph_o[a:b].reshape(-1, 3).T
     try:
         Sinv = np.linalg.inv(S) if nT else np.zeros((0, 0))
     except np.linalg.LinAlgError:
@@ -187,10 +181,7 @@ def landmark_covariances(X: NDArray, T_world_rig: NDArray, obs_lm: NDArray, obs_
     sig2 = float(sigma_px) ** 2
     cov = np.array(Hinv) * sig2
     # the poses' share: H_LL^-1 H_LT S^-1 H_TL H_LL^-1, per adjusted landmark
-    for a, b in zip(starts, ends):
-        lm = pl_o[a]
-        cols = np.concatenate([np.arange(6 * col[s], 6 * col[s] + 6) for s in ps_o[a:b]])
-        Ml = M_o[a:b].reshape(-1, 3)                           # (6k, 3) = H_TL H_LL^-1 stacked
+    for lm, cols, Ml in groups:
         cov[lm] += sig2 * Ml.T @ Sinv[np.ix_(cols, cols)] @ Ml
     # a landmark of one set (not adjusted): its set's pose uncertainty moves it rigidly
     single_obs = ~adjusted[obs_lm] & is_free
@@ -203,16 +194,14 @@ def landmark_covariances(X: NDArray, T_world_rig: NDArray, obs_lm: NDArray, obs_
             s = int(obs_set[o])
             c = 6 * col[s]
             R = T_world_rig[s, :3, :3]
-            G = np.concatenate([-R @ _skew(X_rig[o]), R], axis=1)  # dX/dξ_s (world), X = T_s exp(ξ) X_rig
+            G = np.concatenate([-R @ skew(X_rig[o]), R], axis=1)  # dX/dξ_s (world), X = T_s exp(ξ) X_rig
             cov[lm] += G @ Sigma_T[c:c + 6, c:c + 6] @ G.T
     if priors:
-        cov += _consider(priors, J_X, J_T, obs_lm, obs_set, obs_cam, obs_ray, BtP, s_px, Hinv, Sinv, col, adjusted,
-                         starts, ends, pl_o, ps_o, M_o, L, is_free)
+        cov += _consider(priors, J_X, J_T, obs_lm, obs_set, obs_cam, obs_ray, BtP, s_px, Hinv, Sinv, col, groups, L)
     return cov
 
 
-def _consider(priors, J_X, J_T, obs_lm, obs_set, obs_cam, obs_ray, BtP, s_px, Hinv, Sinv, col, adjusted, starts, ends,
-              pl_o, ps_o, M_o, L, is_free) -> NDArray:
+def _consider(priors, J_X, J_T, obs_lm, obs_set, obs_cam, obs_ray, BtP, s_px, Hinv, Sinv, col, groups, L) -> NDArray:
     """The calibrations' and the rig poses' share of every landmark's covariance (consider parameters)."""
     cov = np.zeros((L, 3, 3))
     Bt = np.swapaxes(_basis(obs_ray), 1, 2)                     # (O, 2, 3)
@@ -224,7 +213,7 @@ def _consider(priors, J_X, J_T, obs_lm, obs_set, obs_cam, obs_ray, BtP, s_px, Hi
         names, Jr = ray_jacobian(prior, obs_ray[sel])           # (o, 3, K)
         cols = [-s_px * np.einsum("oaj,ojk->oak", Bt[sel], Jr)]  # de/dθ = -(W/2pi) B^T dr/dθ
         sig = [np.array([prior.sigma_theta[n] for n in names])]
-        cols.append(s_px * np.einsum("oaj,ojk->oak", Bt[sel], _skew(obs_ray[sel])))  # the camera turned in the rig
+        cols.append(s_px * np.einsum("oaj,ojk->oak", Bt[sel], skew(obs_ray[sel])))  # the camera turned in the rig
         sig.append(np.asarray(prior.sigma_rot_rad, float))
         cols.append(-BtP[sel])                                  # its centre moved in the rig
         sig.append(np.asarray(prior.sigma_pos_m, float))
@@ -245,15 +234,11 @@ def _consider(priors, J_X, J_T, obs_lm, obs_set, obs_cam, obs_ray, BtP, s_px, Hi
                 g_T[6 * ci:6 * ci + 6] += np.einsum("oai,oak->ik", J_T[sel][m], Jk[m])
         # δT = S^-1 (-g_T + sum_L H_TL H_LL^-1 g_L); δL = H_LL^-1 (-g_L - H_LT δT)
         rhs = -g_T.copy()
-        for a, b in zip(starts, ends):
-            lm = pl_o[a]
-            rc = np.concatenate([np.arange(6 * col[s], 6 * col[s] + 6) for s in ps_o[a:b]])
-            rhs[rc] += M_o[a:b].reshape(-1, 3) @ g_L[lm]
+        for lm, rc, Ml in groups:
+            rhs[rc] += Ml @ g_L[lm]
         dT = Sinv @ rhs if nT else np.zeros((0, K))
         dL = -np.einsum("lij,ljk->lik", Hinv, g_L)
-        for a, b in zip(starts, ends):
-            lm = pl_o[a]
-            rc = np.concatenate([np.arange(6 * col[s], 6 * col[s] + 6) for s in ps_o[a:b]])
-            dL[lm] -= M_o[a:b].reshape(-1, 3).T @ dT[rc]
+        for lm, rc, Ml in groups:
+            dL[lm] -= Ml.T @ dT[rc]
         cov += np.einsum("lik,k,ljk->lij", dL, sk**2, dL)
     return cov

@@ -39,10 +39,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.errors import PanocalError, ParameterError
-from panocal.geometry.poses import transform
+from panocal.geometry.poses import kabsch_rotation, transform
 from panocal.io.atomic import atomic_write_bytes
 from panocal.io.names import UnsafeNameError, check_name
-from panocal.reconstruct.bundle import adjust
 
 __all__ = ["MapOptions", "SetPoints", "PairRegistration", "MapResult", "MappingError", "set_points",
            "match_descriptors", "rigid_fit", "register_pair", "build_map", "save_set_points", "load_set_points"]
@@ -136,28 +135,14 @@ def _unit_rows(a: NDArray) -> NDArray:
 
 
 def set_points(cloud, set_id: int, time_s: float = float("nan")) -> SetPoints:
-    """The mapper's view of a :class:`~panocal.reconstruct.pipeline.PointCloud`: each point with the
-    mean of its observations' descriptors (L2-normalised) and its observations' rays."""
-    kp = cloud.tracks.kp  # (P, N)
-    P, N = kp.shape
-    desc = getattr(cloud, "descriptors", None)
-    if desc is None:
-        acc = np.zeros((P, 128), np.float64)
-        for c in range(N):
-            sel = np.flatnonzero(kp[:, c] >= 0)
-            if len(sel):
-                acc[sel] += _unit_rows(np.asarray(cloud.features[c].desc[kp[sel, c]], np.float64))
-        desc = _unit_rows(acc)
-    obs_p, obs_c, obs_r = [], [], []
-    for c in range(N):
-        sel = np.flatnonzero(kp[:, c] >= 0)
-        obs_p.append(sel)
-        obs_c.append(np.full(len(sel), c))
-        obs_r.append(_unit_rows(np.asarray(cloud.features[c].rays[kp[sel, c]], float)) if len(sel) else np.zeros((0, 3)))
+    """The mapper's view of a :class:`~panocal.reconstruct.pipeline.PointCloud`: its points with
+    their descriptors (``PointCloud.descriptors``) and their observations' unit rays
+    (``PointCloud.observations()``)."""
+    obs = cloud.observations()
     return SetPoints(int(set_id), np.asarray(cloud.X, float), np.asarray(cloud.sigma_m, float),
-                     np.asarray(desc, np.float32), np.asarray(cloud.colour, np.uint8), np.concatenate(obs_p),
-                     np.concatenate(obs_c), np.concatenate(obs_r), np.asarray(cloud.centres, float),
-                     int(cloud.pano_width), float(time_s), tuple(cloud.names))
+                     np.asarray(cloud.descriptors, np.float32), np.asarray(cloud.colour, np.uint8),
+                     np.asarray(obs.point, int), np.asarray(obs.camera, int), _unit_rows(np.asarray(obs.ray, float)),
+                     np.asarray(cloud.centres, float), int(cloud.pano_width), float(time_s), tuple(cloud.names))
 
 
 def match_descriptors(da: NDArray, db: NDArray, ratio: float = 0.8) -> tuple[NDArray, NDArray]:
@@ -184,10 +169,7 @@ def rigid_fit(X_b: NDArray, X_a: NDArray, w: NDArray | None = None) -> NDArray:
     w = np.ones(len(X_a)) if w is None else np.asarray(w, float)
     w = w / w.sum()
     ma, mb = w @ X_a, w @ X_b
-    H = ((X_b - mb) * w[:, None]).T @ (X_a - ma)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
-    R = Vt.T @ D @ U.T
+    R = kabsch_rotation(((X_b - mb) * w[:, None]).T @ (X_a - ma))
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, ma - R @ mb
     return T
@@ -381,6 +363,10 @@ def build_map(sets: Sequence[SetPoints], options: MapOptions = MapOptions(), *, 
     """Map a moving rig's reconstructed sets (in session order) into one model; see the module.
     ``priors``: camera name -> :class:`~panocal.reconstruct.map_uncertainty.CameraPrior`, so that the
     points' uncertainty includes the calibrations' and the rig poses' (else pixel noise and poses)."""
+    # heavy: the bundle adjustment brings pycolmap and the COLMAP model code, which the per-set job
+    # (it only writes set points, through this module) must not pay for at every worker's start
+    from panocal.reconstruct.bundle import adjust
+
     if len(sets) < 2:
         raise MappingError(f"map: {len(sets)} set(s) with points; a map needs two or more")
     t = {}

@@ -37,7 +37,7 @@ from panocal.calibration.boards import (  # noqa: F401  (re-exported: the boards
     INK_ALBEDO, PAPER_ALBEDO, Board, CharucoBoard, Checkerboard, _check_count,
 )
 from panocal.errors import ParameterError, check_shape
-from panocal.geometry.poses import T_from_R_t, transform
+from panocal.geometry.poses import T_from_R_t, skew, transform
 from panocal.synth.render import ImageEffects, Shader, render_mirror_image
 
 __all__ = [
@@ -322,9 +322,7 @@ def render_board_view(model, board: Board, T_mirror_board: ArrayLike, width: int
 # ---------------------------------------------------------------------------------------------
 def _axis_angle(axis: NDArray, angle: NDArray) -> NDArray:
     """(B, 3, 3) rotations by ``angle`` (B,) rad about unit ``axis`` (B, 3) (Rodrigues)."""
-    K = np.zeros(axis.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -axis[..., 2], axis[..., 1], -axis[..., 0]
-    K = K - np.swapaxes(K, -1, -2)
+    K = skew(axis)
     s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
     return np.eye(3) + s * K + (1.0 - c) * (K @ K)
 
