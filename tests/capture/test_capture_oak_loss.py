@@ -70,7 +70,9 @@ def test_settings_in_external_mode_are_checked_on_triggered_frames(bus, make):
 
 def test_frames_queued_before_external_settings_do_not_count(bus, make):
     dev = bus.devices[ID_A]
-    with make(settle_frames=3) as cam:
+    # the host queue holds all five frames: with the default 4 the oldest was dropped whenever the
+    # fake made all five before the first grab (CI on 2 loaded cores), and the fifth grab timed out
+    with make(settle_frames=3, queue_size=8) as cam:
         cam.set_trigger_mode("external")
         settle(cam, dev, Command.EXTERNAL_TRIGGER)
         dev.pulse(2)  # two triggered frames wait in the host queue, with the old exposure
