@@ -39,6 +39,8 @@ def add_reprocess_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise-px", type=float, default=0.5, help="panorama noise for the uncertainties (px)")
     parser.add_argument("--min-views", type=int, default=3, help="cameras a point needs (default 3)")
     parser.add_argument("--features", type=int, default=4000, help="SIFT features per panorama (default 4000)")
+    parser.add_argument("--detect-scale", type=float, default=0.7, metavar="S",
+                        help="SIFT detects on the panoramas scaled by S, in (0, 1] (default 0.7; 1: full size)")
     parser.add_argument("--pano-width", type=int, default=None, help="panorama width, px (default: the mirror's)")
     parser.add_argument("--no-panoramas", action="store_true", help="do not write the panoramas")
     parser.add_argument("--no-verify", action="store_true", help="skip the checksum pass over each session first")
@@ -49,6 +51,9 @@ def add_reprocess_arguments(parser: argparse.ArgumentParser) -> None:
                          help="sets within this distance are tried as loop closures (m, default 1.5)")
     mapping.add_argument("--window", type=int, default=3, metavar="N",
                          help="sets back a set may register to when its predecessor does not (default 3)")
+    mapping.add_argument("--refine-rig", action="store_true",
+                         help="also refine the rig's camera poses in the adjustment, held to the rig calibration's "
+                              "1-sigmas (default: the rig as calibrated)")
 
 
 def _check_reprocess_numbers(args: argparse.Namespace) -> None:
@@ -58,6 +63,7 @@ def _check_reprocess_numbers(args: argparse.Namespace) -> None:
     checks = [("--noise-px", args.noise_px, lambda v: check_number(v, low=0, low_open=True, high=100, unit="px")),
               ("--min-views", args.min_views, lambda v: check_int(v, low=2, high=64)),
               ("--features", args.features, lambda v: check_int(v, low=1, high=1_000_000)),
+              ("--detect-scale", args.detect_scale, lambda v: check_number(v, low=0, low_open=True, high=1)),
               ("--pano-width", args.pano_width, lambda v: check_int(v, low=16, high=MAX_IMAGE_SIDE, unit="px")),
               ("--workers", args.workers, lambda v: check_int(v, low=1, high=1024)),
               ("--loop-radius", args.loop_radius, lambda v: check_number(v, low=0, low_open=True, high=1000, unit="m")),
@@ -86,6 +92,7 @@ def run_reprocess(args: argparse.Namespace) -> int:
     if not sessions:
         raise PanocalError("no session given: pass one or more session folders (panocal capture writes them)")
     options = ReprocessOptions(noise_px=args.noise_px, min_views=args.min_views, n_features=args.features,
+                               detect_scale=args.detect_scale,
                                pano_width=args.pano_width, accept_derotation=args.accept_derotation,
                                panoramas=not args.no_panoramas)
     failures: list[str] = []
@@ -132,7 +139,7 @@ def _map(runs, args: argparse.Namespace, console, out) -> list[str]:
     from panocal.reprocess.session_map import map_session
 
     options = MapOptions(bundle=not args.no_bundle, loop_radius_m=args.loop_radius, window=args.window,
-                         noise_px=args.noise_px)
+                         noise_px=args.noise_px, refine_rig=args.refine_rig)
     failed = []
     for run in runs:
         try:

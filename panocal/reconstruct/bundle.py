@@ -18,6 +18,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from panocal.errors import ParameterError
 from panocal.geometry.poses import invert_T, transform
 from panocal.reconstruct.colmap import R_COLMAP_RIG, add_rig_cameras, colmap_from_rig, rigid3d
 from panocal.reconstruct.map_uncertainty import landmark_covariances
@@ -103,14 +104,19 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
     use = registered[obs_set]
     obs_lm, obs_set, obs_cam, obs_ray = obs_lm[use], obs_set[use], obs_cam[use], obs_ray[use]
     W = sets[0].pano_width
+    rig_prior = _rig_prior(options, priors, names, centres) if options.bundle else None
+    rays_calibrated = obs_ray
     rec = None
     inlier = np.ones(len(obs_lm), bool)
+    # the landmarks adjusted: those of two or more sets; all of them when the rig is refined (a set's
+    # own landmarks are what sees the rig's geometry best)
+    in_adjustment = n_sets >= (1 if rig_prior is not None else 2)
     if options.bundle and (n_sets >= 2).any():
-        rec, frame_of, point_of, obs_key = _reconstruction(T, registered, X_lm, n_sets >= 2, obs_lm, obs_set, obs_cam,
+        rec, frame_of, point_of, obs_key = _reconstruction(T, registered, X_lm, in_adjustment, obs_lm, obs_set, obs_cam,
                                                            obs_ray, centres, W)
         ba = pycolmap.BundleAdjustmentOptions()
         ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
-        ba.refine_sensor_from_rig = False
+        ba.refine_sensor_from_rig = rig_prior is not None
         ba.refine_rig_from_world = True
         ba.refine_points3D = True
         ba.print_summary = False
@@ -120,8 +126,12 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
         for image_id in rec.reg_image_ids():
             config.add_image(image_id)
         config.set_constant_rig_from_world_pose(frame_of[fix])
-        pycolmap.create_default_bundle_adjuster(ba, config, rec).solve()
+        if rig_prior is not None:
+            rig_prior.hold(rec, config)
+        _solve(ba, config, rec, rig_prior)
         _read_back(rec, T, X_lm, frame_of, point_of, centres)
+        if rig_prior is not None:
+            centres, obs_ray = _refined(rec, rig_prior, obs_cam, rays_calibrated)
         # outliers out (their landmark keeps its other observations), then plain least squares
         res = landmark_residuals_px(X_lm[obs_lm], T, obs_set, obs_cam, obs_ray, centres, W)
         in_ba = obs_key[:, 0] >= 0
@@ -132,10 +142,12 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
                 rec.delete_observation(int(obs_key[o, 0]), int(obs_key[o, 1]))
                 inlier[o] = False
         ba.ceres.loss_function_type = pycolmap.LossFunctionType.TRIVIAL
-        pycolmap.create_default_bundle_adjuster(ba, config, rec).solve()
+        _solve(ba, config, rec, rig_prior)
         _read_back(rec, T, X_lm, frame_of, point_of, centres)
+        if rig_prior is not None:
+            centres, obs_ray = _refined(rec, rig_prior, obs_cam, rays_calibrated)
     # the landmarks of one set follow their set's (adjusted) pose
-    single = np.flatnonzero(n_sets == 1)
+    single = np.flatnonzero((n_sets == 1) & ~(in_adjustment & (rec is not None)))
     if len(single):
         first = np.full(L, -1)
         first[label[::-1]] = np.arange(len(label))[::-1]
@@ -147,7 +159,7 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
     n_obs = np.bincount(obs_lm[inlier], minlength=L)
     rms = np.sqrt(np.bincount(obs_lm[inlier], weights=res[inlier] ** 2, minlength=L) / np.maximum(n_obs, 1))
     # the covariance (map_uncertainty) at the plain solution, the pixel noise from its residuals
-    adjusted = (n_sets >= 2) if rec is not None else np.zeros(L, bool)
+    adjusted = in_adjustment if rec is not None else np.zeros(L, bool)
     n_par = 3 * int(seen.sum()) + 6 * max(int(registered.sum()) - 1, 0)
     sigma_res = float(np.sqrt(np.sum(res[inlier] ** 2) / max(2 * int(inlier.sum()) - n_par, 1)))
     sigma_px = float(options.noise_px) if options.noise_px is not None else sigma_res
@@ -167,14 +179,72 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
     sigma = np.sqrt(np.trace(cov, axis1=1, axis2=2))
     keep = seen
     remap = np.cumsum(keep) - 1
+    rig_stats = _rig_stats(rig_prior, centres, rec, names) if rig_prior is not None and rec is not None else None
     stats = {"observations": int(len(obs_lm)), "outlier_observations": int((~inlier).sum()),
-             "adjusted_landmarks": int((n_sets >= 2).sum()), "sigma_px": sigma_px, "residual_sigma_px": sigma_res,
+             "adjusted_landmarks": int(adjusted.sum()), "sigma_px": sigma_px, "residual_sigma_px": sigma_res,
              "median_residual_px": float(np.median(res[inlier])) if inlier.any() else float("nan"),
-             "uncertainty": "pixel noise, set poses" + (", calibrations and rig poses" if cam_priors else "")}
+             "uncertainty": "pixel noise, set poses" + (", calibrations and rig poses" if cam_priors else ""),
+             "rig": rig_stats or {"refined": False}}
     return {"T_world_rig": T, "X": X_lm[keep], "colour": colour[keep], "n_sets": n_sets[keep], "n_obs": n_obs[keep],
             "rms_px": rms[keep], "cov": cov[keep], "sigma_m": sigma[keep],
             "landmark_of": np.where(keep[label], remap[label], -1), "names": names, "centres": centres,
             "reconstruction": rec, "stats": stats}
+
+
+def _rig_prior(options, priors, names, centres):
+    """The :class:`~panocal.reconstruct.rig_prior.RigPrior` when ``options.refine_rig``, else None."""
+    if not options.refine_rig:
+        return None
+    missing = [n for n in names if not priors or priors.get(n) is None]
+    if missing:
+        raise ParameterError(f"map: refining the rig needs every camera's calibration (its rig pose's 1-sigmas); "
+                             f"none for {', '.join(missing)}")
+    from panocal.reconstruct.rig_prior import RigPrior, rig_sigmas  # heavy: pyceres, only when refining the rig
+
+    sig_rot, sig_pos = rig_sigmas([priors[n] for n in names])
+    if not (sig_rot[1:] > 0).any() and not (sig_pos[1:] > 0).any():
+        raise ParameterError("map: refining the rig needs its calibration's 1-sigmas (rig.sigma_rotation_deg, "
+                             "rig.sigma_position_mm); the calibrations have none, and without them nothing holds "
+                             "the map's scale")
+    return RigPrior(centres, sig_rot, sig_pos)
+
+
+def _solve(ba, config, rec, rig_prior) -> None:
+    """One Ceres solve of the model: pycolmap's own adjuster, with the rig's prior when it is refined."""
+    import pycolmap  # heavy: pycolmap, only for mapping
+
+    if rig_prior is None:
+        pycolmap.create_default_bundle_adjuster(ba, config, rec).solve()
+        return
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, rec)
+    rig_prior.add_to(adjuster, rec)
+    adjuster.solve()
+
+
+def _refined(rec, rig_prior, obs_cam: NDArray, rays: NDArray) -> tuple[NDArray, NDArray]:
+    """The refined rig: the cameras' centres (N, 3) and the observations' rays (O, 3) turned by it."""
+    from panocal.reconstruct.rig_prior import read_rig  # heavy: pyceres, only when refining the rig
+
+    centres, D = read_rig(rec, rig_prior.centres)
+    return centres, np.einsum("oij,oj->oi", D[obs_cam], rays)
+
+
+def _rig_stats(rig_prior, centres: NDArray, rec, names: list[str]) -> dict:
+    """What the refinement moved, per camera: rotation (deg, rig axes), centre (mm) and both in 1-sigmas."""
+    from panocal.reconstruct.rig_prior import read_rig  # heavy: pyceres, only when refining the rig
+
+    _, D = read_rig(rec, rig_prior.centres)
+    rot = np.array([[D[k, 2, 1] - D[k, 1, 2], D[k, 0, 2] - D[k, 2, 0], D[k, 1, 0] - D[k, 0, 1]] for k in range(len(D))]) / 2
+    shift = centres - rig_prior.centres
+    cams = {}
+    for k, n in enumerate(names):
+        if not k or not rig_prior.free[k]:
+            continue
+        z = np.concatenate([rot[k] / np.maximum(rig_prior.sigma_rot[k], 1e-12),
+                            shift[k] / np.maximum(rig_prior.sigma_pos[k], 1e-12)])
+        cams[n] = {"rotation_deg": np.degrees(rot[k]).round(5).tolist(), "centre_mm": (1e3 * shift[k]).round(4).tolist(),
+                   "largest_in_sigmas": round(float(np.abs(z).max()), 3)}
+    return {"refined": True, "reference": names[0], "cameras": cams}
 
 
 def _cameras(sets) -> tuple[list[str], NDArray, list[NDArray]]:

@@ -178,8 +178,16 @@ def write_map(out, result, *, times_s: NDArray | None = None, T_true: NDArray | 
         numbers += (f". Against the truth: trajectory error {1e3 * err['ate_rms_m']:.1f} mm rms "
                     f"({100 * err['ate_rel']:.3f} % of the path), max {1e3 * err['ate_max_m']:.1f} mm, rotation "
                     f"{err['rot_rms_deg']:.3f} deg rms, scale error {100 * err['scale_error']:.3f} %")
-    page = html_page(f"panocal map: {title}", [
-        ("Summary", f"<p>{_esc(numbers)}.</p>"),
+    sections = [("Summary", f"<p>{_esc(numbers)}.</p>")]
+    rig = result.stats.get("rig") or {}
+    if rig.get("refined"):
+        rig_rows = [[name, ", ".join(f"{v:+.4f}" for v in c["rotation_deg"]), ", ".join(f"{v:+.3f}" for v in c["centre_mm"]),
+                     f"{c['largest_in_sigmas']:.2f}"] for name, c in rig["cameras"].items()]
+        sections.append(("Rig", f"<p>Refined in the adjustment, held to the rig calibration's 1-sigmas; each camera's "
+                                f"change relative to {_esc(rig['reference'])}, the reference.</p>"
+                         + table_html(["camera", "rotation (deg, rig x, y, z)", "centre (mm, rig x, y, z)",
+                                       "largest change in 1-sigmas"], rig_rows)))
+    page = html_page(f"panocal map: {title}", sections + [
         ("Path", figure_tag("trajectory.png", "The map from above: the points in their colours, the mapped path "
                             "(blue) and, where known, the true path aligned to it (red, dashed); loop closures dotted "
                             "green.")),

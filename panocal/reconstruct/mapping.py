@@ -65,6 +65,10 @@ class MapOptions:
         uncertainty; None estimates it from the adjustment's residuals (which also hold whatever the
         calibrations get wrong: give the detector's noise when the calibrations' own uncertainty is
         propagated, as ``panocal map`` does with ``--noise-px``).
+    refine_rig : also refine the rig's internal geometry (every camera's pose relative to the first)
+        in the bundle adjustment, held to the rig calibration's 1-sigmas
+        (:mod:`panocal.reconstruct.rig_prior`); needs the calibrations. Off: the rig is held as
+        calibrated.
     """
 
     ratio: float = 0.8
@@ -76,6 +80,7 @@ class MapOptions:
     bundle: bool = True
     loss_px: float = 1.0
     noise_px: float | None = None
+    refine_rig: bool = False
 
     def __post_init__(self):
         for name in ("ratio", "loop_radius_m", "floor_m", "loss_px", "noise_px"):

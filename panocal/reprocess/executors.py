@@ -56,7 +56,7 @@ from typing import Any
 from panocal.errors import PanocalError
 
 __all__ = ["Executor", "InlineExecutor", "ProcessExecutor", "DaskExecutor", "make_executor", "ExecutorError",
-           "EXECUTORS", "worker_setup", "die_with_parent"]
+           "EXECUTORS", "worker_setup", "in_worker", "die_with_parent"]
 
 EXECUTORS = ("inline", "process", "dask", "dask://HOST:PORT")
 Outcome = tuple[Any, Any, "str | None"]
@@ -83,6 +83,12 @@ def worker_setup() -> None:
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     except (ImportError, AttributeError):
         pass
+
+
+def in_worker() -> bool:
+    """Whether this process is an executor's worker (:func:`worker_setup` ran): a set's work then runs
+    on one thread, the workers being the parallelism."""
+    return _SET_UP
 
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>

@@ -34,10 +34,11 @@ def _world():
     return rig, X, T
 
 
-def _trial(rig, Xw, T_true, seed, *, calibration: bool, rig_pose: bool, priors, errors=None, noise_px=SIG_PX):
+def _trial(rig, Xw, T_true, seed, *, calibration: bool, rig_pose: bool, priors, errors=None, noise_px=SIG_PX,
+           refine_rig=False):
     """One map from rays the truth gives through this trial's wrong calibrations and rig, with noise;
     ``errors``: (per camera a theta change (10,), rotation changes (N, 3) rad, centre changes (N, 3) m)
-    instead of draws."""
+    instead of draws; ``refine_rig``: the adjustment refines the rig (MapOptions.refine_rig)."""
     rng = np.random.default_rng(seed)
     C, N = rig.T_rig_cam[:, :3, 3], len(rig)
     if errors is None:
@@ -80,7 +81,7 @@ def _trial(rig, Xw, T_true, seed, *, calibration: bool, rig_pose: bool, priors, 
     offsets = np.concatenate([[0], np.cumsum([len(sp) for sp, _ in sets])])
     _, label = np.unique(np.concatenate([k for _, k in sets]), return_inverse=True)   # landmarks by the truth
     T0 = invert_T(T_true[0]) @ T_true
-    a = adjust([sp for sp, _ in sets], T0, np.ones(S, bool), label, offsets, MapOptions(noise_px=max(noise_px, 1e-9)),
+    a = adjust([sp for sp, _ in sets], T0, np.ones(S, bool), label, offsets, MapOptions(noise_px=max(noise_px, 1e-9), refine_rig=refine_rig),
                fix=0, priors=priors)
     truth = np.concatenate([k for _, k in sets])
     lm = a["landmark_of"]

@@ -74,3 +74,36 @@ def test_bad_mapping_options_are_one_line(tmp_path):
     p = _panocal("map", tmp_path, "-o", tmp_path / "out", "--loop-radius", "-1", cwd=tmp_path)
     assert p.returncode == 1 and p.stderr.strip().startswith("panocal: --loop-radius")
     assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_refine_rig_holds_the_rig_to_its_calibrations_sigmas(mapped, tmp_path):
+    """``--refine-rig`` with calibrations that carry the rig calibration's 1-sigmas: the rig's cameras
+    stay within 3 sigma of their (here exact) calibration and the path within its truth; without
+    1-sigmas it is one line naming the missing 1-sigmas."""
+    root, session, p = mapped
+    assert p.returncode == 0, p.stderr
+    calibs = []
+    for f in sorted((Path(session) / "calib").glob("*.json")):
+        d = json.loads(f.read_text())
+        d["rig"].update(sigma_rotation_deg=[0.02, 0.02, 0.02], sigma_position_mm=[1.0, 1.0, 1.0])
+        calibs.append(tmp_path / f.name)
+        calibs[-1].write_text(json.dumps(d))
+    q = _panocal("map", "--calib", *calibs, session, "-o", tmp_path / "out", "--executor", "inline", "--refine-rig",
+                 cwd=tmp_path)
+    assert q.returncode == 0, q.stderr
+    summary = json.loads((tmp_path / "out" / "walk" / "map" / "summary.json").read_text())
+    rig = summary["stats"]["rig"]
+    assert rig["refined"] and rig["reference"] == "a" and set(rig["cameras"]) == {"b", "c", "d"}
+    assert all(c["largest_in_sigmas"] < 3 for c in rig["cameras"].values()), rig
+    assert summary["options"]["refine_rig"] is True
+    assert summary["truth"]["ate_rel"] < 0.002 and summary["truth"]["scale_error"] < 0.005
+    r = _panocal("map", session, "-o", root / "out", "--executor", "inline", "--refine-rig", cwd=root)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if "refining the rig" in ln]
+    assert len(lines) == 1 and "nothing holds the map's scale" in lines[0], r.stderr
+
+
+def test_bad_detect_scale_is_one_line(tmp_path):
+    p = _panocal("map", tmp_path, "-o", tmp_path / "out", "--detect-scale", "1.5", cwd=tmp_path)
+    assert p.returncode == 1 and p.stderr.strip().startswith("panocal: --detect-scale")
+    assert len(p.stderr.strip().splitlines()) == 1

@@ -114,6 +114,24 @@ def test_rerun_skips_finished_sets_and_reruns_changed_ones(env):
     assert [r.status for r in redo.results] == ["done"] * N_SETS and _digests(redo) == _digests(changed)
 
 
+def _in_worker(_):
+    from panocal.reprocess.executors import in_worker
+
+    return in_worker()
+
+
+def test_a_pool_worker_knows_it_is_one_and_runs_its_set_on_one_thread():
+    """Each worker runs a set's cameras on one thread (the workers are the parallelism); this process,
+    the inline executor's, keeps one thread per camera."""
+    from panocal.reprocess.executors import in_worker
+
+    with make_executor("process", workers=1) as ex:
+        assert [r for _, r, _ in ex.run(_in_worker, [0, 1])] == [True, True]
+    with make_executor("inline") as ex:
+        assert [r for _, r, _ in ex.run(_in_worker, [0])] == [False]
+    assert not in_worker()
+
+
 def test_process_pool_gives_identical_results_and_reruns_a_killed_workers_set(env):
     ex = make_executor("process", workers=2)
     try:
