@@ -51,6 +51,9 @@ def add_reprocess_arguments(parser: argparse.ArgumentParser) -> None:
                          help="sets within this distance are tried as loop closures (m, default 1.5)")
     mapping.add_argument("--window", type=int, default=3, metavar="N",
                          help="sets back a set may register to when its predecessor does not (default 3)")
+    mapping.add_argument("--links", type=int, default=5, metavar="N",
+                         help="earlier sets each set's points are matched to, for landmarks through several sets "
+                              "(default 5; 1: the chain link only)")
     mapping.add_argument("--refine-rig", action="store_true",
                          help="also refine the rig's camera poses in the adjustment, held to the rig calibration's "
                               "1-sigmas (default: the rig as calibrated)")
@@ -67,7 +70,8 @@ def _check_reprocess_numbers(args: argparse.Namespace) -> None:
               ("--pano-width", args.pano_width, lambda v: check_int(v, low=16, high=MAX_IMAGE_SIDE, unit="px")),
               ("--workers", args.workers, lambda v: check_int(v, low=1, high=1024)),
               ("--loop-radius", args.loop_radius, lambda v: check_number(v, low=0, low_open=True, high=1000, unit="m")),
-              ("--window", args.window, lambda v: check_int(v, low=1, high=1000))]
+              ("--window", args.window, lambda v: check_int(v, low=1, high=1000)),
+              ("--links", args.links, lambda v: check_int(v, low=1, high=1000))]
     for flag, value, check in checks:
         if value is not None:
             try:
@@ -139,7 +143,7 @@ def _map(runs, args: argparse.Namespace, console, out) -> list[str]:
     from panocal.reprocess.session_map import map_session
 
     options = MapOptions(bundle=not args.no_bundle, loop_radius_m=args.loop_radius, window=args.window,
-                         noise_px=args.noise_px, refine_rig=args.refine_rig)
+                         links=args.links, noise_px=args.noise_px, refine_rig=args.refine_rig)
     failed = []
     for run in runs:
         try:

@@ -122,6 +122,9 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
         ba.print_summary = False
         ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
         ba.ceres.loss_function_scale = float(options.loss_px)
+        # Ceres' own default; pycolmap's 0 ran the robust round to its 100 iterations for the last 3e-6
+        # of the cost (200-set corridor: 101 iterations, 13.2 s -> 32, 4.9 s, the same poses to 0.4 mm)
+        ba.ceres.solver_options.function_tolerance = 1e-6
         config = pycolmap.BundleAdjustmentConfig()
         for image_id in rec.reg_image_ids():
             config.add_image(image_id)

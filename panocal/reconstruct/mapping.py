@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.errors import PanocalError, ParameterError
-from panocal.geometry.poses import kabsch_rotation, transform
+from panocal.geometry.poses import invert_T, kabsch_rotation, transform
 from panocal.io.atomic import atomic_write_bytes
 from panocal.io.names import UnsafeNameError, check_name
 
@@ -55,6 +55,8 @@ class MapOptions:
     ----------
     ratio : Lowe's ratio test on point descriptors.
     window : how many sets back a set may register to when its predecessor does not.
+    links : how many earlier sets each set's points are also matched to (started from the chained
+        poses), so that landmarks run through several sets; 1: its chain link only.
     min_inliers : matches a registration needs within 3 sigma.
     loop_radius_m : sets within this distance (chained positions) are tried as loop closures.
     max_loops_per_set : loop-closure candidates tried per set, nearest first.
@@ -73,6 +75,7 @@ class MapOptions:
 
     ratio: float = 0.8
     window: int = 3
+    links: int = 5
     min_inliers: int = 12
     loop_radius_m: float = 1.5
     max_loops_per_set: int = 2
@@ -91,7 +94,7 @@ class MapOptions:
                 raise ParameterError(f"map: {name} must be a positive number, got {v!r}")
         if not 0 < self.ratio <= 1:
             raise ParameterError(f"map: ratio must be in (0, 1], got {self.ratio}")
-        for name in ("window", "min_inliers", "max_loops_per_set"):
+        for name in ("window", "links", "min_inliers", "max_loops_per_set"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= (0 if name == "max_loops_per_set" else 1)):
                 raise ParameterError(f"map: {name} must be a positive integer, got {v!r}")
@@ -312,6 +315,22 @@ def _chain(sets: Sequence[SetPoints], options: MapOptions, progress) -> tuple[ND
     return T, pairs
 
 
+def _links(sets, T, options: MapOptions, done: set) -> list[PairRegistration]:
+    """Each registered set matched to its ``links`` nearest earlier registered sets besides its chain
+    link, each fit started from the chained poses (no RANSAC)."""
+    ok = np.isfinite(T[:, 0, 0])
+    found = []
+    for s in np.flatnonzero(ok):
+        for a in range(max(s - options.links, 0), s):
+            if not ok[a] or (a, s) in done:
+                continue
+            reg = register_pair(sets[a], sets[s], options, T0=invert_T(T[a]) @ T[s])
+            if reg is not None:
+                reg.a, reg.b = int(a), int(s)
+                found.append(reg)
+    return found
+
+
 def _loops(sets, T, options: MapOptions, done: set) -> list[PairRegistration]:
     """Loop closures: pairs more than ``window`` apart whose chained positions are close."""
     ok = np.flatnonzero(np.isfinite(T[:, 0, 0]))
@@ -379,10 +398,14 @@ def build_map(sets: Sequence[SetPoints], options: MapOptions = MapOptions(), *, 
     T, pairs = _chain(sets, options, progress)
     t["register"] = time.perf_counter() - t0
     ts = time.perf_counter()
-    loops = _loops(sets, T, options, {(p.a, p.b) for p in pairs}) if options.max_loops_per_set else []
+    chained = {(p.a, p.b) for p in pairs}
+    links = _links(sets, T, options, chained) if options.links > 1 else []
+    t["links"] = time.perf_counter() - ts
+    ts = time.perf_counter()
+    loops = _loops(sets, T, options, chained | {(p.a, p.b) for p in links}) if options.max_loops_per_set else []
     t["loops"] = time.perf_counter() - ts
     ts = time.perf_counter()
-    all_pairs = pairs + loops
+    all_pairs = pairs + links + loops
     registered = np.isfinite(T[:, 0, 0])
     label, offsets = _landmarks(sets, all_pairs)
     a = adjust(sets, T, registered, label, offsets, options, fix=0, priors=priors)
@@ -392,6 +415,7 @@ def build_map(sets: Sequence[SetPoints], options: MapOptions = MapOptions(), *, 
                        a["n_sets"], a["n_obs"], a["rms_px"], a["sigma_m"], all_pairs, [(p.a, p.b) for p in loops],
                        a["reconstruction"], t, a["cov"], dict(a["stats"]), a["landmark_of"], offsets)
     result.stats.update({"sets": len(sets), "registered": int(registered.sum()), "sequential": len(pairs),
+                         "links": len(links),
                          "loop_closures": len(loops), "landmarks": len(result)})
     return result
 

@@ -74,6 +74,20 @@ def test_loop_closure_and_the_bundle_adjustment_remove_the_chains_drift(loop):
     assert np.allclose(plain.T_world_rig, T_chain, equal_nan=True) and plain.reconstruction is None
 
 
+def test_links_to_earlier_sets_make_landmarks_run_through_several_sets(loop):
+    """Each set is matched to its five predecessors, not only its chain link: more landmarks of three
+    and more sets, and a better path (loop closures off: on this small loop they link every set anyway)."""
+    _, T_true, sets, _ = loop
+    linked = build_map(sets, MapOptions(max_loops_per_set=0))
+    chain_only = build_map(sets, MapOptions(links=1, max_loops_per_set=0))
+    assert linked.stats["links"] > 0 and chain_only.stats["links"] == 0
+    many, few = (linked.n_sets >= 3).sum(), (chain_only.n_sets >= 3).sum()
+    e_linked, e_chain = (trajectory_error(r.T_world_rig, T_true)["ate_rms_m"] for r in (linked, chain_only))
+    assert many > 1.25 * few and e_linked < 0.9 * e_chain, (many, few, e_linked, e_chain)   # measured 234 vs 166, 1.25 vs 1.67 mm
+    with pytest.raises(Exception, match="links must be a positive integer"):
+        MapOptions(links=0)
+
+
 def test_outputs_round_trip_and_name_the_truths_error(loop, tmp_path):
     _, T_true, _, m = loop
     summary = write_map(tmp_path / "map", m, T_true=T_true, title="loop")

@@ -103,7 +103,8 @@ def test_refine_rig_holds_the_rig_to_its_calibrations_sigmas(mapped, tmp_path):
     assert len(lines) == 1 and "nothing holds the map's scale" in lines[0], r.stderr
 
 
-def test_bad_detect_scale_is_one_line(tmp_path):
-    p = _panocal("map", tmp_path, "-o", tmp_path / "out", "--detect-scale", "1.5", cwd=tmp_path)
-    assert p.returncode == 1 and p.stderr.strip().startswith("panocal: --detect-scale")
-    assert len(p.stderr.strip().splitlines()) == 1
+@pytest.mark.parametrize("flag, value", [("--detect-scale", "1.5"), ("--links", "0")])
+def test_bad_feature_and_link_options_are_one_line_before_any_work(tmp_path, flag, value):
+    p = _panocal("map", tmp_path, "-o", tmp_path / "out", flag, value, cwd=tmp_path)
+    assert p.returncode == 1 and p.stderr.strip().startswith(f"panocal: {flag}")
+    assert len(p.stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
