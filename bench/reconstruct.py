@@ -8,7 +8,8 @@ runs, in the same process one after the other (each repeated, the fastest kept):
   issue 17: ``MatchOptions(detect_scale=1)``, ``threads=1``);
 * the same with the cameras in parallel threads;
 * SIFT on the panoramas area-averaged to a fraction of their width (0.5, 0.6, 0.7, 0.75), with
-  and without threads; **after** is the default (0.7, threads);
+  and without threads; **after** is the default (SIFT on about 1,350 px of width:
+  ``detect_scale_for``, 0.7 of a 640 px image's panorama and 0.6 of a 1280 px one; threads);
 * fewer features (``n_features``), and SIFT with two layers per octave instead of three;
 * SIFT on the raw mirror images, keypoints mapped to rig rays (``model.unproject``, rotated by
   ``T_rig_cam``), the same epipolar matching;
@@ -42,7 +43,7 @@ from panocal.reconstruct.pipeline import PointCloud, reconstruct_set
 from panocal.synth.scene import make_world
 
 BEFORE = "before: full panorama, 1 thread"
-AFTER = "after: 0.7 width, threads (default)"
+AFTER = "after: default scale, threads"
 
 
 def _pipeline_variants(quick: bool):
@@ -52,7 +53,7 @@ def _pipeline_variants(quick: bool):
          "0.7 width, 1 thread": (MatchOptions(detect_scale=0.7), 1),
          AFTER: (MatchOptions(), None)}
     if not quick:
-        v.update({f"{s} width, threads": (MatchOptions(detect_scale=s), None) for s in (0.5, 0.6, 0.75)})
+        v.update({f"{s} width, threads": (MatchOptions(detect_scale=s), None) for s in (0.5, 0.6, 0.7, 0.75)})
         v["full panorama, 2000 features, threads"] = (MatchOptions(detect_scale=1.0, n_features=2000), None)
     return v
 
@@ -214,7 +215,7 @@ def main():
         (tb, cb, pb, eb), (ta, ca, pa, ea) = r[BEFORE], r[AFTER]
         parts.append(f"{s} px {ta:.2f} s vs {tb:.2f} s ({tb / ta:.2f}x), {ca:.1%} vs {cb:.1%} correct, "
                      f"{pa} vs {pb} points, {ea:.1f} vs {eb:.1f} mm")
-    print("headline: one set of four images, after (SIFT at 0.7 panorama width, cameras in threads) vs before: "
+    print("headline: one set of four images, after (SIFT at the default scale, cameras in threads) vs before: "
           + "; ".join(parts))
 
 

@@ -39,8 +39,9 @@ def add_reprocess_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise-px", type=float, default=0.5, help="panorama noise for the uncertainties (px)")
     parser.add_argument("--min-views", type=int, default=3, help="cameras a point needs (default 3)")
     parser.add_argument("--features", type=int, default=4000, help="SIFT features per panorama (default 4000)")
-    parser.add_argument("--detect-scale", type=float, default=0.7, metavar="S",
-                        help="SIFT detects on the panoramas scaled by S, in (0, 1] (default 0.7; 1: full size)")
+    parser.add_argument("--detect-scale", type=float, default=None, metavar="S",
+                        help="SIFT detects on the panoramas scaled by S, in (0, 1] (default: by the panorama's "
+                             "width, to about 1350 px within 0.6 to 1; 1: full size)")
     parser.add_argument("--pano-width", type=int, default=None, help="panorama width, px (default: the mirror's)")
     parser.add_argument("--no-panoramas", action="store_true", help="do not write the panoramas")
     parser.add_argument("--no-verify", action="store_true", help="skip the checksum pass over each session first")

@@ -5,9 +5,10 @@ parallel-axis epipolar constraint, made consistent across all cameras, pruned by
    by the rig check's ``R_rig_cam``), all with the same width, so that a vertical pair sees a
    point in the same column.
 2. SIFT features (OpenCV) on each panorama, resized (area average) to ``detect_scale`` of its width
-   first: OpenCV's SIFT doubles its input, so its first octave costs 3/4 of the pyramid; on the
-   panorama at 0.7 x its width SIFT does about half the work and, on the synthetic rig scene, keeps
-   the fraction of correct points and their error (``bench/reconstruct.py``). Keypoints are given
+   first: OpenCV's SIFT doubles its input, so its first octave costs 3/4 of the pyramid. By default
+   SIFT sees about 1,350 px of width (:func:`detect_scale_for`: 0.7 of a 1936 px panorama, 0.6 of a
+   3864 px one, all of a smaller one), which on the synthetic rig scene keeps the fraction of correct
+   points and their error (``bench/reconstruct.py``) for half the work or less. Keypoints are given
    back in full-panorama pixels; each becomes a ray in the rig frame.
 3. For every camera pair, candidates must lie on each other's epipolar plane (the plane through
    both centres and the ray; for a vertical pair, the same azimuth) within ``epi_tol_px`` and
@@ -46,8 +47,10 @@ class MatchOptions:
     ----------
     n_features : SIFT features per panorama (0: all).
     detect_scale : SIFT runs on the panorama resized to this fraction of its width and height, in
-        (0, 1]; 1 is the full panorama (the path before issue 17, about twice the work). The
-        keypoints, rays and the tolerances below stay in full-panorama pixels.
+        (0, 1]; 1 is the full panorama (the path before issue 17). None (the default):
+        :func:`detect_scale_for` the panorama's width, so that SIFT sees about
+        :data:`DETECT_WIDTH_PX`. The keypoints, rays and the tolerances below stay in full-panorama
+        pixels.
     ratio : Lowe's ratio test threshold.
     epi_tol_px : largest distance of a match from its epipolar plane, panorama px.
     max_residual_px : largest triangulation residual of an observation, panorama px.
@@ -63,12 +66,29 @@ class MatchOptions:
     max_residual_px: float = 1.0
     min_depth_m: float = 0.2
     min_views: int = 3
-    detect_scale: float = 0.7
+    detect_scale: float | None = None
 
     def __post_init__(self):
         v = self.detect_scale
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v <= 1):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v <= 1)):
             raise ParameterError(f"match options: detect_scale must be a number in (0, 1], got {v!r}")
+
+
+#: the panorama width (px) SIFT detects on by default. Measured by bench/reconstruct.py on the
+#: synthetic room: detecting at about 1,350 px or more kept the full panorama's fraction of correct
+#: points (1936 px panoramas at 0.7: 93.8 % vs 93.6 %; 3864 px at 0.6: 99.4 % vs 98.5 %), and below it
+#: the fraction fell (776 px at 0.7: 65.9 % vs 70.6 %; 1936 px at 0.6: 93.0 %).
+DETECT_WIDTH_PX = 1350
+#: the smallest default detection scale (at 0.5 the points fell by a fifth at 3864 px)
+MIN_DETECT_SCALE = 0.6
+
+
+def detect_scale_for(width: int, scale: float | None = None) -> float:
+    """The detection scale for a panorama ``width`` px wide: ``scale`` when given, else
+    :data:`DETECT_WIDTH_PX` / ``width`` within [:data:`MIN_DETECT_SCALE`, 1]."""
+    if scale is not None:
+        return float(scale)
+    return float(min(1.0, max(MIN_DETECT_SCALE, DETECT_WIDTH_PX / max(int(width), 1))))
 
 
 @dataclass(eq=False)

@@ -18,7 +18,7 @@ import os
 import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -27,7 +27,8 @@ from numpy.typing import NDArray
 from panocal.errors import PanocalError, ParameterError
 from panocal.geometry.uncertainty import expected_error, triangulation_covariance
 from panocal.panorama import PanoramaSpec, default_width, get_unwarper
-from panocal.reconstruct.matching import MatchOptions, Tracks, build_tracks, panorama_features, point_descriptors
+from panocal.reconstruct.matching import (MatchOptions, Tracks, build_tracks, detect_scale_for, panorama_features,
+                                          point_descriptors)
 
 __all__ = ["PointCloud", "Observations", "reconstruct_set", "EmptyReconstructionError", "views_shortfall",
            "empty_reason", "require_points"]
@@ -204,6 +205,8 @@ def reconstruct_set(images: Mapping[str, NDArray], models: Mapping[str, object],
     if threads is None:
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         threads = max(1, min(len(names), cpus))
+
+    options = replace(options, detect_scale=detect_scale_for(W, options.detect_scale))
 
     def detect(k):
         return panorama_features(panos[k], U[k], options.n_features, valid=U[k].mask,

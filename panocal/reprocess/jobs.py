@@ -71,7 +71,8 @@ class ReprocessOptions:
     noise_px : panorama-pixel noise assumed for the per-point 1-sigma, px.
     min_views : cameras a point needs.
     n_features : SIFT features per panorama (0: all).
-    detect_scale : SIFT detects on the panoramas scaled by this, in (0, 1] (MatchOptions.detect_scale).
+    detect_scale : SIFT detects on the panoramas scaled by this, in (0, 1]; None: by their width
+        (MatchOptions.detect_scale).
     pano_width : panorama width, px (None: the mirror's rim circumference).
     accept_derotation : let tilts within the derotation bound pass the rig check.
     panoramas : write the panoramas (PNG) beside the points.
@@ -80,7 +81,7 @@ class ReprocessOptions:
     noise_px: float = 0.5
     min_views: int = 3
     n_features: int = 4000
-    detect_scale: float = 0.7
+    detect_scale: float | None = None
     pano_width: int | None = None
     accept_derotation: bool = False
     panoramas: bool = True
@@ -92,7 +93,8 @@ class ReprocessOptions:
             raise PanocalError(f"reprocess options: min_views must be >= 2, got {self.min_views!r}")
         if int(self.n_features) < 0:
             raise PanocalError(f"reprocess options: n_features must be >= 0, got {self.n_features!r}")
-        if not (isinstance(self.detect_scale, (int, float)) and 0 < self.detect_scale <= 1):
+        if self.detect_scale is not None and not (isinstance(self.detect_scale, (int, float))
+                                                  and 0 < self.detect_scale <= 1):
             raise PanocalError(f"reprocess options: detect_scale must be in (0, 1], got {self.detect_scale!r}")
         if self.pano_width is not None and int(self.pano_width) < 16:
             raise PanocalError(f"reprocess options: pano_width must be >= 16 px, got {self.pano_width!r}")
@@ -383,7 +385,7 @@ def _run(job: SetJob, d: Path, t0: float) -> SetResult:
     images = {n: cs.frames[n].image for n in names}
     pc = reconstruct_set(images, {n: calibs[n].model for n in names}, poses, width=opts.pano_width,
                          options=MatchOptions(n_features=int(opts.n_features), min_views=int(opts.min_views),
-                                              detect_scale=float(opts.detect_scale)),
+                                              detect_scale=opts.detect_scale),
                          sigma_px=float(opts.noise_px), keep_panoramas=opts.panoramas,
                          threads=1 if in_worker() else None)  # a pool's workers are its parallelism
     require_points(pc, int(opts.min_views))

@@ -27,7 +27,7 @@ def _rig(world):
 def clouds(world):
     models, poses = _rig(world)
     old = reconstruct_set(world.images, models, poses, options=MatchOptions(detect_scale=1.0), threads=1)
-    new = reconstruct_set(world.images, models, poses)
+    new = reconstruct_set(world.images, models, poses, options=MatchOptions(detect_scale=0.7))
     return old, new
 
 
@@ -43,7 +43,7 @@ def test_the_faster_detection_keeps_the_old_paths_correctness(world, clouds):
     e_new = np.median(surface_error(world.scene, new)[ok_new])
     print(f"old: {len(old)} points {ok_old.mean():.1%} correct, {1e3 * e_old:.1f} mm, {old.timings_s}\n"
           f"new: {len(new)} points {ok_new.mean():.1%} correct, {1e3 * e_new:.1f} mm, {new.timings_s}")
-    assert new.tracks.stats["detect_scale"] < 1 and old.tracks.stats["detect_scale"] == 1
+    assert new.tracks.stats["detect_scale"] == 0.7 and old.tracks.stats["detect_scale"] == 1
     assert ok_new.mean() >= ok_old.mean() - 0.02
     assert e_new <= 1.15 * e_old
     assert len(new) >= 0.7 * len(old) and len(new) >= 150
@@ -105,11 +105,28 @@ def test_cameras_in_parallel_give_the_same_cloud_as_one_at_a_time(world, clouds)
     _, one = clouds
     models, poses = _rig(world)
     seen = []
-    two = reconstruct_set(world.images, models, poses, threads=2, progress=lambda *a: seen.append(a))
-    ref = reconstruct_set(world.images, models, poses, threads=1)
+    opts = MatchOptions(detect_scale=0.7)
+    two = reconstruct_set(world.images, models, poses, options=opts, threads=2, progress=lambda *a: seen.append(a))
+    ref = reconstruct_set(world.images, models, poses, options=opts, threads=1)
     assert [s[1] for s in seen if s[0] == "features"] == [1, 2, 3, 4]
     for pc in (two, one):
         assert np.array_equal(pc.tracks.kp, ref.tracks.kp) and np.array_equal(pc.X, ref.X)
         assert np.array_equal(pc.descriptors, ref.descriptors)
         for f, g in zip(pc.features, ref.features):
             assert np.array_equal(f.xy, g.xy) and np.array_equal(f.desc, g.desc)
+
+
+def test_the_default_detection_scale_follows_the_panoramas_width(world, clouds):
+    """SIFT sees about 1,350 px of width by default: all of a small panorama, 0.7 of a 1936 px one, 0.6
+    (the floor) of a 3864 px one; an explicit scale is kept. At this test's 384 px images the panorama
+    is narrower than that, so the default is the full path, point for point."""
+    from panocal.reconstruct.matching import DETECT_WIDTH_PX, detect_scale_for
+
+    assert detect_scale_for(776) == 1.0 and detect_scale_for(DETECT_WIDTH_PX) == 1.0
+    assert abs(detect_scale_for(1936) - 0.697) < 0.001 and detect_scale_for(3864) == 0.6
+    assert detect_scale_for(3864, 0.8) == 0.8 and MatchOptions().detect_scale is None
+    old, _ = clouds
+    models, poses = _rig(world)
+    default = reconstruct_set(world.images, models, poses)
+    assert default.tracks.stats["detect_scale"] == 1.0
+    assert np.array_equal(default.X, old.X)

@@ -20,16 +20,16 @@ SIG_THETA = {"gamma": 0.3, "cx": 0.3, "cy": 0.3, "xi": 0.0005}
 SIG_ROT, SIG_POS = np.radians([0.01, 0.01, 0.01]), np.full(3, 2e-4)
 
 
-def _world():
+def _world(n: int = 1500, sets: int = S):
+    """The rig, ``n`` landmarks on the walls of a 10 m room and ``sets`` rig poses around a 1 m loop."""
     rng = np.random.default_rng(0)
     rig = SyntheticRig.vertical_square(model=default_camera(320, 320))
-    n = 1500
     face, t, z = rng.integers(0, 4, n), rng.uniform(-5, 5, n), rng.uniform(-1.5, 2.0, n)
     X = np.stack([np.where(face == 0, 5, np.where(face == 1, -5, t)),
                   np.where(face == 2, 5, np.where(face == 3, -5, t)), z], 1)   # the walls of a 10 m room
-    T = np.tile(np.eye(4), (S, 1, 1))
-    for s in range(S):
-        a = 2 * np.pi * s / S
+    T = np.tile(np.eye(4), (sets, 1, 1))
+    for s in range(sets):
+        a = 2 * np.pi * s / sets
         T[s, :3, :3], T[s, :3, 3] = rot_z(a + np.pi / 2), [np.cos(a) - 1, np.sin(a), 0.02 * np.sin(3 * a)]
     return rig, X, T
 
@@ -50,7 +50,7 @@ def _trial(rig, Xw, T_true, seed, *, calibration: bool, rig_pose: bool, priors, 
     est = [m.with_theta(m.theta + dth[c]) for c, m in enumerate(rig.models)]
     C_est = C + dC
     sets = []
-    for s in range(S):
+    for s in range(len(T_true)):
         X_rig = transform(invert_T(T_true[s]), Xw)
         rays = np.full((len(Xw), N, 3), np.nan)
         for c in range(N):
@@ -81,7 +81,7 @@ def _trial(rig, Xw, T_true, seed, *, calibration: bool, rig_pose: bool, priors, 
     offsets = np.concatenate([[0], np.cumsum([len(sp) for sp, _ in sets])])
     _, label = np.unique(np.concatenate([k for _, k in sets]), return_inverse=True)   # landmarks by the truth
     T0 = invert_T(T_true[0]) @ T_true
-    a = adjust([sp for sp, _ in sets], T0, np.ones(S, bool), label, offsets, MapOptions(noise_px=max(noise_px, 1e-9), refine_rig=refine_rig),
+    a = adjust([sp for sp, _ in sets], T0, np.ones(len(T_true), bool), label, offsets, MapOptions(noise_px=max(noise_px, 1e-9), refine_rig=refine_rig),
                fix=0, priors=priors)
     truth = np.concatenate([k for _, k in sets])
     lm = a["landmark_of"]
@@ -141,21 +141,24 @@ def test_a_calibration_or_rig_error_moves_the_map_as_propagated(what):
 
 @pytest.mark.slow
 def test_the_calibrations_uncertainty_is_propagated():
-    """Pixel noise, calibration and rig-pose errors together. The calibration and rig errors are shared by
-    every observation of a camera, so each trial's points err together: the fraction within 1 sigma
-    varies from trial to trial (by 28 points, measured), and its mean over trials is compared with
-    68.3 % within twice its standard error (within 3 sigma: 99.7 % within 2 points). Measured over 40
-    trials: 65.0 % (standard error 4.5 points) and 99.75 %."""
-    rig, X, T = _world()
+    """Pixel noise, calibration and rig-pose errors together, over 1,000 trials (8 sets, 300 landmarks;
+    about 20 minutes on one core). The calibration and rig errors are shared by every observation of a
+    camera, so each trial's points err together: the fraction within 1 sigma varies by about 30 points
+    from one trial to the next, and only many trials pin its mean. The issue's bound: within 2 points of
+    68.3 % and 99.7 %, with the mean known to better than 1 point (its standard error)."""
+    rig, X, T = _world(n=300, sets=8)
     priors = {n: CameraPrior(m, Tc[:3, :3], SIG_THETA, SIG_ROT, SIG_POS)
               for n, m, Tc in zip(rig.names, rig.models, rig.T_rig_cam)}
     ones, threes = [], []
-    for k in range(40):
+    for k in range(1000):
         z, _ = _trial(rig, X, T, 100 + k, calibration=True, rig_pose=True, priors=priors)
         ones.append(np.mean(np.abs(z) < 1))
         threes.append(np.mean(np.abs(z) < 3))
     se = np.std(ones, ddof=1) / np.sqrt(len(ones))
-    assert abs(np.mean(ones) - 0.683) < max(2 * se, 0.02), (np.mean(ones), se)
+    print(f"within 1 sigma {100 * np.mean(ones):.2f} % (standard error {100 * se:.2f}), within 3 sigma "
+          f"{100 * np.mean(threes):.3f} %, {len(ones)} trials")
+    assert se < 0.01
+    assert abs(np.mean(ones) - 0.683) < 0.02, (np.mean(ones), se)
     assert abs(np.mean(threes) - 0.997) < 0.02, np.mean(threes)
 
 
