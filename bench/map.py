@@ -7,11 +7,12 @@ corridor, by default, or ``loop`` round the textured room, one per count), then
 mapped by both tools, one after the other in the same run, each in a fresh process (so its peak
 memory is its own):
 
-* **panocal**: what ``panocal map SESSION -o OUT --executor process --no-panoramas`` does, through
-  the library calls it makes: the per-set reconstruction on the process pool
+* **panocal**: what ``panocal map SESSION -o OUT --executor process --no-panoramas --no-evaluate``
+  does, through the library calls it makes: the per-set reconstruction on the process pool
   (:func:`panocal.reprocess.runner.reprocess`, ``--workers``; no per-set panorama PNGs, which the map
   does not use and which pycolmap's side is not asked to write either: its panoramas are prepared
-  before its clock starts), then the mapping stage on this process (:func:`panocal.reprocess.session_map.map_session`:
+  before its clock starts; and no per-set measurement against the synthetic truth, which for
+  pycolmap is done after its clock stops), then the mapping stage on this process (:func:`panocal.reprocess.session_map.map_session`:
   registration, loop closure, one bundle adjustment, the outputs). Wall time of each stage; peak
   memory (psutil, sampled every 50 ms: the whole process tree during the per-set stage, the
   mapping process during the mapping stage);
@@ -129,14 +130,15 @@ def _sub(mode: str, *args) -> dict:
 # the worker processes
 # ---------------------------------------------------------------------------------------------
 def _panocal_job(session: str, out: str, workers: int) -> dict:
-    """``panocal map SESSION -o OUT --executor process --no-panoramas``'s two stages, timed, memory sampled."""
+    """``panocal map SESSION -o OUT --executor process --no-panoramas --no-evaluate``'s two stages, timed."""
     from panocal.reprocess.jobs import ReprocessOptions
     from panocal.reprocess.runner import reprocess
     from panocal.reprocess.session_map import map_session
 
     peak = _Peak()
     t0 = time.perf_counter()
-    run = reprocess([session], out, executor="process", workers=workers, options=ReprocessOptions(panoramas=False))[0]
+    run = reprocess([session], out, executor="process", workers=workers,
+                    options=ReprocessOptions(panoramas=False, evaluate=False))[0]
     t_sets = time.perf_counter() - t0
     peak.sample()
     sets_tree, sets_child = peak.tree_b, peak.child_b

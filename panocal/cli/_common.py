@@ -44,6 +44,8 @@ def add_reprocess_arguments(parser: argparse.ArgumentParser) -> None:
                              "width, to about 1350 px within 0.6 to 1; 1: full size)")
     parser.add_argument("--pano-width", type=int, default=None, help="panorama width, px (default: the mirror's)")
     parser.add_argument("--no-panoramas", action="store_true", help="do not write the panoramas")
+    parser.add_argument("--no-evaluate", action="store_true",
+                        help="do not measure synthetic sets against their recorded truth")
     parser.add_argument("--no-verify", action="store_true", help="skip the checksum pass over each session first")
     mapping = parser.add_argument_group("mapping (--map, and panocal map)")
     mapping.add_argument("--map", action="store_true", help="map each session's sets into one model (OUT/<session>/map/)")
@@ -99,7 +101,7 @@ def run_reprocess(args: argparse.Namespace) -> int:
     options = ReprocessOptions(noise_px=args.noise_px, min_views=args.min_views, n_features=args.features,
                                detect_scale=args.detect_scale,
                                pano_width=args.pano_width, accept_derotation=args.accept_derotation,
-                               panoramas=not args.no_panoramas)
+                               panoramas=not args.no_panoramas, evaluate=not args.no_evaluate)
     failures: list[str] = []
     with stage_progress(console) as (bar, progress):
         def warn(msg: str) -> None:

@@ -276,7 +276,7 @@ def build_tracks(features: list[Features], C: NDArray, pano_scale: float,
             if len(m):
                 edges.append(np.stack([m[:, 0] + offs[i], m[:, 1] + offs[j]], axis=1))
     stats = {"features": [int(len(f.xy)) for f in features], "pair_matches": n_pair,
-             "detect_scale": float(opt.detect_scale)}
+             "detect_scale": None if opt.detect_scale is None else float(opt.detect_scale)}
     empty = Tracks(np.zeros((0, n_cam), int), np.zeros((0, 3)), np.zeros(0), np.zeros(0, int),
                    np.zeros((0, n_cam, 2)), np.zeros((0, 3), np.uint8), stats)
     if not edges:

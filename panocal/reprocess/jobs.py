@@ -76,6 +76,7 @@ class ReprocessOptions:
     pano_width : panorama width, px (None: the mirror's rim circumference).
     accept_derotation : let tilts within the derotation bound pass the rig check.
     panoramas : write the panoramas (PNG) beside the points.
+    evaluate : measure a synthetic set's points against its recorded truth (``median_error_m``).
     """
 
     noise_px: float = 0.5
@@ -85,6 +86,7 @@ class ReprocessOptions:
     pano_width: int | None = None
     accept_derotation: bool = False
     panoramas: bool = True
+    evaluate: bool = True
 
     def __post_init__(self):
         if not (self.noise_px > 0 and np.isfinite(self.noise_px)):
@@ -392,7 +394,7 @@ def _run(job: SetJob, d: Path, t0: float) -> SetResult:
     timings = {k: round(float(v), 4) for k, v in pc.timings_s.items()}
 
     median_error = None
-    if job.ground_truth and job.ground_truth.get("synthetic_seed") is not None and len(pc):
+    if opts.evaluate and job.ground_truth and job.ground_truth.get("synthetic_seed") is not None and len(pc):
         ts = time.perf_counter()
         gt = job.ground_truth
         if gt.get("T_world_rig") is not None:  # a moving rig: the set's cloud measured at its true pose

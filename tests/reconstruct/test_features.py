@@ -130,3 +130,13 @@ def test_the_default_detection_scale_follows_the_panoramas_width(world, clouds):
     default = reconstruct_set(world.images, models, poses)
     assert default.tracks.stats["detect_scale"] == 1.0
     assert np.array_equal(default.X, old.X)
+
+
+def test_tracks_from_features_made_outside_the_pipeline_take_the_default_options(clouds):
+    """build_tracks on features a caller made (bench/reconstruct.py's raw-image and pycolmap variants)
+    with MatchOptions(): the detection scale is the caller's, recorded as unknown (it crashed before)."""
+    from panocal.reconstruct.matching import build_tracks
+
+    _, new = clouds
+    tracks = build_tracks(new.features, new.centres, new.pano_width / (2 * np.pi), MatchOptions())
+    assert tracks.stats["detect_scale"] is None and np.array_equal(tracks.kp, new.tracks.kp)

@@ -63,3 +63,17 @@ def test_each_job_carries_its_own_true_pose_and_the_record_only_the_session_trut
 def test_a_static_sessions_ground_truth_is_unchanged(runs):
     assert runs["static"].plan.ground_truth == {"synthetic_seed": 0}
     assert all(j.ground_truth == {"synthetic_seed": 0} for j in runs["static"].plan.jobs)
+
+
+def test_without_evaluate_the_sets_are_the_same_and_not_measured(runs, tmp_path):
+    """``--no-evaluate`` (ReprocessOptions(evaluate=False)): the same points, no truth measurement."""
+    from panocal.reprocess.jobs import POINTS, ReprocessOptions
+
+    plain = reprocess([runs["moving_path"]], tmp_path / "out", executor="inline",
+                      options=ReprocessOptions(evaluate=False))[0]
+    assert _errors(plain) == [None, None] and all(e is not None for e in _errors(runs["moving"]))
+    for r in plain.results:
+        a = (set_dir(plain.plan.out, r.index) / POINTS).read_bytes()
+        assert a == (set_dir(runs["moving"].plan.out, r.index) / POINTS).read_bytes()
+        timings = json.loads((set_dir(plain.plan.out, r.index) / SUMMARY).read_text())["timings_s"]
+        assert "evaluate" not in timings
