@@ -137,6 +137,21 @@ def test_rigid_fit_and_descriptor_matching(rng):
     noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
     ia, ib = match_descriptors(d, noisy)
     assert len(ia) == 40 and np.array_equal(perm[ib], ia)
+    # against the definition, one descriptor at a time: mutual nearest neighbours passing the ratio
+    # test both ways, on descriptors where about half the pairs are ambiguous
+    a = rng.normal(size=(60, 16)).astype(np.float32)
+    b = np.concatenate([a[:30] + rng.normal(0, 0.3, (30, 16)), rng.normal(size=(45, 16))]).astype(np.float32)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    D = np.linalg.norm(a[:, None, :].astype(float) - b[None, :, :], axis=2)
+    want = []
+    for i in range(len(a)):
+        j = int(np.argmin(D[i]))
+        two_i, two_j = np.sort(D[i])[:2], np.sort(D[:, j])[:2]
+        if int(np.argmin(D[:, j])) == i and two_i[0] < 0.8 * two_i[1] and two_j[0] < 0.8 * two_j[1]:
+            want.append((i, j))
+    ia, ib = match_descriptors(a, b)
+    assert 10 < len(want) < 60 and list(zip(ia.tolist(), ib.tolist())) == want
 
 
 def test_too_few_sets_and_bad_options_are_one_line():
