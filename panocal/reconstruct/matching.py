@@ -76,8 +76,9 @@ class MatchOptions:
 
 #: the panorama width (px) SIFT detects on by default. Measured by bench/reconstruct.py on the
 #: synthetic room: detecting at about 1,350 px or more kept the full panorama's fraction of correct
-#: points (1936 px panoramas at 0.7: 93.8 % vs 93.6 %; 3864 px at 0.6: 99.4 % vs 98.5 %), and below it
-#: the fraction fell (776 px at 0.7: 65.9 % vs 70.6 %; 1936 px at 0.6: 93.0 %).
+#: points to within its scatter (1936 px panoramas at scales 0.66 to 0.8: 92.2 to 93.8 %, full size
+#: 93.6 %; 3864 px at 0.6: 99.4 % vs 98.5 %), and well below it the fraction fell (776 px at 0.7:
+#: 65.9 % vs 70.6 %).
 DETECT_WIDTH_PX = 1350
 #: the smallest default detection scale (at 0.5 the points fell by a fifth at 3864 px)
 MIN_DETECT_SCALE = 0.6
