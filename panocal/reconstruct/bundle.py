@@ -1,12 +1,14 @@
-"""The mapper's bundle adjustment: every set's rig pose and every landmark, the rig held fixed.
+"""The mapper's bundle adjustment: every set's rig pose and every landmark, the rig held fixed (or,
+with ``MapOptions.refine_rig``, refined against its prior: :mod:`panocal.reconstruct.rig_prior`).
 
 The problem is put to pycolmap as COLMAP itself models a camera rig (as
 :mod:`panocal.reconstruct.colmap` does for one set): one rig whose sensors are the rig's cameras
-(their offsets from the reference camera's centre fixed: ``refine_sensor_from_rig=False``), one
+(their offsets from the reference camera's centre fixed unless the rig is refined), one
 frame per set posed by ``rig_from_world``, one equirectangular camera per rig camera (its
 intrinsics fixed) and one image per (set, camera) whose keypoints are the observations' rays on
 that camera's panorama, so that residuals are panorama pixels. The landmarks seen by two or more
-sets go into the adjustment; a landmark of one set only follows its set's pose. Ceres minimises
+sets go into the adjustment (all of them when the rig is refined); a landmark of one set only
+follows its set's pose. Ceres minimises
 the robust (Cauchy) reprojection error; the first registered set's pose is held, which fixes the
 gauge (the rig's baselines fix the scale).
 """
@@ -19,17 +21,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panocal.errors import ParameterError
-from panocal.geometry.poses import invert_T, transform
-from panocal.reconstruct.colmap import R_COLMAP_RIG, add_rig_cameras, colmap_from_rig, rigid3d
+from panocal.geometry.poses import invert_T, rotvec_from_R, transform
+from panocal.reconstruct.colmap import R_COLMAP_RIG, add_rig_cameras, colmap_from_rig, pose_matrix, rigid3d
 from panocal.reconstruct.map_uncertainty import landmark_covariances
 
 __all__ = ["adjust", "landmark_residuals_px"]
-
-
-def _matrix(rigid) -> NDArray:
-    T = np.eye(4)
-    T[:3, :4] = np.asarray(rigid.matrix())
-    return T
 
 
 def landmark_residuals_px(X_world: NDArray, T_world_rig: NDArray, set_of: NDArray, cam_of: NDArray, ray: NDArray,
@@ -105,7 +101,7 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
     obs_lm, obs_set, obs_cam, obs_ray = obs_lm[use], obs_set[use], obs_cam[use], obs_ray[use]
     W = sets[0].pano_width
     rig_prior = _rig_prior(options, priors, names, centres) if options.bundle else None
-    rays_calibrated = obs_ray
+    rays_calibrated, D = obs_ray, None  # D: the refined rig's ray rotations (with refine_rig)
     rec = None
     inlier = np.ones(len(obs_lm), bool)
     # the landmarks adjusted: those of two or more sets; all of them when the rig is refined (a set's
@@ -134,7 +130,7 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
         _solve(ba, config, rec, rig_prior)
         _read_back(rec, T, X_lm, frame_of, point_of, centres)
         if rig_prior is not None:
-            centres, obs_ray = _refined(rec, rig_prior, obs_cam, rays_calibrated)
+            centres, D, obs_ray = _refined(rec, rig_prior, obs_cam, rays_calibrated)
         # outliers out (their landmark keeps its other observations), then plain least squares
         res = landmark_residuals_px(X_lm[obs_lm], T, obs_set, obs_cam, obs_ray, centres, W)
         in_ba = obs_key[:, 0] >= 0
@@ -148,7 +144,7 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
         _solve(ba, config, rec, rig_prior)
         _read_back(rec, T, X_lm, frame_of, point_of, centres)
         if rig_prior is not None:
-            centres, obs_ray = _refined(rec, rig_prior, obs_cam, rays_calibrated)
+            centres, D, obs_ray = _refined(rec, rig_prior, obs_cam, rays_calibrated)
     # the landmarks of one set follow their set's (adjusted) pose
     single = np.flatnonzero((n_sets == 1) & ~(in_adjustment & (rec is not None)))
     if len(single):
@@ -182,7 +178,7 @@ def adjust(sets, T_world_rig: NDArray, registered: NDArray, label: NDArray, offs
     sigma = np.sqrt(np.trace(cov, axis1=1, axis2=2))
     keep = seen
     remap = np.cumsum(keep) - 1
-    rig_stats = _rig_stats(rig_prior, centres, rec, names) if rig_prior is not None and rec is not None else None
+    rig_stats = _rig_stats(rig_prior, centres, D, names) if rig_prior is not None and rec is not None else None
     stats = {"observations": int(len(obs_lm)), "outlier_observations": int((~inlier).sum()),
              "adjusted_landmarks": int(adjusted.sum()), "sigma_px": sigma_px, "residual_sigma_px": sigma_res,
              "median_residual_px": float(np.median(res[inlier])) if inlier.any() else float("nan"),
@@ -224,20 +220,19 @@ def _solve(ba, config, rec, rig_prior) -> None:
     adjuster.solve()
 
 
-def _refined(rec, rig_prior, obs_cam: NDArray, rays: NDArray) -> tuple[NDArray, NDArray]:
-    """The refined rig: the cameras' centres (N, 3) and the observations' rays (O, 3) turned by it."""
+def _refined(rec, rig_prior, obs_cam: NDArray, rays: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """The refined rig: the cameras' centres (N, 3), the rotations D (N, 3, 3) from their rays as
+    calibrated to as refined (:func:`~panocal.reconstruct.rig_prior.read_rig`) and the observations'
+    rays (O, 3) turned by them."""
     from panocal.reconstruct.rig_prior import read_rig  # heavy: pyceres, only when refining the rig
 
     centres, D = read_rig(rec, rig_prior.centres)
-    return centres, np.einsum("oij,oj->oi", D[obs_cam], rays)
+    return centres, D, np.einsum("oij,oj->oi", D[obs_cam], rays)
 
 
-def _rig_stats(rig_prior, centres: NDArray, rec, names: list[str]) -> dict:
+def _rig_stats(rig_prior, centres: NDArray, D: NDArray, names: list[str]) -> dict:
     """What the refinement moved, per camera: rotation (deg, rig axes), centre (mm) and both in 1-sigmas."""
-    from panocal.reconstruct.rig_prior import read_rig  # heavy: pyceres, only when refining the rig
-
-    _, D = read_rig(rec, rig_prior.centres)
-    rot = np.array([[D[k, 2, 1] - D[k, 1, 2], D[k, 0, 2] - D[k, 2, 0], D[k, 1, 0] - D[k, 0, 1]] for k in range(len(D))]) / 2
+    rot = rotvec_from_R(D)
     shift = centres - rig_prior.centres
     cams = {}
     for k, n in enumerate(names):
@@ -271,7 +266,7 @@ def _read_back(rec, T: NDArray, X_lm: NDArray, frame_of: dict, point_of: dict, c
     C_inv = invert_T(colmap_from_rig(centres[0]))
     for s, fid in frame_of.items():
         # rig_from_world = colmap_from_rig @ T_rig_world  ->  T_world_rig = (C^-1 rig_from_world)^-1
-        T[s] = invert_T(C_inv @ _matrix(rec.frame(fid).rig_from_world))
+        T[s] = invert_T(C_inv @ pose_matrix(rec.frame(fid).rig_from_world))
     for lm, pid in point_of.items():
         if rec.exists_point3D(pid):
             X_lm[lm] = np.asarray(rec.point3D(pid).xyz, float)

@@ -45,7 +45,7 @@ from panocal.reconstruct.pipeline import PointCloud
 from panocal.rigs.layout import Tolerances
 
 __all__ = ["to_pycolmap", "R_COLMAP_RIG", "sphere_size", "sphere_rays", "sphere_panorama", "reprojection_errors",
-           "write_model", "add_rig_cameras", "colmap_from_rig", "rigid3d"]
+           "write_model", "add_rig_cameras", "colmap_from_rig", "rigid3d", "pose_matrix"]
 
 #: Rotation from the rig frame to every camera's COLMAP frame.
 R_COLMAP_RIG = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
@@ -106,6 +106,13 @@ def colmap_from_rig(C: NDArray) -> NDArray:
 def rigid3d(T: NDArray) -> "pycolmap.Rigid3d":
     """A (4, 4) pose as a ``pycolmap.Rigid3d``."""
     return pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(T[:3, :3], float)), np.asarray(T[:3, 3], float))
+
+
+def pose_matrix(rigid: "pycolmap.Rigid3d") -> NDArray:
+    """(4, 4) a ``pycolmap.Rigid3d`` as a pose matrix (the inverse of :func:`rigid3d`)."""
+    T = np.eye(4)
+    T[:3, :4] = np.asarray(rigid.matrix())
+    return T
 
 
 def add_rig_cameras(rec: "pycolmap.Reconstruction", centres: NDArray, pano_width: int) -> list:

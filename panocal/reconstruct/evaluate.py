@@ -3,7 +3,7 @@
 A correspondence is right when every camera's keypoint ray hits the scene where the point was
 triangulated: :func:`track_hits` traces the rays, :func:`correct_tracks` applies the tolerance and
 :func:`surface_error` gives each point's distance to the true surface along its first ray
-(:func:`surface_error_at` for a set of a moving rig, measured at its true pose in the world).
+(with ``T_world_rig``: a set of a moving rig, measured at its true pose in the world).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from panocal.errors import ParameterError
 
-__all__ = ["track_hits", "correct_tracks", "surface_error", "surface_error_at", "ray_surface_error"]
+__all__ = ["track_hits", "correct_tracks", "surface_error", "ray_surface_error"]
 
 
 def track_hits(scene, cloud, T_world_rig: NDArray | None = None) -> NDArray:
@@ -69,12 +69,6 @@ def surface_error(scene, cloud, T_world_rig: NDArray | None = None) -> NDArray:
     first = np.argmax(cloud.tracks.kp >= 0, axis=1)
     h = hits[np.arange(len(first)), first]
     return np.linalg.norm(h - cloud.X, axis=1)
-
-
-def surface_error_at(scene, cloud, T_world_rig: NDArray) -> NDArray:
-    """(P,) :func:`surface_error` of a cloud (rig frame) whose rig stood at ``T_world_rig`` (4, 4, rig
-    frame -> world frame of the scene, m): a set of a moving session measured at its true pose."""
-    return surface_error(scene, cloud, T_world_rig)
 
 
 def ray_surface_error(scene, X: NDArray, centres: NDArray) -> NDArray:

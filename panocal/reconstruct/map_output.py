@@ -18,16 +18,15 @@ from __future__ import annotations
 
 import html
 import json
-import math
 import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from panocal.errors import PanocalError
-from panocal.geometry.poses import rotvec_from_R
 from panocal.io.atomic import atomic_write_text
 from panocal.io.names import output_path
 from panocal.reconstruct.export import write_ply
@@ -37,28 +36,13 @@ from panocal.report import agg_figure, figure_tag, html_page, table_html
 __all__ = ["write_tum", "read_tum", "trajectory_error", "write_map"]
 
 
-def _quat_from_R(R: NDArray) -> NDArray:
-    """(4,) unit quaternion (x, y, z, w) of a rotation (3, 3)."""
-    w = rotvec_from_R(R)
-    th = float(np.linalg.norm(w))
-    axis = w / th if th > 0 else np.zeros(3)
-    return np.r_[axis * math.sin(th / 2), math.cos(th / 2)]
-
-
-def _R_from_quat(q: NDArray) -> NDArray:
-    x, y, z, w = q / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 def write_tum(path, times_s: NDArray, T_world_rig: NDArray) -> Path:
     """Write the poses (S, 4, 4) at ``times_s`` (S,) as a TUM trajectory (atomically); NaN poses are left out."""
     lines = ["# panocal map: rig pose per set, world frame (m); time tx ty tz qx qy qz qw"]
     for t, T in zip(times_s, T_world_rig):
         if not np.isfinite(T).all():
             continue
-        q = _quat_from_R(T[:3, :3])
+        q = Rotation.from_matrix(T[:3, :3]).as_quat(canonical=True)  # (x, y, z, w), w >= 0
         lines.append(" ".join(f"{v:.9f}" for v in (t, *T[:3, 3], *q)))
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
@@ -76,7 +60,7 @@ def read_tum(path) -> tuple[NDArray, NDArray]:
         if v.shape != (8,) or not np.all(np.isfinite(v)) or not 0.5 < np.linalg.norm(v[4:]) < 2.0:
             raise PanocalError(f"{path}:{k}: a TUM pose needs 8 finite numbers and a unit quaternion")
         T = np.eye(4)
-        T[:3, :3], T[:3, 3] = _R_from_quat(v[4:]), v[1:4]
+        T[:3, :3], T[:3, 3] = Rotation.from_quat(v[4:]).as_matrix(), v[1:4]
         times.append(v[0])
         poses.append(T)
     return np.array(times), np.array(poses).reshape(-1, 4, 4)

@@ -10,7 +10,8 @@ mapper then
    the matched metric points (pycolmap's LO-RANSAC, ``estimate_rigid3d_robust``), then refined by
    weighted least squares on the matches within 3 sigma of each other (each point's 1-sigma from
    its set's triangulation covariance). A set is chained to the previous set that registers
-   (within ``window`` sets back);
+   (within ``window`` sets back), and also matched to its other ``links`` predecessors, each fit
+   started from the chained poses, so that landmarks run through several sets;
 2. **closes loops**: every pair of sets more than ``window`` apart whose chained positions are
    within ``loop_radius_m`` is tried, and kept when it registers;
 3. **merges the points**: the matches of every kept registration join the sets' points into
@@ -19,8 +20,8 @@ mapper then
 4. **adjusts everything at once**: one bundle adjustment of every set's rig pose and every
    landmark on the panorama observations (pycolmap's bundle adjuster on one rig with a frame per
    set and an equirectangular camera per rig camera, as :mod:`panocal.reconstruct.colmap`), the
-   rig's internal geometry (the cameras' centres in the rig frame) held fixed, the first set's pose
-   fixing the gauge.
+   rig's internal geometry (the cameras' centres in the rig frame) held fixed or, with
+   ``refine_rig``, refined against its calibration's 1-sigmas; the first set's pose fixes the gauge.
 
 Frames: ``T_world_rig`` (S, 4, 4) maps a set's rig frame to the map's world frame, which is the
 first registered set's rig frame; points are in the world frame, metres.
@@ -214,6 +215,8 @@ def register_pair(A: SetPoints, B: SetPoints, options: MapOptions = MapOptions()
     when fewer than ``options.min_inliers`` matches agree."""
     import pycolmap  # heavy: pycolmap, only for mapping
 
+    from panocal.reconstruct.colmap import pose_matrix  # heavy: pycolmap, only for mapping
+
     if ia is None:
         ia, ib = match_descriptors(A.desc, B.desc, options.ratio)
     n = len(ia)
@@ -228,9 +231,7 @@ def register_pair(A: SetPoints, B: SetPoints, options: MapOptions = MapOptions()
         est = pycolmap.estimate_rigid3d_robust(Xb, Xa, ransac)
         if est is None:
             return None
-        rig = est["tgt_from_src"] if isinstance(est, dict) else est
-        T = np.eye(4)
-        T[:3, :4] = np.asarray(rig.matrix())
+        T = pose_matrix(est["tgt_from_src"] if isinstance(est, dict) else est)
     else:
         T = np.asarray(T0, float)
     inl = np.zeros(n, bool)
@@ -349,7 +350,7 @@ def _loops(sets, T, options: MapOptions, done: set) -> list[PairRegistration]:
         for a in cand[:options.max_loops_per_set]:
             if (a, s) in done:
                 continue
-            # the chain's prediction starts the fit; descriptors choose the matches
+            # a robust fit from the matches alone (RANSAC), not started from the chained poses
             reg = register_pair(sets[a], sets[s], options)
             if reg is not None:
                 reg.a, reg.b = int(a), int(s)

@@ -40,6 +40,17 @@ def rig_sigmas(priors: list) -> tuple[NDArray, NDArray]:
     return rot_rel, pos_rel
 
 
+def _centre(C0: NDArray, q: NDArray, t: NDArray) -> NDArray:
+    """(3,) the centre (rig frame, m) of a camera whose ``sensor_from_rig`` is (quaternion ``q`` (x, y,
+    z, w), translation ``t``), in the COLMAP rig frame of the reference camera centred on ``C0``."""
+    return C0 + R_COLMAP_RIG.T @ (-Rotation.from_quat(q).as_matrix().T @ t)
+
+
+def _sensors(rec) -> list:
+    """The sensor of every rig camera, in rig order (camera k is COLMAP camera k + 1)."""
+    return [rec.camera(k + 1).sensor_id for k in range(rec.num_cameras())]
+
+
 class _PosePrior(pyceres.CostFunction):
     """The prior residual (6,) of one camera's ``sensor_from_rig`` block (7,)."""
 
@@ -56,9 +67,7 @@ class _PosePrior(pyceres.CostFunction):
         q, t = x[:4], x[4:]
         sign = 1.0 if q[3] >= 0 else -1.0
         r_rot = -R_COLMAP_RIG.T @ (2.0 * sign * q[:3])        # rotvec(D_k) to first order, rig axes
-        R = Rotation.from_quat(q).as_matrix()
-        C_new = self.C0 + R_COLMAP_RIG.T @ (-R.T @ t)
-        return np.concatenate([self.w_rot * r_rot, self.w_pos * (C_new - self.Ck)])
+        return np.concatenate([self.w_rot * r_rot, self.w_pos * (_centre(self.C0, q, t) - self.Ck)])
 
     def Evaluate(self, parameters, residuals, jacobians):  # noqa: N802 (Ceres' name)
         x = np.array(parameters[0], float)
@@ -93,7 +102,7 @@ class RigPrior:
     def hold(self, rec, config) -> None:
         """Hold (in ``config``) the cameras with no prior: nothing would fix them."""
         rig = rec.rig(1)
-        for k, sensor in enumerate(self._sensors(rec)):
+        for k, sensor in enumerate(_sensors(rec)):
             if k and not self.free[k] and rig.has_sensor(sensor):
                 config.set_constant_sensor_from_rig_pose(sensor)
 
@@ -101,7 +110,7 @@ class RigPrior:
         """Add the prior residuals to a pycolmap Ceres adjuster's problem (before ``solve``)."""
         problem = adjuster.problem
         rig = rec.rig(1)
-        for k, sensor in enumerate(self._sensors(rec)):
+        for k, sensor in enumerate(_sensors(rec)):
             if not k or not self.free[k]:
                 continue
             block = rig.sensor_from_rig(sensor).rotation.quat  # the start of the 7-vector pose block
@@ -111,10 +120,6 @@ class RigPrior:
             self._costs.append(cost)
             problem.add_residual_block(cost, None, [block])
 
-    @staticmethod
-    def _sensors(rec) -> list:
-        return [rec.camera(k + 1).sensor_id for k in range(rec.num_cameras())]
-
 
 def read_rig(rec, centres: NDArray) -> tuple[NDArray, NDArray]:
     """The rig as adjusted: ``(centres (N, 3) rig frame m, D (N, 3, 3))``, where ``D[k]`` takes camera
@@ -122,11 +127,9 @@ def read_rig(rec, centres: NDArray) -> tuple[NDArray, NDArray]:
     C = np.asarray(centres, float)
     new, D = C.copy(), np.tile(np.eye(3), (len(C), 1, 1))
     rig = rec.rig(1)
-    for k in range(1, len(C)):
-        sensor = rec.camera(k + 1).sensor_id
+    for k, sensor in enumerate(_sensors(rec)[1:len(C)], start=1):
         pose = rig.sensor_from_rig(sensor)
-        R = Rotation.from_quat(np.asarray(pose.rotation.quat, float)).as_matrix()
-        t = np.asarray(pose.translation, float)
-        new[k] = C[0] + R_COLMAP_RIG.T @ (-R.T @ t)
-        D[k] = R_COLMAP_RIG.T @ R.T @ R_COLMAP_RIG
+        q, t = np.asarray(pose.rotation.quat, float), np.asarray(pose.translation, float)
+        new[k] = _centre(C[0], q, t)
+        D[k] = R_COLMAP_RIG.T @ Rotation.from_quat(q).as_matrix().T @ R_COLMAP_RIG
     return new, D
