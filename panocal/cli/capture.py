@@ -257,7 +257,8 @@ def _take(args: argparse.Namespace, console: Console, layout, calibrations: dict
     from panocal.capture.rig import RigCapture
     from panocal.session import DiskFullError, SessionWriter
 
-    drivers = make_drivers(layout, args, console, motion)
+    # tests fake the drivers by replacing make_drivers(layout, args, console): motion only when there is one
+    drivers = make_drivers(layout, args, console) if motion is None else make_drivers(layout, args, console, motion)
     trig = _Trigger(args.trigger, drivers)
     if motion is not None:  # one pulse per set, so set k is the frame of pose k of every camera
         from panocal.capture.synthetic import SyntheticTrigger
