@@ -9,6 +9,7 @@ panorama       :class:`PanoramaCamera`              eqs. (3)-(4), equirectangula
 hyperbolic     :class:`HyperbolicCamera`            eqs. (5)-(14), docs/maths.md §1-§2
 paraboloid     :class:`ParaboloidCamera`            paraboloidal mirror, telecentric lens (Mei, xi = 1)
 unified        :class:`UnifiedCamera`               Mei's unified model with distortion (cv2.omnidir)
+kannala_brandt :class:`KannalaBrandtCamera`         fisheye lens, cv2.fisheye / Kalibr pinhole-equi, docs/maths.md §9
 ============== =================================== ==========================================
 
 The three catadioptric families share the mirror frame, ``to_unified``, ``opencv_params`` and the
@@ -30,6 +31,7 @@ from panocal.models.hyperbolic import (
     hyperbolic_unproject,
     unified_from_hyperbolic,
 )
+from panocal.models.kannala_brandt import KannalaBrandtCamera
 from panocal.models.line import LineCamera, LineMotionCamera
 from panocal.models.panorama import (
     PanoramaCamera,
@@ -53,6 +55,7 @@ __all__ = [
     "MODELS",
     "CameraModel",
     "HyperbolicCamera",
+    "KannalaBrandtCamera",
     "LineCamera",
     "LineMotionCamera",
     "PanoramaCamera",
@@ -77,7 +80,7 @@ __all__ = [
 #: Every model by name. The only place models are listed.
 MODELS: dict[str, type[CameraModel]] = {
     cls.name: cls for cls in (LineCamera, LineMotionCamera, PanoramaCamera, HyperbolicCamera, ParaboloidCamera,
-                              UnifiedCamera)
+                              UnifiedCamera, KannalaBrandtCamera)
 }
 
 #: The catadioptric (mirror-frame) families a calibration can produce.

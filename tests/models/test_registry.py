@@ -7,6 +7,7 @@ from panocal.errors import PanocalError
 from panocal.models import (
     MODELS,
     HyperbolicCamera,
+    KannalaBrandtCamera,
     LineCamera,
     LineMotionCamera,
     PanoramaCamera,
@@ -34,6 +35,9 @@ EXAMPLES = {
     "unified": (UnifiedCamera(xi=1.3, gamma=900.0, cx=640.0, cy=640.0, rim_radius=600.0, hole_radius=70.0,
                               distortion=(0.04, -0.003, 0.0008, 0.0004)),
                 lambda r: 640.0 + r.uniform(50, 650, (50, 1)) * _unit_circle(r.uniform(0, 2 * np.pi, 50))),
+    "kannala_brandt": (KannalaBrandtCamera(fx=300.0, fy=302.0, cx=640.0, cy=640.0, k1=-0.01, k2=0.002, k3=-1e-4,
+                                           k4=0.0, rim_radius=600.0, hole_radius=40.0, max_theta=np.radians(100)),
+                       lambda r: 640.0 + r.uniform(0, 650, (50, 1)) * _unit_circle(r.uniform(0, 2 * np.pi, 50))),
 }
 
 
