@@ -138,10 +138,10 @@ def test_batch_equals_loop(rng):
 def test_pixel_limits_rim_and_hole():
     cam = cam_of(rim_radius=300.0, hole_radius=20.0)
     for r, seen in ((10.0, False), (25.0, True), (299.0, True), (301.0, False)):
-        assert np.isfinite(cam.unproject([cam.cx, cam.cy + r])).all() == seen
-        d = cam.unproject([cam.cx, cam.cy + r]) if seen else None
+        d = cam.unproject([cam.cx, cam.cy + r])
+        assert np.isfinite(d).all() == seen and np.isnan(d).all() != seen
         if seen:
-            assert np.isfinite(cam.project(d)).all()
+            assert np.abs(cam.project(d) - [cam.cx, cam.cy + r]).max() < 1e-9
     th = angle_from_axis(cam.unproject([cam.cx, cam.cy + 25.0]))
     p = [0.0, math.sin(th), -math.cos(th)]
     assert np.isnan(cam_of(rim_radius=300.0, hole_radius=30.0).project(p)).all()
