@@ -213,7 +213,7 @@ def _check_coverage(result: CalibResult, min_coverage: float) -> CalibResult:
 
     cov = coverage(result)
     if cov.fraction < min_coverage:
-        hints = "; ".join(cov.hints[:3])
+        hints = "; ".join(cov.hints[:3]) or "views with the board all around the image"
         return replace(result, ok=False,
                        message=f"poor coverage: corners fill only {100 * cov.fraction:.0f} % of the mirror image's "
                                f"sectors (at least {100 * min_coverage:.0f} % needed); capture next: {hints}. "

@@ -645,7 +645,10 @@ def _starts(detections, board: Board, image_size, keep: list[int], options: FitO
     (or the image centre), gamma from the board's lines (or the rim), and each of the options' xi."""
     if init_model is not None:
         xi0, g0 = init_model.to_unified()
-        return [(plan.xi_prior if plan.xi_prior is not None else xi0, g0, init_model.cx, init_model.cy)]
+        lo, hi = XI_BOUNDS.get(options.model, (-math.inf, math.inf))
+        if plan.xi_prior is not None or lo <= xi0 <= hi:
+            return [(plan.xi_prior if plan.xi_prior is not None else xi0, g0, init_model.cx, init_model.cy)]
+        # a previous model outside this family's domain (a unified xi above a hyperbola's 1): the usual starts
     w, h = image_size
     c0 = np.array([circle.cx, circle.cy]) if circle is not None and getattr(circle, "ok", True) else \
         np.array([(w - 1) / 2.0, (h - 1) / 2.0])
@@ -824,6 +827,11 @@ def _result(detections, board: Board, image_size, prior: MirrorPrior, options: F
         views[k] = ViewResult(file=det.file, used=False, reason=why, corners_px=det.corners_px, ids=det.ids,
                               method=det.method)
     ok, problems, unphysical = _problems(fitter, x_i, model, cov, rms, options, options.model, attempts)
+    if not _centre_in_image(model, image_size):
+        ok = False
+        problems.append(f"the principal point ({model.cx:.0f}, {model.cy:.0f}) px lies far outside the "
+                        f"{image_size[0]}x{image_size[1]} image: the fit found no camera (a wrong --board, or "
+                        "views of another camera?)")
     held = "; ".join(f"{k} {v}" for k, v in fixed.items())
     numbers = "the fitted numbers are not shown: they describe no mirror" if unphysical else \
         families.summary(model, sigma)
@@ -852,6 +860,13 @@ def _check_options(options: FitOptions, prior: MirrorPrior) -> None:
             getattr(prior, n) is not None for n in ("a", "b", "e"))):
         raise ParameterError("a paraboloidal mirror has no a, b, e or b/a (those describe a hyperbola); give its "
                              "size with --rim-radius")
+
+
+def _centre_in_image(model, image_size) -> bool:
+    """Whether the principal point lies within the image, or within a quarter of its size of it: a
+    lens's axis meets its own sensor (a fit that puts it elsewhere found no camera)."""
+    w, h = image_size
+    return bool(-0.25 * w <= model.cx <= 1.25 * w and -0.25 * h <= model.cy <= 1.25 * h)
 
 
 def _problems(fitter: _Fitter, x_i: NDArray, model, cov: NDArray, rms: float, options: FitOptions, family: str,

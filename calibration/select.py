@@ -183,6 +183,21 @@ def _finite(v):
     return None if v is None or not math.isfinite(v) else float(v)
 
 
+def _fit_candidate(detections, board, image_size, prior, options: FitOptions, circle, start,
+                   folds: int) -> "_Candidate":
+    """One candidate fitted, with its held-out errors; a candidate that cannot be fitted (a parameter
+    outside its domain, a singular start, a NaN) comes back failed with the reason, never as an
+    exception: one family's or term's failure does not end the selection."""
+    try:
+        result, state = fit_with_state(detections, board, image_size, prior=prior, options=options, circle=circle,
+                                       init_model=start)
+        return _Candidate(options, result, state, folds)
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:  # ParameterError is a ValueError
+        why = f"could not be fitted ({type(exc).__name__}: {exc})"
+        return _Candidate(options, CalibResult(ok=False, message=f"FAILED: {options.label}: {why}", board=board,
+                                               image_size=image_size), None, folds)
+
+
 class _Candidate:
     """One fitted model: its result, state, held-out errors and its record for the selection table."""
 
@@ -359,9 +374,7 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
 
     def fit(options: FitOptions, start) -> _Candidate:
         report("select", min(len(tried), budget - 1), budget)
-        result, state = fit_with_state(detections, board, image_size, prior=prior, options=options, circle=circle,
-                                       init_model=start)
-        cand = _Candidate(options, result, state, folds)
+        cand = _fit_candidate(detections, board, image_size, prior, options, circle, start, folds)
         tried.append(cand)
         return cand
 
@@ -429,12 +442,7 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
     report("select", budget, budget)
 
     if not winners:
-        failed = min((c for c in tried if c.result.model is not None), key=lambda c: c.result.rms_px or math.inf,
-                     default=tried[0])
-        selection = _selection(tried, None, reasons, folds)
-        return replace(failed.result, ok=False, selection=selection,
-                       message="FAILED: no model family fits these views: "
-                               + "; ".join(f"{c.label}: {c.record()['note'] or c.status()}" for c in tried[:6]))
+        return _all_failed(tried, reasons, folds)
     chosen = winners[0]
     for other in winners[1:]:
         better, why = _prefer(chosen, other)
@@ -442,9 +450,36 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
         if better:
             chosen = other
     selection = _selection(tried, chosen, reasons, folds)
+    held = f"held-out rms {chosen.cv:.3f} px" if chosen.cv is not None else \
+        "no held-out rms: fewer than 4 views, so no view could be held out and the simplest model is kept"
     return replace(chosen.result, selection=selection,
                    message=f"{chosen.result.message}; model chosen from the data: {chosen.label} "
-                           f"(held-out rms {chosen.cv:.3f} px over {len(tried)} candidates)")
+                           f"({held}; {len(tried)} candidates)")
+
+
+def _all_failed(tried: list[_Candidate], reasons: list[str], folds: int) -> CalibResult:
+    """The failed result when no candidate is a calibration: one line naming the best candidate's rms,
+    why it failed, and what to try."""
+    fitted = [c for c in tried if c.result.model is not None and c.result.rms_px is not None
+              and math.isfinite(c.result.rms_px)]
+    best = min(fitted, key=lambda c: c.result.rms_px, default=None)
+    selection = _selection(tried, None, reasons, folds)
+    if best is None:
+        why = "; ".join(dict.fromkeys(f"{c.label}: {c.record()['note'] or c.status()}" for c in tried[:3]))
+        return replace(tried[0].result, ok=False, selection=selection,
+                       message=f"FAILED: no model could be fitted to these views ({why}); check that --board gives "
+                               "the printed board (inner corners COLSxROWS and the square size) and that every "
+                               "image comes from this one camera")
+    rms = best.result.rms_px
+    if all(c.unphysical or c.result.rms_px is None or c.result.rms_px <= best.result.rms_px * 1.5 for c in fitted) \
+            and rms <= 3.0:
+        hint = "the views fit only numbers that describe no mirror: try --model unified (a generic central camera)"
+    else:
+        hint = ("check that --board gives the printed board (inner corners COLSxROWS and the square size), that "
+                "every image comes from this one camera, and drop blurred views")
+    return replace(best.result, ok=False, selection=selection,
+                   message=f"FAILED: no model fits these views: the best of {len(tried)} candidates, {best.label}, "
+                           f"reached rms {rms:.2f} px ({best.record()['note'] or best.status()}); {hint}")
 
 
 def _selection(tried: list[_Candidate], chosen: _Candidate | None, reasons: list[str], folds: int) -> dict:
