@@ -22,6 +22,7 @@ from panocal.calibration.detect_base import _OTHER_DICTIONARIES
 from panocal.calibration.neighbours import nearest
 from panocal.calibration.result import Detection
 from panocal.calibration.views import _view_frame
+from panocal.panorama import pixel_from_direction
 
 
 # ---------------------------------------------------------------------------------------------
@@ -174,6 +175,24 @@ def _refine_corners(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, meth
 MAX_IRREGULARITY = 0.3
 
 
+def _tangent_plane(model, q: NDArray) -> tuple[NDArray, NDArray, NDArray] | None:
+    """Corners ``q`` (N, 2, mirror-image px) as points of a pinhole view looking at the mean of their
+    rays through ``model``: (t (M, 2) on the view's plane z = 1, R (3, 3) its axes as columns in the
+    mirror frame, ok (N,) which corners have a ray); None when fewer than 6 have one or a ray is
+    more than 87 degrees off the view's axis."""
+    d = model.unproject(q)
+    ok = np.isfinite(d).all(axis=1)
+    if ok.sum() < 6:
+        return None
+    axis = d[ok].sum(axis=0)
+    axis /= np.linalg.norm(axis)
+    R = _view_frame(math.atan2(axis[1], axis[0]), math.asin(float(np.clip(axis[2], -1, 1))))
+    v = d[ok] @ R
+    if np.any(v[:, 2] <= 0.05):
+        return None
+    return v[:, :2] / v[:, 2:3], R, ok
+
+
 def _grid_irregularity(model, q: NDArray, ids: NDArray, board: Board) -> float:
     """How far corners ``q`` (N, 2, mirror-image px) with ``ids`` are from a plane's perspective
     image: they are turned into rays by ``model``, projected into a pinhole view looking at their
@@ -182,18 +201,11 @@ def _grid_irregularity(model, q: NDArray, ids: NDArray, board: Board) -> float:
     marker corners mistaken for the board). NaN when it cannot be told."""
     if model is None or len(ids) < 6:
         return float("nan")
-    d = model.unproject(q)
-    ok = np.isfinite(d).all(axis=1)
-    if ok.sum() < 6:
+    plane = _tangent_plane(model, q)
+    if plane is None:
         return float("nan")
-    d, ids = d[ok], ids[ok]
-    axis = d.sum(axis=0)
-    axis /= np.linalg.norm(axis)
-    R = _view_frame(math.atan2(axis[1], axis[0]), math.asin(float(np.clip(axis[2], -1, 1))))
-    v = d @ R
-    if np.any(v[:, 2] <= 0.05):
-        return float("nan")
-    t = v[:, :2] / v[:, 2:3]
+    t, _, ok = plane
+    ids = ids[ok]
     G = board.object_points()[ids, :2]
     H, _ = cv2.findHomography(G, t, 0)
     if H is None:
@@ -219,20 +231,102 @@ def _drop_unconfirmed(grey8: NDArray, det: Detection, board: CharucoBoard, min_c
     return det
 
 
+#: Most a corner predicted by :func:`_complete_grid` may be from the saddle point it is refined to,
+#: in grid steps: ChArUco marker bits and corners are at least 0.13 of a square farther away.
+COMPLETE_MAX_MOVE = 0.2
+
+
+def _complete_grid(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, model, *,
+                   rounds: int = 3) -> tuple[NDArray, NDArray, int]:
+    """Add the corners of ``board`` that a partial detection (corners ``q`` (N, 2), mirror-image px,
+    ``ids`` (N,), refined) misses: what a ChArUco board's undecoded markers leave out.
+
+    Each missing corner within two squares of found ones (on the board) is predicted from its (up to)
+    12 nearest found corners: their rays (``model``) on the tangent plane of the found corners' mean
+    ray, a homography from the board fitted to them, and the predicted point back through the model.
+    It is refined to the saddle point of the mirror image (coarse to fine, as the detectors' corners)
+    and kept if it moved at most :data:`COMPLETE_MAX_MOVE` grid steps, is confirmed by a second
+    refinement (0.3 px) and is not on a found corner. A rough model costs only the prediction's
+    accuracy, which the local homography keeps within a few hundredths of a square. Up to ``rounds``
+    rounds, each predicting from the corners the last one added.
+
+    Returns
+    -------
+    (q (M, 2), ids (M,), added): the corners in ``board.object_points()`` order of ids, and how many
+    were added.
+    """
+    obj = board.object_points()[:, :2] / board.square
+    n_all = len(obj)
+    q, ids = np.asarray(q, np.float64), np.asarray(ids, int)
+    added = 0
+    for _ in range(rounds):
+        missing = np.setdiff1d(np.arange(n_all), ids)
+        if model is None or not len(missing) or len(ids) < 6:
+            break
+        plane = _tangent_plane(model, q)
+        if plane is None:
+            break
+        t, R, ok = plane
+        G = obj[ids[ok]]
+        d2 = np.sum((obj[missing][:, None] - G[None]) ** 2, axis=-1)
+        near = np.argsort(d2, axis=1, kind="stable")[:, :min(12, len(G))]
+        pred = np.full((len(missing), 2), np.nan)
+        for j in np.flatnonzero(d2.min(axis=1) <= 4.0 + 1e-9):
+            nb = near[j]
+            if np.ptp(G[nb, 0]) < 1 or np.ptp(G[nb, 1]) < 1:
+                continue  # collinear on the board: no homography
+            H, _ = cv2.findHomography(G[nb], t[nb], 0)
+            if H is not None:
+                pred[j] = cv2.perspectiveTransform(obj[missing[j]][None, None], H)[0, 0]
+        sel = np.isfinite(pred).all(axis=1)
+        if not sel.any():
+            break
+        qp = pixel_from_direction(model, np.c_[pred[sel], np.ones(int(sel.sum()))] @ R.T)
+        new_ids = missing[sel]
+        inside = np.isfinite(qp).all(axis=1)
+        qp, new_ids = qp[inside], new_ids[inside]
+        if not len(new_ids):
+            break
+        # grid steps at the predicted corners, measured among all corners
+        allq, allids = np.concatenate([q, qp]), np.concatenate([ids, new_ids])
+        step = _neighbour_spacing(allq, allids, board)[len(ids):]
+        sigma = float(np.clip(0.06 * np.median(step), 0.9, 2.5))
+        coarse, ok_c = _saddle_refine(grey8, qp, 2.5 * sigma, max_move=float(COMPLETE_MAX_MOVE * np.median(step)),
+                                      return_ok=True)
+        fine, ok_f = _saddle_refine(grey8, coarse, sigma, return_ok=True)
+        _, ok_2 = _saddle_refine(grey8, fine, sigma, max_move=0.3, return_ok=True)
+        good = ok_c & ok_f & ok_2 & (np.linalg.norm(fine - qp, axis=1) <= COMPLETE_MAX_MOVE * step)
+        if good.any():  # not on a corner already found (two predictions can share none: one per id)
+            dist = np.linalg.norm(fine[good][:, None] - q[None], axis=-1).min(axis=1)
+            good[np.flatnonzero(good)[dist < 0.5 * step[good]]] = False
+        if not good.any():
+            break
+        q, ids = np.concatenate([q, fine[good]]), np.concatenate([ids, new_ids[good]])
+        added += int(good.sum())
+    order = np.argsort(ids, kind="stable")
+    return q[order], ids[order], added
+
+
 # ---------------------------------------------------------------------------------------------
 # detectors on one (raw or perspective) image
 # ---------------------------------------------------------------------------------------------
+#: ``findChessboardCornersSB`` flags: exhaustive, without ``CALIB_CB_ACCURACY``, whose upsampling
+#: makes it 3 to 5 times slower (4.6 s instead of 1.2 s on the first views of 15 images at 1024x768)
+#: and finds no more boards; the corners are refined in the mirror image anyway.
+SB_FLAGS = cv2.CALIB_CB_EXHAUSTIVE
+
+
 def _find_checkerboard(img8: NDArray, board: Checkerboard, *, sb: bool = True, classic: bool = True,
                        refine: bool = True, classic_first: bool = False):
-    """(cols rows, 2) corners in OpenCV's order, or None. Tries the sector-based detector (accurate,
-    robust to blur), then the classic one with an adaptive threshold and a fast pre-check
+    """(cols rows, 2) corners in OpenCV's order, or None. Tries the sector-based detector
+    (:data:`SB_FLAGS`, robust to blur), then the classic one with an adaptive threshold and a fast pre-check
     (``classic_first``: the other way round; in a perspective view the classic detector is 5 to 15
     times faster and finds as many boards, and the corners are refined in the mirror image anyway)."""
     size = board.pattern_size
     for which in (("classic", "sb") if classic_first else ("sb", "classic")):
         if which == "sb" and sb:
             cv2.setRNGSeed(0)  # the SB detector samples with OpenCV's global RNG: same image, same result
-            ok, c = cv2.findChessboardCornersSB(img8, size, cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
+            ok, c = cv2.findChessboardCornersSB(img8, size, SB_FLAGS)
             if ok and c is not None and len(c) == board.cols * board.rows:
                 return c.reshape(-1, 2).astype(np.float64), "sb"
         if which == "classic" and classic:
@@ -244,6 +338,24 @@ def _find_checkerboard(img8: NDArray, board: Checkerboard, *, sb: bool = True, c
                     c = _subpix(img8, c, _classic_window(c, board))
                 return c, "classic"
     return None, ""
+
+
+def _find_checkerboard_sb(img8: NDArray, board: Checkerboard) -> tuple[NDArray | None, tuple[int, int] | None]:
+    """The sector-based detector (:data:`SB_FLAGS`), allowed to find a grid larger than the board:
+    ((cols rows, 2) corners in OpenCV's order, None) when it finds the board, (None, (cols, rows) of
+    the grid) when it finds a larger one -- another board than the one given, which no other search
+    would find either -- and (None, None) when it finds nothing."""
+    cv2.setRNGSeed(0)  # the SB detector samples with OpenCV's global RNG: same image, same result
+    ok, c, meta = cv2.findChessboardCornersSBWithMeta(img8, board.pattern_size, SB_FLAGS | cv2.CALIB_CB_LARGER)
+    if not ok or c is None:
+        return None, None
+    n = board.cols * board.rows
+    if meta is not None and meta.size > n:
+        rows, cols = meta.shape[:2]
+        return None, (int(cols), int(rows))
+    if len(c) != n:
+        return None, None
+    return c.reshape(-1, 2).astype(np.float64), None
 
 
 def _classic_window(c: NDArray, board: Checkerboard) -> int:
@@ -277,25 +389,29 @@ def _find_checkerboard_scaled(img8: NDArray, board: Checkerboard, scale: int, re
     return c
 
 
-def _charuco_detector(board: CharucoBoard):
-    """OpenCV's ChArUco detector, tuned for views unwarped from a mirror image: full error
-    correction, larger adaptive-threshold windows and smaller markers allowed (on the synthetic
-    640-px sets this finds about 15 % more boards than the defaults)."""
+def _charuco_detector(board: CharucoBoard, thorough: bool = True):
+    """OpenCV's ChArUco detector with full error correction and the markers' refinement on the
+    board (``tryRefineMarkers``). ``thorough``: tuned for views unwarped from a mirror image, with
+    larger adaptive-threshold windows and smaller markers allowed (on the synthetic 640-px sets this
+    finds about 15 % more boards than the defaults, at four times the cost: 0.28 s instead of 0.07 s
+    on a 1280 px image); otherwise OpenCV's default thresholds (on the 1280 px ChArUco set of
+    ``bench/calibrate_e2e.py`` it gives at least 6 corners in 17 of 20 images, the thorough one in 17)."""
     params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     params.errorCorrectionRate = 1.0
-    params.adaptiveThreshWinSizeMax = 53
-    params.adaptiveThreshWinSizeStep = 6
-    params.minMarkerPerimeterRate = 0.01
+    if thorough:
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        params.adaptiveThreshWinSizeMax = 53
+        params.adaptiveThreshWinSizeStep = 6
+        params.minMarkerPerimeterRate = 0.01
     cparams = cv2.aruco.CharucoParameters()
     cparams.tryRefineMarkers = True
     return cv2.aruco.CharucoDetector(board.cv_board(), cparams, params)
 
 
-def _find_charuco(img8: NDArray, board: CharucoBoard):
-    """(corners (N, 2), ids (N,), markers) found by OpenCV's ChArUco detector on a normal-parity
-    image; ``markers`` is (centres (M, 2), ids (M,)) of the ArUco markers it decoded."""
-    cc, ci, mc, mi = _charuco_detector(board).detectBoard(img8)
+def _find_charuco(img8: NDArray, board: CharucoBoard, thorough: bool = True):
+    """(corners (N, 2), ids (N,), markers) found by OpenCV's ChArUco detector (:func:`_charuco_detector`)
+    on a normal-parity image; ``markers`` is (centres (M, 2), ids (M,)) of the ArUco markers it decoded."""
+    cc, ci, mc, mi = _charuco_detector(board, thorough).detectBoard(img8)
     if mi is None or len(mi) == 0:
         markers = (np.zeros((0, 2)), np.zeros(0, int))
     else:

@@ -58,8 +58,10 @@ from numpy.typing import NDArray
 from panocal.calibration.boards import Board, CharucoBoard, Checkerboard
 from panocal.calibration.circle import MirrorCircle, estimate_mirror_circle, rough_model
 from panocal.calibration.corners import (CORNER_REFINE, MAX_IRREGULARITY, RAW_HALF_MIN_SIDE,
-                                         _charuco_fallback_detection, _charuco_grid, _drop_unconfirmed, _find_charuco, _find_charuco_chessboard,
-                                         _find_checkerboard, _find_checkerboard_scaled, _grid_irregularity,
+                                         _charuco_fallback_detection, _charuco_grid, _complete_grid,
+                                         _drop_unconfirmed, _find_charuco, _find_charuco_chessboard,
+                                         _find_checkerboard, _find_checkerboard_sb,
+                                         _find_checkerboard_scaled, _grid_irregularity,
                                          _neighbour_spacing, _orient_checkerboard, _refine_corners,
                                          _saddle_refine_corners)
 from panocal.calibration.detect_base import _grey, _grey8, _in_order, _load, _single_or_many, detection_jobs
@@ -160,116 +162,173 @@ CLASSIC_HALF_MIN_WIDTH = 400
 def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], *, corner_refine: str,
                   widen: bool, best: Detection | None, file: str, shown: list[NDArray],
                   raw_markers: tuple[NDArray, NDArray] | None = None, whole_grid: bool = True):
-    """Look for the board in the perspective views ``cands``. Returns (best detection, views tried);
-    the first views are appended to ``shown`` (for the diagnostics).
+    """Look for the board in the perspective views ``cands`` (:func:`_checkerboard_views`,
+    :func:`_charuco_views`). Returns (best detection, views tried, the (cols, rows) of a larger
+    checkerboard seen instead of the board, or None); the first views are appended to ``shown``
+    (for the diagnostics)."""
+    if isinstance(board, Checkerboard):
+        return _checkerboard_views(g8, board, model, cands, corner_refine=corner_refine, widen=widen, file=file,
+                                   shown=shown)
+    best, tried = _charuco_views(g8, board, model, cands, corner_refine=corner_refine, widen=widen, best=best,
+                                 file=file, shown=shown, raw_markers=raw_markers, whole_grid=whole_grid)
+    return best, tried, None
 
-    Checkerboard: every view (and its retries) with the classic detector at half resolution first
-    (views narrower than :data:`CLASSIC_HALF_MIN_WIDTH` at full resolution), then, when none gave
-    the board, the views it failed in, in the same order, at full resolution with the sector-based
-    detector (accurate, robust to blur, and ten times slower).
 
-    ChArUco: where the detector misses corners, the view's chessboard is looked for as a plain
-    checkerboard (:func:`_find_charuco_chessboard`) and, found whole, oriented by the markers
-    decoded in the view and ``raw_markers`` (mirror-image px, from the flipped raw image)."""
-    is_cb = isinstance(board, Checkerboard)
-    n_all = board.object_points().shape[0]
-    min_corners = n_all if is_cb else _charuco_min_corners(board)
+def _checkerboard_views(g8: NDArray, board: Checkerboard, model, cands: list[ViewCandidate], *,
+                        corner_refine: str, widen: bool, file: str, shown: list[NDArray]):
+    """The checkerboard in the perspective views ``cands``: (detection or None, views tried, the
+    (cols, rows) of a larger checkerboard seen, or None).
+
+    Every view with the classic detector first (:func:`_classic_in_view`: half resolution, fast),
+    the best three retried wider and as views of sub-clusters when it fails. The sector-based
+    detector (robust to blur, ten times slower) looks at the best view as soon as the classic one
+    fails there, and at the other views it failed in once none gave the board. It may find a grid
+    larger than the board: then the board in view is another one (a 9x6 board given as 7x5), no
+    detector could find the board given, and the search stops."""
     h, w = g8.shape
     tried = 0
-    failed: list[ViewCandidate] = []  # checkerboard views the classic detector failed in
+    failed: list[ViewCandidate] = []  # views the classic detector failed in, not yet seen by the SB one
+
+    def sb(cand: ViewCandidate):
+        U = _view_unwarper(model, cand, (w, h))
+        view = U(g8)
+        if len(shown) < 3:
+            shown.append(view)
+        c, larger = _find_checkerboard_sb(view, board)
+        if c is None:
+            return None, larger
+        c, ids = _orient_checkerboard(c, board, parity=+1)
+        q = _pixel_from_view(U, c)
+        if not np.isfinite(q).all():
+            return None, None
+        # its corners confirmed where they can be, else refined as they are (it is rarely off)
+        confirmed = _confirmed_grid(g8, q, ids, board, model, corner_refine)
+        q = confirmed if confirmed is not None else _refine_corners(g8, q, ids, board, corner_refine)
+        return Detection(file=file, found=True, corners_px=q, ids=ids, method="perspective"), None
+
     # the best (most grid-like) candidates get a retry with a wider view and with sub-clusters
+    queue = [(c, widen and c.n_points > 0 and i < 3, i == 0) for i, c in enumerate(cands)]
+    while queue:
+        cand, can_widen, first = queue.pop(0)
+        tried += 1
+        det = _classic_in_view(g8, board, model, cand, corner_refine=corner_refine, file=file)
+        if det is not None:
+            return det, tried, None
+        if first:
+            det, larger = sb(cand)
+            if det is not None or larger is not None:
+                return det, tried, larger
+        else:
+            failed.append(cand)
+        if can_widen:  # the saddle cluster may have covered only part of the board, or chained
+            # into the clutter next to it
+            queue[0:0] = [(cand.widened(1.7, 1400), False, False)] + [(sc, False, False) for sc in cand.split(model)]
+    for cand in failed:
+        det, larger = sb(cand)
+        if det is not None or larger is not None:
+            return det, tried, larger
+    return None, tried, None
+
+
+def _classic_in_view(g8: NDArray, board: Checkerboard, model, cand: ViewCandidate, *, corner_refine: str,
+                     file: str) -> Detection | None:
+    """The classic checkerboard detector in the view ``cand``, at half its resolution (squares of
+    ~14 px, which it finds as often as at 28 px, three times as fast, and the view costs a quarter;
+    views narrower than :data:`CLASSIC_HALF_MIN_WIDTH` at full resolution); its corners checked in
+    the mirror image (:func:`_confirmed_grid`)."""
+    h, w = g8.shape
+    U = _view_unwarper(model, cand.scaled(0.5) if cand.width >= CLASSIC_HALF_MIN_WIDTH else cand, (w, h))
+    c, _ = _find_checkerboard(U(g8), board, refine=corner_refine != "none", sb=False)
+    if c is None:
+        return None
+    c, ids = _orient_checkerboard(c, board, parity=+1)
+    q = _confirmed_grid(g8, _pixel_from_view(U, c), ids, board, model, corner_refine)
+    return None if q is None else Detection(file=file, found=True, corners_px=q, ids=ids, method="perspective")
+
+
+def _confirmed_grid(g8: NDArray, q: NDArray, ids: NDArray, board: Checkerboard, model,
+                    corner_refine: str) -> NDArray | None:
+    """A checkerboard detector's corners ``q`` (cols rows, 2, mirror-image px, ids ``ids`` =
+    0..N-1) refined, each confirmed as a saddle point of the mirror image; None if they cannot be.
+
+    The classic detector puts corners of a board with small squares 1.5 to 2.5 px off (1 to 6 of the
+    77 corners of the 7x11 boards, 4-6 px squares, of the 640x480 JPEG set of
+    ``bench/calibrate_e2e.py``), too far for the refinement to reach: those are predicted again from
+    their confirmed neighbours and refined from there (:func:`_complete_grid`), and the detection is
+    kept when every corner is confirmed."""
+    if not np.isfinite(q).all():
+        return None
+    refined, ok = _saddle_refine_corners(g8, q, ids, board)
+    if not ok.all():
+        refined, got, _ = _complete_grid(g8, refined[ok], ids[ok], board, model)
+        if len(got) != len(ids):
+            return None
+    return refined if corner_refine == "saddle" else _refine_corners(g8, q, ids, board, corner_refine)
+
+
+def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCandidate], *, corner_refine: str,
+                   widen: bool, best: Detection | None, file: str, shown: list[NDArray],
+                   raw_markers: tuple[NDArray, NDArray] | None, whole_grid: bool):
+    """The ChArUco board in the perspective views ``cands``: (best detection, views tried).
+
+    Each view's corners (cheap detector first, :func:`_charuco_cheap_first`) are joined to what the
+    raw image and the views before gave (:func:`_union`), and the corners their undecoded markers
+    leave out are predicted and confirmed in the mirror image (:func:`_completed`). Only when the
+    markers give too few corners (too small to decode) is the view's chessboard looked for as a
+    plain checkerboard (:func:`_find_charuco_chessboard`, seconds per view) and, found whole,
+    oriented by the markers decoded in the view and ``raw_markers`` (mirror-image px, from the
+    flipped raw image)."""
+    n_all = board.object_points().shape[0]
+    min_corners = _charuco_min_corners(board)
+    h, w = g8.shape
+    tried = 0
     queue = [(c, widen and c.n_points > 0 and i < 3) for i, c in enumerate(cands)]
     while queue:
         cand, can_widen = queue.pop(0)
         tried += 1
-        if is_cb:
-            # the classic detector first, at half the view's resolution (squares of ~14 px, which
-            # it finds as often as at 28 px, three times as fast, and the view costs a quarter);
-            # the sector-based one below, on the full views where it failed, once none gave the board
-            small = cand.scaled(0.5) if cand.width >= CLASSIC_HALF_MIN_WIDTH else cand
-            U = _view_unwarper(model, small, (w, h))
-            c, _ = _find_checkerboard(U(g8), board, refine=corner_refine != "none", sb=False)
-            failed.append(cand)
-            if c is None:
-                if can_widen:  # the saddle cluster may have covered only part of the board,
-                    # or chained into the clutter next to it
-                    queue[0:0] = [(cand.widened(1.7, 1400), False)] + [(sc, False) for sc in cand.split(model)]
-                continue
-            c, ids = _orient_checkerboard(c, board, parity=+1)
-            q = _pixel_from_view(U, c)
-            if not np.isfinite(q).all():
-                continue
-            # the classic detector puts a corner or two of a board with small squares several px off
-            # (4 of 14 boards in the half-size views of the 640x480 synthetic set): kept only if every
-            # corner is confirmed as a saddle point of the mirror image, else left to the
-            # sector-based detector
-            refined, ok = _saddle_refine_corners(g8, q, ids, board)
-            if not ok.all():
-                continue
-            failed.pop()
-            q = refined if corner_refine == "saddle" else _refine_corners(g8, q, ids, board, corner_refine)
-            best = Detection(file=file, found=True, corners_px=q, ids=ids, method="perspective")
-            break
-        else:
-            U = _view_unwarper(model, cand, (w, h))
-            view = U(g8)
-            if len(shown) < 3:
-                shown.append(view)
-            c, ids, vmarks = _find_charuco(view, board)
-            # the board's whole chessboard, unless what the view shows of it already reaches the rim
-            cut = len(ids) >= 3 and _reaches_rim(_pixel_from_view(U, c), ids, board, model)
-            if len(ids) < n_all and whole_grid and not cut:
-                cc = _find_charuco_chessboard(view, board, refine=corner_refine != "none")
-                if cc is not None:
-                    cc, _ = _orient_checkerboard(cc, _charuco_grid(board), parity=+1)
-                    q = _pixel_from_view(U, cc)
-                    if np.isfinite(q).all():
-                        marks = (_pixel_from_view(U, vmarks[0]) if len(vmarks[1]) else vmarks[0], vmarks[1])
-                        if raw_markers is not None and len(raw_markers[1]):
-                            marks = (np.concatenate([raw_markers[0], marks[0]]),
-                                     np.concatenate([raw_markers[1], marks[1]]))
-                        ok = np.isfinite(marks[0]).all(axis=1)
-                        fb = _charuco_fallback_detection(q, board, (marks[0][ok], marks[1][ok]), file=file,
-                                                         method="perspective-chessboard", image8=view)
-                        if fb is not None and _grid_irregularity(model, fb.corners_px, fb.ids, board) > \
-                                MAX_IRREGULARITY:
-                            fb = None  # a grid of marker corners, not the board's chessboard
-                        if fb is not None:
-                            fb.corners_px = _refine_corners(g8, fb.corners_px, fb.ids, board, corner_refine)
-                            if corner_refine == "saddle":
-                                fb = _drop_unconfirmed(g8, fb, board, min_corners)
-                            best = fb
-                            break
-            if len(ids) < n_all and can_widen:
-                queue[0:0] = [(cand.widened(1.7, 1400), False)] + ([] if len(ids) else
-                                                                   [(sc, False) for sc in cand.split(model)])
-            if len(ids) < min(min_corners, 1) or (best is not None and len(ids) <= best.n_corners):
-                continue
-        q = _pixel_from_view(U, c)
+        U = _view_unwarper(model, cand, (w, h))
+        view = U(g8)
+        if len(shown) < 3:
+            shown.append(view)
+        c, ids, vmarks = _charuco_cheap_first(view, board)
+        q = _pixel_from_view(U, c) if len(ids) else c
         ok = np.isfinite(q).all(axis=1)
         q, ids = q[ok], ids[ok]
-        if is_cb and len(ids) < n_all:
-            continue
-        q = _refine_corners(g8, q, ids, board, corner_refine)
-        det = Detection(file=file, found=len(ids) >= min_corners, corners_px=q, ids=ids, method="perspective")
-        if best is None or det.n_corners > best.n_corners:
-            best = det
-        if is_cb or best.n_corners == n_all:
-            break
-    if is_cb and best is None:
-        for cand in failed:
-            U = _view_unwarper(model, cand, (w, h))
-            view = U(g8)
-            if len(shown) < 3:
-                shown.append(view)
-            c, _ = _find_checkerboard(view, board, classic=False)
-            if c is None:
-                continue
-            c, ids = _orient_checkerboard(c, board, parity=+1)
-            q = _pixel_from_view(U, c)
-            if np.isfinite(q).all():
-                q = _refine_corners(g8, q, ids, board, corner_refine)
-                return Detection(file=file, found=True, corners_px=q, ids=ids, method="perspective"), tried
+        if len(ids):
+            q, ids = _charuco_refined(g8, q, ids, board, corner_refine)
+            best = _completed(g8, _union(best, Detection(file=file, found=False, corners_px=q, ids=ids,
+                                                         method="perspective")), board, model, corner_refine,
+                              min_corners)
+            if best.n_corners == n_all:
+                break
+        # the markers decoded give too few corners (too small to read): the board's whole
+        # chessboard, unless what the view shows of it already reaches the rim
+        cut = len(ids) >= 3 and _reaches_rim(q, ids, board, model)
+        if not (best is not None and best.found) and whole_grid and not cut:
+            cc = _find_charuco_chessboard(view, board, refine=corner_refine != "none")
+            if cc is not None:
+                cc, _ = _orient_checkerboard(cc, _charuco_grid(board), parity=+1)
+                q = _pixel_from_view(U, cc)
+                if np.isfinite(q).all():
+                    marks = (_pixel_from_view(U, vmarks[0]) if len(vmarks[1]) else vmarks[0], vmarks[1])
+                    if raw_markers is not None and len(raw_markers[1]):
+                        marks = (np.concatenate([raw_markers[0], marks[0]]),
+                                 np.concatenate([raw_markers[1], marks[1]]))
+                    ok = np.isfinite(marks[0]).all(axis=1)
+                    fb = _charuco_fallback_detection(q, board, (marks[0][ok], marks[1][ok]), file=file,
+                                                     method="perspective-chessboard", image8=view)
+                    if fb is not None and _grid_irregularity(model, fb.corners_px, fb.ids, board) > \
+                            MAX_IRREGULARITY:
+                        fb = None  # a grid of marker corners, not the board's chessboard
+                    if fb is not None:
+                        fb.corners_px = _refine_corners(g8, fb.corners_px, fb.ids, board, corner_refine)
+                        if corner_refine == "saddle":
+                            fb = _drop_unconfirmed(g8, fb, board, min_corners)
+                        best = fb
+                        break
+        if can_widen:
+            queue[0:0] = [(cand.widened(1.7, 1400), False)] + ([] if len(ids) else
+                                                               [(sc, False) for sc in cand.split(model)])
     return best, tried
 
 
@@ -387,10 +446,11 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     raw_markers = None
     if not is_cb:
         c, ids, raw_markers = cache.memo(("charuco-flipped", board), lambda: _raw_charuco(g8, board))
+        c, ids = _charuco_refined(g8, c, ids, board, corner_refine)
         if len(ids):
-            best = finish(Detection(file=file, found=len(ids) >= min_corners, corners_px=c, ids=ids,
-                                    method="raw-flipped"))
-            if len(ids) == n_all:
+            best = _completed(g8, Detection(file=file, found=False, corners_px=c, ids=ids, method="raw-flipped"),
+                              board, model, corner_refine, min_corners)
+            if best.n_corners == n_all:
                 return best
     elif min(h, w) >= RAW_HALF_MIN_SIDE:
         refined = corner_refine != "none"
@@ -410,16 +470,19 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     rim_cut = not is_cb and best is not None and _reaches_rim(best.corners_px, best.ids, board, model)
     # 2. perspective views around candidate regions
     cands: list[ViewCandidate] = []
+    larger = None  # (cols, rows) of a checkerboard larger than the board given, seen in a view
     if model is not None:
         saddles = cache.memo("saddles", lambda: _saddle_points(grey_())[0])
         cands = _candidates(None, model, board, max_views, saddles=saddles)
-        best, n = _search_views(g8, board, model, cands, corner_refine=corner_refine, widen=True, best=best,
-                                file=file, shown=shown, raw_markers=raw_markers, whole_grid=not rim_cut)
+        best, n, larger = _search_views(g8, board, model, cands, corner_refine=corner_refine, widen=True,
+                                        best=best, file=file, shown=shown, raw_markers=raw_markers,
+                                        whole_grid=not rim_cut)
         n_views += n
         if best is not None and best.found and (is_cb or best.n_corners == n_all):
             return best
-    # 3. checkerboard in the raw image
-    if is_cb:
+    # 3. checkerboard in the raw image, unless a larger board was seen instead of the one given
+    raw_full = is_cb and larger is None
+    if raw_full:
         refined = corner_refine != "none"
         c = cache.memo(("raw-sb", board.pattern_size), lambda: _find_checkerboard(g8, board, classic=False)[0])
         if c is None:
@@ -428,8 +491,8 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         if c is not None:
             c, ids = _orient_checkerboard(c, board, parity=-1)
             return finish(Detection(file=file, found=True, corners_px=c, ids=ids, method="raw"))
-    elif not (best is not None and best.n_corners == n_all) and not rim_cut:
-        # ChArUco: the raw image's chessboard, whole, when no view gave every corner
+    elif not is_cb and not (best is not None and best.found) and not rim_cut:
+        # ChArUco: the raw image's chessboard, whole, when the markers decoded gave too few corners
         c = cache.memo(("charuco-raw-chessboard", board), lambda: _find_charuco_chessboard(g8, board, classic=False))
         if c is not None:
             c, _ = _orient_checkerboard(c, _charuco_grid(board), parity=-1)
@@ -442,16 +505,18 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
                 return _drop_unconfirmed(g8, fb, board, _charuco_min_corners(board)) if corner_refine == "saddle" \
                     else fb
     # 4. the fixed tiling, when no region looked like a board
-    if model is not None and tiling and not cands and not (best is not None and best.found):
-        best, n = _search_views(g8, board, model, _tiling(model), corner_refine=corner_refine,
-                                widen=False, best=best, file=file, shown=shown, raw_markers=raw_markers)
+    if model is not None and tiling and not cands and larger is None and not (best is not None and best.found):
+        best, n, larger = _search_views(g8, board, model, _tiling(model), corner_refine=corner_refine,
+                                        widen=False, best=best, file=file, shown=shown, raw_markers=raw_markers)
         n_views += n
     if best is not None and best.found:
         return best
 
     # not found: say what was tried and what was seen
     what = "checkerboard" if is_cb else "ChArUco board"
-    where = "in the raw image" + (f" or in {n_views} perspective views" if n_views else "")
+    raw = not is_cb or raw_full or min(h, w) >= RAW_HALF_MIN_SIDE  # the raw image was searched
+    views = f"in {n_views} perspective views" if n_views else ""
+    where = (("in the raw image" + (f" or {views}" if views else "")) if raw else views) or "anywhere"
     if best is not None:
         reason = (f"only {best.n_corners} ChArUco corners found ({best.method}), fewer than the "
                   f"{min_corners} needed")
@@ -459,8 +524,9 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         reason = f"no {what} {where}"
     seen = None
     if is_cb:
-        size = _larger_size(cache.memo("seen-size", lambda: _seen_checkerboard_size([g8])),
-                            _seen_checkerboard_size(shown))
+        # a larger board seen by the sector-based detector ended the search: no need to look again
+        size = larger if larger is not None else _larger_size(
+            cache.memo("seen-size", lambda: _seen_checkerboard_size([g8])), _seen_checkerboard_size(shown))
         if size is not None and sorted(size) != sorted(board.pattern_size):
             # a turned board swaps its sides: name the sides in the order the given board has them
             size = tuple(sorted(size, reverse=board.cols >= board.rows))
@@ -484,6 +550,53 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
                      reason="; ".join(parts))
 
 
+def _charuco_refined(g8: NDArray, q: NDArray, ids: NDArray, board: CharucoBoard,
+                     corner_refine: str) -> tuple[NDArray, NDArray]:
+    """The ChArUco detector's corners ``q`` (N, 2, mirror-image px) refined in the mirror image;
+    with ``"saddle"``, those not confirmed as a saddle point are dropped (1.5 to 3 px off on the
+    1280 px ChArUco set of ``bench/calibrate_e2e.py``, interpolated from markers that are seen
+    obliquely), to be predicted again from their neighbours by :func:`_complete_grid`."""
+    if not len(ids):
+        return q, ids
+    if corner_refine != "saddle":
+        return _refine_corners(g8, q, ids, board, corner_refine), ids
+    q, ok = _saddle_refine_corners(g8, q, ids, board)
+    return q[ok], ids[ok]
+
+
+def _union(a: Detection | None, b: Detection) -> Detection:
+    """The corners of two detections of one ChArUco board in one image (the raw image's and a
+    view's): ``a``'s, and ``b``'s of the ids ``a`` lacks; the one with more corners alone when the ids
+    both have disagree (more than 1 px apart, a marker misread)."""
+    if a is None or not len(a.ids):
+        return b
+    common, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
+    if len(common) and np.median(np.linalg.norm(a.corners_px[ia] - b.corners_px[ib], axis=1)) > 1.0:
+        return a if a.n_corners >= b.n_corners else b
+    extra = ~np.isin(b.ids, a.ids)
+    if not extra.any():
+        return a
+    return Detection(file=a.file, found=a.found, corners_px=np.concatenate([a.corners_px, b.corners_px[extra]]),
+                     ids=np.concatenate([a.ids, b.ids[extra]]), method=a.method if a.n_corners >= b.n_corners
+                     else b.method, reason=a.reason)
+
+
+def _completed(g8: NDArray, det: Detection, board: CharucoBoard, model, corner_refine: str,
+               min_corners: int) -> Detection:
+    """A ChArUco detection with the corners its undecoded markers left out added where the mirror
+    image confirms them (:func:`_complete_grid`; not with ``corner_refine="none"``, which keeps the
+    detectors' corners only), and ``found`` when it has at least ``min_corners``."""
+    if corner_refine != "none" and model is not None and len(det.ids) < len(board.object_points()):
+        q, ids, added = _complete_grid(g8, det.corners_px, det.ids, board, model)
+        if added:
+            note = (f"{added} corner(s) next to undecoded markers added where the image has the saddle point the "
+                    "decoded ones predict")
+            det = Detection(file=det.file, found=False, corners_px=q, ids=ids, method=det.method,
+                            reason=f"{det.reason}; {note}" if det.reason else note)
+    det.found = det.n_corners >= min_corners
+    return det
+
+
 def _reaches_rim(q: NDArray, ids: NDArray, board: Board, model) -> bool:
     """Whether corners ``q`` (N, 2, mirror-image px) of board ``ids`` come within 3 corner spacings of
     the model's rim circle: a ChArUco board there runs on beyond the rim (its corners next to the rim
@@ -496,11 +609,20 @@ def _reaches_rim(q: NDArray, ids: NDArray, board: Board, model) -> bool:
     return bool(r.max() > r_rim - 3.0 * spacing)
 
 
+def _charuco_cheap_first(img8: NDArray, board: CharucoBoard):
+    """:func:`_find_charuco` with OpenCV's default thresholds, and with the thorough detector when
+    that gives fewer corners than a detection needs (four times the cost, for small markers)."""
+    found = _find_charuco(img8, board, thorough=False)
+    if len(found[1]) >= _charuco_min_corners(board):
+        return found
+    return _find_charuco(img8, board, thorough=True)
+
+
 def _raw_charuco(g8: NDArray, board: CharucoBoard):
     """ChArUco on the horizontally flipped raw image, mapped back: (corners (N, 2), ids (N,),
     markers (centres (M, 2), ids (M,))), mirror-image px."""
     w = g8.shape[1]
-    c, ids, markers = _find_charuco(np.ascontiguousarray(g8[:, ::-1]), board)
+    c, ids, markers = _charuco_cheap_first(np.ascontiguousarray(g8[:, ::-1]), board)
     if len(markers[1]):
         markers[0][:, 0] = (w - 1) - markers[0][:, 0]
     if len(ids):
