@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from panocal.calibration.detect_base import _grey, _in_order, _load, _single_or_many, _u8, _uint8_grey, detection_jobs
+from panocal.calibration.detect_base import (_check_image, _grey, _in_order, _load, _single_or_many, _u8, _uint8_grey,
+                                             detection_jobs)
 from panocal.errors import ParameterError
 from panocal.models import HyperbolicCamera
 
@@ -56,7 +57,7 @@ class MirrorCircle:
 
 
 def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triples: int = 200_000,
-                    tol: float = 2.0, n_best: int = 4, max_hypotheses: int = 1500,
+                    tol: float = 2.0, n_best: int = 4, max_hypotheses: int = 500,
                     jobs: int = 1) -> list[tuple[float, float, float, float]]:
     """Large circles supported by the image's edges: (cx, cy, r, support), best first.
 
@@ -159,8 +160,11 @@ def _rim_hypotheses(g: NDArray, *, r_min: float, max_edges: int = 6000, n_triple
 
 
 #: Rim hypotheses scored on all the edge points, the best of a first scoring on about
-#: RIM_COARSE_EDGES of them (evenly spaced in the image's edge order).
-RIM_RESCORED = 200
+#: RIM_COARSE_EDGES of them (evenly spaced in the image's edge order). With 500 hypotheses (1,500
+#: before) and the best 60 rescored (200 before) the circle takes half the time (0.09 instead of
+#: 0.17 s a set) and is the same on the 11 sets of bench/calibrate_e2e.py (within 0.15 px on the
+#: real images, whose rim is cut by the image border).
+RIM_RESCORED = 60
 RIM_COARSE_EDGES = 750
 
 
@@ -308,7 +312,14 @@ def _median_grey(images: list[NDArray], greys: list[NDArray]) -> NDArray:
     n = len(greys)
     if n > 16 or not all(np.asarray(im).dtype == np.uint8 for im in images):
         return np.median(np.stack(greys), axis=0).astype(np.float32)
-    x = [_uint8_grey(np.asarray(im)) for im in images]
+    return _median_u8([_uint8_grey(np.asarray(im)) for im in images])
+
+
+def _median_u8(x: list[NDArray]) -> NDArray:
+    """Per-pixel median (H, W) float32 in [0, 1] of uint8 grey images ``x`` (at most 16; the mean
+    of the middle two for an even number), by the sorting network of :func:`_median_grey`."""
+    x = list(x)
+    n = len(x)
     for r in range(n):  # n rounds of compare-exchange sort any n values
         for i in range(r % 2, n - 1, 2):
             x[i], x[i + 1] = np.minimum(x[i], x[i + 1]), np.maximum(x[i], x[i + 1])
@@ -360,12 +371,19 @@ def estimate_mirror_circle(images, *, max_images: int = 9, jobs: int | None = No
         imgs = [imgs[int(i)] for i in np.linspace(0, len(imgs) - 1, max_images).round()]
     n_jobs = detection_jobs(jobs)
     loaded = [_load(im) for im in imgs]
-    greys = _in_order(lambda im: _grey(im, "images[]"), loaded, n_jobs)
+    # uint8 images (at most 16): their uint8 greys, sorted pixel by pixel (_median_u8), without
+    # the float greys (12 ms per 1280x1280 image)
+    u8 = len(loaded) <= 16 and all(im.dtype == np.uint8 for im in loaded)
+    greys = _in_order((lambda im: _uint8_grey(_check_image(im, "images[]"))) if u8 else
+                      (lambda im: _grey(im, "images[]")), loaded, n_jobs)
     shape = greys[0].shape
     if any(g.shape != shape for g in greys):
         raise ParameterError(f"estimate_mirror_circle: all images must have the same size, got "
                              f"{sorted({g.shape[::-1] for g in greys})}")
-    g = greys[0] if len(greys) == 1 else _median_grey(loaded, greys)
+    if u8:
+        g = _median_u8(greys)
+    else:
+        g = greys[0] if len(greys) == 1 else _median_grey(loaded, greys)
     h, w = shape
     nan = float("nan")
 

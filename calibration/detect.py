@@ -117,10 +117,11 @@ class DetectionCache:
                                                          digest_size=16).digest()
 
     def prepare(self, img: NDArray, name: str = "image") -> tuple[NDArray, NDArray | None]:
-        """(g8, grey) of the image: grey (float32) only when it was computed now, else None."""
+        """(g8, grey) of the image: grey (float32) only when it was computed now and had to be (to
+        make g8 of an image that is not uint8), else None."""
         key = self._fingerprint(img)
         if self._key is None:
-            grey, self.g8 = _grey8(img, name)
+            grey, self.g8 = _grey8(img, name, lazy=True)
             self._key = key
             return self.g8, grey
         if key != self._key:

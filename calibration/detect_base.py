@@ -26,6 +26,19 @@ _OTHER_DICTIONARIES = ("DICT_4X4_50", "DICT_5X5_100", "DICT_6X6_250", "DICT_7X7_
 # ---------------------------------------------------------------------------------------------
 # image helpers
 # ---------------------------------------------------------------------------------------------
+def _check_image(image: ArrayLike, name: str = "image") -> NDArray:
+    """The image as an array, after the checks :func:`_grey` makes: (H, W), (H, W, 1) or BGR(A)
+    (H, W, 3|4), at least 16x16 px, of a depth it reads; else :class:`ParameterError`."""
+    img = np.asarray(image)
+    if not ((img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (1, 3, 4))) and min(img.shape[:2]) >= 16):
+        raise ParameterError(f"detect: {name} must be a (H, W) or (H, W, 3) image of at least 16x16 px, "
+                             f"got shape {img.shape}")
+    if not (img.dtype in (np.uint8, np.uint16) or np.issubdtype(img.dtype, np.floating)
+            or np.issubdtype(img.dtype, np.integer)):
+        raise ParameterError(f"detect: {name} must be uint8, uint16 or float, got {img.dtype}")
+    return img
+
+
 def _grey(image: ArrayLike, name: str = "image") -> NDArray:
     """(H, W) float32 grey image in [0, 1] from a grey or BGR(A) uint8/uint16/float image."""
     img = np.asarray(image)
@@ -57,14 +70,19 @@ def _u8(grey: NDArray) -> NDArray:
     return np.clip(grey * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
-def _grey8(image: ArrayLike, name: str = "image") -> tuple[NDArray, NDArray]:
+def _grey8(image: ArrayLike, name: str = "image", *, lazy: bool = False) -> tuple[NDArray | None, NDArray]:
     """(grey, g8): :func:`_grey` of the image and its uint8 version, ``_u8(grey)``.
 
     For a uint8 image the uint8 grey is the image itself (or OpenCV's grey conversion of it),
-    exactly what ``_u8(_grey(...))`` gives back, without the round trip through floats."""
+    exactly what ``_u8(_grey(...))`` gives back, without the round trip through floats; with
+    ``lazy`` the float grey of a uint8 image is not computed (None: a caller computes it when it
+    needs it)."""
     img = np.asarray(image)
+    if img.dtype == np.uint8:
+        g8 = _uint8_grey(_check_image(img, name))
+        return (None if lazy else _grey(img, name)), g8
     grey = _grey(img, name)
-    return grey, (_uint8_grey(img) if img.dtype == np.uint8 else _u8(grey))
+    return grey, _u8(grey)
 
 
 def _uint8_grey(img: NDArray) -> NDArray:
