@@ -291,11 +291,15 @@ def _complete_grid(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, model
         allq, allids = np.concatenate([q, qp]), np.concatenate([ids, new_ids])
         step = _neighbour_spacing(allq, allids, board)[len(ids):]
         sigma = float(np.clip(0.06 * np.median(step), 0.9, 2.5))
-        coarse, ok_c = _saddle_refine(grey8, qp, 2.5 * sigma, max_move=float(COMPLETE_MAX_MOVE * np.median(step)),
-                                      return_ok=True)
-        fine, ok_f = _saddle_refine(grey8, coarse, sigma, return_ok=True)
+        reach = float(COMPLETE_MAX_MOVE * np.median(step))
+        fine, ok_f = _saddle_refine(grey8, qp, sigma, max_move=min(1.5, reach), return_ok=True)
+        if not ok_f.all():  # started outside the small sigma's basin: coarse to fine
+            bad = np.flatnonzero(~ok_f)
+            coarse, ok_c = _saddle_refine(grey8, qp[bad], 2.5 * sigma, max_move=reach, return_ok=True)
+            again, ok_a = _saddle_refine(grey8, coarse, sigma, return_ok=True)
+            fine[bad], ok_f[bad] = again, ok_c & ok_a
         _, ok_2 = _saddle_refine(grey8, fine, sigma, max_move=0.3, return_ok=True)
-        good = ok_c & ok_f & ok_2 & (np.linalg.norm(fine - qp, axis=1) <= COMPLETE_MAX_MOVE * step)
+        good = ok_f & ok_2 & (np.linalg.norm(fine - qp, axis=1) <= COMPLETE_MAX_MOVE * step)
         if good.any():  # not on a corner already found (two predictions can share none: one per id)
             dist = np.linalg.norm(fine[good][:, None] - q[None], axis=-1).min(axis=1)
             good[np.flatnonzero(good)[dist < 0.5 * step[good]]] = False

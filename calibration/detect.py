@@ -162,21 +162,23 @@ CLASSIC_HALF_MIN_WIDTH = 400
 
 def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], *, corner_refine: str,
                   widen: bool, best: Detection | None, file: str, shown: list[NDArray],
-                  raw_markers: tuple[NDArray, NDArray] | None = None, whole_grid: bool = True):
+                  raw_markers: tuple[NDArray, NDArray] | None = None, whole_grid: bool = True,
+                  sb_views: int | None = None):
     """Look for the board in the perspective views ``cands`` (:func:`_checkerboard_views`,
     :func:`_charuco_views`). Returns (best detection, views tried, the (cols, rows) of a larger
     checkerboard seen instead of the board, or None); the first views are appended to ``shown``
     (for the diagnostics)."""
     if isinstance(board, Checkerboard):
         return _checkerboard_views(g8, board, model, cands, corner_refine=corner_refine, widen=widen, file=file,
-                                   shown=shown)
+                                   shown=shown, sb_views=sb_views)
     best, tried = _charuco_views(g8, board, model, cands, corner_refine=corner_refine, widen=widen, best=best,
                                  file=file, shown=shown, raw_markers=raw_markers, whole_grid=whole_grid)
     return best, tried, None
 
 
 def _checkerboard_views(g8: NDArray, board: Checkerboard, model, cands: list[ViewCandidate], *,
-                        corner_refine: str, widen: bool, file: str, shown: list[NDArray]):
+                        corner_refine: str, widen: bool, file: str, shown: list[NDArray],
+                        sb_views: int | None = None):
     """The checkerboard in the perspective views ``cands``: (detection or None, views tried, the
     (cols, rows) of a larger checkerboard seen, or None).
 
@@ -185,7 +187,8 @@ def _checkerboard_views(g8: NDArray, board: Checkerboard, model, cands: list[Vie
     detector (robust to blur, ten times slower) looks at the best view as soon as the classic one
     fails there, and at the other views it failed in once none gave the board. It may find a grid
     larger than the board: then the board in view is another one (a 9x6 board given as 7x5), no
-    detector could find the board given, and the search stops."""
+    detector could find the board given, and the search stops. ``sb_views``: most views the
+    sector-based detector looks at (None: all those the classic one failed in)."""
     h, w = g8.shape
     tried = 0
     failed: list[ViewCandidate] = []  # views the classic detector failed in, not yet seen by the SB one
@@ -224,7 +227,11 @@ def _checkerboard_views(g8: NDArray, board: Checkerboard, model, cands: list[Vie
         if can_widen:  # the saddle cluster may have covered only part of the board, or chained
             # into the clutter next to it
             queue[0:0] = [(cand.widened(1.7, 1400), False, False)] + [(sc, False, False) for sc in cand.split(model)]
+    n_sb = int(bool(cands))
     for cand in failed:
+        if sb_views is not None and n_sb >= sb_views:
+            break
+        n_sb += 1
         det, larger = sb(cand)
         if det is not None or larger is not None:
             return det, tried, larger
@@ -335,7 +342,8 @@ def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCand
 
 def detect_board(image, board: Board, *, model=None, file: str = "", circle: MirrorCircle | None = None,
                  refine: bool = True, max_views: int = 6, tiling: bool = True,
-                 corner_refine: str = "saddle", cache: DetectionCache | None = None) -> Detection:
+                 corner_refine: str = "saddle", cache: DetectionCache | None = None,
+                 sb_views: int | None = None) -> Detection:
     """Find a calibration board in one mirror image.
 
     The order is chosen for speed and robustness, the cheap detectors first:
@@ -381,6 +389,10 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         have a median error of 0.05 px (checkerboard) and 0.13 px (ChArUco); ``"subpix"`` makes that
         0.10 and 0.17 px, ``"saddle"`` 0.045 and 0.05 px (p95 0.10 and 0.14 px).
     cache : what an earlier call on the same image learnt (see above), filled by this call.
+    sb_views : checkerboard: most perspective views the sector-based detector looks at (about 0.1
+        to 0.4 s each where it fails; None: every view the classic detector failed in). The
+        re-detection with a fitted model, whose views the classic detector finds a board in when
+        any does, uses 1.
 
     Returns
     -------
@@ -477,7 +489,7 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         cands = _candidates(None, model, board, max_views, saddles=saddles)
         best, n, larger = _search_views(g8, board, model, cands, corner_refine=corner_refine, widen=True,
                                         best=best, file=file, shown=shown, raw_markers=raw_markers,
-                                        whole_grid=not rim_cut)
+                                        whole_grid=not rim_cut, sb_views=sb_views)
         n_views += n
         if best is not None and best.found and (is_cb or best.n_corners == n_all):
             return best
@@ -508,7 +520,8 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     # 4. the fixed tiling, when no region looked like a board
     if model is not None and tiling and not cands and larger is None and not (best is not None and best.found):
         best, n, larger = _search_views(g8, board, model, _tiling(model), corner_refine=corner_refine,
-                                        widen=False, best=best, file=file, shown=shown, raw_markers=raw_markers)
+                                        widen=False, best=best, file=file, shown=shown, raw_markers=raw_markers,
+                                        sb_views=sb_views)
         n_views += n
     if best is not None and best.found:
         return best
@@ -516,7 +529,7 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     # not found: say what was tried and what was seen
     what = "checkerboard" if is_cb else "ChArUco board"
     raw = not is_cb or raw_full or min(h, w) >= RAW_HALF_MIN_SIDE  # the raw image was searched
-    views = f"in {n_views} perspective views" if n_views else ""
+    views = f"in {n_views} perspective view{'s' if n_views > 1 else ''}" if n_views else ""
     where = (("in the raw image" + (f" or {views}" if views else "")) if raw else views) or "anywhere"
     if best is not None:
         reason = (f"only {best.n_corners} ChArUco corners found ({best.method}), fewer than the "
