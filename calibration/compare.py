@@ -22,7 +22,6 @@ from numpy.typing import NDArray
 from panocal.errors import PanocalError
 from panocal.geometry.poses import kabsch_rotation
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
-from panocal.models import CATADIOPTRIC_MODELS
 from panocal.report import agg_figure, render
 
 __all__ = ["CompareError", "ProjectionDiff", "projection_difference", "compare_calibrations",
@@ -131,12 +130,12 @@ def projection_difference(A, B, image_size: tuple[int, int], step: float | None 
 
 def compare_calibrations(path_a, cal_a, path_b, cal_b, step: float | None = None) -> ProjectionDiff:
     """:func:`projection_difference` of two :class:`~panocal.io.calibfile.Calibration` of one camera
-    (read from ``path_a``, ``path_b``, named in errors): same model (or two catadioptric families:
-    the comparison is of projections, and a calibration may have chosen another family for the same
-    camera), same image size."""
+    (read from ``path_a``, ``path_b``, named in errors): same model (or two families a calibration
+    fits: the comparison is of projections, and a calibration may have chosen another family for the
+    same camera), same image size."""
 
-    both_catadioptric = {cal_a.model.name, cal_b.model.name} <= set(CATADIOPTRIC_MODELS)
-    if cal_a.model.name != cal_b.model.name and not both_catadioptric:
+    both_calibrated = type(cal_a.model).calibratable and type(cal_b.model).calibratable
+    if cal_a.model.name != cal_b.model.name and not both_calibrated:
         raise CompareError(f"{path_a} and {path_b}: different camera models ({cal_a.model.name} and "
                            f"{cal_b.model.name}); compare calibrations of one model")
     size_a, size_b = cal_a.image_size, cal_b.image_size

@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 
 from panocal.errors import CalibrationFileError, ParameterError
 from panocal.io.atomic import atomic_write_text
-from panocal.models import CameraModel
+from panocal.models import MODELS, CameraModel, calibratable_families
 from panocal.models.hyperbolic import S_cv_mirror
 
 __all__ = ["OPENCV_FRAME_NOTE", "P_ocam_mirror", "export_colmap", "export_kalibr", "export_ocamcalib", "export_opencv",
@@ -56,6 +56,15 @@ OPENCV_FRAME_NOTE = (
 )
 
 
+#: The ``frame`` note of a cv2.fisheye file.
+FISHEYE_FRAME_NOTE = (
+    "cv2.fisheye (Kannala-Brandt, equidistant). Points must be given in the OpenCV frame, p_cv = S_cv_mirror @ "
+    "p_mirror, S_cv_mirror = diag(1, 1, -1): panocal's frame has +z away from the lens and the image centre sees "
+    "-z. Pixel (0, 0) is the centre of the top-left pixel. cv2.fisheye computes theta = atan(r) of x/z, so it "
+    "agrees with panocal's model only for rays within 90 degrees of the axis (z_cv > 0)."
+)
+
+
 def _check_size(fn: str, image_size) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in image_size)
@@ -69,17 +78,26 @@ def _check_size(fn: str, image_size) -> tuple[int, int]:
 
 
 def _check_catadioptric(fn: str, model) -> None:
-    """ParameterError unless ``model`` converts to the unified model (a catadioptric family)."""
-    if not (isinstance(model, CameraModel) and callable(getattr(model, "opencv_params", None))):
-        raise ParameterError(f"{fn}: model must be a catadioptric camera model (hyperbolic, paraboloid or unified), "
-                             f"got {type(model).__name__}")
+    """ParameterError unless ``model`` is of a family a calibration fits (every one converts to
+    OpenCV's models: ``opencv_params``)."""
+    if not (isinstance(model, CameraModel) and type(model).calibratable):
+        known = ", ".join(m.name for m in calibratable_families(MODELS))
+        raise ParameterError(f"{fn}: model must be a catadioptric camera model or a fisheye lens ({known}), got "
+                             f"{type(model).__name__}")
+
+
+def _term_values(model, term: str) -> list[float]:
+    """The model's values of a term's entries (θ entries or extras), in the family's order."""
+    values = model.fitted_values()
+    return [values.get(n, 0.0) for n in model.fit_terms.get(term, ())]
 
 
 def _check_model(fn: str, model) -> CameraModel:
     _check_catadioptric(fn, model)
-    misalignment = tuple(getattr(model, "misalignment", ()))
-    if any(misalignment):
-        raise ParameterError(f"{fn}: the model has a lens misalignment {misalignment} (rx, ry, tx, ty, tz), "
+    lost = [t for t in model.fitted_terms() if t in ("tilt", "offset")]
+    if lost:
+        values = [v for t in ("tilt", "offset") for v in _term_values(model, t)]
+        raise ParameterError(f"{fn}: the model has a lens misalignment {tuple(values)} (rx, ry, tx, ty, tz), "
                              "which makes it non-central; the unified model has no equivalent. "
                              "Refit with the misalignment held at zero to export it.")
     return model
@@ -130,18 +148,26 @@ def export_opencv(model: CameraModel, path: str | os.PathLike, image_size: tuple
     w, h = _check_size("export_opencv", image_size)
     path = Path(path)
     ocv = model.opencv_params()
+    kind = ocv.get("model", "omnidir")
     fs = cv2.FileStorage(path.name, cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY)
     if path.suffix.lower() in (".yaml", ".yml"):
-        fs.writeComment(f"panocal: {model.name} catadioptric camera as cv2.omnidir parameters (K, xi, D).")
-        fs.writeComment("Project with cv2.omnidir.projectPoints(S_cv_mirror @ p_mirror, rvec=0, tvec=0, K, xi, D).")
+        if kind == "fisheye":
+            fs.writeComment(f"panocal: {model.name} camera as cv2.fisheye parameters (K, D).")
+            fs.writeComment("Project with cv2.fisheye.projectPoints(S_cv_mirror @ p_mirror, rvec=0, tvec=0, K, D); "
+                            "cv2.fisheye takes theta = atan(r), so only rays within 90 degrees of the axis agree.")
+        else:
+            fs.writeComment(f"panocal: {model.name} catadioptric camera as cv2.omnidir parameters (K, xi, D).")
+            fs.writeComment("Project with cv2.omnidir.projectPoints(S_cv_mirror @ p_mirror, rvec=0, tvec=0, K, xi, D).")
     fs.write("model", model.name)
+    fs.write("opencv_model", kind)
     fs.write("K", ocv["K"])
-    fs.write("xi", ocv["xi"])
-    fs.write("D", ocv["D"])
+    if "xi" in ocv:
+        fs.write("xi", ocv["xi"])
+    fs.write("D", np.asarray(ocv["D"], dtype=float).reshape(1, -1))
     fs.write("image_width", w)
     fs.write("image_height", h)
     fs.write("S_cv_mirror", ocv["S_cv_mirror"])
-    fs.write("frame", OPENCV_FRAME_NOTE)
+    fs.write("frame", OPENCV_FRAME_NOTE if kind != "fisheye" else FISHEYE_FRAME_NOTE)
     for key, value in _reference_values(model).items():
         fs.write(key, value)
     fs.write("rim_radius_px", float(model.rim_image_radius) if model.rim_radius is not None else 0.0)
@@ -168,7 +194,8 @@ def read_opencv(path: str | os.PathLike) -> dict[str, Any]:
 
     Returns
     -------
-    dict with ``K`` (3, 3), ``xi`` (1, 1), ``D`` (1, 4) float arrays, ``image_size`` (width, height)
+    dict with ``opencv_model`` (``"omnidir"`` or ``"fisheye"``), ``K`` (3, 3), ``xi`` (1, 1; omnidir's
+    only), ``D`` (1, 4) float arrays, ``image_size`` (width, height)
     or None, ``S_cv_mirror`` (3, 3) (diag(1, 1, -1) if the file has none), ``frame`` (str or None),
     and whichever of ``model``, ``mirror_a``, ``mirror_b``, ``mirror_h``, ``f``, ``magnification``,
     ``gamma``, ``rim_radius_px``, ``hole_radius_px`` the file holds.
@@ -176,7 +203,7 @@ def read_opencv(path: str | os.PathLike) -> dict[str, Any]:
     Raises
     ------
     CalibrationFileError
-        With the file name, if it cannot be read or lacks K, xi or D.
+        With the file name, if it cannot be read or lacks K or D (or xi, for cv2.omnidir's).
     """
     import cv2  # heavy: OpenCV, only for its FileStorage format
 
@@ -206,7 +233,13 @@ def read_opencv(path: str | os.PathLike) -> dict[str, Any]:
                                            f"got {m.size}")
             return m.reshape(shape)
 
-        out: dict[str, Any] = {"K": mat("K", (3, 3)), "xi": mat("xi", (1, 1)), "D": mat("D", (1, 4))}
+        kind_node = fs.getNode("opencv_model")
+        kind = kind_node.string() if not kind_node.empty() else None
+        if kind is None:  # older files, and other tools': a xi node makes it cv2.omnidir's
+            kind = "omnidir" if not fs.getNode("xi").empty() else "fisheye"
+        out: dict[str, Any] = {"opencv_model": kind, "K": mat("K", (3, 3)), "D": mat("D", (1, 4))}
+        if kind != "fisheye":
+            out["xi"] = mat("xi", (1, 1))
         s = fs.getNode("S_cv_mirror")
         out["S_cv_mirror"] = mat("S_cv_mirror", (3, 3)) if not s.empty() else np.diag([1.0, 1.0, -1.0])
         wn, hn = fs.getNode("image_width"), fs.getNode("image_height")
@@ -268,14 +301,15 @@ def export_colmap(model: CameraModel, out_dir: str | os.PathLike, image_size: tu
     import pycolmap  # optional: pycolmap, only for COLMAP
 
     model = _check_model("export_colmap", model)
-    if not model.is_ideal:
-        raise ParameterError(f"export_colmap: the model has lens distortion {model.distortion} (k1, k2, p1, p2), "
-                             "which COLMAP's EUCM camera cannot hold; export it with export_opencv, "
-                             "or refit with the distortion held at zero")
     w, h = _check_size("export_colmap", image_size)
     if isinstance(camera_id, bool) or not isinstance(camera_id, (int, np.integer)) or camera_id < 1:
         raise ParameterError(f"export_colmap: camera_id must be an integer >= 1, got {camera_id!r}")
-    cam = model.to_pycolmap(w, h)
+    try:
+        cam = model.to_pycolmap(w, h)
+    except ParameterError as exc:
+        raise ParameterError(f"export_colmap: the model has lens distortion that COLMAP's camera model cannot hold "
+                             f"({exc}); export it with export_opencv, or refit with the distortion held at zero") \
+            from None
     cam.camera_id = int(camera_id)
     rec = pycolmap.Reconstruction()
     rec.add_camera(cam)
@@ -346,11 +380,13 @@ P_ocam_mirror = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 def _check_radial(fn: str, model, what: str) -> CameraModel:
     """``model`` if it is a catadioptric model with no lens tilt or offset; else ParameterError naming what is lost."""
     _check_catadioptric(fn, model)
-    rx, ry, tx, ty, tz = tuple(getattr(model, "misalignment", ())) or (0.0,) * 5
-    if rx or ry:
+    terms = model.fitted_terms()
+    if "tilt" in terms:
+        rx, ry = _term_values(model, "tilt")
         raise ParameterError(f"{fn}: the model has a lens tilt (rx, ry) = ({rx:g}, {ry:g}) rad, which {what} "
                              "cannot hold (it would be lost); refit without --tilt to export it")
-    if tx or ty or tz:
+    if "offset" in terms:
+        tx, ty, tz = _term_values(model, "offset")
         raise ParameterError(f"{fn}: the model has a lens offset (tx, ty, tz) = ({tx:g}, {ty:g}, {tz:g}) from the "
                              f"mirror focus (non-central), which {what} cannot hold (it would be lost); "
                              "refit without --offset to export it")
@@ -373,7 +409,7 @@ def _elevation_profile(model: CameraModel, r: NDArray) -> NDArray:
     direction, along +x from (cx, cy) (the model is rotationally symmetric once tilt and tangential
     distortion are excluded)."""
     q = np.stack([model.cx + r, np.full_like(r, model.cy)], axis=-1)
-    d = model.rays(q)[1] if not model.is_ideal else model.unproject_ideal(q)
+    d = model.rays(q)[1]
     return np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1]))
 
 
@@ -416,8 +452,8 @@ def fit_ocamcalib(model: CameraModel, image_size: tuple[int, int], *, max_error_
     fn = "export_ocamcalib"
     model = _check_radial(fn, model, "OCamCalib's polynomial model")
     w, h = _check_size(fn, image_size)
-    p1, p2 = model.distortion[2:]
-    if p1 or p2:
+    if "tangential" in model.fitted_terms():
+        p1, p2 = _term_values(model, "tangential")
         raise ParameterError(f"{fn}: the model has tangential lens distortion (p1, p2) = ({p1:g}, {p2:g}), which "
                              "OCamCalib's rotationally symmetric polynomial cannot hold (it would be lost); "
                              "refit without --tangential to export it")
@@ -525,8 +561,9 @@ def _yaml_list(values) -> str:
 
 
 def export_kalibr(models, path: str | os.PathLike, image_sizes, *, poses=None, rostopics=None) -> Path:
-    """Write a Kalibr camchain YAML (atomically): each camera as ``camera_model: omni`` with
-    ``distortion_model: radtan``.
+    """Write a Kalibr camchain YAML (atomically): each catadioptric camera as ``camera_model: omni``
+    with ``distortion_model: radtan``, each fisheye lens as ``camera_model: pinhole`` with
+    ``distortion_model: equidistant`` (the model's ``kalibr_intrinsics``).
 
     Parameters
     ----------
@@ -571,13 +608,12 @@ def export_kalibr(models, path: str | os.PathLike, image_sizes, *, poses=None, r
                     not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9) or np.linalg.det(T[:3, :3]) < 0:
                 raise ParameterError(f"{fn}: pose {i} must be a finite 4x4 rigid transform [R t; 0 0 0 1]")
             T_cv.append(S4 @ T)  # rig -> camera i's OpenCV frame
-    lines = [("# panocal: Kalibr camchain (omni + radtan); points go in as S_cv_mirror @ p_mirror, "
-              "S_cv_mirror = diag(1, 1, -1)")]
+    lines = [("# panocal: Kalibr camchain (catadioptric cameras as omni + radtan, fisheye lenses as pinhole + "
+              "equidistant); points go in as S_cv_mirror @ p_mirror, S_cv_mirror = diag(1, 1, -1)")]
     for i, (model, size) in enumerate(zip(models, sizes)):
-        model = _check_radial(fn, model, "Kalibr's omni camera model")
+        model = _check_radial(fn, model, "Kalibr's camera models")
         w, h = _check_size(fn, size)
-        ocv = model.opencv_params()
-        xi, gamma = float(ocv["xi"][0, 0]), float(ocv["K"][0, 0])
+        kal = model.kalibr_intrinsics()
         topic = f"/cam{i}/image_raw" if rostopics is None else str(rostopics[i])
         if not topic or any(ch in topic for ch in "\n\r\"'#:[]{},") or topic != topic.strip():
             raise ParameterError(f"{fn}: rostopic {topic!r} must be a plain ROS topic name")
@@ -588,10 +624,10 @@ def export_kalibr(models, path: str | os.PathLike, image_sizes, *, poses=None, r
             lines.extend(f"  - {_yaml_list(r)}" for r in T)
         others = [j for j in range(len(models)) if j != i]
         lines.append(f"  cam_overlaps: [{', '.join(str(j) for j in others)}]")
-        lines.append("  camera_model: omni")
-        lines.append(f"  distortion_coeffs: {_yaml_list(ocv['D'][0])}")
-        lines.append("  distortion_model: radtan")
-        lines.append(f"  intrinsics: {_yaml_list([xi, gamma, gamma, model.cx, model.cy])}")
+        lines.append(f"  camera_model: {kal['camera_model']}")
+        lines.append(f"  distortion_coeffs: {_yaml_list(kal['distortion_coeffs'])}")
+        lines.append(f"  distortion_model: {kal['distortion_model']}")
+        lines.append(f"  intrinsics: {_yaml_list(kal['intrinsics'])}")
         lines.append(f"  resolution: [{w}, {h}]")
         lines.append(f"  rostopic: {topic}")
     return atomic_write_text(Path(path), "\n".join(lines) + "\n")

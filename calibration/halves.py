@@ -105,11 +105,7 @@ def _prior_of(result: CalibResult):
     (the hyperbola's b; it changes no projection of a central model, and a lens offset needs it) and
     its shape b/a when the datasheet fixed xi."""
 
-    m = result.model
-    if getattr(m, "name", "") != "hyperbolic":
-        return MirrorPrior()
-    ratio = m.b / m.a if str(result.fixed.get("xi", "")).startswith("from the datasheet") else None
-    return MirrorPrior(b=None if result.relative else float(m.b), b_over_a=ratio)
+    return MirrorPrior(**result.model.datasheet_prior(result.relative, result.fixed))
 
 
 def _detections(views: list[ViewResult]) -> list[Detection]:

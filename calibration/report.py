@@ -53,7 +53,6 @@ from panocal.calibration.halves import HalfSplit, MIN_VIEWS, half_split, plot_ha
 from panocal.calibration.uncertainty import coverage_warning, plot_uncertainty
 from panocal.errors import ParameterError
 from panocal.io.atomic import atomic_write_bytes, atomic_write_text
-from panocal.io.calibfile import RELATIVE_UNIT
 from panocal.report import agg_figure, html_page, img_tag, table_html
 
 __all__ = ["Coverage", "HalfSplit", "coverage", "coverage_from_points", "half_split", "image_direction",
@@ -97,8 +96,11 @@ def _draw_circles(ax, result: CalibResult) -> None:
         return
     from matplotlib.patches import Circle  # heavy: matplotlib, only when a plot is drawn
 
-    r_rim = _rim_image_radius(m)
-    if r_rim:
+    try:
+        r_rim = float(m.rim_image_radius) if m.rim_radius is not None else None
+    except (ArithmeticError, ValueError, ParameterError):  # a rim the model cannot image
+        r_rim = None
+    if r_rim and math.isfinite(r_rim):
         ax.add_patch(Circle((m.cx, m.cy), r_rim, fill=False, ls="--", lw=1.2, color=_C_RIM, label="mirror rim"))
     if m.hole_radius:
         ax.add_patch(Circle((m.cx, m.cy), m.hole_radius, fill=True, fc="#eeeeee", ec=_C_RIM, ls=":", lw=1.2,
@@ -369,85 +371,6 @@ def _thumbnail(img: NDArray, v: ViewResult, path: Path, side: int = 300) -> Path
 # =============================================================================================
 # tables
 # =============================================================================================
-_PARAM_DOC = {
-    "xi": ("1", "unified-model mirror parameter (cv2.omnidir xi)"),
-    "b_over_a": ("1", "mirror shape b/a (transverse over conjugate semi-axis)"),
-    "f": ("px", "focal length of the lens"),
-    "cx": ("px", "principal point x"),
-    "cy": ("px", "principal point y"),
-    "gamma": ("px", "unified-model focal length f sqrt(1 - xi^2)"),
-    "a": ("m", "mirror conjugate semi-axis"),
-    "b": ("m", "mirror transverse semi-axis"),
-    "e": ("m", "mirror half focal distance sqrt(a^2 + b^2)"),
-    "rim_radius": ("m", "mirror rim radius"),
-    "rim_image_radius": ("px", "image radius of the rim"),
-    "hole_radius": ("px", "image radius of the lens' own reflection"),
-    "k1": ("1", "radial distortion"), "k2": ("1", "radial distortion"),
-    "p1": ("1", "tangential distortion"), "p2": ("1", "tangential distortion"),
-    "tilt_x": ("rad", "lens tilt about x"), "tilt_y": ("rad", "lens tilt about y"),
-    "offset_x": ("m", "lens offset from the second focus, x"), "offset_y": ("m", "lens offset, y"),
-    "offset_z": ("m", "lens offset, z"),
-}
-
-
-#: the paraboloid's parameters: a paraboloidal mirror z = (x² + y²) / (2h) - h/2 seen by a telecentric lens
-_PARABOLOID_DOC = {
-    "h": ("m", ("mirror parameter: its radius at the focus's height, "
-               "z = (x\N{SUPERSCRIPT TWO} + y\N{SUPERSCRIPT TWO}) / 2h - h/2")),
-    "magnification": ("px/m", "magnification of the telecentric (orthographic) lens"),
-    "gamma": ("px", "unified-model focal length, magnification x h"),
-    "xi": ("1", "unified-model mirror parameter (cv2.omnidir xi): 1 for every paraboloid"),
-    "cx": ("px", "principal point x"),
-    "cy": ("px", "principal point y"),
-    "rim_radius": ("m", "mirror rim radius"),
-    "rim_image_radius": ("px", "image radius of the rim"),
-    "hole_radius": ("px", "image radius of the lens' own reflection"),
-    "k1": ("1", "radial distortion (unified plane)"), "k2": ("1", "radial distortion (unified plane)"),
-    "p1": ("1", "tangential distortion (unified plane)"), "p2": ("1", "tangential distortion (unified plane)"),
-}
-
-#: the unified model's parameters: a generic central camera, no mirror
-_UNIFIED_DOC = {
-    "xi": ("1", "Mei's unified-model parameter (cv2.omnidir xi), not a mirror's shape"),
-    "gamma": ("px", "unified-model focal length"),
-    "cx": ("px", "principal point x"),
-    "cy": ("px", "principal point y"),
-    "rim_radius": ("px", "image radius of the edge of the field of view (the rim circle)"),
-    "hole_radius": ("px", "image radius of the blind centre (the lens' own reflection)"),
-    "k1": ("1", "radial distortion (cv2.omnidir's, unified plane)"),
-    "k2": ("1", "radial distortion (cv2.omnidir's, unified plane)"),
-    "p1": ("1", "tangential distortion (cv2.omnidir's, unified plane)"),
-    "p2": ("1", "tangential distortion (cv2.omnidir's, unified plane)"),
-}
-
-#: what each family is, in one phrase (the summary's model row)
-_FAMILY_PHRASE = {
-    "hyperbolic": "a hyperbolic mirror seen by a pinhole lens at its second focus",
-    "paraboloid": "a paraboloidal mirror seen by a telecentric (orthographic) lens",
-    "unified": "a generic central model (Mei's unified model with distortion, as cv2.omnidir): "
-               "it maps rays to pixels and claims no mirror, so it has no mirror numbers",
-}
-
-#: the numbers of a mirror that only some families have: never shown for the others
-_MIRROR_ONLY = {"hyperbolic": {"h", "magnification"},
-                "paraboloid": {"a", "b", "e", "b_over_a", "f", "tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z"},
-                "unified": {"a", "b", "e", "b_over_a", "f", "h", "magnification", "rim_image_radius",
-                            "tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z"}}
-
-#: a paraboloid's length unit at a relative scale
-PARABOLOID_RELATIVE_UNIT = "relative (h = 1)"
-
-
-def _family(model) -> str:
-    """``"hyperbolic"``, ``"paraboloid"`` or ``"unified"`` (a model of another name counts as hyperbolic)."""
-    name = getattr(model, "name", "hyperbolic")
-    return name if name in _FAMILY_PHRASE else "hyperbolic"
-
-
-def _family_doc(family: str) -> dict[str, tuple[str, str]]:
-    return {"paraboloid": _PARABOLOID_DOC, "unified": _UNIFIED_DOC}.get(family, _PARAM_DOC)
-
-
 def _relative_scale(result: CalibResult) -> bool:
     return "relative" in (result.scale or "").lower()
 
@@ -457,82 +380,24 @@ def _rim_given(result: CalibResult) -> bool:
     return not _relative_scale(result) and "rim_radius = " in (result.scale or "")
 
 
-def _rim_image_radius(m) -> float | None:
-    try:
-        return float(m.rim_image_radius) if m.rim_radius is not None else None
-    except Exception:  # a rim the model cannot image (e.g. beyond its field of view)
-        return None
-
-
-def _param_values(result: CalibResult) -> dict[str, float | None]:
-    """Every parameter the result's model family has, by name (None where an option is unset)."""
-    m = result.model
-    if m is None:
-        return {}
-    family = _family(m)
-    xi, gamma = m.to_unified()
-    vals: dict[str, float | None] = {"xi": xi}
-    if family == "hyperbolic":
-        vals.update({"b_over_a": m.b / m.a, "f": m.f})
-    vals.update({"cx": m.cx, "cy": m.cy, "gamma": gamma})
-    if family == "hyperbolic":
-        vals.update({"a": m.a, "b": m.b, "e": m.e})
-    elif family == "paraboloid":
-        vals.update({"h": m.h, "magnification": m.magnification})
-    vals["rim_radius"] = m.rim_radius
-    if family != "unified":
-        vals["rim_image_radius"] = _rim_image_radius(m)
-    vals["hole_radius"] = m.hole_radius
-    for k, v in zip(("k1", "k2", "p1", "p2"), getattr(m, "distortion", ())):
-        vals[k] = v
-    for k, v in zip(("tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z"), getattr(m, "misalignment", ())):
-        vals[k] = v
-    return vals
-
-
-def _unit(family: str, name: str, unit: str, rel: bool) -> str:
-    """The unit printed for a parameter: lengths at a relative scale in the family's relative unit."""
-    if not rel:
-        return unit
-    if family == "paraboloid":
-        if unit == "m":
-            return PARABOLOID_RELATIVE_UNIT
-        if unit == "px/m":
-            return "px per h: " + PARABOLOID_RELATIVE_UNIT
-        return unit
-    if family == "hyperbolic" and unit == "m":  # every length, the rim radius too: measured from the rim at b = 1
-        return RELATIVE_UNIT
-    return unit
-
-
-def _status(family: str, n: str, result: CalibResult, rel: bool) -> str:
+def _status(model, n: str, result: CalibResult, rel: bool) -> str:
+    """The parameter table's status of ``n``: held fixed, the family's own word on it, else fitted or derived."""
     sd = result.sigma.get(n)
     if n in result.fixed:
         return f"held fixed: {result.fixed[n]}"
-    if family == "hyperbolic" and n in ("a", "b", "e") and not rel:  # one datasheet value sets the size
-        return "given (datasheet)" if sd == 0 else "derived"
-    if family == "paraboloid":
-        if n == "h":
-            if rel:
-                return "set to 1 (relative scale, no datasheet value)"
-            return "given (datasheet)" if sd == 0 else "derived (datasheet scale)"
-        if n == "magnification":
-            return "derived (gamma / h)"
-        if n == "xi":
-            return "1 by the family (a paraboloid)"
-        if n == "gamma":
-            return "fitted"
-    if sd is not None:
+    if n in result.undetermined:
+        lo, hi = result.undetermined[n]["range"]
+        return f"not determined: {lo:.4g} to {hi:.4g} (the 1-sigma covers that range)"
+    own = model.report_status(n, sd, rel, _rim_given(result))
+    if own is not None:
+        return own
+    if sd is not None or n in result.param_names:
         return "fitted"
-    if n in ("gamma", "e", "rim_image_radius", "a", "b"):
-        return "derived"
-    if n == "rim_radius":
-        if family == "unified":
-            return "measured (rim circle)"
-        return "given (datasheet)" if _rim_given(result) else "measured (rim circle)"
     if n == "hole_radius":
         return "measured (lens reflection)"
-    return "fitted" if n in ("xi", "b_over_a", "f", "cx", "cy") else ""
+    if n == "rim_radius":
+        return "measured (rim circle)"
+    return "derived"
 
 
 def _covariance_sigma(result: CalibResult, name: str) -> float | None:
@@ -550,32 +415,33 @@ def _covariance_sigma(result: CalibResult, name: str) -> float | None:
 
 def parameter_rows(result: CalibResult) -> list[list[object]]:
     """The report's parameter table: [name, value, 1-sigma, unit, status, meaning] per parameter
-    (what the HTML report and the wizard show), for the result's model family: a hyperbola's a, b, e,
-    b/a and f; a paraboloid's h and magnification; the unified model's xi and gamma only (no mirror)."""
-    vals = _param_values(result)
-    if not vals:
+    (what the HTML report and the wizard show), for the result's model family: the numbers the
+    family reports (``report_doc``: a hyperbola's a, b, e, b/a and f; a paraboloid's h and
+    magnification; the unified model's xi and gamma only, no mirror; a fisheye lens's focal lengths
+    and angle polynomial)."""
+    m = result.model
+    if m is None:
         return []
-    family = _family(result.model)
-    doc_of = _family_doc(family)
+    vals = m.report_values()
+    doc_of = type(m).report_doc
     rel = _relative_scale(result)
-    optional = {"k1", "k2", "p1", "p2", "tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z",
-                "rim_radius", "rim_image_radius", "hole_radius"}
-    foreign = _MIRROR_ONLY[family]
+    optional = {"k1", "k2", "p1", "p2", "k3", "k4", *m.fit_terms.get("tilt", ()), *m.extra_names, "rim_radius",
+                "rim_image_radius", "hole_radius"}
     names = [n for n in doc_of if n in vals]
-    names += [n for n in list(result.sigma) + list(result.fixed) if n not in names and n not in foreign]
+    names += [n for n in list(result.sigma) + list(result.fixed) if n not in names and n in doc_of]
     rows = []
     for n in names:
         v = vals.get(n)
         mentioned = n in result.sigma or n in result.fixed
         if n in optional and not mentioned and not v:
             continue  # an option that is off (no distortion, no hole, ...)
-        unit, doc = doc_of.get(n, _PARAM_DOC.get(n, ("", "")))
+        unit, doc = doc_of[n]
         sd = result.sigma.get(n)
-        if sd is None and family == "paraboloid" and n == "gamma":  # fitted: its sigma went into h or magnification
+        if sd is None:  # a fitted value whose sigma the result keeps only in the covariance
             sd = _covariance_sigma(result, n)
         sd_cell: object = "\N{EM DASH}" if sd is None else (float(sd) if math.isfinite(sd) else "n/a")
-        rows.append([n, "\N{EM DASH}" if v is None else float(v), sd_cell, _unit(family, n, unit, rel),
-                     _status(family, n, result, rel), doc])
+        rows.append([n, "\N{EM DASH}" if v is None else float(v), sd_cell, m.report_unit(n, unit, rel),
+                     _status(m, n, result, rel), doc])
     return rows
 
 
@@ -619,7 +485,9 @@ def _summary(result: CalibResult) -> str:
     n_inl = sum(int(_view_arrays(v)[2].sum()) for v in used)
     n_det = sum(len(_view_arrays(v)[0]) for v in used)
     m = result.model
-    facts: list[list[object]] = [["model", f"{m.name}: {_FAMILY_PHRASE[_family(m)]}" if m is not None else "(none)"]]
+    facts: list[list[object]] = [["model", f"{m.name}: {type(m).phrase}" if m is not None else "(none)"]]
+    if result.ambiguous:
+        facts.append(["cannot tell apart", ", ".join(result.ambiguous) + ": the views fit these families alike"])
     if result.rms_px is not None:
         facts.append(["rms reprojection error (px)", float(result.rms_px)])
     facts.append(["views used", f"{len(used)} of {len(result.views)}"])
@@ -645,24 +513,11 @@ def _parameters(result: CalibResult) -> str:
     if result.fixed:
         items = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in result.fixed.items())
         out += f"<p>Held fixed:</p><ul>{items}</ul>"
-    note = html.escape(result.scale or "not stated")
-    family = _family(result.model)
-    if family == "hyperbolic":
-        out += (f"<p><b>Scale:</b> {note}. Images determine only the mirror's shape b/a (equivalently xi), "
-                "f, cx and cy; the absolute size of a, b and e comes from a datasheet value (docs/maths.md §2).</p>")
-    elif family == "paraboloid":
-        out += (f"<p><b>Scale:</b> {note}. A paraboloidal mirror seen by a telecentric lens is central with xi = 1: "
-                "images determine gamma = magnification \N{MULTIPLICATION SIGN} h, cx and cy, not h and the "
-                "magnification apart; the absolute h comes from a datasheet value (the rim radius), and without one "
-                "h = 1 and the magnification is in px per h.</p>")
-    else:
-        out += ("<p><b>A generic central model, not a mirror.</b> The unified model (Mei's, exactly as "
-                "cv2.omnidir: xi, gamma, cx, cy and its distortion) says where each ray lands in the image, which "
-                "is what the panorama, the rigs and the reconstruction need. It claims no mirror: there are no "
-                "mirror numbers (no size, shape or focal length of a mirror and lens), and xi and gamma are not "
-                "those of any physical mirror. The rim and hole radii are image radii (px). The calibrator uses "
-                "this model when neither a hyperbolic mirror with a pinhole nor a paraboloid with a telecentric "
-                "lens fits the views.</p>")
+    out += f"<p>{html.escape(result.model.scale_paragraph(result.scale or 'not stated'))}</p>"
+    if result.undetermined:
+        items = "".join(f"<li><b>{html.escape(n)}</b>: from {v['range'][0]:.4g} to {v['range'][1]:.4g}; "
+                        f"{html.escape(str(v.get('reason', '')))}</li>" for n, v in result.undetermined.items())
+        out += f'<p class="bad"><b>Not determined by these views</b> (the 1-sigmas above cover these ranges):</p><ul>{items}</ul>'
     return out + _correlations(result)
 
 
@@ -759,18 +614,10 @@ def _uncertainty_section(result: CalibResult, path: Path) -> str | None:
 
     if result.model is None or result.image_size is None:
         return None
-    family = _family(result.model)
     try:
         png, caption = plot_uncertainty(result, path)
     except ParameterError:
         return None
-    except (ArithmeticError, AttributeError, TypeError, ValueError) as exc:
-        if family == "hyperbolic":
-            raise
-        # the map propagates the hyperbolic parameterisation; another family's parameters may not fit it
-        return (f"<p>The projection-uncertainty map is not available for the {html.escape(family)} model: "
-                "its propagation of the covariance does not take this family's parameters "
-                f"({html.escape(type(exc).__name__)}).</p>")
     body = f"<figure>{img_tag(png.name, 'projection uncertainty', '100%')}<figcaption>{html.escape(caption)}" \
            "</figcaption></figure>"
     warning = coverage_warning(result, report=None)

@@ -115,6 +115,10 @@ class CalibResult:
     covariance : (P, P) covariance of those parameters.
     n_duplicates : views dropped as duplicates of another view (identical images or near-duplicate
         board positions, :mod:`panocal.calibration.duplicates`); their ``reason`` names the view kept.
+    undetermined : the physical numbers these views do not determine: name -> ``{"range": [low, high],
+        "reason": why and what would}`` (their 1-sigma covers the range at 3 sigma;
+        :mod:`panocal.calibration.honesty`).
+    ambiguous : the families the views cannot tell apart, the chosen one first (empty when none).
     selection : how the model was chosen when no model flags were given (None when the user forced
         one): ``{"criterion": str, "folds": int, "candidates": [{"model", "terms", "label",
         "status", "rms_px", "cv_rms_px", "bic", "n_params", "significance", "note"}, ...],
@@ -135,6 +139,8 @@ class CalibResult:
     covariance: NDArray | None = None
     n_duplicates: int = 0
     selection: dict | None = None
+    undetermined: dict[str, dict] = field(default_factory=dict)
+    ambiguous: tuple[str, ...] = ()
 
     def __bool__(self) -> bool:
         return self.ok
@@ -154,6 +160,10 @@ class CalibResult:
             meta["duplicate_views_dropped"] = int(self.n_duplicates)
         if self.selection is not None:
             meta["model_selection"] = self.selection
+        if self.undetermined:
+            meta["undetermined"] = {k: dict(v) for k, v in self.undetermined.items()}
+        if self.ambiguous:
+            meta["ambiguous_families"] = list(self.ambiguous)
         meta.update(metadata or {})
         return Calibration(model=self.model, camera_name=camera_name, image_size=self.image_size,
                            sigma=dict(self.sigma), rms_px=self.rms_px, views=[v.record() for v in self.views],

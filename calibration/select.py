@@ -32,13 +32,13 @@ from typing import Callable
 
 import numpy as np
 
-from panocal.calibration import families
+from panocal.calibration import honesty
 from panocal.calibration.boards import Board
-from panocal.calibration.fit import (
-    DIST_NAMES, OFFSET_NAMES, TILT_NAMES, FitOptions, FitState, MirrorPrior, _Fitter, _Layout, _problem,
-    fit_calibration, fit_with_state,
-)
+from panocal.calibration.fit import FitOptions, FitState, MirrorPrior, family_of, fit_calibration, fit_with_state
+from panocal.calibration.fitter import _Fitter, _Layout, _problem
 from panocal.calibration.result import CalibResult, Detection
+from panocal.models import MODELS
+from panocal.models.family import calibratable_families
 
 __all__ = ["quick_model", "select_model", "held_out_errors", "CAP_PX", "MIN_GAIN", "MIN_Z", "BIC_MARGIN"]
 
@@ -47,9 +47,9 @@ MIN_GAIN = 0.02     # a term must lower the held-out RMS by 2 % ...
 BIC_MARGIN = 2.0    # ... or, within that, the BIC by this much ("positive evidence")
 MIN_Z = 3.0         # and one of its parameters must be this many sigmas from zero
 FOLDS = 5
-PARABOLOID_XI = 0.95  # a hyperbolic fit with xi below this is no paraboloid: that family is not tried
-
-TERM_PARAMS = {"tilt": TILT_NAMES, "radial": DIST_NAMES[:2], "tangential": DIST_NAMES[2:], "offset": OFFSET_NAMES}
+#: a family that fixes a θ entry (a paraboloid's xi = 1) is not tried when an earlier fit with that
+#: entry free put it further than this from the fixed value (a hyperbola's xi of 0.9 is no paraboloid)
+FIXED_GAP = 0.05
 
 
 def held_out_errors(state: FitState, folds: int = FOLDS, *, exact: bool = False,
@@ -89,7 +89,7 @@ def held_out_errors(state: FitState, folds: int = FOLDS, *, exact: bool = False,
     n_i = fitter.n_i
     # every corner of the used views, at the full fit's intrinsics and poses
     every = _problem(state.detections, state.board, views, {})
-    fit_e = _Fitter(every, fitter.layout, fitter.b, state.options.jacobian, fitter.family)
+    fit_e = _Fitter(every, fitter.layout, fitter.template, state.options.jacobian)
     r = (fit_e.project(x) - every.q)  # (N, 2)
     J = (fit_e.jacobian(x) if fit_e.central else fit_e.jacobian_noncentral(x)).data.reshape(len(r), 2, n_i + 6)
     w = np.concatenate([state.inliers.get(d, np.ones(state.detections[d].n_corners, bool)) for d in views])
@@ -140,17 +140,17 @@ def _held_out_exact(state: FitState, k: int, max_nfev: int) -> dict[tuple[int, i
         test = [d for v, d in enumerate(views) if v % k == fold]
         train = [d for d in views if d not in test]
         prob = _problem(state.detections, state.board, train, state.inliers)
-        fit_t = _Fitter(prob, fitter.layout, fitter.b, state.options.jacobian, fitter.family)
+        fit_t = _Fitter(prob, fitter.layout, fitter.template, state.options.jacobian)
         x0 = np.concatenate([x[:fitter.n_i]] + [poses[d] for d in train])
         x_t = fit_t.solve(x0, "linear", 1.0, max_nfev=max_nfev).x
         # the held-out views: their poses with the training fit's intrinsics held
         held = _Layout(names=[], fixed=dict(fit_t.params(x_t[:fit_t.n_i])))
         prob_h = _problem(state.detections, state.board, test, state.inliers)
-        fit_h = _Fitter(prob_h, held, fitter.b, state.options.jacobian, fitter.family)
+        fit_h = _Fitter(prob_h, held, fitter.template, state.options.jacobian)
         x_h = fit_h.solve(np.concatenate([poses[d] for d in test]), "linear", 1.0, max_nfev=max_nfev).x
         # every corner of the held-out views, inliers of the full fit or not
         every = _problem(state.detections, state.board, test, {})
-        fit_e = _Fitter(every, held, fitter.b, state.options.jacobian, fitter.family)
+        fit_e = _Fitter(every, held, fitter.template, state.options.jacobian)
         e = np.linalg.norm(fit_e.project(x_h) - every.q, axis=1)
         for v, det in enumerate(test):
             ids = state.detections[det].ids
@@ -203,13 +203,14 @@ class _Candidate:
 
     def __init__(self, options: FitOptions, result: CalibResult, state: FitState | None, folds: int):
         self.options, self.result, self.state = options, result, state
+        self.family = family_of(options.model)
         self.errors = held_out_errors(state, folds) if state is not None and result.model is not None else {}
         self.cv = _capped_rms(self.errors, self.errors)
         self.bic = _bic(result) if result.model is not None else None
-        self.unphysical = result.model is not None and bool(families.physical_problems(result.model))
+        self.unphysical = result.model is not None and bool(result.model.physical_problems())
         z = {}
         for t in options.terms:
-            for n in TERM_PARAMS[t]:
+            for n in self.term_params(t):
                 sd = result.sigma.get(n)
                 val = _term_value(result.model, n)
                 if sd and val is not None and math.isfinite(sd) and sd > 0:
@@ -221,9 +222,13 @@ class _Candidate:
     def label(self) -> str:
         return self.options.label
 
+    def term_params(self, term: str) -> tuple[str, ...]:
+        """The fitted values of ``term`` in this candidate's family."""
+        return self.family.term_names(term, set(self.result.fixed) | set(self.family.fixed_theta))
+
     def significant(self, term: str) -> float:
         """The largest |value|/sigma among the term's parameters (0 if unknown)."""
-        return max((self.z.get(n, 0.0) for n in TERM_PARAMS[term]), default=0.0)
+        return max((self.z.get(n, 0.0) for n in self.term_params(term)), default=0.0)
 
     def status(self) -> str:
         if self.unphysical:
@@ -231,29 +236,39 @@ class _Candidate:
         return "ok" if self.result.ok else "failed"
 
     def record(self) -> dict:
-        return {"model": self.options.model, "terms": list(self.options.terms), "label": self.label,
-                "status": self.status(), "rms_px": _finite(self.result.rms_px), "cv_rms_px": _finite(self.cv),
-                "bic": _finite(self.bic), "n_params": len(self.result.param_names),
-                "significance": {n: round(float(v), 2) for n, v in self.z.items() if math.isfinite(v)},
-                "note": self.note or _first_problem(self.result)}
+        rec = {"model": self.options.model, "terms": list(self.options.terms), "label": self.label,
+               "status": self.status(), "rms_px": _finite(self.result.rms_px), "cv_rms_px": _finite(self.cv),
+               "bic": _finite(self.bic), "n_params": len(self.result.param_names),
+               "significance": {n: round(float(v), 2) for n, v in self.z.items() if math.isfinite(v)},
+               "note": self.note or _first_problem(self.result)}
+        if self.result.model is not None and self.status() != "unphysical":
+            rec["fitted"] = _json_model(self.result.model)
+        return rec
+
+
+def _json_model(model) -> dict:
+    """The candidate's model as a calibration file's model sections (``get_model(d["model"]).from_dict(d)``
+    rebuilds it), finite numbers only."""
+    d = model.to_dict()
+    ok = all(v is None or (isinstance(v, float) and math.isfinite(v)) or
+             (isinstance(v, list) and all(math.isfinite(x) for x in v))
+             for sec in d.values() if isinstance(sec, dict) for v in sec.values() if not isinstance(v, str))
+    return d if ok else {}
 
 
 def _term_value(model, name: str) -> float | None:
+    """A fitted value of ``model`` by name: a θ entry or an extra (None where it has none)."""
     if model is None:
         return None
-    if name in DIST_NAMES:
-        return float(model.distortion[DIST_NAMES.index(name)])
-    mis = getattr(model, "misalignment", None)
-    if mis is None:
-        return None
-    return float(mis[(TILT_NAMES + OFFSET_NAMES).index(name)])
+    return model.fitted_values().get(name)
 
 
 def _first_problem(result: CalibResult) -> str:
     if result.ok:
         return ""
     parts = [p.strip() for p in result.message.split(";")]
-    bad = [p for p in parts if any(w in p for w in ("ran to", "did not converge", "singular", "bound", "only", "could not"))]
+    bad = [p for p in parts if any(w in p for w in ("ran to", "did not converge", "singular", "bound", "only", "could not",
+                                                    "outside"))]
     return (bad[0] if bad else parts[0])[:300]
 
 
@@ -265,7 +280,7 @@ def _compare(parent: _Candidate, child: _Candidate) -> tuple[bool, str, float | 
     a, b = _capped_rms(parent.errors, common), _capped_rms(child.errors, common)
     added = [t for t in child.options.terms if t not in parent.options.terms]
     z = max((child.significant(t) for t in added), default=0.0)
-    zs = ", ".join(f"{n} at {child.z[n]:.1f} sigma" for t in added for n in TERM_PARAMS[t] if n in child.z)
+    zs = ", ".join(f"{n} at {child.z[n]:.1f} sigma" for t in added for n in child.term_params(t) if n in child.z)
     if a is None or b is None:
         return False, "too few views to hold any out", None
     gain = (a - b) / a if a > 0 else 0.0
@@ -281,27 +296,37 @@ def _compare(parent: _Candidate, child: _Candidate) -> tuple[bool, str, float | 
     return False, f"not kept: {cv}{bic}: the held-out views do not support it", gain
 
 
+def held_out_gain(a: _Candidate, b: _Candidate) -> tuple[float | None, float | None, float | None]:
+    """``(rms_a, rms_b, gain)``: the capped held-out rms of two candidates on the corners both
+    predicted, and b's relative gain over a (None where there are none)."""
+    common = a.errors.keys() & b.errors.keys()
+    ra, rb = _capped_rms(a.errors, common), _capped_rms(b.errors, common)
+    if ra is None or rb is None:
+        return ra, rb, None
+    return ra, rb, ((ra - rb) / ra if ra > 0 else 0.0)
+
+
 def _prefer(chosen: _Candidate, other: _Candidate) -> tuple[bool, str]:
     """Whether the later family's winner ``other`` replaces ``chosen``, and why.
 
-    As for a term: the held-out views decide, the BIC breaks a tie. The generic unified model nests the
-    physical one it is compared with (its xi is free where theirs is 1, or held), so its xi must also
-    differ from theirs by :data:`MIN_Z` sigmas: the data must contradict the mirror."""
-    common = chosen.errors.keys() & other.errors.keys()
-    a, b = _capped_rms(chosen.errors, common), _capped_rms(other.errors, common)
-    if a is None or b is None:
+    As for a term: the held-out views decide, the BIC breaks a tie. A generic model (one that claims
+    no device) nests the physical one it is compared with (its xi is free where theirs is 1, or set
+    by their shape), so its xi must also differ from theirs by :data:`MIN_Z` sigmas: the data must
+    contradict the device."""
+    a, b, gain = held_out_gain(chosen, other)
+    if gain is None:
         return False, f"too few views to hold any out; the {chosen.options.model} model is kept"
-    gain = (a - b) / a if a > 0 else 0.0
     dbic = other.bic - chosen.bic if other.bic is not None and chosen.bic is not None else None
     cv = f"held-out rms {b:.3f} px against {a:.3f} px of {chosen.label} ({-100 * gain:+.1f} %)" + (
         f", BIC {dbic:+.0f}" if dbic is not None else "")
-    if other.options.model == "unified" and chosen.result.model is not None:
-        xi_c = chosen.result.model.to_unified()[0]
-        xi_u, sd = other.result.model.xi, other.result.sigma.get("xi", math.nan)
+    u_c = chosen.result.model.unified_theta() if chosen.result.model is not None else None
+    u_o = other.result.model.unified_theta() if other.result.model is not None else None
+    if not other.family.claims_device and u_c is not None and u_o is not None:
+        xi_c, xi_u, sd = u_c["xi"], u_o["xi"], other.result.sigma.get("xi", math.nan)
         z = abs(xi_u - xi_c) / sd if sd and math.isfinite(sd) and sd > 0 else 0.0
         cv += f"; its xi = {xi_u:.4f} ± {sd:.4f}, {z:.1f} sigma from the {chosen.options.model}'s {xi_c:.4f}"
         if z < MIN_Z:
-            return False, f"not chosen: {cv}: the data do not contradict the {chosen.options.model} mirror"
+            return False, f"not chosen: {cv}: the data do not contradict the {chosen.options.model} model"
     if gain > MIN_GAIN:
         return True, f"chosen instead: {cv}"
     if gain > -MIN_GAIN / 2 and dbic is not None and dbic < -BIC_MARGIN:
@@ -309,14 +334,22 @@ def _prefer(chosen: _Candidate, other: _Candidate) -> tuple[bool, str]:
     return False, f"not chosen: {cv}: not better, the {chosen.options.model} model is kept"
 
 
-def _ladders(prior: MirrorPrior) -> list[tuple[str, tuple[str, ...], list[tuple[str, ...]]]]:
-    """Per family: its base terms and the terms that may be added, in the order they are tried."""
-    hyper_terms = [("tilt",), ("radial",), ("tangential",)] + ([("offset",)] if prior.has_scale else [])
-    out = [("hyperbolic", (), hyper_terms)]
-    if prior.implied_ratio() is None and not any(getattr(prior, n) is not None for n in ("a", "b", "e")):
-        out.append(("paraboloid", (), [("radial",), ("tangential",)]))
-    out.append(("unified", ("radial",), [("tangential",)]))
-    return out
+def _ladders(prior: MirrorPrior, circle) -> tuple[list[tuple[type, tuple[str, ...], list[tuple[str, ...]]]],
+                                                   list[str]]:
+    """Per family the selection tries (every calibratable family of the registry, in its rank's
+    order, that takes these datasheet values and is plausible for the image's circles): its base
+    terms and the terms that may be added; and why the others are not tried."""
+    out, skipped = [], []
+    for fam in calibratable_families(MODELS):
+        if not fam.tried_with(prior):
+            skipped.append(f"{fam.name}: not tried: the datasheet values describe another family")
+            continue
+        why = fam.implausible_with(circle)
+        if why:
+            skipped.append(f"{fam.name}: not tried: {why}")
+            continue
+        out.append((fam, tuple(fam.base_terms), [(t,) for t in fam.terms_for(prior)]))
+    return out, skipped
 
 
 def _allowed(terms: set[str], add: str) -> bool:
@@ -333,16 +366,26 @@ def quick_model(detections: list[Detection], board: Board, image_size: tuple[int
                 prior: MirrorPrior = MirrorPrior(), circle=None, settings: FitOptions = FitOptions(),
                 init_model=None) -> CalibResult:
     """A model good enough to look for the boards that were missed (no selection, no held-out views):
-    the ideal hyperbolic one where it is physical, else the generic unified model with radial distortion."""
-    result = fit_calibration(detections, board, image_size, prior=prior, circle=circle, init_model=init_model,
-                             options=replace(settings, model="hyperbolic", distortion=False, tangential=False,
-                                             tilt=False, offset=False))
-    if result.ok:
+    the first physical family's base where it is a calibration, else the generic model with radial
+    distortion."""
+    fams = calibratable_families(MODELS)
+    first = next((f for f in fams if f.claims_device and f.tried_with(prior)), fams[0])
+    generic = next((f for f in fams if not f.claims_device), None)
+    try:
+        result = fit_calibration(detections, board, image_size, prior=prior, circle=circle, init_model=init_model,
+                                 options=replace(settings, model=first.name, distortion=False, tangential=False,
+                                                 tilt=False, offset=False))
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+        result = CalibResult(ok=False, message=f"FAILED: {first.name}: could not be fitted ({exc})")
+    if result.ok or generic is None:
         return result
-    generic = fit_calibration(detections, board, image_size, circle=circle, init_model=init_model,
-                              options=replace(settings, model="unified", distortion=True, tangential=False,
-                                              tilt=False, offset=False))
-    return generic if generic.model is not None and (generic.ok or result.model is None) else result
+    try:
+        other = fit_calibration(detections, board, image_size, circle=circle, init_model=init_model,
+                                options=replace(settings, model=generic.name, distortion=True, tangential=False,
+                                                tilt=False, offset=False))
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+        return result
+    return other if other.model is not None and (other.ok or result.model is None) else result
 
 
 def select_model(detections: list[Detection], board: Board, image_size: tuple[int, int], *,
@@ -361,14 +404,15 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
 
     Returns
     -------
-    The chosen model's :class:`CalibResult`, with ``selection`` recording every candidate and decision.
+    The chosen model's :class:`CalibResult`, with ``selection`` recording every candidate and decision,
+    its physical numbers' 1-sigmas covering what the views leave open, and the families the views
+    cannot tell from it (:mod:`panocal.calibration.honesty`).
     """
     report = progress or (lambda stage, i, n: None)
-    base_settings = replace(settings, model="hyperbolic", distortion=False, tangential=False, tilt=False, offset=False)
+    base_settings = replace(settings, distortion=False, tangential=False, tilt=False, offset=False)
     tried: list[_Candidate] = []
-    reasons: list[str] = []
+    ladders, reasons = _ladders(prior, circle)
     winners: list[_Candidate] = []
-    ladders = _ladders(prior)
     budget = sum(1 + len(adds) for _, _, adds in ladders)
     warm = init_model
 
@@ -378,50 +422,53 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
         tried.append(cand)
         return cand
 
+    usable = sum(1 for d in detections if d.found and d.n_corners >= 6)
+    if usable < settings.min_views or not ladders:
+        # too few views (or nothing to try): no family changes that; the first fit says why
+        family = ladders[0][0] if ladders else calibratable_families(MODELS)[0]
+        current = fit(base_settings.with_terms(family.name, ()), warm)
+        return replace(current.result, ok=False, selection=_selection(tried, None, reasons, folds))
     radial_unsupported = False  # a physical model's held-out views refused radial distortion
     for family, base_terms, adds in ladders:
-        if family == "paraboloid" and tried and tried[0].status() == "ok":
-            xi = tried[0].result.model.to_unified()[0]
-            if xi < PARABOLOID_XI:
-                reasons.append(f"paraboloid: not tried: the hyperbolic fit's xi = {xi:.3f} is far from a paraboloid's 1")
-                continue
-        if family == "unified" and winners and radial_unsupported:
-            reasons.append("unified: not tried: its simplest member has radial distortion, which the held-out views "
-                           f"did not support in the {winners[0].label} model")
+        skip = _fixed_too_far(family, tried)
+        if skip:
+            reasons.append(skip)
             continue
-        if family == "unified" and winners:
+        if not family.claims_device and winners and radial_unsupported:
+            reasons.append(f"{family.name}: not tried: its simplest member has radial distortion, which the held-out "
+                           f"views did not support in the {winners[0].label} model")
+            continue
+        if not family.claims_device and winners:
             # the generic model asks one question of the physical winner: does a free xi predict better?
             # it starts from the winner's distortion terms (radial at least)
             best = min(winners, key=lambda c: c.cv if c.cv is not None else math.inf)
-            base_terms = tuple(t for t in ("radial", "tangential") if t in best.options.terms) or ("radial",)
+            base_terms = tuple(t for t in ("radial", "tangential") if t in best.options.terms
+                               and t in family.fit_terms) or tuple(base_terms)
             adds = [a for a in adds if a[0] not in base_terms]
-        current = fit(base_settings.with_terms(family, base_terms), warm)
-        if current.result.model is None and len(tried) == 1:
-            # no model at all (too few views, no initial pose): no other family changes that
-            return replace(current.result, selection=_selection(tried, None, reasons, folds))
+        current = fit(base_settings.with_terms(family.name, base_terms), warm)
         if current.status() != "ok":
             why = current.record()["note"] or current.status()
-            reasons.append(f"{current.label}: {current.status()} ({why}); the {family} family is not used")
+            reasons.append(f"{current.label}: {current.status()} ({why}); the {family.name} family is not used")
             if current.unphysical:
                 current.note = why
             continue
-        if family != "unified":
+        if family.claims_device:
             warm = current.result.model
         grown = True
         while grown:
             grown = False
             options = [a for a in adds if all(_allowed(set(current.options.terms), t) for t in a)]
-            children = [fit(base_settings.with_terms(family, current.options.terms + a), current.result.model)
+            children = [fit(base_settings.with_terms(family.name, current.options.terms + a), current.result.model)
                         for a in options]
             decided = [(c, *_compare(current, c)) for c in children]
             for c, keep, why, _gain in decided:
                 c.note = why
-                if not keep and family != "unified" and "radial" in c.options.terms and c.status() == "ok" \
+                if not keep and family.claims_device and "radial" in c.options.terms and c.status() == "ok" \
                         and "radial" not in current.options.terms:
                     radial_unsupported = True
             good = [(c, gain) for c, keep, why, gain in decided if keep]
             for c, keep, why, _gain in decided:
-                reasons.append(f"{family}: + {' + '.join(t for t in c.options.terms if t not in current.options.terms)}"
+                reasons.append(f"{family.name}: + {' + '.join(t for t in c.options.terms if t not in current.options.terms)}"
                                f": {why}")
             if good:
                 best = max(good, key=lambda cg: cg[1])[0]
@@ -430,14 +477,14 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
                 tilt = [c for c, _ in good if "tilt" in c.options.terms and "tilt" not in current.options.terms]
                 if tilt and best is not tilt[0] and tilt[0].cv is not None and best.cv is not None \
                         and tilt[0].cv <= best.cv * (1 + MIN_GAIN):
-                    reasons.append(f"{family}: the lens tilt and {' + '.join(best.options.terms)} predict the held-out "
-                                   f"views alike ({tilt[0].cv:.3f} and {best.cv:.3f} px): the tilt, a physical defect "
-                                   "of the mount, is kept")
+                    reasons.append(f"{family.name}: the lens tilt and {' + '.join(best.options.terms)} predict the "
+                                   f"held-out views alike ({tilt[0].cv:.3f} and {best.cv:.3f} px): the tilt, a "
+                                   "physical defect of the mount, is kept")
                     best = tilt[0]
                 current = best
                 grown = True
         winners.append(current)
-        if family != "unified":
+        if family.claims_device:
             warm = current.result.model  # the next family starts where this one ended
     report("select", budget, budget)
 
@@ -449,12 +496,31 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
         reasons.append(f"{other.label}: {why}")
         if better:
             chosen = other
+    refit = lambda options: fit(options, chosen.result.model)  # noqa: E731
+    result = honesty.honest_result(chosen, tried, winners, refit, reasons, MIN_GAIN, held_out_gain)
     selection = _selection(tried, chosen, reasons, folds)
+    selection["ambiguous"] = list(result.ambiguous)
     held = f"held-out rms {chosen.cv:.3f} px" if chosen.cv is not None else \
         "no held-out rms: fewer than 4 views, so no view could be held out and the simplest model is kept"
-    return replace(chosen.result, selection=selection,
-                   message=f"{chosen.result.message}; model chosen from the data: {chosen.label} "
+    return replace(result, selection=selection,
+                   message=f"{result.message}; model chosen from the data: {chosen.label} "
                            f"({held}; {len(tried)} candidates)")
+
+
+def _fixed_too_far(family, tried: list[_Candidate]) -> str | None:
+    """Why a family that fixes a θ entry (a paraboloid's xi = 1) is not worth trying: the first fitted
+    candidate with that entry free put it more than :data:`FIXED_GAP` away (None: try it)."""
+    first = next((c for c in tried if c.status() == "ok" and c.result.model is not None), None)
+    if first is None or not family.fixed_theta:
+        return None
+    u = first.result.model.unified_theta()
+    if u is None:
+        return None
+    for n, v in family.fixed_theta.items():
+        if n in u and n not in first.family.fixed_theta and abs(u[n] - v) > FIXED_GAP:
+            return (f"{family.name}: not tried: the {first.label} fit's {n} = {u[n]:.3f} is far from this family's "
+                    f"{v:g}")
+    return None
 
 
 def _all_failed(tried: list[_Candidate], reasons: list[str], folds: int) -> CalibResult:
@@ -466,7 +532,8 @@ def _all_failed(tried: list[_Candidate], reasons: list[str], folds: int) -> Cali
     selection = _selection(tried, None, reasons, folds)
     if best is None:
         why = "; ".join(dict.fromkeys(f"{c.label}: {c.record()['note'] or c.status()}" for c in tried[:3]))
-        return replace(tried[0].result, ok=False, selection=selection,
+        base = tried[0].result if tried else CalibResult(ok=False, message="")
+        return replace(base, ok=False, selection=selection,
                        message=f"FAILED: no model could be fitted to these views ({why}); check that --board gives "
                                "the printed board (inner corners COLSxROWS and the square size) and that every "
                                "image comes from this one camera")

@@ -29,60 +29,24 @@ from panocal.calibration.result import CalibResult
 
 from panocal.errors import ParameterError
 from panocal.io.atomic import atomic_write_bytes
-from panocal.models import HyperbolicCamera, UnifiedCamera
 from panocal.report import agg_figure
 
-DIST_NAMES = ("k1", "k2", "p1", "p2")
-MIS_NAMES = ("tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z")
 #: a distance that stands for infinity, in the calibration's unit
 FAR = 1e6
 
 
-def _dist_scale(xi: float) -> NDArray:
-    """(4,) optimiser-to-model distortion factors (see ``calibration.fit._Fitter.dist_scale_of``)."""
-    s = math.sqrt(max(1.0 - xi**2, 1e-300))
-    return np.array([s**-2, s**-4, 1.0 / s, 1.0 / s])
-
-
-def _carries_misalignment(model) -> bool:
-    """Whether the model's family has a lens tilt and offset (the hyperbolic one)."""
-    return any(f.name == "misalignment" for f in model.fields_info())
-
-
 def base_parameters(result: CalibResult) -> dict[str, float]:
-    """Every model parameter in the covariance's convention (xi, gamma, cx, cy; k1..p2 on the
-    unified model's normalised plane, omnidir's; tilts rad; offsets in the calibration's unit), fixed
-    ones too, for every family (a paraboloid's xi is 1, a family without a lens misalignment has
-    zero tilts and offsets)."""
-    m = result.model
-    xi, gamma = m.to_unified()
-    v = {"xi": xi, "gamma": gamma, "cx": float(m.cx), "cy": float(m.cy)}
-    mis = tuple(getattr(m, "misalignment", ())) or (0.0,) * len(MIS_NAMES)
-    if _carries_misalignment(m):  # distortion on the pinhole's plane: rescaled to the unified plane
-        k = np.asarray(m.distortion, dtype=float) / _dist_scale(xi)
-    else:  # already on the unified plane (omnidir's convention)
-        k = np.asarray(m.distortion, dtype=float)
-    v.update({n: float(x) for n, x in zip(DIST_NAMES, k)})
-    v.update({n: float(x) for n, x in zip(MIS_NAMES, mis)})
-    return v
+    """Every fitted value of the model in the covariance's convention, by name: the family's solver
+    vector θ (its ``theta_names``) and its extras (a lens offset), fixed ones too."""
+    return dict(result.model.fitted_values())
 
 
 def model_from_parameters(result: CalibResult, values: dict[str, float]):
-    """The model (no rim or hole limits) for parameter ``values`` (the :func:`base_parameters`
-    convention). A family with a lens misalignment (hyperbolic) is rebuilt as itself, the mirror's
-    size staying the result's b; any other (central, distortion on the unified plane) as the
-    :class:`~panocal.models.UnifiedCamera` that projects exactly as it does, so that xi too may be
-    perturbed (a paraboloid's xi = 1 is no free parameter of its own)."""
-
-    xi = values["xi"]
-    k = np.array([values[n] for n in DIST_NAMES])
-    if _carries_misalignment(result.model):
-        dist = k * _dist_scale(xi)
-        return HyperbolicCamera.from_unified(xi, values["gamma"], values["cx"], values["cy"], b=result.model.b,
-                                             distortion=tuple(float(d) for d in dist),
-                                             misalignment=tuple(float(values[n]) for n in MIS_NAMES))
-    return UnifiedCamera(xi=xi, gamma=values["gamma"], cx=values["cx"], cy=values["cy"],
-                         distortion=tuple(float(d) for d in k))
+    """The result's model with its fitted values replaced by ``values`` (the :func:`base_parameters`
+    convention): the family's own ``with_theta`` and ``with_extras``, its size kept."""
+    m = result.model
+    out = m.with_theta(np.array([values[n] for n in m.theta_names], dtype=float))
+    return out.with_extras({n: values[n] for n in m.extra_names if n in values}) if m.extra_names else out
 
 
 def _covariance(result: CalibResult) -> tuple[tuple[str, ...], NDArray]:
@@ -92,18 +56,13 @@ def _covariance(result: CalibResult) -> tuple[tuple[str, ...], NDArray]:
         raise ParameterError("projection uncertainty: the calibration has no model")
     names = tuple(result.param_names)
     C = None if result.covariance is None else np.asarray(result.covariance, dtype=float)
-    known = {"xi", "gamma", "cx", "cy", *DIST_NAMES, *MIS_NAMES}
+    known = set(base_parameters(result))
     if not names or C is None or C.shape != (len(names), len(names)) or not set(names) <= known:
-        names = tuple(n for n in ("xi", "cx", "cy") + DIST_NAMES + MIS_NAMES if n in result.sigma)
+        names = tuple(n for n in (*result.model.theta_names, *result.model.extra_names)
+                      if n in result.sigma and n in known)
         if not names:
             raise ParameterError("projection uncertainty: the calibration has neither a covariance nor sigmas")
-        sd = np.array([result.sigma[n] for n in names], dtype=float)
-        # result.sigma holds the model's distortion convention; C is in the optimiser's
-        xi = result.model.to_unified()[0]
-        for j, n in enumerate(names):
-            if n in DIST_NAMES:
-                sd[j] /= _dist_scale(xi)[DIST_NAMES.index(n)]
-        C = np.diag(sd**2)
+        C = np.diag(np.array([result.sigma[n] for n in names], dtype=float) ** 2)
     if not np.all(np.isfinite(C)):
         raise ParameterError("projection uncertainty: the covariance is not finite (a parameter is not determined)")
     return names, 0.5 * (C + C.T)
@@ -180,7 +139,7 @@ def projection_jacobian(result: CalibResult, p: NDArray, q0: NDArray | None = No
     J = np.empty((len(p), 2, len(names)))
     for j, n in enumerate(names):
         x = base[n]
-        h = 1e-4 * max(abs(x), 1e-2) if n in ("xi", "gamma", "cx", "cy") else 1e-6
+        h = 1e-4 * max(abs(x), 1e-2)
         if n == "xi":
             h = min(h, 0.5 * (1.0 - x), 0.5 * x) if 0 < x < 1 else h
         vp, vm = dict(base), dict(base)

@@ -79,9 +79,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     m = parser.add_argument_group("model (default: chosen from the data; any of these forces a model)")
     m.add_argument("--model", choices=("auto",) + FAMILIES, default="auto",
                    help="the model family: hyperbolic mirror (a pinhole at its focus), paraboloid (a telecentric "
-                        "lens), or unified (a generic central camera, no mirror numbers); auto, the default, "
-                        "chooses the family and its terms from held-out views")
-    m.add_argument("--distortion", action="store_true", help="fit radial lens distortion k1, k2")
+                        "lens), kannala_brandt (a fisheye lens, as cv2.fisheye) or unified (a generic central "
+                        "camera, no mirror numbers); auto, the default, chooses the family and its terms from "
+                        "held-out views")
+    m.add_argument("--distortion", action="store_true",
+                   help="fit radial lens distortion (k1 with a free mirror shape, k1 and k2 where the shape is "
+                        "fixed)")
     m.add_argument("--tangential", action="store_true", help="also fit tangential distortion p1, p2")
     m.add_argument("--tilt", action="store_true", help="fit the lens tilt against the mirror axis")
     m.add_argument("--offset", action="store_true",
@@ -168,7 +171,7 @@ def fit_options(args: argparse.Namespace) -> FitOptions | None:
     terms = args.distortion or args.tangential or args.tilt or args.offset
     if args.model == "auto" and not terms:
         return None
-    return FitOptions(model="hyperbolic" if args.model == "auto" else args.model,
+    return FitOptions(model=FAMILIES[0] if args.model == "auto" else args.model,
                       distortion=args.distortion or args.tangential, tangential=args.tangential, tilt=args.tilt,
                       offset=args.offset)
 

@@ -26,6 +26,10 @@ from panocal.terminal import Console, shown
 #: units of the values a model derives (written for convenience, not in its parameter declarations)
 DERIVED_UNITS = {"e": "m"}
 
+#: the ``--json`` field (and the table's section) of the unified-model parameters (xi, gamma) that every
+#: catadioptric family converts to: the parameters, not the family of that name
+UNIFIED = "unified"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("calib", nargs="+", metavar="CALIB", help="calibration file(s)")
@@ -60,10 +64,10 @@ def describe(path, calib: Calibration) -> dict:
     out = {"file": str(path), "model": model.name, "camera_name": calib.camera_name,
            "image_size": None if calib.image_size is None else list(calib.image_size), "scale": scale,
            "length_unit": RELATIVE_UNIT if scale == "relative" else "m", "parameters": params,
-           "unified": None, "rms_px": calib.rms_px, "rig": None}
+           UNIFIED: None, "rms_px": calib.rms_px, "rig": None}
     if hasattr(model, "to_unified"):
         xi, gamma = model.to_unified()
-        out["unified"] = {"xi": float(xi), "gamma": float(gamma)}
+        out[UNIFIED] = {"xi": float(xi), "gamma": float(gamma)}
     if calib.T_rig_cam is not None:
         from scipy.spatial.transform import Rotation
 
@@ -109,9 +113,9 @@ def _print(console: Console, info: dict) -> None:
     for p in info["parameters"]:
         table.add_row(shown(p["section"]), shown(p["name"]), shown(_fmt(p["value"])),
                       "" if p["sigma"] is None else _fmt(p["sigma"]), shown(p["unit"]))
-    if info["unified"] is not None:
-        table.add_row("unified", "xi", _fmt(info["unified"]["xi"]), "", "1")
-        table.add_row("unified", "gamma", _fmt(info["unified"]["gamma"]), "", "px")
+    if info[UNIFIED] is not None:
+        table.add_row(UNIFIED, "xi", _fmt(info[UNIFIED]["xi"]), "", "1")
+        table.add_row(UNIFIED, "gamma", _fmt(info[UNIFIED]["gamma"]), "", "px")
     if info["rms_px"] is not None:
         table.add_row("fit", "rms", _fmt(info["rms_px"]), "", "px")
     rig = info["rig"]

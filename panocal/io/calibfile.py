@@ -37,8 +37,9 @@ Reading never evaluates anything from the file.
 Every value is checked on load (:mod:`panocal.io.limits`): a file is at most
 :data:`MAX_CALIBRATION_BYTES`; every number is finite and within a sane range for its unit
 (:data:`PARAM_LIMITS`: a length within 1 km, a pixel quantity within 10^6 px, an angle within
-2 pi rad), and a family's own parameters within their physical range (:data:`MODEL_RANGES`:
-a paraboloid's h and magnification and the unified model's gamma positive, its xi in [0, 10]),
+2 pi rad), and a family's own parameters within their physical range (the family's ``file_ranges``,
+:class:`~panocal.models.family.CalibrationFamily`: a paraboloid's h and magnification and the unified
+model's gamma positive, its xi in [0, 10], a fisheye lens's focal lengths positive),
 ``image_size`` is two integers from 1 to 100000 px, 1-sigmas and RMS errors are
 non-negative, ``T_rig_cam`` is a rigid motion within 1 km, and ``camera_name`` (and the rig's
 ``reference``) is a safe name (:func:`panocal.io.names.check_name`). A bad value gets one line
@@ -73,15 +74,6 @@ MAX_CALIBRATION_BYTES = 16 * 2**20
 #: unit -> bound on the absolute value of a model parameter in that unit (exclusive).
 PARAM_LIMITS = {"m": MAX_LENGTH_M, "px": MAX_PIXELS, "px/rad": MAX_PIXELS, "rad": 2 * math.pi, "1": 1e3,
                 "px/m": MAX_PIXELS * 1e3}  # a magnification: 10^6 px over 1 mm of mirror
-#: model -> parameter -> (low, high, low_open): the physical range of a family's own parameters,
-#: checked (with the file's key named) on top of :data:`PARAM_LIMITS`. xi > 10 is no camera: its
-#: view would be a cap of less than 6 degrees.
-MODEL_RANGES = {
-    "paraboloid": {"h": (0.0, MAX_LENGTH_M, True), "magnification": (0.0, MAX_PIXELS * 1e3, True),
-                   "rim_radius": (0.0, MAX_LENGTH_M, True), "hole_radius": (0.0, MAX_PIXELS, False)},
-    "unified": {"xi": (0.0, 10.0, False), "gamma": (0.0, MAX_PIXELS, True),
-                "rim_radius": (0.0, MAX_PIXELS, True), "hole_radius": (0.0, MAX_PIXELS, False)},
-}
 #: bound on any other unit, on a 1-sigma and on an RMS error (px).
 OTHER_LIMIT = 1e6
 #: what a file's ``scale`` may be: lengths in metres, or relative to the mirror's b
@@ -370,6 +362,6 @@ def _check_param_ranges(cls, d: dict, source) -> None:
             bound = PARAM_LIMITS.get(unit, OTHER_LIMIT)
             key = f"{sec}.{f.name}" + (f"[{i}]" if isinstance(v, list) else "")
             _checked(source, key, x, low=-bound, high=bound, low_open=True, high_open=True, unit=unit)
-            lim = MODEL_RANGES.get(cls.name, {}).get(f.name)
+            lim = cls.file_ranges.get(f.name)
             if lim is not None:
                 _checked(source, key, x, low=lim[0], high=lim[1], low_open=lim[2], unit=unit if unit != "1" else "")

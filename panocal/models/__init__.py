@@ -13,7 +13,10 @@ kannala_brandt :class:`KannalaBrandtCamera`         fisheye lens, cv2.fisheye / 
 ============== =================================== ==========================================
 
 The three catadioptric families share the mirror frame, ``to_unified``, ``opencv_params`` and the
-EUCM conversion to COLMAP; ``unified`` is the generic central fallback with no metric mirror.
+EUCM conversion to COLMAP; ``unified`` is the generic central fallback with no metric mirror. Every
+family that ``panocal calibrate`` fits says what the calibration needs of it in its own class
+(:class:`~panocal.models.family.CalibrationFamily`); :func:`calibratable_families` lists them in the
+order model selection tries them.
 
 Every model projects (..., 3) points of its own frame to pixels and back, vectorised over any
 leading batch axes; unknown names raise :class:`~panocal.errors.PanocalError`.
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 from panocal.errors import PanocalError
 from panocal.models.base import CameraModel, param
+from panocal.models.family import CalibrationFamily, calibratable_families
 from panocal.models.hyperbolic import (
     HyperbolicCamera,
     S_cv_mirror,
@@ -51,7 +55,8 @@ from panocal.models.unified import (
 )
 
 __all__ = [
-    "CATADIOPTRIC_MODELS",
+    "CalibrationFamily",
+    "calibratable_families",
     "MODELS",
     "CameraModel",
     "HyperbolicCamera",
@@ -82,9 +87,6 @@ MODELS: dict[str, type[CameraModel]] = {
     cls.name: cls for cls in (LineCamera, LineMotionCamera, PanoramaCamera, HyperbolicCamera, ParaboloidCamera,
                               UnifiedCamera, KannalaBrandtCamera)
 }
-
-#: The catadioptric (mirror-frame) families a calibration can produce.
-CATADIOPTRIC_MODELS: tuple[str, ...] = ("hyperbolic", "paraboloid", "unified")
 
 
 def get_model(name: str) -> type[CameraModel]:

@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from panocal.errors import ParameterError, ShapeError
+from panocal.models.family import CalibrationFamily
 
 __all__ = ["CameraModel", "param"]
 
@@ -46,11 +47,13 @@ def param(unit: str, section: str = "camera", *, fitted: bool = True, default: A
 
 
 @dataclass(frozen=True)
-class CameraModel(abc.ABC):
+class CameraModel(CalibrationFamily, abc.ABC):
     """Base class of the camera models.
 
     Subclasses set :attr:`name` and declare their parameters with :func:`param`; they implement
-    ``project`` and ``unproject`` (and ``rays`` if they are not central).
+    ``project`` and ``unproject`` (and ``rays`` if they are not central). A family that
+    ``panocal calibrate`` fits also declares what the calibration asks of it
+    (:class:`~panocal.models.family.CalibrationFamily`).
     """
 
     name: ClassVar[str] = ""

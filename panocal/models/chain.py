@@ -156,11 +156,68 @@ class ChainProjection:
     """Mixin of the central catadioptric models: the chain on the model's flat vector :data:`THETA`.
 
     A family sets :attr:`chain_pinhole` (its distortion and tilt on the pinhole plane, as a
-    hyperbolic mirror's) and implements ``_with_theta(xi, gamma, cx, cy, k, tilt)``.
+    hyperbolic mirror's) and implements ``_with_theta(xi, gamma, cx, cy, k, tilt)``. What the
+    calibration asks of a chain family and is alike for all of them is here too
+    (:class:`~panocal.models.family.CalibrationFamily`): θ is :data:`THETA`, the starts are a
+    multi-start over ξ from the line-image γ, and the unified parameters other families start from
+    are θ itself with the distortion on the unified plane (:meth:`unified_theta`).
     """
 
     #: whether the family distorts (and tilts) on the pinhole plane rather than the unified plane
     chain_pinhole: ClassVar[bool] = False
+    #: the solver's vector (docs/maths.md §11)
+    theta_names: ClassVar[tuple[str, ...]] = THETA
+
+    def kalibr_intrinsics(self) -> dict:
+        """Kalibr's camchain entry: ``camera_model: omni`` with ``distortion_model: radtan``,
+        ``intrinsics [xi, fu, fv, pu, pv]`` and omnidir's distortion (the unified plane's)."""
+        ocv = self.opencv_params()
+        gamma = float(ocv["K"][0, 0])
+        return {"camera_model": "omni", "distortion_model": "radtan",
+                "intrinsics": [float(ocv["xi"][0, 0]), gamma, gamma, float(self.cx), float(self.cy)],
+                "distortion_coeffs": [float(v) for v in np.ravel(ocv["D"])]}
+
+    @classmethod
+    def start_thetas(cls, c0, gamma0, rim_px, xi_starts) -> list[dict[str, float]]:
+        """One start per ξ of ``xi_starts`` (one start when the family fixes ξ), each from the line-image
+        γ and the image centre ``c0``."""
+        xis = (cls.fixed_theta["xi"],) if "xi" in cls.fixed_theta else tuple(xi_starts)
+        return [{"xi": float(xi), "gamma": float(gamma0), "cx": float(c0[0]), "cy": float(c0[1])} for xi in xis]
+
+    def _unified_scale(self, xi: float) -> NDArray:
+        """(4,) factors from this family's distortion (k1, k2, p1, p2) to the unified plane's: 1, or
+        for a family distorting on the pinhole plane (s², s⁴, s, s), s = sqrt(1 - xi²) (docs/maths.md §9)."""
+        if not self.chain_pinhole:
+            return np.ones(4)
+        s = math.sqrt(max(1.0 - xi * xi, 0.0))
+        return np.array([s * s, s**4, s, s])
+
+    def unified_theta(self) -> dict[str, float]:
+        """θ with the distortion on the unified plane (cv2.omnidir's convention): the parameters any
+        chain family starts from."""
+        t = dict(zip(THETA, (float(v) for v in self.theta)))
+        k = np.array([t[n] for n in THETA[4:8]]) * self._unified_scale(t["xi"])
+        t.update({n: float(v) for n, v in zip(THETA[4:8], k)})
+        return t
+
+    @classmethod
+    def theta_from_unified(cls, u: dict[str, float]) -> dict[str, float] | None:
+        """This family's θ from unified parameters (None where their ξ is outside the family's
+        bounds or differs from the ξ it fixes)."""
+        xi = float(u.get("xi", 1.0))
+        lo, hi = cls.theta_bounds.get("xi", (-math.inf, math.inf))
+        if "xi" in cls.fixed_theta:
+            xi = cls.fixed_theta["xi"]
+        elif not lo <= xi <= hi:
+            return None
+        t = {n: float(u.get(n, 0.0)) for n in THETA}
+        t["xi"] = xi
+        if cls.chain_pinhole:
+            s = math.sqrt(max(1.0 - xi * xi, 1e-300))
+            t.update({n: t[n] / f for n, f in zip(THETA[4:8], (s * s, s**4, s, s))})
+        else:
+            t["tilt_x"] = t["tilt_y"] = 0.0
+        return t
 
     @property
     def theta(self) -> NDArray:

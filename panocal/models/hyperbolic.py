@@ -38,6 +38,8 @@ from panocal.models.base import CameraModel, param
 from panocal.models.chain import ChainProjection, _rot_xy
 
 __all__ = [
+    "MAX_TILT",
+    "XI_LIMIT",
     "HyperbolicCamera",
     "S_cv_mirror",
     "hyperbolic_project",
@@ -50,6 +52,10 @@ __all__ = [
 #: ``p_cv = S_cv_mirror @ p_mirror`` (and rays back with the same matrix). It is not a rotation:
 #: the mirror image has the opposite parity of a perspective image (docs/maths.md §2).
 S_cv_mirror = np.diag([1.0, 1.0, -1.0])
+#: rad: the largest lens tilt a calibration considers (beyond, a tilt imitates some other defect)
+MAX_TILT = math.radians(3.0)
+#: a hyperbolic xi above this is a paraboloid in all but name: f and b/a describe no mirror (docs/maths.md §9)
+XI_LIMIT = 1.0 - 1e-4
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,6 +342,184 @@ class HyperbolicCamera(ChainProjection, CameraModel):
     #: the distortion and the tilt act on the pinhole's normalised plane (docs/maths.md §11)
     chain_pinhole: ClassVar[bool] = True
 
+    # ---- the calibration family (panocal.models.family; docs/maths.md §2, §9-§11) --------------
+    calibratable: ClassVar[bool] = True
+    selection_rank: ClassVar[int] = 10
+    phrase: ClassVar[str] = "a hyperbolic mirror seen by a pinhole lens at its second focus"
+    has_size: ClassVar[bool] = True
+    base_theta: ClassVar[tuple[str, ...]] = ("xi", "gamma", "cx", "cy")
+    #: radial distortion frees k1 alone with ξ free: k1 and k2 with ξ are degenerate (docs/maths.md §2);
+    #: with ξ fixed by the datasheet both are fitted (:meth:`term_names`)
+    fit_terms: ClassVar[dict[str, tuple[str, ...]]] = {
+        "tilt": ("tilt_x", "tilt_y"), "radial": ("k1",), "tangential": ("p1", "p2"),
+        "offset": ("offset_x", "offset_y", "offset_z")}
+    metric_terms: ClassVar[tuple[str, ...]] = ("offset",)
+    extra_names: ClassVar[tuple[str, ...]] = ("offset_x", "offset_y", "offset_z")
+    theta_bounds: ClassVar[dict[str, tuple[float, float]]] = {
+        "xi": (1e-3, 1.0 - 1e-6), "gamma": (1e-3, math.inf),
+        "tilt_x": (-MAX_TILT, MAX_TILT), "tilt_y": (-MAX_TILT, MAX_TILT)}
+    physical_names: ClassVar[tuple[str, ...]] = ("f", "b_over_a")
+    physical_bounds: ClassVar[dict[str, tuple[float, float]]] = {"xi": (1e-3, XI_LIMIT)}
+    degeneracy_note: ClassVar[str] = (
+        "the mirror's shape (b/a, xi) and the lens' radial distortion change these images alike (docs/maths.md "
+        "§2); the datasheet's b/a (--mirror-ratio) or views nearer the rim would determine them")
+    relative_unit: ClassVar[str] = "relative (b = 1)"
+
+    def theta_sigmas(self, sigma: dict[str, float]) -> dict[str, float]:
+        out = super().theta_sigmas(sigma)
+        if "gamma" not in out and "f" in sigma:  # a file that kept only f's: gamma = f sqrt(1 - xi²)
+            out["gamma"] = float(sigma["f"]) * math.sqrt(max(1.0 - self.to_unified()[0] ** 2, 0.0))
+        return out
+    report_doc: ClassVar[dict[str, tuple[str, str]]] = {
+        "xi": ("1", "unified-model mirror parameter (cv2.omnidir xi)"),
+        "b_over_a": ("1", "mirror shape b/a (transverse over conjugate semi-axis)"),
+        "f": ("px", "focal length of the lens"),
+        "cx": ("px", "principal point x"),
+        "cy": ("px", "principal point y"),
+        "gamma": ("px", "unified-model focal length f sqrt(1 - xi^2)"),
+        "a": ("m", "mirror conjugate semi-axis"),
+        "b": ("m", "mirror transverse semi-axis"),
+        "e": ("m", "mirror half focal distance sqrt(a^2 + b^2)"),
+        "rim_radius": ("m", "mirror rim radius"),
+        "rim_image_radius": ("px", "image radius of the rim"),
+        "hole_radius": ("px", "image radius of the lens' own reflection"),
+        "k1": ("1", "radial distortion (pinhole plane)"), "k2": ("1", "radial distortion (pinhole plane)"),
+        "p1": ("1", "tangential distortion (pinhole plane)"), "p2": ("1", "tangential distortion (pinhole plane)"),
+        "tilt_x": ("rad", "lens tilt about x"), "tilt_y": ("rad", "lens tilt about y"),
+        "offset_x": ("m", "lens offset from the second focus, x"), "offset_y": ("m", "lens offset, y"),
+        "offset_z": ("m", "lens offset, z"),
+    }
+
+    @classmethod
+    def term_names(cls, term: str, fixed: set[str]) -> tuple[str, ...]:
+        if term == "radial" and "xi" in fixed:  # the datasheet's b/a holds xi: k1 and k2 are determined
+            return ("k1", "k2")
+        return cls.fit_terms[term]
+
+    @classmethod
+    def prior_theta(cls, prior) -> dict[str, tuple[float, str]]:
+        ratio = prior.implied_ratio()
+        if ratio is None:
+            return {}
+        xi = float(unified_from_hyperbolic(1.0, ratio, 1.0)[0])
+        return {"xi": (xi, f"from the datasheet b/a = {ratio:.6g} (xi = {xi:.6g})")}
+
+    @classmethod
+    def fit_template(cls, scale: float = 1.0) -> "HyperbolicCamera":
+        return cls.from_unified(0.9, 500.0, 0.0, 0.0, b=scale)
+
+    def with_extras(self, values: dict[str, float]) -> "HyperbolicCamera":
+        off = tuple(float(values.get(n, v)) for n, v in zip(self.extra_names, self.misalignment[2:]))
+        return dataclasses.replace(self, misalignment=(*self.misalignment[:2], *off))
+
+    def extras(self) -> dict[str, float]:
+        return dict(zip(self.extra_names, (float(v) for v in self.misalignment[2:])))
+
+    def fitted_values(self) -> dict[str, float]:
+        """θ's entries and the offsets; also for a non-central model, which has no chain (``theta``)."""
+        xi, gamma = self.to_unified()
+        return {"xi": xi, "gamma": gamma, "cx": float(self.cx), "cy": float(self.cy),
+                **dict(zip(("k1", "k2", "p1", "p2"), (float(v) for v in self.distortion))),
+                **dict(zip(("tilt_x", "tilt_y"), (float(v) for v in self.misalignment[:2]))), **self.extras()}
+
+    def fitted_terms(self) -> tuple[str, ...]:
+        k, mis = self.distortion, self.misalignment
+        return tuple(t for t, on in (("tilt", any(mis[:2])), ("radial", any(k[:2])), ("tangential", any(k[2:])),
+                                     ("offset", any(mis[2:]))) if on)
+
+    @classmethod
+    def has_prior_scale(cls, prior) -> bool:
+        return bool(prior.has_scale)
+
+    @property
+    def scale_length(self) -> float:
+        return float(self.b)
+
+    def rim_mirror_radius(self, rim_px: float) -> float | None:
+        """The rim's radius on the mirror (the model's length unit) from its image radius (px), or None."""
+        d = self.unproject_ideal([self.cx + rim_px, self.cy])
+        if not np.all(np.isfinite(d)):
+            return None
+        lam = self.a**2 / (self.b - self.e * d[2])
+        r = float(lam * math.hypot(d[0], d[1]))
+        return r if math.isfinite(r) and r > 0 else None
+
+    def scale_from_prior(self, prior, rim_px: float | None) -> float | None:
+        if prior.b is not None:
+            return float(prior.b)
+        if prior.a is not None:
+            return float(prior.a * self.b / self.a)
+        if prior.e is not None:
+            return float(prior.e * self.b / self.e)
+        if prior.rim_radius is not None:
+            r_rel = self.rim_mirror_radius(rim_px) if rim_px else None
+            return None if r_rel is None else float(prior.rim_radius / r_rel * self.b)
+        return 1.0
+
+    def at_scale(self, scale: float, rim_px: float | None, hole_px: float | None, *,
+                 rescale_extras: bool = True) -> "HyperbolicCamera":
+        k = scale / self.b
+        mis = list(self.misalignment)
+        if rescale_extras:
+            mis[2:] = [v * k for v in mis[2:]]
+        scaled = HyperbolicCamera(a=self.a * k, b=self.b * k, f=self.f, cx=self.cx, cy=self.cy,
+                                  distortion=self.distortion, misalignment=tuple(mis))
+        rim = scaled.rim_mirror_radius(rim_px) if rim_px else None
+        return dataclasses.replace(scaled, rim_radius=rim, hole_radius=hole_px)
+
+    def relative_note(self) -> str:
+        return "a, b, e are given relative to b = 1"
+
+    def derived_numbers(self, values: dict[str, float], scale: float, absolute: bool) -> dict[str, float]:
+        a, bb, f = hyperbolic_from_unified(float(values["xi"]), float(values["gamma"]), b=scale)
+        return {"f": f, "b_over_a": bb / a, "a": a, "b": bb, "e": math.hypot(a, bb)}
+
+    def summary(self, sigma: dict[str, float]) -> str:
+        sd = lambda n: sigma.get(n, float("nan"))  # noqa: E731
+        k = self.distortion
+        dist = f", k = ({', '.join(f'{v:.4g}' for v in k)})" if any(k) else ""
+        xi, _ = self.to_unified()
+        return (f"f = {self.f:.2f} ± {sd('f'):.2f} px, b/a = {self.b / self.a:.5f} ± {sd('b_over_a'):.5f} "
+                f"(xi = {xi:.5f}), c = ({self.cx:.2f}, {self.cy:.2f}) px{dist}")
+
+    def physical_problems(self) -> list[str]:
+        xi, _ = self.to_unified()
+        if xi > XI_LIMIT:
+            return [f"xi = {xi:.6f} ran to its limit 1, where f and b/a go to infinity: these are not the numbers "
+                    "of a hyperbolic mirror seen by a pinhole at its focus (the images look paraboloidal or "
+                    "distorted); run without model flags to let the calibrator choose the model, or use "
+                    "--model paraboloid or --model unified"]
+        return []
+
+    def datasheet_prior(self, relative: bool, fixed: dict[str, str]) -> dict[str, float]:
+        ratio = self.b / self.a if str(fixed.get("xi", "")).startswith("from the datasheet") else None
+        return {"b": None if relative else float(self.b), "b_over_a": ratio}
+
+    def report_values(self) -> dict[str, float | None]:
+        xi, gamma = self.to_unified()
+        vals: dict[str, float | None] = {"xi": xi, "b_over_a": self.b / self.a, "f": self.f, "cx": self.cx,
+                                         "cy": self.cy, "gamma": gamma, "a": self.a, "b": self.b, "e": self.e,
+                                         "rim_radius": self.rim_radius}
+        try:
+            vals["rim_image_radius"] = float(self.rim_image_radius) if self.rim_radius is not None else None
+        except (ArithmeticError, ValueError):  # a rim the model cannot image
+            vals["rim_image_radius"] = None
+        vals["hole_radius"] = self.hole_radius
+        vals.update(zip(("k1", "k2", "p1", "p2"), self.distortion))
+        vals.update(zip(("tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z"), self.misalignment))
+        return vals
+
+    def report_status(self, name: str, sigma: float | None, relative: bool, rim_given: bool) -> str | None:
+        if name in ("a", "b", "e") and not relative:  # one datasheet value sets the size
+            return "given (datasheet)" if sigma == 0 else "derived"
+        if name == "rim_radius":
+            return "given (datasheet)" if rim_given else "measured (rim circle)"
+        return None
+
+    def scale_paragraph(self, note: str) -> str:
+        return (f"Scale: {note}. Images determine only the mirror's shape b/a (equivalently xi), f, cx and cy; "
+                "the absolute size of a, b and e comes from a datasheet value (docs/maths.md §2).")
+
     def _with_theta(self, xi, gamma, cx, cy, k, tilt) -> "HyperbolicCamera":
         """:meth:`~panocal.models.chain.ChainProjection.with_theta`: b (the size) and the offset kept."""
         a, b, f = hyperbolic_from_unified(xi, gamma, b=self.b)
@@ -357,7 +541,7 @@ class HyperbolicCamera(ChainProjection, CameraModel):
         k1, k2, p1, p2 = self.distortion
         K = np.array([[gamma, 0.0, self.cx], [0.0, gamma, self.cy], [0.0, 0.0, 1.0]])
         D = np.array([[k1 * s**2, k2 * s**4, p1 * s, p2 * s]])
-        return {"K": K, "xi": np.array([[xi]]), "D": D, "S_cv_mirror": S_cv_mirror.copy()}
+        return {"K": K, "xi": np.array([[xi]]), "D": D, "S_cv_mirror": S_cv_mirror.copy(), "model": "omnidir"}
 
     def to_pycolmap(self, width: int, height: int):
         """A ``pycolmap.Camera`` of model EUCM that images ``S_cv_mirror @ p_mirror`` as this camera does.

@@ -318,6 +318,105 @@ class KannalaBrandtCamera(CameraModel):
     #: A length of the mirror: none (a lens has no mirror, every distance is outside it).
     mirror_size: ClassVar[None] = None
 
+    # ---- the calibration family (panocal.models.family; docs/maths.md §9-§11) ----------------
+    calibratable: ClassVar[bool] = True
+    selection_rank: ClassVar[int] = 30
+    phrase: ClassVar[str] = "a fisheye lens (Kannala-Brandt, as cv2.fisheye and Kalibr's pinhole-equi)"
+    no_size_note: ClassVar[str] = "none: a fisheye lens has no mirror to give a size"
+    base_theta: ClassVar[tuple[str, ...]] = KB_THETA
+    theta_bounds: ClassVar[dict[str, tuple[float, float]]] = {
+        "fx": (1e-3, math.inf), "fy": (1e-3, math.inf), **{n: (-MAX_K, MAX_K) for n in KB_THETA[4:]}}
+    physical_names: ClassVar[tuple[str, ...]] = ("fx", "fy")
+    degeneracy_note: ClassVar[str] = ("the focal length and the angle polynomial trade off over the angles these "
+                                      "views cover; views nearer the image circle's edge would determine them")
+
+    @classmethod
+    def implausible_with(cls, circle) -> str | None:
+        hole = getattr(circle, "hole_radius_px", None) if circle is not None and getattr(circle, "ok", False) else None
+        if hole:
+            return (f"the images show a dark disc of {hole:.0f} px at the centre (the lens' own reflection in a "
+                    "mirror), which a fisheye lens has not")
+        return None
+    file_ranges: ClassVar[dict[str, tuple[float, float, bool]]] = {
+        "fx": (0.0, 1e6, True), "fy": (0.0, 1e6, True), "rim_radius": (0.0, 1e6, True),
+        "hole_radius": (0.0, 1e6, False), "max_theta": (0.0, math.pi, True),
+        **{n: (-MAX_K, MAX_K, False) for n in KB_THETA[4:]}}
+    report_doc: ClassVar[dict[str, tuple[str, str]]] = {
+        "fx": ("px", "focal length x (px per rad of the distorted angle)"),
+        "fy": ("px", "focal length y (px per rad of the distorted angle)"),
+        "cx": ("px", "principal point x"), "cy": ("px", "principal point y"),
+        "k1": ("1", "angle distortion, theta^3 coefficient"), "k2": ("1", "angle distortion, theta^5 coefficient"),
+        "k3": ("1", "angle distortion, theta^7 coefficient"), "k4": ("1", "angle distortion, theta^9 coefficient"),
+        "rim_radius": ("px", "image radius of the image circle's edge"),
+        "hole_radius": ("px", "image radius of a central disc that sees nothing"),
+    }
+
+    @classmethod
+    def check_prior(cls, prior) -> None:
+        given = prior.describe() if hasattr(prior, "describe") else ""
+        if given:
+            raise ParameterError(f"a fisheye lens has no mirror: the datasheet values ({given}) describe a mirror")
+
+    @classmethod
+    def fit_template(cls, scale: float = 1.0) -> "KannalaBrandtCamera":
+        return cls(fx=300.0, fy=300.0, cx=0.0, cy=0.0, k1=0.0, k2=0.0, k3=0.0, k4=0.0)
+
+    @classmethod
+    def start_thetas(cls, c0, gamma0, rim_px, xi_starts) -> list[dict[str, float]]:
+        """Equidistant starts (k = 0): f from the line-image gamma at xi = 1 (a unified camera at xi = 1
+        images an angle theta from the axis at gamma tan(theta/2), so f is about 0.55 gamma over a
+        fisheye's angles) and from the image circle (theta about 90 degrees at its edge)."""
+        fs = [0.55 * float(gamma0)] + ([float(rim_px) / (0.5 * math.pi)] if rim_px else [])
+        return [{"fx": f, "fy": f, "cx": float(c0[0]), "cy": float(c0[1]), "k1": 0.0, "k2": 0.0, "k3": 0.0,
+                 "k4": 0.0} for f in fs]
+
+    @classmethod
+    def theta_from_unified(cls, u: dict[str, float]) -> dict[str, float] | None:
+        """Kannala-Brandt's θ whose angle law is the least-squares fit of a unified model's
+        (rotationally symmetric part, ``u``) over the angles it sees up to 100 degrees from the axis."""
+        xi, gamma = float(u["xi"]), float(u["gamma"])
+        k1, k2 = float(u.get("k1", 0.0)), float(u.get("k2", 0.0))
+        t = np.linspace(0.02, math.radians(100.0), 60)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            den = xi + np.cos(t)  # the direction at angle t from -z on the unified plane: sin t / (xi + cos t)
+            r = np.sin(t) / den
+            r = gamma * r * (1.0 + k1 * r * r + k2 * r**4)
+        ok = (den > 0) & np.isfinite(r)
+        ok &= np.concatenate([[True], np.diff(np.where(ok, r, -np.inf)) > 0])  # up to where the law folds
+        if ok.sum() < 8:
+            return None
+        tt, rr = t[ok], r[ok]
+        A = np.stack([tt, tt**3, tt**5, tt**7, tt**9], axis=1)
+        c = np.linalg.lstsq(A, rr, rcond=None)[0]
+        if not c[0] > 0:
+            return None
+        k = np.clip(c[1:] / c[0], -MAX_K, MAX_K)
+        return {"fx": float(c[0]), "fy": float(c[0]), "cx": float(u["cx"]), "cy": float(u["cy"]),
+                **{n: float(v) for n, v in zip(KB_THETA[4:], k)}}
+
+    def at_scale(self, scale: float, rim_px: float | None, hole_px: float | None, *,
+                 rescale_extras: bool = True) -> "KannalaBrandtCamera":
+        return dataclasses.replace(self, rim_radius=float(rim_px) if rim_px else None, hole_radius=hole_px)
+
+    def summary(self, sigma: dict[str, float]) -> str:
+        sd = lambda n: sigma.get(n, float("nan"))  # noqa: E731
+        return (f"fisheye lens (Kannala-Brandt): fx = {self.fx:.2f} ± {sd('fx'):.2f} px, fy = {self.fy:.2f} ± "
+                f"{sd('fy'):.2f} px, c = ({self.cx:.2f}, {self.cy:.2f}) px, k = ({', '.join(f'{v:.4g}' for v in self.k)})"
+                f", field of view {math.degrees(2 * self.theta_limit):.0f} degrees")
+
+    def report_values(self) -> dict[str, float | None]:
+        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "k1": self.k1, "k2": self.k2,
+                "k3": self.k3, "k4": self.k4, "rim_radius": self.rim_radius, "hole_radius": self.hole_radius}
+
+    def report_status(self, name: str, sigma: float | None, relative: bool, rim_given: bool) -> str | None:
+        return "measured (image circle)" if name == "rim_radius" else None
+
+    def scale_paragraph(self, note: str) -> str:
+        return ("A fisheye lens, not a mirror. The Kannala-Brandt model (cv2.fisheye's and Kalibr's pinhole-equi) maps "
+                "the angle theta of a ray from the lens' axis to the image radius f theta (1 + k1 theta^2 + ... + k4 "
+                "theta^8); it has no mirror numbers and no size. Views nearer the image circle's edge determine the "
+                "higher coefficients.")
+
     fx: float = param("px", "camera", doc="focal length x (px per rad of theta_d)")
     fy: float = param("px", "camera", doc="focal length y (px per rad of theta_d)")
     cx: float = param("px", "camera", doc="principal point x")

@@ -136,6 +136,141 @@ class ParaboloidCamera(UnifiedPlaneCamera, CameraModel):
     #: product gamma, so the magnification stands for both (h keeps the metric size).
     rig_intrinsics: ClassVar[tuple[str, ...]] = ("magnification", "cx", "cy")
 
+    # ---- the calibration family (panocal.models.family; docs/maths.md §9-§11) ----------------
+    calibratable: ClassVar[bool] = True
+    selection_rank: ClassVar[int] = 20
+    phrase: ClassVar[str] = "a paraboloidal mirror seen by a telecentric (orthographic) lens"
+    has_size: ClassVar[bool] = True
+    base_theta: ClassVar[tuple[str, ...]] = ("gamma", "cx", "cy")
+    fixed_theta: ClassVar[dict[str, float]] = {"xi": 1.0}
+    fit_terms: ClassVar[dict[str, tuple[str, ...]]] = {"radial": ("k1", "k2"), "tangential": ("p1", "p2")}
+    theta_bounds: ClassVar[dict[str, tuple[float, float]]] = {"gamma": (1e-3, math.inf)}
+    physical_names: ClassVar[tuple[str, ...]] = ("magnification",)
+    degeneracy_note: ClassVar[str] = ("the telecentric lens' magnification and its radial distortion change these "
+                                      "images alike; views nearer the rim would determine them")
+    relative_unit: ClassVar[str] = "relative (h = 1)"
+
+    def theta_sigmas(self, sigma: dict[str, float]) -> dict[str, float]:
+        out = super().theta_sigmas(sigma)
+        if "gamma" not in out and "magnification" in sigma:  # a file that kept only the magnification's
+            out["gamma"] = float(sigma["magnification"]) * float(self.h)
+        return out
+    file_ranges: ClassVar[dict[str, tuple[float, float, bool]]] = {
+        "h": (0.0, 1e3, True), "magnification": (0.0, 1e9, True), "rim_radius": (0.0, 1e3, True),
+        "hole_radius": (0.0, 1e6, False)}
+    report_doc: ClassVar[dict[str, tuple[str, str]]] = {
+        "h": ("m", ("mirror parameter: its radius at the focus's height, "
+                   "z = (x\N{SUPERSCRIPT TWO} + y\N{SUPERSCRIPT TWO}) / 2h - h/2")),
+        "magnification": ("px/m", "magnification of the telecentric (orthographic) lens"),
+        "gamma": ("px", "unified-model focal length, magnification x h"),
+        "xi": ("1", "unified-model mirror parameter (cv2.omnidir xi): 1 for every paraboloid"),
+        "cx": ("px", "principal point x"),
+        "cy": ("px", "principal point y"),
+        "rim_radius": ("m", "mirror rim radius"),
+        "rim_image_radius": ("px", "image radius of the rim"),
+        "hole_radius": ("px", "image radius of the lens' own reflection"),
+        "k1": ("1", "radial distortion (unified plane)"), "k2": ("1", "radial distortion (unified plane)"),
+        "p1": ("1", "tangential distortion (unified plane)"), "p2": ("1", "tangential distortion (unified plane)"),
+    }
+
+    @classmethod
+    def check_prior(cls, prior) -> None:
+        if prior.implied_ratio() is not None or any(getattr(prior, n) is not None for n in ("a", "b", "e")):
+            raise ParameterError("a paraboloidal mirror has no a, b, e or b/a (those describe a hyperbola); give its "
+                                 "size with --rim-radius")
+
+    @classmethod
+    def fit_template(cls, scale: float = 1.0) -> "ParaboloidCamera":
+        return cls.from_unified(500.0, 0.0, 0.0, h=scale)
+
+    def fitted_terms(self) -> tuple[str, ...]:
+        k = self.distortion
+        return tuple(t for t, on in (("radial", any(k[:2])), ("tangential", any(k[2:]))) if on)
+
+    @classmethod
+    def has_prior_scale(cls, prior) -> bool:
+        return prior.rim_radius is not None
+
+    @property
+    def scale_length(self) -> float:
+        return float(self.h)
+
+    def rim_mirror_radius(self, rim_px: float) -> float | None:
+        """The rim's radius on the mirror (unit of h) from its image radius (px), or None."""
+        d = self.unproject([self.cx + rim_px, self.cy])
+        if not (np.all(np.isfinite(d)) and d[2] < 1.0):
+            return None
+        r = float(self.h * math.hypot(d[0], d[1]) / (1.0 - d[2]))  # the mirror point is h u, |u| = |d_xy|/(1-d_z)
+        return r if math.isfinite(r) and r > 0 else None
+
+    def scale_from_prior(self, prior, rim_px: float | None) -> float | None:
+        if prior.rim_radius is None:
+            return 1.0
+        r_rel = self.rim_mirror_radius(rim_px) if rim_px else None
+        return None if r_rel is None else float(prior.rim_radius / r_rel * self.h)
+
+    def at_scale(self, scale: float, rim_px: float | None, hole_px: float | None, *,
+                 rescale_extras: bool = True) -> "ParaboloidCamera":
+        scaled = ParaboloidCamera.from_unified(self.gamma, self.cx, self.cy, h=scale, distortion=self.distortion)
+        rim = scaled.rim_mirror_radius(rim_px) if rim_px else None
+        return dataclasses.replace(scaled, rim_radius=rim, hole_radius=hole_px)
+
+    def relative_note(self) -> str:
+        return "h is given relative to h = 1 (and the magnification in px per unit of h)"
+
+    def derived_numbers(self, values: dict[str, float], scale: float, absolute: bool) -> dict[str, float]:
+        gamma = float(values["gamma"])
+        if absolute:  # the rim fixes h = R gamma / (its image radius): h carries gamma's uncertainty
+            return {"h": scale * gamma / self.gamma, "magnification": self.magnification}
+        return {"h": scale, "magnification": gamma / scale}
+
+    def summary(self, sigma: dict[str, float]) -> str:
+        sd = lambda n: sigma.get(n, float("nan"))  # noqa: E731
+        k = self.distortion
+        dist = f", k = ({', '.join(f'{v:.4g}' for v in k)})" if any(k) else ""
+        return (f"paraboloid mirror h = {self.h:.6g} ± {sd('h'):.2g}, telecentric lens magnification "
+                f"{self.magnification:.6g} ± {sd('magnification'):.2g} px per unit of h "
+                f"(gamma = {self.gamma:.2f} px), c = ({self.cx:.2f}, {self.cy:.2f}) px{dist}")
+
+    def datasheet_prior(self, relative: bool, fixed: dict[str, str]) -> dict[str, float]:
+        return {}
+
+    def report_values(self) -> dict[str, float | None]:
+        vals: dict[str, float | None] = {"xi": 1.0, "cx": self.cx, "cy": self.cy, "gamma": self.gamma, "h": self.h,
+                                         "magnification": self.magnification, "rim_radius": self.rim_radius}
+        vals["rim_image_radius"] = float(self.rim_image_radius) if self.rim_radius is not None else None
+        vals["hole_radius"] = self.hole_radius
+        vals.update(zip(("k1", "k2", "p1", "p2"), self.distortion))
+        return vals
+
+    def report_unit(self, name: str, unit: str, relative: bool) -> str:
+        if relative and unit == "m":
+            return self.relative_unit
+        if relative and unit == "px/m":
+            return "px per h: " + self.relative_unit
+        return unit
+
+    def report_status(self, name: str, sigma: float | None, relative: bool, rim_given: bool) -> str | None:
+        if name == "h":
+            if relative:
+                return "set to 1 (relative scale, no datasheet value)"
+            return "given (datasheet)" if sigma == 0 else "derived (datasheet scale)"
+        if name == "magnification":
+            return "derived (gamma / h)"
+        if name == "xi":
+            return "1 by the family (a paraboloid)"
+        if name == "gamma":
+            return "fitted"
+        if name == "rim_radius":
+            return "given (datasheet)" if rim_given else "measured (rim circle)"
+        return None
+
+    def scale_paragraph(self, note: str) -> str:
+        return (f"Scale: {note}. A paraboloidal mirror seen by a telecentric lens is central with xi = 1: images "
+                "determine gamma = magnification \N{MULTIPLICATION SIGN} h, cx and cy, not h and the magnification "
+                "apart; the absolute h comes from a datasheet value (the rim radius), and without one h = 1 and the "
+                "magnification is in px per h.")
+
     h: float = param("m", "mirror", doc="mirror radius at the focus's height")
     magnification: float = param("px/m", "camera", doc="telecentric lens magnification")
     cx: float = param("px", "camera", doc="principal point x")

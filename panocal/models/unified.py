@@ -201,7 +201,7 @@ class UnifiedPlaneCamera(ChainProjection):
         xi, gamma = self.to_unified()
         K = np.array([[gamma, 0.0, self.cx], [0.0, gamma, self.cy], [0.0, 0.0, 1.0]])
         return {"K": K, "xi": np.array([[xi]]), "D": np.array([list(self.distortion)], dtype=float),
-                "S_cv_mirror": S_cv_mirror.copy()}
+                "S_cv_mirror": S_cv_mirror.copy(), "model": "omnidir"}
 
     def to_pycolmap(self, width: int, height: int):
         """A ``pycolmap.Camera`` of model EUCM that images ``S_cv_mirror @ p_mirror`` as this camera does.
@@ -357,6 +357,72 @@ class UnifiedCamera(UnifiedPlaneCamera, CameraModel):
     name: ClassVar[str] = "unified"
     #: Intrinsics a rig calibration refines (it has no metric mirror to rescale).
     rig_intrinsics: ClassVar[tuple[str, ...]] = ("gamma", "cx", "cy")
+
+    # ---- the calibration family (panocal.models.family; docs/maths.md §9-§11) ----------------
+    calibratable: ClassVar[bool] = True
+    #: the generic model comes last: it nests the physical ones and is chosen only where the data contradict them
+    selection_rank: ClassVar[int] = 90
+    phrase: ClassVar[str] = ("a generic central model (Mei's unified model with distortion, as cv2.omnidir): "
+                             "it maps rays to pixels and claims no mirror, so it has no mirror numbers")
+    claims_device: ClassVar[bool] = False
+    no_size_note: ClassVar[str] = "none: the unified model is a generic central camera, with no mirror to give a size"
+    base_theta: ClassVar[tuple[str, ...]] = ("xi", "gamma", "cx", "cy")
+    fit_terms: ClassVar[dict[str, tuple[str, ...]]] = {"radial": ("k1", "k2"), "tangential": ("p1", "p2")}
+    base_terms: ClassVar[tuple[str, ...]] = ("radial",)
+    theta_bounds: ClassVar[dict[str, tuple[float, float]]] = {"xi": (1e-3, 5.0), "gamma": (1e-3, math.inf)}
+    #: xi > 10 is no camera: its view would be a cap of less than 6 degrees
+    file_ranges: ClassVar[dict[str, tuple[float, float, bool]]] = {
+        "xi": (0.0, 10.0, False), "gamma": (0.0, 1e6, True), "rim_radius": (0.0, 1e6, True),
+        "hole_radius": (0.0, 1e6, False)}
+    report_doc: ClassVar[dict[str, tuple[str, str]]] = {
+        "xi": ("1", "Mei's unified-model parameter (cv2.omnidir xi), not a mirror's shape"),
+        "gamma": ("px", "unified-model focal length"),
+        "cx": ("px", "principal point x"),
+        "cy": ("px", "principal point y"),
+        "rim_radius": ("px", "image radius of the edge of the field of view (the rim circle)"),
+        "hole_radius": ("px", "image radius of the blind centre (the lens' own reflection)"),
+        "k1": ("1", "radial distortion (cv2.omnidir's, unified plane)"),
+        "k2": ("1", "radial distortion (cv2.omnidir's, unified plane)"),
+        "p1": ("1", "tangential distortion (cv2.omnidir's, unified plane)"),
+        "p2": ("1", "tangential distortion (cv2.omnidir's, unified plane)"),
+    }
+
+    @classmethod
+    def fit_template(cls, scale: float = 1.0) -> "UnifiedCamera":
+        return cls(xi=0.9, gamma=500.0, cx=0.0, cy=0.0)
+
+    def fitted_terms(self) -> tuple[str, ...]:
+        k = self.distortion
+        return tuple(t for t, on in (("radial", any(k[:2])), ("tangential", any(k[2:]))) if on)
+
+    def at_scale(self, scale: float, rim_px: float | None, hole_px: float | None, *,
+                 rescale_extras: bool = True) -> "UnifiedCamera":
+        return dataclasses.replace(self, rim_radius=float(rim_px) if rim_px else None, hole_radius=hole_px)
+
+    def summary(self, sigma: dict[str, float]) -> str:
+        sd = lambda n: sigma.get(n, float("nan"))  # noqa: E731
+        k = self.distortion
+        dist = f", k = ({', '.join(f'{v:.4g}' for v in k)})" if any(k) else ""
+        return (f"generic central (unified) model: xi = {self.xi:.5f} ± {sd('xi'):.5f}, gamma = {self.gamma:.2f} ± "
+                f"{sd('gamma'):.2f} px, c = ({self.cx:.2f}, {self.cy:.2f}) px{dist} (no mirror numbers: the data fit "
+                "no hyperbolic or paraboloidal mirror at its focus)")
+
+    def report_values(self) -> dict[str, float | None]:
+        vals: dict[str, float | None] = {"xi": self.xi, "cx": self.cx, "cy": self.cy, "gamma": self.gamma,
+                                         "rim_radius": self.rim_radius, "hole_radius": self.hole_radius}
+        vals.update(zip(("k1", "k2", "p1", "p2"), self.distortion))
+        return vals
+
+    def report_status(self, name: str, sigma: float | None, relative: bool, rim_given: bool) -> str | None:
+        return "measured (rim circle)" if name == "rim_radius" else None
+
+    def scale_paragraph(self, note: str) -> str:
+        return ("A generic central model, not a mirror. The unified model (Mei's, exactly as cv2.omnidir: xi, gamma, "
+                "cx, cy and its distortion) says where each ray lands in the image, which is what the panorama, the "
+                "rigs and the reconstruction need. It claims no mirror: there are no mirror numbers (no size, shape "
+                "or focal length of a mirror and lens), and xi and gamma are not those of any physical mirror. The "
+                "rim and hole radii are image radii (px). The calibrator uses this model when neither a hyperbolic "
+                "mirror with a pinhole nor a paraboloid with a telecentric lens fits the views.")
 
     xi: float = param("1", "camera", doc="unified-model parameter (distance of the projection centre)")
     gamma: float = param("px", "camera", doc="generalised focal length")

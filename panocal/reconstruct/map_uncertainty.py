@@ -58,19 +58,11 @@ class CameraPrior:
 def camera_prior(calibration) -> CameraPrior:
     """The :class:`CameraPrior` of a :class:`~panocal.io.calibfile.Calibration`: its model, its rig
     pose's rotation and 1-sigmas (``rig.sigma_rotation_deg``, ``rig.sigma_position_mm``), and its
-    fitted parameters' 1-sigmas as θ entries (a hyperbola's f as gamma = f sqrt(1 - xi²), a
-    paraboloid's magnification as gamma = magnification h; the file keeps no correlations, so the
-    1-sigmas are taken as independent)."""
+    fitted parameters' 1-sigmas as θ entries (the family's ``theta_sigmas``; the file keeps no
+    correlations, so the 1-sigmas are taken as independent)."""
     model = calibration.model
     sig = {k: float(v) for k, v in (calibration.sigma or {}).items() if v is not None and math.isfinite(float(v))}
-    theta = {k: sig[k] for k in ("xi", "gamma", "cx", "cy", "k1", "k2", "p1", "p2", "tilt_x", "tilt_y") if k in sig}
-    xi, gamma = model.to_unified()
-    if "gamma" not in theta and "f" in sig:
-        theta["gamma"] = sig["f"] * math.sqrt(max(1.0 - xi * xi, 0.0))
-    if "gamma" not in theta and "magnification" in sig and hasattr(model, "h"):
-        theta["gamma"] = sig["magnification"] * float(model.h)
-    if getattr(model, "name", "") == "paraboloid":
-        theta.pop("xi", None)
+    theta = model.theta_sigmas(sig)
     rig = getattr(calibration, "rig", None) or {}
     rot = np.radians(np.asarray(rig.get("sigma_rotation_deg", (0.0, 0.0, 0.0)), float))
     pos = 1e-3 * np.asarray(rig.get("sigma_position_mm", (0.0, 0.0, 0.0)), float)

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from panocal.errors import PanocalError
 from panocal.io.calibfile import calibration_from_dict
 from panocal.io.limits import load_json_text
-from panocal.session.format import _F_CAM_MIRROR, UNIFIED_DISTORTION_MODEL
+from panocal.session.format import _F_CAM_MIRROR, FISHEYE_DISTORTION_MODEL, UNIFIED_DISTORTION_MODEL
 
 #: ROS image encoding -> (dtype, channels)
 _ENCODINGS: dict[str, tuple[str, int]] = {
@@ -211,7 +211,9 @@ class _Cdr:
 
 def camera_info(calibration, width: int | None = None, height: int | None = None) -> dict | None:
     """The fields of the ``sensor_msgs/msg/CameraInfo`` equivalent to a calibration, or None when it
-    has none (not a central hyperbolic camera: another model, or a lens misalignment).
+    has none (not a calibrated family, or a lens misalignment). A fisheye lens (a family whose
+    ``opencv_params`` are cv2.fisheye's) gets ``distortion_model`` = ``"equidistant"`` and ``d`` =
+    [k1, k2, k3, k4], with the frame and ``k`` as below.
 
     ``calibration`` is a :class:`panocal.io.calibfile.Calibration` or a
     :class:`~panocal.models.HyperbolicCamera`; ``width``, ``height`` (px) default to its
@@ -238,23 +240,28 @@ def camera_info(calibration, width: int | None = None, height: int | None = None
     """
     model = getattr(calibration, "model", calibration)
     size = getattr(calibration, "image_size", None)
-    # every catadioptric family converts to the unified model; a misaligned (non-central) lens does not
-    if not callable(getattr(model, "opencv_params", None)) or any(getattr(model, "misalignment", ())):
+    # every calibrated family converts to OpenCV's omnidir or fisheye model; a misaligned
+    # (non-central) lens does not
+    if not getattr(type(model), "calibratable", False) or \
+            any(t in ("tilt", "offset") for t in model.fitted_terms()):
         return None
     if width is None or height is None:
         if size is None:
             return None
         width, height = size
     ocv = model.opencv_params()
-    (g, _, cx), _, _ = ocv["K"].tolist()
-    k1, k2, p1, p2 = ocv["D"][0].tolist()
-    # p_cam = F p_mirror = (x, -y, -z) where omnidir's frame has p_cv = (x, y, -z): the y of the
+    (fx, _, cx), (_, fy, cy), _ = ocv["K"].tolist()
+    # p_cam = F p_mirror = (x, -y, -z) where OpenCV's frame has p_cv = (x, y, -z): the y of the
     # normalised point changes sign, so fy and p1 do
-    values = [float(ocv["xi"][0, 0]), k1, k2, -p1, p2]
-    k = [g, 0.0, cx, 0.0, -g, float(model.cy), 0.0, 0.0, 1.0]
+    if ocv.get("model", "omnidir") == "fisheye":  # the angle polynomial depends on |(x, y)| only
+        model_name, values = FISHEYE_DISTORTION_MODEL, [float(v) for v in np.ravel(ocv["D"])]
+    else:
+        k1, k2, p1, p2 = np.ravel(ocv["D"]).tolist()
+        model_name, values = UNIFIED_DISTORTION_MODEL, [float(ocv["xi"][0, 0]), k1, k2, -p1, p2]
+    k = [fx, 0.0, cx, 0.0, -fy, float(cy), 0.0, 0.0, 1.0]
     if not all(math.isfinite(v) for v in values + k):
         return None
-    return {"height": int(height), "width": int(width), "distortion_model": UNIFIED_DISTORTION_MODEL,
+    return {"height": int(height), "width": int(width), "distortion_model": model_name,
             "d": values, "k": k, "r": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
             "p": [k[0], 0.0, k[2], 0.0, 0.0, k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0]}
 

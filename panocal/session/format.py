@@ -134,6 +134,8 @@ float64 w 1
 
 #: the distortion_model of the CameraInfo messages: Mei's unified model, d = [xi, k1, k2, p1, p2]
 UNIFIED_DISTORTION_MODEL = "mei"
+#: ... and of a fisheye lens's: ROS's equidistant (cv2.fisheye's) model, d = [k1, k2, k3, k4]
+FISHEYE_DISTORTION_MODEL = "equidistant"
 TF_STATIC_TOPIC = "/tf_static"
 RIG_FRAME = "rig"
 #: how rosbag2 records /tf_static (transient local, reliable, keep last 1), so ``ros2 bag play``

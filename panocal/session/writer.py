@@ -74,6 +74,7 @@ from panocal.session.format import (
     STRING_SCHEMA,
     TF_SCHEMA,
     TF_STATIC_TOPIC,
+    FISHEYE_DISTORTION_MODEL,
     UNIFIED_DISTORTION_MODEL,
     DiskFullError,
     SessionError,
@@ -85,6 +86,11 @@ from panocal.session.format import (
 )
 from panocal.session.frames import CaptureSet
 from panocal.session.scan import _SegScan
+
+
+#: what a CameraInfo channel's d holds, by distortion model
+_D_NOTE = {UNIFIED_DISTORTION_MODEL: "xi, k1, k2, p1, p2 (cv2.omnidir)",
+           FISHEYE_DISTORTION_MODEL: "k1, k2, k3, k4 (cv2.fisheye)"}
 
 
 def _utc_iso(unix_ns: int) -> str:
@@ -655,8 +661,9 @@ class SessionWriter:
             schemas.append(Schema(id=3, name="sensor_msgs/msg/CameraInfo", encoding="ros2msg",
                                   data=CAMERA_INFO_SCHEMA.encode()))
             channels += [Channel(id=self._info_channel(c), topic=f"/{c}/camera_info", message_encoding="cdr",
-                                 schema_id=3, metadata={"camera": c, "distortion_model": UNIFIED_DISTORTION_MODEL,
-                                                        "d": "xi, k1, k2, p1, p2 (cv2.omnidir)"})
+                                 schema_id=3, metadata={"camera": c,
+                                                        "distortion_model": self._camera_infos[c]["distortion_model"],
+                                                        "d": _D_NOTE.get(self._camera_infos[c]["distortion_model"], "")})
                          for c in self.cameras if c in self._camera_infos]
         if self._tf_static:
             schemas.append(Schema(id=4, name="tf2_msgs/msg/TFMessage", encoding="ros2msg", data=TF_SCHEMA.encode()))

@@ -171,9 +171,15 @@ def test_default_pipeline_reaches_the_targets_on_rendered_images(name):
     used = [v for v in auto.views if v.used]
     assert len(used) >= 9
     dets, resid = [], []
+    n_obj = len(s.board.object_points())
     for v in used:
         k = index[v.file]
         q_true = s.model.project(transform(s.poses[k], s.board.object_points()[v.ids]))
+        if isinstance(s.board, Checkerboard):  # a checkerboard is the same turned half a turn: ids up to that
+            q_turned = s.model.project(transform(s.poses[k], s.board.object_points()[n_obj - 1 - v.ids]))
+            if np.nanmedian(np.linalg.norm(q_turned - v.corners_px, axis=1)) < \
+                    np.nanmedian(np.linalg.norm(q_true - v.corners_px, axis=1)):
+                q_true = q_turned
         keep = v.inliers if len(v.inliers) == len(v.ids) else np.ones(len(v.ids), bool)
         dets.append(Detection(file=v.file, found=True, corners_px=v.corners_px[keep], ids=v.ids[keep], method=v.method))
         resid.append(v.corners_px[keep] - q_true[keep])

@@ -6,20 +6,14 @@ import numpy as np
 import pytest
 
 from panocal.calibration.boards import Checkerboard
-from panocal.calibration.fit import (
-    FitOptions,
-    MirrorPrior,
-    _Fitter,
-    _Layout,
-    _problem,
-    check_free_set,
-    fit_calibration,
-)
+from panocal.calibration.fit import FitOptions, MirrorPrior, fit_calibration
+from panocal.calibration.fitter import _Fitter, _Layout, _problem
 from panocal.calibration.result import Detection
 from panocal.calibration.start import init_gamma_from_lines, pose_from_rays
 from panocal.errors import ParameterError
 from panocal.geometry import T_from_rt, rt_from_T
 from panocal.synth.boards import board_points_px, random_board_poses
+from panocal.models import MODELS, HyperbolicCamera
 from panocal.synth.camera import default_camera
 
 BOARD = Checkerboard(9, 6, 0.06)
@@ -117,18 +111,20 @@ def test_distortion_with_datasheet_ratio_and_without():
     assert abs(err_pct(res.model, cam)[0]) < 1.0
     assert abs(res.model.distortion[0] - 0.02) < 0.01
     assert "datasheet" in res.fixed["xi"]
-    # without the datasheet's b/a, xi is held at the distortion-free fit's value, and it says why
+    # without the datasheet's b/a, xi stays free beside k1 alone (k2 would make them degenerate):
+    # the covariance then carries their freedom, and the truth is within 3 of its sigmas
     res2 = fit_calibration(dets, BOARD, SIZE, options=opts)
     assert res2.ok, res2.message
-    assert "degenerate" in res2.fixed["xi"] and "--mirror-ratio" in res2.fixed["xi"]
-    assert "held fixed: xi" in res2.message
+    assert "xi" not in res2.fixed and "xi" in res2.param_names and "k2" not in res2.param_names
+    assert abs(res2.model.f - cam.f) < 3 * res2.sigma["f"]
+    assert abs(res2.model.b / res2.model.a - cam.b / cam.a) < 3 * res2.sigma["b_over_a"]
+    assert abs(res2.model.distortion[0] - 0.02) < 3 * res2.sigma["k1"]
 
 
-def test_the_degenerate_free_set_is_refused():
-    with pytest.raises(ParameterError, match="degenerate"):
-        check_free_set({"xi", "gamma", "k1"})
-    check_free_set({"xi", "gamma", "k1"}, MirrorPrior(b_over_a=0.8))  # a prior pins xi
-    check_free_set({"gamma", "k1", "k2"})
+def test_the_degenerate_combinations_are_refused_or_left_out():
+    # a hyperbola's radial distortion frees k1 alone while xi is free, k1 and k2 once a datasheet holds xi
+    assert HyperbolicCamera.term_names("radial", set()) == ("k1",)
+    assert HyperbolicCamera.term_names("radial", {"xi"}) == ("k1", "k2")
     with pytest.raises(ParameterError, match="tangential distortion and the lens tilt"):
         fit_calibration([], BOARD, SIZE, options=FitOptions(distortion=True, tangential=True, tilt=True))
     with pytest.raises(ParameterError, match="needs the mirror's size"):
@@ -234,13 +230,14 @@ def test_line_initialisation_and_pose_from_rays():
     ["xi", "gamma", "axis_x", "axis_y", "tilt_x", "tilt_y"],
     ["gamma", "axis_x", "axis_y", "tilt_x", "tilt_y", "k1", "k2"],
     ["gamma", "cx", "cy", "k1", "k2", "p1", "p2"],
+    ["xi", "gamma", "axis_x", "axis_y", "tilt_x", "tilt_y", "k1"],
 ])
 def test_analytic_jacobian_matches_finite_differences(names):
     cam = default_camera()
     dets, T = corners(cam, 3, np.random.default_rng(4), noise=0.0)
     prob = _problem(dets, BOARD, [0, 1, 2], {})
     fixed = {} if "xi" in names else {"xi": 0.9}
-    fit = _Fitter(prob, _Layout(names=names, fixed=fixed), 1.0)
+    fit = _Fitter(prob, _Layout(names=names, fixed=fixed), HyperbolicCamera.fit_template(1.0))
     values = {"xi": 0.9, "gamma": 376.0, "cx": 640.0, "cy": 639.0, "axis_x": 640.0, "axis_y": 639.0,
               "tilt_x": 0.01, "tilt_y": -0.007, "k1": 0.03, "k2": -0.01, "p1": 0.001, "p2": -0.002}
     x = np.concatenate([[values[n] for n in names], np.concatenate([rt_from_T(Ti) for Ti in T])])
@@ -251,14 +248,15 @@ def test_analytic_jacobian_matches_finite_differences(names):
     ("paraboloid", ["gamma", "cx", "cy", "k1", "k2", "p1", "p2"]),
     ("unified", ["xi", "gamma", "cx", "cy", "k1", "k2", "p1", "p2"]),
     ("unified", ["xi", "gamma", "cx", "cy"]),
+    ("kannala_brandt", ["fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"]),
 ])
-def test_analytic_jacobian_of_the_paraboloid_and_unified_families_matches_finite_differences(family, names):
+def test_analytic_jacobian_of_the_other_families_matches_finite_differences(family, names):
     cam = default_camera()
     dets, T = corners(cam, 3, np.random.default_rng(4), noise=0.0)
     prob = _problem(dets, BOARD, [0, 1, 2], {})
-    fixed = {"xi": 1.0} if family == "paraboloid" else {}
-    fit = _Fitter(prob, _Layout(names=names, fixed=fixed), 1.0, family=family)
-    values = {"xi": 1.2, "gamma": 376.0, "cx": 640.0, "cy": 639.0, "k1": 0.03, "k2": -0.01, "p1": 0.001, "p2": -0.002}
+    fit = _Fitter(prob, _Layout(names=names, fixed=dict(MODELS[family].fixed_theta)), MODELS[family].fit_template(1.0))
+    values = {"xi": 1.2, "gamma": 376.0, "cx": 640.0, "cy": 639.0, "k1": 0.03, "k2": -0.01, "p1": 0.001, "p2": -0.002,
+              "fx": 300.0, "fy": 302.0, "k3": 0.002, "k4": -0.0005}
     x = np.concatenate([[values[n] for n in names], np.concatenate([rt_from_T(Ti) for Ti in T])])
     assert_matches_central_differences(fit, x, fit.jacobian(x).toarray(), rtol=1e-5)
 
@@ -280,7 +278,7 @@ def test_implicit_jacobian_of_the_non_central_model_matches_finite_differences()
     dets, T = corners(cam, 2, np.random.default_rng(6), noise=0.0)
     prob = _problem(dets, BOARD, [0, 1], {})
     names = ["xi", "gamma", "axis_x", "axis_y", "tilt_x", "tilt_y", "offset_x", "offset_y", "offset_z"]
-    fit = _Fitter(prob, _Layout(names=names), cam.b)
+    fit = _Fitter(prob, _Layout(names=names), HyperbolicCamera.fit_template(cam.b))
     xi, gamma = cam.to_unified()
     x = np.concatenate([[xi, gamma, cam.cx, cam.cy, *mis], np.concatenate([rt_from_T(Ti) for Ti in T])])
     assert not fit.central

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from panocal.calibration.boards import Checkerboard
-from panocal.calibration.fit import FitOptions, fit_calibration
+from panocal.calibration.fit import FitOptions, MirrorPrior, fit_calibration
 from panocal.calibration.result import Detection
 from panocal.calibration.uncertainty import (
     base_parameters,
@@ -30,7 +30,11 @@ def _fit(poses, cam, rng):
     for i, T in enumerate(poses):
         q = board_points_px(cam, P, T, *SIZE) + rng.normal(scale=0.2, size=(len(P), 2))
         dets.append(Detection(file=f"v{i:02d}.png", found=True, corners_px=q, ids=np.arange(len(P)), method="truth"))
-    res = fit_calibration(dets, BOARD, SIZE, options=FitOptions(distortion=True))
+    # xi from the datasheet, so that k1 and k2 are fitted and the covariance is a fair Gaussian: with xi
+    # free beside k1 the two are nearly degenerate, a curved valley that a linear propagation and a
+    # Gaussian sample both only approximate (docs/maths.md §2)
+    res = fit_calibration(dets, BOARD, SIZE, options=FitOptions(distortion=True),
+                          prior=MirrorPrior(b_over_a=cam.b / cam.a))
     assert res.ok, res.message
     return res
 

@@ -83,6 +83,14 @@ def test_opencv_refuses_a_misaligned_model_and_reports_bad_files(tmp_path):
         read_opencv(tmp_path / "broken.yaml")
     fs = cv2.FileStorage(str(tmp_path / "k_only.yaml"), cv2.FILE_STORAGE_WRITE)
     fs.write("K", np.eye(3))
+    fs.write("opencv_model", "omnidir")
+    fs.release()
+    with pytest.raises(CalibrationFileError, match="missing node 'D'"):
+        read_opencv(tmp_path / "k_only.yaml")
+    fs = cv2.FileStorage(str(tmp_path / "k_only.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("K", np.eye(3))
+    fs.write("D", np.zeros((1, 4)))
+    fs.write("opencv_model", "omnidir")
     fs.release()
     with pytest.raises(CalibrationFileError, match="missing node 'xi'"):
         read_opencv(tmp_path / "k_only.yaml")

@@ -58,7 +58,7 @@ def test_an_ideal_hyperbolic_camera_keeps_the_ideal_model_and_says_why_each_term
     res = select_model(dets, BOARD, SIZE)
     assert res.ok, res.message
     assert chosen(res) == ("hyperbolic", set())
-    refused = [r for r in res.selection["reasons"] if "+ radial" in r or "+ tilt" in r]
+    refused = [r for r in res.selection["reasons"] if r.startswith(("hyperbolic: + radial", "hyperbolic: + tilt"))]
     assert refused and all("not kept" in r for r in refused), res.selection["reasons"]
     # the other families are not tried when the data give no reason to (xi far from 1, no distortion)
     assert any(r.startswith("paraboloid: not tried") for r in res.selection["reasons"])

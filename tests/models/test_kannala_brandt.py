@@ -312,8 +312,8 @@ def test_dict_and_file_round_trips(tmp_path, opts):
     loaded = load_calibration(save_calibration(tmp_path / "fish.json", calib))
     assert loaded.model == cam and loaded.image_size == (1280, 960) and loaded.camera_name == "fish"
     # a file without a coefficient, or with a wrong unit or value, is refused with the key named
-    for change, msg in ((lambda c: c.pop("k3"), "camera.k3"), (lambda c: c.update(fx=-3.0), "fx must be > 0"),
-                        (lambda c: c.update(k1=50.0), r"k1 must be within \+-10")):
+    for change, msg in ((lambda c: c.pop("k3"), "camera.k3"), (lambda c: c.update(fx=-3.0), "fx.? must be > 0"),
+                        (lambda c: c.update(k1=50.0), r"k1.? must be (within \+-10|<= 10)")):
         bad = json.loads(json.dumps(calib.to_json_dict()))
         change(bad["camera"])
         path = tmp_path / "bad.json"

@@ -1,0 +1,158 @@
+"""Honest about what the images cannot tell (docs/maths.md §12, "what the views leave open").
+
+A chosen model's covariance says how well the views pin its parameters *given its own terms*.
+Where a richer model of the same family predicts the held-out views as well, its freedom is one
+the views do not exclude: a hyperbola's shape ξ and the lens' radial distortion k1 change the
+image almost alike (docs/maths.md §2), so an ideal hyperbola that fits at the noise floor says
+little about f and b/a when the lens may distort. :func:`honest_result` therefore widens each of
+the family's physical numbers (and every number derived from them) to cover
+
+* its own 3-sigma range, and
+* the 3-sigma range of every richer candidate of the same family whose held-out rms is within
+  ``min_gain`` of the chosen model's (the radial alternative is fitted here if the selection did
+  not try it),
+
+each range evaluated exactly at its ends (:func:`panocal.calibration.families.physical_range`, cut
+at the family's physical limits): the reported 1-sigma is a third of the widest distance from the
+value to the range's ends. A number whose range spans more than ±:data:`UNDETERMINED` of its
+value is reported as not determined, with the range and what would determine it (the family's
+``degeneracy_note``).
+
+It also names the families the views cannot tell from the chosen one: another device family
+(a mirror against a fisheye lens) whose best model predicts the held-out views within
+``min_gain``. Nothing here names a family: each says what its numbers are.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import Callable
+
+from panocal.calibration.families import physical_range
+from panocal.calibration.result import CalibResult
+
+__all__ = ["UNDETERMINED", "honest_result"]
+
+#: a number whose 3-sigma range spans more than ±10 % of its value is "not determined"
+UNDETERMINED = 0.10
+
+
+def _fit_numbers(cand) -> tuple[dict, list[str], object, float, bool] | None:
+    """(values, fitted names, covariance, size, absolute) of a candidate's fit, or None."""
+    res, state = cand.result, cand.state
+    if state is None or res.model is None or res.covariance is None:
+        return None
+    fitter = state.fitter
+    values = dict(fitter.params(state.x[:fitter.n_i]))
+    return values, list(res.param_names), res.covariance, float(res.model.scale_length), not res.relative
+
+
+def _value_and_range(cand, name: str) -> tuple[float, tuple[float, float] | None] | None:
+    """A candidate's number ``name`` (a fitted value or a derived one) and its 3-sigma range."""
+    nums = _fit_numbers(cand)
+    if nums is None:
+        return None
+    values, names, cov, scale, absolute = nums
+    model, family = cand.result.model, cand.family
+    bounds = {**family.theta_bounds, **family.physical_bounds}
+    derived = model.derived_numbers(values, scale, absolute)
+    if name in derived:
+        return float(derived[name]), physical_range(model, values, names, cov, scale, absolute, name, bounds)
+    if name in names:
+        j = names.index(name)
+        sd = math.sqrt(max(float(cov[j][j]), 0.0))
+        lo, hi = bounds.get(name, (-math.inf, math.inf))
+        v = float(values[name])
+        return v, (max(v - 3 * sd, lo), min(v + 3 * sd, hi))
+    return None
+
+
+def _alternatives(chosen, tried: list, refit: Callable, min_gain: float, gain_of: Callable) -> list:
+    """The richer candidates of the chosen family that the held-out views still allow (fitting the
+    radial alternative when the selection did not try it)."""
+    family, terms = chosen.family, set(chosen.options.terms)
+    if "radial" in family.fit_terms and "radial" not in terms and "tangential" not in terms:
+        want = set(terms) | {"radial"}
+        if not any(c.family is family and set(c.options.terms) == want for c in tried):
+            refit(chosen.options.with_terms(family.name, tuple(t for t in chosen.options.terms) + ("radial",)))
+    out = []
+    for c in tried:
+        if c is chosen or c.family is not family or c.status() != "ok" or not set(c.options.terms) > terms:
+            continue
+        _, _, gain = gain_of(chosen, c)
+        if gain is not None and gain >= -min_gain:
+            out.append(c)
+    return out
+
+
+def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: list[str], min_gain: float,
+                  gain_of: Callable) -> CalibResult:
+    """The chosen candidate's result with 1-sigmas that cover what the views leave open, the numbers
+    they do not determine (``undetermined``), and the families they cannot tell from it
+    (``ambiguous``); its message says both.
+
+    Parameters
+    ----------
+    chosen : the selection's chosen candidate (``calibration.select._Candidate``).
+    tried : every candidate fitted so far (``refit`` appends to it).
+    winners : each family's best candidate.
+    refit : fits a candidate of given FitOptions (warm-started from the chosen model) and records it.
+    reasons : the selection's reasons (appended to).
+    min_gain : the held-out margin within which two models predict alike.
+    gain_of : ``gain_of(a, b) -> (rms_a, rms_b, gain)`` on the corners both predicted.
+    """
+    result = chosen.result
+    family, model = chosen.family, result.model
+    sigma = dict(result.sigma)
+    undetermined: dict[str, dict] = {}
+    notes: list[str] = []
+    if family.claims_device and chosen.state is not None:
+        alts = _alternatives(chosen, tried, refit, min_gain, gain_of)
+        nums = _fit_numbers(chosen)
+        derived = model.derived_numbers(nums[0], nums[3], nums[4]) if nums is not None else {}
+        names = [n for n in dict.fromkeys((*family.physical_names, *derived)) if n in sigma]
+        for name in names:
+            own = _value_and_range(chosen, name)
+            if own is None or own[1] is None:
+                continue
+            value, (lo, hi) = own
+            for c in alts:
+                got = _value_and_range(c, name)
+                if got is not None and got[1] is not None:
+                    lo, hi = min(lo, got[1][0]), max(hi, got[1][1])
+            sd = max(float(sigma[name]), (hi - value) / 3.0, (value - lo) / 3.0)
+            if not math.isfinite(sd):
+                continue
+            sigma[name] = sd
+            if name in family.physical_names and hi - lo > 2 * UNDETERMINED * abs(value):
+                undetermined[name] = {"range": [lo, hi], "reason": family.degeneracy_note}
+        if alts:
+            reasons.append(f"{chosen.label}: the 1-sigmas of its physical numbers cover the ranges of "
+                           + ", ".join(c.label for c in alts) + ", which predict the held-out views as well")
+        if undetermined:
+            rng = ", ".join(f"{n} {v['range'][0]:.4g} to {v['range'][1]:.4g}" for n, v in undetermined.items())
+            notes.append(f"not determined by these views: {rng} ({family.degeneracy_note}); the 1-sigmas cover "
+                         "that range")
+    ambiguous: list[str] = []
+    if family.claims_device:
+        for w in winners:
+            if w is chosen or w.family is family or not w.family.claims_device or w.status() != "ok":
+                continue
+            _, _, gain = gain_of(chosen, w)
+            if gain is not None and gain >= -min_gain:
+                ambiguous.append(w.family.name)
+        if ambiguous:
+            ambiguous.insert(0, family.name)
+            others = "; ".join(f"{w.family.phrase} ({w.label}, held-out rms {w.cv:.3f} px)" for w in winners
+                               if w.family.name in ambiguous[1:])
+            notes.append(f"the images cannot tell {family.phrase} from {others}: they fit alike, so the numbers "
+                         f"above hold only if the camera is {family.phrase}")
+            reasons.append(f"ambiguous: {', '.join(ambiguous)} predict the held-out views alike (within "
+                           f"{100 * min_gain:.0f} %)")
+    message = result.message
+    if model is not None and sigma != result.sigma:
+        message = message.replace(model.summary(result.sigma), model.summary(sigma))
+    if notes:
+        message += "; " + "; ".join(notes)
+    return replace(result, sigma=sigma, undetermined=undetermined, ambiguous=tuple(ambiguous), message=message)

@@ -1,0 +1,117 @@
+"""Honest about what the images cannot tell (issue 23, item 3b; docs/maths.md §12).
+
+A hyperbola's shape and the lens' radial distortion change the image almost alike (docs/maths.md
+§2). Before this, the default calibration of a tilted, mildly distorting lens chose "hyperbolic +
+tilt" and reported f = 1994.04 ± 10.88 px for a true 1738.2 px: 23 of its own sigmas. Now every
+physical number's 1-sigma covers what the held-out views leave open, and a number they do not
+determine is reported so, with its range.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from panocal.calibration.boards import Checkerboard
+from panocal.calibration.families import physical_range
+from panocal.calibration.honesty import UNDETERMINED
+from panocal.calibration.result import Detection
+from panocal.calibration.select import select_model
+from panocal.models import HyperbolicCamera
+from panocal.models.hyperbolic import XI_LIMIT, hyperbolic_from_unified
+from panocal.synth.boards import board_points_px, random_board_poses
+
+BOARD = Checkerboard(9, 6, 0.06)
+SIZE = (1280, 1280)
+
+
+def corners(cam, n, seed, noise=0.15):
+    rng = np.random.default_rng(seed)
+    T = random_board_poses(cam, BOARD, n, rng=rng, image_size=SIZE, distance=(0.3, 0.9))
+    P = BOARD.object_points()
+    out = []
+    for i, Ti in enumerate(T):
+        q = board_points_px(cam, P, Ti, *SIZE) + rng.normal(scale=noise, size=(len(P), 2))
+        ok = np.isfinite(q).all(axis=1)
+        out.append(Detection(file=f"v{i:02d}.png", found=True, corners_px=q[ok], ids=np.flatnonzero(ok),
+                             method="truth"))
+    return out
+
+
+def _covered(res, name, truth):
+    """Whether the reported number ``name`` is within 1 % or 3 of its sigmas of the truth, or is
+    reported as not determined with a range that holds the truth."""
+    value = res.model.f if name == "f" else res.model.b / res.model.a
+    sd = res.sigma[name]
+    if abs(value / truth - 1) <= 0.01 or abs(value - truth) <= 3 * sd:
+        return True
+    rng = res.undetermined.get(name, {}).get("range")
+    return rng is not None and rng[0] <= truth <= rng[1]
+
+
+def _camera(b_over_a, k1, tilt_deg):
+    """A camera of the independent renderer's kind (a = 23.3 mm, rim 30 mm at 628 px, 1280 px)."""
+    a = 0.0233
+    probe = HyperbolicCamera(a=a, b=a * b_over_a, f=1000.0, cx=643.3, cy=636.8, rim_radius=0.030)
+    f = 1000.0 * 628.0 / probe.rim_image_radius  # the rim at 628 px, as the renderer draws it
+    return HyperbolicCamera(a=a, b=a * b_over_a, f=f, cx=643.3, cy=636.8, rim_radius=0.030, hole_radius=60.0,
+                            distortion=(k1, 0.0, 0.0, 0.0),
+                            misalignment=(*np.radians(tilt_deg), 0.0, 0.0, 0.0))
+
+
+def test_the_issue_s_tilted_mildly_distorting_lens_is_no_confident_wrong_answer():
+    """b/a = 1.219, k1 = -0.06 on the pinhole's plane, a tilted lens, no datasheet value."""
+    cam = _camera(1.219, -0.06, (0.3, -0.25))
+    res = select_model(corners(cam, 14, 11), BOARD, SIZE)
+    assert res.ok, res.message
+    assert _covered(res, "f", cam.f), (res.model.f, res.sigma["f"], cam.f, res.undetermined)
+    assert _covered(res, "b_over_a", cam.b / cam.a), (res.model.b / res.model.a, res.sigma["b_over_a"])
+    # the file says which numbers the views leave open, and what would determine them
+    meta = res.to_calibration().metadata
+    for name, v in res.undetermined.items():
+        assert meta["undetermined"][name]["range"] == v["range"]
+        assert "--mirror-ratio" in v["reason"] and "rim" in v["reason"]
+
+
+@pytest.mark.parametrize("b_over_a, k1, tilt, seed", [
+    (0.8, -0.2, (0.2, 0.1), 1), (1.0, -0.22, (-0.35, -0.32), 2), (1.55, -0.21, (0.34, -0.1), 3),
+    (1.27, -0.024, (0.05, 0.36), 4), (1.8, 0.05, (0.0, 0.0), 5), (0.9, 0.0, (0.0, 0.0), 6),
+])
+def test_every_physical_number_covers_the_truth(b_over_a, k1, tilt, seed):
+    cam = _camera(b_over_a, k1, tilt)
+    res = select_model(corners(cam, 12, seed), BOARD, SIZE)
+    assert res.ok, res.message
+    if res.model.name != cam.name:  # another family chosen: it must say the images cannot tell them apart
+        assert cam.name in res.ambiguous or not type(res.model).claims_device, res.message
+        return
+    assert _covered(res, "f", cam.f), (res.selection["chosen"], res.model.f, res.sigma["f"], cam.f)
+    assert _covered(res, "b_over_a", cam.b / cam.a), (res.model.b / res.model.a, res.sigma["b_over_a"])
+
+
+def test_a_number_is_not_determined_only_where_its_range_is_wide():
+    cam = _camera(1.0, -0.22, (0.0, 0.0))
+    res = select_model(corners(cam, 12, 8), BOARD, SIZE)
+    for name, v in res.undetermined.items():
+        lo, hi = v["range"]
+        value = res.model.f if name == "f" else res.model.b / res.model.a
+        assert lo <= value <= hi and hi - lo > 2 * UNDETERMINED * abs(value)
+        assert res.sigma[name] >= max(hi - value, value - lo) / 3 - 1e-9
+
+
+def test_the_range_is_exact_at_its_ends_and_cut_at_the_family_s_limit():
+    m = HyperbolicCamera.from_unified(0.9, 400.0, 640.0, 640.0, b=1.0)
+    values = {"xi": 0.9, "gamma": 400.0, "cx": 640.0, "cy": 640.0}
+    names = ["xi", "gamma", "cx", "cy"]
+    bounds = {"xi": (1e-3, XI_LIMIT)}
+    # a small covariance: the range is the linear +-3 sigma
+    C = np.diag([1e-8, 1e-2, 0.1, 0.1])
+    lo, hi = physical_range(m, values, names, C, 1.0, False, "f", bounds)
+    g = np.array([(hyperbolic_from_unified(0.9 + h, 400.0)[2] - hyperbolic_from_unified(0.9 - h, 400.0)[2]) / (2 * h)
+                  for h in [1e-7]] + [1 / math.sqrt(1 - 0.81)])
+    sd = math.sqrt(g[0] ** 2 * 1e-8 + g[1] ** 2 * 1e-2)
+    assert (hi - lo) / 2 == pytest.approx(3 * sd, rel=1e-3)
+    # a wide one: the upper end runs into xi's physical limit, where f is large but finite
+    C = np.diag([0.05**2, 1.0, 0.1, 0.1])
+    lo, hi = physical_range(m, values, names, C, 1.0, False, "f", bounds)
+    f_limit = hyperbolic_from_unified(XI_LIMIT, 400.0)[2]
+    assert lo < m.f < hi <= f_limit * 1.01 and hi > 5 * m.f
