@@ -556,8 +556,18 @@ def export_ocamcalib(model: CameraModel, path: str | os.PathLike, image_size: tu
 # ---------------------------------------------------------------------------------------------
 # Kalibr (camchain YAML, omni camera model, radtan distortion)
 # ---------------------------------------------------------------------------------------------
+def _yaml_float(v: float) -> str:
+    """A float YAML 1.1 readers (Kalibr's PyYAML) read back as one: an exponent needs a dot in its
+    mantissa there, so ``2e-05`` would come back a string; ``2.0e-05`` is a float."""
+    text = repr(float(v))
+    mantissa, e, exponent = text.partition("e")
+    if e and "." not in mantissa:
+        text = f"{mantissa}.0e{exponent}"
+    return text
+
+
 def _yaml_list(values) -> str:
-    return "[" + ", ".join(repr(float(v)) for v in values) + "]"
+    return "[" + ", ".join(_yaml_float(v) for v in values) + "]"
 
 
 def export_kalibr(models, path: str | os.PathLike, image_sizes, *, poses=None, rostopics=None) -> Path:

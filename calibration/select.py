@@ -321,7 +321,8 @@ def _prefer(chosen: _Candidate, other: _Candidate) -> tuple[bool, str]:
         f", BIC {dbic:+.0f}" if dbic is not None else "")
     u_c = chosen.result.model.unified_theta() if chosen.result.model is not None else None
     u_o = other.result.model.unified_theta() if other.result.model is not None else None
-    if not other.family.claims_device and u_c is not None and u_o is not None:
+    generic = not other.family.claims_device and chosen.family.claims_device
+    if generic and u_c is not None and u_o is not None:
         xi_c, xi_u, sd = u_c["xi"], u_o["xi"], other.result.sigma.get("xi", math.nan)
         z = abs(xi_u - xi_c) / sd if sd and math.isfinite(sd) and sd > 0 else 0.0
         cv += f"; its xi = {xi_u:.4f} ± {sd:.4f}, {z:.1f} sigma from the {chosen.options.model}'s {xi_c:.4f}"
@@ -329,6 +330,8 @@ def _prefer(chosen: _Candidate, other: _Candidate) -> tuple[bool, str]:
             return False, f"not chosen: {cv}: the data do not contradict the {chosen.options.model} model"
     if gain > MIN_GAIN:
         return True, f"chosen instead: {cv}"
+    if generic and u_c is None:  # no shape to test against: a device the views do not refute is kept
+        return False, f"not chosen: {cv}: not better by {100 * MIN_GAIN:.0f} %, the {chosen.options.model} model is kept"
     if gain > -MIN_GAIN / 2 and dbic is not None and dbic < -BIC_MARGIN:
         return True, f"chosen instead: {cv} (within {100 * MIN_GAIN:.0f} %, the BIC decides)"
     return False, f"not chosen: {cv}: not better, the {chosen.options.model} model is kept"
