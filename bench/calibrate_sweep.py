@@ -401,10 +401,13 @@ def honesty(cam: Camera, cal: dict) -> dict:
         params[name] = {"value": value, "truth": true, "sigma": sd, "rel": rel, "z": z, "undetermined": bool(und),
                         "in_range": in_range, "score": s}
         score = max(score, s)
-    worst = max(params, key=lambda n: params[n]["score"]) if params else ""
-    p = params.get(worst, {})
-    why = (f"{worst} {p['value']:.6g} vs {p['truth']:.6g} ({100 * p['rel']:.2f} %, {p['z']:.1f} sigma)"
-           if p else "no numbers")
+    def said(n, p):
+        und = undetermined.get(n) or {}
+        rng = (f"; not determined, {und['range'][0]:.4g} to {und['range'][1]:.4g}: "
+               f"{'holds' if p['in_range'] else 'misses'} the truth") if und.get("range") else ""
+        return f"{n} {p['value']:.6g} vs {p['truth']:.6g} ({100 * p['rel']:.2f} %, {p['z']:.1f} sigma{rng})"
+
+    why = ", ".join(said(n, p) for n, p in sorted(params.items(), key=lambda kv: -kv[1]["score"])) or "no numbers"
     return {"ok": score <= 1.0, "score": score, "why": why, "params": params}
 
 
@@ -422,8 +425,9 @@ def measure(cam: Camera, pc: dict, cv: dict) -> dict:
     cv_ok = bool(om.get("ok") or fe.get("ok"))
     m["internal"] = {"ok": not pc["crashed"], "value": float(pc["crashed"])}
     reason = bool(pc["error"])
-    m["success"] = {"ok": (pc["ok"] or not cv_ok) and (pc["ok"] or reason), "value": float(cv_ok and not pc["ok"]),
-                    "pc": pc["ok"], "cv": cv_ok, "reason": pc["error"]}
+    ok = (pc["ok"] or not cv_ok) and (pc["ok"] or reason)
+    m["success"] = {"ok": ok, "value": 0.0 if ok else 1.0 + float(not reason), "pc": pc["ok"], "cv": cv_ok,
+                    "reason": pc["error"]}
     cal = json.loads(Path(pc["calibration"]).read_text()) if pc["ok"] else None
     pc_used = sum(bool(v.get("used")) for v in cal.get("views", [])) if cal else 0
     cv_used = max(int(om.get("used", 0)) if om.get("ok") else 0, int(fe.get("used", 0)) if fe.get("ok") else 0)
@@ -574,10 +578,13 @@ def report(records: list[dict]) -> list[str]:
                          if records else f"  {t:<8} no cameras")
             worst[t] = "n/a"
             continue
-        r = max(measured, key=lambda r: (r["measures"][t]["value"], r["measures"][t]["ok"] is False))
+        r = max(measured, key=lambda r: (r["measures"][t]["ok"] is False, r["measures"][t]["value"]))
         v = r["measures"][t]["value"]
-        lines.append(f"  {t:<8} {fails} of {len(measured)} fail; worst seed {r['seed']}: {_params(r)}")
-        lines.append(f"  {'':<8} {_versus(t, r)}")
+        if t in ("internal", "success") and not fails:
+            lines.append(f"  {t:<8} 0 of {len(measured)} fail")
+        else:
+            lines.append(f"  {t:<8} {fails} of {len(measured)} fail; worst seed {r['seed']}: {_params(r)}")
+            lines.append(f"  {'':<8} {_versus(t, r)}")
         if t in ("internal", "success"):
             worst[t] = f"{fails} {'crashes' if t == 'internal' else 'failures'}"
         elif t == "views":
@@ -619,10 +626,18 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
+    import panocal
+
+    source = Path(panocal.__file__).resolve().parents[1]
+    head = subprocess.run(["git", "-C", str(source), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    dirty = subprocess.run(["git", "-C", str(source), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True)
+    revision = (head.stdout.strip() or "not a git checkout") + (" with local changes" if dirty.stdout.strip() else "")
     setting = "fast" if args.fast else "full"
     records, skipped = [], []
     t0 = time.perf_counter()
-    print(f"sweep: {args.n} cameras from seed {args.seed} ({args.source}, {setting}); target per camera: "
+    print(f"sweep: {args.n} cameras from seed {args.seed} ({args.source}, {setting}); panocal from {source} "
+          f"({revision}); target per camera: "
           "int | succ panocal/OpenCV | views | rms px | rays mrad chosen/best | honest | time s", flush=True)
     for seed in range(args.seed, args.seed + args.n):
         try:
@@ -650,7 +665,8 @@ def main(argv=None) -> int:
           f"{sum(r['panocal']['wall'] for r in records) / 60:.1f} min panocal, "
           f"{sum(r['opencv']['wall'] for r in records) / 60:.1f} min OpenCV)")
     if args.json:
-        Path(args.json).write_text(json.dumps(_json_safe({"args": vars(args), "wall_s": wall, "records": records,
+        Path(args.json).write_text(json.dumps(_json_safe({"args": vars(args), "panocal": str(source),
+                                                          "revision": revision, "wall_s": wall, "records": records,
                                                           "skipped": skipped}), indent=1))
     print(lines[-1])  # the headline, last
     return 0

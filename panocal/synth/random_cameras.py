@@ -128,7 +128,7 @@ _SQUARES_M = (0.015, 0.02, 0.025, 0.03, 0.04, 0.05, 0.06, 0.08)
 _DICTS = (("DICT_4X4_50", 50), ("DICT_4X4_100", 100), ("DICT_5X5_100", 100), ("DICT_4X4_250", 250),
           ("DICT_5X5_250", 250), ("DICT_6X6_250", 250))
 #: pixels times views a case is drawn to stay near (the views' cap above 0.5 MP images), px
-_PIXEL_VIEWS = 9e6
+_PIXEL_VIEWS = 6e6
 
 
 # ---------------------------------------------------------------------------------------------
@@ -397,8 +397,8 @@ def _choice(rng: np.random.Generator, options, p=None):
 def _draw_size(rng: np.random.Generator, setting: str) -> tuple[int, int]:
     if setting == "fast":
         w = rng.uniform(480.0, 800.0)
-    else:  # density ∝ 1/w² on [480, 4000]: uniform in 1/w
-        w = 1.0 / rng.uniform(1.0 / 4000.0, 1.0 / 480.0)
+    else:  # density ∝ 1/w³ on [480, 4000]: uniform in 1/w²
+        w = rng.uniform(4000.0**-2, 480.0**-2) ** -0.5
     w = int(16 * round(w / 16))
     aspect = _choice(rng, (4 / 3, 16 / 10, 1.0), p=(0.45, 0.35, 0.20))
     return w, int(2 * round(w / aspect / 2))
@@ -685,8 +685,8 @@ def draw_case(seed: int, setting: str = "full") -> Case:
     if setting == "fast":
         n_views = int(rng.integers(8, 13))
     else:
-        v_max = int(np.clip(_PIXEL_VIEWS / (w * h), 8, 40)) if w * h > 0.5e6 else 40
-        n_views = int(rng.integers(8, v_max + 1))
+        v_max = int(np.clip(_PIXEL_VIEWS / (w * h), 8, 40))
+        n_views = 8 + int((v_max - 7) * rng.random() ** 2)  # a third of the way to v_max on average
     if isinstance(board, CharucoBoard):
         p_partial = rng.uniform(0.0, 0.5)
     else:
@@ -700,7 +700,7 @@ def draw_case(seed: int, setting: str = "full") -> Case:
     contrast = rng.uniform(0.3, 0.65) if rng.random() < 0.15 else 1.0
     jpeg = int(rng.integers(50, 96)) if rng.random() < 0.6 else None
     look = Look(effects=effects, contrast=float(contrast), jpeg_quality=jpeg)
-    env = environment(rng)
+    env = environment(rng, n_terms=3)  # three ripples: half the cost of the default six a pixel
     wrong = rng.random() < 0.04
     spec = _wrong_spec(rng, board) if wrong else board_spec(board)
     return Case(seed=int(seed), setting=setting, family=family, model=model, truth=truth, lens=lens, width=w,
