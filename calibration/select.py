@@ -499,6 +499,7 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
         reasons.append(f"{other.label}: {why}")
         if better:
             chosen = other
+    chosen = _no_reflection_tie_break(chosen, winners, circle, reasons)
     refit = lambda options: fit(options, chosen.result.model)  # noqa: E731
     result = honesty.honest_result(chosen, tried, winners, refit, reasons, MIN_GAIN, held_out_gain)
     selection = _selection(tried, chosen, reasons, folds)
@@ -508,6 +509,25 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
     return replace(result, selection=selection,
                    message=f"{result.message}; model chosen from the data: {chosen.label} "
                            f"({held}; {len(tried)} candidates)")
+
+
+def _no_reflection_tie_break(chosen: _Candidate, winners: list[_Candidate], circle, reasons: list[str]) -> _Candidate:
+    """Of device families that predict the held-out views alike (within :data:`MIN_GAIN`), the one
+    whose images show no lens reflection (a fisheye lens) where the images show none: a mirror
+    camera's images show its lens' own reflection as a dark disc at the centre."""
+    ok = circle is not None and getattr(circle, "ok", False)
+    if not (ok and not getattr(circle, "hole_radius_px", None) and chosen.family.shows_lens_reflection):
+        return chosen
+    for w in winners:
+        if w is chosen or w.family.shows_lens_reflection is not False or w.status() != "ok":
+            continue
+        _, _, gain = held_out_gain(chosen, w)
+        if gain is not None and gain >= -MIN_GAIN:
+            reasons.append(f"{w.label}: chosen instead of {chosen.label}, which predicts the held-out views alike: "
+                           "the images show no dark disc at the centre, which a mirror camera shows (its lens' own "
+                           "reflection)")
+            return w
+    return chosen
 
 
 def _fixed_too_far(family, tried: list[_Candidate]) -> str | None:

@@ -46,6 +46,9 @@ class CalibrationFamily:
     #: True for a model of a device (a mirror with its lens, a fisheye lens) whose numbers it
     #: reports; False for a generic model that maps rays to pixels and claims no device
     claims_device: ClassVar[bool] = True
+    #: whether the family's images show the lens' own reflection at the centre (a mirror camera's dark
+    #: disc): True, False (a lens, which has none) or None (it says nothing either way)
+    shows_lens_reflection: ClassVar[bool | None] = None
     #: whether the family has a size a datasheet value fixes (a mirror's); a lens or a generic model has none
     has_size: ClassVar[bool] = False
     #: what the scale note says when there is no size at all

@@ -347,6 +347,7 @@ class HyperbolicCamera(ChainProjection, CameraModel):
     selection_rank: ClassVar[int] = 10
     phrase: ClassVar[str] = "a hyperbolic mirror seen by a pinhole lens at its second focus"
     has_size: ClassVar[bool] = True
+    shows_lens_reflection: ClassVar[bool | None] = True
     base_theta: ClassVar[tuple[str, ...]] = ("xi", "gamma", "cx", "cy")
     #: radial distortion frees k1 alone with ξ free: k1 and k2 with ξ are degenerate (docs/maths.md §2);
     #: with ξ fixed by the datasheet both are fitted (:meth:`term_names`)

@@ -323,6 +323,7 @@ class KannalaBrandtCamera(CameraModel):
     selection_rank: ClassVar[int] = 30
     phrase: ClassVar[str] = "a fisheye lens (Kannala-Brandt, as cv2.fisheye and Kalibr's pinhole-equi)"
     no_size_note: ClassVar[str] = "none: a fisheye lens has no mirror to give a size"
+    shows_lens_reflection: ClassVar[bool | None] = False
     base_theta: ClassVar[tuple[str, ...]] = KB_THETA
     theta_bounds: ClassVar[dict[str, tuple[float, float]]] = {
         "fx": (1e-3, math.inf), "fy": (1e-3, math.inf), **{n: (-MAX_K, MAX_K) for n in KB_THETA[4:]}}
@@ -402,7 +403,8 @@ class KannalaBrandtCamera(CameraModel):
         sd = lambda n: sigma.get(n, float("nan"))  # noqa: E731
         return (f"fisheye lens (Kannala-Brandt): fx = {self.fx:.2f} ± {sd('fx'):.2f} px, fy = {self.fy:.2f} ± "
                 f"{sd('fy'):.2f} px, c = ({self.cx:.2f}, {self.cy:.2f}) px, k = ({', '.join(f'{v:.4g}' for v in self.k)})"
-                f", field of view {math.degrees(2 * self.theta_limit):.0f} degrees")
+                + (f", field of view {math.degrees(2 * self.rim_elevation + math.pi):.0f} degrees (to the image circle)"
+                   if self.rim_radius is not None else ""))
 
     def report_values(self) -> dict[str, float | None]:
         return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "k1": self.k1, "k2": self.k2,

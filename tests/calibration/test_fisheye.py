@@ -199,3 +199,25 @@ def test_the_calibrate_command_exports_a_fisheye(tmp_path):
     assert abs(K[0, 0] / small.f - 1) < 0.02
     assert yaml.safe_load((tmp_path / "chain.yaml").read_text())["cam0"]["distortion_model"] == "equidistant"
     assert math.isfinite(K[0, 2])
+
+
+def test_where_a_mirror_fits_as_well_no_lens_reflection_decides_for_the_lens():
+    """A paraboloidal mirror seen by a telecentric lens images exactly as a stereographic fisheye
+    (the unified model at xi = 1: r = 2 h tan(theta/2) magnified): the corners cannot tell them
+    apart. Where the image's circle shows no dark disc at the centre (a mirror camera's lens seeing
+    itself), the lens is chosen and the mirror named as fitting alike; with a dark disc, the lens is
+    not tried."""
+    from panocal.calibration.circle import MirrorCircle
+
+    lens = _lens("stereographic", 170.0)
+    dets, _ = _corners(lens, 14, 9)
+    plain = select_model(dets, BOARD, SIZE)
+    assert plain.model.name == "paraboloid" and "kannala_brandt" in plain.ambiguous, plain.message
+    circle = MirrorCircle(cx=lens.cx, cy=lens.cy, rim_radius_px=lens.rim_image_radius, hole_radius_px=None, ok=True)
+    res = select_model(dets, BOARD, SIZE, circle=circle)
+    assert res.ok and res.model.name == "kannala_brandt", res.message
+    assert "no dark disc" in " ".join(res.selection["reasons"]) and "paraboloid" in res.ambiguous
+    holed = MirrorCircle(cx=lens.cx, cy=lens.cy, rim_radius_px=lens.rim_image_radius, hole_radius_px=40.0, ok=True)
+    res = select_model(dets, BOARD, SIZE, circle=holed)
+    assert res.model.name == "paraboloid", res.message
+    assert any(r.startswith("kannala_brandt: not tried: the images show a dark disc") for r in res.selection["reasons"])
