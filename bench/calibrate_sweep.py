@@ -280,7 +280,6 @@ def _grid(size: tuple[int, int]) -> tuple[NDArray, int]:
     return np.stack([xs.ravel(), ys.ravel()], axis=1).astype(float), step
 
 
-
 def board_region(size: tuple[int, int], corners: list) -> NDArray:
     """(H, W) bool: where the boards went, the union of each view's true corners' convex hull."""
     import cv2
@@ -338,8 +337,8 @@ def opencv_models(cv: dict):
     if fe.get("ok"):
         try:
             K, D = np.asarray(fe["K"]), fe["D"]
-            out["fisheye"] = get_model("kannala_brandt")(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], k1=D[0], k2=D[1],
-                                                         k3=D[2], k4=D[3])
+            out["fisheye"] = get_model("kannala_brandt")(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2],
+                                                         k1=D[0], k2=D[1], k3=D[2], k4=D[3])
         except Exception as exc:  # no Kannala-Brandt model, or OpenCV's numbers out of its range
             out["fisheye_error"] = str(exc)[:120]
     return out

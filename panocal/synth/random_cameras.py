@@ -17,8 +17,9 @@ what                      draw
 ========================= =============================================================================
 family                    hyperbolic 0.30, hyperbolic-offset 0.10, paraboloid 0.15, unified 0.20,
                           fisheye 0.25
-image width               full: 480 to 4000 px with density proportional to 1/width² (so 50 % are
-                          below 870 px, 9 % above 2400 px); fast: U(480, 800); a multiple of 16
+image width               full: 480 to 4000 px with density proportional to 1/width³ (half of them
+                          below 690 px, 7.7 % above 1600 px, 2.6 % above 2400 px); fast: U(480, 800);
+                          a multiple of 16
 aspect (width:height)     4:3 0.45, 16:10 0.35, 1:1 0.20; the height rounded to even
 image circle              its radius R (the rim's image, or the fisheye's circle) is ``fill`` times
                           half the shorter side: not cut by the frame 0.75 (fisheye 0.65):
@@ -57,8 +58,9 @@ board distance            a square's median image size is log-uniform in 9 to 40
                           U(d/1.4, 1.4 d) from the focus, d/1.4 at least 0.25 m (a bigger square from
                           the list where it would be nearer); a board whose shorter side spans more
                           than 0.9 of the view's elevation band is made to look smaller (farther)
-views                     full: {8..V_max} with V_max = 40 below 0.5 MP and about 9 MP / pixels
-                          above (8 at 1.2 MP and more); fast: {8..12}
+views                     full: 8 + ⌊(V_max - 7) u²⌋, u U(0, 1) (a third of the way to V_max on
+                          average), V_max = 6 MP / pixels within 8 to 40 (40 up to 0.15 MP, 8 from
+                          0.75 MP); fast: {8..12}
 partial views             ChArUco: U(0, 0.5) of the views; checkerboard: U(0.05, 0.2) of them in 0.25 of
                           the cases, else none; 30 to 85 % of the corners seen (cut by the rim, the
                           frame or the hole)
@@ -72,14 +74,15 @@ wrong board               0.04: the spec given differs from the print: one count
                           dictionary of the same size (0.15; a checkerboard gets a count off instead)
 ========================= =============================================================================
 
-The cost, measured on this project's 2-core machine (images rendered with a cached ray grid,
-:class:`_GridRays`; 4x supersampling at edges as :mod:`panocal.synth.failure_sets` renders): about
-0.35 µs a pixel a view to render, panocal's command about 2 s plus 0.1 µs a pixel a view, OpenCV's
-about 0.05 µs a pixel a view where it finds the board and 0.67 s (P / 0.48 MP)^1.3 where
-``findChessboardCorners`` fails (46 s on one 12 MP image). The view count's cap, V_max = 9 MP / P,
-keeps the pixels of a case near 9 MP or below and the expected cost of a camera
-(:func:`expected_cost_s`) at about 9 s, everything included, for a mean of ~12 s with the tail
-(200 cameras within 45 minutes); big images get the fewest views.
+The cost, measured on this project's 2-core machine while other work ran on it (load 2 to 7): to
+render, 0.8 to 1.8 µs a pixel a view (rays cached per case, :class:`_GridRays`; 4x supersampling at
+edges, as :mod:`panocal.synth.failure_sets` renders; three room ripples instead of six); OpenCV's
+pipeline about 0.05 µs a pixel a view where it finds the board, and 0.2 s at 0.5 MP to 10 s at
+8 MP per image where ``findChessboardCorners`` fails; panocal's command 2 to 18 s on checkerboard
+cases, and 5 to 9 s a view on ChArUco ones. The width's 1/w³ density and the views' cap (V_max)
+keep a case's pixels times views at 7 MP on average (median 4.4, 90 % below 12.5; the biggest
+images get 8 views), about 8 s of rendering and :func:`expected_cost_s` about 13 s a camera with
+both tools on checkerboards; panocal's ChArUco detection is what the hour's budget cannot hold.
 
 Frames and units as :mod:`panocal.synth.boards` (mirror frame, metres, pixels with (0, 0) at the
 centre of the top-left pixel). Every image of the mirror frame has odd parity (docs/maths.md §2),
@@ -109,8 +112,8 @@ from panocal.synth.failure_sets import Look, _render
 from panocal.synth.render import ImageEffects
 
 __all__ = [
-    "FAMILIES", "LAWS", "SETTINGS", "Case", "FisheyeLens", "RenderedCase", "board_spec", "case_fingerprint", "draw_case",
-    "expected_cost_s", "read_truth", "render_case", "truth_model", "write_case",
+    "FAMILIES", "LAWS", "SETTINGS", "Case", "FisheyeLens", "RenderedCase", "board_spec", "case_fingerprint",
+    "draw_case", "expected_cost_s", "read_truth", "render_case", "truth_model", "write_case",
 ]
 
 #: The families of the prior: the true camera's kind.
@@ -709,13 +712,13 @@ def draw_case(seed: int, setting: str = "full") -> Case:
 
 
 def expected_cost_s(width: int, height: int, n_views: int) -> float:
-    """The expected wall time (s) of one camera of the sweep on 2 cores: rendering, panocal's command
-    and OpenCV's pipeline, from the costs measured in this module's docstring (a fifth of the
-    views failing OpenCV's checkerboard search)."""
+    """The expected wall time (s) of one checkerboard camera of the sweep on 2 cores: rendering,
+    panocal's command and OpenCV's pipeline, from the costs in this module's docstring (a fifth of
+    the views failing OpenCV's checkerboard search)."""
     P = width * height
-    render = 0.35e-6 * P * n_views
-    panocal = 2.0 + 0.1e-6 * P * n_views
-    opencv = 0.5 + n_views * (0.8 * 0.05e-6 * P + 0.2 * 0.6 * 0.67 * (P / 0.48e6) ** 1.3)
+    render = 1.2e-6 * P * n_views
+    panocal = 2.0 + 0.3e-6 * P * n_views
+    opencv = 0.5 + n_views * (0.8 * 0.05e-6 * P + 0.2 * 0.64 * (P / 1.23e6) ** 1.4)
     return render + panocal + opencv
 
 
