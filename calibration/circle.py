@@ -4,7 +4,8 @@ detection (:mod:`panocal.calibration.detect`).
 :func:`estimate_mirror_circle` finds the mirror's rim (and the hole of the camera's own reflection)
 in the median of a few images: hypotheses from triples of edge points, scored on the edges, refined
 on the polar profile. :func:`rough_model` turns the circle into a model good enough for unwarping
-perspective views (the fit replaces it).
+perspective views (the fit replaces it): a hyperbolic mirror, or, for an image circle without a hole,
+a fisheye-like unified model (:func:`fisheye_rough_model`).
 
 Pixels are ``(x, y)`` with (0, 0) at the centre of the top-left pixel (docs/conventions.md).
 """
@@ -21,7 +22,7 @@ from numpy.typing import NDArray
 from panocal.calibration.detect_base import (_check_image, _grey, _in_order, _load, _single_or_many, _u8, _uint8_grey,
                                              detection_jobs)
 from panocal.errors import ParameterError
-from panocal.models import HyperbolicCamera
+from panocal.models import HyperbolicCamera, UnifiedCamera
 
 #: Typical elevation (rad) of a mirror's rim seen from its focus, used by :func:`rough_model`.
 TYPICAL_RIM_ELEVATION = math.radians(15.0)
@@ -231,6 +232,20 @@ def _edge_points(vals, valid, d, ang, c, r0: float, sign: float, half: int, rel_
     return np.stack([c[0] + r * np.cos(ang[rows]), c[1] + r * np.sin(ang[rows])], axis=-1), strength
 
 
+def _dark_disc(vals: NDArray, valid: NDArray, r: float, r_rim: float) -> bool:
+    """Whether the disc of radius ``r`` about the rays' centre is a hole -- the lens's own reflection,
+    darker than the mirror around it (within 0.8 of the ring from 1.2 to 1.6 r) and at least 2 % of
+    the rim's radius -- and not the centre of a fisheye's image, where the median image is as
+    bright inside as around (a 4 to 12 px "hole" of the same brightness on the synthetic fisheyes,
+    against 12 to 15 % of the rim and 0.2 to 0.6 of the ring's brightness on the real and synthetic
+    mirror images). ``vals``, ``valid``: (A, R) samples on rays at 1 px (:func:`_polar`)."""
+    if r < 0.02 * r_rim:
+        return False
+    inner, ring = slice(0, int(0.8 * r)), slice(int(math.ceil(1.2 * r)), int(1.6 * r) + 1)
+    a, b = vals[:, inner][valid[:, inner]], vals[:, ring][valid[:, ring]]
+    return bool(a.size and b.size and float(a.mean()) < 0.8 * float(b.mean()))
+
+
 def _ransac_circle(p: NDArray, tol: float = 1.5, iters: int = 300):
     """(cx, cy, r, inlier mask) of the circle through most points (M, 2), deterministic."""
     if len(p) < 3:
@@ -428,7 +443,8 @@ def estimate_mirror_circle(images, *, max_images: int = 9, jobs: int | None = No
             hp, _ = _edge_points(vals, valid, d, ang, (cx, cy), r_h, sign_h, int(max(3, min(6, 0.2 * r_h))))
             if len(hp) >= 20:
                 hx, hy, hrad, hinl = _fit_circle(hp)
-                if math.isfinite(hrad) and hinl.sum() >= 0.3 * len(ang) and hrad < 0.6 * rrad:
+                if math.isfinite(hrad) and hinl.sum() >= 0.3 * len(ang) and hrad < 0.6 * rrad and \
+                        _dark_disc(vals, valid, hrad, rrad):
                     hole = (hx, hy, hrad)
         if n_rays_in < 0.99 * len(ang):
             note = f"the rim circle is {100.0 * n_rays_in / len(ang):.0f} % inside the image"
@@ -444,25 +460,30 @@ def estimate_mirror_circle(images, *, max_images: int = 9, jobs: int | None = No
 # 2. a model good enough for unwarping
 # ---------------------------------------------------------------------------------------------
 def rough_model(circle: MirrorCircle, image_size, xi: float = 0.9, *,
-                rim_elevation: float = TYPICAL_RIM_ELEVATION) -> HyperbolicCamera:
-    """A hyperbolic model from the mirror circle alone, for unwarping before any calibration.
+                rim_elevation: float = TYPICAL_RIM_ELEVATION) -> HyperbolicCamera | UnifiedCamera:
+    """A model from the image circle alone, for unwarping before any calibration.
 
-    The principal point is the rim circle's centre; the mirror has ``xi`` (b = 1, a relative
-    scale); gamma is chosen so that the rim circle sits at ``rim_elevation`` seen from the focus
-    (unified model: ``r_rim = gamma cos(eta) / (xi - sin(eta))``), and the rim and hole limits
-    reproduce the circle's radii.
+    A circle with a hole (the lens's own reflection in a mirror) gets a hyperbolic mirror: the
+    principal point is the rim circle's centre; the mirror has ``xi`` (b = 1, a relative scale);
+    gamma is chosen so that the rim circle sits at ``rim_elevation`` seen from the focus (unified
+    model: ``r_rim = gamma cos(eta) / (xi - sin(eta))``), and the rim and hole limits reproduce the
+    circle's radii.
+
+    A circle without a hole is a fisheye's image circle (:func:`fisheye_rough_model`): a mirror's
+    hyperbola would stretch the image near the circle radially 1.8 times more than a fisheye does,
+    enough to bend a board seen there past what the detectors find in a view.
 
     Parameters
     ----------
     circle : from :func:`estimate_mirror_circle` (must be ``ok``).
     image_size : (width, height) px (used to check the circle).
-    xi : the unified model's xi, in (0, 1); 0.9 is typical of hyperbolic mirrors.
-    rim_elevation : assumed elevation of the rim, rad.
+    xi : the unified model's xi of the mirror, in (0, 1); 0.9 is typical of hyperbolic mirrors.
+    rim_elevation : assumed elevation of a mirror's rim, rad.
 
     Returns
     -------
     HyperbolicCamera
-        In relative units (b = 1).
+        In relative units (b = 1); a :class:`~panocal.models.UnifiedCamera` for a circle without a hole.
 
     Raises
     ------
@@ -475,21 +496,20 @@ def rough_model(circle: MirrorCircle, image_size, xi: float = 0.9, *,
     >>> m = rough_model(c, (1280, 960))
     >>> round(m.rim_image_radius, 6), round(math.degrees(m.rim_elevation), 6)
     (520.0, 15.0)
+    >>> type(rough_model(MirrorCircle(639.5, 479.5, 470.0, None, True), (1280, 960))).__name__
+    'UnifiedCamera'
     """
-    if not circle.ok or not all(math.isfinite(v) for v in (circle.cx, circle.cy, circle.rim_radius_px)):
-        raise ParameterError(f"rough_model: the mirror circle was not found ({circle.reason})")
-    w, h = (int(v) for v in image_size)
-    if not (0 <= circle.cx <= w - 1 and 0 <= circle.cy <= h - 1) or circle.rim_radius_px <= 0:
-        raise ParameterError(f"rough_model: circle centre ({circle.cx:.1f}, {circle.cy:.1f}) must be inside "
-                             f"the {w}x{h} image and its radius > 0")
+    _check_circle(circle, image_size, "rough_model")
     if not 0.0 < xi < 1.0:
         raise ParameterError(f"rough_model: xi must be in (0, 1), got {xi}")
     if not -math.pi / 2 < rim_elevation < math.asin(xi):
         raise ParameterError(f"rough_model: rim_elevation must be in (-pi/2, asin(xi)) rad, got {rim_elevation}")
-    rho = float(circle.rim_radius_px)
-    gamma = rho * (xi - math.sin(rim_elevation)) / math.cos(rim_elevation)
     hole = circle.hole_radius_px
     hole = float(hole) if hole is not None and math.isfinite(hole) and hole > 0 else None
+    if hole is None:
+        return fisheye_rough_model(circle, image_size)
+    rho = float(circle.rim_radius_px)
+    gamma = rho * (xi - math.sin(rim_elevation)) / math.cos(rim_elevation)
     base = HyperbolicCamera.from_unified(xi, gamma, circle.cx, circle.cy, b=1.0)
     # mirror radius (b = 1 units) of the point imaged at rho: lambda' rho (docs/maths.md §1, eq. 12)
     N = math.hypot(rho, base.f)
@@ -499,3 +519,52 @@ def rough_model(circle: MirrorCircle, image_size, xi: float = 0.9, *,
     rim_radius = base.a * base.a / den * rho
     return HyperbolicCamera(a=base.a, b=base.b, f=base.f, cx=circle.cx, cy=circle.cy, rim_radius=rim_radius,
                             hole_radius=hole)
+
+
+#: Half-angle from the axis (rad) that :func:`fisheye_rough_model` takes a fisheye's image circle
+#: to see: the lenses whose whole image circle is inside the image see 180 to 200 degrees.
+TYPICAL_FISHEYE_HALF_ANGLE = math.radians(95.0)
+#: The unified model's xi of :func:`fisheye_rough_model`: its radial over tangential stretch
+#: ``(xi cos(theta) + 1) / (xi + cos(theta))`` is within 6 % of an equidistant fisheye's
+#: ``sin(theta) / theta`` from the axis to 95 degrees off it (a hyperbolic mirror's, xi = 0.9, is
+#: 1.8 times it at 90 degrees).
+FISHEYE_XI = 1.6
+
+
+def fisheye_rough_model(circle: MirrorCircle, image_size, *, xi: float = FISHEYE_XI,
+                        half_angle: float = TYPICAL_FISHEYE_HALF_ANGLE) -> UnifiedCamera:
+    """A fisheye-like model of an image circle without a hole, for unwarping before any calibration:
+    the unified model with ``xi`` > 1 (the shape of an equidistant lens, r = f theta, to within a
+    few per cent locally, see :data:`FISHEYE_XI`), the principal point at the circle's centre, gamma
+    putting the circle at ``half_angle`` from the axis (-z), seeing nothing beyond it.
+
+    Parameters
+    ----------
+    circle : the image circle (from :func:`estimate_mirror_circle`, ``ok``).
+    image_size : (width, height) px.
+    xi : > 1.
+    half_angle : rad from the axis, in (0, the fold of ``xi``: pi - acos(1/xi)).
+
+    Examples
+    --------
+    >>> m = fisheye_rough_model(MirrorCircle(511.5, 511.5, 490.0, None, True), (1024, 1024))
+    >>> round(m.rim_image_radius, 6), round(math.degrees(m.rim_elevation), 3)
+    (490.0, 5.0)
+    """
+    _check_circle(circle, image_size, "fisheye_rough_model")
+    if not (xi > 1.0 and 0.0 < half_angle < math.pi - math.acos(1.0 / xi)):
+        raise ParameterError(f"fisheye_rough_model: xi must be > 1 and half_angle in (0, pi - acos(1/xi)) rad, "
+                             f"got xi={xi}, half_angle={half_angle}")
+    rho = float(circle.rim_radius_px)
+    # r = gamma sin(theta) / (xi + cos(theta)), theta from the axis -z
+    gamma = rho * (xi + math.cos(half_angle)) / math.sin(half_angle)
+    return UnifiedCamera(xi=xi, gamma=gamma, cx=float(circle.cx), cy=float(circle.cy), rim_radius=rho)
+
+
+def _check_circle(circle: MirrorCircle, image_size, who: str) -> None:
+    if not circle.ok or not all(math.isfinite(v) for v in (circle.cx, circle.cy, circle.rim_radius_px)):
+        raise ParameterError(f"{who}: the mirror circle was not found ({circle.reason})")
+    w, h = (int(v) for v in image_size)
+    if not (0 <= circle.cx <= w - 1 and 0 <= circle.cy <= h - 1) or circle.rim_radius_px <= 0:
+        raise ParameterError(f"{who}: circle centre ({circle.cx:.1f}, {circle.cy:.1f}) must be inside "
+                             f"the {w}x{h} image and its radius > 0")

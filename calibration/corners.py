@@ -89,14 +89,25 @@ def _bilinear(a: NDArray, q: NDArray) -> NDArray:
             + (a[y0 + 1, x0] * (1 - fx) + a[y0 + 1, x0 + 1] * fx) * fy)
 
 
+#: Weakest saddle (``Ixy² - Ixx Iyy`` of the smoothed image) that counts as a board's corner, as a
+#: fraction of the median of the corners refined together (or of ``min_strength``'s reference): the
+#: true corners of the synthetic sets of ``bench/calibrate_e2e.py`` reach 0.12 (4 px squares, JPEG),
+#: the faint saddles of the image's noise that a point half a square off a corner converges to
+#: (a quarter of them) 0.016 at the 95th percentile.
+MIN_SADDLE_STRENGTH = 0.05
+
+
 def _saddle_refine(img: NDArray, q: NDArray, sigma: float, max_move: float = 1.5, iters: int = 8,
-                   return_ok: bool = False):
+                   return_ok: bool = False, min_strength: float | None = None, return_strength: bool = False):
     """Move each corner (N, 2) to the saddle point of the image smoothed at ``sigma`` px (Newton's
     method on the gradient). An X-junction with straight edges has its saddle exactly at the corner
     for any sigma, and a small sigma keeps a ChArUco corner clear of its markers, where
     ``cornerSubPix``'s window is not. Corners that end up farther than ``max_move`` px from where
     they started, or not on a saddle, keep their position (``return_ok``: also return which moved,
-    (N,) bool). The derivatives are computed only in the corners' bounding box.
+    (N,) bool). A saddle weaker than :data:`MIN_SADDLE_STRENGTH` times the median of the corners'
+    (of three or more), or than ``min_strength``, is not one (the image's noise has faint saddles
+    everywhere). ``return_strength``: also return each saddle's strength (N,), ``Ixy² - Ixx Iyy``.
+    The derivatives are computed only in the corners' bounding box.
     """
     q = np.asarray(q, np.float64)
     out = q.copy()
@@ -105,7 +116,8 @@ def _saddle_refine(img: NDArray, q: NDArray, sigma: float, max_move: float = 1.5
     x0, y0 = (max(0, int(np.floor(q[:, k].min())) - pad) for k in (0, 1))
     x1, y1 = min(w, int(np.ceil(q[:, 0].max())) + pad + 1), min(h, int(np.ceil(q[:, 1].max())) + pad + 1)
     if x1 - x0 < 8 or y1 - y0 < 8:
-        return (out, np.zeros(len(q), bool)) if return_ok else out
+        none = np.zeros(len(q), bool)
+        return (out, none, np.zeros(len(q))) if return_strength else (out, none) if return_ok else out
     g = cv2.GaussianBlur(np.asarray(img[y0:y1, x0:x1], np.float32), (0, 0), float(sigma))
     der = [cv2.Sobel(g, cv2.CV_32F, dx, dy, ksize=3) * k
            for dx, dy, k in ((1, 0, 0.125), (0, 1, 0.125), (2, 0, 0.25), (0, 2, 0.25), (1, 1, 0.25))]
@@ -120,9 +132,16 @@ def _saddle_refine(img: NDArray, q: NDArray, sigma: float, max_move: float = 1.5
         n = np.linalg.norm(st, axis=1, keepdims=True)
         p = p - np.where(n > 0.5, st * (0.5 / np.maximum(n, 1e-12)), st)
     gx, gy, gxx, gyy, gxy = (_bilinear(dd, p) for dd in der)
-    ok = ((gxx * gyy - gxy * gxy) < 0) & (np.linalg.norm(p - start, axis=1) <= max_move)
+    strength = gxy * gxy - gxx * gyy
+    ok = (strength > 0) & (np.linalg.norm(p - start, axis=1) <= max_move)
     ok &= (p[:, 0] >= 1) & (p[:, 0] <= g.shape[1] - 2) & (p[:, 1] >= 1) & (p[:, 1] <= g.shape[0] - 2)
+    if ok.sum() >= 3:
+        ok &= strength >= MIN_SADDLE_STRENGTH * float(np.median(strength[ok]))
+    if min_strength is not None:
+        ok &= strength >= min_strength
     out[ok] = p[ok] + [x0, y0]
+    if return_strength:
+        return out, ok, strength
     return (out, ok) if return_ok else out
 
 
@@ -135,12 +154,14 @@ def _saddle_refine_corners(grey8: NDArray, q: NDArray, ids: NDArray, board: Boar
     whether each was confirmed as a saddle point, at once or coarse to fine)."""
     sp = _neighbour_spacing(q, ids, board)
     sigma = float(np.clip(0.06 * np.median(sp), 0.9, 2.5))
-    out, ok = _saddle_refine(grey8, q, sigma, return_ok=True)
+    out, ok, strength = _saddle_refine(grey8, q, sigma, return_strength=True)
     if not ok.all():  # started outside the small sigma's basin: coarse to fine
+        # as strong as the board's other corners: a few corners refined alone have no median
+        floor = MIN_SADDLE_STRENGTH * float(np.median(strength[ok])) if ok.sum() >= 3 else None
         bad = np.flatnonzero(~ok)
         coarse, ok_c = _saddle_refine(grey8, q[bad], 2.5 * sigma, max_move=0.25 * float(np.median(sp)),
                                       return_ok=True)
-        fine, ok_f = _saddle_refine(grey8, coarse, sigma, return_ok=True)
+        fine, ok_f = _saddle_refine(grey8, coarse, sigma, return_ok=True, min_strength=floor)
         good = ok_c & ok_f & (np.linalg.norm(fine - q[bad], axis=1) <= 0.25 * float(np.median(sp)))
         out[bad[good]] = fine[good]
         ok[bad[good]] = True
@@ -168,6 +189,23 @@ def _refine_corners(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, meth
         moved = np.linalg.norm(r - q[inside], axis=1)
         out[inside] = np.where((moved <= 1.0)[:, None], r, q[inside])
     return out
+
+
+#: Farthest a ChArUco corner may move to its saddle point (:func:`_charuco_saddles`), in grid steps:
+#: the X-junctions of the markers' bits are 0.13 of a square or more from the chessboard's corners.
+CHARUCO_REACH = 0.1
+
+
+def _charuco_saddles(grey8: NDArray, q: NDArray, ids: NDArray, board: Board) -> tuple[NDArray, NDArray]:
+    """ChArUco corners (N, 2, mirror-image px) refined to their saddle points, moving at most
+    :data:`CHARUCO_REACH` grid steps (and 1.5 px): (corners, (N,) bool confirmed). No coarse-to-fine
+    search as for a plain checkerboard's corners (:func:`_saddle_refine_corners`): from 1.5 px or more
+    off (the chessboard fallback's corners next to markers, 2 to 7 px off on the 640 px set) it
+    reaches a marker bit's junction as readily as the corner; such corners are left to
+    :func:`_complete_grid`, which predicts them from their neighbours."""
+    sp = float(np.median(_neighbour_spacing(q, ids, board)))
+    sigma = float(np.clip(0.06 * sp, 0.9, 2.5))
+    return _saddle_refine(grey8, q, sigma, max_move=min(1.5, CHARUCO_REACH * sp), return_ok=True)
 
 
 #: Largest :func:`_grid_irregularity` of a ChArUco chessboard-fallback detection: on the synthetic
@@ -236,6 +274,51 @@ def _drop_unconfirmed(grey8: NDArray, det: Detection, board: CharucoBoard, min_c
 COMPLETE_MAX_MOVE = 0.2
 
 
+#: Largest distance of a corner from where its neighbours put it (:func:`_grid_outliers`), in grid
+#: steps on the tangent plane: the corners of the 640 px ChArUco set seen through the rough model
+#: are within 0.09, the chessboard fallback's corners that sit on a marker's bit 0.37 and 0.62.
+MAX_GRID_RESIDUAL = 0.15
+
+
+def _grid_outliers(model, q: NDArray, ids: NDArray, board: Board) -> NDArray:
+    """(N,) bool: the corners ``q`` (N, 2, mirror-image px) with ``ids`` that their neighbours on the
+    board do not put where they are. Each is predicted from its (up to) 12 nearest other corners
+    within 2.5 squares, by a homography from the board to the tangent plane of their rays through
+    ``model`` (:func:`_tangent_plane`); the worst beyond :data:`MAX_GRID_RESIDUAL` grid steps is
+    taken out, then the next, until none is (one bad corner bends its neighbours' predictions too).
+    All False when it cannot be told (no model, fewer than 8 corners)."""
+    out = np.zeros(len(ids), bool)
+    if model is None or len(ids) < 8:
+        return out
+    plane = _tangent_plane(model, q)
+    if plane is None:
+        return out
+    t, _, ok = plane
+    idx = np.flatnonzero(ok)
+    G = board.object_points()[ids[idx], :2] / board.square
+    alive = np.ones(len(idx), bool)
+    while alive.sum() >= 8:
+        live = np.flatnonzero(alive)
+        step = float(np.median(nearest(t[live], 2)[0][:, 1]))
+        d2 = np.sum((G[live][:, None] - G[live][None]) ** 2, axis=-1)
+        np.fill_diagonal(d2, np.inf)
+        res = np.zeros(len(live))
+        for j in range(len(live)):
+            nb = np.argsort(d2[j], kind="stable")[:12]
+            nb = nb[d2[j, nb] <= 6.25 + 1e-9]
+            if len(nb) < 5 or np.ptp(G[live[nb], 0]) < 1 or np.ptp(G[live[nb], 1]) < 1:
+                continue
+            H, _ = cv2.findHomography(G[live[nb]], t[live[nb]], 0)
+            if H is not None:
+                res[j] = np.linalg.norm(cv2.perspectiveTransform(G[live[j]][None, None], H)[0, 0] - t[live[j]])
+        worst = int(np.argmax(res))
+        if res[worst] <= MAX_GRID_RESIDUAL * step:
+            break
+        alive[live[worst]] = False
+    out[idx[~alive]] = True
+    return out
+
+
 def _complete_grid(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, model, *,
                    rounds: int = 3) -> tuple[NDArray, NDArray, int]:
     """Add the corners of ``board`` that a partial detection (corners ``q`` (N, 2), mirror-image px,
@@ -259,6 +342,7 @@ def _complete_grid(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, model
     n_all = len(obj)
     q, ids = np.asarray(q, np.float64), np.asarray(ids, int)
     added = 0
+    floor = None
     for _ in range(rounds):
         missing = np.setdiff1d(np.arange(n_all), ids)
         if model is None or not len(missing) or len(ids) < 6:
@@ -292,13 +376,16 @@ def _complete_grid(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, model
         step = _neighbour_spacing(allq, allids, board)[len(ids):]
         sigma = float(np.clip(0.06 * np.median(step), 0.9, 2.5))
         reach = float(COMPLETE_MAX_MOVE * np.median(step))
-        fine, ok_f = _saddle_refine(grey8, qp, sigma, max_move=min(1.5, reach), return_ok=True)
+        if floor is None:  # what a corner of this board is: a fraction of its found corners' saddles
+            _, found_ok, found_s = _saddle_refine(grey8, q, sigma, max_move=0.3, return_strength=True)
+            floor = MIN_SADDLE_STRENGTH * float(np.median(found_s[found_ok])) if found_ok.any() else 0.0
+        fine, ok_f = _saddle_refine(grey8, qp, sigma, max_move=min(1.5, reach), return_ok=True, min_strength=floor)
         if not ok_f.all():  # started outside the small sigma's basin: coarse to fine
             bad = np.flatnonzero(~ok_f)
             coarse, ok_c = _saddle_refine(grey8, qp[bad], 2.5 * sigma, max_move=reach, return_ok=True)
-            again, ok_a = _saddle_refine(grey8, coarse, sigma, return_ok=True)
+            again, ok_a = _saddle_refine(grey8, coarse, sigma, return_ok=True, min_strength=floor)
             fine[bad], ok_f[bad] = again, ok_c & ok_a
-        _, ok_2 = _saddle_refine(grey8, fine, sigma, max_move=0.3, return_ok=True)
+        _, ok_2 = _saddle_refine(grey8, fine, sigma, max_move=0.3, return_ok=True, min_strength=floor)
         good = ok_f & ok_2 & (np.linalg.norm(fine - qp, axis=1) <= COMPLETE_MAX_MOVE * step)
         if good.any():  # not on a corner already found (two predictions can share none: one per id)
             dist = np.linalg.norm(fine[good][:, None] - q[None], axis=-1).min(axis=1)

@@ -61,7 +61,7 @@ from panocal.calibration.corners import (CORNER_REFINE, MAX_IRREGULARITY, RAW_HA
                                          _charuco_fallback_detection, _charuco_grid, _complete_grid,
                                          _drop_unconfirmed, _find_charuco, _find_charuco_chessboard,
                                          _find_checkerboard, _find_checkerboard_sb,
-                                         _find_checkerboard_scaled, _grid_irregularity,
+                                         _find_checkerboard_scaled, _grid_irregularity, _charuco_saddles, _grid_outliers,
                                          _neighbour_spacing, _orient_checkerboard, _refine_corners,
                                          _saddle_refine_corners)
 from panocal.calibration.detect_base import _grey, _grey8, _in_order, _load, _single_or_many, detection_jobs
@@ -205,10 +205,7 @@ def _checkerboard_views(g8: NDArray, board: Checkerboard, model, cands: list[Vie
         q = _pixel_from_view(U, c)
         if not np.isfinite(q).all():
             return None, None
-        # its corners confirmed where they can be, else refined as they are (it is rarely off)
-        confirmed = _confirmed_grid(g8, q, ids, board, model, corner_refine)
-        q = confirmed if confirmed is not None else _refine_corners(g8, q, ids, board, corner_refine)
-        return Detection(file=file, found=True, corners_px=q, ids=ids, method="perspective"), None
+        return _kept_corners(g8, q, ids, board, model, corner_refine, file=file, method="perspective"), None
 
     # the best (most grid-like) candidates get a retry with a wider view and with sub-clusters
     queue = [(c, widen and c.n_points > 0 and i < 3, i == 0) for i, c in enumerate(cands)]
@@ -274,6 +271,36 @@ def _confirmed_grid(g8: NDArray, q: NDArray, ids: NDArray, board: Checkerboard, 
     return refined if corner_refine == "saddle" else _refine_corners(g8, q, ids, board, corner_refine)
 
 
+#: Least fraction of a sector-based or full-resolution raw detection's corners that must be
+#: confirmed (:func:`_kept_corners`) for the detection to be kept.
+MIN_CONFIRMED = 0.9
+
+
+def _kept_corners(g8: NDArray, q: NDArray, ids: NDArray, board: Checkerboard, model, corner_refine: str, *,
+                  file: str, method: str) -> Detection | None:
+    """The detection of a detector whose result has no other check (the sector-based one in a view,
+    the detectors on the raw image at full resolution): its corners confirmed and completed as by
+    :func:`_confirmed_grid`; a corner that is neither is dropped, said in the reason (one corner
+    24 px off, on the rim side of a board bent by a 190-degree fisheye, from the raw image's SB
+    detector), and the detection is None when more than a tenth would be (:data:`MIN_CONFIRMED`).
+    With ``corner_refine`` other than ``"saddle"`` the corners are refined as they are."""
+    if not np.isfinite(q).all():
+        return None
+    if corner_refine != "saddle":
+        return Detection(file=file, found=True, corners_px=_refine_corners(g8, q, ids, board, corner_refine),
+                         ids=ids, method=method)
+    refined, ok = _saddle_refine_corners(g8, q, ids, board)
+    if ok.all():
+        return Detection(file=file, found=True, corners_px=refined, ids=ids, method=method)
+    got_q, got_ids, _ = _complete_grid(g8, refined[ok], ids[ok], board, model)
+    if len(got_ids) == len(ids):
+        return Detection(file=file, found=True, corners_px=got_q, ids=got_ids, method=method)
+    if len(got_ids) < MIN_CONFIRMED * len(ids):
+        return None
+    return Detection(file=file, found=True, corners_px=got_q, ids=got_ids, method=method,
+                     reason=f"{len(ids) - len(got_ids)} corner(s) dropped: not confirmed as a saddle point")
+
+
 def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCandidate], *, corner_refine: str,
                    widen: bool, best: Detection | None, file: str, shown: list[NDArray],
                    raw_markers: tuple[NDArray, NDArray] | None, whole_grid: bool):
@@ -329,10 +356,7 @@ def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCand
                             MAX_IRREGULARITY:
                         fb = None  # a grid of marker corners, not the board's chessboard
                     if fb is not None:
-                        fb.corners_px = _refine_corners(g8, fb.corners_px, fb.ids, board, corner_refine)
-                        if corner_refine == "saddle":
-                            fb = _drop_unconfirmed(g8, fb, board, min_corners)
-                        best = fb
+                        best = _refined_fallback(g8, fb, board, model, corner_refine, min_corners)
                         break
         if can_widen:
             queue[0:0] = [(cand.widened(1.7, 1400), False)] + ([] if len(ids) else
@@ -399,9 +423,11 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     Detection
         ``corners_px`` (N, 2) mirror-image px, ``ids`` (N,) indices into
         ``board.object_points()`` (order: see the module docstring), ``method`` ``"raw"``,
-        ``"raw-flipped"`` or ``"perspective"``. A checkerboard is found only with all its corners, a
-        ChArUco board with at least 6. When not found, ``reason`` says what was tried and what was
-        seen instead (a board of another size, markers of another dictionary, nothing).
+        ``"raw-flipped"`` or ``"perspective"``. A checkerboard is found only with all its corners
+        (but those a detector misplaced and the image does not confirm, at most a tenth, which the
+        reason counts), a ChArUco board with at least 6. When not found, ``reason`` says what was
+        tried and what was seen instead (a board of another size, markers of another dictionary,
+        nothing).
 
     Raises
     ------
@@ -503,7 +529,9 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
                            lambda: _find_checkerboard(g8, board, sb=False, refine=refined)[0])
         if c is not None:
             c, ids = _orient_checkerboard(c, board, parity=-1)
-            return finish(Detection(file=file, found=True, corners_px=c, ids=ids, method="raw"))
+            det = _kept_corners(g8, c, ids, board, model, corner_refine, file=file, method="raw")
+            if det is not None:
+                return det
     elif not is_cb and not (best is not None and best.found) and not rim_cut:
         # ChArUco: the raw image's chessboard, whole, when the markers decoded gave too few corners
         c = cache.memo(("charuco-raw-chessboard", board), lambda: _find_charuco_chessboard(g8, board, classic=False))
@@ -514,9 +542,7 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
             if fb is not None and _grid_irregularity(model, fb.corners_px, fb.ids, board) > MAX_IRREGULARITY:
                 fb = None  # a grid of marker corners, not the board's chessboard
             if fb is not None:
-                fb = finish(fb)
-                return _drop_unconfirmed(g8, fb, board, _charuco_min_corners(board)) if corner_refine == "saddle" \
-                    else fb
+                return _refined_fallback(g8, fb, board, model, corner_refine, min_corners)
     # 4. the fixed tiling, when no region looked like a board
     if model is not None and tiling and not cands and larger is None and not (best is not None and best.found):
         best, n, larger = _search_views(g8, board, model, _tiling(model), corner_refine=corner_refine,
@@ -574,8 +600,33 @@ def _charuco_refined(g8: NDArray, q: NDArray, ids: NDArray, board: CharucoBoard,
         return q, ids
     if corner_refine != "saddle":
         return _refine_corners(g8, q, ids, board, corner_refine), ids
-    q, ok = _saddle_refine_corners(g8, q, ids, board)
+    q, ok = _charuco_saddles(g8, q, ids, board)
     return q[ok], ids[ok]
+
+
+def _refined_fallback(g8: NDArray, fb: Detection, board: CharucoBoard, model, corner_refine: str,
+                      min_corners: int) -> Detection:
+    """A ChArUco chessboard-fallback detection (its corners found as a plain checkerboard's) refined:
+    with ``"saddle"``, the corners that do not confirm within a tenth of a square
+    (:func:`_charuco_saddles`) or that their neighbours do not put where they are
+    (:func:`_grid_outliers`) are taken out, predicted again from their neighbours and kept where
+    confirmed (:func:`_completed`), and a second refinement drops what it does not confirm
+    (:func:`_drop_unconfirmed`). The chessboard detector puts the corners next to markers 2 to 7 px
+    off on the 640 px synthetic set, where a wider search for their saddle point found a marker's bit
+    instead (4 to 6 px off) in one view of 20."""
+    if corner_refine != "saddle":
+        fb.corners_px = _refine_corners(g8, fb.corners_px, fb.ids, board, corner_refine)
+        return fb
+    q, ok = _charuco_saddles(g8, fb.corners_px, fb.ids, board)
+    ok &= ~_grid_outliers(model, q, fb.ids, board)  # on a marker's bit, where its neighbours do not put it
+    if ok.sum() >= min_corners and model is not None:
+        n = len(fb.ids)
+        fb.corners_px, fb.ids, _ = _complete_grid(g8, q[ok], fb.ids[ok], board, model)
+        if fb.n_corners < n:
+            fb.reason = f"{fb.reason}; {n - fb.n_corners} corner(s) dropped: not confirmed as a saddle point"
+        return fb
+    fb.corners_px = _refine_corners(g8, fb.corners_px, fb.ids, board, corner_refine)
+    return _drop_unconfirmed(g8, fb, board, min_corners)
 
 
 def _union(a: Detection | None, b: Detection) -> Detection:
