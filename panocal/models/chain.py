@@ -152,6 +152,11 @@ def chain_project(p: ArrayLike, theta: ArrayLike, *, pinhole: bool) -> tuple[NDA
     return q, dq_dp, dq_dtheta
 
 
+def distortion_clause(k) -> str:
+    """``", k = (k1, k2, p1, p2)"`` for a summary, or nothing when there is no distortion."""
+    return f", k = ({', '.join(f'{v:.4g}' for v in k)})" if any(k) else ""
+
+
 class ChainProjection:
     """Mixin of the central catadioptric models: the chain on the model's flat vector :data:`THETA`.
 

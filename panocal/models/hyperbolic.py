@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from panocal.errors import ParameterError, check_shape
 from panocal.models.base import CameraModel, param
-from panocal.models.chain import ChainProjection, _rot_xy
+from panocal.models.chain import ChainProjection, _rot_xy, distortion_clause
 
 __all__ = [
     "MAX_TILT",
@@ -477,8 +477,7 @@ class HyperbolicCamera(ChainProjection, CameraModel):
 
     def summary(self, sigma: dict[str, float]) -> str:
         sd = lambda n: sigma.get(n, float("nan"))  # noqa: E731
-        k = self.distortion
-        dist = f", k = ({', '.join(f'{v:.4g}' for v in k)})" if any(k) else ""
+        dist = distortion_clause(self.distortion)
         xi, _ = self.to_unified()
         return (f"f = {self.f:.2f} ± {sd('f'):.2f} px, b/a = {self.b / self.a:.5f} ± {sd('b_over_a'):.5f} "
                 f"(xi = {xi:.5f}), c = ({self.cx:.2f}, {self.cy:.2f}) px{dist}")

@@ -32,6 +32,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from panocal.errors import ParameterError
 from panocal.models.base import CameraModel, param
+from panocal.models.chain import distortion_clause
 from panocal.models.unified import (
     UnifiedPlaneCamera,
     _check_common,
@@ -184,10 +185,6 @@ class ParaboloidCamera(UnifiedPlaneCamera, CameraModel):
     def fit_template(cls, scale: float = 1.0) -> "ParaboloidCamera":
         return cls.from_unified(500.0, 0.0, 0.0, h=scale)
 
-    def fitted_terms(self) -> tuple[str, ...]:
-        k = self.distortion
-        return tuple(t for t, on in (("radial", any(k[:2])), ("tangential", any(k[2:]))) if on)
-
     @classmethod
     def has_prior_scale(cls, prior) -> bool:
         return prior.rim_radius is not None
@@ -227,8 +224,7 @@ class ParaboloidCamera(UnifiedPlaneCamera, CameraModel):
 
     def summary(self, sigma: dict[str, float]) -> str:
         sd = lambda n: sigma.get(n, float("nan"))  # noqa: E731
-        k = self.distortion
-        dist = f", k = ({', '.join(f'{v:.4g}' for v in k)})" if any(k) else ""
+        dist = distortion_clause(self.distortion)
         return (f"paraboloid mirror h = {self.h:.6g} ± {sd('h'):.2g}, telecentric lens magnification "
                 f"{self.magnification:.6g} ± {sd('magnification'):.2g} px per unit of h "
                 f"(gamma = {self.gamma:.2f} px), c = ({self.cx:.2f}, {self.cy:.2f}) px{dist}")

@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from panocal.errors import ParameterError, check_shape
 from panocal.models.base import CameraModel, param
-from panocal.models.chain import ChainProjection
+from panocal.models.chain import ChainProjection, distortion_clause
 from panocal.models.hyperbolic import S_cv_mirror, _distort, _undistort
 
 __all__ = [
@@ -146,6 +146,11 @@ class UnifiedPlaneCamera(ChainProjection):
 
     central: ClassVar[bool] = True
     _rim_px: float | None = None
+
+    def fitted_terms(self) -> tuple[str, ...]:
+        """The optional terms this model has: radial and tangential distortion."""
+        k = self.distortion
+        return tuple(t for t, on in (("radial", any(k[:2])), ("tangential", any(k[2:]))) if on)
 
     # ---- hooks -------------------------------------------------------------------------------
     def _unified_params(self) -> NDArray:
@@ -391,18 +396,13 @@ class UnifiedCamera(UnifiedPlaneCamera, CameraModel):
     def fit_template(cls, scale: float = 1.0) -> "UnifiedCamera":
         return cls(xi=0.9, gamma=500.0, cx=0.0, cy=0.0)
 
-    def fitted_terms(self) -> tuple[str, ...]:
-        k = self.distortion
-        return tuple(t for t, on in (("radial", any(k[:2])), ("tangential", any(k[2:]))) if on)
-
     def at_scale(self, scale: float, rim_px: float | None, hole_px: float | None, *,
                  rescale_extras: bool = True) -> "UnifiedCamera":
         return dataclasses.replace(self, rim_radius=float(rim_px) if rim_px else None, hole_radius=hole_px)
 
     def summary(self, sigma: dict[str, float]) -> str:
         sd = lambda n: sigma.get(n, float("nan"))  # noqa: E731
-        k = self.distortion
-        dist = f", k = ({', '.join(f'{v:.4g}' for v in k)})" if any(k) else ""
+        dist = distortion_clause(self.distortion)
         return (f"generic central (unified) model: xi = {self.xi:.5f} ± {sd('xi'):.5f}, gamma = {self.gamma:.2f} ± "
                 f"{sd('gamma'):.2f} px, c = ({self.cx:.2f}, {self.cy:.2f}) px{dist} (no mirror numbers: the data fit "
                 "no hyperbolic or paraboloidal mirror at its focus)")

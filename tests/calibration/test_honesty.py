@@ -15,27 +15,17 @@ import pytest
 from panocal.calibration.boards import Checkerboard
 from panocal.calibration.families import physical_range
 from panocal.calibration.honesty import UNDETERMINED
-from panocal.calibration.result import Detection
 from panocal.calibration.select import select_model
 from panocal.models import HyperbolicCamera
 from panocal.models.hyperbolic import XI_LIMIT, hyperbolic_from_unified
-from panocal.synth.boards import board_points_px, random_board_poses
+from tests.calibration.test_select import corners as select_corners
 
 BOARD = Checkerboard(9, 6, 0.06)
 SIZE = (1280, 1280)
 
 
 def corners(cam, n, seed, noise=0.15):
-    rng = np.random.default_rng(seed)
-    T = random_board_poses(cam, BOARD, n, rng=rng, image_size=SIZE, distance=(0.3, 0.9))
-    P = BOARD.object_points()
-    out = []
-    for i, Ti in enumerate(T):
-        q = board_points_px(cam, P, Ti, *SIZE) + rng.normal(scale=noise, size=(len(P), 2))
-        ok = np.isfinite(q).all(axis=1)
-        out.append(Detection(file=f"v{i:02d}.png", found=True, corners_px=q[ok], ids=np.flatnonzero(ok),
-                             method="truth"))
-    return out
+    return select_corners(cam, n, seed, noise=noise)
 
 
 def _covered(res, name, truth):
