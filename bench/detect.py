@@ -15,6 +15,14 @@ shared real images (``../shared/data/opencv_omnidir_catadioptric``) and the agre
 corners there.
 
     python bench/detect.py [--views 20] [--seeds 0 1] [--sizes 640 960 1280] [--jobs 2]
+    python bench/detect.py --curved [--views 10] [--sizes 640 1024]
+
+``--curved``: strongly curved boards instead (a 9x6 board of 3 cm squares 0.15-0.35 m away, centred
+60 to 100 degrees from the axis, every corner in view and some beyond 90 degrees from it) through
+fisheyes without a hole: a 200-degree Kannala-Brandt lens and fisheye-like unified cameras (xi 1.2,
+1.6, 2.0) seeing 10 degrees above the horizon; boards found and corner errors of panocal (the rough
+model of the image circle, and the true model) against OpenCV's findChessboardCorners then
+findChessboardCornersSB on the raw image.
 
 The last line is the headline: panocal's detection rate over OpenCV's (the better of its raw-image
 detectors per view), pooled over all synthetic views.
@@ -110,6 +118,96 @@ def run_set(args):
     return res
 
 
+def curved_cameras(size: int) -> dict:
+    """The fisheyes of ``--curved`` filling a ``size`` px image (the circle at 96 % of it)."""
+    import math
+
+    from panocal.models import UnifiedCamera
+
+    r_rim, c = 0.96 * size / 2, (size - 1) / 2
+    cams = {}
+    try:
+        from panocal.models import KannalaBrandtCamera
+        from panocal.models.kannala_brandt import kb_theta_d
+
+        k, th = (-0.01, 0.002, 0.0, 0.0), math.radians(100.0)
+        f = r_rim / float(kb_theta_d(th, k))
+        cams["kannala-brandt 200 deg"] = KannalaBrandtCamera(fx=f, fy=f, cx=c, cy=c, k1=k[0], k2=k[1], k3=k[2],
+                                                              k4=k[3], rim_radius=r_rim, max_theta=th)
+    except ImportError:
+        pass
+    eta = math.radians(10.0)
+    for xi in (1.2, 1.6, 2.0):
+        cams[f"unified xi {xi}"] = UnifiedCamera(xi=xi, gamma=r_rim * (xi - math.sin(eta)) / math.cos(eta), cx=c, cy=c,
+                                                 rim_radius=r_rim, distortion=(0.02, -0.002, 0.0, 0.0))
+    return cams
+
+
+def run_curved(args) -> dict:
+    """One curved set (camera name, size, seed, views): found and corner errors, as :func:`run_set`."""
+    import math
+    from dataclasses import replace
+
+    from panocal.synth.boards import board_points_px, environment, random_board_poses, render_board_view
+    from panocal.synth.render import ImageEffects
+
+    name, size, seed, n_views = args
+    cam = curved_cameras(size)[name]
+    board = Checkerboard(9, 6, 0.03)
+    rng = np.random.default_rng(seed)
+    th = math.radians(60.0)  # the poses' centres 60 degrees or more from the axis: drawn with a hole there
+    r60 = float(np.hypot(*(cam.project(np.array([math.sin(th), 0.0, -math.cos(th)])) - [cam.cx, cam.cy])))
+    T = random_board_poses(replace(cam, hole_radius=r60), board, 400 * n_views, rng=rng, distance=(0.15, 0.35),
+                           tilt_deg=(0.0, 45.0), wholly_visible=False)
+    q = board_points_px(cam, board.object_points(), T, size, size)
+    d = cam.unproject(np.where(np.isfinite(q), q, 0.0).reshape(-1, 2)).reshape(len(T), -1, 3)
+    beyond = (np.arccos(np.clip(-d[..., 2], -1.0, 1.0)) > math.pi / 2).any(axis=-1)
+    T = T[np.isfinite(q).all(axis=(-1, -2)) & beyond][:n_views]
+    env = environment(rng)
+    views = [render_board_view(cam, board, t, size, size, rng=rng, effects=ImageEffects(blur_sigma_px=0.8,
+                                                                                        read_noise=0.008),
+                               supersample=2, background=env) for t in T]
+    circle = estimate_mirror_circle([v.image for v in views])
+    rough = rough_model(circle, (size, size))
+    out = {"name": name, "size": size, "n": len(views), "rough_model": type(rough).__name__}
+    for which, model in (("rough", rough), ("true", cam)):
+        found, err, t = 0, [], time.process_time()
+        for v in views:
+            det = detect_board(v.image, board, model=model)
+            if det.found:
+                found += 1
+                err.append(errors(det, v.corners_px, board))
+        out[which] = (found, np.concatenate(err) if err else np.full(1, np.nan), time.process_time() - t)
+    found, err, t = 0, [], time.process_time()
+    for v in views:
+        ok, c = cv2.findChessboardCorners(v.image, board.pattern_size, cv2.CALIB_CB_ADAPTIVE_THRESH
+                                          | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if not ok:
+            ok, c = cv2.findChessboardCornersSB(v.image, board.pattern_size, cv2.CALIB_CB_EXHAUSTIVE)
+        if ok:
+            found += 1
+            err.append(cKDTree(v.corners_px).query(c.reshape(-1, 2))[0])
+    out["opencv"] = (found, np.concatenate(err) if err else np.full(1, np.nan), time.process_time() - t)
+    return out
+
+
+def curved_main(args) -> None:
+    sizes = [s for s in args.sizes] if args.sizes != [640, 960, 1280] else [640, 1024]
+    jobs = [(name, size, 7, args.views) for size in sizes for name in curved_cameras(size)]
+    with ProcessPoolExecutor(args.jobs) as ex:
+        sets = list(ex.map(run_curved, jobs))
+    print(f"\n{'curved set':34s} {'views':>5s} | {'found':^17s} | {'corner error px: median / p95 / max':^58s} |")
+    print(f"{'':34s} {'':5s} | {'rough':>5s} {'true':>5s} {'OpenCV':>6s} | {'panocal rough':^18s} {'panocal true':^18s} "
+          f"{'OpenCV':^18s} | {'CPU s':>5s}")
+    for r in sets:
+        cells = [f"{np.median(r[k][1]):5.3f}/{np.percentile(r[k][1], 95):5.3f}/{r[k][1].max():5.2f}"
+                 for k in ("rough", "true", "opencv")]
+        print(f"{r['name'] + ' @ ' + str(r['size']):34s} {r['n']:5d} | {r['rough'][0]:5d} {r['true'][0]:5d} "
+              f"{r['opencv'][0]:6d} | {cells[0]:^18s} {cells[1]:^18s} {cells[2]:^18s} | {r['rough'][2]:5.1f}")
+    print("(rough: the rough model of the image circle, " + ", ".join(sorted({r['rough_model'] for r in sets}))
+          + "; CPU s: panocal's detection with it, all views)")
+
+
 def real_images():
     files = sorted(REAL.glob("*.jpg"), key=lambda p: int(p.stem))
     ref = np.load(REAL / "opencv_corners_ours.npz")
@@ -141,8 +239,14 @@ def main():
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--sizes", type=int, nargs="+", default=[640, 960, 1280])
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--curved", action="store_true", help="strongly curved boards through fisheyes instead")
     args = ap.parse_args()
     print(f"cv2 {cv2.__version__}, cores {os.cpu_count()}, {args.jobs} worker(s)")
+    if args.curved:
+        if args.views == 20:
+            args.views = 10
+        curved_main(args)
+        return
 
     jobs = [(b, s, seed, args.views) for b in BOARDS for s in args.sizes for seed in args.seeds]
     with ProcessPoolExecutor(args.jobs) as ex:

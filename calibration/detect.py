@@ -58,10 +58,10 @@ from numpy.typing import NDArray
 from panocal.calibration.boards import Board, CharucoBoard, Checkerboard
 from panocal.calibration.circle import MirrorCircle, estimate_mirror_circle, rough_model
 from panocal.calibration.corners import (CORNER_REFINE, MAX_IRREGULARITY, RAW_HALF_MIN_SIDE,
-                                         _charuco_fallback_detection, _charuco_grid, _complete_grid,
-                                         _drop_unconfirmed, _find_charuco, _find_charuco_chessboard,
-                                         _find_checkerboard, _find_checkerboard_sb,
-                                         _find_checkerboard_scaled, _grid_irregularity, _charuco_saddles, _grid_outliers,
+                                         _charuco_fallback_detection, _charuco_grid, _charuco_saddles,
+                                         _clear_of_rim, _complete_grid, _drop_unconfirmed, _find_charuco,
+                                         _find_charuco_chessboard, _find_checkerboard, _find_checkerboard_sb,
+                                         _find_checkerboard_scaled, _grid_irregularity, _grid_outliers,
                                          _neighbour_spacing, _orient_checkerboard, _refine_corners,
                                          _saddle_refine_corners)
 from panocal.calibration.detect_base import _grey, _grey8, _in_order, _load, _single_or_many, detection_jobs
@@ -264,6 +264,7 @@ def _confirmed_grid(g8: NDArray, q: NDArray, ids: NDArray, board: Checkerboard, 
     if not np.isfinite(q).all():
         return None
     refined, ok = _saddle_refine_corners(g8, q, ids, board)
+    ok &= _clear_of_rim(model, refined, ids, board)
     if not ok.all():
         refined, got, _ = _complete_grid(g8, refined[ok], ids[ok], board, model)
         if len(got) != len(ids):
@@ -290,6 +291,7 @@ def _kept_corners(g8: NDArray, q: NDArray, ids: NDArray, board: Checkerboard, mo
         return Detection(file=file, found=True, corners_px=_refine_corners(g8, q, ids, board, corner_refine),
                          ids=ids, method=method)
     refined, ok = _saddle_refine_corners(g8, q, ids, board)
+    ok &= _clear_of_rim(model, refined, ids, board)
     if ok.all():
         return Detection(file=file, found=True, corners_px=refined, ids=ids, method=method)
     got_q, got_ids, _ = _complete_grid(g8, refined[ok], ids[ok], board, model)
@@ -330,7 +332,7 @@ def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCand
         ok = np.isfinite(q).all(axis=1)
         q, ids = q[ok], ids[ok]
         if len(ids):
-            q, ids = _charuco_refined(g8, q, ids, board, corner_refine)
+            q, ids = _charuco_refined(g8, q, ids, board, model, corner_refine)
             best = _completed(g8, _union(best, Detection(file=file, found=False, corners_px=q, ids=ids,
                                                          method="perspective")), board, model, corner_refine,
                               min_corners)
@@ -485,7 +487,7 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     raw_markers = None
     if not is_cb:
         c, ids, raw_markers = cache.memo(("charuco-flipped", board), lambda: _raw_charuco(g8, board))
-        c, ids = _charuco_refined(g8, c, ids, board, corner_refine)
+        c, ids = _charuco_refined(g8, c, ids, board, model, corner_refine)
         if len(ids):
             best = _completed(g8, Detection(file=file, found=False, corners_px=c, ids=ids, method="raw-flipped"),
                               board, model, corner_refine, min_corners)
@@ -590,7 +592,7 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
                      reason="; ".join(parts))
 
 
-def _charuco_refined(g8: NDArray, q: NDArray, ids: NDArray, board: CharucoBoard,
+def _charuco_refined(g8: NDArray, q: NDArray, ids: NDArray, board: CharucoBoard, model,
                      corner_refine: str) -> tuple[NDArray, NDArray]:
     """The ChArUco detector's corners ``q`` (N, 2, mirror-image px) refined in the mirror image;
     with ``"saddle"``, those not confirmed as a saddle point are dropped (1.5 to 3 px off on the
@@ -601,6 +603,7 @@ def _charuco_refined(g8: NDArray, q: NDArray, ids: NDArray, board: CharucoBoard,
     if corner_refine != "saddle":
         return _refine_corners(g8, q, ids, board, corner_refine), ids
     q, ok = _charuco_saddles(g8, q, ids, board)
+    ok &= _clear_of_rim(model, q, ids, board)
     return q[ok], ids[ok]
 
 
@@ -619,6 +622,7 @@ def _refined_fallback(g8: NDArray, fb: Detection, board: CharucoBoard, model, co
         return fb
     q, ok = _charuco_saddles(g8, fb.corners_px, fb.ids, board)
     ok &= ~_grid_outliers(model, q, fb.ids, board)  # on a marker's bit, where its neighbours do not put it
+    ok &= _clear_of_rim(model, q, fb.ids, board)
     if ok.sum() >= min_corners and model is not None:
         n = len(fb.ids)
         fb.corners_px, fb.ids, _ = _complete_grid(g8, q[ok], fb.ids[ok], board, model)
