@@ -391,8 +391,10 @@ def _status(model, n: str, result: CalibResult, rel: bool) -> str:
     own = model.report_status(n, sd, rel, _rim_given(result))
     if own is not None:
         return own
-    if sd is not None or n in result.param_names:
+    if n in result.param_names or (sd is not None and n in model.theta_names):
         return "fitted"
+    if sd is not None:
+        return "derived"
     if n == "hole_radius":
         return "measured (lens reflection)"
     if n == "rim_radius":
@@ -461,8 +463,9 @@ def _correlations(result: CalibResult) -> str:
     out = "<p>Correlations of the fitted parameters (from the covariance):</p>" + table_html([""] + list(names), rows)
     if strong:
         out += ('<p class="bad">Strongly correlated (|r| &gt; 0.95): ' + html.escape(", ".join(strong)) +
-                ": the views barely tell these apart. Views spread over the whole annulus help; with lens "
-                "distortion free, hold xi or the distortion fixed (docs/maths.md §2).</p>")
+                ": the views barely tell these apart. Views spread over the whole annulus help; the 1-sigmas of the "
+                "physical numbers above cover what this leaves open, and a datasheet value (the mirror's b/a) "
+                "would fix the shape (docs/maths.md §2, §12).</p>")
     return out
 
 
