@@ -464,8 +464,8 @@ def _correlations(result: CalibResult) -> str:
     if strong:
         out += ('<p class="bad">Strongly correlated (|r| &gt; 0.95): ' + html.escape(", ".join(strong)) +
                 ": the views barely tell these apart. Views spread over the whole annulus help; the 1-sigmas of the "
-                "physical numbers above cover what this leaves open, and a datasheet value (the mirror's b/a) "
-                "would fix the shape (docs/maths.md §2, §12).</p>")
+                "physical numbers above cover what this leaves open (docs/maths.md §12): "
+                + html.escape(type(result.model).degeneracy_note) + ".</p>")
     return out
 
 
