@@ -66,7 +66,7 @@ from panocal.calibration.corners import (CORNER_REFINE, MAX_IRREGULARITY, RAW_HA
                                          _saddle_refine_corners)
 from panocal.calibration.detect_base import _grey, _grey8, _in_order, _load, _single_or_many, detection_jobs
 from panocal.calibration.result import Detection
-from panocal.calibration.views import (ViewCandidate, _candidates, _pixel_from_view, _saddle_points,
+from panocal.calibration.views import (ViewCandidate, _candidates, _grid_step, _pixel_from_view, _saddle_points,
                                        _seen_checkerboard_size, _seen_markers, _tiling, _view_unwarper,
                                        find_candidate_views)
 from panocal.errors import ParameterError
@@ -369,7 +369,7 @@ def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCand
 def detect_board(image, board: Board, *, model=None, file: str = "", circle: MirrorCircle | None = None,
                  refine: bool = True, max_views: int = 6, tiling: bool = True,
                  corner_refine: str = "saddle", cache: DetectionCache | None = None,
-                 sb_views: int | None = None) -> Detection:
+                 sb_views: int | None = None, raw_scale: int = 2) -> Detection:
     """Find a calibration board in one mirror image.
 
     The order is chosen for speed and robustness, the cheap detectors first:
@@ -419,6 +419,9 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         to 0.4 s each where it fails; None: every view the classic detector failed in). The
         re-detection with a fitted model, whose views the classic detector finds a board in when
         any does, uses 1.
+    raw_scale : checkerboard, in an image of at least :data:`RAW_HALF_MIN_SIDE` px: the first look
+        at the raw image at half resolution (2) or at full resolution (1). :func:`detect_all`
+        chooses it from the board's squares in the first image (:func:`raw_scale_for`).
 
     Returns
     -------
@@ -495,8 +498,12 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
                 return best
     elif min(h, w) >= RAW_HALF_MIN_SIDE:
         refined = corner_refine != "none"
-        c = cache.memo(("raw-classic", 2, board.pattern_size, refined),
-                       lambda: _find_checkerboard_scaled(g8, board, 2, refine=refined))
+        if raw_scale == 1:  # the same search as step 3's, done once
+            c = cache.memo(("raw-classic", 1, board.pattern_size, refined),
+                           lambda: _find_checkerboard(g8, board, sb=False, refine=refined)[0])
+        else:
+            c = cache.memo(("raw-classic", 2, board.pattern_size, refined),
+                           lambda: _find_checkerboard_scaled(g8, board, 2, refine=refined))
         if c is not None:
             # the classic detector puts a corner or two of a strongly warped board several px off
             # (2 of 16 boards on the 1280 px synthetic set, 3 of 16 on the real images): kept only
@@ -707,6 +714,29 @@ def _larger_size(a: tuple[int, int] | None, b: tuple[int, int] | None) -> tuple[
     return a
 
 
+#: Grid step (px) of a checkerboard's corners from which the raw image is first searched at half
+#: resolution (:func:`raw_scale_for`): below it the classic detector fails at half resolution on a
+#: third of the boards (steps of 8 to 11 px on the 1024x768 and 1280x1024 sets of
+#: ``bench/calibrate_e2e.py``; 0.1 to 0.3 s each), and finds them at full resolution in 2 to 15 ms.
+RAW_HALF_MIN_STEP = 12.0
+
+
+def raw_scale_for(image, board: Checkerboard, cache: DetectionCache | None = None) -> int:
+    """The resolution :func:`detect_board` first searches a camera's raw images at (``raw_scale``):
+    2 (half) when the grid step of the board's saddle points in ``image`` (one of the camera's
+    images) is at least :data:`RAW_HALF_MIN_STEP` px, or cannot be told; 1 (full) below it. The
+    image's saddle points are kept in ``cache`` for its detection. Images smaller than
+    :data:`RAW_HALF_MIN_SIDE` are searched in the views first, and get 2."""
+    img = _load(image)
+    cache = DetectionCache() if cache is None else cache
+    g8, grey = cache.prepare(img)
+    if min(g8.shape) < RAW_HALF_MIN_SIDE:
+        return 2
+    saddles = cache.memo("saddles", lambda: _saddle_points(_grey(img) if grey is None else grey)[0])
+    step = _grid_step(saddles, board)
+    return 2 if not np.isfinite(step) or step >= RAW_HALF_MIN_STEP else 1
+
+
 # ---------------------------------------------------------------------------------------------
 # 4. detect_all
 # ---------------------------------------------------------------------------------------------
@@ -762,8 +792,14 @@ def detect_all(images, board: Board, *, model=None, files: Sequence[str] | None 
     if model is None and circle is None and n:
         circle = estimate_mirror_circle(imgs, jobs=n_jobs)
 
+    caches = list(caches) if caches is not None else [None] * n
+    if n and isinstance(board, Checkerboard) and "raw_scale" not in kwargs:
+        if caches[0] is None:
+            caches[0] = DetectionCache()
+        kwargs["raw_scale"] = raw_scale_for(_load(imgs[0]), board, caches[0])
+
     def one(i: int) -> Detection:
-        return detect_board(_load(imgs[i]), board, model=model, file=files[i], circle=circle,
-                            cache=None if caches is None else caches[i], **kwargs)
+        return detect_board(_load(imgs[i]), board, model=model, file=files[i], circle=circle, cache=caches[i],
+                            **kwargs)
 
     return _in_order(one, range(n), n_jobs, progress)

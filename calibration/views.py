@@ -223,6 +223,18 @@ def _candidates(grey: NDArray | None, model, board, max_views: int, saddles: NDA
     return out
 
 
+def _grid_step(pts: NDArray, board: Board) -> float:
+    """Median distance (px) to the nearest point in the most grid-like cluster of saddle points
+    ``pts`` (M, 2) -- the board's grid step -- or NaN when there is no such cluster."""
+    min_pts = max(4, int(0.3 * board.cols * board.rows)) if isinstance(board, Checkerboard) else 4
+    clusters = _clusters(pts, min_pts, same_scale=isinstance(board, Checkerboard))
+    if not clusters:
+        return float("nan")
+    grid = _grid_points(pts)
+    best = max(clusters, key=lambda idx: int(grid[idx].sum()))
+    return float(np.median(nearest(pts[best], 2)[0][:, 1]))
+
+
 def _grid_points(p: NDArray) -> NDArray:
     """(M,) bool: the point has two of its four nearest neighbours on opposite sides, at about the
     same distance -- as every corner of a grid has, except the grid's own four corners."""

@@ -161,7 +161,7 @@ def test_half_resolution_raw_detection_is_as_accurate_as_the_views(large):
     cam, board, views = large
     assert min(views[0].image.shape) >= D.RAW_HALF_MIN_SIDE
     rough = rough_model(estimate_mirror_circle([v.image for v in views]), (1024, 1024))
-    dets = detect_all([v.image for v in views], board, model=rough)
+    dets = detect_all([v.image for v in views], board, model=rough, raw_scale=2)  # half resolution first
     methods = []
     for d, v in zip(dets, views):
         assert d.found, d.reason
@@ -175,6 +175,22 @@ def test_half_resolution_raw_detection_is_as_accurate_as_the_views(large):
     small = cv2.resize(views[1].image, (512, 512), interpolation=cv2.INTER_AREA)
     c, _ = D._find_checkerboard(small, board, sb=False)
     assert c is not None and methods[1] == "perspective"
+
+
+def test_the_raw_image_is_searched_at_full_resolution_for_small_squares(large):
+    """The board's grid step in the first image (about 10 px here) is below RAW_HALF_MIN_STEP: the
+    raw images are searched at full resolution first, where the classic detector finds every board
+    at once (at half resolution it misplaced two corners of the second), as accurately."""
+    cam, board, views = large
+    assert D.raw_scale_for(views[0].image, board) == 1
+    rough = rough_model(estimate_mirror_circle([v.image for v in views]), (1024, 1024))
+    dets = detect_all([v.image for v in views], board, model=rough)
+    assert [d.method for d in dets] == ["raw"] * 3
+    for d, v in zip(dets, views):
+        gt = v.corners_px
+        e = min((np.linalg.norm(d.corners_px - gt[ids], axis=1) for ids in (d.ids, len(gt) - 1 - d.ids)),
+                key=np.median)
+        assert e.max() < 0.5 and np.median(e) < 0.1
 
 
 def test_classic_corners_in_half_size_views_are_confirmed():
