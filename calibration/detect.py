@@ -183,11 +183,12 @@ def _checkerboard_views(g8: NDArray, board: Checkerboard, model, cands: list[Vie
     (cols, rows) of a larger checkerboard seen, or None).
 
     Every view with the classic detector first (:func:`_classic_in_view`: half resolution, fast),
-    the best three retried wider and as views of sub-clusters when it fails. The sector-based
-    detector (robust to blur, ten times slower) looks at the best view as soon as the classic one
-    fails there, and at the other views it failed in once none gave the board. It may find a grid
-    larger than the board: then the board in view is another one (a 9x6 board given as 7x5), no
-    detector could find the board given, and the search stops. ``sb_views``: most views the
+    the best three retried wider and as views of sub-clusters when it fails. The best view gets the
+    classic detector again at 3/4 resolution, then the sector-based detector (robust to blur, ten
+    times slower), as soon as the classic one fails there; the other views it failed in get the
+    sector-based detector once none gave the board. That may find a grid larger than the board:
+    then the board in view is another one (a 9x6 board given as 7x5), no detector could find the
+    board given, and the search stops. ``sb_views``: most views the
     sector-based detector looks at (None: all those the classic one failed in)."""
     h, w = g8.shape
     tried = 0
@@ -216,6 +217,11 @@ def _checkerboard_views(g8: NDArray, board: Checkerboard, model, cands: list[Vie
         if det is not None:
             return det, tried, None
         if first:
+            # the classic detector at 3/4 of the view's resolution finds half the boards it missed
+            # at half (in 20 to 140 ms), the sector-based one the rest (0.15 to 0.4 s)
+            det = _classic_in_view(g8, board, model, cand, corner_refine=corner_refine, file=file, scale=0.75)
+            if det is not None:
+                return det, tried, None
             det, larger = sb(cand)
             if det is not None or larger is not None:
                 return det, tried, larger
@@ -236,13 +242,13 @@ def _checkerboard_views(g8: NDArray, board: Checkerboard, model, cands: list[Vie
 
 
 def _classic_in_view(g8: NDArray, board: Checkerboard, model, cand: ViewCandidate, *, corner_refine: str,
-                     file: str) -> Detection | None:
-    """The classic checkerboard detector in the view ``cand``, at half its resolution (squares of
-    ~14 px, which it finds as often as at 28 px, three times as fast, and the view costs a quarter;
-    views narrower than :data:`CLASSIC_HALF_MIN_WIDTH` at full resolution); its corners checked in
-    the mirror image (:func:`_confirmed_grid`)."""
+                     file: str, scale: float = 0.5) -> Detection | None:
+    """The classic checkerboard detector in the view ``cand``, at ``scale`` times its resolution
+    (half by default: squares of ~14 px, which it finds as often as at 28 px, three times as fast,
+    and the view costs a quarter; views narrower than :data:`CLASSIC_HALF_MIN_WIDTH` at full
+    resolution); its corners checked in the mirror image (:func:`_confirmed_grid`)."""
     h, w = g8.shape
-    U = _view_unwarper(model, cand.scaled(0.5) if cand.width >= CLASSIC_HALF_MIN_WIDTH else cand, (w, h))
+    U = _view_unwarper(model, cand.scaled(scale) if cand.width >= CLASSIC_HALF_MIN_WIDTH else cand, (w, h))
     c, _ = _find_checkerboard(U(g8), board, refine=corner_refine != "none", sb=False)
     if c is None:
         return None

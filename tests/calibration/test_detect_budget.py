@@ -49,12 +49,12 @@ def nine_by_six():
     return cam, views
 
 
-def test_a_larger_board_than_the_one_given_is_given_up_on_after_two_detector_calls(nine_by_six, detector_calls):
+def test_a_larger_board_than_the_one_given_is_given_up_on_after_three_detector_calls(nine_by_six, detector_calls):
     """A 9x6 board given as 7x5 (``panocal calibrate --board checkerboard:7x5:... D/boards/a/*.png`` on
-    the demo's images): the classic detector fails in the best view, the sector-based one finds a grid
-    larger than the board there, and the image is given up on at once -- not after every view, the
-    raw image at full resolution and the diagnostics (15 detector calls and 2.4 s per image before),
-    still saying what is visible."""
+    the demo's images): the classic detector fails in the best view (at half and at 3/4 resolution),
+    the sector-based one finds a grid larger than the board there, and the image is given up on at
+    once -- not after every view, the raw image at full resolution and the diagnostics (15 detector
+    calls and 2.4 s per image before), still saying what is visible."""
     _, views = nine_by_six
     images = [v.image for v in views]
     circle = estimate_mirror_circle(images)
@@ -63,7 +63,7 @@ def test_a_larger_board_than_the_one_given_is_given_up_on_after_two_detector_cal
         d = detect_board(img, Checkerboard(7, 5, 0.05), circle=circle)
         assert not d.found
         assert "a 9x6 checkerboard is visible, but the board given is 7x5 (inner corners)" in d.reason, d.reason
-        assert sum(detector_calls.values()) - before <= 2, detector_calls
+        assert sum(detector_calls.values()) - before <= 3, detector_calls
 
 
 def test_the_right_board_is_still_found_in_the_same_images(nine_by_six):
