@@ -444,13 +444,16 @@ def _find_checkerboard(img8: NDArray, board: Checkerboard, *, sb: bool = True, c
     return None, ""
 
 
-def _find_checkerboard_sb(img8: NDArray, board: Checkerboard) -> tuple[NDArray | None, tuple[int, int] | None]:
-    """The sector-based detector (:data:`SB_FLAGS`), allowed to find a grid larger than the board:
+def _find_checkerboard_sb(img8: NDArray, board: Checkerboard, *,
+                          exhaustive: bool = True) -> tuple[NDArray | None, tuple[int, int] | None]:
+    """The sector-based detector (:data:`SB_FLAGS`; without ``CALIB_CB_EXHAUSTIVE`` unless
+    ``exhaustive``: a third of the cost where it fails), allowed to find a grid larger than the board:
     ((cols rows, 2) corners in OpenCV's order, None) when it finds the board, (None, (cols, rows) of
     the grid) when it finds a larger one -- another board than the one given, which no other search
     would find either -- and (None, None) when it finds nothing."""
     cv2.setRNGSeed(0)  # the SB detector samples with OpenCV's global RNG: same image, same result
-    ok, c, meta = cv2.findChessboardCornersSBWithMeta(img8, board.pattern_size, SB_FLAGS | cv2.CALIB_CB_LARGER)
+    flags = (SB_FLAGS if exhaustive else SB_FLAGS & ~cv2.CALIB_CB_EXHAUSTIVE) | cv2.CALIB_CB_LARGER
+    ok, c, meta = cv2.findChessboardCornersSBWithMeta(img8, board.pattern_size, flags)
     if not ok or c is None:
         return None, None
     n = board.cols * board.rows

@@ -194,12 +194,12 @@ def _checkerboard_views(g8: NDArray, board: Checkerboard, model, cands: list[Vie
     tried = 0
     failed: list[ViewCandidate] = []  # views the classic detector failed in, not yet seen by the SB one
 
-    def sb(cand: ViewCandidate):
+    def sb(cand: ViewCandidate, exhaustive: bool = True):
         U = _view_unwarper(model, cand, (w, h))
         view = U(g8)
         if len(shown) < 3:
             shown.append(view)
-        c, larger = _find_checkerboard_sb(view, board)
+        c, larger = _find_checkerboard_sb(view, board, exhaustive=exhaustive)
         if c is None:
             return None, larger
         c, ids = _orient_checkerboard(c, board, parity=+1)
@@ -235,7 +235,9 @@ def _checkerboard_views(g8: NDArray, board: Checkerboard, model, cands: list[Vie
         if sb_views is not None and n_sb >= sb_views:
             break
         n_sb += 1
-        det, larger = sb(cand)
+        # without the exhaustive search: as many boards in the other views of the synthetic sets
+        # (26 of 30 views at 640x480, 28 of 28), a third of the cost where it fails (0.1 s, not 0.4)
+        det, larger = sb(cand, exhaustive=False)
         if det is not None or larger is not None:
             return det, tried, larger
     return None, tried, None
