@@ -23,7 +23,13 @@ far outside the mirror so that models in relative units work). The mapping is ex
 the view was made with, so a rough model costs no accuracy. Finally every corner is refined in the
 mirror image itself, by default to the saddle point of the image smoothed at about 1 px
 (``corner_refine="saddle"``), which on the synthetic sets halves the error of the detectors'
-corners and of ``cv2.cornerSubPix`` (see :func:`detect_board`).
+corners and of ``cv2.cornerSubPix`` (see :func:`detect_board`). A corner counts only where the
+image has a saddle as strong as a corner's, clear of the rim; a detector's corner that is off (a
+pixel or two on small squares, a ChArUco corner next to a marker not decoded) is predicted from its
+confirmed neighbours and refined from there (:func:`_complete_grid`).
+
+The searches that fail are bounded: the cheap detectors first, the sector-based one on few views,
+and a board of another size than the one given ends the search at once, with a reason naming it.
 
 Corner order (``Detection.ids``)
     ChArUco: OpenCV's ChArUco ids, which index :meth:`CharucoBoard.object_points`.
@@ -382,18 +388,27 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
 
     The order is chosen for speed and robustness, the cheap detectors first:
 
-    1. ChArUco: the horizontally flipped raw image (cheap); if every corner is found, done.
+    1. ChArUco: the horizontally flipped raw image (OpenCV's default thresholds first, cheap); the
+       corners next to markers it did not decode are predicted from their neighbours and kept where
+       the image confirms them (:func:`_complete_grid`); if every corner is found, done.
        Checkerboard, in an image whose shorter side is at least :data:`RAW_HALF_MIN_SIDE` px: the
-       raw image at half resolution (``findChessboardCorners`` with adaptive threshold and fast
-       check, a few tens of ms); its corners are kept if, seen through the model, they lie on a
-       plane's perspective image (:func:`_grid_irregularity`).
+       raw image at half resolution, or at full resolution for a camera whose board squares are
+       small (``raw_scale``; ``findChessboardCorners`` with adaptive threshold and fast check, a
+       few ms to tens of ms); its corners are kept if, seen through the model, they lie on a
+       plane's perspective image (:func:`_grid_irregularity`) and are confirmed as saddle points.
     2. Perspective views around candidate regions (clusters of saddle points), unwarped with
        ``model`` -- or with a :func:`rough_model` of ``circle``, or of the image's own
-       :func:`estimate_mirror_circle`; in each, the classic detector first, the sector-based one
-       where it fails. A view that fails is retried once with a wider field of view.
-    3. Checkerboard only: the raw image at full resolution (``findChessboardCornersSB``, then
-       ``findChessboardCorners``; the latter can take seconds on a board it then fails to order,
-       which is why it comes after the views).
+       :func:`estimate_mirror_circle` (a fisheye-like model for an image circle without a hole);
+       in each, the classic detector first, the sector-based one where it fails (the best view at
+       once). A view that fails is retried wider and as views of sub-clusters. A checkerboard
+       larger than the board given, seen by the sector-based detector, ends the search: the board
+       in view is another one. ChArUco: each view's corners joined to the ones before and
+       completed; the board's whole chessboard is searched for only where the markers decoded give
+       too few corners.
+    3. The raw image at full resolution (checkerboard: ``findChessboardCornersSB``, then
+       ``findChessboardCorners``, which can take seconds on a board it then fails to order, which
+       is why it comes after the views; ChArUco: the whole chessboard, where the markers gave too
+       few corners).
     4. A fixed tiling of views around the mirror (``tiling=True``), when no region looked like a
        board (no grid-like cluster of saddle points).
 
