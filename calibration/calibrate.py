@@ -14,7 +14,7 @@
 6. re-detect the board where it was not found, with the fitted model (reusing what the first pass
    learnt of each image: :class:`~panocal.calibration.detect.DetectionCache`), and refit while
    that finds more views;
-7. check the coverage of the mirror image, and say what to capture next when it is poor.
+7. check the coverage of the mirror image, and warn, saying what to capture next, when it is poor.
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
     options : the model family and terms to fit; None (the default) chooses them from the data
         (:func:`panocal.calibration.select.select_model`).
     max_rounds : detect -> fit rounds at most.
-    min_coverage : fraction of the mirror image's sectors that must hold corners.
+    min_coverage : fraction of the mirror image's sectors that should hold corners (below it, a warning).
     progress : ``progress(stage, done, total)`` for a progress bar.
     warn : receives one-line warnings (skipped images).
     drop_duplicates : use one view of each board position: identical images and near-duplicate
@@ -212,12 +212,14 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
 
 
 def _check_coverage(result: CalibResult, min_coverage: float) -> CalibResult:
-
+    """The result with a warning where the corners fill less than ``min_coverage`` of the mirror
+    image's sectors: the calibration holds where the boards went (its projection uncertainty says
+    how much less beyond), and the warning says what to capture next."""
     cov = coverage(result)
     if cov.fraction < min_coverage:
         hints = "; ".join(cov.hints[:3]) or "views with the board all around the image"
-        return replace(result, ok=False,
-                       message=f"poor coverage: corners fill only {100 * cov.fraction:.0f} % of the mirror image's "
-                               f"sectors (at least {100 * min_coverage:.0f} % needed); capture next: {hints}. "
-                               f"The fit so far: {result.message}")
+        return replace(result, warnings=result.warnings + (
+            f"poor coverage: corners fill only {100 * cov.fraction:.0f} % of the mirror image's sectors (at least "
+            f"{100 * min_coverage:.0f} % wanted): the calibration holds where the boards went; capture next: "
+            f"{hints}",))
     return result

@@ -142,10 +142,18 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
             _, _, gain = gain_of(chosen, w)
             if gain is not None and gain >= -min_gain:
                 ambiguous.append(w.family.name)
+        limits = []
+        for c in tried:  # a family whose fit ran to the limit where it is the chosen one (a hyperbola at xi -> 1)
+            fam, u = c.family, (c.result.model.unified_theta() if c.result.model is not None else None)
+            if fam is family or not fam.claims_device or not c.unphysical or u is None or fam.name in ambiguous:
+                continue
+            if any(n in u and abs(u[n] - v) < 1e-3 for n, v in family.fixed_theta.items()):
+                ambiguous.append(fam.name)
+                limits.append(f"{fam.phrase}, whose best fit ran to the limit where it is {family.phrase}")
         if ambiguous:
             ambiguous.insert(0, family.name)
-            others = "; ".join(f"{w.family.phrase} ({w.label}, held-out rms {w.cv:.3f} px)" for w in winners
-                               if w.family.name in ambiguous[1:])
+            others = "; ".join([f"{w.family.phrase} ({w.label}, held-out rms {w.cv:.3f} px)" for w in winners
+                                if w.family.name in ambiguous[1:]] + limits)
             notes.append(f"the images cannot tell {family.phrase} from {others}: they fit alike, so the numbers "
                          f"above hold only if the camera is {family.phrase}")
             reasons.append(f"ambiguous: {', '.join(ambiguous)} predict the held-out views alike (within "

@@ -119,6 +119,7 @@ class CalibResult:
         "reason": why and what would}`` (their 1-sigma covers the range at 3 sigma;
         :mod:`panocal.calibration.honesty`).
     ambiguous : the families the views cannot tell apart, the chosen one first (empty when none).
+    warnings : one-line warnings about a calibration that is made (poor coverage of the image).
     selection : how the model was chosen when no model flags were given (None when the user forced
         one): ``{"criterion": str, "folds": int, "candidates": [{"model", "terms", "label",
         "status", "rms_px", "cv_rms_px", "bic", "n_params", "significance", "note"}, ...],
@@ -141,6 +142,7 @@ class CalibResult:
     selection: dict | None = None
     undetermined: dict[str, dict] = field(default_factory=dict)
     ambiguous: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
 
     def __bool__(self) -> bool:
         return self.ok
@@ -164,6 +166,8 @@ class CalibResult:
             meta["undetermined"] = {k: dict(v) for k, v in self.undetermined.items()}
         if self.ambiguous:
             meta["ambiguous_families"] = list(self.ambiguous)
+        if self.warnings:
+            meta["warnings"] = list(self.warnings)
         meta.update(metadata or {})
         return Calibration(model=self.model, camera_name=camera_name, image_size=self.image_size,
                            sigma=dict(self.sigma), rms_px=self.rms_px, views=[v.record() for v in self.views],

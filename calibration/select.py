@@ -431,15 +431,10 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
         family = ladders[0][0] if ladders else calibratable_families(MODELS)[0]
         current = fit(base_settings.with_terms(family.name, ()), warm)
         return replace(current.result, ok=False, selection=_selection(tried, None, reasons, folds))
-    radial_unsupported = False  # a physical model's held-out views refused radial distortion
     for family, base_terms, adds in ladders:
         skip = _fixed_too_far(family, tried)
         if skip:
             reasons.append(skip)
-            continue
-        if not family.claims_device and winners and radial_unsupported:
-            reasons.append(f"{family.name}: not tried: its simplest member has radial distortion, which the held-out "
-                           f"views did not support in the {winners[0].label} model")
             continue
         if not family.claims_device and winners:
             # the generic model asks one question of the physical winner: does a free xi predict better?
@@ -466,9 +461,6 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
             decided = [(c, *_compare(current, c)) for c in children]
             for c, keep, why, _gain in decided:
                 c.note = why
-                if not keep and family.claims_device and "radial" in c.options.terms and c.status() == "ok" \
-                        and "radial" not in current.options.terms:
-                    radial_unsupported = True
             good = [(c, gain) for c, keep, why, gain in decided if keep]
             for c, keep, why, _gain in decided:
                 reasons.append(f"{family.name}: + {' + '.join(t for t in c.options.terms if t not in current.options.terms)}"

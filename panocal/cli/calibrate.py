@@ -205,6 +205,8 @@ def run(args: argparse.Namespace) -> int:
     if result.n_duplicates:
         console.print(f"  dropped {result.n_duplicates} duplicate view(s): copies of another view's board position, "
                       "one of each used (each named in the calibration file's views)", soft_wrap=True, highlight=False)
+    for line in result.warnings:
+        warn(line)
     if result.ok:
         from panocal.calibration.uncertainty import coverage_warning
 

@@ -200,7 +200,8 @@ class ChainProjection:
     def unified_theta(self) -> dict[str, float]:
         """θ with the distortion on the unified plane (cv2.omnidir's convention): the parameters any
         chain family starts from."""
-        t = dict(zip(THETA, (float(v) for v in self.theta)))
+        values = self.fitted_values()  # also for a non-central model, which has no chain of its own
+        t = {n: float(values.get(n, 0.0)) for n in THETA}
         k = np.array([t[n] for n in THETA[4:8]]) * self._unified_scale(t["xi"])
         t.update({n: float(v) for n, v in zip(THETA[4:8], k)})
         return t

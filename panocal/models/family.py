@@ -156,7 +156,7 @@ class CalibrationFamily:
         """θ entries that start ``family``'s fit from this model: its own θ for its own family, else
         through the unified parameters; None where there is no such start."""
         if type(self) is family:
-            return dict(zip(self.theta_names, (float(v) for v in self.theta)))
+            return self.fitted_values()
         u = self.unified_theta()
         return None if u is None else family.theta_from_unified(u)
 

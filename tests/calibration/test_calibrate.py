@@ -177,5 +177,9 @@ def test_poor_coverage_says_what_to_capture_next():
 
     res = fit_calibration(dets, BOARD, (1280, 1280), circle=Circle())
     checked = _check_coverage(res, 0.5)
-    assert not checked.ok
-    assert "poor coverage" in checked.message and "capture next: no corners between azimuth" in checked.message
+    # a calibration all the same (cv2.omnidir gives one too): it holds where the boards went, and the
+    # warning says so and what to capture next
+    assert checked.ok and checked.model is res.model
+    (line,) = checked.warnings
+    assert "poor coverage" in line and "capture next: no corners between azimuth" in line and "\n" not in line
+    assert checked.to_calibration().metadata["warnings"] == [line]

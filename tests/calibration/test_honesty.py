@@ -105,3 +105,17 @@ def test_the_range_is_exact_at_its_ends_and_cut_at_the_family_s_limit():
     lo, hi = physical_range(m, values, names, C, 1.0, False, "f", bounds)
     f_limit = hyperbolic_from_unified(XI_LIMIT, 400.0)[2]
     assert lo < m.f < hi <= f_limit * 1.01 and hi > 5 * m.f
+
+
+def test_a_hyperbola_near_a_paraboloid_is_named_where_the_paraboloid_is_chosen():
+    """A hyperbola of b/a = 10 (xi = 0.99998) images as a paraboloid: the hyperbolic fit runs to xi -> 1,
+    where its numbers describe no mirror, and the paraboloid is chosen; the result says the images
+    cannot tell the two apart, and why."""
+    cam = _camera(10.0, 0.0, (0.0, 0.0))
+    res = select_model(corners(cam, 12, 9), BOARD, SIZE)
+    assert res.ok, res.message
+    assert res.model.name == "paraboloid" and "hyperbolic" in res.ambiguous, res.message
+    assert "whose best fit ran to the limit where it is a paraboloidal mirror" in res.message
+    # the paraboloid's own number is the truth's: gamma = f sqrt(1 - xi^2)
+    gamma = cam.to_unified()[1]
+    assert abs(res.model.gamma - gamma) < max(3 * res.sigma["magnification"] * res.model.h, 0.01 * gamma)

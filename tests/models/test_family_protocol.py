@@ -142,3 +142,17 @@ def test_the_generic_family_comes_last_and_claims_no_device():
     fams = calibratable_families(MODELS)
     assert fams[-1].claims_device is False and all(f.claims_device for f in fams[:-1])
     assert FAMILIES == tuple(f.name for f in fams)
+
+
+def test_a_non_central_model_starts_the_next_fit_too():
+    """A hyperbola with a lens offset has no chain (no theta), but it starts its own family's refit
+    (the offsets kept) and the unified families' (the wizard's rig flow refits such a model)."""
+    from panocal.models import HyperbolicCamera, UnifiedCamera
+
+    m = HyperbolicCamera(a=0.015, b=0.0125, f=900.0, cx=640.0, cy=640.0, distortion=(0.01, 0.0, 0.0, 0.0),
+                         misalignment=(0.001, -0.002, 1e-4, -2e-4, 3e-4))
+    own = m.start_theta(HyperbolicCamera)
+    assert own["offset_z"] == pytest.approx(3e-4) and own["tilt_x"] == pytest.approx(0.001)
+    u = m.start_theta(UnifiedCamera)
+    assert u["xi"] == pytest.approx(m.to_unified()[0]) and u["tilt_x"] == 0.0
+    assert u["k1"] == pytest.approx(0.01 * (1 - m.to_unified()[0] ** 2))
