@@ -88,6 +88,7 @@ class _Fitter:
         self._theta_index = {n: i for i, n in enumerate(self.family.theta_names)}
         self._theta0 = np.asarray(template.theta, dtype=float)
         self._cache: tuple[bytes, dict] | None = None
+        self._model: tuple[bytes, CameraModel] | None = None
         self._projected: tuple[bytes, NDArray] | None = None
 
     # ---- the optimiser's vector -> the family's model ----------------------------------------
@@ -143,11 +144,16 @@ class _Fitter:
         return M
 
     def model(self, x_i: NDArray) -> CameraModel:
-        """The family's model at the optimiser's vector, at the fit's size."""
+        """The family's model at the optimiser's vector, at the fit's size (the last one is kept: the
+        solver asks for it for the residuals, then the Jacobian, at the same vector)."""
+        key = np.asarray(x_i, dtype=float).tobytes()
+        if self._model is not None and self._model[0] == key:
+            return self._model[1]
         v = self.params(x_i)
         m = self.template.with_theta(self.theta_of(v))
         if self.family.extra_names:
             m = m.with_extras({n: v[n] for n in self.family.extra_names if n in v})
+        self._model = (key, m)
         return m
 
     # ---- residuals and Jacobian --------------------------------------------------------------
