@@ -62,7 +62,8 @@ def test_an_ideal_hyperbolic_camera_keeps_the_ideal_model_and_says_why_each_term
     assert refused and all("not kept" in r for r in refused), res.selection["reasons"]
     # the other families are not tried when the data give no reason to (xi far from 1, no distortion)
     assert any(r.startswith("paraboloid: not tried") for r in res.selection["reasons"])
-    assert any(r.startswith("unified: not tried") for r in res.selection["reasons"])
+    # the generic model is tried (it is cv2.omnidir's) and not chosen: the data do not contradict the mirror
+    assert any(r.startswith("unified + radial: not chosen") for r in res.selection["reasons"]), res.selection["reasons"]
     assert json.loads(json.dumps(res.selection, allow_nan=False)) == res.selection  # finite: a file can hold it
 
 
