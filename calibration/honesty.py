@@ -13,8 +13,11 @@ the family's physical numbers (and every number derived from them) to cover
   not try it),
 
 each range evaluated exactly at its ends (:func:`panocal.calibration.families.physical_range`, cut
-at the family's physical limits): the reported 1-sigma is a third of the widest distance from the
-value to the range's ends. A number whose range spans more than ±:data:`UNDETERMINED` of its
+at the family's physical limits; a richer candidate run to the family's limit counts, put at the
+limit): the reported 1-sigma is a third of the widest distance from the value to the range's ends.
+Every covariance is first scaled by :func:`predictive_scale`, the held-out over the fitted views'
+rms (at least 1): a model its views do not pin predicts held-out views worse than it fits the
+others, and its covariance alone is then too confident. A number whose range spans more than ±:data:`UNDETERMINED` of its
 value is reported as not determined, with the range and what would determine it (the family's
 ``degeneracy_note``).
 
@@ -29,6 +32,8 @@ import math
 from dataclasses import replace
 from typing import Callable
 
+import numpy as np
+
 from panocal.calibration.families import physical_range
 from panocal.calibration.result import CalibResult
 
@@ -38,14 +43,32 @@ __all__ = ["UNDETERMINED", "honest_result"]
 UNDETERMINED = 0.10
 
 
+def predictive_scale(cand) -> float:
+    """How many times worse than the fitted views the held-out views are predicted (at least 1): the
+    factor by which the covariance's 1-sigmas understate what the views leave open. A model the views
+    pin predicts held-out views about as well as it fits the others (the ratio is then 1.0 to 1.1);
+    a model of too few or too alike views does not, and its covariance, from the fitted views' scatter
+    alone, is too confident."""
+    rms, cv = cand.result.rms_px, cand.cv
+    if rms is None or cv is None or not (math.isfinite(rms) and rms > 0 and math.isfinite(cv)):
+        return 1.0
+    return max(1.0, float(cv) / float(rms))
+
+
 def _fit_numbers(cand) -> tuple[dict, list[str], object, float, bool] | None:
-    """(values, fitted names, covariance, size, absolute) of a candidate's fit, or None."""
+    """(values, fitted names, covariance scaled by the predictive scale, size, absolute) of a
+    candidate's fit, or None. Values beyond the family's physical limits (a hyperbola's xi at 1) are
+    put at the limits."""
     res, state = cand.result, cand.state
     if state is None or res.model is None or res.covariance is None:
         return None
     fitter = state.fitter
     values = dict(fitter.params(state.x[:fitter.n_i]))
-    return values, list(res.param_names), res.covariance, float(res.model.scale_length), not res.relative
+    for n, (lo, hi) in cand.family.physical_bounds.items():
+        if n in values:
+            values[n] = min(max(values[n], lo), hi)
+    cov = np.asarray(res.covariance, dtype=float) * predictive_scale(cand) ** 2
+    return values, list(res.param_names), cov, float(res.model.scale_length), not res.relative
 
 
 def _value_and_range(cand, name: str) -> tuple[float, tuple[float, float] | None] | None:
@@ -78,7 +101,8 @@ def _alternatives(chosen, tried: list, refit: Callable, min_gain: float, gain_of
             refit(chosen.options.with_terms(family.name, tuple(t for t in chosen.options.terms) + ("radial",)))
     out = []
     for c in tried:
-        if c is chosen or c.family is not family or c.status() != "ok" or not set(c.options.terms) > terms:
+        # an alternative run to the family's limit (a hyperbola's xi at 1) counts: the views allow that far
+        if c is chosen or c.family is not family or c.status() == "failed" or not set(c.options.terms) > terms:
             continue
         _, _, gain = gain_of(chosen, c)
         if gain is not None and gain >= -min_gain:
@@ -104,9 +128,16 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
     """
     result = chosen.result
     family, model = chosen.family, result.model
-    sigma = dict(result.sigma)
+    k = predictive_scale(chosen)
+    sigma = {n: float(v) * k for n, v in result.sigma.items()}
+    covariance = None if result.covariance is None else np.asarray(result.covariance, dtype=float) * k * k
     undetermined: dict[str, dict] = {}
     notes: list[str] = []
+    if k > 1.25:
+        notes.append(f"the held-out views are predicted {k:.1f} times worse than the fitted ones (held-out rms "
+                     f"{chosen.cv:.3f} px, rms {result.rms_px:.3f} px): the views do not pin the model, and its "
+                     "1-sigmas are scaled by that; more views, spread over the image, would")
+        reasons.append(f"{chosen.label}: 1-sigmas scaled by {k:.2f}, the held-out over the fitted views' rms")
     if family.claims_device and chosen.state is not None:
         alts = _alternatives(chosen, tried, refit, min_gain, gain_of)
         nums = _fit_numbers(chosen)
@@ -163,4 +194,5 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
         message = message.replace(model.summary(result.sigma), model.summary(sigma))
     if notes:
         message += "; " + "; ".join(notes)
-    return replace(result, sigma=sigma, undetermined=undetermined, ambiguous=tuple(ambiguous), message=message)
+    return replace(result, sigma=sigma, covariance=covariance, undetermined=undetermined, ambiguous=tuple(ambiguous),
+                   message=message)
