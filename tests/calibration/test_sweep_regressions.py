@@ -1,0 +1,102 @@
+"""Fixed-seed regressions of the failures ``bench/calibrate_sweep.py`` found (issue 23, item 3).
+
+Each is a camera of :func:`panocal.synth.random_cameras.draw_case` at the seed the sweep found it,
+taken at the corner level (the true corners of its views with the corner noise of a good detector),
+so that the model selection's behaviour on it is tested without the rendering and the detection;
+each test says what the sweep saw before the fix.
+"""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from panocal.calibration.result import Detection
+from panocal.calibration.select import select_model
+from panocal.synth.boards import board_points_px
+from panocal.synth.random_cameras import draw_case
+
+
+def _corners(case, noise=0.1, seed=0):
+    """Detections of the case's views: the true pixels of the corners seen, plus Gaussian noise."""
+    rng = np.random.default_rng(seed)
+    P = case.board.object_points()
+    out = []
+    for i, T in enumerate(case.poses):
+        q = board_points_px(case.model, P, T, case.width, case.height)
+        ok = np.isfinite(q).all(axis=1)
+        if ok.sum() < 6:
+            continue
+        out.append(Detection(file=f"view_{i:02d}", found=True, corners_px=q[ok] + rng.normal(scale=noise, size=(ok.sum(), 2)),
+                             ids=np.flatnonzero(ok), method="truth"))
+    return out
+
+
+def _omnidir_rms(case, dets):
+    """cv2.omnidir.calibrate's rms on the same corners (the sweep's OpenCV pipeline's fit)."""
+    P = case.board.object_points()
+    obj = [P[d.ids].reshape(-1, 1, 3).astype(np.float64) for d in dets]
+    img = [d.corners_px.reshape(-1, 1, 2).astype(np.float64) for d in dets]
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-8)
+    rms, *_ = cv2.omnidir.calibrate(obj, img, (case.width, case.height), None, None, None, 0, crit)
+    return float(rms)
+
+
+def _covered(res, name, truth):
+    value = {"f": lambda m: m.f, "b_over_a": lambda m: m.b / m.a}[name](res.model)
+    if abs(value / truth - 1) <= 0.01 or abs(value - truth) <= 3 * res.sigma[name]:
+        return True
+    rng = res.undetermined.get(name, {}).get("range")
+    return rng is not None and rng[0] <= truth <= rng[1]
+
+
+def test_2003_a_lens_off_the_focus_gets_the_generic_model_where_it_fits_better_than_the_mirror():
+    """Before: the hyperbola kept at rms 0.314 px where cv2.omnidir reached 0.128 px (the generic
+    model was not tried once the hyperbola refused radial distortion)."""
+    case = draw_case(2003, "full")
+    assert case.family == "hyperbolic-offset"
+    dets = _corners(case)
+    res = select_model(dets, case.board, (case.width, case.height))
+    assert res.ok, res.message
+    # on the same corners: within 0.5 % of cv2.omnidir's, which also fits a skew and fy apart from fx (two
+    # more parameters than panocal's square-pixel unified model; on its own corners panocal is lower)
+    assert res.rms_px <= 1.005 * _omnidir_rms(case, dets), (res.selection["chosen"], res.rms_px)
+    assert any(c["model"] == "unified" for c in res.selection["candidates"])
+
+
+def test_2055_few_views_give_sigmas_that_cover_the_truth():
+    """Before: f = 389.6 px for a true 312.5 px, 10 of its own sigmas (5 ChArUco views; held-out
+    views predicted at 1.08 px against 0.15 px fitted)."""
+    case = draw_case(2055, "full")
+    dets = _corners(case, noise=0.15)
+    res = select_model(dets, case.board, (case.width, case.height))
+    assert res.ok, res.message
+    if res.model.name == "hyperbolic":
+        assert _covered(res, "f", case.truth["f"]) and _covered(res, "b_over_a", case.truth["b_over_a"]), res.message
+    else:  # another family: it names the hyperbola as fitting alike, or claims no device
+        assert "hyperbolic" in res.ambiguous or not type(res.model).claims_device, res.message
+
+
+@pytest.mark.parametrize("seed", [2053, 2056, 2062, 2064, 2066])
+def test_a_claim_names_the_true_family_or_holds_for_its_numbers(seed):
+    """Before: 'false claim' (a device family other than the truth's, named alone): a generic
+    camera with xi < 1 is a hyperbola exactly (its numbers must then cover the truth's equivalent),
+    one with xi > 1 fits a fisheye lens, and a near-paraboloid a hyperbola."""
+    case = draw_case(seed, "full")
+    dets = _corners(case)
+    res = select_model(dets, case.board, (case.width, case.height))
+    assert res.ok, res.message
+    truth = case.truth
+    if not type(res.model).claims_device or case.family.startswith(res.model.name):
+        pass
+    elif case.family == "unified" and res.model.name == "hyperbolic" and truth["xi"] < 1:
+        # the generic camera is this hyperbola: f = gamma / sqrt(1 - xi^2), xi's b/a
+        from panocal.models.hyperbolic import hyperbolic_from_unified
+
+        a, b, f = hyperbolic_from_unified(truth["xi"], truth["gamma"])
+        assert _covered(res, "f", f) and _covered(res, "b_over_a", b / a), res.message
+    else:
+        names = {"unified": set(), "hyperbolic-offset": {"hyperbolic"}, "fisheye": {"kannala_brandt"}}
+        family = {case.family} | names.get(case.family, set())
+        assert res.ambiguous and family & set(res.ambiguous) or case.family == "unified", res.message
