@@ -383,7 +383,7 @@ def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCand
 def detect_board(image, board: Board, *, model=None, file: str = "", circle: MirrorCircle | None = None,
                  refine: bool = True, max_views: int = 6, tiling: bool = True,
                  corner_refine: str = "saddle", cache: DetectionCache | None = None,
-                 sb_views: int | None = None, raw_scale: int = 2) -> Detection:
+                 sb_views: int | None = None, raw_scale: int = 2, diagnose: bool = True) -> Detection:
     """Find a calibration board in one mirror image.
 
     The order is chosen for speed and robustness, the cheap detectors first:
@@ -442,6 +442,9 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         to 0.4 s each where it fails; None: every view the classic detector failed in). The
         re-detection with a fitted model, whose views the classic detector finds a board in when
         any does, uses 1.
+    diagnose : when the board is not found, say in the reason what is visible instead (the board
+        sizes and markers the detectors see in the raw image and the first views: up to 0.2 s).
+        The re-detection, whose failures keep the first pass's reason, does without.
     raw_scale : checkerboard, in an image of at least :data:`RAW_HALF_MIN_SIDE` px: the first look
         at the raw image at half resolution (2) or at full resolution (1). :func:`detect_all`
         chooses it from the board's squares in the first image (:func:`raw_scale_for`).
@@ -595,25 +598,28 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
     else:
         reason = f"no {what} {where}"
     seen = None
-    if is_cb:
+    if not diagnose:
+        pass
+    elif is_cb:
         # a larger board seen by the sector-based detector ended the search: no need to look again
+        # (in the raw image and the best view: 40-90 ms each, and the other views rarely show more)
         size = larger if larger is not None else _larger_size(
-            cache.memo("seen-size", lambda: _seen_checkerboard_size([g8])), _seen_checkerboard_size(shown))
+            cache.memo("seen-size", lambda: _seen_checkerboard_size([g8])), _seen_checkerboard_size(shown[:1]))
         if size is not None and sorted(size) != sorted(board.pattern_size):
             # a turned board swaps its sides: name the sides in the order the given board has them
             size = tuple(sorted(size, reverse=board.cols >= board.rows))
             seen = (f"a {size[0]}x{size[1]} checkerboard is visible, but the board given is "
                     f"{board.cols}x{board.rows} (inner corners)")
     else:
-        seen = _seen_markers([np.ascontiguousarray(g8[:, ::-1])] + shown, board)
+        seen = _seen_markers([np.ascontiguousarray(g8[:, ::-1])] + shown[:1], board)
         if seen is None:
-            size = _seen_checkerboard_size(shown) if shown else cache.memo("seen-size",
-                                                                            lambda: _seen_checkerboard_size([g8]))
+            size = _seen_checkerboard_size(shown[:1]) if shown else cache.memo("seen-size",
+                                                                                lambda: _seen_checkerboard_size([g8]))
             if size is not None:
                 size = tuple(sorted(size, reverse=True))
                 seen = (f"a {size[0]}x{size[1]} checkerboard (inner corners) without {board.dictionary} markers "
                         "is visible")
-    if seen is None and best is None:
+    if seen is None and best is None and diagnose:
         seen = "nothing board-like was seen"
     parts = [reason] + [x for x in (seen, note) if x]
     empty = best is None
