@@ -444,6 +444,15 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
                                and t in family.fit_terms) or tuple(base_terms)
             adds = [a for a in adds if a[0] not in base_terms]
         current = fit(base_settings.with_terms(family.name, base_terms), warm)
+        if current.unphysical and "radial" in family.fit_terms and "radial" not in base_terms:
+            # a shape run to its limit may be lens distortion the base cannot hold: the family with it, afresh
+            current.note = current.record()["note"]
+            child = fit(base_settings.with_terms(family.name, (*base_terms, "radial")), None)
+            reasons.append(f"{current.label}: unphysical ({current.note}); {child.label}: {child.status()}"
+                           + (" and the family goes on from it" if child.status() == "ok" else ""))
+            if child.status() == "ok":
+                child.note = "tried because the base ran to its limit"
+                current = child
         if current.status() != "ok":
             why = current.record()["note"] or current.status()
             reasons.append(f"{current.label}: {current.status()} ({why}); the {family.name} family is not used")
