@@ -20,8 +20,8 @@ The targets, each checked on every camera (``n/a`` where a measure cannot be tak
 every target when none fails):
 
 1. ``internal``: panocal's stderr has no "internal error" and no traceback;
-2. ``success``: panocal succeeds wherever OpenCV does (a finite omnidir RMS on >= 3 views; for a
-   fisheye omnidir's or cv2.fisheye's), and where it fails its reason is one line (the last stderr
+2. ``success``: panocal succeeds wherever OpenCV does (an omnidir RMS of at most 3 px on >= 3
+   views; for a fisheye omnidir's or cv2.fisheye's), and where it fails its reason is one line (the last stderr
    line starting with "panocal:");
 3. ``views``: panocal uses (c.json ``views[].used``) at least as many views as OpenCV (omnidir's
    ``idx``; for a fisheye the larger of omnidir's and cv2.fisheye's);
@@ -29,7 +29,7 @@ every target when none fails):
    cv2.fisheye's), each tool on its own corners;
 5. ``rays``: the chosen model's rays (``load_calibration(c.json).model.rays(q)[1]``) are within 1.2
    times the angular error of the best explicit family, the smallest error over the model
-   selection's candidates with status ok (each rebuilt from its ``model`` entry, a calibration
+   selection's candidates with status ok (each rebuilt from its ``fitted`` entry, a calibration
    file's model dict). The error is the median angle (mrad) to the true rays over a pixel grid
    (every min(w, h)/80 px) where the truth sees and the boards went (the union of each view's
    true corners' convex hulls; the target), and over the whole true image (a second figure,
@@ -37,10 +37,18 @@ every target when none fails):
 6. ``honest``: where the chosen family is the truth's (hyperbolic: f and b/a; paraboloid: gamma =
    magnification h; unified: xi and gamma; fisheye, kannala_brandt: fx and fy against f), each
    number is within 1 % of the truth, or within 3 of its reported sigma, or reported as not
-   determined (``metadata.undetermined[name]``) with a range that holds the truth; where the
-   family differs, the generic ``unified`` model (which claims no mirror) or a file that names the
-   truth's family in ``metadata.ambiguous_families`` passes, anything else is a false claim;
-7. ``time``: panocal's command takes at most 1.5 times OpenCV's.
+   determined (``metadata.undetermined[name]``) with a range that holds the truth. Where the
+   family differs but both are central cameras of the unified model (hyperbolic, paraboloid,
+   unified: a unified camera of xi < 1 is a hyperbolic mirror, one of xi = 1 a paraboloid), the
+   same test on the claim's unified (xi, gamma) against the truth's (:func:`claimed_unified`).
+   A file that names the truth's family in ``metadata.ambiguous_families`` passes (its numbers
+   are said to hold only for the family chosen); a Kannala-Brandt lens for a unified camera of
+   xi > 1 (a lens, not a mirror) is judged by fx against gamma / (1 + xi), its focal length on the
+   axis; the generic ``unified`` model passes for a fisheye or an offset lens; anything else is a
+   false claim;
+7. ``time``: panocal's command takes at most 1.5 times OpenCV's, where both calibrate (``n/a``
+   where either fails: the time of a failure is no time to match; the panocal time of those
+   cameras is printed as its own worst case).
 
 Printed: one line per camera, then per target the worst camera with its parameters and panocal
 against OpenCV, the count of cameras meeting every target, and last the headline
@@ -80,6 +88,8 @@ TARGETS = ("internal", "success", "views", "rms", "rays", "honest", "time")
 MODEL_OF_FAMILY = {"hyperbolic": "hyperbolic", "hyperbolic-offset": "hyperbolic", "paraboloid": "paraboloid",
                    "unified": "unified", "fisheye": "kannala_brandt"}
 RAY_FACTOR, TIME_FACTOR, HONEST_REL, HONEST_SIGMAS = 1.2, 1.5, 0.01, 3.0
+#: OpenCV's calibration counts as a success only up to this RMS (px)
+OPENCV_SANE_RMS_PX = 3.0
 TIMEOUT_S = 1800
 
 
@@ -374,36 +384,100 @@ def physical_values(cal: dict) -> dict[str, tuple[float, float]]:
     return {}
 
 
+def _unified_of_hyperbola(f: float, r: float) -> tuple[float, float]:
+    """(xi, gamma) of Mei's unified model for a hyperbolic mirror of b/a = ``r`` seen by a pinhole
+    of focal length ``f`` px at its second focus (docs/maths.md §2; a = 1, b = r)."""
+    c2 = 1.0 + 2.0 * r * r
+    return 2.0 * r * math.sqrt(1.0 + r * r) / c2, f / c2
+
+
+def claimed_unified(cal: dict) -> dict[str, tuple[float, float, tuple | None]]:
+    """The unified model's (xi, gamma) a central mirror claim amounts to, name -> (value, 1-sigma,
+    (lo, hi) range where the file says it is not determined, else None): the same camera in the
+    other family's terms, so that a hyperbola claimed for a unified camera of xi < 1 (which is one),
+    or a paraboloid for one of xi = 1, is judged by its numbers. Empty for a claim with no unified
+    equivalent (a fisheye lens)."""
+    phys = physical_values(cal)
+    und = (cal.get("metadata") or {}).get("undetermined") or {}
+    rng = lambda n: tuple(und[n]["range"]) if (und.get(n) or {}).get("range") else None  # noqa: E731
+    name = cal.get("model")
+    if name == "unified":
+        return {n: (v, sd, rng(n)) for n, (v, sd) in phys.items()}
+    if name == "paraboloid":
+        g, sg = phys["gamma"]
+        return {"xi": (1.0, 0.0, None), "gamma": (g, sg, rng("gamma"))}
+    if name == "hyperbolic":
+        (f, sf), (r, sr) = phys["f"], phys["b_over_a"]
+        xi, gamma = _unified_of_hyperbola(f, r)
+        sf = sf if math.isfinite(sf) else 0.0
+        sr = sr if math.isfinite(sr) else 0.0
+        dr = max(1e-6 * r, 1e-9)
+        dxi = (_unified_of_hyperbola(f, r + dr)[0] - xi) / dr
+        dg_r = (_unified_of_hyperbola(f, r + dr)[1] - gamma) / dr
+        r_rng, f_rng = rng("b_over_a"), rng("f")
+        xi_rng = tuple(sorted(_unified_of_hyperbola(f, x)[0] for x in r_rng)) if r_rng else None
+        g_rng = None
+        if r_rng or f_rng:
+            fs, rs = f_rng or (f, f), r_rng or (r, r)
+            gs = [_unified_of_hyperbola(a, b)[1] for a in fs for b in rs]
+            g_rng = (min(gs), max(gs))
+        return {"xi": (xi, abs(dxi) * sr, xi_rng),
+                "gamma": (gamma, math.hypot(gamma / f * sf, dg_r * sr), g_rng)}
+    return {}
+
+
+def _judged(value: float, sd: float, true: float, rng: tuple | None) -> dict:
+    err = value - true
+    rel = abs(err) / abs(true)
+    z = abs(err) / sd if sd > 0 and math.isfinite(sd) else math.inf
+    in_range = bool(rng and rng[0] <= true <= rng[1])
+    return {"value": value, "truth": true, "sigma": sd, "rel": rel, "z": z, "undetermined": rng is not None,
+            "range": rng, "in_range": in_range, "score": 0.0 if in_range else min(rel / HONEST_REL, z / HONEST_SIGMAS)}
+
+
 def honesty(cam: Camera, cal: dict) -> dict:
     """Target 6 on one calibration file: ``ok``, a score (1 at the edge of what passes, the worst
-    parameter's), and what was compared."""
+    parameter's), and what was compared.
+
+    The chosen family's physical numbers against the truth's; where the family differs from the
+    camera's but both are central cameras of the unified model (a hyperbola, a paraboloid, the
+    unified model itself), the claim's unified (xi, gamma) against the truth's (a unified camera of
+    xi < 1 *is* a hyperbolic mirror, one of xi = 1 a paraboloid). A lens offset from the focus is
+    no central camera: only the hyperbola, which models it, is judged by its numbers there. A claim
+    with no such equivalent (a mirror for a fisheye lens, a lens for a mirror) passes only where the
+    output names the camera's family as one the images cannot tell apart from it."""
     chosen = cal.get("model")
     truth_model = MODEL_OF_FAMILY[cam.family]
     meta = cal.get("metadata") or {}
-    if chosen != truth_model:
-        ambiguous = meta.get("ambiguous_families") or []
-        named = truth_model in ambiguous or cam.family in ambiguous
-        ok = chosen == "unified" or named
-        why = ("generic unified model (no mirror claimed)" if chosen == "unified" else
-               f"ambiguity named: {ambiguous}" if named else f"false claim: {chosen} for a {cam.family} camera")
-        return {"ok": ok, "score": 0.0 if ok else math.inf, "why": why, "params": {}}
-    undetermined = meta.get("undetermined") or {}
-    params, score = {}, 0.0
-    for name, (value, sd) in physical_values(cal).items():
-        true = cam.truth["f"] if name in ("fx", "fy") else cam.truth[name]
-        err = value - true
-        rel = abs(err) / abs(true)
-        z = abs(err) / sd if sd > 0 and math.isfinite(sd) else math.inf
-        und = undetermined.get(name) or undetermined.get({"fx": "f", "fy": "f"}.get(name, name))
-        in_range = bool(und and und.get("range") and und["range"][0] <= true <= und["range"][1])
-        s = 0.0 if in_range else min(rel / HONEST_REL, z / HONEST_SIGMAS)
-        params[name] = {"value": value, "truth": true, "sigma": sd, "rel": rel, "z": z, "undetermined": bool(und),
-                        "in_range": in_range, "score": s}
-        score = max(score, s)
+    ambiguous = meta.get("ambiguous_families") or []
+    params: dict[str, dict] = {}
+    if chosen == truth_model:
+        undetermined = meta.get("undetermined") or {}
+        for name, (value, sd) in physical_values(cal).items():
+            true = cam.truth["f"] if name in ("fx", "fy") else cam.truth[name]
+            und = undetermined.get(name) or undetermined.get({"fx": "f", "fy": "f"}.get(name, name)) or {}
+            params[name] = _judged(value, sd, true, tuple(und["range"]) if und.get("range") else None)
+    elif truth_model in ambiguous or cam.family in ambiguous:
+        return {"ok": True, "score": 0.0, "why": f"ambiguity named: {ambiguous}", "params": {}}
+    elif chosen == "kannala_brandt" and cam.family == "unified" and cam.truth["xi"] > 1:
+        # a unified camera of xi > 1 is a lens, no mirror: on the axis r = gamma theta / (1 + xi)
+        true = cam.truth["gamma"] / (1.0 + cam.truth["xi"])
+        for name, (value, sd) in physical_values(cal).items():
+            params[f"{name} (vs gamma / (1 + xi))"] = _judged(value, sd, true, None)
+    else:
+        central = cam.family in ("hyperbolic", "paraboloid", "unified")
+        claimed = claimed_unified(cal) if central else {}
+        if not claimed:
+            ok = chosen == "unified" and cam.family in ("fisheye", "hyperbolic-offset")
+            why = "generic unified model (no mirror claimed)" if ok else f"false claim: {chosen} for a {cam.family} camera"
+            return {"ok": ok, "score": 0.0 if ok else math.inf, "why": why, "params": {}}
+        for name, (value, sd, rng) in claimed.items():
+            params[f"{name} ({chosen} as unified)"] = _judged(value, sd, cam.truth[name], rng)
+    score = max((p["score"] for p in params.values()), default=0.0)
+
     def said(n, p):
-        und = undetermined.get(n) or {}
-        rng = (f"; not determined, {und['range'][0]:.4g} to {und['range'][1]:.4g}: "
-               f"{'holds' if p['in_range'] else 'misses'} the truth") if und.get("range") else ""
+        rng = (f"; not determined, {p['range'][0]:.4g} to {p['range'][1]:.4g}: "
+               f"{'holds' if p['in_range'] else 'misses'} the truth") if p["range"] else ""
         return f"{n} {p['value']:.6g} vs {p['truth']:.6g} ({100 * p['rel']:.2f} %, {p['z']:.1f} sigma{rng})"
 
     why = ", ".join(said(n, p) for n, p in sorted(params.items(), key=lambda kv: -kv[1]["score"])) or "no numbers"
@@ -421,6 +495,10 @@ def measure(cam: Camera, pc: dict, cv: dict) -> dict:
     None for n/a), the numbers compared and a badness ``value`` (larger is worse) for the tables."""
     m = {}
     om, fe = cv.get("omnidir", {}), cv.get("fisheye", {})
+    # a calibration whose RMS is above OPENCV_SANE_RMS_PX fitted nothing (omnidir's 355 px, sweep
+    # camera 2071): no success to be matched
+    om, fe = ({**r, "ok": bool(r.get("ok")) and float(r.get("rms", math.inf)) <= OPENCV_SANE_RMS_PX}
+              for r in (om, fe))
     cv_ok = bool(om.get("ok") or fe.get("ok"))
     m["internal"] = {"ok": not pc["crashed"], "value": float(pc["crashed"])}
     reason = bool(pc["error"])
@@ -444,7 +522,9 @@ def measure(cam: Camera, pc: dict, cv: dict) -> dict:
     if cal:
         m["honest"]["value"] = m["honest"].pop("score")
     ratio = pc["wall"] / cv["wall"]
-    m["time"] = {"ok": ratio <= TIME_FACTOR, "value": ratio, "pc": pc["wall"], "cv": cv["wall"]}
+    # the same job only where both calibrate: OpenCV's failure in 0.3 s is no time to match
+    m["time"] = {"ok": ratio <= TIME_FACTOR if (cv_ok and pc["ok"]) else None, "value": ratio, "pc": pc["wall"],
+                 "cv": cv["wall"]}
     return m
 
 
@@ -462,14 +542,15 @@ def _rays(cam: Camera, cal: dict | None, pc: dict, cv: dict) -> dict:
         if not isinstance(model, str):
             out[f"cv_{name}"] = ray_errors(model, cam.model, cam.size, region)
     cands = ((cal.get("metadata") or {}).get("model_selection") or {}).get("candidates") or []
-    fitted = [c for c in cands if c.get("status") == "ok" and isinstance(c.get("model"), dict)]
+    fitted = [c for c in cands if c.get("status") == "ok" and isinstance(c.get("fitted") or c.get("model"), dict)]
     if not fitted:
         return out | {"ok": None, "value": 0.0,
                       "why": "n/a: the model selection's candidates carry no fitted model"}
     errs = []
     for c in fitted:
         try:
-            errs.append((ray_errors(_model_of(c["model"]), cam.model, cam.size, region), c.get("label", "")))
+            errs.append((ray_errors(_model_of(c.get("fitted") or c["model"]), cam.model, cam.size, region),
+                         c.get("label", "")))
         except Exception as exc:  # a candidate's model that does not load: said, not hidden
             out.setdefault("candidate_errors", []).append(f"{c.get('label')}: {exc}"[:160])
     if not errs:
@@ -590,6 +671,11 @@ def report(records: list[dict]) -> list[str]:
             worst[t] = f"{v:+.0f} views (seed {r['seed']})" if v > 0 else "none fewer"
         else:
             worst[t] = f"{'' if t == 'honest' else 'x'}{_f(v, 2)} (seed {r['seed']})"
+    alone = [r for r in records if r["measures"]["time"]["ok"] is None]
+    if alone:
+        r = max(alone, key=lambda r: r["measures"]["time"]["pc"])
+        lines.append(f"  time where OpenCV or panocal fails ({len(alone)} cameras, no target): slowest panocal "
+                     f"{_f(r['measures']['time']['pc'], 1)} s, seed {r['seed']}: {_params(r)}")
     meets = sum(r["meets"] for r in records)
     lines.append(f"\ncameras meeting every target: {meets} of {len(records)}")
     lines.append(f"headline: {meets} of {len(records)} cameras meet every target; worst: "

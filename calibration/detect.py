@@ -317,6 +317,14 @@ def _kept_corners(g8: NDArray, q: NDArray, ids: NDArray, board: Checkerboard, mo
                      reason=f"{len(ids) - len(got_ids)} corner(s) dropped: not confirmed as a saddle point")
 
 
+#: ChArUco: most perspective views per image searched for the board's whole chessboard (where its
+#: markers are too small to decode; 0.3 to 10 s a view where it fails). On the sweep's ChArUco
+#: cameras the first view or its widened retry gave every chessboard found in a view.
+WHOLE_GRID_VIEWS = 2
+#: The largest width (px) of a cluster's view searched for the whole chessboard.
+WHOLE_GRID_MAX_WIDTH = 1000
+
+
 def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCandidate], *, corner_refine: str,
                    widen: bool, best: Detection | None, file: str, shown: list[NDArray],
                    raw_markers: tuple[NDArray, NDArray] | None, whole_grid: bool):
@@ -333,6 +341,7 @@ def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCand
     min_corners = _charuco_min_corners(board)
     h, w = g8.shape
     tried = 0
+    n_whole = 0  # views searched for the whole chessboard
     queue = [(c, widen and c.n_points > 0 and i < 3) for i, c in enumerate(cands)]
     while queue:
         cand, can_widen = queue.pop(0)
@@ -355,11 +364,21 @@ def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCand
         # the markers decoded give too few corners (too small to read): the board's whole
         # chessboard, unless what the view shows of it already reaches the rim
         cut = len(ids) >= 3 and _reaches_rim(q, ids, board, model)
-        if not (best is not None and best.found) and whole_grid and not cut:
-            cc = _find_charuco_chessboard(view, board, refine=corner_refine != "none")
+        if not (best is not None and best.found) and whole_grid and not cut and n_whole < WHOLE_GRID_VIEWS:
+            n_whole += 1
+            # a cluster's view at most WHOLE_GRID_MAX_WIDTH px wide (squares of 20 px and more, where
+            # the sector-based detector is 2-4 times as fast as at 1400 px; at 2/3 of a 640 px view it
+            # took a grid of marker corners for the board), a widened view (whose squares are
+            # smaller) as it is
+            scale = 1.0 if cand.dirs is None else min(1.0, WHOLE_GRID_MAX_WIDTH / cand.width)
+            Uw = _view_unwarper(model, cand.scaled(scale), (w, h)) if scale < 1 else U
+            cc = _find_charuco_chessboard(Uw(g8) if Uw is not U else view, board, classic=False)
+            if cc is None and n_whole == 1:  # the classic detector finds a few more, at full resolution
+                Uw = U
+                cc = _find_charuco_chessboard(view, board, sb=False, refine=corner_refine != "none")
             if cc is not None:
                 cc, _ = _orient_checkerboard(cc, _charuco_grid(board), parity=+1)
-                q = _pixel_from_view(U, cc)
+                q = _pixel_from_view(Uw, cc)
                 if np.isfinite(q).all():
                     marks = (_pixel_from_view(U, vmarks[0]) if len(vmarks[1]) else vmarks[0], vmarks[1])
                     if raw_markers is not None and len(raw_markers[1]):

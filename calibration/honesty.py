@@ -41,6 +41,9 @@ __all__ = ["UNDETERMINED", "honest_result"]
 
 #: a number whose 3-sigma range spans more than ±10 % of its value is "not determined"
 UNDETERMINED = 0.10
+#: A number a family fixes (a paraboloid's xi = 1) counts as assumed, not seen, where another family
+#: fits the views alike with it this far off (relative)
+FIXED_TOLERANCE = 0.01
 
 
 def predictive_scale(cand) -> float:
@@ -138,7 +141,7 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                      f"{chosen.cv:.3f} px, rms {result.rms_px:.3f} px): the views do not pin the model, and its "
                      "1-sigmas are scaled by that; more views, spread over the image, would")
         reasons.append(f"{chosen.label}: 1-sigmas scaled by {k:.2f}, the held-out over the fitted views' rms")
-    if family.claims_device and chosen.state is not None:
+    if family.physical_names and chosen.state is not None:
         alts = _alternatives(chosen, tried, refit, min_gain, gain_of)
         nums = _fit_numbers(chosen)
         derived = model.derived_numbers(nums[0], nums[3], nums[4]) if nums is not None else {}
@@ -181,10 +184,25 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
             if any(n in u and abs(u[n] - v) < 1e-3 for n, v in family.fixed_theta.items()):
                 ambiguous.append(fam.name)
                 limits.append(f"{fam.phrase}, whose best fit ran to the limit where it is {family.phrase}")
+        assumed = set()  # families that fit the number the chosen one fixes elsewhere
+        for w in winners:  # a family that fixes a number (a paraboloid's xi = 1) against one that fits it
+            # alike far from there (the generic model's xi = 1.4, or 0.9 for a hyperbola): the value assumed
+            if w is chosen or w.family is family or w.family.name in ambiguous or w.status() != "ok" or \
+                    w.result.model is None or not family.fixed_theta:
+                continue
+            u = w.result.model.unified_theta() or {}
+            off = [n for n, v in family.fixed_theta.items()
+                   if n in u and n not in w.family.fixed_theta and abs(u[n] - v) > FIXED_TOLERANCE * abs(v)]
+            _, _, gain = gain_of(chosen, w)
+            if off and gain is not None and gain >= -min_gain:
+                ambiguous.append(w.family.name)
+                assumed.add(w.family.name)
+                limits.append(f"{w.family.phrase} ({w.label}, held-out rms {w.cv:.3f} px) with "
+                              + ", ".join(f"{n} = {u[n]:.3f}" for n in off))
         if ambiguous:
             ambiguous.insert(0, family.name)
             others = "; ".join([f"{w.family.phrase} ({w.label}, held-out rms {w.cv:.3f} px)" for w in winners
-                                if w.family.name in ambiguous[1:]] + limits)
+                                if w.family.name in ambiguous[1:] and w.family.name not in assumed] + limits)
             notes.append(f"the images cannot tell {family.phrase} from {others}: they fit alike, so the numbers "
                          f"above hold only if the camera is {family.phrase}")
             reasons.append(f"ambiguous: {', '.join(ambiguous)} predict the held-out views alike (within "

@@ -374,6 +374,10 @@ class UnifiedCamera(UnifiedPlaneCamera, CameraModel):
     base_theta: ClassVar[tuple[str, ...]] = ("xi", "gamma", "cx", "cy")
     fit_terms: ClassVar[dict[str, tuple[str, ...]]] = {"radial": ("k1", "k2"), "tangential": ("p1", "p2")}
     base_terms: ClassVar[tuple[str, ...]] = ("radial",)
+    #: no device's numbers, but the model's own shape and focal length, honest as a device's are
+    physical_names: ClassVar[tuple[str, ...]] = ("xi", "gamma")
+    degeneracy_note: ClassVar[str] = ("the unified model's xi and its radial distortion change these images alike; "
+                                      "views nearer the rim would determine them")
     theta_bounds: ClassVar[dict[str, tuple[float, float]]] = {"xi": (1e-3, 5.0), "gamma": (1e-3, math.inf)}
     #: xi > 10 is no camera: its view would be a cap of less than 6 degrees
     file_ranges: ClassVar[dict[str, tuple[float, float, bool]]] = {
