@@ -542,15 +542,15 @@ def _charuco_grid(board: CharucoBoard) -> Checkerboard:
     return Checkerboard(board.squares_x - 1, board.squares_y - 1, board.square)
 
 
-def _find_charuco_chessboard(img8: NDArray, board: CharucoBoard, *, classic: bool = True, sb: bool = True,
+def _find_charuco_chessboard(img8: NDArray, board: CharucoBoard, *, classic: bool = True, sb: int = 2,
                              refine: bool = True) -> NDArray | None:
     """All (squares_x-1)(squares_y-1) chessboard corners of a ChArUco board, in OpenCV's
     checkerboard order (rows of ``squares_x - 1``), found without its markers, or None: the
-    sector-based detector with each of :data:`_CHARUCO_SB_FLAGS` (``sb``), then the classic one
+    sector-based detector with the first ``sb`` of :data:`_CHARUCO_SB_FLAGS`, then the classic one
     (``classic``)."""
     grid = _charuco_grid(board)
     n = grid.cols * grid.rows
-    for flags in _CHARUCO_SB_FLAGS if sb else ():
+    for flags in _CHARUCO_SB_FLAGS[:sb]:
         # CALIB_CB_LARGER: a grid larger than the board's (a phantom row of X-like junctions
         # between the edge markers and the margin) means the corners cannot be trusted
         cv2.setRNGSeed(0)  # the SB detector samples with OpenCV's global RNG: same image, same result

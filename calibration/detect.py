@@ -372,10 +372,13 @@ def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCand
             # smaller) as it is
             scale = 1.0 if cand.dirs is None else min(1.0, WHOLE_GRID_MAX_WIDTH / cand.width)
             Uw = _view_unwarper(model, cand.scaled(scale), (w, h)) if scale < 1 else U
-            cc = _find_charuco_chessboard(Uw(g8) if Uw is not U else view, board, classic=False)
+            # the second view (the first widened) with the first flags only: where the second
+            # found the chessboard, the first flags did
+            cc = _find_charuco_chessboard(Uw(g8) if Uw is not U else view, board, classic=False,
+                                          sb=2 if n_whole == 1 else 1)
             if cc is None and n_whole == 1:  # the classic detector finds a few more, at full resolution
                 Uw = U
-                cc = _find_charuco_chessboard(view, board, sb=False, refine=corner_refine != "none")
+                cc = _find_charuco_chessboard(view, board, sb=0, refine=corner_refine != "none")
             if cc is not None:
                 cc, _ = _orient_checkerboard(cc, _charuco_grid(board), parity=+1)
                 q = _pixel_from_view(Uw, cc)
