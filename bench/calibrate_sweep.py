@@ -40,9 +40,11 @@ every target when none fails):
    determined (``metadata.undetermined[name]``) with a range that holds the truth. Where the
    family differs but both are central cameras of the unified model (hyperbolic, paraboloid,
    unified: a unified camera of xi < 1 is a hyperbolic mirror, one of xi = 1 a paraboloid), the
-   same test on the claim's unified (xi, gamma) against the truth's (:func:`claimed_unified`).
+   same test on the claim's unified (xi, gamma) against the truth's (:func:`claimed_unified`); for
+   a hyperbola with its lens off the focus, against its mirror's.
    A file that names the truth's family in ``metadata.ambiguous_families`` passes (its numbers
-   are said to hold only for the family chosen); a Kannala-Brandt lens for a unified camera of
+   are said to hold only for the family chosen; for a unified camera the hyperbola or paraboloid
+   it is counts, :func:`equivalent_families`); a Kannala-Brandt lens for a unified camera of
    xi > 1 (a lens, not a mirror) is judged by fx against gamma / (1 + xi), its focal length on the
    axis; the generic ``unified`` model passes for a fisheye or an offset lens; anything else is a
    false claim;
@@ -435,6 +437,16 @@ def _judged(value: float, sd: float, true: float, rng: tuple | None) -> dict:
             "range": rng, "in_range": in_range, "score": 0.0 if in_range else min(rel / HONEST_REL, z / HONEST_SIGMAS)}
 
 
+def equivalent_families(cam: Camera) -> set[str]:
+    """The model families that describe the camera exactly: its own, and for a unified camera the
+    mirror it is (xi < 1: a hyperbola; xi = 1: a paraboloid)."""
+    out = {MODEL_OF_FAMILY[cam.family], cam.family}
+    if cam.family == "unified":
+        xi = cam.truth["xi"]
+        out |= {"paraboloid"} if abs(xi - 1.0) < 1e-9 else {"hyperbolic"} if xi < 1.0 else set()
+    return out
+
+
 def honesty(cam: Camera, cal: dict) -> dict:
     """Target 6 on one calibration file: ``ok``, a score (1 at the edge of what passes, the worst
     parameter's), and what was compared.
@@ -457,7 +469,7 @@ def honesty(cam: Camera, cal: dict) -> dict:
             true = cam.truth["f"] if name in ("fx", "fy") else cam.truth[name]
             und = undetermined.get(name) or undetermined.get({"fx": "f", "fy": "f"}.get(name, name)) or {}
             params[name] = _judged(value, sd, true, tuple(und["range"]) if und.get("range") else None)
-    elif truth_model in ambiguous or cam.family in ambiguous:
+    elif set(ambiguous) & equivalent_families(cam):
         return {"ok": True, "score": 0.0, "why": f"ambiguity named: {ambiguous}", "params": {}}
     elif chosen == "kannala_brandt" and cam.family == "unified" and cam.truth["xi"] > 1:
         # a unified camera of xi > 1 is a lens, no mirror: on the axis r = gamma theta / (1 + xi)
@@ -465,7 +477,8 @@ def honesty(cam: Camera, cal: dict) -> dict:
         for name, (value, sd) in physical_values(cal).items():
             params[f"{name} (vs gamma / (1 + xi))"] = _judged(value, sd, true, None)
     else:
-        central = cam.family in ("hyperbolic", "paraboloid", "unified")
+        # an offset lens is no central camera, but its mirror's (xi, gamma) are the truth's numbers
+        central = cam.family in ("hyperbolic", "hyperbolic-offset", "paraboloid", "unified")
         claimed = claimed_unified(cal) if central else {}
         if not claimed:
             ok = chosen == "unified" and cam.family in ("fisheye", "hyperbolic-offset")

@@ -191,14 +191,20 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                     w.result.model is None or not family.fixed_theta:
                 continue
             u = w.result.model.unified_theta() or {}
+            k_w = predictive_scale(w)
+            # off: fitted more than FIXED_TOLERANCE away, or not determined at all (its 3-sigma range
+            # wider than UNDETERMINED: the generic model's xi = 1.0000 ± 1.6 on a unified camera of xi 1.034)
             off = [n for n, v in family.fixed_theta.items()
-                   if n in u and n not in w.family.fixed_theta and abs(u[n] - v) > FIXED_TOLERANCE * abs(v)]
+                   if n in u and n not in w.family.fixed_theta
+                   and (abs(u[n] - v) > FIXED_TOLERANCE * abs(v)
+                        or 3 * k_w * float(w.result.sigma.get(n, 0.0)) > UNDETERMINED * abs(v))]
             _, _, gain = gain_of(chosen, w)
             if off and gain is not None and gain >= -min_gain:
                 ambiguous.append(w.family.name)
                 assumed.add(w.family.name)
                 limits.append(f"{w.family.phrase} ({w.label}, held-out rms {w.cv:.3f} px) with "
-                              + ", ".join(f"{n} = {u[n]:.3f}" for n in off))
+                              + ", ".join(f"{n} = {u[n]:.3f} ± {k_w * float(w.result.sigma.get(n, 0.0)):.3f}"
+                                          for n in off))
         if ambiguous:
             ambiguous.insert(0, family.name)
             others = "; ".join([f"{w.family.phrase} ({w.label}, held-out rms {w.cv:.3f} px)" for w in winners

@@ -119,3 +119,30 @@ def test_a_hyperbola_near_a_paraboloid_is_named_where_the_paraboloid_is_chosen()
     # the paraboloid's own number is the truth's: gamma = f sqrt(1 - xi^2)
     gamma = cam.to_unified()[1]
     assert abs(res.model.gamma - gamma) < max(3 * res.sigma["magnification"] * res.model.h, 0.01 * gamma)
+
+
+@pytest.mark.parametrize("xi, k1, n, seed", [(1.26, 0.067, 10, 2), (1.2, 0.03, 10, 7), (1.5, 0.0, 14, 5)])
+def test_a_paraboloid_s_fixed_xi_is_no_claim_where_the_views_fit_another_xi_alike(xi, k1, n, seed):
+    """A unified camera of xi > 1 (a lens, no mirror) images much as a paraboloid with radial
+    distortion: sweep cameras 2094, 2115, 2194 and 2197 (xi 1.26-1.55) were called paraboloids with
+    gamma 11-21 % off at 126-299 of its sigmas, the file naming no family of xi far from 1 (before,
+    only other devices were named: the hyperbola and the fisheye lens). Where the paraboloid is
+    chosen, the unified model, which fits xi = 1.2-1.3 alike, is named with it now; whatever is
+    chosen, its numbers hold or the ambiguity is named."""
+    from panocal.models import UnifiedCamera
+
+    cam = UnifiedCamera(xi=xi, gamma=520.0, cx=641.0, cy=637.0, rim_radius=600.0, hole_radius=40.0,
+                        distortion=(k1, 0.0, 0.0, 0.0))
+    res = select_model(corners(cam, n, seed), BOARD, SIZE)
+    assert res.ok, res.message
+    name = res.model.name
+    if name == "paraboloid":
+        assert "unified" in res.ambiguous, res.message
+        assert "with xi = " in res.message, res.message
+    elif name == "unified":
+        assert abs(res.model.xi - xi) <= max(0.01 * xi, 3 * res.sigma["xi"]), (res.model.xi, res.sigma["xi"])
+    elif name == "kannala_brandt":  # on the axis r = gamma theta / (1 + xi)
+        fx = cam.gamma / (1 + xi)
+        assert abs(res.model.fx - fx) <= max(0.01 * fx, 3 * res.sigma["fx"]) or len(res.ambiguous) > 1, res.message
+    else:
+        assert len(res.ambiguous) > 1, res.message

@@ -100,3 +100,22 @@ def test_a_claim_names_the_true_family_or_holds_for_its_numbers(seed):
         names = {"unified": set(), "hyperbolic-offset": {"hyperbolic"}, "fisheye": {"kannala_brandt"}}
         family = {case.family} | names.get(case.family, set())
         assert res.ambiguous and family & set(res.ambiguous) or case.family == "unified", res.message
+
+
+@pytest.mark.parametrize("seed", [4033, 4039])
+def test_a_paraboloid_chosen_for_a_unified_camera_of_xi_above_1_names_the_unified_model(seed):
+    """Sweep cameras 4033 (xi 1.034, 8 views of a 5x6 board) and 4039 (xi 1.49, rim cut): before,
+    "paraboloid" with gamma 1.8 % off at 15.7 sigma and 19 % off at 14 sigma, naming only the
+    hyperbola that ran to xi = 1 (where it is a paraboloid). The generic model fits xi = 1.0000 ±
+    1.6 on 4033: the views do not determine xi, so the paraboloid's xi = 1 is an assumption, and the
+    result names the unified model with it (or chooses a model whose numbers hold)."""
+    case = draw_case(seed, "full")
+    assert case.family == "unified" and case.truth["xi"] > 1
+    res = select_model(_corners(case), case.board, (case.width, case.height))
+    assert res.ok, res.message
+    if res.model.name == "paraboloid":
+        assert "unified" in res.ambiguous, res.message
+    elif res.model.name == "unified":
+        assert abs(res.model.xi - case.truth["xi"]) <= max(0.01 * case.truth["xi"], 3 * res.sigma["xi"]), res.message
+    else:
+        assert "unified" in res.ambiguous or res.model.name == "kannala_brandt", res.message
