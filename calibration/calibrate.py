@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from panocal.calibration.boards import Board, Checkerboard
 from panocal.calibration.coverage import coverage
-from panocal.calibration.duplicates import duplicate_threshold_px, find_duplicates, identical_images
+from panocal.calibration.duplicates import REPEAT_FRACTION, duplicate_threshold_px, find_duplicates, identical_images
 from panocal.calibration.detect import DetectionCache, detect_all, detection_jobs, estimate_mirror_circle, rough_model
 from panocal.calibration.fit import FitOptions, MirrorPrior, fit_calibration
 from panocal.calibration.result import CalibResult, Detection
@@ -147,7 +147,7 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
         first[n] if n in first else Detection(file=n, found=False, reason=f"duplicate of {same[n]} (identical image)")
         for n in names]
     n_corners = len(board.object_points()) if isinstance(board, Checkerboard) else None
-    dup_px = duplicate_threshold_px(size, duplicate_px)
+    dup_px = duplicate_threshold_px(size, duplicate_px, fraction=REPEAT_FRACTION)
     dropped = set(same)
 
     def drop_near_duplicates() -> None:

@@ -6,7 +6,9 @@ share (:func:`corner_distance`, at least ``min_common`` of them) is at most a th
 repeated view adds no information, but a least-squares fit counts it as if it did: 100 copies of
 12 board images gave f +-0.42 px against +-0.69 px for the 12 alone. So :func:`find_duplicates`
 keeps the first view of each group (in input order) and names, for every other, the view it
-repeats; the wizard (:mod:`panocal.wizard.session`) refuses a new view by the same rule.
+repeats. The wizard (:mod:`panocal.wizard.session`) refuses a new view by that rule at 2 % (a view
+so near another adds little: the crew is asked for another pose); ``calibrate`` drops only repeats
+of the same pose, at :data:`REPEAT_FRACTION` (0.25 %): a near view is still a view.
 
 Identical images are found before any detection, by a hash of their pixels (:func:`identical_images`).
 
@@ -25,21 +27,31 @@ from numpy.typing import ArrayLike, NDArray
 from panocal.calibration.result import Detection
 from panocal.errors import check_shape
 
-__all__ = ["DUPLICATE_FRACTION", "duplicate_threshold_px", "corner_distance", "find_duplicates",
+__all__ = ["DUPLICATE_FRACTION", "REPEAT_FRACTION", "duplicate_threshold_px", "corner_distance", "find_duplicates",
            "identical_images"]
 
 #: default near-duplicate threshold, as a fraction of the image's shorter side
 DUPLICATE_FRACTION = 0.02
 
 
-def duplicate_threshold_px(image_size: tuple[int, int], duplicate_px: float | None = None) -> float:
-    """The near-duplicate threshold, px: ``duplicate_px``, or 2 % of the shorter side of
-    ``image_size`` (width, height) px.
+#: ``calibrate``'s threshold, as a fraction of the shorter side (at least 1 px): a repeat of the same
+#: pose (a second exposure, a re-encoded copy: corners within a few tenths of a pixel), not a view
+#: the wizard would refuse for adding little. Two poses 10 px apart in a 608 px image are two views
+#: (random sweep camera 1007: dropped at 2 %, one view fewer than OpenCV's pipeline used).
+REPEAT_FRACTION = 0.0025
+
+
+def duplicate_threshold_px(image_size: tuple[int, int], duplicate_px: float | None = None, *,
+                           fraction: float = DUPLICATE_FRACTION) -> float:
+    """The near-duplicate threshold, px: ``duplicate_px``, or ``fraction`` (default 2 %, the
+    wizard's) of the shorter side of ``image_size`` (width, height) px, at least 1 px.
 
     >>> duplicate_threshold_px((1280, 960))
     19.2
+    >>> duplicate_threshold_px((1280, 960), fraction=REPEAT_FRACTION)
+    2.4
     """
-    return float(duplicate_px) if duplicate_px is not None else DUPLICATE_FRACTION * min(image_size)
+    return float(duplicate_px) if duplicate_px is not None else max(1.0, fraction * min(image_size))
 
 
 def corner_distance(q_a: ArrayLike, ids_a: ArrayLike, q_b: ArrayLike, ids_b: ArrayLike, *,

@@ -94,6 +94,25 @@ def test_the_wizard_and_calibrate_use_one_rule():
     assert coverage.corner_distance is duplicates.corner_distance
     assert coverage.AutoCaptureRules().duplicate_threshold_px((800, 600)) == duplicates.duplicate_threshold_px(
         (800, 600)) == 12.0
+    # calibrate drops repeats of a pose only: a tenth of the wizard's distance
+    assert duplicates.duplicate_threshold_px((800, 600), fraction=duplicates.REPEAT_FRACTION) == 1.5
+
+
+def test_calibrate_keeps_a_near_view_the_wizard_would_refuse(originals):
+    """Random sweep camera 1007: a view 10.4 px from another in a 608 px image was dropped as a
+    duplicate (2 % of the side), one view fewer than OpenCV's pipeline used. A pose 1.7 % of the
+    side away is another view; only a repeat of the pose is dropped."""
+    name, img = next(iter(originals.items()))
+    h, w = img.shape[:2]
+    shift = 0.017 * min(w, h)  # px: inside the wizard's 2 %, far outside a repeat
+    M = np.float32([[1, 0, shift], [0, 1, 0]])
+    moved = cv2.warpAffine(img, M, (w, h), borderMode=cv2.BORDER_REPLICATE)
+    images = dict(originals) | {"moved.png": moved}
+    res = calibrate_images(images, BOARD)
+    assert res.ok, res.message
+    v = next(v for v in res.views if v.file == "moved.png")
+    assert v.used, v.reason
+    assert res.n_duplicates == 0
 
 
 def test_find_duplicates_keeps_the_first_of_each_group_and_allows_the_half_turn():
