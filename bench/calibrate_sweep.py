@@ -555,7 +555,9 @@ def _rays(cam: Camera, cal: dict | None, pc: dict, cv: dict) -> dict:
         if not isinstance(model, str):
             out[f"cv_{name}"] = ray_errors(model, cam.model, cam.size, region)
     cands = ((cal.get("metadata") or {}).get("model_selection") or {}).get("candidates") or []
-    fitted = [c for c in cands if c.get("status") == "ok" and isinstance(c.get("fitted") or c.get("model"), dict)]
+    # a profile's points (a number held, calibration/honesty.py) are no candidates to choose
+    fitted = [c for c in cands if c.get("status") == "ok" and not c.get("held")
+              and isinstance(c.get("fitted") or c.get("model"), dict)]
     if not fitted:
         return out | {"ok": None, "value": 0.0,
                       "why": "n/a: the model selection's candidates carry no fitted model"}

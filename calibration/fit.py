@@ -158,6 +158,8 @@ class FitOptions:
     xi_starts : the multi-start of a family with a free xi.
     jacobian : ``"analytic"`` (the default, see ``_Fitter.jacobian``) or ``"finite-differences"``
         (scipy's, grouped by ``jac_sparsity``; slower, for cross-checking).
+    hold : θ entries held at given values, ((name, value), ...): a point of a profile over them
+        (:mod:`panocal.calibration.honesty`).
     """
 
     model: str = "hyperbolic"
@@ -173,6 +175,7 @@ class FitOptions:
     min_views: int = 3
     xi_starts: tuple[float, ...] = (0.98, 0.9, 0.75, 0.5)
     jacobian: str = "analytic"
+    hold: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self):
         family = family_of(self.model)
@@ -192,8 +195,9 @@ class FitOptions:
 
     @property
     def label(self) -> str:
-        """``"hyperbolic"``, ``"paraboloid + radial + tangential"``, ..."""
-        return " + ".join((self.model,) + self.terms)
+        """``"hyperbolic"``, ``"paraboloid + radial + tangential"``, ``"unified + radial (xi held at 1.25)"``"""
+        held = ", ".join(f"{n} held at {v:.4g}" for n, v in self.hold)
+        return " + ".join((self.model,) + self.terms) + (f" ({held})" if held else "")
 
     def with_terms(self, model: str, terms) -> "FitOptions":
         """A copy fitting the family ``model`` with exactly the optional ``terms``."""
@@ -323,6 +327,8 @@ def _plan(options: FitOptions, prior: MirrorPrior, init_model: CameraModel | Non
     notes: dict[str, str] = {}
     for n, (v, why) in family.prior_theta(prior).items():
         fixed[n], notes[n] = v, why
+    for n, v in options.hold:
+        fixed[n], notes[n] = float(v), "held for the profile"
     held = set(fixed)
     centre = list(AXIS_NAMES) if options.tilt else list(family.centre_names)
     names: list[str] = []

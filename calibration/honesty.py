@@ -44,6 +44,8 @@ UNDETERMINED = 0.10
 #: A number a family fixes (a paraboloid's xi = 1) counts as assumed, not seen, where another family
 #: fits the views alike with it this far off (relative)
 FIXED_TOLERANCE = 0.01
+#: Most points of a profile on the far side of the fitted value (:func:`_profile`)
+PROFILE_STEPS = 4
 
 
 def predictive_scale(cand) -> float:
@@ -75,7 +77,11 @@ def _fit_numbers(cand) -> tuple[dict, list[str], object, float, bool] | None:
 
 
 def _value_and_range(cand, name: str) -> tuple[float, tuple[float, float] | None] | None:
-    """A candidate's number ``name`` (a fitted value or a derived one) and its 3-sigma range."""
+    """A candidate's number ``name`` (a fitted value or a derived one) and its 3-sigma range (a
+    number the candidate holds, a profile's point: its value, no width)."""
+    held = dict(cand.options.hold)
+    if name in held:
+        return float(held[name]), (float(held[name]), float(held[name]))
     nums = _fit_numbers(cand)
     if nums is None:
         return None
@@ -113,6 +119,62 @@ def _alternatives(chosen, tried: list, refit: Callable, min_gain: float, gain_of
     return out
 
 
+def _profile(chosen, winners: list, sigma: dict, refit: Callable, min_gain: float, gain_of: Callable,
+             reasons: list[str]) -> tuple[list, dict[str, list[float]]]:
+    """Where the linear 1-sigma of a shape number cannot be right: another family that *fixes* it
+    (a paraboloid's xi = 1) predicts the held-out views alike, yet the chosen fit puts it more than
+    3 of its sigmas away. The views then leave a stretch of it open that the covariance, a local
+    measure, does not see. The chosen model is refitted with the number held at points beyond its
+    fitted value (steps of half the distance, at most :data:`PROFILE_STEPS`) and at the other
+    family's value, each judged by the held-out views. Returns (the points that predict them
+    alike, which widen every physical number's range as the richer candidates do; name -> where
+    the profile crosses the held-out margin, interpolated between the last point alike and the
+    first not)."""
+    family, model = chosen.family, chosen.result.model
+    u = model.unified_theta() or {} if model is not None else {}
+    free = set(family.theta_names) - set(family.fixed_theta)
+    points, ends = [], {}
+    for w in winners:
+        if w is chosen or w.family is family or w.status() != "ok" or not w.family.fixed_theta:
+            continue
+        _, _, gain = gain_of(chosen, w)
+        if gain is None or gain < -min_gain:
+            continue
+        for n, u0 in w.family.fixed_theta.items():
+            if n not in free or n not in u or n in ends or not math.isfinite(sigma.get(n, math.nan)):
+                continue
+            v, d = float(u[n]), float(u[n]) - float(u0)
+            if abs(d) <= 3 * float(sigma[n]):
+                continue
+            lo_b, hi_b = {**family.theta_bounds, **family.physical_bounds}.get(n, (-math.inf, math.inf))
+            last = (v, 0.0)
+            for j in range(1, PROFILE_STEPS + 1):
+                x = min(max(v + 0.5 * j * d, lo_b), hi_b)
+                c = refit(replace(chosen.options, hold=((n, x),)))
+                _, _, g = gain_of(chosen, c) if c.status() == "ok" else (None, None, None)
+                if g is None or g < -min_gain:
+                    g = -math.inf if g is None else g
+                    t = (last[1] + min_gain) / (last[1] - g) if math.isfinite(g) and last[1] > g else 0.0
+                    ends[n] = [last[0] + t * (x - last[0])]
+                    break
+                points.append(c)
+                last = (x, g)
+                if x in (lo_b, hi_b):
+                    break
+            else:
+                ends[n] = [last[0]]
+            x0 = min(max(float(u0), lo_b), hi_b)  # a hyperbola's xi as near 1 as it goes
+            c = refit(replace(chosen.options, hold=((n, x0),)))
+            g0 = gain_of(chosen, c)[2] if c.status() == "ok" else None
+            if g0 is not None and g0 >= -min_gain:
+                points.append(c)
+                ends[n].append(x0)
+            reasons.append(f"{chosen.label}: {w.label} fixes {n} = {u0:g} and predicts the held-out views alike, "
+                           f"{abs(d) / float(sigma[n]):.1f} sigmas from the fitted {n} = {v:.4g}: {n} profiled, "
+                           f"alike from {min([v] + ends[n]):.4g} to {max([v] + ends[n]):.4g}")
+    return points, ends
+
+
 def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: list[str], min_gain: float,
                   gain_of: Callable) -> CalibResult:
     """The chosen candidate's result with 1-sigmas that cover what the views leave open, the numbers
@@ -143,6 +205,8 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
         reasons.append(f"{chosen.label}: 1-sigmas scaled by {k:.2f}, the held-out over the fitted views' rms")
     if family.physical_names and chosen.state is not None:
         alts = _alternatives(chosen, tried, refit, min_gain, gain_of)
+        points, ends = _profile(chosen, winners, sigma, refit, min_gain, gain_of, reasons)
+        alts = alts + points
         nums = _fit_numbers(chosen)
         derived = model.derived_numbers(nums[0], nums[3], nums[4]) if nums is not None else {}
         names = [n for n in dict.fromkeys((*family.physical_names, *derived)) if n in sigma]
@@ -155,6 +219,8 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                 got = _value_and_range(c, name)
                 if got is not None and got[1] is not None:
                     lo, hi = min(lo, got[1][0]), max(hi, got[1][1])
+            for x in ends.get(name, ()):
+                lo, hi = min(lo, x), max(hi, x)
             sd = max(float(sigma[name]), (hi - value) / 3.0, (value - lo) / 3.0)
             if not math.isfinite(sd):
                 continue
@@ -163,7 +229,9 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                 undetermined[name] = {"range": [lo, hi], "reason": family.degeneracy_note}
         if alts:
             reasons.append(f"{chosen.label}: the 1-sigmas of its physical numbers cover the ranges of "
-                           + ", ".join(c.label for c in alts) + ", which predict the held-out views as well")
+                           + ", ".join(c.label for c in alts if c not in points)
+                           + (" and of the profile's points" if points else "")
+                           + ", which predict the held-out views as well")
         if undetermined:
             rng = ", ".join(f"{n} {v['range'][0]:.4g} to {v['range'][1]:.4g}" for n, v in undetermined.items())
             notes.append(f"not determined by these views: {rng} ({family.degeneracy_note}); the 1-sigmas cover "

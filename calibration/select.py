@@ -241,6 +241,8 @@ class _Candidate:
                "bic": _finite(self.bic), "n_params": len(self.result.param_names),
                "significance": {n: round(float(v), 2) for n, v in self.z.items() if math.isfinite(v)},
                "note": self.note or _first_problem(self.result)}
+        if self.options.hold:  # a point of a profile (calibration/honesty.py), not a model to choose
+            rec["held"] = {n: float(v) for n, v in self.options.hold}
         if self.result.model is not None and self.status() != "unphysical":
             rec["fitted"] = _json_model(self.result.model)
         return rec
