@@ -477,8 +477,10 @@ def honesty(cam: Camera, cal: dict) -> dict:
         for name, (value, sd) in physical_values(cal).items():
             params[f"{name} (vs gamma / (1 + xi))"] = _judged(value, sd, true, None)
     else:
-        # an offset lens is no central camera, but its mirror's (xi, gamma) are the truth's numbers
-        central = cam.family in ("hyperbolic", "hyperbolic-offset", "paraboloid", "unified")
+        # an offset lens is no central camera: a mirror claimed for it is judged by its mirror's (xi,
+        # gamma), the generic model (which claims no mirror, and whose best xi the offset moves) not
+        central = cam.family in ("hyperbolic", "paraboloid", "unified") or (
+            cam.family == "hyperbolic-offset" and chosen != "unified")
         claimed = claimed_unified(cal) if central else {}
         if not claimed:
             ok = chosen == "unified" and cam.family in ("fisheye", "hyperbolic-offset")

@@ -1,0 +1,54 @@
+"""The default calibration on 30 random cameras it was never tuned on, each against OpenCV's pipeline.
+
+Every camera is drawn and rendered here (:mod:`panocal.synth.random_cameras`, ``setting="fast"``:
+480-800 px wide, 8-12 views, every family, both boards, JPEG, partial, oblique and wrong boards),
+calibrated by the installed ``panocal`` console script from a fresh working directory, and by
+OpenCV's pipeline in this process (``bench/_opencv.py``). The measures are
+``bench/calibrate_sweep.py``'s (imported by path, one definition for the bench and this test);
+targets 1-4 and 6 must hold on every camera:
+
+1. no internal error or traceback;
+2. panocal succeeds wherever OpenCV does, and says why in one line where it fails;
+3. it uses at least as many views as OpenCV;
+4. its RMS is no higher than OpenCV's (omnidir's, and cv2.fisheye's for a fisheye);
+6. the physical numbers it reports are true (within 1 %, 3 sigma, or a stated range), or it claims
+   no mirror (the unified model) or names the ambiguity.
+
+The time ratio (7) and the rays (5) are measured by the bench only. The repository runs tests with
+``--dist loadfile`` (one worker per file); ``-n 2 --dist load`` spreads the cameras over two.
+"""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+from panocal.synth.random_cameras import draw_case, read_truth, write_case
+
+ROOT = Path(__file__).resolve().parents[2]
+#: the cameras: fixed seeds of the fast setting, none chosen for its result
+SEEDS = tuple(range(1000, 1030))
+CHECKED = ("internal", "success", "views", "rms", "honest")
+
+
+def _load_sweep():
+    path = ROOT / "bench" / "calibrate_sweep.py"
+    spec = importlib.util.spec_from_file_location("_panocal_bench_calibrate_sweep", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up by name
+    spec.loader.exec_module(module)
+    return module
+
+
+SWEEP = _load_sweep()
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_the_default_calibration_meets_the_targets_on_a_random_camera(seed, tmp_path):
+    images = tmp_path / "images"
+    write_case(draw_case(seed, "fast"), images)
+    cam = SWEEP.camera_from_truth(read_truth(images), images)
+    record = SWEEP.run_camera(cam, tmp_path / "work", in_process_opencv=True)
+    failed = [f"{t}: {SWEEP._versus(t, record)}" for t in CHECKED if record["measures"][t]["ok"] is False]
+    assert not failed, f"seed {seed} ({cam.describe}): " + "; ".join(failed)
