@@ -119,6 +119,14 @@ def _alternatives(chosen, tried: list, refit: Callable, min_gain: float, gain_of
     return out
 
 
+def _profile_note(name: str, gain: float | None, min_gain: float) -> str:
+    """The selection table's note on a profile's point."""
+    alike = gain is not None and gain >= -min_gain
+    how = "predicts the held-out views alike" if alike else "predicts the held-out views worse" \
+        if gain is not None else "could not be fitted"
+    return f"a point of {name}'s profile ({name} held), not a model to choose: {how}"
+
+
 def _profile(chosen, winners: list, sigma: dict, refit: Callable, min_gain: float, gain_of: Callable,
              reasons: list[str]) -> tuple[list, dict[str, list[float]]]:
     """Where the linear 1-sigma of a shape number cannot be right: another family that *fixes* it
@@ -152,6 +160,7 @@ def _profile(chosen, winners: list, sigma: dict, refit: Callable, min_gain: floa
                 x = min(max(v + 0.5 * j * d, lo_b), hi_b)
                 c = refit(replace(chosen.options, hold=((n, x),)))
                 _, _, g = gain_of(chosen, c) if c.status() == "ok" else (None, None, None)
+                c.note = _profile_note(n, g, min_gain)
                 if g is None or g < -min_gain:
                     g = -math.inf if g is None else g
                     t = (last[1] + min_gain) / (last[1] - g) if math.isfinite(g) and last[1] > g else 0.0
@@ -166,6 +175,7 @@ def _profile(chosen, winners: list, sigma: dict, refit: Callable, min_gain: floa
             x0 = min(max(float(u0), lo_b), hi_b)  # a hyperbola's xi as near 1 as it goes
             c = refit(replace(chosen.options, hold=((n, x0),)))
             g0 = gain_of(chosen, c)[2] if c.status() == "ok" else None
+            c.note = _profile_note(n, g0, min_gain)
             if g0 is not None and g0 >= -min_gain:
                 points.append(c)
                 ends[n].append(x0)
