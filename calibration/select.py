@@ -46,6 +46,10 @@ CAP_PX = 5.0        # px: a held-out corner's error counts up to this
 MIN_GAIN = 0.02     # a term must lower the held-out RMS by 2 % ...
 BIC_MARGIN = 2.0    # ... or, within that, the BIC by this much ("positive evidence")
 MIN_Z = 3.0         # and one of its parameters must be this many sigmas from zero
+#: a generic model that predicts the held-out views this much better than a device replaces it,
+#: whether or not its xi differs from the device's (random sweep camera 5044: a 180-degree fisheye
+#: called a hyperbola, whose held-out rms was 0.143 px against the generic model's 0.079)
+STRONG_GAIN = 0.10
 FOLDS = 5
 #: a family that fixes a θ entry (a paraboloid's xi = 1) is not tried when an earlier fit with that
 #: entry free put it further than this from the fixed value (a hyperbola's xi of 0.9 is no paraboloid)
@@ -284,7 +288,14 @@ def _compare(parent: _Candidate, child: _Candidate) -> tuple[bool, str, float | 
     z = max((child.significant(t) for t in added), default=0.0)
     zs = ", ".join(f"{n} at {child.z[n]:.1f} sigma" for t in added for n in child.term_params(t) if n in child.z)
     if a is None or b is None:
-        return False, "too few views to hold any out", None
+        # no view can be held out (fewer than 4): the fitted views' BIC decides, with its margin
+        # (random sweep camera 5142, 3 views: a paraboloid kept at rms 1.03 px where radial
+        # distortion gave 0.16 px)
+        dbic = (child.bic - parent.bic) if child.bic is not None and parent.bic is not None else None
+        if z >= MIN_Z and dbic is not None and dbic < -BIC_MARGIN:
+            return True, f"kept: too few views to hold any out, BIC lower by {-dbic:.0f}; {zs}", None
+        return False, "not kept: too few views to hold any out" + (
+            f", BIC {dbic:+.0f}" if dbic is not None else "") + (f"; {zs}" if zs else ""), None
     gain = (a - b) / a if a > 0 else 0.0
     cv = f"held-out rms {a:.3f} -> {b:.3f} px ({-100 * gain:+.1f} %)"
     dbic = (child.bic - parent.bic) if child.bic is not None and parent.bic is not None else None
@@ -328,8 +339,11 @@ def _prefer(chosen: _Candidate, other: _Candidate) -> tuple[bool, str]:
         xi_c, xi_u, sd = u_c["xi"], u_o["xi"], other.result.sigma.get("xi", math.nan)
         z = abs(xi_u - xi_c) / sd if sd and math.isfinite(sd) and sd > 0 else 0.0
         cv += f"; its xi = {xi_u:.4f} ± {sd:.4f}, {z:.1f} sigma from the {chosen.options.model}'s {xi_c:.4f}"
-        if z < MIN_Z:
+        if z < MIN_Z and gain <= STRONG_GAIN:
             return False, f"not chosen: {cv}: the data do not contradict the {chosen.options.model} model"
+        if z < MIN_Z:  # its xi may be anything, but the device predicts the views far worse: refuted
+            return True, (f"chosen instead: {cv}: not its xi, but the held-out views refute the "
+                          f"{chosen.options.model} model (worse by more than {100 * STRONG_GAIN:.0f} %)")
     if gain > MIN_GAIN:
         return True, f"chosen instead: {cv}"
     if generic and u_c is None:  # no shape to test against: a device the views do not refute is kept
@@ -477,7 +491,9 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
                 reasons.append(f"{family.name}: + {' + '.join(t for t in c.options.terms if t not in current.options.terms)}"
                                f": {why}")
             if good:
-                best = max(good, key=lambda cg: cg[1])[0]
+                # the best held-out gain; without held-out views, the lowest BIC
+                best = max(good, key=lambda cg: (cg[1] if cg[1] is not None else 0.0,
+                                                 -cg[0].bic if cg[0].bic is not None else 0.0))[0]
                 # a lens tilt and tangential distortion are nearly the same image change (a decentred
                 # lens is a small tilt): where both predict alike, the physical one is kept
                 tilt = [c for c, _ in good if "tilt" in c.options.terms and "tilt" not in current.options.terms]

@@ -119,3 +119,28 @@ def test_a_paraboloid_chosen_for_a_unified_camera_of_xi_above_1_names_the_unifie
         assert abs(res.model.xi - case.truth["xi"]) <= max(0.01 * case.truth["xi"], 3 * res.sigma["xi"]), res.message
     else:
         assert "unified" in res.ambiguous or res.model.name == "kannala_brandt", res.message
+
+
+def test_5142_without_views_to_hold_out_the_bic_keeps_a_term_that_fits_six_times_better():
+    """Sweep camera 5142 (a 167-degree equisolid fisheye, 3 of 9 ChArUco views found): with fewer
+    than 4 views none can be held out, and the base paraboloid was kept at rms 1.03 px where radial
+    distortion gave 0.16 px (its rays 145 times the best candidate's). The fitted views' BIC now
+    decides a term there, with its margin."""
+    case = draw_case(5142, "full")
+    dets = _corners(case)[:3]
+    res = select_model(dets, case.board, (case.width, case.height))
+    assert res.ok, res.message
+    best = min(c["rms_px"] for c in res.selection["candidates"] if c["status"] == "ok" and c["rms_px"])
+    assert res.rms_px <= 1.2 * best, (res.selection["chosen"], res.rms_px, best)
+
+
+def test_5111_a_generic_model_that_predicts_far_better_replaces_the_mirror_it_does_not_refute_by_xi():
+    """Sweep camera 5111 (a 186-degree stereographic fisheye): the generic model predicted the
+    held-out views 11 % better than the paraboloid, but its xi (1.12 ± 10) did not differ from 1 by
+    3 sigma, so the paraboloid was kept: a mirror claimed for a lens, the fisheye not named. A gain
+    above STRONG_GAIN refutes the device whatever its xi."""
+    case = draw_case(5111, "full")
+    assert case.family == "fisheye"
+    res = select_model(_corners(case), case.board, (case.width, case.height))
+    assert res.ok, res.message
+    assert res.model.name in ("unified", "kannala_brandt") or "kannala_brandt" in res.ambiguous, res.message
