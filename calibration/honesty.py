@@ -155,7 +155,7 @@ def _profile(chosen, winners: list, sigma: dict, refit: Callable, min_gain: floa
             if abs(d) <= 3 * float(sigma[n]):
                 continue
             lo_b, hi_b = {**family.theta_bounds, **family.physical_bounds}.get(n, (-math.inf, math.inf))
-            last = (v, 0.0)
+            last, end = (v, 0.0), None
             for j in range(1, PROFILE_STEPS + 1):
                 x = min(max(v + 0.5 * j * d, lo_b), hi_b)
                 c = refit(replace(chosen.options, hold=((n, x),)))
@@ -164,14 +164,13 @@ def _profile(chosen, winners: list, sigma: dict, refit: Callable, min_gain: floa
                 if g is None or g < -min_gain:
                     g = -math.inf if g is None else g
                     t = (last[1] + min_gain) / (last[1] - g) if math.isfinite(g) and last[1] > g else 0.0
-                    ends[n] = [last[0] + t * (x - last[0])]
+                    end = last[0] + t * (x - last[0])
                     break
                 points.append(c)
                 last = (x, g)
-                if x in (lo_b, hi_b):
+                if x in (lo_b, hi_b):  # alike up to the family's bound
                     break
-            else:
-                ends[n] = [last[0]]
+            ends[n] = [last[0] if end is None else end]
             x0 = min(max(float(u0), lo_b), hi_b)  # a hyperbola's xi as near 1 as it goes
             c = refit(replace(chosen.options, hold=((n, x0),)))
             g0 = gain_of(chosen, c)[2] if c.status() == "ok" else None

@@ -146,3 +146,31 @@ def test_a_paraboloid_s_fixed_xi_is_no_claim_where_the_views_fit_another_xi_alik
         assert abs(res.model.fx - fx) <= max(0.01 * fx, 3 * res.sigma["fx"]) or len(res.ambiguous) > 1, res.message
     else:
         assert len(res.ambiguous) > 1, res.message
+
+
+def test_a_profile_alike_up_to_the_family_s_bound_ends_there():
+    """A profile whose step reaches the family's bound while still predicting alike ends at the
+    bound (it raised KeyError before: the range's end was set only when a point was worse or the
+    steps ran out)."""
+    from types import SimpleNamespace
+
+    from panocal.calibration.fit import FitOptions
+    from panocal.calibration.honesty import _profile
+
+    fam = SimpleNamespace(theta_names=("xi", "gamma"), fixed_theta={}, theta_bounds={"xi": (1e-3, 1.2)},
+                          physical_bounds={})
+    fixed = SimpleNamespace(fixed_theta={"xi": 1.0})
+    model = SimpleNamespace(unified_theta=lambda: {"xi": 1.15, "gamma": 300.0})
+    chosen = SimpleNamespace(family=fam, result=SimpleNamespace(model=model), options=FitOptions(model="unified"),
+                             status=lambda: "ok", label="unified")
+    other = SimpleNamespace(family=fixed, status=lambda: "ok", label="paraboloid")
+
+    def refit(options):
+        return SimpleNamespace(options=options, status=lambda: "ok", note="")
+
+    reasons = []
+    points, ends = _profile(chosen, [chosen, other], {"xi": 0.01}, refit, 0.02, lambda a, b: (1.0, 1.0, 0.0),
+                            reasons)
+    assert sorted(ends["xi"]) == [1.0, 1.2]
+    assert [dict(c.options.hold)["xi"] for c in points] == [1.2, 1.0]
+    assert "alike from 1 to 1.2" in reasons[0]
