@@ -52,3 +52,25 @@ def test_the_default_calibration_meets_the_targets_on_a_random_camera(seed, tmp_
     record = SWEEP.run_camera(cam, tmp_path / "work", in_process_opencv=True)
     failed = [f"{t}: {SWEEP._versus(t, record)}" for t in CHECKED if record["measures"][t]["ok"] is False]
     assert not failed, f"seed {seed} ({cam.describe}): " + "; ".join(failed)
+
+
+#: Failures a fresh fast sweep (seed 7000, 24 cameras) found on the final code of issue 23's last
+#: stop, not yet fixed: each must fail until it is (strict), and then moves to SEEDS.
+KNOWN = {
+    7001: "honest: a hyperbolic mirror called a Kannala-Brandt fisheye, the hyperbola not named",
+    7006: "honest: a unified camera of xi 0.55 as a hyperbola of xi 0.42, at 18.5 sigma",
+    7015: "honest: a fisheye called a paraboloid, the fisheye not named",
+    7020: "success: no board found in any of the 8 images of a 752 px unified camera, OpenCV found 8",
+}
+
+
+@pytest.mark.parametrize("seed", sorted(KNOWN))
+def test_known_sweep_failures_still_fail(seed, tmp_path):
+    images = tmp_path / "images"
+    write_case(draw_case(seed, "fast"), images)
+    cam = SWEEP.camera_from_truth(read_truth(images), images)
+    record = SWEEP.run_camera(cam, tmp_path / "work", in_process_opencv=True)
+    failed = [t for t in CHECKED if record["measures"][t]["ok"] is False]
+    if failed:
+        pytest.xfail(f"seed {seed}: {KNOWN[seed]} ({', '.join(failed)})")
+    pytest.fail(f"seed {seed} now meets the targets: move it from KNOWN to SEEDS")
