@@ -9,7 +9,7 @@ import pytest
 
 from panocal.capture.base import CameraSettings, CaptureError, DeviceLost, DeviceNotFound, SettingError
 from panocal.capture.rig import RigCapture
-from panocal.capture.synthetic import Faults, SyntheticDriver
+from panocal.capture.synthetic import Faults, SyntheticDriver, SyntheticTrigger
 
 MS = 1_000_000
 
@@ -85,7 +85,10 @@ def test_a_camera_unplugged_and_back_leaves_marked_incomplete_sets():
     drivers = cams(fps=100, faults=f)
     for d in drivers.values():
         d.reconnect = lambda attempts=5, backoff_s=0.5, _r=d.reconnect, **kw: _r(attempts, 0.05)
-    with RigCapture(drivers, max_skew_ns=4 * MS, grab_timeout_s=0.2, on_event=events.append) as rig:
+    # triggered, so that a loaded machine cannot make another camera miss a frame (free-running
+    # cameras do not wait for a late reader): c's loss is the only reason for an incomplete set
+    with RigCapture(drivers, trigger=SyntheticTrigger(drivers), rate_hz=100, max_skew_ns=4 * MS,
+                    grab_timeout_s=0.2, on_event=events.append) as rig:
         sets = list(rig.sets(n=60))                                # 0.6 s; c is back after 0.15 s
     missing = [s.index for s in sets if "c" in s.missing]
     assert missing, "the sets while c was away must be marked"
