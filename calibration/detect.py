@@ -632,6 +632,9 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
             size = tuple(sorted(size, reverse=board.cols >= board.rows))
             seen = (f"a {size[0]}x{size[1]} checkerboard is visible, but the board given is "
                     f"{board.cols}x{board.rows} (inner corners)")
+            if size[0] * size[1] < board.cols * board.rows:  # also what part of the right board shows
+                seen += ("; a board cut by the image's edge or the mirror's rim, or seen too obliquely, "
+                         "shows fewer corners")
     else:
         seen = _seen_markers([np.ascontiguousarray(g8[:, ::-1])] + shown[:1], board)
         if seen is None:

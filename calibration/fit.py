@@ -410,9 +410,15 @@ def _robust_stages(detections, board: Board, keep: list[int], options: FitOption
         res = fitter.solve(np.concatenate([x_i0, poses0]), options.loss, options.f_scale_px)
         rms = _rms(fitter.residuals(res.x))
         attempts.append(f"{label}: rms {rms:.3g} px")
+        same = best is not None and res.success and best[1].success and _same_minimum(best[1], res, fitter.n_i)
         if best is None or res.cost < best[1].cost:
             best = (fitter, res)
         if res.success and rms <= options.max_rms_px:
+            break
+        if same:
+            # two starts ended in one minimum (a fisheye's hyperbola: every start at xi's bound, 0.4
+            # to 0.8 s each): the starts between them lead there too, and the rest are further off
+            attempts.append("the starts left: not tried (two starts ended in the same minimum)")
             break
     if best is None:
         return "could not initialise any board pose; " + "; ".join(attempts)
@@ -440,6 +446,14 @@ def _robust_stages(detections, board: Board, keep: list[int], options: FitOption
         fitter = _Fitter(prob, new, family.fit_template(size), options.jacobian)
         x = fitter.solve(x, options.loss, options.f_scale_px).x
     return fitter, x, attempts
+
+
+def _same_minimum(a: lm.Solution, b: lm.Solution, n_i: int) -> bool:
+    """Whether two converged solves ended in one minimum: costs within 1e-5 of each other and the
+    camera's entries (the first ``n_i`` of ``x``) within 1e-4 (relative) or 1e-4 (what two starts
+    that converge to one point leave between them: 2e-5 of gamma on a fisheye's hyperbola)."""
+    return (abs(a.cost - b.cost) <= 1e-5 * max(abs(a.cost), abs(b.cost), 1e-300)
+            and bool(np.allclose(a.x[:n_i], b.x[:n_i], rtol=1e-4, atol=1e-4)))
 
 
 class _TooFewViews(Exception):

@@ -85,6 +85,10 @@ def test_sb_views_bounds_the_sector_based_detector(detector_calls):
     cache = D.DetectionCache()
     d = detect_board(v.image, Checkerboard(9, 6, 0.05), model=cam, cache=cache)
     assert not d.found and "7x5 checkerboard is visible" in d.reason, d.reason
+    # what a smaller grid may also be: the right board, only partly in view (sweep views of an 11x4
+    # board whose best view showed 9x4, said to be "a 9x4 checkerboard" as if the board were wrong)
+    assert "a board cut by the image's edge or the mirror's rim, or seen too obliquely, shows fewer corners" \
+        in d.reason, d.reason
     every = detector_calls["findChessboardCornersSBWithMeta"]
     for k in detector_calls:
         detector_calls[k] = 0

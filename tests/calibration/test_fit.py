@@ -1,6 +1,7 @@
 """The calibrator's fit: known cameras come back from their own board corners."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -283,3 +284,21 @@ def test_implicit_jacobian_of_the_non_central_model_matches_finite_differences()
     x = np.concatenate([[xi, gamma, cam.cx, cam.cy, *mis], np.concatenate([rt_from_T(Ti) for Ti in T])])
     assert not fit.central
     assert_matches_central_differences(fit, x, fit.jacobian_noncentral(x).toarray(), rtol=1e-3)
+
+
+def test_starts_that_end_in_one_minimum_end_the_multi_start():
+    """A hyperbola (xi < 1) fitted to a camera of xi 1.35 (a fisheye lens, or a mirror seen off its
+    focus): every start ends at xi's bound, in one minimum, 0.4 to 0.8 s each on a 13-view sweep
+    camera. Once two starts agree, the rest are not tried, and the message says so; the fit is the
+    same (the best start's)."""
+    from panocal.models import UnifiedCamera
+
+    cam = UnifiedCamera(xi=1.35, gamma=410.0, cx=641.0, cy=638.5, rim_radius=600.0, hole_radius=85.0)
+    dets, _ = corners(cam, 8, np.random.default_rng(4), noise=0.1)
+    res = fit_calibration(dets, BOARD, SIZE, options=FitOptions(model="hyperbolic"))
+    assert not res.ok                                   # no hyperbola at its focus sees like this
+    starts = re.findall(r"xi0 = [\d.]+: rms", res.message)
+    assert len(starts) == 2, res.message
+    assert "the starts left: not tried (two starts ended in the same minimum)" in res.message
+    # the generic unified model, whose xi is free above 1, fits it
+    assert fit_calibration(dets, BOARD, SIZE, options=FitOptions(model="unified")).rms_px < 0.2
