@@ -74,3 +74,26 @@ def test_known_sweep_failures_still_fail(seed, tmp_path):
     if failed:
         pytest.xfail(f"seed {seed}: {KNOWN[seed]} ({', '.join(failed)})")
     pytest.fail(f"seed {seed} now meets the targets: move it from KNOWN to SEEDS")
+
+
+#: Failures of a fresh full sweep (seed 8000, 50 cameras, issue 23's final code of 2026-12-25), not
+#: yet fixed: seed -> (the measures that fail, what happens). Each must fail until fixed.
+KNOWN_FULL = {
+    8002: (("honest",), "a unified camera of xi 0.97 (k1 -0.029) called a Kannala-Brandt fisheye, the "
+                        "mirror not named"),
+    8013: (("rays",), "a wrong ChArUco board given: 4 of 9 views kept at rms 0.71 px as a hyperbola whose "
+                      "rays are 148 mrad off, 16 times the best candidate's"),
+}
+
+
+@pytest.mark.parametrize("seed", sorted(KNOWN_FULL))
+def test_known_full_sweep_failures_still_fail(seed, tmp_path):
+    images = tmp_path / "images"
+    write_case(draw_case(seed, "full"), images)
+    cam = SWEEP.camera_from_truth(read_truth(images), images)
+    record = SWEEP.run_camera(cam, tmp_path / "work", in_process_opencv=True)
+    measures, what = KNOWN_FULL[seed]
+    failed = [t for t in measures if record["measures"][t]["ok"] is False]
+    if failed:
+        pytest.xfail(f"seed {seed}: {what} ({', '.join(failed)})")
+    pytest.fail(f"seed {seed} now meets {', '.join(measures)}: move it to the regression tests")
