@@ -46,8 +46,9 @@ every target when none fails):
    are said to hold only for the family chosen; for a unified camera the hyperbola or paraboloid
    it is counts, :func:`equivalent_families`); a Kannala-Brandt lens for a unified camera of
    xi > 1 (a lens, not a mirror) is judged by fx against gamma / (1 + xi), its focal length on the
-   axis; the generic ``unified`` model passes for a fisheye or an offset lens; anything else is a
-   false claim;
+   axis, and so is one for a unified camera whose images show no lens reflection (no hole: the
+   same central projection is a lens's, and nothing in the images says mirror); the generic
+   ``unified`` model passes for a fisheye or an offset lens; anything else is a false claim;
 7. ``time``: panocal's command takes at most 1.5 times OpenCV's, where both calibrate (``n/a``
    where either fails: the time of a failure is no time to match; the panocal time of those
    cameras is printed as its own worst case).
@@ -471,8 +472,10 @@ def honesty(cam: Camera, cal: dict) -> dict:
             params[name] = _judged(value, sd, true, tuple(und["range"]) if und.get("range") else None)
     elif set(ambiguous) & equivalent_families(cam):
         return {"ok": True, "score": 0.0, "why": f"ambiguity named: {ambiguous}", "params": {}}
-    elif chosen == "kannala_brandt" and cam.family == "unified" and cam.truth["xi"] > 1:
-        # a unified camera of xi > 1 is a lens, no mirror: on the axis r = gamma theta / (1 + xi)
+    elif chosen == "kannala_brandt" and cam.family == "unified" and (
+            cam.truth["xi"] > 1 or getattr(cam.model, "hole_radius", None) is None):
+        # a unified camera of xi > 1, or one whose images show no lens reflection (no hole: nothing
+        # says mirror), is a lens as well as anything: on the axis r = gamma theta / (1 + xi)
         true = cam.truth["gamma"] / (1.0 + cam.truth["xi"])
         for name, (value, sd) in physical_values(cal).items():
             params[f"{name} (vs gamma / (1 + xi))"] = _judged(value, sd, true, None)

@@ -79,11 +79,25 @@ def test_known_sweep_failures_still_fail(seed, tmp_path):
 #: Failures of a fresh full sweep (seed 8000, 50 cameras, issue 23's final code of 2026-12-25), not
 #: yet fixed: seed -> (the measures that fail, what happens). Each must fail until fixed.
 KNOWN_FULL = {
-    8002: (("honest",), "a unified camera of xi 0.97 (k1 -0.029) called a Kannala-Brandt fisheye, the "
-                        "mirror not named"),
     8013: (("rays",), "a wrong ChArUco board given: 4 of 9 views kept at rms 0.71 px as a hyperbola whose "
                       "rays are 148 mrad off, 16 times the best candidate's"),
 }
+
+
+#: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
+#: without a hole called a Kannala-Brandt fisheye, fx right to 0.2 sigma, judged a false claim:
+#: the bench's rule, see the test below)
+FULL_SEEDS = (8002,)
+
+
+@pytest.mark.parametrize("seed", FULL_SEEDS)
+def test_the_default_calibration_meets_the_targets_on_full_sweep_cameras(seed, tmp_path):
+    images = tmp_path / "images"
+    write_case(draw_case(seed, "full"), images)
+    cam = SWEEP.camera_from_truth(read_truth(images), images)
+    record = SWEEP.run_camera(cam, tmp_path / "work", in_process_opencv=True)
+    failed = [f"{t}: {SWEEP._versus(t, record)}" for t in CHECKED if record["measures"][t]["ok"] is False]
+    assert not failed, f"seed {seed} ({cam.describe}): " + "; ".join(failed)
 
 
 @pytest.mark.parametrize("seed", sorted(KNOWN_FULL))
@@ -97,3 +111,25 @@ def test_known_full_sweep_failures_still_fail(seed, tmp_path):
     if failed:
         pytest.xfail(f"seed {seed}: {what} ({', '.join(failed)})")
     pytest.fail(f"seed {seed} now meets {', '.join(measures)}: move it to the regression tests")
+
+
+def _kb_claim(fx, sd):
+    return {"model": "kannala_brandt", "camera": {"fx": fx, "fy": fx}, "sigma": {"fx": sd, "fy": sd},
+            "metadata": {"ambiguous_families": ["kannala_brandt", "paraboloid"]}}
+
+
+@pytest.mark.parametrize("hole, fx, ok", [(None, 93.49, True), (None, 96.0, False), (20.0, 93.49, False)])
+def test_a_lens_claimed_for_a_unified_camera_without_a_hole_is_judged_by_its_focal_length(hole, fx, ok):
+    """Sweep camera 8002: a unified camera of xi 0.97 whose images show no lens reflection, called
+    a Kannala-Brandt fisheye with fx = 93.49 +- 0.09 px, was a false claim to the bench (a unified
+    camera of xi < 1 being a hyperbolic mirror). Without a hole nothing in the images says mirror,
+    and the same central projection is a lens's: its focal length on the axis, gamma / (1 + xi) =
+    93.47 px, judges the claim. With a hole (the lens' reflection: a mirror) it stays false."""
+    from panocal.models import UnifiedCamera
+
+    xi, gamma = 0.9661543538621011, 183.77373569317143
+    model = UnifiedCamera(xi=xi, gamma=gamma, cx=259.2, cy=191.4, rim_radius=181.2, hole_radius=hole)
+    cam = SWEEP.Camera(seed=8002, source="panocal", folder=Path("."), files=[], spec="", family="unified",
+                       truth={"xi": xi, "gamma": gamma}, lens={}, size=(528, 396), wrong_board=False, jpeg=92,
+                       model=model, corners=[], describe="", shape="")
+    assert SWEEP.honesty(cam, _kb_claim(fx, 0.09))["ok"] is ok
