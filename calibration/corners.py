@@ -145,16 +145,33 @@ def _saddle_refine(img: NDArray, q: NDArray, sigma: float, max_move: float = 1.5
     return (out, ok) if return_ok else out
 
 
-def _clear_of_rim(model, q: NDArray, ids: NDArray, board: Board) -> NDArray:
+#: Corners confirmed as saddle points more than a board square beyond the model's rim that show
+#: the rim is wrong (:func:`_clear_of_rim`): at least this many, and this fraction of the confirmed.
+RIM_WRONG_MIN = 3
+RIM_WRONG_FRACTION = 0.1
+
+
+def _clear_of_rim(model, q: NDArray, ids: NDArray, board: Board, confirmed: NDArray | None = None) -> NDArray:
     """(N,) bool: the corners ``q`` (N, 2, px) are farther inside the model's rim circle (the mirror's
     edge, a fisheye's image circle) than twice the refinement's smoothing and a pixel: nearer, the
     dark beyond the rim pulls the saddle point (0.9 and 5.9 px off, 2 px and 1 px from a fisheye's
-    circle on the curved sets of ``bench/detect.py``). All True without a model or a rim."""
+    circle on the curved sets of ``bench/detect.py``). All True without a model or a rim, and where
+    corners confirmed as saddle points (``confirmed``, (N,) bool; None: all) lie more than a board
+    square beyond the rim (:data:`RIM_WRONG_MIN`, :data:`RIM_WRONG_FRACTION`): nothing is imaged
+    beyond the mirror's rim, and a board's grid does not go on across it, so it is the model's rim
+    that is wrong there (a rough model's, from a rim circle estimated wrong: a rim cut by
+    the frame on every side, sweep camera 7020, whose 80 corners were all confirmed and all dropped)."""
     r_rim = getattr(model, "rim_image_radius", None) if model is not None else None
     if r_rim is None or not np.isfinite(r_rim) or not len(q):
         return np.ones(len(q), bool)
-    sigma = float(np.clip(0.06 * np.median(_neighbour_spacing(q, ids, board)), 0.9, 2.5))
-    return np.hypot(q[:, 0] - model.cx, q[:, 1] - model.cy) < r_rim - (2.0 * sigma + 1.0)
+    spacing = float(np.median(_neighbour_spacing(q, ids, board)))
+    sigma = float(np.clip(0.06 * spacing, 0.9, 2.5))
+    r = np.hypot(q[:, 0] - model.cx, q[:, 1] - model.cy)
+    sure = np.ones(len(q), bool) if confirmed is None else np.asarray(confirmed, bool)
+    beyond = np.count_nonzero(r[sure] > r_rim + spacing)
+    if beyond >= max(RIM_WRONG_MIN, RIM_WRONG_FRACTION * np.count_nonzero(sure)):
+        return np.ones(len(q), bool)
+    return r < r_rim - (2.0 * sigma + 1.0)
 
 
 #: How :func:`detect_board` refines corners in the mirror image (``corner_refine``).
@@ -399,7 +416,7 @@ def _complete_grid(grey8: NDArray, q: NDArray, ids: NDArray, board: Board, model
             fine[bad], ok_f[bad] = again, ok_c & ok_a
         _, ok_2 = _saddle_refine(grey8, fine, sigma, max_move=0.3, return_ok=True, min_strength=floor)
         good = ok_f & ok_2 & (np.linalg.norm(fine - qp, axis=1) <= COMPLETE_MAX_MOVE * step)
-        good &= _clear_of_rim(model, fine, new_ids, board)
+        good &= _clear_of_rim(model, fine, new_ids, board, good)
         if good.any():  # not on a corner already found (two predictions can share none: one per id)
             dist = np.linalg.norm(fine[good][:, None] - q[None], axis=-1).min(axis=1)
             good[np.flatnonzero(good)[dist < 0.5 * step[good]]] = False

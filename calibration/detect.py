@@ -278,7 +278,7 @@ def _confirmed_grid(g8: NDArray, q: NDArray, ids: NDArray, board: Checkerboard, 
     if not np.isfinite(q).all():
         return None
     refined, ok = _saddle_refine_corners(g8, q, ids, board)
-    ok &= _clear_of_rim(model, refined, ids, board)
+    ok &= _clear_of_rim(model, refined, ids, board, ok)
     if not ok.all():
         refined, got, _ = _complete_grid(g8, refined[ok], ids[ok], board, model)
         if len(got) != len(ids):
@@ -305,7 +305,7 @@ def _kept_corners(g8: NDArray, q: NDArray, ids: NDArray, board: Checkerboard, mo
         return Detection(file=file, found=True, corners_px=_refine_corners(g8, q, ids, board, corner_refine),
                          ids=ids, method=method)
     refined, ok = _saddle_refine_corners(g8, q, ids, board)
-    ok &= _clear_of_rim(model, refined, ids, board)
+    ok &= _clear_of_rim(model, refined, ids, board, ok)
     if ok.all():
         return Detection(file=file, found=True, corners_px=refined, ids=ids, method=method)
     got_q, got_ids, _ = _complete_grid(g8, refined[ok], ids[ok], board, model)
@@ -664,7 +664,7 @@ def _charuco_refined(g8: NDArray, q: NDArray, ids: NDArray, board: CharucoBoard,
     if corner_refine != "saddle":
         return _refine_corners(g8, q, ids, board, corner_refine), ids
     q, ok = _charuco_saddles(g8, q, ids, board)
-    ok &= _clear_of_rim(model, q, ids, board)
+    ok &= _clear_of_rim(model, q, ids, board, ok)
     return q[ok], ids[ok]
 
 
@@ -683,7 +683,7 @@ def _refined_fallback(g8: NDArray, fb: Detection, board: CharucoBoard, model, co
         return fb
     q, ok = _charuco_saddles(g8, fb.corners_px, fb.ids, board)
     ok &= ~_grid_outliers(model, q, fb.ids, board)  # on a marker's bit, where its neighbours do not put it
-    ok &= _clear_of_rim(model, q, fb.ids, board)
+    ok &= _clear_of_rim(model, q, fb.ids, board, ok)
     if ok.sum() >= min_corners and model is not None:
         n = len(fb.ids)
         fb.corners_px, fb.ids, _ = _complete_grid(g8, q[ok], fb.ids[ok], board, model)

@@ -446,3 +446,28 @@ def test_a_charuco_board_cut_by_the_rim_is_not_searched_for_whole(monkeypatch):
     whole = detect.detect_board(images[3], s.board, model=model, circle=circle)  # a whole board
     assert whole.found and whole.n_corners == len(s.board.object_points())
     assert not detect._reaches_rim(whole.corners_px, whole.ids, s.board, model)
+
+
+def test_corners_far_beyond_a_wrong_rim_prove_the_rim_wrong():
+    """Nothing is imaged beyond the mirror's rim: corners confirmed as saddle points more than a
+    board square beyond the model's rim show that the rim (a rough model's, from a circle estimated
+    wrong) is wrong, and none is dropped for it (sweep camera 7020: a rim cut by the frame on every
+    side, estimated at 155 px for 502; all 80 corners of every view were confirmed and dropped). Near
+    a right rim, the corners the dark beyond it pulls are still dropped."""
+    from panocal.calibration.corners import _clear_of_rim
+    from panocal.models import UnifiedCamera
+
+    board = Checkerboard(10, 8, 0.06)
+    ids = np.arange(80)
+    gx, gy = np.meshgrid(np.arange(10), np.arange(8))
+    q = np.c_[gx.ravel(), gy.ravel()] * 20.0 + [420.0, 300.0]          # 20 px squares, 420..600 px right
+    wrong = UnifiedCamera(xi=0.96, gamma=369.0, cx=332.0, cy=282.0, rim_radius=155.0)
+    assert wrong.rim_image_radius < 300
+    assert _clear_of_rim(wrong, q, ids, board, np.ones(80, bool)).all()
+    right = UnifiedCamera(xi=0.96, gamma=369.0, cx=332.0, cy=282.0, rim_radius=502.0)
+    r = np.hypot(*(q - [332.0, 282.0]).T)
+    near = r > right.rim_image_radius - 4.0
+    q_near = q.copy()
+    q_near[:3] = [332.0 + right.rim_image_radius - 1.0, 282.0]               # three corners at the rim
+    kept = _clear_of_rim(right, q_near, ids, board, np.ones(80, bool))
+    assert not kept[:3].any() and kept[3:][~near[3:]].all()

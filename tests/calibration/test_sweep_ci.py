@@ -28,7 +28,9 @@ from panocal.synth.random_cameras import draw_case, read_truth, write_case
 
 ROOT = Path(__file__).resolve().parents[2]
 #: the cameras: fixed seeds of the fast setting, none chosen for its result
-SEEDS = tuple(range(1000, 1030))
+SEEDS = tuple(range(1000, 1030)) + (
+    7020,  # a rim cut by the frame on every side, its circle estimated 155 px for 502: every corner dropped
+)
 CHECKED = ("internal", "success", "views", "rms", "honest")
 
 
@@ -60,7 +62,6 @@ KNOWN = {
     7001: "honest: a hyperbolic mirror called a Kannala-Brandt fisheye, the hyperbola not named",
     7006: "honest: a unified camera of xi 0.55 as a hyperbola of xi 0.42, at 18.5 sigma",
     7015: "honest: a fisheye called a paraboloid, the fisheye not named",
-    7020: "success: no board found in any of the 8 images of a 752 px unified camera, OpenCV found 8",
 }
 
 
