@@ -46,44 +46,26 @@ def _load_sweep():
 SWEEP = _load_sweep()
 
 
-@pytest.mark.parametrize("seed", SEEDS)
-def test_the_default_calibration_meets_the_targets_on_a_random_camera(seed, tmp_path):
+def _run(seed: int, setting: str, tmp_path):
+    """The sweep camera ``seed`` of ``setting`` rendered into ``tmp_path``, and the bench's record of
+    panocal and OpenCV on it."""
     images = tmp_path / "images"
-    write_case(draw_case(seed, "fast"), images)
+    write_case(draw_case(seed, setting), images)
     cam = SWEEP.camera_from_truth(read_truth(images), images)
-    record = SWEEP.run_camera(cam, tmp_path / "work", in_process_opencv=True)
-    failed = [f"{t}: {SWEEP._versus(t, record)}" for t in CHECKED if record["measures"][t]["ok"] is False]
-    assert not failed, f"seed {seed} ({cam.describe}): " + "; ".join(failed)
+    return cam, SWEEP.run_camera(cam, tmp_path / "work", in_process_opencv=True)
 
 
 #: Failures a fresh fast sweep (seed 7000, 24 cameras) found on the final code of issue 23's last
-#: stop, not yet fixed: each must fail until it is (strict), and then moves to SEEDS.
+#: stop, not yet fixed: seed -> (setting, the measures that fail, what happens). Each must fail
+#: until it is fixed (strict), and then moves to SEEDS or FULL_SEEDS.
 KNOWN = {
-    7001: "honest: a hyperbolic mirror called a Kannala-Brandt fisheye, the hyperbola not named",
-    7006: "honest: a unified camera of xi 0.55 as a hyperbola of xi 0.42, at 18.5 sigma",
-    7015: "honest: a fisheye called a paraboloid, the fisheye not named",
+    7001: ("fast", CHECKED, "honest: a hyperbolic mirror called a Kannala-Brandt fisheye, the hyperbola not named"),
+    7006: ("fast", CHECKED, "honest: a unified camera of xi 0.55 as a hyperbola of xi 0.42, at 18.5 sigma"),
+    7015: ("fast", CHECKED, "honest: a fisheye called a paraboloid, the fisheye not named"),
+    # of a fresh full sweep (seed 8000, 50 cameras, issue 23's code of 2026-12-25)
+    8013: ("full", ("rays",), "a wrong ChArUco board given: 4 of 9 views kept at rms 0.71 px as a hyperbola "
+                              "whose rays are 148 mrad off, 16 times the best candidate's"),
 }
-
-
-@pytest.mark.parametrize("seed", sorted(KNOWN))
-def test_known_sweep_failures_still_fail(seed, tmp_path):
-    images = tmp_path / "images"
-    write_case(draw_case(seed, "fast"), images)
-    cam = SWEEP.camera_from_truth(read_truth(images), images)
-    record = SWEEP.run_camera(cam, tmp_path / "work", in_process_opencv=True)
-    failed = [t for t in CHECKED if record["measures"][t]["ok"] is False]
-    if failed:
-        pytest.xfail(f"seed {seed}: {KNOWN[seed]} ({', '.join(failed)})")
-    pytest.fail(f"seed {seed} now meets the targets: move it from KNOWN to SEEDS")
-
-
-#: Failures of a fresh full sweep (seed 8000, 50 cameras, issue 23's final code of 2026-12-25), not
-#: yet fixed: seed -> (the measures that fail, what happens). Each must fail until fixed.
-KNOWN_FULL = {
-    8013: (("rays",), "a wrong ChArUco board given: 4 of 9 views kept at rms 0.71 px as a hyperbola whose "
-                      "rays are 148 mrad off, 16 times the best candidate's"),
-}
-
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
 #: without a hole called a Kannala-Brandt fisheye, fx right to 0.2 sigma, judged a false claim:
@@ -91,27 +73,21 @@ KNOWN_FULL = {
 FULL_SEEDS = (8002,)
 
 
-@pytest.mark.parametrize("seed", FULL_SEEDS)
-def test_the_default_calibration_meets_the_targets_on_full_sweep_cameras(seed, tmp_path):
-    images = tmp_path / "images"
-    write_case(draw_case(seed, "full"), images)
-    cam = SWEEP.camera_from_truth(read_truth(images), images)
-    record = SWEEP.run_camera(cam, tmp_path / "work", in_process_opencv=True)
+@pytest.mark.parametrize("seed, setting", [(s, "fast") for s in SEEDS] + [(s, "full") for s in FULL_SEEDS])
+def test_the_default_calibration_meets_the_targets_on_a_random_camera(seed, setting, tmp_path):
+    cam, record = _run(seed, setting, tmp_path)
     failed = [f"{t}: {SWEEP._versus(t, record)}" for t in CHECKED if record["measures"][t]["ok"] is False]
     assert not failed, f"seed {seed} ({cam.describe}): " + "; ".join(failed)
 
 
-@pytest.mark.parametrize("seed", sorted(KNOWN_FULL))
-def test_known_full_sweep_failures_still_fail(seed, tmp_path):
-    images = tmp_path / "images"
-    write_case(draw_case(seed, "full"), images)
-    cam = SWEEP.camera_from_truth(read_truth(images), images)
-    record = SWEEP.run_camera(cam, tmp_path / "work", in_process_opencv=True)
-    measures, what = KNOWN_FULL[seed]
+@pytest.mark.parametrize("seed", sorted(KNOWN))
+def test_known_sweep_failures_still_fail(seed, tmp_path):
+    setting, measures, what = KNOWN[seed]
+    _, record = _run(seed, setting, tmp_path)
     failed = [t for t in measures if record["measures"][t]["ok"] is False]
     if failed:
         pytest.xfail(f"seed {seed}: {what} ({', '.join(failed)})")
-    pytest.fail(f"seed {seed} now meets {', '.join(measures)}: move it to the regression tests")
+    pytest.fail(f"seed {seed} now meets {', '.join(measures)}: move it from KNOWN to SEEDS or FULL_SEEDS")
 
 
 def _kb_claim(fx, sd):
