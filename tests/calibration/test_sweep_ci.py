@@ -65,6 +65,8 @@ KNOWN = {
     # of a fresh full sweep (seed 8000, 50 cameras, issue 23's code of 2026-12-25)
     8013: ("full", ("rays",), "a wrong ChArUco board given: 4 of 9 views kept at rms 0.71 px as a hyperbola "
                               "whose rays are 148 mrad off, 16 times the best candidate's"),
+    # of a fresh full sweep (seed 9000, 50 cameras, the same day's final code)
+    9006: ("full", CHECKED, "honest: a 193-degree stereographic fisheye called a paraboloid, the fisheye not named"),
 }
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
