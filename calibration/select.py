@@ -287,19 +287,17 @@ def _compare(parent: _Candidate, child: _Candidate) -> tuple[bool, str, float | 
     added = [t for t in child.options.terms if t not in parent.options.terms]
     z = max((child.significant(t) for t in added), default=0.0)
     zs = ", ".join(f"{n} at {child.z[n]:.1f} sigma" for t in added for n in child.term_params(t) if n in child.z)
+    dbic = (child.bic - parent.bic) if child.bic is not None and parent.bic is not None else None
+    bic = f", BIC {dbic:+.0f}" if dbic is not None else ""
     if a is None or b is None:
         # no view can be held out (fewer than 4): the fitted views' BIC decides, with its margin
         # (random sweep camera 5142, 3 views: a paraboloid kept at rms 1.03 px where radial
         # distortion gave 0.16 px)
-        dbic = (child.bic - parent.bic) if child.bic is not None and parent.bic is not None else None
         if z >= MIN_Z and dbic is not None and dbic < -BIC_MARGIN:
             return True, f"kept: too few views to hold any out, BIC lower by {-dbic:.0f}; {zs}", None
-        return False, "not kept: too few views to hold any out" + (
-            f", BIC {dbic:+.0f}" if dbic is not None else "") + (f"; {zs}" if zs else ""), None
+        return False, f"not kept: too few views to hold any out{bic}" + (f"; {zs}" if zs else ""), None
     gain = (a - b) / a if a > 0 else 0.0
     cv = f"held-out rms {a:.3f} -> {b:.3f} px ({-100 * gain:+.1f} %)"
-    dbic = (child.bic - parent.bic) if child.bic is not None and parent.bic is not None else None
-    bic = f", BIC {dbic:+.0f}" if dbic is not None else ""
     if z < MIN_Z:
         return False, f"not kept: not significant ({zs or 'no sigma'}); {cv}{bic}", gain
     if gain > MIN_GAIN:
