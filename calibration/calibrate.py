@@ -187,8 +187,9 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
             break
         report("re-detect", 0, len(missing))
         # with the fitted model the classic detector finds in a view what any detector will; the
-        # sector-based one (0.1-0.4 s a view where it fails) looks at the best view only, and a
-        # view still not found keeps the first pass's reason (no diagnostics)
+        # sector-based one (0.1-0.4 s a view where it fails) looks at the best view only (ChArUco:
+        # one view searched for the whole chessboard), and a view still not found keeps the first
+        # pass's reason (no diagnostics)
         again = detect_all([images[names[k]] for k in missing], board, model=result.model, circle=circle,
                            files=[names[k] for k in missing], jobs=jobs, caches=[caches[names[k]] for k in missing],
                            progress=lambda i, m: report("re-detect", i, m), sb_views=1, diagnose=False)

@@ -548,8 +548,10 @@ def _find_charuco(img8: NDArray, board: CharucoBoard, thorough: bool = True):
 
 #: ``findChessboardCornersSB`` flags tried, in order, for a ChArUco board's chessboard (fallback).
 #: (``CALIB_CB_MARKER`` found none the two before had not, on 40 views of the sweep's ChArUco cameras.)
-_CHARUCO_SB_FLAGS = (cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY,
-                     cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE)
+#: Without ``CALIB_CB_ACCURACY``, as :data:`SB_FLAGS`: on the 213 views of 10 sweep cameras the
+#: fallback searched, its upsampling found the chessboard in 18 of them in 133 s, without it 24 in
+#: 72 s; the corners are refined in the mirror image anyway.
+_CHARUCO_SB_FLAGS = (cv2.CALIB_CB_EXHAUSTIVE, cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_NORMALIZE_IMAGE)
 
 
 def _charuco_grid(board: CharucoBoard) -> Checkerboard:

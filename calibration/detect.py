@@ -177,8 +177,10 @@ def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], 
     if isinstance(board, Checkerboard):
         return _checkerboard_views(g8, board, model, cands, corner_refine=corner_refine, widen=widen, file=file,
                                    shown=shown, sb_views=sb_views)
+    n_whole = WHOLE_GRID_VIEWS if sb_views is None else min(sb_views, WHOLE_GRID_VIEWS)
     best, tried = _charuco_views(g8, board, model, cands, corner_refine=corner_refine, widen=widen, best=best,
-                                 file=file, shown=shown, raw_markers=raw_markers, whole_grid=whole_grid)
+                                 file=file, shown=shown, raw_markers=raw_markers, whole_grid=whole_grid,
+                                 whole_grid_views=n_whole)
     return best, tried, None
 
 
@@ -327,7 +329,8 @@ WHOLE_GRID_MAX_WIDTH = 1000
 
 def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCandidate], *, corner_refine: str,
                    widen: bool, best: Detection | None, file: str, shown: list[NDArray],
-                   raw_markers: tuple[NDArray, NDArray] | None, whole_grid: bool):
+                   raw_markers: tuple[NDArray, NDArray] | None, whole_grid: bool,
+                   whole_grid_views: int = WHOLE_GRID_VIEWS):
     """The ChArUco board in the perspective views ``cands``: (best detection, views tried).
 
     Each view's corners (cheap detector first, :func:`_charuco_cheap_first`) are joined to what the
@@ -364,7 +367,7 @@ def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCand
         # the markers decoded give too few corners (too small to read): the board's whole
         # chessboard, unless what the view shows of it already reaches the rim
         cut = len(ids) >= 3 and _reaches_rim(q, ids, board, model)
-        if not (best is not None and best.found) and whole_grid and not cut and n_whole < WHOLE_GRID_VIEWS:
+        if not (best is not None and best.found) and whole_grid and not cut and n_whole < whole_grid_views:
             n_whole += 1
             # a cluster's view at most WHOLE_GRID_MAX_WIDTH px wide (squares of 20 px and more, where
             # the sector-based detector is 2-4 times as fast as at 1400 px; at 2/3 of a 640 px view it
@@ -461,9 +464,11 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         0.10 and 0.17 px, ``"saddle"`` 0.045 and 0.05 px (p95 0.10 and 0.14 px).
     cache : what an earlier call on the same image learnt (see above), filled by this call.
     sb_views : checkerboard: most perspective views the sector-based detector looks at (about 0.1
-        to 0.4 s each where it fails; None: every view the classic detector failed in). The
+        to 0.4 s each where it fails; None: every view the classic detector failed in); ChArUco:
+        most views searched for the board's whole chessboard (at most :data:`WHOLE_GRID_VIEWS`). The
         re-detection with a fitted model, whose views the classic detector finds a board in when
-        any does, uses 1.
+        any does, uses 1 (on 14 ChArUco sweep cameras it then took 40 % of the time, and found the
+        same views).
     diagnose : when the board is not found, say in the reason what is visible instead (the board
         sizes and markers the detectors see in the raw image and the first views: up to 0.2 s).
         The re-detection, whose failures keep the first pass's reason, does without.

@@ -182,3 +182,48 @@ def test_a_checkerboard_detectors_corners_off_by_two_px_are_put_back(nine_by_six
     out = D._confirmed_grid(g8, q, ids, board, cam, "saddle")
     assert out is not None
     assert np.linalg.norm(out - v.corners_px, axis=1).max() < 0.2
+
+
+# ---------------------------------------------------------------------------------------------
+# a ChArUco board's whole chessboard, where its markers are too small to decode
+# ---------------------------------------------------------------------------------------------
+def test_a_charuco_chessboard_with_undecodable_markers_is_found_in_the_raw_image(tmp_path):
+    """Sweep camera 8010 (a paraboloid, 480x300 JPEGs, an 8x6 ChArUco board of DICT_6X6_250 markers
+    too small to decode): the chessboard's search kept ``CALIB_CB_ACCURACY``, whose upsampling found
+    the whole chessboard of views 2 and 5 in neither the views nor the raw image (4 of 8 views
+    found, 1.3 s each to fail). Without it, as the checkerboard's search, the raw image gives both."""
+    from panocal.synth.random_cameras import draw_case, write_case
+
+    case = draw_case(8010, "full")
+    files = sorted(str(f) for f in write_case(case, tmp_path) if f.name.startswith("view_"))
+    dets = D.detect_all(files, case.board)
+    n = (case.board.squares_x - 1) * (case.board.squares_y - 1)
+    for k in (2, 5):
+        assert dets[k].found and dets[k].n_corners == n, (k, dets[k].method, dets[k].reason)
+    assert sum(d.found for d in dets) >= 6, [d.method for d in dets]
+
+
+def test_sb_views_bounds_the_charuco_chessboards_search(detector_calls, monkeypatch):
+    """ChArUco: the views searched for the board's whole chessboard (where the markers give too few
+    corners; 0.3 to 10 s a view where it fails) are bounded by ``sb_views`` too: the re-detection
+    with a fitted model (``sb_views=1``) searches one, the first pass :data:`WHOLE_GRID_VIEWS`."""
+    board = CharucoBoard(11, 8, 0.05, 0.037)  # a chessboard of 10x7 inner corners, where 7x5 are seen
+    cam = default_camera(640, 640)
+    v = render_board_set(cam, Checkerboard(7, 5, 0.05), 1, rng=np.random.default_rng(5), width=640, height=640)[0]
+    searched = []
+    real = D._find_charuco_chessboard
+
+    def counted(img8, b, **kw):
+        if img8.shape != v.image.shape[:2] and kw.get("sb", 2):  # a view's sector-based search
+            searched.append(img8.shape)
+        return real(img8, b, **kw)
+
+    monkeypatch.setattr(D, "_find_charuco_chessboard", counted)
+    cache = D.DetectionCache()
+    counts = {}
+    for sb_views in (None, 1):
+        searched.clear()
+        d = detect_board(v.image, board, model=cam, cache=cache, sb_views=sb_views, diagnose=False)
+        assert not d.found
+        counts[sb_views] = len(searched)
+    assert counts[1] == 1 and counts[None] == D.WHOLE_GRID_VIEWS, counts
