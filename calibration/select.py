@@ -518,7 +518,10 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
             chosen = other
     chosen = _no_reflection_tie_break(chosen, winners, circle, reasons)
     refit = lambda options: fit(options, chosen.result.model)  # noqa: E731
-    result = honesty.honest_result(chosen, tried, winners, refit, reasons, MIN_GAIN, held_out_gain)
+    generic = next((f for f, _, _ in ladders if not f.claims_device), None)
+    probe = _free_xi_probe(chosen, tried, generic, base_settings, refit)
+    result = honesty.honest_result(chosen, tried, winners + ([probe] if probe is not None else []), refit, reasons,
+                                   MIN_GAIN, held_out_gain)
     selection = _selection(tried, chosen, reasons, folds)
     selection["ambiguous"] = list(result.ambiguous)
     held = f"held-out rms {chosen.cv:.3f} px" if chosen.cv is not None else \
@@ -526,6 +529,32 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
     return replace(result, selection=selection,
                    message=f"{result.message}; model chosen from the data: {chosen.label} "
                            f"({held}; {len(tried)} candidates)")
+
+
+def _free_xi_probe(chosen: _Candidate, tried: list[_Candidate], generic, base_settings: FitOptions,
+                   refit: Callable[[FitOptions], _Candidate]) -> _Candidate | None:
+    """Where the chosen family fixes xi (a paraboloid's 1): the generic model with xi free and
+    without lens distortion, the chosen one's other terms kept, or None (fitted unless tried).
+
+    The generic model's ladder starts from the winner's distortion (it nests the device, so that its
+    xi tests the device's), where xi and k1 change the image almost alike (docs/maths.md §2): its xi
+    is then barely determined, and it predicts the held-out views worse than the device for its two
+    more numbers. A free xi *instead of* the distortion is the other reading of the same images
+    (sweep camera 10020: a unified camera of xi 1.075 with no distortion, called a paraboloid with
+    k1 = -0.038 at 18 sigma; the generic model with radial distortion put xi at 0.97 ± 0.32 and
+    predicted 8 % worse). It chooses nothing: where it predicts alike with xi away from the fixed
+    value, :func:`panocal.calibration.honesty.honest_result` names the generic model as one the
+    images cannot tell from the chosen one, and its xi."""
+    if generic is None or not chosen.family.fixed_theta or chosen.family is generic:
+        return None
+    terms = tuple(t for t in chosen.options.terms if t not in ("radial", "tangential") and t in generic.fit_terms)
+    for c in tried:
+        if c.family is generic and set(c.options.terms) == set(terms):
+            return c
+    probe = refit(base_settings.with_terms(generic.name, terms))
+    probe.note = (f"a probe of {chosen.label}'s fixed " + ", ".join(chosen.family.fixed_theta)
+                  + ": xi free instead of the lens distortion, not a model to choose")
+    return probe
 
 
 def _no_reflection_tie_break(chosen: _Candidate, winners: list[_Candidate], circle, reasons: list[str]) -> _Candidate:
