@@ -67,12 +67,37 @@ KNOWN = {
                               "whose rays are 148 mrad off, 16 times the best candidate's"),
     # of a fresh full sweep (seed 9000, 50 cameras, the same day's final code)
     9006: ("full", CHECKED, "honest: a 193-degree stereographic fisheye called a paraboloid, the fisheye not named"),
+    # of a fresh full sweep (seed 10000, 50 cameras, unloaded, the code of 2026-12-25 03:46)
+    10011: ("full", CHECKED, "honest: a wrong board given (8x8 for 8x9), 6 of 15 views kept, a 193-degree fisheye "
+                             "called a paraboloid, the fisheye 6 % worse and not named"),
+    10019: ("full", CHECKED, "honest: a tilted hyperbola with distortion as the generic model, xi 0.781 for 0.818 "
+                             "at 3.0 sigma, gamma at 3.0 sigma"),
+    10022: ("full", CHECKED, "honest: a 188-degree stereographic fisheye called a paraboloid, the fisheye 2.1 % "
+                             "worse and not named"),
+    10027: ("full", CHECKED, "honest: a hyperbola with its lens 0.97 off the focus as a tilted hyperbola, f 15 % "
+                             "off at 37 sigma"),
+    10036: ("full", CHECKED, "honest: a hyperbola of xi 0.987 seen in 4 views called a paraboloid; the hyperbola "
+                             "and the free-xi probe (xi 0.987) predict 2.4 % worse, beyond the 2 % margin"),
+    10039: ("full", CHECKED, "honest: a hyperbola with its lens off the focus called a paraboloid, gamma 5.6 % off "
+                             "at 81 sigma (the generic model named, which the bench does not count for it)"),
+    10043: ("full", ("rms",), "rms 0.072 px on 8 views against omnidir's 0.060 on its 7: the held-out rms "
+                              "(0.219 px) says one view is predicted three times worse"),
+    10025: ("full", ("rays",), "a 1856 px unified camera of xi 0.09 as Kannala-Brandt (the hyperbola named), rays "
+                               "6 times the best candidate's on 7 ChArUco views"),
+    # of a fresh full sweep (seed 11000, 50 cameras, unloaded, with the free-xi probe)
+    11001: ("full", CHECKED, "honest: a hyperbola of b/a 1.56 with k1 -0.29 called a Kannala-Brandt fisheye, "
+                             "the hyperbola not named"),
+    11017: ("full", CHECKED, "honest: a hyperbola with its lens off the focus, f 18.5 % off at 22 sigma"),
+    11034: ("full", ("success", "views"), "a wrong board given (3x7 for 4x7): OpenCV calibrates 5 views at "
+                                          "2.56 px, panocal fails (its best fit 3.20 px, above 3 px)"),
 }
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
 #: without a hole called a Kannala-Brandt fisheye, fx right to 0.2 sigma, judged a false claim:
-#: the bench's rule, see the test below)
-FULL_SEEDS = (8002,)
+#: the bench's rule, see the test below; 10020: a unified camera of xi 1.075 without distortion
+#: called a paraboloid with k1 = -0.038, gamma 23 sigma off, nothing named: the free-xi probe of
+#: ``select._free_xi_probe`` now names the generic model at xi = 1.075 +- 0.001)
+FULL_SEEDS = (8002, 10020)
 
 
 @pytest.mark.parametrize("seed, setting", [(s, "fast") for s in SEEDS] + [(s, "full") for s in FULL_SEEDS])
