@@ -467,8 +467,7 @@ def detect_board(image, board: Board, *, model=None, file: str = "", circle: Mir
         to 0.4 s each where it fails; None: every view the classic detector failed in); ChArUco:
         most views searched for the board's whole chessboard (at most :data:`WHOLE_GRID_VIEWS`). The
         re-detection with a fitted model, whose views the classic detector finds a board in when
-        any does, uses 1 (on 14 ChArUco sweep cameras it then took 40 % of the time, and found the
-        same views).
+        any does, uses 1 (on 5 ChArUco sweep cameras: 90 s of re-detection instead of 195 s).
     diagnose : when the board is not found, say in the reason what is visible instead (the board
         sizes and markers the detectors see in the raw image and the first views: up to 0.2 s).
         The re-detection, whose failures keep the first pass's reason, does without.
