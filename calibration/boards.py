@@ -182,14 +182,27 @@ def _charuco_cv(squares_x: int, squares_y: int, square: float, marker: float, di
 
 @functools.lru_cache(maxsize=16)
 def _charuco_texture(squares_x: int, squares_y: int, square: float, marker: float, dictionary: str,
-                     texels: int) -> NDArray:
-    """The print as albedo, (squares_y texels + 2, squares_x texels + 2) float, padded with one texel of paper."""
+                     texels: int) -> tuple[NDArray, int]:
+    """The print as albedo, (squares_y t + 2, squares_x t + 2) float, padded with one texel of paper,
+    and t, its texels per square: ``texels``, or the nearest count OpenCV can draw the board at.
+
+    ``generateImage`` fails an assertion for some sizes (OpenCV 5.1: an 11x5 board of 0.0369 m
+    markers on 0.05 m squares at 120 texels a square, sweep camera 12103, which the bench could not
+    render); a texel more or less draws it."""
+    import cv2
+
     board = _charuco_cv(squares_x, squares_y, square, marker, dictionary)
-    img = board.generateImage((squares_x * texels, squares_y * texels), marginSize=0, borderBits=1)
-    tex = INK_ALBEDO + (PAPER_ALBEDO - INK_ALBEDO) * (img.astype(np.float64) / 255.0)
-    tex = np.pad(tex, 1, constant_values=PAPER_ALBEDO)
-    tex.setflags(write=False)
-    return tex
+    for t in (texels, *(texels + d * s for d in range(1, 9) for s in (1, -1))):
+        try:
+            img = board.generateImage((squares_x * t, squares_y * t), marginSize=0, borderBits=1)
+        except cv2.error:
+            continue
+        tex = INK_ALBEDO + (PAPER_ALBEDO - INK_ALBEDO) * (img.astype(np.float64) / 255.0)
+        tex = np.pad(tex, 1, constant_values=PAPER_ALBEDO)
+        tex.setflags(write=False)
+        return tex, t
+    raise ParameterError(f"OpenCV cannot draw the {squares_x}x{squares_y} ChArUco board at {texels - 8} to "
+                         f"{texels + 8} texels a square")
 
 
 @dataclass(frozen=True)
@@ -264,8 +277,8 @@ class CharucoBoard(_Board):
         Bilinear interpolation of the ``generateImage`` print; paper outside the pattern.
         """
         xy = check_shape(xy, "N,2", "xy")
-        n = CHARUCO_TEXELS_PER_SQUARE
-        tex = _charuco_texture(self.squares_x, self.squares_y, self.square, self.marker, self.dictionary, n)
+        tex, n = _charuco_texture(self.squares_x, self.squares_y, self.square, self.marker, self.dictionary,
+                                  CHARUCO_TEXELS_PER_SQUARE)
         # texel (i, j) of the unpadded print has its centre at x = (j + 0.5) s/n - s; +1 for the padding
         u = (xy[:, 0] + self.square) * (n / self.square) + 0.5
         v = (xy[:, 1] + self.square) * (n / self.square) + 0.5

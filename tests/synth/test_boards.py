@@ -103,6 +103,19 @@ def test_charuco_matches_opencv():
     assert np.allclose(b.albedo([[x0 + 0.01, 0.0], [0.0, y1 - 0.01]]), PAPER_ALBEDO)
 
 
+def test_a_charuco_board_opencv_cannot_draw_at_the_default_texels_is_drawn_at_a_neighbouring_count():
+    """OpenCV 5.1's generateImage fails an assertion for an 11x5 board of 0.0369 m markers on 0.05 m
+    squares at 120 texels a square (sweep camera 12103: the bench could not render it); the albedo
+    comes from the nearest count it draws, and is still its print (sampled at 40 px a square)."""
+    b = CharucoBoard(11, 5, 0.05, 0.0369, "DICT_4X4_250")
+    n = 40
+    img = b.cv_board().generateImage((11 * n, 5 * n), marginSize=0, borderBits=1)
+    ys, xs = np.mgrid[0:5 * n, 0:11 * n]
+    xy = np.stack([(xs.ravel() + 0.5) * 0.05 / n - 0.05, (ys.ravel() + 0.5) * 0.05 / n - 0.05], -1)
+    a = b.albedo(xy).reshape(img.shape)
+    assert np.mean((a > 0.5 * (INK_ALBEDO + PAPER_ALBEDO)) == (img > 127)) > 0.99
+
+
 @pytest.mark.parametrize("make, name", [
     (lambda: Checkerboard(1, 5, 0.04), "cols"),
     (lambda: Checkerboard(5, 1, 0.04), "rows"),
