@@ -90,6 +90,20 @@ KNOWN = {
     11017: ("full", CHECKED, "honest: a hyperbola with its lens off the focus, f 18.5 % off at 22 sigma"),
     11034: ("full", ("success", "views"), "a wrong board given (3x7 for 4x7): OpenCV calibrates 5 views at "
                                           "2.56 px, panocal fails (its best fit 3.20 px, above 3 px)"),
+    # of a fresh full sweep of 200 cameras (seed 12000, unloaded, 38.1 min)
+    12017: ("full", CHECKED, "honest: a 167-degree equisolid fisheye called a paraboloid, the fisheye not named"),
+    12043: ("full", CHECKED, "honest: a 179-degree equisolid fisheye called a paraboloid, the fisheye not named"),
+    12046: ("full", CHECKED, "honest: a tilted hyperbola, b/a 1.4 % off at 3.6 sigma, f at 3.4 sigma"),
+    12050: ("full", CHECKED, "honest: a wrong ChArUco board, a hyperbola of k1 -0.26 called Kannala-Brandt"),
+    12056: ("full", CHECKED, "honest: a hyperbola of k1 -0.15, b/a 34 % off at 21 sigma"),
+    12065: ("full", CHECKED, "honest: a hyperbola of k1 -0.35 called Kannala-Brandt, the hyperbola not named"),
+    12072: ("full", ("rms",), "an offset lens as a paraboloid, rms 0.069 px against omnidir's 0.062"),
+    12082: ("full", ("rms",), "an offset lens as the generic model, rms 0.073 px against omnidir's 0.062"),
+    12086: ("full", CHECKED, "honest: a 160-degree equisolid fisheye called a paraboloid, the fisheye not named"),
+    12146: ("full", CHECKED, "honest: a unified camera of xi 0.48 as a hyperbola of xi 0.456, at 6.9 sigma"),
+    12147: ("full", CHECKED, "honest: a hyperbola with its lens off the focus, f 10.7 % off at 10 sigma"),
+    12172: ("full", CHECKED, "honest: a 186-degree stereographic fisheye called a paraboloid, the fisheye not named"),
+    12177: ("full", CHECKED, "honest: a 181-degree stereographic fisheye called a paraboloid, the fisheye not named"),
 }
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
