@@ -177,10 +177,10 @@ def _search_views(g8: NDArray, board: Board, model, cands: list[ViewCandidate], 
     if isinstance(board, Checkerboard):
         return _checkerboard_views(g8, board, model, cands, corner_refine=corner_refine, widen=widen, file=file,
                                    shown=shown, sb_views=sb_views)
-    n_whole = WHOLE_GRID_VIEWS if sb_views is None else min(sb_views, WHOLE_GRID_VIEWS)
+    most = WHOLE_GRID_VIEWS if sb_views is None else min(sb_views, WHOLE_GRID_VIEWS)
     best, tried = _charuco_views(g8, board, model, cands, corner_refine=corner_refine, widen=widen, best=best,
                                  file=file, shown=shown, raw_markers=raw_markers, whole_grid=whole_grid,
-                                 whole_grid_views=n_whole)
+                                 whole_grid_views=most)
     return best, tried, None
 
 

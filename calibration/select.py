@@ -545,7 +545,7 @@ def _free_xi_probe(chosen: _Candidate, tried: list[_Candidate], generic, base_se
     predicted 8 % worse). It chooses nothing: where it predicts alike with xi away from the fixed
     value, :func:`panocal.calibration.honesty.honest_result` names the generic model as one the
     images cannot tell from the chosen one, and its xi."""
-    if generic is None or not chosen.family.fixed_theta or chosen.family is generic:
+    if generic is None or not chosen.family.fixed_theta:  # the generic model fixes nothing
         return None
     terms = tuple(t for t in chosen.options.terms if t not in ("radial", "tangential") and t in generic.fit_terms)
     for c in tried:

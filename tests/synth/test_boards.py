@@ -85,18 +85,24 @@ def test_checkerboard_geometry_and_albedo():
     assert np.allclose(a, [INK_ALBEDO, PAPER_ALBEDO, INK_ALBEDO, INK_ALBEDO, PAPER_ALBEDO, PAPER_ALBEDO])
 
 
+def _agreement_with_print(b: CharucoBoard, n: int = 40) -> float:
+    """Fraction of the pixels of OpenCV's print of ``b`` (``generateImage``, ``n`` px a square) whose
+    ink or paper the albedo, sampled at their centres, gives."""
+    img = b.cv_board().generateImage((b.squares_x * n, b.squares_y * n), marginSize=0, borderBits=1)
+    ys, xs = np.mgrid[0:b.squares_y * n, 0:b.squares_x * n]
+    s = b.square
+    xy = np.stack([(xs.ravel() + 0.5) * s / n - s, (ys.ravel() + 0.5) * s / n - s], -1)
+    a = b.albedo(xy).reshape(img.shape)
+    return float(np.mean((a > 0.5 * (INK_ALBEDO + PAPER_ALBEDO)) == (img > 127)))
+
+
 def test_charuco_matches_opencv():
     b = CharucoBoard(5, 7, 0.04, 0.03)
     cvb = b.cv_board()
     assert np.allclose(b.object_points() + [0.04, 0.04, 0.0], cvb.getChessboardCorners())
     assert np.array_equal(b.corner_ids, np.arange(24))
-    # the albedo is OpenCV's print: sample it at the pixel centres of a 40 px/square generateImage
-    n = 40
-    img = cvb.generateImage((5 * n, 7 * n), marginSize=0, borderBits=1)
-    ys, xs = np.mgrid[0:7 * n, 0:5 * n]
-    xy = np.stack([(xs.ravel() + 0.5) * 0.04 / n - 0.04, (ys.ravel() + 0.5) * 0.04 / n - 0.04], -1)
-    a = b.albedo(xy).reshape(img.shape)
-    assert np.mean((a > 0.5 * (INK_ALBEDO + PAPER_ALBEDO)) == (img > 127)) > 0.995
+    # the albedo is OpenCV's print
+    assert _agreement_with_print(b) > 0.995
     # beyond the pattern is white margin, and a ray can land anywhere on the sheet
     x0, x1, y0, y1 = b.extent()
     assert np.allclose([x0, x1, y0, y1], [-0.08, 0.20, -0.08, 0.28])
@@ -107,13 +113,7 @@ def test_a_charuco_board_opencv_cannot_draw_at_the_default_texels_is_drawn_at_a_
     """OpenCV 5.1's generateImage fails an assertion for an 11x5 board of 0.0369 m markers on 0.05 m
     squares at 120 texels a square (sweep camera 12103: the bench could not render it); the albedo
     comes from the nearest count it draws, and is still its print (sampled at 40 px a square)."""
-    b = CharucoBoard(11, 5, 0.05, 0.0369, "DICT_4X4_250")
-    n = 40
-    img = b.cv_board().generateImage((11 * n, 5 * n), marginSize=0, borderBits=1)
-    ys, xs = np.mgrid[0:5 * n, 0:11 * n]
-    xy = np.stack([(xs.ravel() + 0.5) * 0.05 / n - 0.05, (ys.ravel() + 0.5) * 0.05 / n - 0.05], -1)
-    a = b.albedo(xy).reshape(img.shape)
-    assert np.mean((a > 0.5 * (INK_ALBEDO + PAPER_ALBEDO)) == (img > 127)) > 0.99
+    assert _agreement_with_print(CharucoBoard(11, 5, 0.05, 0.0369, "DICT_4X4_250")) > 0.99
 
 
 @pytest.mark.parametrize("make, name", [
