@@ -189,7 +189,7 @@ def _charuco_texture(squares_x: int, squares_y: int, square: float, marker: floa
     ``generateImage`` fails an assertion for some sizes (OpenCV 5.1: an 11x5 board of 0.0369 m
     markers on 0.05 m squares at 120 texels a square, sweep camera 12103, which the bench could not
     render); a texel more or less draws it."""
-    import cv2
+    import cv2  # heavy: OpenCV, only when an image is handled here
 
     board = _charuco_cv(squares_x, squares_y, square, marker, dictionary)
     for t in (texels, *(texels + d * s for d in range(1, 9) for s in (1, -1))):
