@@ -19,6 +19,7 @@
 
 from __future__ import annotations
 
+import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
@@ -75,6 +76,27 @@ def read_images(paths: Iterable[str | Path], warn: Callable[[str], None] = lambd
         else:
             out[str(p)] = img
     return out
+
+
+#: Most kinds of failure :func:`_reasons_summary` spells out.
+SUMMARY_KINDS = 3
+
+
+def _reasons_summary(detections: list[Detection]) -> str:
+    """Why no image gave a board, as one line of bounded length however many images there are: the
+    images grouped by their reason with its numbers left out (a 3x3 and a 5x12 board seen instead of
+    the 9x12 given are one kind), the most common kinds first, each with its first image and that
+    image's reason; the rest counted."""
+    groups: dict[str, list[Detection]] = {}
+    for d in detections:
+        groups.setdefault(re.sub(r"\d+(\.\d+)?", "#", d.reason or ""), []).append(d)
+    kinds = sorted(groups.values(), key=len, reverse=True)
+    parts = [(f"{len(g)} images like {g[0].file}: " if len(g) > 1 else f"{g[0].file}: ") + (g[0].reason or "")
+             for g in kinds[:SUMMARY_KINDS]]
+    rest = sum(len(g) for g in kinds[SUMMARY_KINDS:])
+    if rest:
+        parts.append(f"{rest} more image{'s' if rest > 1 else ''} for other reasons")
+    return "; ".join(parts)
 
 
 def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorPrior = MirrorPrior(),
@@ -162,8 +184,7 @@ def calibrate_images(images: dict[str, NDArray], board: Board, *, prior: MirrorP
 
     found = [d for d in detections if d.found]
     if not found:
-        lines = "; ".join(f"{d.file}: {d.reason}" for d in detections)
-        raise CalibrationError(f"no board found in any of the {len(detections)} images ({lines})")
+        raise CalibrationError(f"no board found in any of the {len(detections)} images ({_reasons_summary(detections)})")
 
     def fit(init_model=None, final: bool = False) -> CalibResult:
         if options is not None:

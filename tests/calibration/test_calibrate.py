@@ -2,11 +2,13 @@
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 import cv2
+
 import numpy as np
 import pytest
 
@@ -100,10 +102,28 @@ def test_model_flags_force_the_model_and_no_flags_record_the_choice(rendered, tm
     assert not (tmp_path / "bad.json").exists()
 
 
-def test_no_board_anywhere_lists_the_files():
-    blank = {f"blank{i}.png": np.full((SIZE, SIZE), 40, np.uint8) for i in range(2)}
-    with pytest.raises(CalibrationError, match=r"no board found in any of the 2 images \(blank0.png: .*blank1.png"):
+def test_no_board_anywhere_names_the_files_and_why():
+    blank = {"blank0.png": np.full((SIZE, SIZE), 40, np.uint8), "noise1.png":
+             np.random.default_rng(0).integers(0, 255, (SIZE, SIZE), dtype=np.uint8)}
+    with pytest.raises(CalibrationError, match=r"no board found in any of the 2 images \((blank0|noise1).png: .*"
+                                               r"(blank0|noise1).png: "):
         calibrate_images(blank, BOARD)
+
+
+def test_no_board_in_many_images_is_one_bounded_line(rendered):
+    """25 images with no board used to give a line of every image's reason (6,900 characters on sweep
+    camera 10003); the images are grouped by their reason, its numbers aside, the commonest first."""
+    _, images = rendered
+    wrong = {f"v{i:02d}.png": images[sorted(images)[i % len(images)]] for i in range(6)}
+    blank = {f"blank{i}.png": np.full((SIZE, SIZE), 40 + i, np.uint8) for i in range(4)}
+    with pytest.raises(CalibrationError) as exc:
+        calibrate_images(wrong | blank, Checkerboard(7, 5, 0.06), drop_duplicates=False)
+    msg = str(exc.value)
+    assert "\n" not in msg and len(msg) < 1200, msg
+    assert msg.startswith("no board found in any of the 10 images (")
+    # the commonest kind first, counted, with its first image and what it showed
+    assert re.search(r"\(6 images like v00.png: .*board given is 7x5", msg), msg
+    assert "4 images like blank0.png: " in msg and "blank1.png" not in msg, msg
 
 
 def test_wrong_board_size_says_what_was_seen(rendered):
