@@ -325,6 +325,13 @@ def _kept_corners(g8: NDArray, q: NDArray, ids: NDArray, board: Checkerboard, mo
 WHOLE_GRID_VIEWS = 2
 #: The largest width (px) of a cluster's view searched for the whole chessboard.
 WHOLE_GRID_MAX_WIDTH = 1000
+#: ChArUco: once a board is found, the views in a row that add no corner to it before the search
+#: stops (None: every candidate view). A board cut by the frame or the rim never has every corner,
+#: and its image searched every view for them: the first pass on sweep camera 12193 (a 184-degree
+#: fisheye, four of eight views partial) unwarped 79 views in 1.95 s, now 13 in 1.02 s, with the same
+#: corners. On the 30 ChArUco cameras of sweep 12000 that both tools calibrate, every camera keeps
+#: its views and corners (with 1, camera 12192 loses a corner).
+STALL_VIEWS: int | None = 2
 
 
 def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCandidate], *, corner_refine: str,
@@ -346,9 +353,13 @@ def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCand
     tried = 0
     n_whole = 0  # views searched for the whole chessboard
     queue = [(c, widen and c.n_points > 0 and i < 3) for i, c in enumerate(cands)]
+    stalled = 0  # views since the board was found that added no corner
     while queue:
+        if STALL_VIEWS is not None and stalled >= STALL_VIEWS:
+            break
         cand, can_widen = queue.pop(0)
         tried += 1
+        before = best.n_corners if best is not None and best.found else None
         U = _view_unwarper(model, cand, (w, h))
         view = U(g8)
         if len(shown) < 3:
@@ -364,6 +375,8 @@ def _charuco_views(g8: NDArray, board: CharucoBoard, model, cands: list[ViewCand
                               min_corners)
             if best.n_corners == n_all:
                 break
+        if before is not None:
+            stalled = stalled + 1 if best.n_corners <= before else 0
         # the markers decoded give too few corners (too small to read): the board's whole
         # chessboard, unless what the view shows of it already reaches the rim
         cut = len(ids) >= 3 and _reaches_rim(q, ids, board, model)

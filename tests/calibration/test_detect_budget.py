@@ -227,3 +227,32 @@ def test_sb_views_bounds_the_charuco_chessboards_search(detector_calls, monkeypa
         assert not d.found
         counts[sb_views] = len(searched)
     assert counts[1] == 1 and counts[None] == D.WHOLE_GRID_VIEWS, counts
+
+
+def test_a_cut_charuco_board_stops_the_view_search_once_views_add_nothing(tmp_path, monkeypatch):
+    """Sweep camera 12193 (a 184-degree fisheye, 1264x948 JPEGs, four of its eight views cut by the
+    frame): a ChArUco board that never shows every corner had every candidate view searched for the
+    rest (79 views unwarped in the first pass). The search now stops after
+    :data:`~panocal.calibration.detect.STALL_VIEWS` views in a row add no corner: the same corners
+    from a sixth of the views."""
+    from panocal.synth.random_cameras import draw_case, write_case
+
+    case = draw_case(12193, "full")
+    files = sorted(str(f) for f in write_case(case, tmp_path) if f.name.startswith("view_"))
+    real = D._view_unwarper
+    views = []
+
+    def counted(*a, **k):
+        views.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(D, "_view_unwarper", counted)
+    got = {}
+    for stall in (None, D.STALL_VIEWS):
+        monkeypatch.setattr(D, "STALL_VIEWS", stall)
+        views.clear()
+        dets = D.detect_all(files, case.board, jobs=1)
+        got[stall] = (len(views), [(d.file, sorted(d.ids.tolist()), d.corners_px.round(6).tolist()) for d in dets])
+    (n_all, every), (n_stall, stalled) = got[None], got[D.STALL_VIEWS]
+    assert stalled == every  # the same corners, where they are
+    assert sum(len(ids) for _, ids, _ in every) > 300 and n_all > 60 and n_stall <= n_all // 4, (n_all, n_stall)
