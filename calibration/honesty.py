@@ -185,7 +185,7 @@ def _profile(chosen, winners: list, sigma: dict, refit: Callable, min_gain: floa
 
 
 def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: list[str], min_gain: float,
-                  gain_of: Callable) -> CalibResult:
+                  gain_of: Callable, no_reflection: bool = False) -> CalibResult:
     """The chosen candidate's result with 1-sigmas that cover what the views leave open, the numbers
     they do not determine (``undetermined``), and the families they cannot tell from it
     (``ambiguous``); its message says both.
@@ -199,6 +199,10 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
     reasons : the selection's reasons (appended to).
     min_gain : the held-out margin within which two models predict alike.
     gain_of : ``gain_of(a, b) -> (rms_a, rms_b, gain)`` on the corners both predicted.
+    no_reflection : the images show no dark disc at the centre (a mirror camera's lens seen in its
+        mirror): a family whose projection is a lens's (``lens_equivalent``) is then named with the
+        lens family fitted beside it, however much worse that predicts (it is a polynomial
+        approximation of the lens the mirror images as).
     """
     result = chosen.result
     family, model = chosen.family, result.model
@@ -282,6 +286,20 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                 limits.append(f"{w.family.phrase} ({w.label}, held-out rms {w.cv:.3f} px) with "
                               + ", ".join(f"{n} = {u[n]:.3f} ± {k_w * float(w.result.sigma.get(n, 0.0)):.3f}"
                                           for n in off))
+        if family.lens_equivalent and no_reflection:
+            # the same projection as a lens, and nothing in the images that says mirror (sweep cameras
+            # 12017, 12043, 12086, 12172, 12177: fisheyes of 160-186 degrees called a paraboloid, their
+            # Kannala-Brandt fit 2-6 % worse and not named)
+            for w in winners:
+                if w is chosen or w.family.shows_lens_reflection is not False or w.status() != "ok" or \
+                        w.family.name in ambiguous:
+                    continue
+                ambiguous.append(w.family.name)
+                assumed.add(w.family.name)
+                held = f", held-out rms {w.cv:.3f} px" if w.cv is not None else ""
+                limits.append(f"{family.lens_equivalent}, which {w.family.phrase} ({w.label}{held}) approximates: "
+                              "the images show no dark disc at the centre, which a mirror camera shows (its lens' "
+                              "own reflection), so nothing in them says mirror")
         if ambiguous:
             ambiguous.insert(0, family.name)
             others = "; ".join([f"{w.family.phrase} ({w.label}, held-out rms {w.cv:.3f} px)" for w in winners

@@ -521,7 +521,7 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
     generic = next((f for f, _, _ in ladders if not f.claims_device), None)
     probe = _free_xi_probe(chosen, tried, generic, base_settings, refit)
     result = honesty.honest_result(chosen, tried, winners + ([probe] if probe is not None else []), refit, reasons,
-                                   MIN_GAIN, held_out_gain)
+                                   MIN_GAIN, held_out_gain, no_reflection=_no_reflection(circle))
     selection = _selection(tried, chosen, reasons, folds)
     selection["ambiguous"] = list(result.ambiguous)
     held = f"held-out rms {chosen.cv:.3f} px" if chosen.cv is not None else \
@@ -557,12 +557,17 @@ def _free_xi_probe(chosen: _Candidate, tried: list[_Candidate], generic, base_se
     return probe
 
 
+def _no_reflection(circle) -> bool:
+    """Whether the image's circle was found and shows no dark disc at its centre (which a mirror
+    camera's images show: its lens' own reflection)."""
+    return circle is not None and bool(getattr(circle, "ok", False)) and not getattr(circle, "hole_radius_px", None)
+
+
 def _no_reflection_tie_break(chosen: _Candidate, winners: list[_Candidate], circle, reasons: list[str]) -> _Candidate:
     """Of device families that predict the held-out views alike (within :data:`MIN_GAIN`), the one
     whose images show no lens reflection (a fisheye lens) where the images show none: a mirror
     camera's images show its lens' own reflection as a dark disc at the centre."""
-    ok = circle is not None and getattr(circle, "ok", False)
-    if not (ok and not getattr(circle, "hole_radius_px", None) and chosen.family.shows_lens_reflection):
+    if not (_no_reflection(circle) and chosen.family.shows_lens_reflection):
         return chosen
     for w in winners:
         if w is chosen or w.family.shows_lens_reflection is not False or w.status() != "ok":

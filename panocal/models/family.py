@@ -49,6 +49,10 @@ class CalibrationFamily:
     #: whether the family's images show the lens' own reflection at the centre (a mirror camera's dark
     #: disc): True, False (a lens, which has none) or None (it says nothing either way)
     shows_lens_reflection: ClassVar[bool | None] = None
+    #: the lens whose projection this family's is exactly, in one phrase ("" for none): where the
+    #: images show no lens reflection, nothing in them says mirror, and the honesty step names the lens
+    #: family fitted beside it as one the images cannot tell from it (docs/maths.md §12)
+    lens_equivalent: ClassVar[str] = ""
     #: whether the family has a size a datasheet value fixes (a mirror's); a lens or a generic model has none
     has_size: ClassVar[bool] = False
     #: what the scale note says when there is no size at all

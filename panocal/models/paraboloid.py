@@ -143,6 +143,7 @@ class ParaboloidCamera(UnifiedPlaneCamera, CameraModel):
     phrase: ClassVar[str] = "a paraboloidal mirror seen by a telecentric (orthographic) lens"
     has_size: ClassVar[bool] = True
     shows_lens_reflection: ClassVar[bool | None] = True
+    lens_equivalent: ClassVar[str] = "a stereographic fisheye lens (r = 2 f tan(theta/2), the same projection)"
     base_theta: ClassVar[tuple[str, ...]] = ("gamma", "cx", "cy")
     fixed_theta: ClassVar[dict[str, float]] = {"xi": 1.0}
     fit_terms: ClassVar[dict[str, tuple[str, ...]]] = {"radial": ("k1", "k2"), "tangential": ("p1", "p2")}

@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[2]
 #: the cameras: fixed seeds of the fast setting, none chosen for its result
 SEEDS = tuple(range(1000, 1030)) + (
     7020,  # a rim cut by the frame on every side, its circle estimated 155 px for 502: every corner dropped
+    7015,  # a fisheye called a paraboloid, the fisheye not named (see FULL_SEEDS)
 )
 CHECKED = ("internal", "success", "views", "rms", "honest")
 
@@ -61,19 +62,12 @@ def _run(seed: int, setting: str, tmp_path):
 KNOWN = {
     7001: ("fast", CHECKED, "honest: a hyperbolic mirror called a Kannala-Brandt fisheye, the hyperbola not named"),
     7006: ("fast", CHECKED, "honest: a unified camera of xi 0.55 as a hyperbola of xi 0.42, at 18.5 sigma"),
-    7015: ("fast", CHECKED, "honest: a fisheye called a paraboloid, the fisheye not named"),
     # of a fresh full sweep (seed 8000, 50 cameras, issue 23's code of 2026-12-25)
     8013: ("full", ("rays",), "a wrong ChArUco board given: 4 of 9 views kept at rms 0.71 px as a hyperbola "
                               "whose rays are 148 mrad off, 16 times the best candidate's"),
-    # of a fresh full sweep (seed 9000, 50 cameras, the same day's final code)
-    9006: ("full", CHECKED, "honest: a 193-degree stereographic fisheye called a paraboloid, the fisheye not named"),
     # of a fresh full sweep (seed 10000, 50 cameras, unloaded, the code of 2026-12-25 03:46)
-    10011: ("full", CHECKED, "honest: a wrong board given (8x8 for 8x9), 6 of 15 views kept, a 193-degree fisheye "
-                             "called a paraboloid, the fisheye 6 % worse and not named"),
     10019: ("full", CHECKED, "honest: a tilted hyperbola with distortion as the generic model, xi 0.781 for 0.818 "
                              "at 3.0 sigma, gamma at 3.0 sigma"),
-    10022: ("full", CHECKED, "honest: a 188-degree stereographic fisheye called a paraboloid, the fisheye 2.1 % "
-                             "worse and not named"),
     10027: ("full", CHECKED, "honest: a hyperbola with its lens 0.97 off the focus as a tilted hyperbola, f 15 % "
                              "off at 37 sigma"),
     10036: ("full", CHECKED, "honest: a hyperbola of xi 0.987 seen in 4 views called a paraboloid; the hyperbola "
@@ -91,19 +85,20 @@ KNOWN = {
     11034: ("full", ("success", "views"), "a wrong board given (3x7 for 4x7): OpenCV calibrates 5 views at "
                                           "2.56 px, panocal fails (its best fit 3.20 px, above 3 px)"),
     # of a fresh full sweep of 200 cameras (seed 12000, unloaded, 38.1 min)
-    12017: ("full", CHECKED, "honest: a 167-degree equisolid fisheye called a paraboloid, the fisheye not named"),
-    12043: ("full", CHECKED, "honest: a 179-degree equisolid fisheye called a paraboloid, the fisheye not named"),
     12046: ("full", CHECKED, "honest: a tilted hyperbola, b/a 1.4 % off at 3.6 sigma, f at 3.4 sigma"),
     12050: ("full", CHECKED, "honest: a wrong ChArUco board, a hyperbola of k1 -0.26 called Kannala-Brandt"),
     12056: ("full", CHECKED, "honest: a hyperbola of k1 -0.15, b/a 34 % off at 21 sigma"),
     12065: ("full", CHECKED, "honest: a hyperbola of k1 -0.35 called Kannala-Brandt, the hyperbola not named"),
     12072: ("full", ("rms",), "an offset lens as a paraboloid, rms 0.069 px against omnidir's 0.062"),
     12082: ("full", ("rms",), "an offset lens as the generic model, rms 0.073 px against omnidir's 0.062"),
-    12086: ("full", CHECKED, "honest: a 160-degree equisolid fisheye called a paraboloid, the fisheye not named"),
     12146: ("full", CHECKED, "honest: a unified camera of xi 0.48 as a hyperbola of xi 0.456, at 6.9 sigma"),
     12147: ("full", CHECKED, "honest: a hyperbola with its lens off the focus, f 10.7 % off at 10 sigma"),
-    12172: ("full", CHECKED, "honest: a 186-degree stereographic fisheye called a paraboloid, the fisheye not named"),
-    12177: ("full", CHECKED, "honest: a 181-degree stereographic fisheye called a paraboloid, the fisheye not named"),
+    # of a fresh full sweep (seed 13000, 50 cameras, unloaded, the code of 2026-12-25 06:18)
+    13034: ("full", CHECKED, "honest: a hyperbola with its lens off the focus, b/a 12 % off at 9 sigma"),
+    13036: ("full", CHECKED, "honest: a hyperbola with its lens off the focus called a paraboloid, gamma 2.3 % off "
+                             "at 7.3 sigma"),
+    13046: ("full", CHECKED, "honest: a hyperbola of b/a 0.62 with k1 +0.08 on 13 ChArUco views, f and b/a 15 % "
+                             "off at 75 sigma"),
 }
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
@@ -111,7 +106,12 @@ KNOWN = {
 #: the bench's rule, see the test below; 10020: a unified camera of xi 1.075 without distortion
 #: called a paraboloid with k1 = -0.038, gamma 23 sigma off, nothing named: the free-xi probe of
 #: ``select._free_xi_probe`` now names the generic model at xi = 1.075 +- 0.001)
-FULL_SEEDS = (8002, 10020)
+FULL_SEEDS = (8002, 10020,
+              # fisheyes of 159-193 degrees called a paraboloid, their Kannala-Brandt fit 2-6 % worse
+              # and not named: the paraboloid's projection is a stereographic lens's, and with no dark
+              # disc at the centre the lens is named (honesty.honest_result, lens_equivalent); 13039,
+              # 13041 and 13047 are of a sweep run before the fix and never tuned to
+              9006, 10011, 10022, 12017, 12043, 12086, 12172, 12177, 13039, 13041, 13047)
 
 
 @pytest.mark.parametrize("seed, setting", [(s, "fast") for s in SEEDS] + [(s, "full") for s in FULL_SEEDS])
