@@ -116,6 +116,11 @@ def _alternatives(chosen, tried: list, refit: Callable, min_gain: float, gain_of
         _, _, gain = gain_of(chosen, c)
         if gain is not None and gain >= -min_gain:
             out.append(c)
+        elif gain is None and chosen.cv is None and c.cv is None:
+            # too few views to hold any out (fewer than 4): nothing tells the richer fit from the chosen
+            # one (sweep camera 13046: 3 of 13 ChArUco views, a hyperbola of k1 +0.08 fitted without
+            # distortion, f 107.3 +- 0.26 px for 127.1; with radial distortion, f 131.8 px)
+            out.append(c)
     return out
 
 
@@ -244,7 +249,8 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
             reasons.append(f"{chosen.label}: the 1-sigmas of its physical numbers cover the ranges of "
                            + ", ".join(c.label for c in alts if c not in points)
                            + (" and of the profile's points" if points else "")
-                           + ", which predict the held-out views as well")
+                           + (", which predict the held-out views as well" if chosen.cv is not None else
+                              ", which fit these views as well: too few to hold any out"))
         if undetermined:
             rng = ", ".join(f"{n} {v['range'][0]:.4g} to {v['range'][1]:.4g}" for n, v in undetermined.items())
             notes.append(f"not determined by these views: {rng} ({family.degeneracy_note}); the 1-sigmas cover "

@@ -174,3 +174,18 @@ def test_a_profile_alike_up_to_the_family_s_bound_ends_there():
     assert sorted(ends["xi"]) == [1.0, 1.2]
     assert [dict(c.options.hold)["xi"] for c in points] == [1.2, 1.0]
     assert "alike from 1 to 1.2" in reasons[0]
+
+
+@pytest.mark.parametrize("k1", [0.08, -0.06])
+def test_three_views_leave_the_distortion_open_and_the_numbers_say_so(k1):
+    """With 3 views nothing can be held out, and the simplest model is kept (a hyperbola without
+    distortion). Its covariance knows nothing of the distortion the views allow: sweep camera 13046
+    (3 of 13 ChArUco views, a hyperbola of b/a 0.62 with k1 +0.08) reported f = 107.3 +- 0.26 px for
+    127.1, at 75 sigma. The richer fits of the family, which fit these views as well, now widen the
+    ranges, as held-out views that allow them do."""
+    cam = _camera(0.9, k1, (0.0, 0.0))
+    res = select_model(corners(cam, 3, 23), BOARD, SIZE)
+    assert res.ok and res.selection["chosen"] == "hyperbolic", res.selection["chosen"]
+    assert _covered(res, "f", cam.f), (res.model.f, res.sigma["f"], cam.f, res.undetermined)
+    assert _covered(res, "b_over_a", cam.b / cam.a), (res.model.b / res.model.a, res.sigma["b_over_a"])
+    assert any("too few to hold any out" in r for r in res.selection["reasons"]), res.selection["reasons"]

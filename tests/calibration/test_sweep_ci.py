@@ -97,8 +97,6 @@ KNOWN = {
     13034: ("full", CHECKED, "honest: a hyperbola with its lens off the focus, b/a 12 % off at 9 sigma"),
     13036: ("full", CHECKED, "honest: a hyperbola with its lens off the focus called a paraboloid, gamma 2.3 % off "
                              "at 7.3 sigma"),
-    13046: ("full", CHECKED, "honest: a hyperbola of b/a 0.62 with k1 +0.08 on 13 ChArUco views, f and b/a 15 % "
-                             "off at 75 sigma"),
 }
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
@@ -111,7 +109,10 @@ FULL_SEEDS = (8002, 10020,
               # and not named: the paraboloid's projection is a stereographic lens's, and with no dark
               # disc at the centre the lens is named (honesty.honest_result, lens_equivalent); 13039,
               # 13041 and 13047 are of a sweep run before the fix and never tuned to
-              9006, 10011, 10022, 12017, 12043, 12086, 12172, 12177, 13039, 13041, 13047)
+              9006, 10011, 10022, 12017, 12043, 12086, 12172, 12177, 13039, 13041, 13047,
+              # 3 views of 13, nothing held out, a hyperbola of k1 +0.08 fitted without distortion, f
+              # 15 % off at 75 sigma: the richer fits now widen the ranges (honesty._alternatives)
+              13046)
 
 
 @pytest.mark.parametrize("seed, setting", [(s, "fast") for s in SEEDS] + [(s, "full") for s in FULL_SEEDS])
