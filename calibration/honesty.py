@@ -100,6 +100,21 @@ def _value_and_range(cand, name: str) -> tuple[float, tuple[float, float] | None
     return None
 
 
+def _rms_text(cand) -> str:
+    """", held-out rms X px" of a candidate, or its rms where no view could be held out."""
+    if cand.cv is not None:
+        return f", held-out rms {cand.cv:.3f} px"
+    rms = cand.result.rms_px
+    return f", rms {rms:.3f} px, no view held out" if rms is not None and math.isfinite(rms) else ""
+
+
+def _fits_alike(chosen, other, min_gain: float) -> bool:
+    """Where no view can be held out: whether ``other`` fits the views within ``min_gain`` of the
+    chosen candidate's rms (or better)."""
+    a, b = chosen.result.rms_px, other.result.rms_px
+    return a is not None and b is not None and math.isfinite(a) and math.isfinite(b) and b <= a * (1 + min_gain)
+
+
 def _alternatives(chosen, tried: list, refit: Callable, min_gain: float, gain_of: Callable) -> list:
     """The richer candidates of the chosen family that the held-out views still allow (fitting the
     radial alternative when the selection did not try it)."""
@@ -263,6 +278,9 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
             _, _, gain = gain_of(chosen, w)
             if gain is not None and gain >= -min_gain:
                 ambiguous.append(w.family.name)
+            elif gain is None and chosen.cv is None and w.cv is None and _fits_alike(chosen, w, min_gain):
+                # too few views to hold any out: a family that fits them as well is as likely
+                ambiguous.append(w.family.name)
         limits = []
         for c in tried:  # a family whose fit ran to the limit where it is the chosen one (a hyperbola at xi -> 1)
             fam, u = c.family, (c.result.model.unified_theta() if c.result.model is not None else None)
@@ -289,7 +307,7 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
             if off and gain is not None and gain >= -min_gain:
                 ambiguous.append(w.family.name)
                 assumed.add(w.family.name)
-                limits.append(f"{w.family.phrase} ({w.label}, held-out rms {w.cv:.3f} px) with "
+                limits.append(f"{w.family.phrase} ({w.label}{_rms_text(w)}) with "
                               + ", ".join(f"{n} = {u[n]:.3f} ± {k_w * float(w.result.sigma.get(n, 0.0)):.3f}"
                                           for n in off))
         if family.lens_equivalent and no_reflection:
@@ -302,18 +320,19 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                     continue
                 ambiguous.append(w.family.name)
                 assumed.add(w.family.name)
-                held = f", held-out rms {w.cv:.3f} px" if w.cv is not None else ""
+                held = _rms_text(w)
                 limits.append(f"{family.lens_equivalent}, which {w.family.phrase} ({w.label}{held}) approximates: "
                               "the images show no dark disc at the centre, which a mirror camera shows (its lens' "
                               "own reflection), so nothing in them says mirror")
         if ambiguous:
             ambiguous.insert(0, family.name)
-            others = "; ".join([f"{w.family.phrase} ({w.label}, held-out rms {w.cv:.3f} px)" for w in winners
+            others = "; ".join([f"{w.family.phrase} ({w.label}{_rms_text(w)})" for w in winners
                                 if w.family.name in ambiguous[1:] and w.family.name not in assumed] + limits)
             notes.append(f"the images cannot tell {family.phrase} from {others}: they fit alike, so the numbers "
                          f"above hold only if the camera is {family.phrase}")
-            reasons.append(f"ambiguous: {', '.join(ambiguous)} predict the held-out views alike (within "
-                           f"{100 * min_gain:.0f} %)")
+            how = "predict the held-out views alike" if chosen.cv is not None else \
+                "fit these views alike, too few to hold any out"
+            reasons.append(f"ambiguous: {', '.join(ambiguous)} {how} (within {100 * min_gain:.0f} %)")
     message = result.message
     if model is not None and sigma != result.sigma:
         message = message.replace(model.summary(result.sigma), model.summary(sigma))

@@ -221,3 +221,16 @@ def test_where_a_mirror_fits_as_well_no_lens_reflection_decides_for_the_lens():
     res = select_model(dets, BOARD, SIZE, circle=holed)
     assert res.model.name == "paraboloid", res.message
     assert any(r.startswith("kannala_brandt: not tried: the images show a dark disc") for r in res.selection["reasons"])
+
+
+def test_with_three_views_a_lens_that_fits_as_well_is_named():
+    """With 3 views nothing can be held out, and the first family that fits is kept (here the
+    paraboloid with radial distortion, for a 180-degree equisolid fisheye). Kannala-Brandt fits the
+    views as well (rms 0.202 px against 0.220), and the images cannot tell which: it is named."""
+    lens = _lens("equisolid", 180.0)
+    dets, _ = _corners(lens, 3, 4)
+    res = select_model(dets, BOARD, SIZE)
+    assert res.ok and res.model.name == "paraboloid", res.selection["chosen"]
+    assert "kannala_brandt" in res.ambiguous, res.message
+    assert any("too few to hold any out" in r for r in res.selection["reasons"]), res.selection["reasons"]
+    assert "no view held out" in res.message, res.message
