@@ -310,6 +310,23 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                 limits.append(f"{w.family.phrase} ({w.label}{_rms_text(w)}) with "
                               + ", ".join(f"{n} = {u[n]:.3f} ± {k_w * float(w.result.sigma.get(n, 0.0)):.3f}"
                                           for n in off))
+        u_c = model.unified_theta() if model is not None and not family.fixed_theta else None
+        for w in winners:  # a family with xi free against the generic model, which fits it alike elsewhere
+            if u_c is None or w is chosen or w.family.claims_device or w.family.name in ambiguous or \
+                    w.status() != "ok" or w.result.model is None:
+                continue
+            u = w.result.model.unified_theta() or {}
+            sd_c, sd_w = float(sigma.get("xi", 0.0)), predictive_scale(w) * float(w.result.sigma.get("xi", 0.0))
+            _, _, gain = gain_of(chosen, w)
+            # sweep cameras 14025 and 14027: unified cameras of xi 0.59 and 1.07 with k1 +0.09 on their own
+            # plane, fitted as hyperbolas of xi 0.40 and 0.80 at 32 and 86 sigma; the generic model
+            # predicted alike at xi 0.44 +- 0.13 and 0.74 +- 0.01, and was not named
+            if "xi" in u and "xi" in u_c and sd_c > 0 and gain is not None and gain >= -min_gain and \
+                    abs(u["xi"] - u_c["xi"]) > 3.0 * sd_c:
+                ambiguous.append(w.family.name)
+                assumed.add(w.family.name)
+                limits.append(f"{w.family.phrase} ({w.label}{_rms_text(w)}) with xi = {u['xi']:.3f} ± {sd_w:.3f}, "
+                              f"against {u_c['xi']:.3f} ± {sd_c:.3f} here")
         if family.lens_equivalent and no_reflection:
             # the same projection as a lens, and nothing in the images that says mirror (sweep cameras
             # 12017, 12043, 12086, 12172, 12177: fisheyes of 160-186 degrees called a paraboloid, their

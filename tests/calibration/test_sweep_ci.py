@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[2]
 SEEDS = tuple(range(1000, 1030)) + (
     7020,  # a rim cut by the frame on every side, its circle estimated 155 px for 502: every corner dropped
     7015,  # a fisheye called a paraboloid, the fisheye not named (see FULL_SEEDS)
+    7006,  # a unified camera of xi 0.55 as a hyperbola of xi 0.42 at 18.5 sigma, the generic model not named
 )
 CHECKED = ("internal", "success", "views", "rms", "honest")
 
@@ -61,7 +62,6 @@ def _run(seed: int, setting: str, tmp_path):
 #: until it is fixed (strict), and then moves to SEEDS or FULL_SEEDS.
 KNOWN = {
     7001: ("fast", CHECKED, "honest: a hyperbolic mirror called a Kannala-Brandt fisheye, the hyperbola not named"),
-    7006: ("fast", CHECKED, "honest: a unified camera of xi 0.55 as a hyperbola of xi 0.42, at 18.5 sigma"),
     # of a fresh full sweep (seed 8000, 50 cameras, issue 23's code of 2026-12-25)
     8013: ("full", ("rays",), "a wrong ChArUco board given: 4 of 9 views kept at rms 0.71 px as a hyperbola "
                               "whose rays are 148 mrad off, 16 times the best candidate's"),
@@ -97,6 +97,8 @@ KNOWN = {
     13034: ("full", CHECKED, "honest: a hyperbola with its lens off the focus, b/a 12 % off at 9 sigma"),
     13036: ("full", CHECKED, "honest: a hyperbola with its lens off the focus called a paraboloid, gamma 2.3 % off "
                              "at 7.3 sigma"),
+    # of a fresh full sweep (seed 14000, 50 cameras, unloaded, the code of 2026-12-25 06:40)
+    14013: ("full", CHECKED, "honest: a hyperbola with its lens off the focus called a paraboloid, xi 1 for 0.985"),
 }
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
@@ -112,7 +114,11 @@ FULL_SEEDS = (8002, 10020,
               9006, 10011, 10022, 12017, 12043, 12086, 12172, 12177, 13039, 13041, 13047,
               # 3 views of 13, nothing held out, a hyperbola of k1 +0.08 fitted without distortion, f
               # 15 % off at 75 sigma: the richer fits now widen the ranges (honesty._alternatives)
-              13046)
+              13046,
+              # unified cameras of xi 0.59 and 1.07 with k1 +0.09 on their own plane, fitted as
+              # hyperbolas of xi 0.40 and 0.80 at 32 and 86 sigma; the generic model predicted alike
+              # at xi 0.44 and 0.74 and was not named (honesty.honest_result: a free xi 3 sigma away)
+              14025, 14027)
 
 
 @pytest.mark.parametrize("seed, setting", [(s, "fast") for s in SEEDS] + [(s, "full") for s in FULL_SEEDS])
