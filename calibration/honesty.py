@@ -76,9 +76,10 @@ def _fit_numbers(cand) -> tuple[dict, list[str], object, float, bool] | None:
     return values, list(res.param_names), cov, float(res.model.scale_length), not res.relative
 
 
-def _value_and_range(cand, name: str) -> tuple[float, tuple[float, float] | None] | None:
+def _value_and_range(cand, name: str, assumed: bool = True) -> tuple[float, tuple[float, float] | None] | None:
     """A candidate's number ``name`` (a fitted value or a derived one) and its 3-sigma range (a
-    number the candidate holds, a profile's point: its value, no width)."""
+    number the candidate holds, a profile's point: its value, no width); a derived number's range
+    covers what the family assumes (``assumed_covariance``) unless ``assumed`` is False."""
     held = dict(cand.options.hold)
     if name in held:
         return float(held[name]), (float(held[name]), float(held[name]))
@@ -90,6 +91,9 @@ def _value_and_range(cand, name: str) -> tuple[float, tuple[float, float] | None
     bounds = {**family.theta_bounds, **family.physical_bounds}
     derived = model.derived_numbers(values, scale, absolute)
     if name in derived:
+        if assumed:  # what the physical numbers assume and the images cannot see (a lens at the focus)
+            extra = model.assumed_covariance(values, names, tuple(cand.options.terms))
+            cov = cov if extra is None else cov + extra
         return float(derived[name]), physical_range(model, values, names, cov, scale, absolute, name, bounds)
     if name in names:
         j = names.index(name)
@@ -98,6 +102,19 @@ def _value_and_range(cand, name: str) -> tuple[float, tuple[float, float] | None
         v = float(values[name])
         return v, (max(v - 3 * sd, lo), min(v + 3 * sd, hi))
     return None
+
+
+def _assumed_sd(cand, name: str) -> float:
+    """The 1-sigma of a candidate's fitted ``name`` from what its family assumes and the images cannot
+    see (``assumed_covariance``: a hyperbola's lens at the focus); 0 for nothing."""
+    nums = _fit_numbers(cand)
+    if nums is None or name not in nums[1]:
+        return 0.0
+    extra = cand.result.model.assumed_covariance(nums[0], nums[1], tuple(cand.options.terms))
+    if extra is None:
+        return 0.0
+    j = nums[1].index(name)
+    return math.sqrt(max(float(extra[j][j]), 0.0))
 
 
 def _rms_text(cand) -> str:
@@ -243,11 +260,16 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
         nums = _fit_numbers(chosen)
         derived = model.derived_numbers(nums[0], nums[3], nums[4]) if nums is not None else {}
         names = [n for n in dict.fromkeys((*family.physical_names, *derived)) if n in sigma]
+        widened = False  # by what the family assumes
         for name in names:
             own = _value_and_range(chosen, name)
             if own is None or own[1] is None:
                 continue
             value, (lo, hi) = own
+            seen = _value_and_range(chosen, name, assumed=False)
+            by_assumption = name in family.physical_names and seen is not None and seen[1] is not None and \
+                hi - lo > 1.25 * (seen[1][1] - seen[1][0])
+            widened = widened or by_assumption
             for c in alts:
                 got = _value_and_range(c, name)
                 if got is not None and got[1] is not None:
@@ -259,13 +281,16 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                 continue
             sigma[name] = sd
             if name in family.physical_names and hi - lo > 2 * UNDETERMINED * abs(value):
-                undetermined[name] = {"range": [lo, hi], "reason": family.degeneracy_note}
+                undetermined[name] = {"range": [lo, hi], "reason": family.degeneracy_note + (
+                    f"; {family.assumption_note}" if by_assumption and family.assumption_note else "")}
         if alts:
             reasons.append(f"{chosen.label}: the 1-sigmas of its physical numbers cover the ranges of "
                            + ", ".join(c.label for c in alts if c not in points)
                            + (" and of the profile's points" if points else "")
                            + (", which predict the held-out views as well" if chosen.cv is not None else
                               ", which fit these views as well: too few to hold any out"))
+        if widened and family.assumption_note:
+            notes.append(family.assumption_note)
         if undetermined:
             rng = ", ".join(f"{n} {v['range'][0]:.4g} to {v['range'][1]:.4g}" for n, v in undetermined.items())
             notes.append(f"not determined by these views: {rng} ({family.degeneracy_note}); the 1-sigmas cover "
@@ -297,11 +322,15 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                 continue
             u = w.result.model.unified_theta() or {}
             k_w = predictive_scale(w)
-            # off: fitted more than FIXED_TOLERANCE away, or not determined at all (its 3-sigma range
-            # wider than UNDETERMINED: the generic model's xi = 1.0000 ± 1.6 on a unified camera of xi 1.034)
+            sd_a = {n: _assumed_sd(w, n) for n in family.fixed_theta}
+            # off: fitted more than FIXED_TOLERANCE away, or that far once what the other family assumes
+            # is allowed for (sweep cameras 13036 and 14013: hyperbolas of xi 0.988 and 0.985 with their
+            # lens off the focus called paraboloids; the hyperbolas fitted xi near 1, and a lens offset of
+            # 3 of its sigmas moves that 1-2 % away), or not determined at all (its 3-sigma range wider
+            # than UNDETERMINED: the generic model's xi = 1.0000 ± 1.6 on a unified camera of xi 1.034)
             off = [n for n, v in family.fixed_theta.items()
                    if n in u and n not in w.family.fixed_theta
-                   and (abs(u[n] - v) > FIXED_TOLERANCE * abs(v)
+                   and (abs(u[n] - v) + 3 * sd_a[n] > FIXED_TOLERANCE * abs(v)
                         or 3 * k_w * float(w.result.sigma.get(n, 0.0)) > UNDETERMINED * abs(v))]
             _, _, gain = gain_of(chosen, w)
             if off and gain is not None and gain >= -min_gain:
@@ -309,6 +338,8 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                 assumed.add(w.family.name)
                 limits.append(f"{w.family.phrase} ({w.label}{_rms_text(w)}) with "
                               + ", ".join(f"{n} = {u[n]:.3f} ± {k_w * float(w.result.sigma.get(n, 0.0)):.3f}"
+                                          + (f" (± {sd_a[n]:.4f} more for what it assumes: {w.family.assumption_note})"
+                                             if 3 * sd_a[n] > 0.1 * FIXED_TOLERANCE else "")
                                           for n in off))
         u_c = model.unified_theta() if model is not None and not family.fixed_theta else None
         for w in winners:  # a family with xi free against the generic model, which fits it alike elsewhere

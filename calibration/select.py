@@ -365,7 +365,15 @@ def _ladders(prior: MirrorPrior, circle) -> tuple[list[tuple[type, tuple[str, ..
         if why:
             skipped.append(f"{fam.name}: not tried: {why}")
             continue
-        out.append((fam, tuple(fam.base_terms), [(t,) for t in fam.terms_for(prior)]))
+        terms = fam.terms_for(prior)
+        adds = [(t,) for t in terms]
+        if "radial" in terms and "tangential" in terms:
+            # a decentred lens (or one off the mirror's axis) shows tangential distortion with little
+            # radial: radial alone is then not kept, and tangential, fitted with it, never tried (sweep
+            # camera 14013: a hyperbola of xi 0.985 with its lens 4 % of a off the axis called a
+            # paraboloid + radial + tangential, the hyperbola 13 % worse with no tangential term)
+            adds.append(("radial", "tangential"))  # fitted only where radial alone is not kept
+        out.append((fam, tuple(fam.base_terms), adds))
     return out, skipped
 
 
@@ -478,10 +486,17 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
         grown = True
         while grown:
             grown = False
-            options = [a for a in adds if all(_allowed(set(current.options.terms), t) for t in a)]
+            options = [a for a in adds if all(_allowed(set(current.options.terms) | set(a[:i]), t)
+                                              for i, t in enumerate(a))]
             children = [fit(base_settings.with_terms(family.name, current.options.terms + a), current.result.model)
-                        for a in options]
+                        for a in options if len(a) == 1]
             decided = [(c, *_compare(current, c)) for c in children]
+            if not any(keep and "radial" in c.options.terms and "radial" not in current.options.terms
+                       for c, keep, _, _ in decided):
+                # a step of two terms only where its first alone was not kept (radial with tangential)
+                combos = [fit(base_settings.with_terms(family.name, current.options.terms + a), current.result.model)
+                          for a in options if len(a) > 1]
+                decided += [(c, *_compare(current, c)) for c in combos]
             for c, keep, why, _gain in decided:
                 c.note = why
             good = [(c, gain) for c, keep, why, gain in decided if keep]

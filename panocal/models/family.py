@@ -215,6 +215,17 @@ class CalibrationFamily:
         from the fit's covariance by differences of this function."""
         return {}
 
+    #: what the physical numbers assume that the images cannot check, in one sentence ("" for nothing)
+    assumption_note: ClassVar[str] = ""
+
+    def assumed_covariance(self, values: dict[str, float], names: list[str], terms: tuple[str, ...]) -> NDArray | None:
+        """What the physical numbers assume and the images cannot see (a hyperbola's lens at the second
+        focus), as a (P, P) covariance over the fitted ``names`` (the order of the fit's covariance),
+        given the fitted ``values`` and the fit's optional ``terms``; None for nothing. It widens the
+        ranges of the derived numbers only, never the model's covariance: the images fix the
+        projection, and the assumption is in what its numbers mean (docs/maths.md §12)."""
+        return None
+
     #: fitted names whose 1-sigma the derived values replace in the result
     replaced_by_derived: ClassVar[tuple[str, ...]] = ()
 

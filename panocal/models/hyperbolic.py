@@ -56,6 +56,10 @@ S_cv_mirror = np.diag([1.0, 1.0, -1.0])
 MAX_TILT = math.radians(3.0)
 #: a hyperbolic xi above this is a paraboloid in all but name: f and b/a describe no mirror (docs/maths.md §9)
 XI_LIMIT = 1.0 - 1e-4
+#: 1-sigma of the lens centre's distance from the mirror's second focus, along the axis, as a
+#: fraction of the conjugate semi-axis a: the stated prior a hyperbola's f and b/a carry where no lens
+#: offset is fitted (docs/maths.md §12, "an unseen lens offset"); 5 % of a is 1 mm on a 20 mm mirror
+LENS_OFFSET_SIGMA = 0.05
 
 
 # ---------------------------------------------------------------------------------------------
@@ -475,6 +479,23 @@ class HyperbolicCamera(ChainProjection, CameraModel):
         a, bb, f = hyperbolic_from_unified(float(values["xi"]), float(values["gamma"]), b=scale)
         return {"f": f, "b_over_a": bb / a, "a": a, "b": bb, "e": math.hypot(a, bb)}
 
+    assumption_note: ClassVar[str] = (
+        f"f and b/a assume the lens' centre at the mirror's second focus, within {100 * LENS_OFFSET_SIGMA:.0f} % of a "
+        "(1 sigma) along the axis: an offset there reads as another b/a in these images, and the datasheet's b/a "
+        "(--mirror-ratio) would determine it")
+
+    def assumed_covariance(self, values: dict[str, float], names: list[str], terms: tuple[str, ...]) -> NDArray | None:
+        """The lens' unseen axial offset (:data:`LENS_OFFSET_SIGMA`) as a covariance of the fitted xi and
+        gamma, where no offset is fitted and xi is free (docs/maths.md §12)."""
+        if "offset" in terms or "xi" not in names or "gamma" not in names:
+            return None
+        d = offset_direction(float(values["xi"]), float(values["gamma"]))
+        if d is None:
+            return None
+        v = np.zeros(len(names))
+        v[names.index("xi")], v[names.index("gamma")] = d
+        return LENS_OFFSET_SIGMA ** 2 * np.outer(v, v)
+
     def summary(self, sigma: dict[str, float]) -> str:
         sd = lambda n: sigma.get(n, float("nan"))  # noqa: E731
         dist = distortion_clause(self.distortion)
@@ -738,3 +759,43 @@ class HyperbolicCamera(ChainProjection, CameraModel):
         ok = np.isfinite(dist) & (dist <= 1e-9 * np.linalg.norm(v, axis=-1)) & front
         return np.where(ok[..., None], q, np.nan) if check else q
 
+
+def offset_direction(xi: float, gamma: float, step: float = 0.03) -> tuple[float, float] | None:
+    """How the central camera that best fits a hyperbolic camera moves as its lens leaves the second
+    focus along the axis: (d xi, d gamma) per unit of the offset over a (docs/maths.md §12).
+
+    The mirror of unified ``(xi, gamma)`` (gamma in px) is traced with its lens ``±step`` a off the
+    focus, for pixels from the image centre to the rim (elevation up to arctan(b/a) - 5 degrees, at
+    most 45), and the ideal central model refitted to those rays by least squares in pixels; the
+    central differences give the direction. None where the trace or the fit fails (xi at its limits).
+    """
+    from scipy.optimize import least_squares  # heavy: scipy, only when a calibration asks (the models load without it)
+
+    if not (1e-3 < xi < XI_LIMIT and gamma > 0):
+        return None
+    base = HyperbolicCamera.from_unified(xi, gamma, 0.0, 0.0, b=1.0)
+    top = min(base.asymptote_elevation - math.radians(5.0), math.radians(45.0))
+    r_rim = float(base.project_ideal([math.cos(top), 0.0, math.sin(top)], check=False)[0])
+    q = np.stack([np.linspace(0.1, 1.0, 24) * r_rim, np.zeros(24)], axis=-1)
+    out = []
+    for s in (step, -step):
+        cam = dataclasses.replace(base, misalignment=(0.0, 0.0, 0.0, 0.0, s * base.a))
+        d = cam.rays(q)[1]
+        ok = np.isfinite(d).all(axis=1)
+        if ok.sum() < 8:
+            return None
+
+        def residual(x, d=d[ok], q=q[ok]):
+            c = HyperbolicCamera.from_unified(float(x[0]), float(x[1]), 0.0, 0.0, b=1.0)
+            return ((c.project_ideal(d, check=False) - q)[:, 0]) / gamma
+
+        try:
+            fit = least_squares(residual, [xi, gamma], bounds=([1e-4, 1e-6], [1.0 - 1e-9, np.inf]),
+                                x_scale=[1e-3, 1e-3 * gamma])
+        except (ValueError, ParameterError):
+            return None
+        if not fit.success:
+            return None
+        out.append(fit.x)
+    dx = (out[0] - out[1]) / (2.0 * step)
+    return (float(dx[0]), float(dx[1])) if np.all(np.isfinite(dx)) else None

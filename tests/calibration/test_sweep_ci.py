@@ -81,24 +81,17 @@ KNOWN = {
     # of a fresh full sweep (seed 11000, 50 cameras, unloaded, with the free-xi probe)
     11001: ("full", CHECKED, "honest: a hyperbola of b/a 1.56 with k1 -0.29 called a Kannala-Brandt fisheye, "
                              "the hyperbola not named"),
-    11017: ("full", CHECKED, "honest: a hyperbola with its lens off the focus, f 18.5 % off at 22 sigma"),
     11034: ("full", ("success", "views"), "a wrong board given (3x7 for 4x7): OpenCV calibrates 5 views at "
                                           "2.56 px, panocal fails (its best fit 3.20 px, above 3 px)"),
     # of a fresh full sweep of 200 cameras (seed 12000, unloaded, 38.1 min)
-    12046: ("full", CHECKED, "honest: a tilted hyperbola, b/a 1.4 % off at 3.6 sigma, f at 3.4 sigma"),
     12050: ("full", CHECKED, "honest: a wrong ChArUco board, a hyperbola of k1 -0.26 called Kannala-Brandt"),
-    12056: ("full", CHECKED, "honest: a hyperbola of k1 -0.15, b/a 34 % off at 21 sigma"),
     12065: ("full", CHECKED, "honest: a hyperbola of k1 -0.35 called Kannala-Brandt, the hyperbola not named"),
     12072: ("full", ("rms",), "an offset lens as a paraboloid, rms 0.069 px against omnidir's 0.062"),
     12082: ("full", ("rms",), "an offset lens as the generic model, rms 0.073 px against omnidir's 0.062"),
     12146: ("full", CHECKED, "honest: a unified camera of xi 0.48 as a hyperbola of xi 0.456, at 6.9 sigma"),
-    12147: ("full", CHECKED, "honest: a hyperbola with its lens off the focus, f 10.7 % off at 10 sigma"),
     # of a fresh full sweep (seed 13000, 50 cameras, unloaded, the code of 2026-12-25 06:18)
-    13034: ("full", CHECKED, "honest: a hyperbola with its lens off the focus, b/a 12 % off at 9 sigma"),
     13036: ("full", CHECKED, "honest: a hyperbola with its lens off the focus called a paraboloid, gamma 2.3 % off "
                              "at 7.3 sigma"),
-    # of a fresh full sweep (seed 14000, 50 cameras, unloaded, the code of 2026-12-25 06:40)
-    14013: ("full", CHECKED, "honest: a hyperbola with its lens off the focus called a paraboloid, xi 1 for 0.985"),
 }
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
@@ -118,7 +111,16 @@ FULL_SEEDS = (8002, 10020,
               # unified cameras of xi 0.59 and 1.07 with k1 +0.09 on their own plane, fitted as
               # hyperbolas of xi 0.40 and 0.80 at 32 and 86 sigma; the generic model predicted alike
               # at xi 0.44 and 0.74 and was not named (honesty.honest_result: a free xi 3 sigma away)
-              14025, 14027)
+              14025, 14027,
+              # hyperbolas (12147, 13034: with the lens 3-4 % of a off the focus; 12046, 12056: central,
+              # with k1 -0.15 and a tilt) whose f or b/a was 10-34 % off at 3.6-21 sigma: f and b/a now
+              # carry the unseen lens offset (a stated prior, docs/maths.md 12); 14013, a hyperbola with
+              # its lens off the axis called a paraboloid, the hyperbola now fitted with radial and
+              # tangential as one step and named
+              12046, 12056, 12147, 13034, 14013,
+              # a hyperbola with its lens off the focus (3.6 % of a) and tilted, f 18.5 % off at 22
+              # sigma: the generic model is now chosen (radial with tangential tried as one step)
+              11017)
 
 
 @pytest.mark.parametrize("seed, setting", [(s, "fast") for s in SEEDS] + [(s, "full") for s in FULL_SEEDS])

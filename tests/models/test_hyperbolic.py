@@ -256,3 +256,50 @@ def test_tilted_lens_is_central_and_matches_the_exact_tracer(rng):
     assert np.abs(traced.unproject(q[ok]) - d).max() < 1e-9
     # the tilt really moves pixels: about f * tilt
     assert 5.0 < np.nanmax(np.abs(q - HyperbolicCamera(**kw).project(p))) < 30.0
+
+
+@pytest.mark.parametrize("ratio", [0.6, 1.0, 1.5, 2.0])
+def test_a_lens_off_the_focus_reads_as_the_central_camera_offset_direction_predicts(ratio):
+    """docs/maths.md §12 (an unseen lens offset): a hyperbola whose lens sits 6 % of a off the second
+    focus along the axis, projecting board points 25 a away (the non-central forward projection), is
+    fitted by the unified model (another class, the closed form of Mei's model) to a fraction of a
+    pixel, at the (xi, gamma) that offset_direction's first-order direction predicts."""
+    from scipy.optimize import least_squares
+
+    from panocal.models import UnifiedCamera
+    from panocal.models.hyperbolic import offset_direction
+
+    a = 0.02
+    cam0 = HyperbolicCamera(a=a, b=a * ratio, f=500.0, cx=0.0, cy=0.0)
+    xi0, g0 = cam0.to_unified()
+    direction = offset_direction(xi0, g0)
+    assert direction is not None
+    top = min(math.atan(ratio) - math.radians(6.0), math.radians(35.0))
+    el = np.linspace(math.radians(-40.0), top, 40)
+    p = 25 * a * np.stack([np.cos(el), np.zeros_like(el), np.sin(el)], axis=-1)
+    for delta in (0.06, -0.06):
+        cam = HyperbolicCamera(a=a, b=a * ratio, f=500.0, cx=0.0, cy=0.0, misalignment=(0, 0, 0, 0, delta * a))
+        q = cam.project(p)
+        assert np.isfinite(q).all()
+
+        def residual(x):
+            return (UnifiedCamera(xi=x[0], gamma=x[1], cx=0.0, cy=0.0).project(p) - q).ravel()
+
+        fit = least_squares(residual, [xi0, g0])
+        assert math.sqrt(np.mean(fit.fun ** 2)) < 1.0  # px: the images cannot tell it from a central camera
+        want = np.array([xi0, g0]) + delta * np.array(direction)
+        assert abs(fit.x[0] - xi0) > 1e-3  # the offset moves xi: the effect is there to predict
+        assert abs(fit.x[0] - want[0]) < 0.25 * abs(fit.x[0] - xi0)
+        assert abs(fit.x[1] - want[1]) < 0.25 * abs(fit.x[1] - g0)
+
+
+def test_the_unseen_lens_offset_widens_the_physical_numbers_only_where_nothing_fits_it():
+    cam = HyperbolicCamera(a=0.02, b=0.02, f=500.0, cx=0.0, cy=0.0)
+    xi, gamma = cam.to_unified()
+    values = {"xi": xi, "gamma": gamma, "cx": 0.0, "cy": 0.0}
+    names = ["xi", "gamma", "cx", "cy"]
+    cov = cam.assumed_covariance(values, names, ())
+    assert cov.shape == (4, 4) and np.linalg.matrix_rank(cov) == 1
+    assert cov[0, 0] > 0 and cov[2, 2] == 0 and cov[3, 3] == 0
+    assert cam.assumed_covariance(values, names, ("offset",)) is None  # fitted: nothing assumed
+    assert cam.assumed_covariance(values, ["gamma", "cx", "cy"], ()) is None  # xi from the datasheet's b/a
