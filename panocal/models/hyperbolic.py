@@ -26,6 +26,7 @@ Beyond the ideal central model, :class:`HyperbolicCamera` optionally carries
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from typing import ClassVar
@@ -767,16 +768,22 @@ def offset_direction(xi: float, gamma: float, step: float = 0.03) -> tuple[float
     The mirror of unified ``(xi, gamma)`` (gamma in px) is traced with its lens ``±step`` a off the
     focus, for pixels from the image centre to the rim (elevation up to arctan(b/a) - 5 degrees, at
     most 45), and the ideal central model refitted to those rays by least squares in pixels; the
-    central differences give the direction. None where the trace or the fit fails (xi at its limits).
+    central differences give the direction (d gamma scales with gamma: computed once per xi). None
+    where the trace or the fit fails (xi at its limits).
     """
-    from scipy.optimize import least_squares  # heavy: scipy, only when a calibration asks (the models load without it)
-
     if not (1e-3 < xi < XI_LIMIT and gamma > 0):
         return None
-    base = HyperbolicCamera.from_unified(xi, gamma, 0.0, 0.0, b=1.0)
+    d = _offset_direction_unit(float(xi), float(step))
+    return None if d is None else (d[0], d[1] * float(gamma))
+
+
+@functools.lru_cache(maxsize=256)
+def _offset_direction_unit(xi: float, step: float) -> tuple[float, float] | None:
+    """:func:`offset_direction` at gamma = 1."""
+    base = HyperbolicCamera.from_unified(xi, 1.0, 0.0, 0.0, b=1.0)
     top = min(base.asymptote_elevation - math.radians(5.0), math.radians(45.0))
     r_rim = float(base.project_ideal([math.cos(top), 0.0, math.sin(top)], check=False)[0])
-    q = np.stack([np.linspace(0.1, 1.0, 24) * r_rim, np.zeros(24)], axis=-1)
+    q = np.stack([np.linspace(0.1, 1.0, 16) * r_rim, np.zeros(16)], axis=-1)
     out = []
     for s in (step, -step):
         cam = dataclasses.replace(base, misalignment=(0.0, 0.0, 0.0, 0.0, s * base.a))
@@ -784,18 +791,24 @@ def offset_direction(xi: float, gamma: float, step: float = 0.03) -> tuple[float
         ok = np.isfinite(d).all(axis=1)
         if ok.sum() < 8:
             return None
-
-        def residual(x, d=d[ok], q=q[ok]):
-            c = HyperbolicCamera.from_unified(float(x[0]), float(x[1]), 0.0, 0.0, b=1.0)
-            return ((c.project_ideal(d, check=False) - q)[:, 0]) / gamma
-
-        try:
-            fit = least_squares(residual, [xi, gamma], bounds=([1e-4, 1e-6], [1.0 - 1e-9, np.inf]),
-                                x_scale=[1e-3, 1e-3 * gamma])
-        except (ValueError, ParameterError):
+        # the ideal mirror's image radius is Mei's r = gamma rho / (xi - z): Gauss-Newton on (xi, gamma)
+        # from the focused lens' values (scipy's solver would cost its 0.5 s import in every calibration)
+        rho, z, r = np.hypot(d[ok, 0], d[ok, 1]), d[ok, 2], q[ok, 0]
+        x = np.array([xi, 1.0])
+        for _ in range(50):
+            den = x[0] - z
+            if np.any(den <= 0):
+                return None
+            g = rho / den
+            J = np.stack([-x[1] * g / den, g], axis=-1)
+            dx = np.linalg.lstsq(J, r - x[1] * g, rcond=None)[0]
+            x = x + dx
+            if abs(dx[0]) < 1e-13 and abs(dx[1]) < 1e-13 * abs(x[1]):
+                break
+        else:
             return None
-        if not fit.success:
+        if not (0.0 < x[0] < 1.0 and x[1] > 0):
             return None
-        out.append(fit.x)
+        out.append(x)
     dx = (out[0] - out[1]) / (2.0 * step)
     return (float(dx[0]), float(dx[1])) if np.all(np.isfinite(dx)) else None
