@@ -117,6 +117,33 @@ def _assumed_sd(cand, name: str) -> float:
     return math.sqrt(max(float(extra[j][j]), 0.0))
 
 
+def _devices_in_range(family, generic, u: dict, off: list[str], k_w: float, winners: list, ambiguous: list[str],
+                      assumed: set) -> list[str]:
+    """Device families whose own range of a number the chosen ``family`` fixes lies within the 3-sigma
+    range of the ``generic`` model (named as alike, with its unified values ``u``): the generic model
+    there *is* that device (a unified camera of xi < 1 is a hyperbolic mirror, docs/maths.md §2), so it
+    is named too (appended to ``ambiguous`` and ``assumed``), whatever its own fit predicted (sweep
+    cameras 10039 and 15015: hyperbolas of xi 0.93 and 0.95 with their lens off the focus called
+    paraboloids; the generic model alike at xi 0.95 ± 0.08 and 1.14 ± 0.10, the hyperbola, fitted
+    with a tilt instead of the distortion, 2.5-3.7 % worse and not named). Returns the notes."""
+    out = []
+    for n in off:
+        sd = k_w * float(generic.result.sigma.get(n, 0.0))
+        lo, hi = u[n] - 3 * sd, u[n] + 3 * sd
+        for d in winners:
+            fam = d.family
+            if fam is family or not fam.claims_device or fam.name in ambiguous or n not in fam.theta_names or \
+                    n in fam.fixed_theta or d.status() == "failed":
+                continue
+            b_lo, b_hi = {**fam.theta_bounds, **fam.physical_bounds}.get(n, (-math.inf, math.inf))
+            if max(lo, b_lo) < min(hi, b_hi):
+                ambiguous.append(fam.name)
+                assumed.add(fam.name)
+                out.append(f"{fam.phrase}, which is what {generic.family.phrase} is at {n} = "
+                           f"{max(lo, b_lo):.3f} to {min(hi, b_hi):.3f}, within its 3-sigma range")
+    return out
+
+
 def _rms_text(cand) -> str:
     """", held-out rms X px" of a candidate, or its rms where no view could be held out."""
     if cand.cv is not None:
@@ -341,6 +368,8 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                                           + (f" (± {sd_a[n]:.4f} more for what it assumes: {w.family.assumption_note})"
                                              if 3 * sd_a[n] > 0.1 * FIXED_TOLERANCE else "")
                                           for n in off))
+                if not w.family.claims_device:
+                    limits.extend(_devices_in_range(family, w, u, off, k_w, winners, ambiguous, assumed))
         u_c = model.unified_theta() if model is not None and not family.fixed_theta else None
         for w in winners:  # a family with xi free against the generic model, which fits it alike elsewhere
             if u_c is None or w is chosen or w.family.claims_device or w.family.name in ambiguous or \

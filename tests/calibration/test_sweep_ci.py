@@ -72,8 +72,6 @@ KNOWN = {
                              "off at 37 sigma"),
     10036: ("full", CHECKED, "honest: a hyperbola of xi 0.987 seen in 4 views called a paraboloid; the hyperbola "
                              "and the free-xi probe (xi 0.987) predict 2.4 % worse, beyond the 2 % margin"),
-    10039: ("full", CHECKED, "honest: a hyperbola with its lens off the focus called a paraboloid, gamma 5.6 % off "
-                             "at 81 sigma (the generic model named, which the bench does not count for it)"),
     10043: ("full", ("rms",), "rms 0.072 px on 8 views against omnidir's 0.060 on its 7: the held-out rms "
                               "(0.219 px) says one view is predicted three times worse"),
     10025: ("full", ("rays",), "a 1856 px unified camera of xi 0.09 as Kannala-Brandt (the hyperbola named), rays "
@@ -120,7 +118,12 @@ FULL_SEEDS = (8002, 10020,
               12046, 12056, 12147, 13034, 14013,
               # a hyperbola with its lens off the focus (3.6 % of a) and tilted, f 18.5 % off at 22
               # sigma: the generic model is now chosen (radial with tangential tried as one step)
-              11017)
+              11017,
+              # hyperbolas of xi 0.93 and 0.95 with their lens off the focus called paraboloids, the
+              # generic model named alike at xi 0.95 +- 0.08 and 1.14 +- 0.10 and the hyperbola (2.5-3.7 %
+              # worse) not: a generic model whose xi range reaches a device's is that device, now named
+              # (honesty._devices_in_range); 15015 is of the fresh sweep 15000, run before the fix
+              10039, 15015)
 
 
 @pytest.mark.parametrize("seed, setting", [(s, "fast") for s in SEEDS] + [(s, "full") for s in FULL_SEEDS])
