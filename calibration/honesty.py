@@ -144,6 +144,13 @@ def _devices_in_range(family, generic, u: dict, off: list[str], k_w: float, winn
     return out
 
 
+def _pm(value: float, sd: float) -> str:
+    """``value ± sd`` with two significant digits of the 1-sigma (at least 3 decimals): 0.934 ± 0.00031,
+    not ± 0.000."""
+    places = 3 if not (math.isfinite(sd) and sd > 0) else max(3, 1 - math.floor(math.log10(sd)))
+    return f"{value:.{places}f} ± {sd:.{places}f}"
+
+
 def _rms_text(cand) -> str:
     """", held-out rms X px" of a candidate, or its rms where no view could be held out."""
     if cand.cv is not None:
@@ -385,8 +392,8 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                     abs(u["xi"] - u_c["xi"]) > 3.0 * sd_c:
                 ambiguous.append(w.family.name)
                 assumed.add(w.family.name)
-                limits.append(f"{w.family.phrase} ({w.label}{_rms_text(w)}) with xi = {u['xi']:.3f} ± {sd_w:.3f}, "
-                              f"against {u_c['xi']:.3f} ± {sd_c:.3f} here")
+                limits.append(f"{w.family.phrase} ({w.label}{_rms_text(w)}) with xi = {_pm(u['xi'], sd_w)}, "
+                              f"against {_pm(u_c['xi'], sd_c)} here")
         if family.lens_equivalent and no_reflection:
             # the same projection as a lens, and nothing in the images that says mirror (sweep cameras
             # 12017, 12043, 12086, 12172, 12177: fisheyes of 160-186 degrees called a paraboloid, their

@@ -189,3 +189,13 @@ def test_three_views_leave_the_distortion_open_and_the_numbers_say_so(k1):
     assert _covered(res, "f", cam.f), (res.model.f, res.sigma["f"], cam.f, res.undetermined)
     assert _covered(res, "b_over_a", cam.b / cam.a), (res.model.b / res.model.a, res.sigma["b_over_a"])
     assert any("too few to hold any out" in r for r in res.selection["reasons"]), res.selection["reasons"]
+
+
+@pytest.mark.parametrize("sd", [3.1e-4, 2.0e-5, 0.03, 0.13])
+def test_a_printed_one_sigma_is_never_rounded_to_zero(sd):
+    """The ambiguity note printed a hyperbola's xi as 0.934 ± 0.000 (a 1-sigma of 0.0003)."""
+    from panocal.calibration.honesty import _pm
+
+    value, _, printed = _pm(0.9336812, sd).partition(" ± ")
+    assert float(printed) > 0 and abs(float(printed) - sd) <= 0.05 * sd + 1e-12
+    assert abs(float(value) - 0.9336812) <= sd
