@@ -341,6 +341,20 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                 # too few views to hold any out: a family that fits them as well is as likely
                 ambiguous.append(w.family.name)
         limits = []
+        assumed = set()  # families named through a note of their own, not by their winner
+        for c in tried:
+            # a candidate of another device family that predicts the held-out views alike, though its
+            # family's search did not keep it (sweep camera 13036: a hyperbola with its lens off the
+            # focus called a paraboloid + radial + tangential, gamma 7.3 sigma off; the hyperbola with
+            # both terms predicted 3.5 % better, its terms "not significant" at xi near 1, and was not named)
+            if c.family is family or not c.family.claims_device or c.family.name in ambiguous or \
+                    c.status() != "ok" or c.options.hold or c.cv is None or chosen.cv is None:
+                continue
+            _, _, gain = gain_of(chosen, c)
+            if gain is not None and gain >= -min_gain:
+                ambiguous.append(c.family.name)
+                assumed.add(c.family.name)
+                limits.append(f"{c.family.phrase} ({c.label}{_rms_text(c)}, not kept by its own family's search)")
         for c in tried:  # a family whose fit ran to the limit where it is the chosen one (a hyperbola at xi -> 1)
             fam, u = c.family, (c.result.model.unified_theta() if c.result.model is not None else None)
             if fam is family or not fam.claims_device or not c.unphysical or u is None or fam.name in ambiguous:
@@ -348,7 +362,6 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
             if any(n in u and abs(u[n] - v) < 1e-3 for n, v in family.fixed_theta.items()):
                 ambiguous.append(fam.name)
                 limits.append(f"{fam.phrase}, whose best fit ran to the limit where it is {family.phrase}")
-        assumed = set()  # families that fit the number the chosen one fixes elsewhere
         for w in winners:  # a family that fixes a number (a paraboloid's xi = 1) against one that fits it
             # alike far from there (the generic model's xi = 1.4, or 0.9 for a hyperbola): the value assumed
             if w is chosen or w.family is family or w.family.name in ambiguous or w.status() != "ok" or \

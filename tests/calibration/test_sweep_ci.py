@@ -87,9 +87,6 @@ KNOWN = {
     12072: ("full", ("rms",), "an offset lens as a paraboloid, rms 0.069 px against omnidir's 0.062"),
     12082: ("full", ("rms",), "an offset lens as the generic model, rms 0.073 px against omnidir's 0.062"),
     12146: ("full", CHECKED, "honest: a unified camera of xi 0.48 as a hyperbola of xi 0.456, at 6.9 sigma"),
-    # of a fresh full sweep (seed 13000, 50 cameras, unloaded, the code of 2026-12-25 06:18)
-    13036: ("full", CHECKED, "honest: a hyperbola with its lens off the focus called a paraboloid, gamma 2.3 % off "
-                             "at 7.3 sigma"),
 }
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
@@ -123,7 +120,11 @@ FULL_SEEDS = (8002, 10020,
               # generic model named alike at xi 0.95 +- 0.08 and 1.14 +- 0.10 and the hyperbola (2.5-3.7 %
               # worse) not: a generic model whose xi range reaches a device's is that device, now named
               # (honesty._devices_in_range); 15015 is of the fresh sweep 15000, run before the fix
-              10039, 15015)
+              10039, 15015,
+              # a hyperbola with its lens off the focus called a paraboloid + radial + tangential, gamma
+              # 7.3 sigma off; the hyperbola with both terms predicted 3.5 % better but its family's
+              # search did not keep it (its terms "not significant" at xi near 1), and it was not named
+              13036)
 
 
 @pytest.mark.parametrize("seed, setting", [(s, "fast") for s in SEEDS] + [(s, "full") for s in FULL_SEEDS])
