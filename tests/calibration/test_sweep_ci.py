@@ -87,6 +87,9 @@ KNOWN = {
     12072: ("full", ("rms",), "an offset lens as a paraboloid, rms 0.069 px against omnidir's 0.062"),
     12082: ("full", ("rms",), "an offset lens as the generic model, rms 0.073 px against omnidir's 0.062"),
     12146: ("full", CHECKED, "honest: a unified camera of xi 0.48 as a hyperbola of xi 0.456, at 6.9 sigma"),
+    # of a fresh full sweep (seed 17000, 50 cameras, unloaded, issue 23's code of 2026-12-25 09:00)
+    17040: ("full", ("rays",), "a 2976 px unified camera of xi 0.80 as a hyperbola on 8 ChArUco views, rays "
+                               "3.59 mrad against the best candidate's 0.46 (x7.8)"),
 }
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
