@@ -300,9 +300,8 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
             if own is None or own[1] is None:
                 continue
             value, (lo, hi) = own
-            seen = _value_and_range(chosen, name, assumed=False)
-            by_assumption = name in family.physical_names and seen is not None and seen[1] is not None and \
-                hi - lo > 1.25 * (seen[1][1] - seen[1][0])
+            seen = _value_and_range(chosen, name, assumed=False) if name in family.physical_names else None
+            by_assumption = seen is not None and seen[1] is not None and hi - lo > 1.25 * (seen[1][1] - seen[1][0])
             widened = widened or by_assumption
             for c in alts:
                 got = _value_and_range(c, name)

@@ -491,12 +491,11 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
             children = [fit(base_settings.with_terms(family.name, current.options.terms + a), current.result.model)
                         for a in options if len(a) == 1]
             decided = [(c, *_compare(current, c)) for c in children]
-            if not any(keep and "radial" in c.options.terms and "radial" not in current.options.terms
-                       for c, keep, _, _ in decided):
-                # a step of two terms only where its first alone was not kept (radial with tangential)
-                combos = [fit(base_settings.with_terms(family.name, current.options.terms + a), current.result.model)
-                          for a in options if len(a) > 1]
-                decided += [(c, *_compare(current, c)) for c in combos]
+            # a step of two terms only where its first alone was not kept (radial with tangential)
+            kept = {t for c, keep, _, _ in decided if keep for t in c.options.terms}
+            combos = [fit(base_settings.with_terms(family.name, current.options.terms + a), current.result.model)
+                      for a in options if len(a) > 1 and a[0] not in kept]
+            decided += [(c, *_compare(current, c)) for c in combos]
             for c, keep, why, _gain in decided:
                 c.note = why
             good = [(c, gain) for c, keep, why, gain in decided if keep]
