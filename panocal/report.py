@@ -8,10 +8,10 @@ from the network.
 
 from __future__ import annotations
 
+import functools
 import html
 import numpy as np
 
-from jinja2 import Environment, PackageLoader, StrictUndefined
 from markupsafe import Markup
 
 __all__ = ["html_page", "img_tag", "figure_tag", "table_html", "camera_markers", "error_norm", "render", "Markup"]
@@ -29,31 +29,40 @@ def _num(v) -> str:
     return f"{v:.6g}" if isinstance(v, float) else str(v)
 
 
-#: The pages' templates (``panocal/templates``): ``base.html.j2`` holds the head, the shared CSS, the
-#: header and the footer that every page extends. Autoescape is on (and every value goes through
-#: :func:`_escape`); nothing is fetched from the network.
-ENV = Environment(loader=PackageLoader("panocal", "templates"), autoescape=True, undefined=StrictUndefined,
-                  finalize=_escape, keep_trailing_newline=True)
-ENV.filters["num"] = _num
-ENV.tests["pynumber"] = lambda v: isinstance(v, (int, float))
-_MACROS = ENV.get_template("macros.html.j2").module
+@functools.cache
+def _environment():
+    """The pages' templates (``panocal/templates``): ``base.html.j2`` holds the head, the shared CSS,
+    the header and the footer that every page extends. Autoescape is on (and every value goes
+    through :func:`_escape`); nothing is fetched from the network. Built on first use: a command
+    that writes no page does not import Jinja2 (about 40 ms of every ``panocal calibrate``)."""
+    from jinja2 import Environment, PackageLoader, StrictUndefined  # only where a page is written
+
+    env = Environment(loader=PackageLoader("panocal", "templates"), autoescape=True, undefined=StrictUndefined,
+                      finalize=_escape, keep_trailing_newline=True)
+    env.filters["num"] = _num
+    env.tests["pynumber"] = lambda v: isinstance(v, (int, float))
+    return env
+
+
+def _macros():
+    return _environment().get_template("macros.html.j2").module
 
 
 def render(template: str, **context) -> str:
     """The page ``template`` (a file of ``panocal/templates`` that extends ``base.html.j2``) filled
     with ``context`` (``title`` and ``footer`` are the base's)."""
     context.setdefault("footer", "")
-    return ENV.get_template(template).render(**context) + "\n"
+    return _environment().get_template(template).render(**context) + "\n"
 
 
 def img_tag(src: str, alt: str = "", width: str | None = None) -> str:
     """An ``<img>``; every attribute escaped."""
-    return str(_MACROS.img(src, alt, width))
+    return str(_macros().img(src, alt, width))
 
 
 def figure_tag(src: str, caption: str, alt: str = "", width: str | None = None) -> str:
     """An image with its caption (a ``<figure>`` with a ``<figcaption>``); the caption is escaped."""
-    return str(_MACROS.figure(src, caption, alt, width))
+    return str(_macros().figure(src, caption, alt, width))
 
 
 def camera_markers(ax, centres, names, dims: tuple[int, int] = (0, 1), *, colour: str = "red",
@@ -102,7 +111,7 @@ def error_norm(err_mm, lo_q: float = 1.0, hi_q: float = 99.0):
 
 def table_html(header: list[str], rows: list[list[object]]) -> str:
     """A table; numbers are right-aligned, strings are escaped (Markup cells are kept)."""
-    return str(_MACROS.table(header, rows))
+    return str(_macros().table(header, rows))
 
 
 def html_page(title: str, sections: list[tuple[str, str]], footer: str = "") -> str:

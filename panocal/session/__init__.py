@@ -109,22 +109,55 @@ The package
 
 from __future__ import annotations
 
-from panocal.session.cdr import (
-    RosImage, camera_info, decode_image, encode_camera_info, encode_image, encode_string, encode_tf_message,
-    image_encoding, rig_transform, set_record_json,
-)
-from panocal.session.export import ExportReport, export_session
-from panocal.session.format import (
-    CAMERA_INFO_SCHEMA, FORMAT_NAME, FORMAT_VERSION, IMAGE_SCHEMA, MANIFEST, RECORDING, REPAIR_BACKUP, REPAIR_TMP,
-    RESERVE, RIG_FRAME, SEGMENTS,
-    SET_TOPIC, STATUSES, STRING_SCHEMA, TF_SCHEMA, TF_STATIC_TOPIC, DiskFullError, SessionError, crc32, crc32_combine,
-)
-from panocal.session.frames import CaptureSet, Frame, monotonic_ns
-from panocal.session.manifest import session_id
-from panocal.session.reader import SessionReader
-from panocal.session.repair import RepairReport, repair_session
-from panocal.session.verify import VerifyReport, number_ranges, verify_session
-from panocal.session.writer import SessionWriter
+#: where each public name lives: imported on first use (PEP 562), so that a command which only
+#: checks whether a path is a session (``panocal calibrate``) does not import MCAP, the writer,
+#: repair and export (about 50 ms)
+_WHERE = {
+    "RosImage": "panocal.session.cdr",
+    "camera_info": "panocal.session.cdr",
+    "decode_image": "panocal.session.cdr",
+    "encode_camera_info": "panocal.session.cdr",
+    "encode_image": "panocal.session.cdr",
+    "encode_string": "panocal.session.cdr",
+    "encode_tf_message": "panocal.session.cdr",
+    "image_encoding": "panocal.session.cdr",
+    "rig_transform": "panocal.session.cdr",
+    "set_record_json": "panocal.session.cdr",
+    "ExportReport": "panocal.session.export",
+    "export_session": "panocal.session.export",
+    "CAMERA_INFO_SCHEMA": "panocal.session.format",
+    "FORMAT_NAME": "panocal.session.format",
+    "FORMAT_VERSION": "panocal.session.format",
+    "IMAGE_SCHEMA": "panocal.session.format",
+    "MANIFEST": "panocal.session.format",
+    "RECORDING": "panocal.session.format",
+    "REPAIR_BACKUP": "panocal.session.format",
+    "REPAIR_TMP": "panocal.session.format",
+    "RESERVE": "panocal.session.format",
+    "RIG_FRAME": "panocal.session.format",
+    "SEGMENTS": "panocal.session.format",
+    "SET_TOPIC": "panocal.session.format",
+    "STATUSES": "panocal.session.format",
+    "STRING_SCHEMA": "panocal.session.format",
+    "TF_SCHEMA": "panocal.session.format",
+    "TF_STATIC_TOPIC": "panocal.session.format",
+    "DiskFullError": "panocal.session.format",
+    "SessionError": "panocal.session.format",
+    "crc32": "panocal.session.format",
+    "crc32_combine": "panocal.session.format",
+    "CaptureSet": "panocal.session.frames",
+    "Frame": "panocal.session.frames",
+    "monotonic_ns": "panocal.session.frames",
+    "session_id": "panocal.session.manifest",
+    "SessionReader": "panocal.session.reader",
+    "RepairReport": "panocal.session.repair",
+    "repair_session": "panocal.session.repair",
+    "VerifyReport": "panocal.session.verify",
+    "number_ranges": "panocal.session.verify",
+    "verify_session": "panocal.session.verify",
+    "SessionWriter": "panocal.session.writer",
+}
+
 
 __all__ = [
     "SessionError", "DiskFullError", "SessionWriter", "SessionReader", "VerifyReport", "RepairReport",
@@ -135,3 +168,18 @@ __all__ = [
     "number_ranges", "Frame", "CaptureSet", "monotonic_ns", "RECORDING", "REPAIR_BACKUP", "REPAIR_TMP", "RESERVE",
     "SEGMENTS", "session_id",
 ]
+
+
+def __getattr__(name: str):
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module 'panocal.session' has no attribute {name!r}")
+    import importlib  # the lazy import itself (see _WHERE)
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -31,9 +31,6 @@ from numpy.typing import NDArray
 from panocal.errors import PanocalError
 from panocal.io.images import DEFAULT_MAX_PIXELS
 from panocal.io.names import check_name
-from panocal.session.format import SessionError
-from panocal.session.reader import SessionReader
-from panocal.session.verify import number_ranges
 
 __all__ = ["InputError", "is_session", "refuse_segment", "open_session", "set_position", "session_set_images",
            "session_camera_images", "session_camera_frames", "choose_camera",
@@ -74,10 +71,14 @@ def open_session(path: str | os.PathLike):
     refuse_segment(p)
     if not is_session(p):
         raise InputError(f"{p}: not a session folder (no manifest.json)")
+    from panocal.session.reader import SessionReader  # MCAP: imported only where a session is read
+
     return SessionReader(p)
 
 
 def _ranges(xs: Sequence[int]) -> str:
+    from panocal.session.verify import number_ranges  # with the reader: not for a path check
+
     return number_ranges(xs) or "none"
 
 
@@ -141,6 +142,8 @@ def session_camera_frames(path: str | os.PathLike, camera: str | None, *, max_pi
     except BaseException:
         reader.close()
         raise
+
+    from panocal.session.format import SessionError  # MCAP's records: only where a session is read
 
     def frames():
         with reader as r:

@@ -1,4 +1,4 @@
-"""What ``panocal calibrate`` loads: numpy and OpenCV, not scipy.
+"""What ``panocal calibrate`` loads: numpy and OpenCV, not scipy, nor what only pages and sessions need.
 
 scipy's modules took 0.5 to 0.9 s to import (scipy.optimize for the solver, scipy.spatial for the
 detector's KD-tree, scipy.cluster for its k-means), a third of the command on a set of 16 images;
@@ -25,4 +25,8 @@ def test_the_default_calibration_of_real_images_imports_no_scipy(tmp_path):
     imported = re.findall(r"^import time:\s+\d+ \|\s+\d+ \|\s*(\S+)", res.stderr, flags=re.M)
     assert "numpy" in imported and "cv2" in imported          # the profile is there
     assert [m for m in imported if m.split(".")[0] == "scipy"] == []
+    # Jinja2 only where a page is written, and the session format (MCAP, the writer, repair, export)
+    # only where a session is read: 60 to 90 ms of every calibration of plain images
+    assert [m for m in imported if m.split(".")[0] in ("jinja2", "mcap")] == []
+    assert [m for m in imported if m.startswith("panocal.session.") and m != "panocal.session.inputs"] == []
     assert (tmp_path / "c.json").is_file()
