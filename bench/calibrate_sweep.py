@@ -91,6 +91,9 @@ TARGETS = ("internal", "success", "views", "rms", "rays", "honest", "time")
 MODEL_OF_FAMILY = {"hyperbolic": "hyperbolic", "hyperbolic-offset": "hyperbolic", "paraboloid": "paraboloid",
                    "unified": "unified", "fisheye": "kannala_brandt"}
 RAY_FACTOR, TIME_FACTOR, HONEST_REL, HONEST_SIGMAS = 1.2, 1.5, 0.01, 3.0
+#: the held-out gain the model selection needs to prefer a model, by which the report tells a rays
+#: failure the held-out views could have avoided from one they could not
+from panocal.calibration.select import MIN_GAIN as SELECT_GAIN  # noqa: E402
 #: OpenCV's calibration counts as a success only up to this RMS (px)
 OPENCV_SANE_RMS_PX = 3.0
 TIMEOUT_S = 1800
@@ -570,14 +573,23 @@ def _rays(cam: Camera, cal: dict | None, pc: dict, cv: dict) -> dict:
     for c in fitted:
         try:
             errs.append((ray_errors(_model_of(c.get("fitted") or c["model"]), cam.model, cam.size, region),
-                         c.get("label", "")))
+                         c.get("label", ""), c.get("cv_rms_px")))
         except Exception as exc:  # a candidate's model that does not load: said, not hidden
             out.setdefault("candidate_errors", []).append(f"{c.get('label')}: {exc}"[:160])
     if not errs:
         return out | {"ok": None, "value": 0.0, "why": "n/a: no candidate model could be rebuilt"}
-    (best_b, best_c), best_label = min(errs, key=lambda e: e[0][0])
+    (best_b, best_c), best_label, best_cv = min(errs, key=lambda e: e[0][0])
     ratio = chosen[0] / best_b if best_b > 0 else (1.0 if chosen[0] == 0 else math.inf)
-    return out | {"ok": ratio <= RAY_FACTOR, "value": ratio, "best": (best_b, best_c), "best_label": best_label}
+    # whether the held-out views could have told the best candidate from the chosen one: its held-out
+    # rms against the chosen candidate's (a selection error where it predicted them better by more
+    # than the selection's 2 %; the data's limit where they predict alike)
+    label = ((cal.get("metadata") or {}).get("model_selection") or {}).get("chosen")
+    chosen_cv = next((c.get("cv_rms_px") for c in fitted if c.get("label") == label), None)
+    told = None
+    if isinstance(best_cv, (int, float)) and isinstance(chosen_cv, (int, float)) and chosen_cv > 0:
+        told = (chosen_cv - best_cv) / chosen_cv
+    return out | {"ok": ratio <= RAY_FACTOR, "value": ratio, "best": (best_b, best_c), "best_label": best_label,
+                  "best_cv_gain": told}
 
 
 def run_camera(cam: Camera, workdir: Path, in_process_opencv: bool = False) -> dict:
@@ -659,8 +671,10 @@ def _versus(target: str, r: dict) -> str:
         if "best" not in m:
             return m.get("why", "")
         cv = ", ".join(f"OpenCV {k[3:]} {_f(v[0])}/{_f(v[1])}" for k, v in m.items() if k.startswith("cv_"))
+        gain = m.get("best_cv_gain")
+        held = "" if gain is None else f" (held-out rms {100 * gain:+.1f} % better than the chosen's)"
         return (f"panocal chosen {_f(m['chosen'][0])}/{_f(m['chosen'][1])} mrad (boards/whole), best explicit "
-                f"{m['best_label']} {_f(m['best'][0])}/{_f(m['best'][1])}{', ' + cv if cv else ''}")
+                f"{m['best_label']} {_f(m['best'][0])}/{_f(m['best'][1])}{held}{', ' + cv if cv else ''}")
     if target == "honest":
         return f"{r['chosen']}: {m.get('why', '')}"
     return f"panocal {_f(m['pc'], 1)} s, OpenCV {_f(m['cv'], 1)} s (x{_f(m['value'], 2)})"
@@ -691,6 +705,13 @@ def report(records: list[dict]) -> list[str]:
             worst[t] = f"{v:+.0f} views (seed {r['seed']})" if v > 0 else "none fewer"
         else:
             worst[t] = f"{'' if t == 'honest' else 'x'}{_f(v, 2)} (seed {r['seed']})"
+    ray_fails = [r["measures"]["rays"] for r in records if r["measures"]["rays"]["ok"] is False]
+    gains = [m.get("best_cv_gain") for m in ray_fails]
+    if ray_fails:
+        alike = sum(g is not None and g <= SELECT_GAIN for g in gains)
+        lines.append(f"  rays failures where the best candidate predicted the held-out views within "
+                     f"{100 * SELECT_GAIN:.0f} % of the chosen one (the views cannot tell them apart): {alike} of "
+                     f"{len(ray_fails)}")
     alone = [r for r in records if r["measures"]["time"]["ok"] is None]
     if alone:
         r = max(alone, key=lambda r: r["measures"]["time"]["pc"])
