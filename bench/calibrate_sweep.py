@@ -709,8 +709,8 @@ def report(records: list[dict]) -> list[str]:
     gains = [m.get("best_cv_gain") for m in ray_fails]
     if ray_fails:
         alike = sum(g is not None and g <= SELECT_GAIN for g in gains)
-        lines.append(f"  rays failures where the best candidate predicted the held-out views within "
-                     f"{100 * SELECT_GAIN:.0f} % of the chosen one (the views cannot tell them apart): {alike} of "
+        lines.append(f"  rays failures whose best candidate predicted the held-out views at most {100 * SELECT_GAIN:.0f} % "
+                     f"better than the chosen one, or worse (no evidence in the views for it): {alike} of "
                      f"{len(ray_fails)}")
     alone = [r for r in records if r["measures"]["time"]["ok"] is None]
     if alone:

@@ -33,6 +33,7 @@ from dataclasses import replace
 from typing import Callable
 
 import numpy as np
+from numpy.typing import NDArray
 
 from panocal.calibration.families import physical_range
 from panocal.calibration.result import CalibResult
@@ -92,7 +93,7 @@ def _value_and_range(cand, name: str, assumed: bool = True) -> tuple[float, tupl
     derived = model.derived_numbers(values, scale, absolute)
     if name in derived:
         if assumed:  # what the physical numbers assume and the images cannot see (a lens at the focus)
-            extra = model.assumed_covariance(values, names, tuple(cand.options.terms))
+            extra = _assumed_extra(cand, nums)
             cov = cov if extra is None else cov + extra
         return float(derived[name]), physical_range(model, values, names, cov, scale, absolute, name, bounds)
     if name in names:
@@ -104,13 +105,21 @@ def _value_and_range(cand, name: str, assumed: bool = True) -> tuple[float, tupl
     return None
 
 
+def _assumed_extra(cand, nums) -> NDArray | None:
+    """The covariance a candidate's family adds for what it assumes and the images cannot see
+    (``assumed_covariance``: a hyperbola's lens at the focus), on the fitted numbers ``nums``
+    (:func:`_fit_numbers`); None for nothing."""
+    values, names = nums[0], nums[1]
+    return cand.result.model.assumed_covariance(values, names, tuple(cand.options.terms))
+
+
 def _assumed_sd(cand, name: str) -> float:
     """The 1-sigma of a candidate's fitted ``name`` from what its family assumes and the images cannot
-    see (``assumed_covariance``: a hyperbola's lens at the focus); 0 for nothing."""
+    see (:func:`_assumed_extra`); 0 for nothing."""
     nums = _fit_numbers(cand)
     if nums is None or name not in nums[1]:
         return 0.0
-    extra = cand.result.model.assumed_covariance(nums[0], nums[1], tuple(cand.options.terms))
+    extra = _assumed_extra(cand, nums)
     if extra is None:
         return 0.0
     j = nums[1].index(name)

@@ -90,6 +90,18 @@ KNOWN = {
     # of a fresh full sweep (seed 17000, 50 cameras, unloaded, issue 23's code of 2026-12-25 09:00)
     17040: ("full", ("rays",), "a 2976 px unified camera of xi 0.80 as a hyperbola on 8 ChArUco views, rays "
                                "3.59 mrad against the best candidate's 0.46 (x7.8)"),
+    # of a fresh full sweep (seed 18000, 50 cameras, unloaded, issue 23's code of 2026-12-25 11:55): rays
+    # failures whose best candidate predicted the held-out views at most 1.2 % better than the chosen one,
+    # or worse (the failures at 1.20-1.30x, 18005, 18012 and 18045, are too near the line to pin)
+    18000: ("full", ("rays",), "a paraboloid on 5 of 16 ChArUco views, rays 3.78 mrad against 2.22 (x1.7)"),
+    18011: ("full", ("rays",), "a unified camera of xi 0.96 as a hyperbola, rays 0.55 mrad against 0.25 (x2.2)"),
+    18013: ("full", ("rays",), "a unified camera of xi 1.04 with k1 +0.05 as a hyperbola, rays 0.86 against 0.46 (x1.9)"),
+    18014: ("full", ("rays",), "a paraboloid on a 4x6 board, no distortion kept, rays 1.99 mrad against 0.77 (x2.6)"),
+    18019: ("full", ("rays",), "a hyperbola on 4 of 9 ChArUco views, rays 1.99 mrad against 1.03 (x1.9)"),
+    18031: ("full", ("rays",), "a tilted hyperbola of k1 +0.09 without its terms, rays 1.52 mrad against 0.93 (x1.6)"),
+    18039: ("full", ("rays",), "a hyperbola with its lens off the focus as a paraboloid, rays 10.8 mrad against "
+                               "7.8 (another paraboloid fit, held-out views 3 times worse; x1.4)"),
+    18040: ("full", ("rays",), "a unified camera of xi 1.38 as Kannala-Brandt, rays 0.10 mrad against 0.025 (x4.1)"),
 }
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
