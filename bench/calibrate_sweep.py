@@ -83,6 +83,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+# the held-out gain the model selection needs to prefer a model, by which the report tells a rays
+# failure the held-out views could have avoided from one they could not
+from panocal.calibration.select import MIN_GAIN as SELECT_GAIN
+
 HERE = Path(__file__).resolve().parent
 OPENCV_SCRIPT = HERE / "_opencv.py"
 SHARED_TOOL = Path(os.environ.get("PANOCAL_SHARED", HERE.parents[1] / "shared")) / "tools" / "random_camera.py"
@@ -91,9 +95,6 @@ TARGETS = ("internal", "success", "views", "rms", "rays", "honest", "time")
 MODEL_OF_FAMILY = {"hyperbolic": "hyperbolic", "hyperbolic-offset": "hyperbolic", "paraboloid": "paraboloid",
                    "unified": "unified", "fisheye": "kannala_brandt"}
 RAY_FACTOR, TIME_FACTOR, HONEST_REL, HONEST_SIGMAS = 1.2, 1.5, 0.01, 3.0
-#: the held-out gain the model selection needs to prefer a model, by which the report tells a rays
-#: failure the held-out views could have avoided from one they could not
-from panocal.calibration.select import MIN_GAIN as SELECT_GAIN  # noqa: E402
 #: OpenCV's calibration counts as a success only up to this RMS (px)
 OPENCV_SANE_RMS_PX = 3.0
 TIMEOUT_S = 1800

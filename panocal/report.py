@@ -44,6 +44,7 @@ def _environment():
     return env
 
 
+@functools.cache
 def _macros():
     return _environment().get_template("macros.html.j2").module
 

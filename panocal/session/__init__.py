@@ -109,73 +109,36 @@ The package
 
 from __future__ import annotations
 
-#: where each public name lives: imported on first use (PEP 562), so that a command which only
-#: checks whether a path is a session (``panocal calibrate``) does not import MCAP, the writer,
-#: repair and export (about 50 ms)
-_WHERE = {
-    "RosImage": "panocal.session.cdr",
-    "camera_info": "panocal.session.cdr",
-    "decode_image": "panocal.session.cdr",
-    "encode_camera_info": "panocal.session.cdr",
-    "encode_image": "panocal.session.cdr",
-    "encode_string": "panocal.session.cdr",
-    "encode_tf_message": "panocal.session.cdr",
-    "image_encoding": "panocal.session.cdr",
-    "rig_transform": "panocal.session.cdr",
-    "set_record_json": "panocal.session.cdr",
-    "ExportReport": "panocal.session.export",
-    "export_session": "panocal.session.export",
-    "CAMERA_INFO_SCHEMA": "panocal.session.format",
-    "FORMAT_NAME": "panocal.session.format",
-    "FORMAT_VERSION": "panocal.session.format",
-    "IMAGE_SCHEMA": "panocal.session.format",
-    "MANIFEST": "panocal.session.format",
-    "RECORDING": "panocal.session.format",
-    "REPAIR_BACKUP": "panocal.session.format",
-    "REPAIR_TMP": "panocal.session.format",
-    "RESERVE": "panocal.session.format",
-    "RIG_FRAME": "panocal.session.format",
-    "SEGMENTS": "panocal.session.format",
-    "SET_TOPIC": "panocal.session.format",
-    "STATUSES": "panocal.session.format",
-    "STRING_SCHEMA": "panocal.session.format",
-    "TF_SCHEMA": "panocal.session.format",
-    "TF_STATIC_TOPIC": "panocal.session.format",
-    "DiskFullError": "panocal.session.format",
-    "SessionError": "panocal.session.format",
-    "crc32": "panocal.session.format",
-    "crc32_combine": "panocal.session.format",
-    "CaptureSet": "panocal.session.frames",
-    "Frame": "panocal.session.frames",
-    "monotonic_ns": "panocal.session.frames",
-    "session_id": "panocal.session.manifest",
-    "SessionReader": "panocal.session.reader",
-    "RepairReport": "panocal.session.repair",
-    "repair_session": "panocal.session.repair",
-    "VerifyReport": "panocal.session.verify",
-    "number_ranges": "panocal.session.verify",
-    "verify_session": "panocal.session.verify",
-    "SessionWriter": "panocal.session.writer",
+import importlib
+
+#: the public names, by the module each lives in: imported on first use (PEP 562, ``__getattr__``),
+#: so that a command which only checks whether a path is a session (``panocal calibrate``) does not
+#: import MCAP, the writer, repair and export (about 50 ms)
+_NAMES = {
+    "panocal.session.cdr": ("RosImage", "camera_info", "decode_image", "encode_camera_info", "encode_image",
+                            "encode_string", "encode_tf_message", "image_encoding", "rig_transform",
+                            "set_record_json"),
+    "panocal.session.export": ("ExportReport", "export_session"),
+    "panocal.session.format": ("CAMERA_INFO_SCHEMA", "FORMAT_NAME", "FORMAT_VERSION", "IMAGE_SCHEMA", "MANIFEST",
+                               "RECORDING", "REPAIR_BACKUP", "REPAIR_TMP", "RESERVE", "RIG_FRAME", "SEGMENTS",
+                               "SET_TOPIC", "STATUSES", "STRING_SCHEMA", "TF_SCHEMA", "TF_STATIC_TOPIC",
+                               "DiskFullError", "SessionError", "crc32", "crc32_combine"),
+    "panocal.session.frames": ("CaptureSet", "Frame", "monotonic_ns"),
+    "panocal.session.manifest": ("session_id",),
+    "panocal.session.reader": ("SessionReader",),
+    "panocal.session.repair": ("RepairReport", "repair_session"),
+    "panocal.session.verify": ("VerifyReport", "number_ranges", "verify_session"),
+    "panocal.session.writer": ("SessionWriter",),
 }
+_WHERE = {name: module for module, names in _NAMES.items() for name in names}
 
-
-__all__ = [
-    "SessionError", "DiskFullError", "SessionWriter", "SessionReader", "VerifyReport", "RepairReport",
-    "ExportReport", "verify_session", "repair_session", "export_session", "encode_image", "decode_image",
-    "RosImage", "image_encoding", "crc32", "crc32_combine", "STATUSES", "FORMAT_NAME", "FORMAT_VERSION", "MANIFEST",
-    "IMAGE_SCHEMA", "SET_TOPIC", "CAMERA_INFO_SCHEMA", "TF_SCHEMA", "TF_STATIC_TOPIC", "RIG_FRAME", "camera_info",
-    "encode_camera_info", "encode_tf_message", "rig_transform", "encode_string", "set_record_json", "STRING_SCHEMA",
-    "number_ranges", "Frame", "CaptureSet", "monotonic_ns", "RECORDING", "REPAIR_BACKUP", "REPAIR_TMP", "RESERVE",
-    "SEGMENTS", "session_id",
-]
+__all__ = list(_WHERE)
 
 
 def __getattr__(name: str):
     module = _WHERE.get(name)
     if module is None:
         raise AttributeError(f"module 'panocal.session' has no attribute {name!r}")
-    import importlib  # the lazy import itself (see _WHERE)
-
     value = getattr(importlib.import_module(module), name)
     globals()[name] = value
     return value
