@@ -363,13 +363,19 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                 ambiguous.append(c.family.name)
                 assumed.add(c.family.name)
                 limits.append(f"{c.family.phrase} ({c.label}{_rms_text(c)}, not kept by its own family's search)")
-        for c in tried:  # a family whose fit ran to the limit where it is the chosen one (a hyperbola at xi -> 1)
+        # a family whose fit ran to the limit where it is the chosen one (a hyperbola at xi -> 1), or where
+        # it is a family already named (sweep cameras 7001, 11001: hyperbolas of k1 -0.30 called a
+        # Kannala-Brandt fisheye, the paraboloid named alike and the hyperbola, run to xi = 1, not)
+        limit_of = [family, *dict.fromkeys(w.family for w in winners if w.family.name in ambiguous)]
+        for c in tried:
             fam, u = c.family, (c.result.model.unified_theta() if c.result.model is not None else None)
             if fam is family or not fam.claims_device or not c.unphysical or u is None or fam.name in ambiguous:
                 continue
-            if any(n in u and abs(u[n] - v) < 1e-3 for n, v in family.fixed_theta.items()):
+            there = next((f for f in limit_of if f is not fam and f.fixed_theta and
+                          all(n in u and abs(u[n] - v) < 1e-3 for n, v in f.fixed_theta.items())), None)
+            if there is not None:
                 ambiguous.append(fam.name)
-                limits.append(f"{fam.phrase}, whose best fit ran to the limit where it is {family.phrase}")
+                limits.append(f"{fam.phrase}, whose best fit ran to the limit where it is {there.phrase}")
         for w in winners:  # a family that fixes a number (a paraboloid's xi = 1) against one that fits it
             # alike far from there (the generic model's xi = 1.4, or 0.9 for a hyperbola): the value assumed
             if w is chosen or w.family is family or w.family.name in ambiguous or w.status() != "ok" or \

@@ -32,6 +32,7 @@ SEEDS = tuple(range(1000, 1030)) + (
     7020,  # a rim cut by the frame on every side, its circle estimated 155 px for 502: every corner dropped
     7015,  # a fisheye called a paraboloid, the fisheye not named (see FULL_SEEDS)
     7006,  # a unified camera of xi 0.55 as a hyperbola of xi 0.42 at 18.5 sigma, the generic model not named
+    7001,  # a hyperbola of k1 -0.30 called a Kannala-Brandt fisheye, the hyperbola not named (see FULL_SEEDS)
 )
 CHECKED = ("internal", "success", "views", "rms", "honest")
 
@@ -61,7 +62,6 @@ def _run(seed: int, setting: str, tmp_path):
 #: stop, not yet fixed: seed -> (setting, the measures that fail, what happens). Each must fail
 #: until it is fixed (strict), and then moves to SEEDS or FULL_SEEDS.
 KNOWN = {
-    7001: ("fast", CHECKED, "honest: a hyperbolic mirror called a Kannala-Brandt fisheye, the hyperbola not named"),
     # of a fresh full sweep (seed 8000, 50 cameras, issue 23's code of 2026-12-25)
     8013: ("full", ("rays",), "a wrong ChArUco board given: 4 of 9 views kept at rms 0.71 px as a hyperbola "
                               "whose rays are 148 mrad off, 16 times the best candidate's"),
@@ -77,13 +77,9 @@ KNOWN = {
     10025: ("full", ("rays",), "a 1856 px unified camera of xi 0.09 as Kannala-Brandt (the hyperbola named), rays "
                                "6 times the best candidate's on 7 ChArUco views"),
     # of a fresh full sweep (seed 11000, 50 cameras, unloaded, with the free-xi probe)
-    11001: ("full", CHECKED, "honest: a hyperbola of b/a 1.56 with k1 -0.29 called a Kannala-Brandt fisheye, "
-                             "the hyperbola not named"),
     11034: ("full", ("success", "views"), "a wrong board given (3x7 for 4x7): OpenCV calibrates 5 views at "
                                           "2.56 px, panocal fails (its best fit 3.20 px, above 3 px)"),
     # of a fresh full sweep of 200 cameras (seed 12000, unloaded, 38.1 min)
-    12050: ("full", CHECKED, "honest: a wrong ChArUco board, a hyperbola of k1 -0.26 called Kannala-Brandt"),
-    12065: ("full", CHECKED, "honest: a hyperbola of k1 -0.35 called Kannala-Brandt, the hyperbola not named"),
     12072: ("full", ("rms",), "an offset lens as a paraboloid, rms 0.069 px against omnidir's 0.062"),
     12082: ("full", ("rms",), "an offset lens as the generic model, rms 0.073 px against omnidir's 0.062"),
     12146: ("full", CHECKED, "honest: a unified camera of xi 0.48 as a hyperbola of xi 0.456, at 6.9 sigma"),
@@ -139,7 +135,11 @@ FULL_SEEDS = (8002, 10020,
               # a hyperbola with its lens off the focus called a paraboloid + radial + tangential, gamma
               # 7.3 sigma off; the hyperbola with both terms predicted 3.5 % better but its family's
               # search did not keep it (its terms "not significant" at xi near 1), and it was not named
-              13036)
+              13036,
+              # hyperbolas of k1 -0.26 to -0.35 called Kannala-Brandt fisheyes, the paraboloid named alike
+              # and the hyperbola, whose fit ran to xi = 1 (where it is that paraboloid), not: a family run
+              # to the limit where it is a named family is named too (honesty.honest_result)
+              11001, 12050, 12065)
 
 
 @pytest.mark.parametrize("seed, setting", [(s, "fast") for s in SEEDS] + [(s, "full") for s in FULL_SEEDS])
