@@ -37,6 +37,8 @@ from numpy.typing import NDArray
 
 from panocal.calibration.families import physical_range
 from panocal.calibration.result import CalibResult
+from panocal.models import MODELS
+from panocal.models.family import calibratable_families
 
 __all__ = ["UNDETERMINED", "honest_result"]
 
@@ -207,6 +209,29 @@ def _profile_note(name: str, gain: float | None, min_gain: float) -> str:
     return f"a point of {name}'s profile ({name} held), not a model to choose: {how}"
 
 
+def _walk(chosen, n: str, v: float, xs: list[float], bounds: tuple[float, float], refit: Callable,
+          min_gain: float, gain_of: Callable) -> tuple[list, float]:
+    """The chosen model refitted with ``n`` held at each of ``xs`` in turn (moving away from its fitted
+    value ``v``, clipped to ``bounds``), until one predicts the held-out views worse than the margin.
+    Returns (the points that predict them alike, where the profile crosses the margin: interpolated
+    between the last point alike and the first not, or the last point alike)."""
+    points, last = [], (v, 0.0)
+    for x in xs:
+        x = min(max(x, bounds[0]), bounds[1])
+        c = refit(replace(chosen.options, hold=((n, x),)))
+        _, _, g = gain_of(chosen, c) if c.status() == "ok" else (None, None, None)
+        c.note = _profile_note(n, g, min_gain)
+        if g is None or g < -min_gain:
+            g = -math.inf if g is None else g
+            t = (last[1] + min_gain) / (last[1] - g) if math.isfinite(g) and last[1] > g else 0.0
+            return points, last[0] + t * (x - last[0])
+        points.append(c)
+        last = (x, g)
+        if x in bounds:  # alike up to the family's bound
+            break
+    return points, last[0]
+
+
 def _profile(chosen, winners: list, sigma: dict, refit: Callable, min_gain: float, gain_of: Callable,
              reasons: list[str]) -> tuple[list, dict[str, list[float]]]:
     """Where the linear 1-sigma of a shape number cannot be right: another family that *fixes* it
@@ -214,13 +239,18 @@ def _profile(chosen, winners: list, sigma: dict, refit: Callable, min_gain: floa
     3 of its sigmas away. The views then leave a stretch of it open that the covariance, a local
     measure, does not see. The chosen model is refitted with the number held at points beyond its
     fitted value (steps of half the distance, at most :data:`PROFILE_STEPS`) and at the other
-    family's value, each judged by the held-out views. Returns (the points that predict them
+    family's value, each judged by the held-out views. Likewise where the generic model (no device
+    claimed, xi free) predicts them alike with a 3-sigma range of the number reaching beyond the
+    chosen fit's: the chosen model is refitted at half the way to that range's ends and at the ends
+    (sweep camera 12146: a unified camera of xi 0.476 called a hyperbola of xi 0.456 at 4.5 sigma;
+    the generic model predicted alike at xi 0.462 ± 0.021); only for the shape numbers, those a device
+    family fixes (a paraboloid's xi). Returns (the points that predict them
     alike, which widen every physical number's range as the richer candidates do; name -> where
-    the profile crosses the held-out margin, interpolated between the last point alike and the
-    first not)."""
+    the profile crosses the held-out margin)."""
     family, model = chosen.family, chosen.result.model
     u = model.unified_theta() or {} if model is not None else {}
     free = set(family.theta_names) - set(family.fixed_theta)
+    bounds = {**family.theta_bounds, **family.physical_bounds}
     points, ends = [], {}
     for w in winners:
         if w is chosen or w.family is family or w.status() != "ok" or not w.family.fixed_theta:
@@ -234,24 +264,12 @@ def _profile(chosen, winners: list, sigma: dict, refit: Callable, min_gain: floa
             v, d = float(u[n]), float(u[n]) - float(u0)
             if abs(d) <= 3 * float(sigma[n]):
                 continue
-            lo_b, hi_b = {**family.theta_bounds, **family.physical_bounds}.get(n, (-math.inf, math.inf))
-            last, end = (v, 0.0), None
-            for j in range(1, PROFILE_STEPS + 1):
-                x = min(max(v + 0.5 * j * d, lo_b), hi_b)
-                c = refit(replace(chosen.options, hold=((n, x),)))
-                _, _, g = gain_of(chosen, c) if c.status() == "ok" else (None, None, None)
-                c.note = _profile_note(n, g, min_gain)
-                if g is None or g < -min_gain:
-                    g = -math.inf if g is None else g
-                    t = (last[1] + min_gain) / (last[1] - g) if math.isfinite(g) and last[1] > g else 0.0
-                    end = last[0] + t * (x - last[0])
-                    break
-                points.append(c)
-                last = (x, g)
-                if x in (lo_b, hi_b):  # alike up to the family's bound
-                    break
-            ends[n] = [last[0] if end is None else end]
-            x0 = min(max(float(u0), lo_b), hi_b)  # a hyperbola's xi as near 1 as it goes
+            b = bounds.get(n, (-math.inf, math.inf))
+            got, end = _walk(chosen, n, v, [v + 0.5 * j * d for j in range(1, PROFILE_STEPS + 1)], b, refit,
+                             min_gain, gain_of)
+            points += got
+            ends[n] = [end]
+            x0 = min(max(float(u0), b[0]), b[1])  # a hyperbola's xi as near 1 as it goes
             c = refit(replace(chosen.options, hold=((n, x0),)))
             g0 = gain_of(chosen, c)[2] if c.status() == "ok" else None
             c.note = _profile_note(n, g0, min_gain)
@@ -260,6 +278,35 @@ def _profile(chosen, winners: list, sigma: dict, refit: Callable, min_gain: floa
                 ends[n].append(x0)
             reasons.append(f"{chosen.label}: {w.label} fixes {n} = {u0:g} and predicts the held-out views alike, "
                            f"{abs(d) / float(sigma[n]):.1f} sigmas from the fitted {n} = {v:.4g}: {n} profiled, "
+                           f"alike from {min([v] + ends[n]):.4g} to {max([v] + ends[n]):.4g}")
+    # the shape numbers: those a device family fixes (xi), not the centre, focal length or distortion
+    shape = free & {n for f in calibratable_families(MODELS) for n in f.fixed_theta}
+    for w in winners:
+        if w is chosen or w.family.claims_device or not family.claims_device or w.status() != "ok" or \
+                w.result.model is None:
+            continue
+        _, _, gain = gain_of(chosen, w)
+        if gain is None or gain < -min_gain:
+            continue
+        u_w, k_w = w.result.model.unified_theta() or {}, predictive_scale(w)
+        for n in sorted(shape):
+            sd_w = k_w * float(w.result.sigma.get(n, 0.0))
+            if n not in u or n not in u_w or n in ends or not math.isfinite(sigma.get(n, math.nan)) or \
+                    not (math.isfinite(sd_w) and sd_w > 0):
+                continue
+            v, sd = float(u[n]), float(sigma[n])
+            b = bounds.get(n, (-math.inf, math.inf))
+            far = [e for e in (max(u_w[n] - 3 * sd_w, b[0]), min(u_w[n] + 3 * sd_w, b[1]))
+                   if abs(e - v) > 3 * sd]
+            if not far:
+                continue
+            ends[n] = []
+            for e in far:
+                got, end = _walk(chosen, n, v, [v + 0.5 * (e - v), e], b, refit, min_gain, gain_of)
+                points += got
+                ends[n].append(end)
+            reasons.append(f"{chosen.label}: {w.label} predicts the held-out views alike with {n} = "
+                           f"{_pm(float(u_w[n]), sd_w)}, beyond the fitted {n} = {_pm(v, sd)}: {n} profiled, "
                            f"alike from {min([v] + ends[n]):.4g} to {max([v] + ends[n]):.4g}")
     return points, ends
 
@@ -314,8 +361,12 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
             widened = widened or by_assumption
             for c in alts:
                 got = _value_and_range(c, name)
-                if got is not None and got[1] is not None:
-                    lo, hi = min(lo, got[1][0]), max(hi, got[1][1])
+                # a profile's point whose number follows from the one held alone (a hyperbola's b/a from
+                # its xi) has no range of its own: its value is a point the views allow
+                span = None if got is None else got[1] if got[1] is not None or not c.options.hold else \
+                    (got[0], got[0])
+                if span is not None:
+                    lo, hi = min(lo, span[0]), max(hi, span[1])
             for x in ends.get(name, ()):
                 lo, hi = min(lo, x), max(hi, x)
             sd = max(float(sigma[name]), (hi - value) / 3.0, (value - lo) / 3.0)

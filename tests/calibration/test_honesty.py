@@ -158,8 +158,8 @@ def test_a_profile_alike_up_to_the_family_s_bound_ends_there():
     from panocal.calibration.honesty import _profile
 
     fam = SimpleNamespace(theta_names=("xi", "gamma"), fixed_theta={}, theta_bounds={"xi": (1e-3, 1.2)},
-                          physical_bounds={})
-    fixed = SimpleNamespace(fixed_theta={"xi": 1.0})
+                          physical_bounds={}, claims_device=False)
+    fixed = SimpleNamespace(fixed_theta={"xi": 1.0}, claims_device=True)
     model = SimpleNamespace(unified_theta=lambda: {"xi": 1.15, "gamma": 300.0})
     chosen = SimpleNamespace(family=fam, result=SimpleNamespace(model=model), options=FitOptions(model="unified"),
                              status=lambda: "ok", label="unified")
@@ -174,6 +174,45 @@ def test_a_profile_alike_up_to_the_family_s_bound_ends_there():
     assert sorted(ends["xi"]) == [1.0, 1.2]
     assert [dict(c.options.hold)["xi"] for c in points] == [1.2, 1.0]
     assert "alike from 1 to 1.2" in reasons[0]
+
+
+def test_a_generic_model_alike_over_a_wider_xi_profiles_the_chosen_device_there():
+    """Sweep camera 12146: a unified camera of xi 0.476 called a hyperbola of xi 0.456 ± 0.003 (4.5
+    sigma off); the generic model predicted the held-out views alike at xi 0.462 ± 0.021. The
+    hyperbola is refitted with xi held toward both ends of the generic model's 3-sigma range, and
+    the points that still predict alike (here within 0.04 of 0.46) bound the range: before, nothing
+    was profiled and the range stayed the covariance's."""
+    from types import SimpleNamespace
+
+    from panocal.calibration.fit import FitOptions
+    from panocal.calibration.honesty import _profile
+
+    hyp = SimpleNamespace(theta_names=("xi", "gamma", "cx"), fixed_theta={}, theta_bounds={"xi": (1e-3, 1.0)},
+                          physical_bounds={"xi": (1e-3, 1 - 1e-4)}, claims_device=True)
+    gen = SimpleNamespace(fixed_theta={}, claims_device=False)
+    chosen = SimpleNamespace(family=hyp, options=FitOptions(model="hyperbolic"), status=lambda: "ok",
+                             label="hyperbolic", result=SimpleNamespace(
+                                 model=SimpleNamespace(unified_theta=lambda: {"xi": 0.456, "gamma": 128.0, "cx": 5.0})))
+    generic = SimpleNamespace(family=gen, status=lambda: "ok", label="unified", cv=0.05, result=SimpleNamespace(
+        rms_px=0.05, sigma={"xi": 0.021, "cx": 1.0},
+        model=SimpleNamespace(unified_theta=lambda: {"xi": 0.462, "gamma": 129.0, "cx": 9.0})))
+
+    def refit(options):
+        return SimpleNamespace(options=options, status=lambda: "ok", note="")
+
+    def gain_of(a, b):
+        held = dict(getattr(b.options, "hold", ()) or ()) if hasattr(b, "options") else {}
+        return 1.0, 1.0, (0.0 if abs(held.get("xi", 0.46) - 0.46) < 0.04 else -0.5)
+
+    reasons = []
+    points, ends = _profile(chosen, [chosen, generic], {"xi": 0.003, "gamma": 0.2, "cx": 0.03}, refit, 0.02,
+                            gain_of, reasons)
+    held = sorted(dict(c.options.hold)["xi"] for c in points)
+    # the generic range 0.462 ± 3 x 0.021 = 0.399 to 0.525: half way from 0.456 to each end alike, the ends worse
+    assert held == pytest.approx([0.4275, 0.4905], abs=1e-4)
+    assert set(ends) == {"xi"}  # the centre cx is no shape number: not profiled
+    assert 0.399 < min(ends["xi"]) < 0.4275 and 0.4905 < max(ends["xi"]) < 0.525
+    assert "xi profiled" in reasons[0]
 
 
 @pytest.mark.parametrize("k1", [0.08, -0.06])

@@ -68,8 +68,6 @@ KNOWN = {
     # of a fresh full sweep (seed 10000, 50 cameras, unloaded, the code of 2026-12-25 03:46)
     10019: ("full", CHECKED, "honest: a tilted hyperbola with distortion as the generic model, xi 0.781 for 0.818 "
                              "at 3.0 sigma, gamma at 3.0 sigma"),
-    10027: ("full", CHECKED, "honest: a hyperbola with its lens 0.97 off the focus as a tilted hyperbola, f 15 % "
-                             "off at 37 sigma"),
     10036: ("full", CHECKED, "honest: a hyperbola of xi 0.987 seen in 4 views called a paraboloid; the hyperbola "
                              "and the free-xi probe (xi 0.987) predict 2.4 % worse, beyond the 2 % margin"),
     10043: ("full", ("rms",), "rms 0.072 px on 8 views against omnidir's 0.060 on its 7: the held-out rms "
@@ -82,7 +80,6 @@ KNOWN = {
     # of a fresh full sweep of 200 cameras (seed 12000, unloaded, 38.1 min)
     12072: ("full", ("rms",), "an offset lens as a paraboloid, rms 0.069 px against omnidir's 0.062"),
     12082: ("full", ("rms",), "an offset lens as the generic model, rms 0.073 px against omnidir's 0.062"),
-    12146: ("full", CHECKED, "honest: a unified camera of xi 0.48 as a hyperbola of xi 0.456, at 6.9 sigma"),
     # of a fresh full sweep (seed 17000, 50 cameras, unloaded, issue 23's code of 2026-12-25 09:00)
     17040: ("full", ("rays",), "a 2976 px unified camera of xi 0.80 as a hyperbola on 8 ChArUco views, rays "
                                "3.59 mrad against the best candidate's 0.46 (x7.8)"),
@@ -139,7 +136,12 @@ FULL_SEEDS = (8002, 10020,
               # hyperbolas of k1 -0.26 to -0.35 called Kannala-Brandt fisheyes, the paraboloid named alike
               # and the hyperbola, whose fit ran to xi = 1 (where it is that paraboloid), not: a family run
               # to the limit where it is a named family is named too (honesty.honest_result)
-              11001, 12050, 12065)
+              11001, 12050, 12065,
+              # a unified camera of xi 0.48 called a hyperbola of xi 0.456 at 4.5 sigma, the generic model
+              # alike at xi 0.462 +- 0.021; a hyperbola with its lens 0.97 off the focus, f 28 % off and its
+              # range missing the truth: the chosen device is profiled over the generic model's xi range,
+              # and a profile's points now bound b/a (honesty._profile)
+              12146, 10027)
 
 
 @pytest.mark.parametrize("seed, setting", [(s, "fast") for s in SEEDS] + [(s, "full") for s in FULL_SEEDS])
