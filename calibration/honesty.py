@@ -326,8 +326,8 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
     reasons : the selection's reasons (appended to).
     min_gain : the held-out margin within which two models predict alike.
     gain_of : ``gain_of(a, b) -> (rms_a, rms_b, gain)`` on the corners both predicted.
-    no_reflection : the images show no dark disc at the centre (a mirror camera's lens seen in its
-        mirror): a family whose projection is a lens's (``lens_equivalent``) is then named with the
+    no_reflection : no dark disc at the centre was seen (a mirror camera's lens seen in its mirror;
+        none is seen where the image's circle was not found): a family whose projection is a lens's (``lens_equivalent``) is then named with the
         lens family fitted beside it, however much worse that predicts (it is a polynomial
         approximation of the lens the mirror images as).
     """
@@ -484,8 +484,8 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
                 assumed.add(w.family.name)
                 held = _rms_text(w)
                 limits.append(f"{family.lens_equivalent}, which {w.family.phrase} ({w.label}{held}) approximates: "
-                              "the images show no dark disc at the centre, which a mirror camera shows (its lens' "
-                              "own reflection), so nothing in them says mirror")
+                              "no dark disc is seen at the centre of the images, which a mirror camera shows (its "
+                              "lens' own reflection), so nothing in them says mirror")
         if ambiguous:
             ambiguous.insert(0, family.name)
             others = "; ".join([f"{w.family.phrase} ({w.label}{_rms_text(w)})" for w in winners

@@ -535,7 +535,7 @@ def select_model(detections: list[Detection], board: Board, image_size: tuple[in
     generic = next((f for f, _, _ in ladders if not f.claims_device), None)
     probe = _free_xi_probe(chosen, tried, generic, base_settings, refit)
     result = honesty.honest_result(chosen, tried, winners + ([probe] if probe is not None else []), refit, reasons,
-                                   MIN_GAIN, held_out_gain, no_reflection=_no_reflection(circle))
+                                   MIN_GAIN, held_out_gain, no_reflection=not _reflection_seen(circle))
     selection = _selection(tried, chosen, reasons, folds)
     selection["ambiguous"] = list(result.ambiguous)
     held = f"held-out rms {chosen.cv:.3f} px" if chosen.cv is not None else \
@@ -573,8 +573,17 @@ def _free_xi_probe(chosen: _Candidate, tried: list[_Candidate], generic, base_se
 
 def _no_reflection(circle) -> bool:
     """Whether the image's circle was found and shows no dark disc at its centre (which a mirror
-    camera's images show: its lens' own reflection)."""
+    camera's images show: its lens' own reflection): the evidence a choice may rest on."""
     return circle is not None and bool(getattr(circle, "ok", False)) and not getattr(circle, "hole_radius_px", None)
+
+
+def _reflection_seen(circle) -> bool:
+    """Whether the images show the dark disc a mirror camera's lens leaves at the centre. Without the
+    image's circle nothing was seen either way, and nothing in the images says mirror: the honesty
+    step then names the lens a mirror family's projection is (sweep camera 19235: an equisolid
+    fisheye of 180 degrees whose rim the frame cut, its circle not found, called a paraboloid with
+    Kannala-Brandt not named)."""
+    return circle is not None and bool(getattr(circle, "ok", False)) and bool(getattr(circle, "hole_radius_px", None))
 
 
 def _no_reflection_tie_break(chosen: _Candidate, winners: list[_Candidate], circle, reasons: list[str]) -> _Candidate:

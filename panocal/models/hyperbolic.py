@@ -353,6 +353,11 @@ class HyperbolicCamera(ChainProjection, CameraModel):
     phrase: ClassVar[str] = "a hyperbolic mirror seen by a pinhole lens at its second focus"
     has_size: ClassVar[bool] = True
     shows_lens_reflection: ClassVar[bool | None] = True
+    # a pinhole at the focus makes the unified projection of xi < 1 (docs/maths.md §2), which a lens can
+    # have as well (the Mei fisheye model): sweep cameras 19227, 19387 and 19397, fisheyes of 191-199
+    # degrees called a hyperbola, Kannala-Brandt 24 % worse and not named
+    lens_equivalent: ClassVar[str] = ("a fisheye lens of the unified projection (r = gamma sin(theta) / (xi + "
+                                      "cos(theta)), the same projection)")
     base_theta: ClassVar[tuple[str, ...]] = ("xi", "gamma", "cx", "cy")
     #: radial distortion frees k1 alone with ξ free: k1 and k2 with ξ are degenerate (docs/maths.md §2);
     #: with ξ fixed by the datasheet both are fitted (:meth:`term_names`)

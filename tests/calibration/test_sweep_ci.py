@@ -95,6 +95,17 @@ KNOWN = {
     18039: ("full", ("rays",), "a hyperbola with its lens off the focus as a paraboloid, rays 10.8 mrad against "
                                "7.8 (another paraboloid fit, held-out views 3 times worse; x1.4)"),
     18040: ("full", ("rays",), "a unified camera of xi 1.38 as Kannala-Brandt, rays 0.10 mrad against 0.025 (x4.1)"),
+    # of a fresh full sweep of 200 cameras (seed 19200, unloaded, issue 23's code of 2026-12-25 13:29); of
+    # its 65 rays failures the worst and the one whose best candidate the held-out views favoured by 4.8 %
+    19365: ("full", CHECKED, "honest: a hyperbola with its lens off the focus called a paraboloid + radial + "
+                             "tangential, xi 1 for 0.972 and gamma at 4.9 sigma; the generic model, which nests "
+                             "it, predicts 38 % worse on 9 views"),
+    19394: ("full", ("rms",), "a unified camera of xi 0.46 as Kannala-Brandt on 8 ChArUco views, rms 0.143 px "
+                              "against omnidir's 0.113 on its 3"),
+    19339: ("full", ("rays",), "a unified camera of xi 0.14 as a hyperbola, rays 20.4 mrad against 0.099 (x207), "
+                               "the best candidate 0.1 % better on the held-out views"),
+    19363: ("full", ("rays",), "a hyperbola of k1 -0.28 as a paraboloid without distortion (radial 4.1 % better "
+                               "held out, at 1.8 sigma), rays 1.34 mrad against 0.55"),
 }
 
 #: Cameras of the full setting a sweep failed on, since fixed (8002: a unified camera of xi 0.97
@@ -141,7 +152,11 @@ FULL_SEEDS = (8002, 10020,
               # alike at xi 0.462 +- 0.021; a hyperbola with its lens 0.97 off the focus, f 28 % off and its
               # range missing the truth: the chosen device is profiled over the generic model's xi range,
               # and a profile's points now bound b/a (honesty._profile)
-              12146, 10027)
+              12146, 10027,
+              # fisheyes of 157-199 degrees called a hyperbola (19227, 19387, 19397) or, their circle not
+              # found, a paraboloid (19235), Kannala-Brandt 24-55 % worse and not named: a hyperbola at its
+              # focus is a lens's projection too, and without the circle no disc is seen (docs/maths.md 12)
+              19227, 19387, 19397, 19235)
 
 
 @pytest.mark.parametrize("seed, setting", [(s, "fast") for s in SEEDS] + [(s, "full") for s in FULL_SEEDS])
