@@ -41,7 +41,8 @@ Every value is checked on load (:mod:`panocal.io.limits`): a file is at most
 :class:`~panocal.models.family.CalibrationFamily`: a paraboloid's h and magnification and the unified
 model's gamma positive, its xi in [0, 10], a fisheye lens's focal lengths positive),
 ``image_size`` is two integers from 1 to 100000 px, 1-sigmas and RMS errors are
-non-negative, ``T_rig_cam`` is a rigid motion within 1 km, and ``camera_name`` (and the rig's
+non-negative and below :data:`OTHER_LIMIT` (a 1-sigma that is not finite or not below it, a number
+the views do not determine at all, is written as null: unknown), ``T_rig_cam`` is a rigid motion within 1 km, and ``camera_name`` (and the rig's
 ``reference``) is a safe name (:func:`panocal.io.names.check_name`). A bad value gets one line
 naming the file and the key.
 """
@@ -165,7 +166,10 @@ class Calibration:
         if self.image_size is not None:
             d["image_size"] = [int(self.image_size[0]), int(self.image_size[1])]
         if self.sigma:
-            d["sigma"] = {k: (None if v is None or not math.isfinite(v) else float(v)) for k, v in self.sigma.items()}
+            # a 1-sigma the reader would refuse (sweep camera 19404: f = 81367 ± 6.7e6 px, a file its
+            # own reader rejected) is unknown: null; the calibration's undetermined ranges say how far
+            d["sigma"] = {k: (None if v is None or not (math.isfinite(v) and v < OTHER_LIMIT) else float(v))
+                          for k, v in self.sigma.items()}
         if self.rms_px is not None:
             d["rms_px"] = float(self.rms_px)
         if self.views:

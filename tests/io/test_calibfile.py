@@ -29,6 +29,18 @@ def test_round_trip_keeps_model_and_results(tmp_path):
     assert not list(tmp_path.glob(".*"))  # no temporary file left behind
 
 
+def test_a_one_sigma_beyond_the_format_s_bound_is_written_as_unknown_and_the_file_loads(tmp_path):
+    """Sweep camera 19404 (an equisolid fisheye of 184 degrees at 3168 x 2376 px, called a hyperbola):
+    panocal calibrate wrote f = 81367 ± 6.7e6 px, and its own reader refused the file ("'sigma.f'
+    must be < 1e+06"). Such a 1-sigma, like an infinite one, is written as null and read as unknown."""
+    calib = Calibration(model=CAM, sigma={"f": 6.7432e6, "b_over_a": float("inf"), "cx": 0.1})
+    path = save_calibration(tmp_path / "c.json", calib)
+    d = json.loads(path.read_text())
+    assert d["sigma"] == {"f": None, "b_over_a": None, "cx": 0.1}
+    back = load_calibration(path)
+    assert np.isnan(back.sigma["f"]) and np.isnan(back.sigma["b_over_a"]) and back.sigma["cx"] == 0.1
+
+
 def test_bare_model_round_trip(tmp_path):
     pano = PanoramaCamera.full_turn(2048, 0.3, -1.1, projection="cylindrical")
     assert load_calibration(save_calibration(tmp_path / "p.json", pano)).model == pano
