@@ -327,9 +327,9 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
     min_gain : the held-out margin within which two models predict alike.
     gain_of : ``gain_of(a, b) -> (rms_a, rms_b, gain)`` on the corners both predicted.
     no_reflection : no dark disc at the centre was seen (a mirror camera's lens seen in its mirror;
-        none is seen where the image's circle was not found): a family whose projection is a lens's (``lens_equivalent``) is then named with the
-        lens family fitted beside it, however much worse that predicts (it is a polynomial
-        approximation of the lens the mirror images as).
+        none is seen where the image's circle was not found): a family whose projection is a lens's
+        (``lens_equivalent``) is then named with the lens family fitted beside it, however much worse
+        that predicts (it is a polynomial approximation of the lens the mirror images as).
     """
     result = chosen.result
     family, model = chosen.family, result.model
@@ -361,10 +361,11 @@ def honest_result(chosen, tried: list, winners: list, refit: Callable, reasons: 
             widened = widened or by_assumption
             for c in alts:
                 got = _value_and_range(c, name)
+                if got is None:
+                    continue
                 # a profile's point whose number follows from the one held alone (a hyperbola's b/a from
                 # its xi) has no range of its own: its value is a point the views allow
-                span = None if got is None else got[1] if got[1] is not None or not c.options.hold else \
-                    (got[0], got[0])
+                span = got[1] if got[1] is not None else (got[0], got[0]) if c.options.hold else None
                 if span is not None:
                     lo, hi = min(lo, span[0]), max(hi, span[1])
             for x in ends.get(name, ()):

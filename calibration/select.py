@@ -571,10 +571,15 @@ def _free_xi_probe(chosen: _Candidate, tried: list[_Candidate], generic, base_se
     return probe
 
 
+def _circle_found(circle) -> bool:
+    """Whether the image's circle was found (so that its centre could be looked at for a dark disc)."""
+    return circle is not None and bool(getattr(circle, "ok", False))
+
+
 def _no_reflection(circle) -> bool:
     """Whether the image's circle was found and shows no dark disc at its centre (which a mirror
     camera's images show: its lens' own reflection): the evidence a choice may rest on."""
-    return circle is not None and bool(getattr(circle, "ok", False)) and not getattr(circle, "hole_radius_px", None)
+    return _circle_found(circle) and not getattr(circle, "hole_radius_px", None)
 
 
 def _reflection_seen(circle) -> bool:
@@ -583,7 +588,7 @@ def _reflection_seen(circle) -> bool:
     step then names the lens a mirror family's projection is (sweep camera 19235: an equisolid
     fisheye of 180 degrees whose rim the frame cut, its circle not found, called a paraboloid with
     Kannala-Brandt not named)."""
-    return circle is not None and bool(getattr(circle, "ok", False)) and bool(getattr(circle, "hole_radius_px", None))
+    return _circle_found(circle) and bool(getattr(circle, "hole_radius_px", None))
 
 
 def _no_reflection_tie_break(chosen: _Candidate, winners: list[_Candidate], circle, reasons: list[str]) -> _Candidate:

@@ -42,9 +42,9 @@ Every value is checked on load (:mod:`panocal.io.limits`): a file is at most
 model's gamma positive, its xi in [0, 10], a fisheye lens's focal lengths positive),
 ``image_size`` is two integers from 1 to 100000 px, 1-sigmas and RMS errors are
 non-negative and below :data:`OTHER_LIMIT` (a 1-sigma that is not finite or not below it, a number
-the views do not determine at all, is written as null: unknown), ``T_rig_cam`` is a rigid motion within 1 km, and ``camera_name`` (and the rig's
-``reference``) is a safe name (:func:`panocal.io.names.check_name`). A bad value gets one line
-naming the file and the key.
+the views do not determine at all, is written as null: unknown), ``T_rig_cam`` is a rigid motion
+within 1 km, and ``camera_name`` (and the rig's ``reference``) is a safe name
+(:func:`panocal.io.names.check_name`). A bad value gets one line naming the file and the key.
 """
 
 from __future__ import annotations

@@ -354,8 +354,8 @@ class HyperbolicCamera(ChainProjection, CameraModel):
     has_size: ClassVar[bool] = True
     shows_lens_reflection: ClassVar[bool | None] = True
     # a pinhole at the focus makes the unified projection of xi < 1 (docs/maths.md §2), which a lens can
-    # have as well (the Mei fisheye model): sweep cameras 19227, 19387 and 19397, fisheyes of 191-199
-    # degrees called a hyperbola, Kannala-Brandt 24 % worse and not named
+    # have as well (the Mei fisheye model): sweep cameras 19227, 19387 and 19397, fisheyes of 157-199
+    # degrees called a hyperbola, Kannala-Brandt 24-55 % worse held out and not named
     lens_equivalent: ClassVar[str] = ("a fisheye lens of the unified projection (r = gamma sin(theta) / (xi + "
                                       "cos(theta)), the same projection)")
     base_theta: ClassVar[tuple[str, ...]] = ("xi", "gamma", "cx", "cy")
